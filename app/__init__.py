@@ -1,0 +1,1 @@
+"""The thin outer layer: console script, figures and (later) the HTTP service."""

@@ -1,0 +1,1 @@
+"""Pydantic models of the public JSON contract (filled in by the service issue)."""
