@@ -1,0 +1,270 @@
+"""Validated, immutable parameter objects (SI units) and the named robot preset.
+
+The objects check every number on construction and name the offending field in the error, so
+nothing invalid reaches a CasADi function (where it would surface as a NaN, not a reason).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+
+from solver.constants import DEFAULT_FORCE_BOUND, MAX_COM_OFFSET, MAX_JOINT_ANGLE
+from solver.errors import InvalidParameter, SelfLockingChamfer
+
+Triple = tuple[float, float, float]
+
+
+def _finite(name: str, value: Any) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise InvalidParameter(f"{name} must be a number, got {value!r}", field=name) from None
+    if not math.isfinite(x):
+        raise InvalidParameter(f"{name} must be finite, got {x}", field=name)
+    return x
+
+
+def _triple(name: str, value: Any) -> Triple:
+    arr = np.asarray(value, dtype=object).reshape(-1) if not np.isscalar(value) else None
+    if arr is None or arr.shape != (3,):
+        raise InvalidParameter(f"{name} must have exactly 3 entries (one per joint)", field=name)
+    a, b, c = (_finite(f"{name}[{i}]", v) for i, v in enumerate(arr))
+    return (a, b, c)
+
+
+def _check(cond: bool, name: str, reason: str) -> None:
+    if not cond:
+        raise InvalidParameter(f"{name} {reason}", field=name)
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """A planar 3R SCARA arm with torsional-spring joints (paper Fig. 2, Eq. 8-11), SI units.
+
+    Link *i* runs from joint *i* to joint *i+1*; link 3 runs from the roll axis to the peg axis
+    (``l3 = 0`` puts the peg on the roll axis). Joint *i* is a torsional spring between its held
+    motor (angle ``joint_angles[i]``, i.e. θ0) and its link.
+
+    Parameters
+    ----------
+    link_lengths : (3,) m
+        l1, l2 > 0; l3 >= 0.
+    link_masses : (3,) kg
+        m_i >= 0.
+    link_com : (3,) m
+        Centre of mass of link *i* along the link, measured from joint *i*.
+    link_inertias : (3,) kg·m²
+        I_i >= 0 about the link's centre of mass (vertical axis).
+    payload_mass : kg
+        Point mass at the peg point (>= 0).
+    payload_inertia : kg·m²
+        Inertia of the payload about the peg axis (>= 0).
+    joint_stiffness : (3,) N·m/rad
+        k_i > 0.
+    joint_damping : (3,) N·m·s/rad
+        d_i >= 0 (not in the paper; default 0).
+    joint_angles : (3,) rad
+        θ0, the held motor angles at first contact. Must not be singular (sin θ2 ≠ 0).
+    """
+
+    link_lengths: Triple
+    link_masses: Triple
+    link_com: Triple
+    link_inertias: Triple
+    joint_stiffness: Triple
+    joint_angles: Triple
+    payload_mass: float = 0.0
+    payload_inertia: float = 0.0
+    joint_damping: Triple = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            raw = getattr(self, f.name)
+            conv: Any = _finite(f.name, raw) if f.type == "float" else _triple(f.name, raw)
+            object.__setattr__(self, f.name, conv)
+        l1, l2, l3 = self.link_lengths
+        _check(l1 > 0, "link_lengths[0]", "must be > 0 m")
+        _check(l2 > 0, "link_lengths[1]", "must be > 0 m")
+        _check(l3 >= 0, "link_lengths[2]", "must be >= 0 m")
+        for i in range(3):
+            _check(self.link_masses[i] >= 0, f"link_masses[{i}]", "must be >= 0 kg")
+            _check(self.link_inertias[i] >= 0, f"link_inertias[{i}]", "must be >= 0 kg·m²")
+            _check(self.joint_stiffness[i] > 0, f"joint_stiffness[{i}]", "must be > 0 N·m/rad")
+            _check(self.joint_damping[i] >= 0, f"joint_damping[{i}]", "must be >= 0 N·m·s/rad")
+            _check(
+                abs(self.link_com[i]) <= MAX_COM_OFFSET,
+                f"link_com[{i}]",
+                f"must be within ±{MAX_COM_OFFSET} m (is it in mm?)",
+            )
+            _check(
+                abs(self.joint_angles[i]) <= MAX_JOINT_ANGLE,
+                f"joint_angles[{i}]",
+                "must be within ±2π rad (is it in degrees?)",
+            )
+        _check(self.payload_mass >= 0, "payload_mass", "must be >= 0 kg")
+        _check(self.payload_inertia >= 0, "payload_inertia", "must be >= 0 kg·m²")
+
+    def replace(self, **changes: Any) -> RobotParams:
+        """Return a copy with some fields changed (validated again)."""
+        return replace(self, **changes)
+
+    def vector(self) -> np.ndarray:
+        """Pack into the parameter vector of :class:`solver.model.RobotModel`, shape (23,)."""
+        return np.array(
+            [
+                *self.link_lengths,
+                *self.link_masses,
+                *self.link_com,
+                *self.link_inertias,
+                self.payload_mass,
+                self.payload_inertia,
+                *self.joint_stiffness,
+                *self.joint_damping,
+                *self.joint_angles,
+            ],
+            dtype=float,
+        )
+
+
+ROBOT_PARAM_COUNT = 23
+
+
+@dataclass(frozen=True)
+class Chamfer:
+    """Chamfered hole and the contact with the peg (paper Sect. II, MODEL.md §2-3), SI units.
+
+    Parameters
+    ----------
+    chamfer_angle : rad
+        α, measured from the horizontal plane, in (0, π/2).
+    friction : 1
+        μ >= 0, Coulomb friction between peg and chamfer.
+    radius : m
+        R > 0, nominal radius of the mating parts.
+    misalignment : m
+        e > 0, lateral offset the chamfer must absorb; the chamfer stage ends at Δz = e·tan α.
+    contact_stiffness : N/m
+        k_c > 0: normal force N = k_c·cos α·max(0, δ) for a vertical penetration δ.
+    contact_damping : N·s/m
+        c_c >= 0, damping of the contact (acts only while in contact, never pulls).
+    """
+
+    chamfer_angle: float = math.radians(45.0)
+    friction: float = 0.1
+    radius: float = 5e-3
+    misalignment: float = 5e-5
+    contact_stiffness: float = 1e7
+    contact_damping: float = 0.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            object.__setattr__(self, f.name, _finite(f.name, getattr(self, f.name)))
+        _check(
+            0 < self.chamfer_angle < math.pi / 2,
+            "chamfer_angle",
+            "must be in (0, π/2) rad, measured from the horizontal",
+        )
+        _check(self.friction >= 0, "friction", "must be >= 0")
+        _check(self.radius > 0, "radius", "must be > 0 m")
+        _check(self.misalignment > 0, "misalignment", "must be > 0 m")
+        _check(self.contact_stiffness > 0, "contact_stiffness", "must be > 0 N/m")
+        _check(self.contact_damping >= 0, "contact_damping", "must be >= 0 N·s/m")
+
+    @property
+    def end_depth(self) -> float:
+        """Δz_end = e·tan α (m): insertion depth at which the chamfer stage ends."""
+        return self.misalignment * math.tan(self.chamfer_angle)
+
+    @property
+    def lateral_factor(self) -> float:
+        """sin α − μ cos α (Eq. 1): net lateral force per unit normal force.
+
+        Raises
+        ------
+        SelfLockingChamfer
+            If tan α <= μ: the chamfer produces no lateral push and the peg jams.
+        """
+        a, mu = self.chamfer_angle, self.friction
+        factor = math.sin(a) - mu * math.cos(a)
+        if factor <= 0:
+            raise SelfLockingChamfer(
+                f"self-locking chamfer: tan(chamfer_angle) = {math.tan(a):.4g} <= friction = "
+                f"{mu:.4g}, so friction cancels the chamfer's lateral push (Eq. 1) and no "
+                "insertion speed avoids jamming",
+                field="friction",
+            )
+        return factor
+
+    def replace(self, **changes: Any) -> Chamfer:
+        """Return a copy with some fields changed (validated again)."""
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Force bound and z-axis limits (SI units).
+
+    Parameters
+    ----------
+    max_contact_force : N
+        Bound on the normal contact force N(t), > 0.
+    max_z_velocity : m/s
+        > 0.
+    max_z_acceleration : m/s²
+        > 0.
+    max_z_jerk : m/s³ or None
+        > 0, or None for no jerk limit.
+    """
+
+    max_contact_force: float = DEFAULT_FORCE_BOUND
+    max_z_velocity: float = 0.05
+    max_z_acceleration: float = 50.0
+    max_z_jerk: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("max_contact_force", "max_z_velocity", "max_z_acceleration"):
+            value = _finite(name, getattr(self, name))
+            _check(value > 0, name, "must be > 0")
+            object.__setattr__(self, name, value)
+        if self.max_z_jerk is not None:
+            jerk = _finite("max_z_jerk", self.max_z_jerk)
+            _check(jerk > 0, "max_z_jerk", "must be > 0 or null")
+            object.__setattr__(self, "max_z_jerk", jerk)
+
+    def replace(self, **changes: Any) -> Limits:
+        """Return a copy with some fields changed (validated again)."""
+        return replace(self, **changes)
+
+
+def ibm7545() -> RobotParams:
+    """The built-in default robot: an IBM 7545-like SCARA (MODEL.md §4).
+
+    No public data sheet gives the 7545's inertias, so these numbers are engineering estimates:
+
+    * l = (0.40, 0.25, 0.0) m: 0.65 m reach class, same split as current 0.65 m SCARAs.
+    * m = (10, 8, 2.5) kg, c = (0.24, 0.15, 0) m, I = (0.152, 0.051, 0.005) kg·m²: slender-link
+      inertia estimates; link 3 is quill, flange, gripper and peg.
+    * k = (2.0e4, 1.0e4, 150) N·m/rad: within stiffnesses fitted to compliance measured on an
+      IBM 7540 (a sibling) and below harmonic-drive catalogue stiffness.
+    * θ0 = (0°, 90°, −41.09°): θ3 chosen so that the hand frame's x axis is the stiff axis.
+
+    With these the principal lateral stiffnesses are ≈ 275 and 73 N/mm and the static
+    discrepancy angle φ(ψ = 45°) ≈ 30°, as in the paper.
+    """
+    return RobotParams(
+        link_lengths=(0.40, 0.25, 0.0),
+        link_masses=(10.0, 8.0, 2.5),
+        link_com=(0.24, 0.15, 0.0),
+        link_inertias=(0.152, 0.051, 0.005),
+        joint_stiffness=(2.0e4, 1.0e4, 150.0),
+        joint_angles=(0.0, math.radians(90.0), math.radians(-41.09)),
+    )
+
+
+PRESETS = {"ibm7545": ibm7545}
+
+__all__ = ["PRESETS", "ROBOT_PARAM_COUNT", "Chamfer", "Limits", "RobotParams", "ibm7545"]
