@@ -1,0 +1,251 @@
+"""Symbolic CasADi model of a compliant planar 3R SCARA arm (paper Eq. 8-11).
+
+The model is built once per process (:func:`get_model`) as named CasADi Functions of the
+joint deflection Δθ = θ − θ0, its rate, and the robot parameter vector ``p`` (23 numbers,
+:meth:`solver.params.RobotParams.vector`). One compiled model therefore serves every robot.
+
+Conventions
+-----------
+* Absolute link angles are q1 = θ1, q12 = θ1 + θ2, q123 = θ1 + θ2 + θ3.
+* The hand frame {H} sits at the peg point and turns with q123. {H0} is {H} at θ0. A contact
+  force is fixed in the world (the chamfer does not turn with the hand), so it is given in {H0}
+  and mapped to joint torques by τ = J_p(θ)ᵀ R(q123⁰) F. This is Eq. 10 with J_H(t) to first
+  order (the paper finds J_H almost constant) and keeps the undamped arm exactly conservative.
+* Hand-frame deflection (Δx, Δy) = R(q123⁰)ᵀ (p(θ) − p(θ0)) exactly; J_H(θ0)Δθ to first order
+  (Eq. 11).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from solver.constants import ANGLE_SCALE, MASS_MATRIX_REL_TOL, SINGULARITY_SIN_TOL, TIME_SCALE
+from solver.errors import InvalidParameter, SingularConfiguration
+from solver.params import ROBOT_PARAM_COUNT, RobotParams
+
+
+def _rot(angle: ca.SX) -> ca.SX:
+    c, s = ca.cos(angle), ca.sin(angle)
+    return ca.vertcat(ca.horzcat(c, -s), ca.horzcat(s, c))
+
+
+def _unit(angle: ca.SX) -> ca.SX:
+    return ca.vertcat(ca.cos(angle), ca.sin(angle))
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """Named CasADi Functions of the compliant arm. Shapes are CasADi (column) shapes.
+
+    Attributes
+    ----------
+    mass_matrix : Function (dq[3], p[23]) -> M[3x3]
+        Joint-space inertia matrix M(θ), kg·m².
+    bias : Function (dq[3], dqd[3], p[23]) -> V[3]
+        Centrifugal and Coriolis torques V(θ, θ̇), N·m.
+    peg_position : Function (dq[3], p[23]) -> pos[2]
+        Peg point in the base frame, m.
+    hand_jacobian : Function (dq[3], p[23]) -> J_H[3x3]
+        Maps θ̇ to (ẋ_H, ẏ_H, ω) with velocities expressed in the current hand frame {H}.
+    deflection : Function (dq[3], p[23]) -> d[2]
+        Exact hand-frame deflection R0ᵀ (p(θ) − p(θ0)) in {H0}, m.
+    deflection_linear : Function (dq[3], p[23]) -> d[2]
+        First-order deflection, the first two rows of J_H(θ0) Δθ (Eq. 11), m.
+    deflection_rate : Function (dq[3], dqd[3], p[23]) -> v[2]
+        R0ᵀ J_p(θ) θ̇ in {H0}, m/s.
+    contact_torque : Function (dq[3], F[2], p[23]) -> tau[3]
+        τ = J_p(θ)ᵀ R0 F for a world-fixed force F given in {H0} (Eq. 10), N·m.
+    forward_dynamics : Function (dq[3], dqd[3], F[2], p[23]) -> ddq[3]
+        θ̈ from M θ̈ + V + K Δθ + D θ̇ = τ (Eq. 8-9 with optional joint damping), rad/s².
+    energy : Function (dq[3], dqd[3], F[2], p[23]) -> E
+        Kinetic + spring energy − work of the constant world-fixed force F, J. Conserved when
+        D = 0 and F is constant.
+    ode_scaled : Function (x[6], F[2], p[23]) -> xdot[6]
+        The same dynamics for integrators, with x = (Δθ / ANGLE_SCALE, θ̇·TIME_SCALE/ANGLE_SCALE)
+        and time in units of TIME_SCALE.
+    """
+
+    mass_matrix: ca.Function
+    bias: ca.Function
+    peg_position: ca.Function
+    hand_jacobian: ca.Function
+    deflection: ca.Function
+    deflection_linear: ca.Function
+    deflection_rate: ca.Function
+    contact_torque: ca.Function
+    forward_dynamics: ca.Function
+    energy: ca.Function
+    ode_scaled: ca.Function
+
+
+def _build() -> RobotModel:
+    dq = ca.SX.sym("dq", 3)
+    dqd = ca.SX.sym("dqd", 3)
+    F = ca.SX.sym("F", 2)
+    p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
+    ell, m, c, inertia = p[0:3], p[3:6], p[6:9], p[9:12]
+    m_pay, i_pay = p[12], p[13]
+    k, d, q0 = p[14:17], p[17:20], p[20:23]
+
+    def geometry(theta: ca.SX) -> tuple[ca.SX, list[ca.SX], list[ca.SX]]:
+        a1 = theta[0]
+        a12 = theta[0] + theta[1]
+        a123 = theta[0] + theta[1] + theta[2]
+        j2 = ell[0] * _unit(a1)
+        j3 = j2 + ell[1] * _unit(a12)
+        peg = j3 + ell[2] * _unit(a123)
+        coms = [c[0] * _unit(a1), j2 + c[1] * _unit(a12), j3 + c[2] * _unit(a123)]
+        return peg, coms, [a1, a12, a123]
+
+    theta = q0 + dq
+    peg, coms, angles = geometry(theta)
+    peg0, _, angles0 = geometry(q0)
+
+    # Inertia matrix from the kinetic energy of three rigid links and a point payload.
+    M = ca.SX.zeros(3, 3)
+    for i in range(3):
+        Jc = ca.jacobian(coms[i], dq)
+        Jw = ca.jacobian(angles[i], dq)
+        M += m[i] * (Jc.T @ Jc) + inertia[i] * (Jw.T @ Jw)
+    Jp = ca.jacobian(peg, dq)
+    Jw3 = ca.jacobian(angles[2], dq)
+    M += m_pay * (Jp.T @ Jp) + i_pay * (Jw3.T @ Jw3)
+    M = 0.5 * (M + M.T)
+
+    # V = Ṁ θ̇ − ½ ∂(θ̇ᵀ M θ̇)/∂θ  (Lagrange's equations; θ = θ0 + Δθ so ∂/∂θ = ∂/∂Δθ).
+    kinetic = 0.5 * dqd.T @ M @ dqd
+    V = ca.jacobian(M @ dqd, dq) @ dqd - ca.gradient(kinetic, dq)
+
+    R0 = _rot(angles0[2])
+    R = _rot(angles[2])
+    J_H = ca.vertcat(R.T @ Jp, Jw3)
+    Jp0 = ca.substitute(Jp, dq, ca.SX.zeros(3))
+
+    defl = R0.T @ (peg - peg0)
+    defl_lin = R0.T @ Jp0 @ dq
+    defl_rate = R0.T @ Jp @ dqd
+    tau = Jp.T @ (R0 @ F)
+
+    spring = k * dq
+    ddq = ca.solve(M, tau - V - spring - d * dqd)
+    energy = kinetic + 0.5 * ca.dot(k, dq * dq) - ca.dot(R0 @ F, peg - peg0)
+
+    # Scaled ODE: x = (Δθ/Θ, θ̇ T/Θ), τ = t/T, so dx/dτ = (x_rate, θ̈ T²/Θ).
+    x = ca.SX.sym("x", 6)
+    ang, rate = x[0:3] * ANGLE_SCALE, x[3:6] * (ANGLE_SCALE / TIME_SCALE)
+    ddq_x = ca.substitute(ddq, ca.vertcat(dq, dqd), ca.vertcat(ang, rate))
+    xdot = ca.vertcat(x[3:6], ddq_x * (TIME_SCALE**2 / ANGLE_SCALE))
+
+    return RobotModel(
+        mass_matrix=ca.Function("mass_matrix", [dq, p], [M], ["dq", "p"], ["M"]),
+        bias=ca.Function("bias", [dq, dqd, p], [V], ["dq", "dqd", "p"], ["V"]),
+        peg_position=ca.Function("peg_position", [dq, p], [peg], ["dq", "p"], ["pos"]),
+        hand_jacobian=ca.Function("hand_jacobian", [dq, p], [J_H], ["dq", "p"], ["J_H"]),
+        deflection=ca.Function("deflection", [dq, p], [defl], ["dq", "p"], ["d"]),
+        deflection_linear=ca.Function(
+            "deflection_linear", [dq, p], [defl_lin], ["dq", "p"], ["d"]
+        ),
+        deflection_rate=ca.Function(
+            "deflection_rate", [dq, dqd, p], [defl_rate], ["dq", "dqd", "p"], ["v"]
+        ),
+        contact_torque=ca.Function("contact_torque", [dq, F, p], [tau], ["dq", "F", "p"], ["tau"]),
+        forward_dynamics=ca.Function(
+            "forward_dynamics", [dq, dqd, F, p], [ddq], ["dq", "dqd", "F", "p"], ["ddq"]
+        ),
+        energy=ca.Function("energy", [dq, dqd, F, p], [energy], ["dq", "dqd", "F", "p"], ["E"]),
+        ode_scaled=ca.Function("ode_scaled", [x, F, p], [xdot], ["x", "F", "p"], ["xdot"]),
+    )
+
+
+@functools.cache
+def get_model() -> RobotModel:
+    """Return the process-wide model, building it on first use (≈ tens of ms)."""
+    return _build()
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """The arm linearised about θ0, numerically, SI units.
+
+    Attributes
+    ----------
+    M : (3, 3) kg·m²
+        Inertia matrix M(θ0).
+    K : (3, 3) N·m/rad
+        diag(k).
+    D : (3, 3) N·m·s/rad
+        diag(d).
+    J_H : (3, 3)
+        Hand Jacobian at θ0 (rows: ẋ_H, ẏ_H in m/rad; ω in rad/rad).
+    compliance : (2, 2) m/N
+        Static lateral compliance C, the upper 2x2 block of J_H K⁻¹ J_Hᵀ.
+    """
+
+    M: np.ndarray
+    K: np.ndarray
+    D: np.ndarray
+    J_H: np.ndarray
+    compliance: np.ndarray
+
+    @property
+    def lateral_jacobian(self) -> np.ndarray:
+        """The first two rows of J_H(θ0), shape (2, 3), m/rad."""
+        return self.J_H[:2, :]
+
+    def natural_frequencies(self) -> np.ndarray:
+        """Undamped natural frequencies of the arm about θ0, ascending, shape (3,), Hz."""
+        L = np.linalg.cholesky(self.M)
+        Linv = np.linalg.inv(L)
+        w2 = np.linalg.eigvalsh(Linv @ self.K @ Linv.T)
+        return np.sqrt(np.maximum(w2, 0.0)) / (2 * np.pi)
+
+    def principal_stiffnesses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Principal lateral stiffnesses (N/m, descending); axes in {H0}, rad in (−π/2, π/2]."""
+        k, vecs = np.linalg.eigh(np.linalg.inv(self.compliance))
+        order = np.argsort(k)[::-1]
+        angle = np.arctan2(vecs[1, order], vecs[0, order])
+        # An axis has no sign: report it in (−π/2, π/2].
+        return k[order], np.pi / 2 - np.mod(np.pi / 2 - angle, np.pi)
+
+    def static_deflection(self, force: np.ndarray) -> np.ndarray:
+        """Static hand deflection C·F for forces F in {H0}, shape (2,) or (2, n), m."""
+        return self.compliance @ np.asarray(force, dtype=float)
+
+
+def linearize(robot: RobotParams) -> Linearization:
+    """Evaluate the model at θ0 and check that the configuration is usable.
+
+    Raises
+    ------
+    SingularConfiguration
+        If sin θ2 ≈ 0 (arm stretched or folded): J_H is rank-deficient.
+    InvalidParameter
+        If M(θ0) is not positive definite (e.g. a joint with no inertia behind it).
+    """
+    sin2 = float(np.sin(robot.joint_angles[1]))
+    if abs(sin2) < SINGULARITY_SIN_TOL:
+        raise SingularConfiguration(
+            f"singular configuration: |sin(joint_angles[1])| = {abs(sin2):.2e} < "
+            f"{SINGULARITY_SIN_TOL}: the arm is stretched or folded, J_H is rank-deficient "
+            "and the lateral compliance is unbounded",
+            field="joint_angles[1]",
+        )
+    model = get_model()
+    p = robot.vector()
+    zero = np.zeros(3)
+    M = np.array(model.mass_matrix(zero, p))
+    eig = np.linalg.eigvalsh(M)
+    if eig[0] <= MASS_MATRIX_REL_TOL * eig[-1]:
+        raise InvalidParameter(
+            "mass matrix M(θ0) is not positive definite (smallest eigenvalue "
+            f"{eig[0]:.3e} kg·m²): every joint needs mass or inertia behind it",
+            field="link_inertias",
+        )
+    J_H = np.array(model.hand_jacobian(zero, p))
+    K = np.diag(robot.joint_stiffness)
+    C = (J_H @ np.linalg.solve(K, J_H.T))[:2, :2]
+    return Linearization(M=M, K=K, D=np.diag(robot.joint_damping), J_H=J_H, compliance=C)

@@ -1,0 +1,26 @@
+"""Shared fixtures: the default robot and chamfer, and the model's 72-direction step study."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from solver.constants import DEFAULT_FORCE_BOUND
+from solver.params import Chamfer, RobotParams, ibm7545
+from solver.response import LateralResponse, step_responses
+
+
+@pytest.fixture(scope="session")
+def robot() -> RobotParams:
+    return ibm7545()
+
+
+@pytest.fixture(scope="session")
+def chamfer() -> Chamfer:
+    return Chamfer()
+
+
+@pytest.fixture(scope="session")
+def study(robot: RobotParams, chamfer: Chamfer) -> list[LateralResponse]:
+    psis = np.radians(np.arange(0.0, 360.0, 2.5))
+    return step_responses(robot, DEFAULT_FORCE_BOUND, psis, chamfer=chamfer, samples=1501)

@@ -1,0 +1,127 @@
+"""The compliant-arm model against analytic cases and independent computations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from solver.constants import DEFAULT_FORCE_BOUND
+from solver.model import get_model, linearize
+from solver.params import RobotParams
+from solver.response import force_response, step_response
+
+
+def planar_jacobian_numpy(robot: RobotParams) -> np.ndarray:
+    """J_H(θ0) of a planar 3R arm written out by hand (independent of the CasADi model)."""
+    l1, l2, l3 = robot.link_lengths
+    t1, t2, t3 = robot.joint_angles
+    a1, a12, a123 = t1, t1 + t2, t1 + t2 + t3
+    Jp = np.array([
+        [-l1 * np.sin(a1) - l2 * np.sin(a12) - l3 * np.sin(a123),
+         -l2 * np.sin(a12) - l3 * np.sin(a123), -l3 * np.sin(a123)],
+        [l1 * np.cos(a1) + l2 * np.cos(a12) + l3 * np.cos(a123),
+         l2 * np.cos(a12) + l3 * np.cos(a123), l3 * np.cos(a123)],
+    ])
+    R = np.array([[np.cos(a123), -np.sin(a123)], [np.sin(a123), np.cos(a123)]])
+    return np.vstack([R.T @ Jp, np.ones(3)])
+
+
+def test_static_compliance_matches_numpy(robot: RobotParams) -> None:
+    J = planar_jacobian_numpy(robot)
+    C_np = (J @ np.linalg.inv(np.diag(robot.joint_stiffness)) @ J.T)[:2, :2]
+    lin = linearize(robot)
+    np.testing.assert_allclose(lin.J_H, J, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(lin.compliance, C_np, rtol=1e-12)
+
+
+def test_static_equilibrium_of_nonlinear_model_is_compliance(robot: RobotParams) -> None:
+    """Solve K Δθ = J_p(θ)ᵀ R0 F by Newton on the CasADi model; small F gives d = C·F."""
+    model = get_model()
+    p = robot.vector()
+    F = np.array([0.3, -0.2])  # small: second-order terms negligible
+    dq = np.zeros(3)
+    K = np.diag(robot.joint_stiffness)
+    for _ in range(20):
+        r = K @ dq - np.array(model.contact_torque(dq, F, p)).ravel()
+        dq = dq - np.linalg.solve(K, r)
+    d = np.array(model.deflection(dq, p)).ravel()
+    np.testing.assert_allclose(d, linearize(robot).compliance @ F, rtol=1e-4)
+
+
+def test_damped_step_settles_to_static_deflection(robot: RobotParams) -> None:
+    damped = robot.replace(joint_damping=(200.0, 100.0, 1.5))  # ζ ≈ 0.5 in every mode
+    psi = math.radians(30.0)
+    F = DEFAULT_FORCE_BOUND * np.array([math.cos(psi), math.sin(psi)])
+    res = step_response(damped, DEFAULT_FORCE_BOUND, psi, duration=0.6, samples=601)
+    expected = linearize(robot).compliance @ F
+    np.testing.assert_allclose([res.dx[-1], res.dy[-1]], expected, rtol=5e-3)
+    assert res.dr_rate[-1] < 1e-6 * res.dr_rate.max()  # at rest
+
+
+def test_undamped_step_oscillates_and_conserves_energy(robot: RobotParams) -> None:
+    psi = math.radians(60.0)
+    res = step_response(robot, DEFAULT_FORCE_BOUND, psi, duration=0.2, samples=801)
+    model = get_model()
+    n = res.t.size
+    E = np.array(model.energy.map(n)(res.dq.T, res.dqd.T, res.force.T,
+                                     np.repeat(robot.vector()[:, None], n, axis=1))).ravel()
+    kinetic_scale = np.max(np.abs(E - E[0])) + 0.5 * np.max(
+        [res.dqd[k] @ np.array(model.mass_matrix(res.dq[k], robot.vector())) @ res.dqd[k]
+         for k in range(n)])
+    assert np.max(np.abs(E - E[0])) < 1e-6 * kinetic_scale
+    # Oscillates about C·F: overshoots it, comes back below it.
+    static = linearize(robot).compliance @ (DEFAULT_FORCE_BOUND * np.array(
+        [math.cos(psi), math.sin(psi)]))
+    r_static = np.linalg.norm(static)
+    assert res.dr.max() > 1.5 * r_static
+    assert res.dr[res.t > 0.02].min() < 0.5 * r_static
+
+
+def test_exact_and_first_order_deflection_agree(robot: RobotParams) -> None:
+    model = get_model()
+    res = step_response(robot, DEFAULT_FORCE_BOUND, math.radians(45.0), samples=201)
+    n = res.t.size
+    lin = np.array(model.deflection_linear.map(n)(res.dq.T, np.repeat(
+        robot.vector()[:, None], n, axis=1))).T
+    err = np.hypot(lin[:, 0] - res.dx, lin[:, 1] - res.dy)
+    assert np.max(err) <= 0.01 * np.max(res.dr)
+
+
+def test_one_link_reduction_matches_spring_mass() -> None:
+    """Link 1 alone: J1 θ̈ + k1 θ = τ, θ(t) = τ/k1 (1 − cos ωt), ω = √(k1/J1)."""
+    m1, c1, I1, k1 = 6.0, 0.2, 0.08, 5e3
+    one = RobotParams(
+        link_lengths=(0.4, 0.25, 0.0), link_masses=(m1, 0.0, 0.0), link_com=(c1, 0.1, 0.0),
+        # links 2 and 3 massless; a sliver of inertia keeps M(θ) invertible, stiff springs keep
+        # them rigid, and a force along link 2 puts no torque on joint 2.
+        link_inertias=(I1, 1e-9, 1e-9), joint_stiffness=(k1, 1e4, 1e4),
+        joint_angles=(0.0, math.radians(90.0), 0.0),
+    )
+    J1 = I1 + m1 * c1**2
+    omega = math.sqrt(k1 / J1)
+    psi = 0.0  # {H0} is aligned with link 2 (θ3 = 0), so ψ = 0 is along link 2
+    F = 2.0
+    tau1 = F * 0.4  # lever of link 1 normal to a force along link 2 (link 2 ⟂ link 1)
+    t = np.linspace(0.0, 4 * math.pi / omega, 801)
+    res = force_response(one, t, np.tile([F * math.cos(psi), F * math.sin(psi)], (t.size, 1)))
+    expected = tau1 / k1 * (1 - np.cos(omega * t))
+    np.testing.assert_allclose(res.dq[:, 0], expected, atol=2e-3 * np.max(expected))
+
+
+def test_natural_frequencies_and_stiffness_of_default_robot(robot: RobotParams) -> None:
+    """MODEL.md §4: lateral natural frequencies ≈ 13, 27, 29 Hz; stiffnesses ≈ 275, 73 N/mm."""
+    lin = linearize(robot)
+    np.testing.assert_allclose(lin.natural_frequencies(), [13.0, 27.0, 29.0], atol=0.6)
+    k, _ = lin.principal_stiffnesses()
+    np.testing.assert_allclose(k / 1e3, [275.0, 73.0], rtol=0.01)
+
+
+@pytest.mark.parametrize("psi_deg", [0.0, 90.0, 210.0])
+def test_step_response_sampled_force_agrees_with_step(robot: RobotParams, psi_deg: float) -> None:
+    """Two integration routes (one grid call vs restart per sample) give the same response."""
+    psi = math.radians(psi_deg)
+    a = step_response(robot, 20.0, psi, duration=0.03, samples=61)
+    b = force_response(robot, a.t, a.force)
+    np.testing.assert_allclose(b.dq, a.dq, rtol=1e-6, atol=1e-6 * np.abs(a.dq).max())
