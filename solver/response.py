@@ -1,0 +1,341 @@
+"""Lateral transient response of the compliant arm (paper Sect. IV) and the ψ study (Sect. V).
+
+A lateral contact force in {H0}, either a step (magnitude, ψ) or a sampled time series
+(linear between samples), drives Eq. 8 from rest. The ODE is integrated with CasADi's cvodes
+(adaptive BDF) in scaled units. A step needs one call with an output grid (all ψ of a study in
+one mapped call); a sampled series restarts at every sample so that no kink is stepped over.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from solver.constants import (
+    ANGLE_SCALE,
+    RESPONSE_ATOL,
+    RESPONSE_DEFAULT_PERIODS,
+    RESPONSE_DEFAULT_SAMPLES,
+    RESPONSE_MAX_STEPS,
+    RESPONSE_RTOL,
+    TIME_SCALE,
+)
+from solver.errors import InvalidParameter, NotConverged
+from solver.geometry import compat_depth, wrap_angle
+from solver.model import get_model, linearize
+from solver.params import ROBOT_PARAM_COUNT, Chamfer, RobotParams
+
+
+def _dae(steps_per_call: int) -> tuple[dict[str, ca.SX], np.ndarray]:
+    """The scaled arm ODE over a normalised time s ∈ [0, 1] that spans ``h`` time units.
+
+    Normalising time lets one integrator (built once) serve intervals of any length.
+    Parameters: p_robot (23), F0 (2), F1 (2), h (in TIME_SCALE units); the force runs linearly
+    from F0 at s = 0 to F1 at s = 1.
+    """
+    model = get_model()
+    x = ca.SX.sym("x", 6)
+    s = ca.SX.sym("s")
+    p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
+    f0, f1, h = ca.SX.sym("f0", 2), ca.SX.sym("f1", 2), ca.SX.sym("h")
+    ode = h * model.ode_scaled(x, f0 + (f1 - f0) * s, p)
+    grid = np.linspace(0.0, 1.0, steps_per_call + 1)[1:]
+    return {"x": x, "t": s, "p": ca.vertcat(p, f0, f1, h), "ode": ode}, grid
+
+
+@functools.cache
+def _integrator(steps_per_call: int, n_scenarios: int) -> ca.Function:
+    """cvodes over [0, 1] with ``steps_per_call`` uniform outputs, mapped over scenarios."""
+    dae, grid = _dae(steps_per_call)
+    opts = {
+        "reltol": RESPONSE_RTOL,
+        "abstol": RESPONSE_ATOL,
+        "max_num_steps": RESPONSE_MAX_STEPS,
+        "show_eval_warnings": False,
+    }
+    integ = ca.integrator(f"lateral_{steps_per_call}", "cvodes", dae, 0.0, grid, opts)
+    return integ if n_scenarios == 1 else integ.map(n_scenarios)
+
+
+def _run(integ: ca.Function, x0: np.ndarray, par: np.ndarray, t_start: float) -> np.ndarray:
+    try:
+        return np.array(integ(x0=x0, p=par)["xf"])
+    except RuntimeError as exc:  # cvodes reports failure by raising
+        raise NotConverged(
+            f"lateral response integration failed after t = {t_start:.6g} s: {exc}",
+            status="integrator_failed",
+        ) from exc
+
+
+def _to_si(out: np.ndarray) -> np.ndarray:
+    out[..., 0:3] *= ANGLE_SCALE
+    out[..., 3:6] *= ANGLE_SCALE / TIME_SCALE
+    return out
+
+
+def _integrate_steps(robot: RobotParams, t: np.ndarray, force: np.ndarray) -> np.ndarray:
+    """Constant forces (n_s, 2) from rest on a uniform grid t; returns (n_s, n_t, 6), SI."""
+    n_s, n_t = force.shape[0], t.size
+    integ = _integrator(n_t - 1, n_s)
+    par = np.vstack([
+        np.repeat(robot.vector()[:, None], n_s, axis=1), force.T, force.T,
+        np.full((1, n_s), t[-1] / TIME_SCALE),
+    ])
+    xf = _run(integ, np.zeros((6, n_s)), par, 0.0)  # (6, n_s * (n_t - 1)), scenario-major
+    out = np.zeros((n_s, n_t, 6))
+    out[:, 1:, :] = xf.T.reshape(n_s, n_t - 1, 6)
+    return _to_si(out)
+
+
+def _integrate_series(robot: RobotParams, t: np.ndarray, force: np.ndarray) -> np.ndarray:
+    """A force (n_t, 2) linear between samples; one restart per interval; returns (n_t, 6)."""
+    integ = _integrator(1, 1)
+    p = robot.vector()
+    x = np.zeros(6)
+    out = np.zeros((t.size, 6))
+    for k in range(t.size - 1):
+        par = np.concatenate([p, force[k], force[k + 1], [(t[k + 1] - t[k]) / TIME_SCALE]])
+        x = _run(integ, x, par, float(t[k])).ravel()
+        out[k + 1] = x
+    return _to_si(out)
+
+
+@dataclass(frozen=True)
+class LateralResponse:
+    """Response of the arm to one lateral force history, SI units, n samples.
+
+    Attributes
+    ----------
+    t : (n,) s
+    force : (n, 2) N
+        Lateral force (F_x, F_y) in {H0}.
+    psi : (n,) rad
+        Direction of the force in {H0} (held over samples where the force is zero).
+    dq, dqd : (n, 3) rad, rad/s
+        Joint deflections Δθ and rates.
+    tau : (n, 3) N·m
+        Joint torques from the contact force (Eq. 10).
+    dx, dy : (n,) m
+        Exact hand-frame deflection in {H0} (Eq. 11's left-hand side).
+    vx, vy : (n,) m/s
+        Hand-frame deflection rates.
+    dr, dr_rate : (n,) m, m/s
+        Δr = |(Δx, Δy)| and Δṙ = |(Δẋ, Δẏ)| (Eq. 12).
+    phi : (n,) rad
+        Discrepancy angle between force and deflection, wrapped to (−π, π] (Eq. 6). Where
+        Δr = 0 (the start) it is the limit value: the direction of the initial acceleration.
+    dz_compat : (n,) m or None
+        Insertion depth the deflection allows (Eq. 2-7), when a chamfer was given.
+    """
+
+    t: np.ndarray
+    force: np.ndarray
+    psi: np.ndarray
+    dq: np.ndarray
+    dqd: np.ndarray
+    tau: np.ndarray
+    dx: np.ndarray
+    dy: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    dr: np.ndarray
+    dr_rate: np.ndarray
+    phi: np.ndarray
+    dz_compat: np.ndarray | None
+
+
+def _force_direction(force: np.ndarray) -> np.ndarray:
+    mag = np.hypot(force[:, 0], force[:, 1])
+    psi = np.arctan2(force[:, 1], force[:, 0])
+    nz = np.flatnonzero(mag > 0)
+    if nz.size == 0:
+        return np.zeros(len(force))
+    # Hold the last defined direction over zero-force samples (the first one backwards).
+    idx = np.maximum.accumulate(np.where(mag > 0, np.arange(len(force)), -1))
+    idx[idx < 0] = nz[0]
+    return psi[idx]
+
+
+def _assemble(robot: RobotParams, t: np.ndarray, force: np.ndarray, x: np.ndarray,
+              chamfer: Chamfer | None) -> LateralResponse:
+    model = get_model()
+    n = len(t)
+    p = robot.vector()
+    dq, dqd = x[:, 0:3], x[:, 3:6]
+    pm = np.repeat(p[:, None], n, axis=1)
+    defl = np.array(model.deflection.map(n)(dq.T, pm)).T
+    rate = np.array(model.deflection_rate.map(n)(dq.T, dqd.T, pm)).T
+    tau = np.array(model.contact_torque.map(n)(dq.T, force.T, pm)).T
+    psi = _force_direction(force)
+    dr = np.hypot(defl[:, 0], defl[:, 1])
+    phi = wrap_angle(np.arctan2(defl[:, 1], defl[:, 0]) - psi)
+    at_rest = dr == 0
+    if np.any(at_rest):
+        # Limit of φ as Δr → 0 from rest: the deflection grows along the initial acceleration.
+        ddq = np.array(model.forward_dynamics.map(n)(dq.T, dqd.T, force.T, pm)).T
+        acc = np.array(model.deflection_rate.map(n)(dq.T, ddq.T, pm)).T
+        phi_acc = wrap_angle(np.arctan2(acc[:, 1], acc[:, 0]) - psi)
+        defined = at_rest & (np.hypot(acc[:, 0], acc[:, 1]) > 0)
+        phi[defined] = phi_acc[defined]
+        undefined = at_rest & ~defined
+        if np.any(undefined) and not np.all(undefined):
+            phi[undefined] = phi[np.flatnonzero(~undefined)[0]]
+        elif np.all(undefined):
+            phi[:] = 0.0
+    dz = None
+    if chamfer is not None:
+        dz = compat_depth(defl[:, 0], defl[:, 1], psi, chamfer.chamfer_angle, chamfer.radius)
+    return LateralResponse(
+        t=t, force=force, psi=psi, dq=dq, dqd=dqd, tau=tau, dx=defl[:, 0], dy=defl[:, 1],
+        vx=rate[:, 0], vy=rate[:, 1], dr=dr, dr_rate=np.hypot(rate[:, 0], rate[:, 1]),
+        phi=phi, dz_compat=dz,
+    )
+
+
+def _check_grid(t: np.ndarray, name: str = "t") -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise InvalidParameter(f"{name} must be a 1-D array of at least 2 times", field=name)
+    if not np.all(np.isfinite(t)):
+        raise InvalidParameter(f"{name} must be finite", field=name)
+    if t[0] != 0.0 or np.any(np.diff(t) <= 0):
+        raise InvalidParameter(f"{name} must start at 0 s and increase strictly", field=name)
+    return t
+
+
+def default_horizon(robot: RobotParams) -> float:
+    """Response horizon (s): RESPONSE_DEFAULT_PERIODS periods of the lowest natural frequency."""
+    f_low = float(linearize(robot).natural_frequencies()[0])
+    return RESPONSE_DEFAULT_PERIODS / f_low
+
+
+def time_grid(robot: RobotParams, duration: float | None, samples: int) -> np.ndarray:
+    """Uniform grid over [0, duration] s (default :func:`default_horizon`), ``samples`` points."""
+    if duration is None:
+        duration = default_horizon(robot)
+    if not (math.isfinite(duration) and duration > 0):
+        raise InvalidParameter("duration must be a finite number > 0 s", field="duration")
+    if samples < 2:
+        raise InvalidParameter("samples must be >= 2", field="samples")
+    return np.linspace(0.0, duration, samples)
+
+
+def force_response(robot: RobotParams, t: np.ndarray, force: np.ndarray,
+                   chamfer: Chamfer | None = None) -> LateralResponse:
+    """Response from rest to a sampled lateral force, linear between samples.
+
+    Parameters
+    ----------
+    robot : RobotParams
+    t : (n,) s
+        Sample times, starting at 0 and strictly increasing.
+    force : (n, 2) N
+        (F_x, F_y) in {H0} at each sample.
+    chamfer : Chamfer, optional
+        When given, Δz_compat is computed (Eq. 2-7).
+    """
+    t = _check_grid(t)
+    force = np.asarray(force, dtype=float)
+    if force.shape != (t.size, 2):
+        raise InvalidParameter(f"force must have shape ({t.size}, 2), got {force.shape}",
+                               field="force")
+    if not np.all(np.isfinite(force)):
+        raise InvalidParameter("force must be finite", field="force")
+    linearize(robot)  # validates the configuration before integrating
+    x = _integrate_series(robot, t, force)
+    return _assemble(robot, t, force, x, chamfer)
+
+
+def step_responses(robot: RobotParams, magnitude: float, psis: Sequence[float] | np.ndarray,
+                   *, duration: float | None = None, samples: int = RESPONSE_DEFAULT_SAMPLES,
+                   chamfer: Chamfer | None = None) -> list[LateralResponse]:
+    """Responses to a step lateral force of ``magnitude`` N along each ψ (rad) in {H0}.
+
+    All directions are integrated together (one mapped cvodes call per interval).
+    """
+    magnitude = float(magnitude)
+    if not (math.isfinite(magnitude) and magnitude > 0):
+        raise InvalidParameter("force magnitude must be a finite number > 0 N",
+                               field="magnitude")
+    psis = np.atleast_1d(np.asarray(psis, dtype=float))
+    if psis.ndim != 1 or psis.size == 0 or not np.all(np.isfinite(psis)):
+        raise InvalidParameter("psi must be a non-empty 1-D array of finite angles (rad)",
+                               field="psi")
+    linearize(robot)
+    t = time_grid(robot, duration, samples)
+    u = np.stack([np.cos(psis), np.sin(psis)], axis=1)  # (n_psi, 2)
+    x = _integrate_steps(robot, t, magnitude * u)
+    force = np.repeat((magnitude * u)[:, None, :], t.size, axis=1)
+    return [_assemble(robot, t, force[j], x[j], chamfer) for j in range(psis.size)]
+
+
+def step_response(robot: RobotParams, magnitude: float, psi: float, **kwargs: object
+                  ) -> LateralResponse:
+    """Response to one step lateral force; see :func:`step_responses` for the arguments."""
+    return step_responses(robot, magnitude, [psi], **kwargs)[0]  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class PaperSynthesis:
+    """The paper's Sect. V synthesis: the worst-case envelope of Δz_compat over ψ.
+
+    Attributes
+    ----------
+    t, z : (n,) s, m
+        Δz_paper(t) = min over ψ of Δz_compat(t), truncated where it reaches Δz_end (or at its
+        first peak, whichever comes first). Starts at rest at 0.
+    duration : s
+        Time at which the profile reaches Δz_end (interpolated), or the time of the first peak
+        when it never does (``complete`` is then False).
+    complete : bool
+        True if the envelope reaches Δz_end.
+    worst_psi : rad
+        The ψ attaining the minimum at the end of the profile.
+    psi : (m,) rad
+        The directions that were simulated.
+    """
+
+    t: np.ndarray
+    z: np.ndarray
+    duration: float
+    complete: bool
+    worst_psi: float
+    psi: np.ndarray
+
+
+def paper_synthesis(responses: Sequence[LateralResponse], end_depth: float) -> PaperSynthesis:
+    """Worst-case envelope (paper Sect. V) from step responses that carry Δz_compat.
+
+    Parameters
+    ----------
+    responses : sequence of LateralResponse
+        Step responses on one time grid, each computed with a chamfer.
+    end_depth : m
+        Δz_end = e·tan α.
+    """
+    if not responses or any(r.dz_compat is None for r in responses):
+        raise InvalidParameter("responses must be non-empty and carry dz_compat (give a chamfer)",
+                               field="responses")
+    t = responses[0].t
+    dz = np.stack([r.dz_compat for r in responses if r.dz_compat is not None])
+    envelope = dz.min(axis=0)
+    arg = dz.argmin(axis=0)
+    psis = np.array([r.psi[0] for r in responses])
+    reached = np.flatnonzero(envelope >= end_depth)
+    rising = np.diff(envelope) > 0
+    falls = np.flatnonzero(~rising[1:] & rising[:-1]) + 1  # first local maximum
+    peak = int(falls[0]) if falls.size else len(t) - 1
+    if reached.size and reached[0] <= peak:
+        k = int(reached[0])
+        frac = (end_depth - envelope[k - 1]) / (envelope[k] - envelope[k - 1])
+        t_end = float(t[k - 1] + frac * (t[k] - t[k - 1]))
+        ts = np.append(t[:k], t_end)
+        zs = np.append(envelope[:k], end_depth)
+        return PaperSynthesis(ts, zs, t_end, True, float(psis[arg[k]]), psis)
+    return PaperSynthesis(t[: peak + 1], envelope[: peak + 1], float(t[peak]), False,
+                          float(psis[arg[peak]]), psis)
