@@ -6,11 +6,16 @@ One place, so that a tolerance is a decision made once and visible, not a litera
 from __future__ import annotations
 
 import math
+from typing import Any
 
 # --- Scaled units used inside integrators and the NLP (the public API is SI) -----------------
 TIME_SCALE = 1e-3  # s: dynamics of interest are 1-100 ms
 ANGLE_SCALE = 1e-3  # rad: joint deflections under contact forces are ~0.1-10 mrad
 LENGTH_SCALE = 1e-3  # m: lateral deflections and insertion depths are ~1-500 µm
+
+# --- Code generation ---------------------------------------------------------------------------
+JIT_COMPILER_ENV = "SCARA_INSERT_JIT_COMPILER"  # C compiler for CasADi JIT; "none" disables it
+JIT_FLAGS = ("-O2",)
 
 # --- Parameter validation ---------------------------------------------------------------------
 # |sin θ2| below this is a singular (stretched or folded) arm: J_H loses rank and the lateral
@@ -37,3 +42,63 @@ PAPER_PSI_GRID_DEG = (0.0, 22.5, 45.0, 67.5, 90.0, 112.5, 135.0, 157.5, 180.0)
 
 # --- Force bound ------------------------------------------------------------------------------
 DEFAULT_FORCE_BOUND = 25.0 * math.sqrt(2.0)  # N: the paper's F = |(25, 25)| N
+
+# --- Independent verification -----------------------------------------------------------------
+VERIFY_PSI_COUNT = 72  # directions over [0, 2π), 5° apart; never the planning grid
+VERIFY_FORCE_TOLERANCE = 0.01  # a plan passes if its peak force <= N_max (1 + this)
+VERIFY_OUTPUT_POINTS = 501  # force samples over the chamfer stage (peak read on this grid)
+VERIFY_RTOL = 1e-8
+VERIFY_ATOL = 1e-10  # mrad and mrad/ms
+VERIFY_MAX_STEPS = 500_000
+
+# --- Optimal control NLP ------------------------------------------------------------------------
+NLP_COLLOCATION_DEGREE = 3  # Radau IIA, order 5, stiffly accurate
+NLP_SMOOTHING = 1e-2  # ε of smax, in units of N_max: over-estimates N by ≤ 0.5 % of the bound
+NLP_JERK_REGULARISATION = 1e-6  # weight of mean squared scaled jerk: picks one optimum, costs ~0 T
+NLP_DEFAULT_PSI_COUNT = 8  # planning directions over [0, π) (mirror-symmetric to [π, 2π))
+NLP_DEFAULT_INTERVALS = 40
+NLP_IPOPT_OPTIONS: dict[str, Any] = {
+    "expand": True,
+    "print_time": False,
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",
+    "ipopt.tol": 1e-7,
+    "ipopt.acceptable_tol": 1e-5,
+    "ipopt.max_iter": 500,
+    # monotone μ from a small start keeps warm starts warm (adaptive: same iterations, each
+    # dearer because of its extra oracle solves)
+    "ipopt.mu_strategy": "monotone",
+    "ipopt.mu_init": 1e-3,
+    "ipopt.linear_solver": "mumps",
+    # The variables are nondimensional already; MUMPS's own scaling and permuting scaling
+    # made each factorisation ~8x slower here (measured: 15 iterations 6.8 s -> 0.63 s).
+    "ipopt.mumps_scaling": 0,
+    "ipopt.mumps_permuting_scaling": 0,
+}
+# Warm start from a neighbouring solution's primal and dual point: 13-27 iterations instead of
+# 40-60 for stiffness changed by 5-20 % (measured on the default 8x40 shape).
+NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
+    "ipopt.warm_start_init_point": "yes",
+    "ipopt.mu_init": 1e-6,
+    "ipopt.warm_start_bound_push": 1e-9,
+    "ipopt.warm_start_mult_bound_push": 1e-9,
+    "ipopt.warm_start_slack_bound_push": 1e-9,
+}
+NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour warm starts
+
+# --- Bounds and diagnosis -----------------------------------------------------------------------
+STATIC_CHECK_PSI_COUNT = 720  # 0.5° over [0, 2π) for the static feasibility check
+BOUND_TIME_STEPS = 20_001  # samples of the impulse response over 4 slowest periods
+
+# --- Planner ------------------------------------------------------------------------------------
+PLAN_TIME_SCALE_FACTOR = 2.0  # initial guess horizon, in units of the lower bound
+PLAN_MAX_ATTEMPTS = 4  # first solve plus re-solves (exchange of ψ, then tightening)
+PLAN_EXCHANGE_MIN_GAP = 0.035  # rad (2°): a worst ψ closer than this to a planning ψ is not
+# exchanged in; the bound is tightened instead
+PLAN_TIGHTEN_MARGIN = 0.005  # extra relative margin when tightening after a failed check
+
+# --- Baselines ----------------------------------------------------------------------------------
+BASELINE_SPEED_RTOL = 0.01  # bisection stops when the safe/unsafe speeds are 1 % apart
+BASELINE_SPEED_HALVINGS = 14  # v_max / 2^14 is the slowest speed tried
+SYNTHESIS_SAMPLES = 1201  # step-response samples over the synthesis horizon
+SYNTHESIS_PIECES = 48  # pieces of the resampled synthesis profile handed to the verifier

@@ -18,12 +18,22 @@ Conventions
 from __future__ import annotations
 
 import functools
+import os
+import shutil
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from solver.constants import ANGLE_SCALE, MASS_MATRIX_REL_TOL, SINGULARITY_SIN_TOL, TIME_SCALE
+from solver.constants import (
+    ANGLE_SCALE,
+    JIT_COMPILER_ENV,
+    JIT_FLAGS,
+    MASS_MATRIX_REL_TOL,
+    SINGULARITY_SIN_TOL,
+    TIME_SCALE,
+)
 from solver.errors import InvalidParameter, SingularConfiguration
 from solver.params import ROBOT_PARAM_COUNT, RobotParams
 
@@ -159,6 +169,21 @@ def _build() -> RobotModel:
         energy=ca.Function("energy", [dq, dqd, F, p], [energy], ["dq", "dqd", "F", "p"], ["E"]),
         ode_scaled=ca.Function("ode_scaled", [x, F, p], [xdot], ["x", "F", "p"], ["xdot"]),
     )
+
+
+@functools.cache
+def jit_options() -> dict[str, Any]:
+    """CasADi options that compile generated functions with the system C compiler.
+
+    JIT makes integrator right-hand sides about 9x faster (measured; the SX virtual machine
+    interprets every operation). Without a C compiler (a slim container) the interpreted path
+    is used: same results, slower.
+    """
+    compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
+    if compiler == "none" or shutil.which(compiler) is None:
+        return {}
+    return {"jit": True, "compiler": "shell",
+            "jit_options": {"compiler": compiler, "flags": list(JIT_FLAGS), "verbose": False}}
 
 
 @functools.cache

@@ -27,7 +27,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter, NotConverged
 from solver.geometry import compat_depth, wrap_angle
-from solver.model import get_model, linearize
+from solver.model import get_model, jit_options, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, RobotParams
 
 
@@ -57,6 +57,7 @@ def _integrator(steps_per_call: int, n_scenarios: int) -> ca.Function:
         "abstol": RESPONSE_ATOL,
         "max_num_steps": RESPONSE_MAX_STEPS,
         "show_eval_warnings": False,
+        **jit_options(),
     }
     integ = ca.integrator(f"lateral_{steps_per_call}", "cvodes", dae, 0.0, grid, opts)
     return integ if n_scenarios == 1 else integ.map(n_scenarios)
@@ -161,40 +162,53 @@ def _force_direction(force: np.ndarray) -> np.ndarray:
     return psi[idx]
 
 
-def _assemble(robot: RobotParams, t: np.ndarray, force: np.ndarray, x: np.ndarray,
-              chamfer: Chamfer | None) -> LateralResponse:
+@functools.cache
+def _pointwise(n: int) -> ca.Function:
+    """Deflection, its rate, contact torque and deflection acceleration at n points at once."""
     model = get_model()
-    n = len(t)
-    p = robot.vector()
-    dq, dqd = x[:, 0:3], x[:, 3:6]
-    pm = np.repeat(p[:, None], n, axis=1)
-    defl = np.array(model.deflection.map(n)(dq.T, pm)).T
-    rate = np.array(model.deflection_rate.map(n)(dq.T, dqd.T, pm)).T
-    tau = np.array(model.contact_torque.map(n)(dq.T, force.T, pm)).T
-    psi = _force_direction(force)
-    dr = np.hypot(defl[:, 0], defl[:, 1])
-    phi = wrap_angle(np.arctan2(defl[:, 1], defl[:, 0]) - psi)
-    at_rest = dr == 0
-    if np.any(at_rest):
-        # Limit of φ as Δr → 0 from rest: the deflection grows along the initial acceleration.
-        ddq = np.array(model.forward_dynamics.map(n)(dq.T, dqd.T, force.T, pm)).T
-        acc = np.array(model.deflection_rate.map(n)(dq.T, ddq.T, pm)).T
-        phi_acc = wrap_angle(np.arctan2(acc[:, 1], acc[:, 0]) - psi)
-        defined = at_rest & (np.hypot(acc[:, 0], acc[:, 1]) > 0)
-        phi[defined] = phi_acc[defined]
-        undefined = at_rest & ~defined
-        if np.any(undefined) and not np.all(undefined):
-            phi[undefined] = phi[np.flatnonzero(~undefined)[0]]
-        elif np.all(undefined):
-            phi[:] = 0.0
-    dz = None
-    if chamfer is not None:
-        dz = compat_depth(defl[:, 0], defl[:, 1], psi, chamfer.chamfer_angle, chamfer.radius)
-    return LateralResponse(
-        t=t, force=force, psi=psi, dq=dq, dqd=dqd, tau=tau, dx=defl[:, 0], dy=defl[:, 1],
-        vx=rate[:, 0], vy=rate[:, 1], dr=dr, dr_rate=np.hypot(rate[:, 0], rate[:, 1]),
-        phi=phi, dz_compat=dz,
-    )
+    dq, dqd = ca.SX.sym("dq", 3), ca.SX.sym("dqd", 3)
+    force, p = ca.SX.sym("F", 2), ca.SX.sym("p", ROBOT_PARAM_COUNT)
+    ddq = model.forward_dynamics(dq, dqd, force, p)
+    f = ca.Function("pointwise", [dq, dqd, force, p], [
+        model.deflection(dq, p), model.deflection_rate(dq, dqd, p),
+        model.contact_torque(dq, force, p), model.deflection_rate(dq, ddq, p)])
+    return f.map(n)
+
+
+def _assemble(robot: RobotParams, t: np.ndarray, force: np.ndarray, x: np.ndarray,
+              chamfer: Chamfer | None) -> list[LateralResponse]:
+    """Build responses from states x (n_s, n_t, 6) under forces (n_s, n_t, 2), all at once."""
+    n_s, n_t = force.shape[0], t.size
+    flat_x = x.reshape(-1, 6).T
+    flat_f = force.reshape(-1, 2).T
+    defl, rate, tau, acc = (np.array(v).T.reshape(n_s, n_t, -1) for v in _pointwise(n_s * n_t)(
+        flat_x[0:3], flat_x[3:6], flat_f, robot.vector()))
+    out = []
+    for j in range(n_s):
+        psi = _force_direction(force[j])
+        dr = np.hypot(defl[j, :, 0], defl[j, :, 1])
+        phi = wrap_angle(np.arctan2(defl[j, :, 1], defl[j, :, 0]) - psi)
+        at_rest = dr == 0
+        if np.any(at_rest):
+            # Limit of φ as Δr → 0 from rest: the deflection grows along the initial acceleration.
+            phi_acc = wrap_angle(np.arctan2(acc[j, :, 1], acc[j, :, 0]) - psi)
+            defined = at_rest & (np.hypot(acc[j, :, 0], acc[j, :, 1]) > 0)
+            phi[defined] = phi_acc[defined]
+            undefined = at_rest & ~defined
+            if np.all(undefined):
+                phi[:] = 0.0
+            elif np.any(undefined):
+                phi[undefined] = phi[np.flatnonzero(~undefined)[0]]
+        dz = None
+        if chamfer is not None:
+            dz = compat_depth(defl[j, :, 0], defl[j, :, 1], psi, chamfer.chamfer_angle,
+                              chamfer.radius)
+        out.append(LateralResponse(
+            t=t, force=force[j], psi=psi, dq=x[j, :, 0:3], dqd=x[j, :, 3:6], tau=tau[j],
+            dx=defl[j, :, 0], dy=defl[j, :, 1], vx=rate[j, :, 0], vy=rate[j, :, 1], dr=dr,
+            dr_rate=np.hypot(rate[j, :, 0], rate[j, :, 1]), phi=phi, dz_compat=dz,
+        ))
+    return out
 
 
 def _check_grid(t: np.ndarray, name: str = "t") -> np.ndarray:
@@ -248,7 +262,7 @@ def force_response(robot: RobotParams, t: np.ndarray, force: np.ndarray,
         raise InvalidParameter("force must be finite", field="force")
     linearize(robot)  # validates the configuration before integrating
     x = _integrate_series(robot, t, force)
-    return _assemble(robot, t, force, x, chamfer)
+    return _assemble(robot, t, force[None], x[None], chamfer)[0]
 
 
 def step_responses(robot: RobotParams, magnitude: float, psis: Sequence[float] | np.ndarray,
@@ -271,7 +285,7 @@ def step_responses(robot: RobotParams, magnitude: float, psis: Sequence[float] |
     u = np.stack([np.cos(psis), np.sin(psis)], axis=1)  # (n_psi, 2)
     x = _integrate_steps(robot, t, magnitude * u)
     force = np.repeat((magnitude * u)[:, None, :], t.size, axis=1)
-    return [_assemble(robot, t, force[j], x[j], chamfer) for j in range(psis.size)]
+    return _assemble(robot, t, force, x, chamfer)
 
 
 def step_response(robot: RobotParams, magnitude: float, psi: float, **kwargs: object
