@@ -5,6 +5,13 @@ This package imports only :mod:`numpy` and :mod:`casadi`. Everything is in SI un
 integrators and the NLP only.
 """
 
+import os
+
+# CasADi's bundled OpenBLAS (behind IPOPT/MUMPS) busy-waits its worker threads: on two cores
+# that made solves 1.5-3x slower and burnt a core in sched_yield (measured with strace). The
+# matrices here are small; one thread is fastest. Must be set before the plugin loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 from solver.errors import (
     InfeasibleProblem,
     InvalidParameter,

@@ -1,0 +1,261 @@
+"""Minimum-time insertion as a direct-collocation NLP (CasADi + IPOPT), built once per shape.
+
+Formulation (all in nondimensional variables; every physical number is a parameter)
+------------------------------------------------------------------------------------
+* One common insertion profile: z-axis states (z, ż, z̈) at the N + 1 knots with a piecewise-
+  constant jerk, propagated *exactly* (a cubic per interval), so the profile handed to the cell
+  is exactly the optimised one. Starts at rest (z = ż = z̈ = 0), ends at z = Δz_end.
+* Contact directions ψ_j, j = 1..n, uniform over [0, π). The planning model is the arm
+  linearised about θ0 (the paper finds J_H almost constant); a linear arm answers a force along
+  ψ + π with the mirror image of its answer along ψ, so [0, π) covers [0, 2π). The verifier
+  checks all of [0, 2π) on the full nonlinear model.
+* Each scenario's arm in hand coordinates y = J_H(θ0) Δθ = (Δx, Δy, ρ):
+  M_H ÿ + D_H ẏ + K_H y = (F_l u_j, 0), M_H = J⁻ᵀ M J⁻¹ (and so on), collocated with Radau IIA
+  of degree 3 (stiffly accurate: the contact adds a stiff lateral spring) in implicit form.
+* Contact: δ_j = z − Δz_compat,j (Eq. 4, projection form, with its second-order Δr_t term),
+  N_j = smax(k_c cos α (δ_j + (c_c/k_c) δ̇_j)), smax(x) = (x + √(x² + ε²))/2 ≥ max(0, x),
+  F_l = N_j (sin α − μ cos α). Contact loss (δ < 0) is allowed and carries (almost) no force;
+  the smoothing over-estimates N by at most ε/2 · N_max, on the safe side for the bound.
+* 0 <= N_j <= N_max at every collocation point; |ż| <= v_max, |z̈| <= a_max, |jerk| <= j_max.
+* Time: one duration h_k per interval with equality links h_k = h_{k+1} (a free final time
+  multiplying every equation would put a dense column in the KKT matrix). Minimise Σ h_k plus a
+  tiny jerk regularisation that makes the optimum unique.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from solver.constants import (
+    NLP_COLLOCATION_DEGREE,
+    NLP_IPOPT_OPTIONS,
+    NLP_IPOPT_WARM_OPTIONS,
+    NLP_JERK_REGULARISATION,
+    NLP_SMOOTHING,
+)
+from solver.errors import InvalidParameter
+
+# Parameter layout (nondimensional), see ProblemData.vector()
+_P_MATRICES = 27  # Ã, B̃, C̃ (3x3 each, column-major)
+_P_SCALARS = 5  # f = sin α − μ cos α, g, c̃, ρ = e/R, ε
+
+
+@dataclass(frozen=True)
+class Shape:
+    """The structure of one NLP: ψ count over [0, π) and number of intervals."""
+
+    psi_count: int
+    intervals: int
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.psi_count <= 64:
+            raise InvalidParameter("psi_count must be in [1, 64]", field="psi_count")
+        if not 4 <= self.intervals <= 400:
+            raise InvalidParameter("intervals must be in [4, 400]", field="intervals")
+
+    @property
+    def psi(self) -> np.ndarray:
+        """Planning directions ψ_j = jπ/n, rad, shape (psi_count,)."""
+        return np.arange(self.psi_count) * math.pi / self.psi_count
+
+
+@dataclass(frozen=True)
+class ProblemData:
+    """Nondimensional numbers of one request (see :func:`solver.plan.problem_data`).
+
+    Attributes
+    ----------
+    A, B, C : (3, 3)
+        Scaled M_H, D_H, K_H (rows scaled by the force bound, columns by the deflection scale).
+    lateral_factor : 1
+        sin α − μ cos α.
+    gain : 1
+        δ̃ per unit of (z̃ − d̃·u): e k_c sin α / N_max.
+    damping : 1
+        c_c / (k_c t_s).
+    rho : 1
+        e / R.
+    v_max, a_max, j_max : 1
+        z-axis limits in units of Δz_end and t_s.
+    jerk_limited : bool
+        If True the profile must end with zero acceleration (so extending it is jerk-feasible).
+    time_scale : s
+        t_s.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    lateral_factor: float
+    gain: float
+    damping: float
+    rho: float
+    v_max: float
+    a_max: float
+    j_max: float
+    jerk_limited: bool
+    time_scale: float
+
+    def vector(self, smoothing: float = NLP_SMOOTHING) -> np.ndarray:
+        """Parameter vector of the NLP, shape (32,)."""
+        return np.concatenate([
+            self.A.ravel(order="F"), self.B.ravel(order="F"), self.C.ravel(order="F"),
+            [self.lateral_factor, self.gain, self.damping, self.rho, smoothing],
+        ])
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Index arrays into the NLP's decision vector."""
+
+    h: np.ndarray  # (N,)
+    z: np.ndarray  # (N + 1, 3): z, ż, z̈
+    jerk: np.ndarray  # (N,)
+    x_knot: np.ndarray  # (n_psi, N + 1, 6)
+    x_col: np.ndarray  # (n_psi, N, d, 6)
+    force: np.ndarray  # (n_psi, N, d)
+    size: int
+
+
+@dataclass
+class BuiltNLP:
+    """IPOPT solvers for one :class:`Shape` (cold and warm start), layout, bound templates.
+
+    The warm solver differs only in IPOPT's warm-start options (``warm_start_init_point``,
+    small μ and bound pushes), which IPOPT fixes at construction; it takes the primal and dual
+    solution of a neighbouring problem.
+    """
+
+    shape: Shape
+    solver: ca.Function
+    warm_solver: ca.Function
+    layout: Layout
+    lbg: np.ndarray
+    ubg: np.ndarray
+    tau: np.ndarray  # collocation points in (0, 1]
+    build_time: float
+
+
+def _radau(d: int) -> tuple[np.ndarray, np.ndarray]:
+    """Radau IIA points τ_1..τ_d in (0, 1] and derivative matrix C[r, c] = ℓ_r'(τ_c)."""
+    tau = np.append(0.0, ca.collocation_points(d, "radau"))
+    C = np.zeros((d + 1, d + 1))
+    for r in range(d + 1):
+        coeff = np.array([1.0])
+        for m in range(d + 1):
+            if m != r:
+                coeff = np.convolve(coeff, [1.0, -tau[m]]) / (tau[r] - tau[m])
+        dpoly = np.polyder(coeff)
+        C[r] = np.polyval(dpoly, tau)
+    return tau[1:], C
+
+
+def _layout(shape: Shape, d: int) -> Layout:
+    n, N = shape.psi_count, shape.intervals
+    counter = iter(range(10**9))
+
+    def take(*dims: int) -> np.ndarray:
+        size = int(np.prod(dims))
+        return np.array([next(counter) for _ in range(size)]).reshape(dims)
+
+    # Stage-wise ordering keeps the KKT matrix banded before any fill-reducing reordering.
+    h = np.zeros(N, dtype=int)
+    z = np.zeros((N + 1, 3), dtype=int)
+    jerk = np.zeros(N, dtype=int)
+    x_knot = np.zeros((n, N + 1, 6), dtype=int)
+    x_col = np.zeros((n, N, d, 6), dtype=int)
+    force = np.zeros((n, N, d), dtype=int)
+    z[0] = take(3)
+    x_knot[:, 0, :] = take(n, 6)
+    for k in range(N):
+        h[k] = take(1)[0]
+        jerk[k] = take(1)[0]
+        for j in range(n):
+            x_col[j, k] = take(d, 6)
+            force[j, k] = take(d)
+        z[k + 1] = take(3)
+        x_knot[:, k + 1, :] = x_col[:, k, d - 1, :]  # Radau: the last point is the interval end
+    return Layout(h, z, jerk, x_knot, x_col, force, next(counter))
+
+
+def build(shape: Shape) -> BuiltNLP:
+    """Formulate and construct the IPOPT solver for ``shape`` (seconds; do it once)."""
+    t0 = time.perf_counter()
+    d = NLP_COLLOCATION_DEGREE
+    n, N = shape.psi_count, shape.intervals
+    tau, Cmat = _radau(d)
+    lay = _layout(shape, d)
+    w = ca.SX.sym("w", lay.size)
+    p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
+    psi_par = ca.SX.sym("psi", n)
+    A = ca.reshape(p[0:9], 3, 3)
+    B = ca.reshape(p[9:18], 3, 3)
+    Cm = ca.reshape(p[18:27], 3, 3)
+    f_lat, gain, damp, rho, eps = (p[27 + i] for i in range(_P_SCALARS))
+
+    g: list[ca.SX] = []
+
+    def eq(expr: ca.SX) -> None:
+        g.append(expr)
+
+    # Eq. 3's rise √(R² + Δr_t²) − R in units of e, and its slope (ρ = e/R).
+    rt, rh = ca.SX.sym("rt"), ca.SX.sym("rho")
+    rise_expr = rt * rt * rh / (ca.sqrt(1 + rh * rh * rt * rt) + 1)
+    rise = ca.Function("rise", [rt, rh], [rise_expr, ca.jacobian(rise_expr, rt)])
+
+    def contact(zz: ca.SX, zr: ca.SX, y: ca.SX, yr: ca.SX, c: ca.SX, s: ca.SX) -> ca.SX:
+        """Scaled normal force smax(δ̃ + c̃ δ̃') at one collocation point."""
+        r_l, r_t = y[0] * c + y[1] * s, -y[0] * s + y[1] * c
+        rl_rate, rt_rate = yr[0] * c + yr[1] * s, -yr[0] * s + yr[1] * c
+        up, slope = rise(r_t, rho)
+        x = gain * ((zz - r_l + up) + damp * (zr - rl_rate + slope * rt_rate))
+        return 0.5 * (x + ca.sqrt(x * x + eps * eps))
+
+    for k in range(N):
+        h = w[lay.h[k]]
+        z0, v0, a0 = (w[lay.z[k, i]] for i in range(3))
+        jk = w[lay.jerk[k]]
+        z1, v1, a1 = (w[lay.z[k + 1, i]] for i in range(3))
+        # exact cubic propagation of the z axis
+        eq(ca.vertcat(
+            z1 - (z0 + v0 * h + a0 * h**2 / 2 + jk * h**3 / 6),
+            v1 - (v0 + a0 * h + jk * h**2 / 2),
+            a1 - (a0 + jk * h),
+        ))
+        if k + 1 < N:
+            eq(w[lay.h[k + 1]] - h)
+        for j in range(n):
+            c, s = ca.cos(psi_par[j]), ca.sin(psi_par[j])
+            X = [w[lay.x_knot[j, k]]] + [w[lay.x_col[j, k, m]] for m in range(d)]
+            for m in range(d):
+                tm = tau[m] * h
+                zz = z0 + v0 * tm + a0 * tm**2 / 2 + jk * tm**3 / 6
+                zr = v0 + a0 * tm + jk * tm**2 / 2
+                y, yr = X[m + 1][0:3], X[m + 1][3:6]
+                dX = sum(Cmat[r, m + 1] * X[r] for r in range(d + 1))
+                nf = w[lay.force[j, k, m]]
+                load = ca.vertcat(nf * f_lat * c, nf * f_lat * s, 0)
+                eq(dX[0:3] - h * yr)
+                eq(A @ dX[3:6] - h * (load - B @ yr - Cm @ y))
+                eq(nf - contact(zz, zr, y, yr, c, s))
+
+    objective = ca.sum1(w[lay.h]) + NLP_JERK_REGULARISATION * ca.sumsqr(w[lay.jerk]) / N
+    nlp = {"x": w, "p": ca.vertcat(p, psi_par), "f": objective, "g": ca.vertcat(*g)}
+    solver = ca.nlpsol(f"insertion_{n}x{N}", "ipopt", nlp, NLP_IPOPT_OPTIONS)
+    warm = ca.nlpsol(f"insertion_{n}x{N}_warm", "ipopt", nlp,
+                     {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS})
+    lbg = np.zeros(nlp["g"].numel())
+    ubg = np.zeros(nlp["g"].numel())
+    return BuiltNLP(shape, solver, warm, lay, lbg, ubg, tau, time.perf_counter() - t0)
+
+
+@functools.lru_cache(maxsize=16)
+def get_nlp(shape: Shape) -> BuiltNLP:
+    """The process-wide solver for ``shape``, built on first use."""
+    return build(shape)
