@@ -54,7 +54,8 @@ VERIFY_MAX_STEPS = 500_000
 # --- Optimal control NLP ------------------------------------------------------------------------
 NLP_COLLOCATION_DEGREE = 3  # Radau IIA, order 5, stiffly accurate
 NLP_SMOOTHING = 1e-2  # ε of smax, in units of N_max: over-estimates N by ≤ 0.5 % of the bound
-NLP_JERK_REGULARISATION = 1e-6  # weight of mean squared scaled jerk: picks one optimum, costs ~0 T
+NLP_JERK_REGULARISATION = 1e-6  # weight of mean squared scaled jerk (see ProblemData)
+NLP_MESH_GRADING = (0.125, 0.25, 0.5)  # first intervals, relative to the rest (force rise)
 NLP_DEFAULT_PSI_COUNT = 8  # planning directions over [0, π) (mirror-symmetric to [π, 2π))
 NLP_DEFAULT_INTERVALS = 40
 NLP_IPOPT_OPTIONS: dict[str, Any] = {
@@ -84,6 +85,7 @@ NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
     "ipopt.warm_start_mult_bound_push": 1e-9,
     "ipopt.warm_start_slack_bound_push": 1e-9,
 }
+NLP_GUESS_HORIZON = 2.0  # cold-start ramp duration, in units of the time scale (lower bound)
 NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour warm starts
 
 # --- Bounds and diagnosis -----------------------------------------------------------------------
@@ -91,7 +93,6 @@ STATIC_CHECK_PSI_COUNT = 720  # 0.5° over [0, 2π) for the static feasibility c
 BOUND_TIME_STEPS = 20_001  # samples of the impulse response over 4 slowest periods
 
 # --- Planner ------------------------------------------------------------------------------------
-PLAN_TIME_SCALE_FACTOR = 2.0  # initial guess horizon, in units of the lower bound
 PLAN_MAX_ATTEMPTS = 4  # first solve plus re-solves (exchange of ψ, then tightening)
 PLAN_EXCHANGE_MIN_GAP = 0.035  # rad (2°): a worst ψ closer than this to a planning ψ is not
 # exchanged in; the bound is tightened instead

@@ -19,7 +19,7 @@ Formulation (all in nondimensional variables; every physical number is a paramet
 * 0 <= N_j <= N_max at every collocation point; |ż| <= v_max, |z̈| <= a_max, |jerk| <= j_max.
 * Time: one duration h_k per interval with equality links h_k = h_{k+1} (a free final time
   multiplying every equation would put a dense column in the KKT matrix). Minimise Σ h_k plus a
-  tiny jerk regularisation that makes the optimum unique.
+  jerk regularisation that keeps the profile smooth at the servo scale.
 """
 
 from __future__ import annotations
@@ -34,16 +34,18 @@ import numpy as np
 
 from solver.constants import (
     NLP_COLLOCATION_DEGREE,
+    NLP_GUESS_HORIZON,
     NLP_IPOPT_OPTIONS,
     NLP_IPOPT_WARM_OPTIONS,
     NLP_JERK_REGULARISATION,
+    NLP_MESH_GRADING,
     NLP_SMOOTHING,
 )
 from solver.errors import InvalidParameter
 
 # Parameter layout (nondimensional), see ProblemData.vector()
 _P_MATRICES = 27  # Ã, B̃, C̃ (3x3 each, column-major)
-_P_SCALARS = 5  # f = sin α − μ cos α, g, c̃, ρ = e/R, ε
+_P_SCALARS = 6  # f = sin α − μ cos α, g, c̃, ρ = e/R, ε, jerk weight
 
 
 @dataclass(frozen=True)
@@ -87,6 +89,11 @@ class ProblemData:
         If True the profile must end with zero acceleration (so extending it is jerk-feasible).
     time_scale : s
         t_s.
+    jerk_weight : 1
+        Weight of the mean squared scaled jerk in the objective. It keeps the profile free of
+        jerk chatter at the mesh scale, which a servo-sampled profile cannot carry (measured:
+        without it the 1 ms samples of the default plan exceeded the bound by 3 % at a
+        planning direction); 0 for an analytic check sampled arbitrarily finely.
     """
 
     A: np.ndarray
@@ -101,12 +108,14 @@ class ProblemData:
     j_max: float
     jerk_limited: bool
     time_scale: float
+    jerk_weight: float = NLP_JERK_REGULARISATION
 
     def vector(self, smoothing: float = NLP_SMOOTHING) -> np.ndarray:
-        """Parameter vector of the NLP, shape (32,)."""
+        """Parameter vector of the NLP, shape (33,)."""
         return np.concatenate([
             self.A.ravel(order="F"), self.B.ravel(order="F"), self.C.ravel(order="F"),
-            [self.lateral_factor, self.gain, self.damping, self.rho, smoothing],
+            [self.lateral_factor, self.gain, self.damping, self.rho, smoothing,
+             self.jerk_weight],
         ])
 
 
@@ -140,6 +149,21 @@ class BuiltNLP:
     ubg: np.ndarray
     tau: np.ndarray  # collocation points in (0, 1]
     build_time: float
+
+
+def graded_mesh(intervals: int, floor: float = 0.0) -> np.ndarray:
+    """Relative interval lengths, mean 1: the first intervals are NLP_MESH_GRADING of the rest.
+
+    The contact force starts at zero and must be built up by the z axis from rest; on a
+    uniform mesh that rise costs about half an interval of full force (T 3.6 % long at 40
+    intervals on the 1-DOF analytic case). Short first intervals make it cheap. ``floor``
+    (relative to the other intervals) keeps them from getting shorter than what the cell can
+    execute: detail finer than the servo period is lost in its samples.
+    """
+    mesh = np.ones(intervals)
+    grading = [max(g, floor) for g in NLP_MESH_GRADING[: max(0, intervals - 4)]]
+    mesh[: len(grading)] = np.minimum(grading, 1.0)
+    return mesh * intervals / mesh.sum()
 
 
 def _radau(d: int) -> tuple[np.ndarray, np.ndarray]:
@@ -194,10 +218,11 @@ def build(shape: Shape) -> BuiltNLP:
     w = ca.SX.sym("w", lay.size)
     p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
     psi_par = ca.SX.sym("psi", n)
+    mesh = ca.SX.sym("mesh", N)  # relative interval lengths (see graded_mesh)
     A = ca.reshape(p[0:9], 3, 3)
     B = ca.reshape(p[9:18], 3, 3)
     Cm = ca.reshape(p[18:27], 3, 3)
-    f_lat, gain, damp, rho, eps = (p[27 + i] for i in range(_P_SCALARS))
+    f_lat, gain, damp, rho, eps, jerk_weight = (p[27 + i] for i in range(_P_SCALARS))
 
     g: list[ca.SX] = []
 
@@ -228,8 +253,8 @@ def build(shape: Shape) -> BuiltNLP:
             v1 - (v0 + a0 * h + jk * h**2 / 2),
             a1 - (a0 + jk * h),
         ))
-        if k + 1 < N:
-            eq(w[lay.h[k + 1]] - h)
+        if k + 1 < N:  # h_{k+1} / h_k = mesh_{k+1} / mesh_k: one degree of freedom, T
+            eq(w[lay.h[k + 1]] * mesh[k] - h * mesh[k + 1])
         for j in range(n):
             c, s = ca.cos(psi_par[j]), ca.sin(psi_par[j])
             X = [w[lay.x_knot[j, k]]] + [w[lay.x_col[j, k, m]] for m in range(d)]
@@ -245,8 +270,8 @@ def build(shape: Shape) -> BuiltNLP:
                 eq(A @ dX[3:6] - h * (load - B @ yr - Cm @ y))
                 eq(nf - contact(zz, zr, y, yr, c, s))
 
-    objective = ca.sum1(w[lay.h]) + NLP_JERK_REGULARISATION * ca.sumsqr(w[lay.jerk]) / N
-    nlp = {"x": w, "p": ca.vertcat(p, psi_par), "f": objective, "g": ca.vertcat(*g)}
+    objective = ca.sum1(w[lay.h]) + jerk_weight * ca.sumsqr(w[lay.jerk]) / N
+    nlp = {"x": w, "p": ca.vertcat(p, psi_par, mesh), "f": objective, "g": ca.vertcat(*g)}
     solver = ca.nlpsol(f"insertion_{n}x{N}", "ipopt", nlp, NLP_IPOPT_OPTIONS)
     warm = ca.nlpsol(f"insertion_{n}x{N}_warm", "ipopt", nlp,
                      {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS})
@@ -259,3 +284,129 @@ def build(shape: Shape) -> BuiltNLP:
 def get_nlp(shape: Shape) -> BuiltNLP:
     """The process-wide solver for ``shape``, built on first use."""
     return build(shape)
+
+
+@dataclass(frozen=True)
+class SolverRecord:
+    """How the NLP went (status, iterations, timings), like scipy's OdeResult."""
+
+    name: str
+    status: str
+    success: bool
+    iterations: int
+    solve_time: float
+    build_time: float
+    message: str
+    attempts: int = 1
+
+
+@dataclass
+class Solution:
+    """A primal-dual point of the NLP and the request it solved (for warm starts)."""
+
+    key: np.ndarray  # request's NLP parameters without ψ (nondimensional)
+    psi: np.ndarray  # planning directions it ended with
+    x: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+
+
+def _bounds(nlp: BuiltNLP, data: ProblemData, mesh: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
+    lay = nlp.layout
+    lbx = np.full(lay.size, -np.inf)
+    ubx = np.full(lay.size, np.inf)
+    N = nlp.shape.intervals
+    h_nom = NLP_GUESS_HORIZON / N * mesh
+    lbx[lay.h], ubx[lay.h] = 1e-3 * h_nom, 50.0 * h_nom
+    lbx[lay.z[:, 1]], ubx[lay.z[:, 1]] = -data.v_max, data.v_max
+    lbx[lay.z[:, 2]], ubx[lay.z[:, 2]] = -data.a_max, data.a_max
+    lbx[lay.jerk], ubx[lay.jerk] = -data.j_max, data.j_max
+    lbx[lay.z[0]] = ubx[lay.z[0]] = 0.0  # from rest at first contact
+    lbx[lay.z[-1, 0]] = ubx[lay.z[-1, 0]] = 1.0  # Δz_end
+    if data.jerk_limited:
+        lbx[lay.z[-1, 2]] = ubx[lay.z[-1, 2]] = 0.0  # so extending at constant speed is smooth
+    lbx[lay.x_knot[:, 0, :].ravel()] = ubx[lay.x_knot[:, 0, :].ravel()] = 0.0  # arm at rest
+    lbx[lay.force.ravel()], ubx[lay.force.ravel()] = 0.0, 1.0  # 0 <= N <= N_max
+    return lbx, ubx
+
+
+def _ramp(s: np.ndarray, T0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Quintic rest-to-rest ramp from 0 to 1 over T0 (z, ż, z̈ all zero at both ends)."""
+    z = s**3 * (10 - 15 * s + 6 * s**2)
+    v = 30 * s**2 * (1 - s) ** 2 / T0
+    a = 60 * s * (1 - s) * (1 - 2 * s) / T0**2
+    return z, v, a
+
+
+def _initial_guess(nlp: BuiltNLP, psi: np.ndarray, mesh: np.ndarray) -> np.ndarray:
+    """A smooth rest-to-rest ramp over a slow horizon, the arm quasi-statically following it."""
+    lay = nlp.layout
+    N = nlp.shape.intervals
+    T0 = NLP_GUESS_HORIZON
+    h = T0 / N * mesh
+    knots = np.concatenate([[0.0], np.cumsum(h)])
+    w = np.zeros(lay.size)
+    w[lay.h] = h
+    z, v, a = _ramp(knots / T0, T0)
+    w[lay.z[:, 0]], w[lay.z[:, 1]], w[lay.z[:, 2]] = z, v, a
+    w[lay.jerk] = np.diff(a) / h
+    u = np.stack([np.cos(psi), np.sin(psi)], axis=1)  # (n, 2)
+    t_col = knots[:-1, None] + np.outer(h, nlp.tau)  # (N, d)
+    zc, vc, _ = _ramp(t_col / T0, T0)
+    for i in range(2):  # the peg follows the chamfer: Δr_l ≈ z in units of e
+        w[lay.x_col[..., i]] = u[:, i, None, None] * zc[None]
+        w[lay.x_col[..., 3 + i]] = u[:, i, None, None] * vc[None]
+    w[lay.force.ravel()] = 0.5
+    return w
+
+
+def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | None = None,
+          mesh: np.ndarray | None = None) -> tuple[Solution, SolverRecord]:
+    """Solve one instance: cold from a smooth ramp, or warm from a neighbour's solution.
+
+    Parameters
+    ----------
+    nlp : BuiltNLP
+    data : ProblemData
+        The request's numbers.
+    psi : (psi_count,) rad
+        Planning directions.
+    start : Solution, optional
+        Primal-dual point to warm-start from (same shape).
+    mesh : (intervals,), optional
+        Relative interval lengths (default :func:`graded_mesh`).
+    """
+    psi = np.asarray(psi, dtype=float)
+    if psi.shape != (nlp.shape.psi_count,):
+        raise InvalidParameter(f"psi must have shape ({nlp.shape.psi_count},)", field="psi")
+    mesh = graded_mesh(nlp.shape.intervals) if mesh is None else np.asarray(mesh, float)
+    if mesh.shape != (nlp.shape.intervals,) or np.any(mesh <= 0):
+        raise InvalidParameter("mesh must hold one positive length per interval", field="mesh")
+    lbx, ubx = _bounds(nlp, data, mesh)
+    args = {"p": np.concatenate([data.vector(), psi, mesh]),
+            "lbx": lbx, "ubx": ubx,
+            "lbg": nlp.lbg, "ubg": nlp.ubg}
+    if start is not None:
+        solver, kind = nlp.warm_solver, "warm"
+        args.update(x0=np.clip(start.x, lbx, ubx), lam_g0=start.lam_g, lam_x0=start.lam_x)
+    else:
+        solver, kind = nlp.solver, "cold"
+        args.update(x0=np.clip(_initial_guess(nlp, psi, mesh), lbx, ubx))
+    t0 = time.perf_counter()
+    out = solver(**args)
+    elapsed = time.perf_counter() - t0
+    stats = solver.stats()
+    status = str(stats.get("return_status", "unknown"))
+    success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
+    sol = Solution(data.vector(), psi.copy(), np.array(out["x"]).ravel(),
+                   np.array(out["lam_g"]).ravel(), np.array(out["lam_x"]).ravel())
+    rec = SolverRecord(name="ipopt/mumps", status=status, success=success,
+                       iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,
+                       build_time=nlp.build_time, message=f"{status} ({kind} start)")
+    return sol, rec
+
+
+def duration(nlp: BuiltNLP, sol: Solution, data: ProblemData) -> float:
+    """T (s) of a solution."""
+    return float(np.sum(sol.x[nlp.layout.h]) * data.time_scale)

@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import math
 import threading
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -28,12 +27,20 @@ from solver.constants import (
     PLAN_EXCHANGE_MIN_GAP,
     PLAN_MAX_ATTEMPTS,
     PLAN_TIGHTEN_MARGIN,
-    PLAN_TIME_SCALE_FACTOR,
     VERIFY_PSI_COUNT,
 )
 from solver.errors import InvalidParameter
 from solver.model import linearize
-from solver.nlp import BuiltNLP, ProblemData, Shape, get_nlp
+from solver.nlp import (
+    BuiltNLP,
+    ProblemData,
+    Shape,
+    Solution,
+    SolverRecord,
+    get_nlp,
+    graded_mesh,
+    solve,
+)
 from solver.params import Chamfer, Limits, RobotParams
 from solver.profile import Profile, servo_samples
 from solver.verify import Verification, verify
@@ -71,66 +78,16 @@ def problem_data(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
     )
 
 
-def _bounds(nlp: BuiltNLP, data: ProblemData) -> tuple[np.ndarray, np.ndarray]:
-    lay = nlp.layout
-    lbx = np.full(lay.size, -np.inf)
-    ubx = np.full(lay.size, np.inf)
-    N = nlp.shape.intervals
-    h_nom = PLAN_TIME_SCALE_FACTOR / N
-    lbx[lay.h], ubx[lay.h] = 1e-3 * h_nom, 50.0 * h_nom
-    lbx[lay.z[:, 1]], ubx[lay.z[:, 1]] = -data.v_max, data.v_max
-    lbx[lay.z[:, 2]], ubx[lay.z[:, 2]] = -data.a_max, data.a_max
-    lbx[lay.jerk], ubx[lay.jerk] = -data.j_max, data.j_max
-    lbx[lay.z[0]] = ubx[lay.z[0]] = 0.0  # from rest at first contact
-    lbx[lay.z[-1, 0]] = ubx[lay.z[-1, 0]] = 1.0  # Δz_end
-    if data.jerk_limited:
-        lbx[lay.z[-1, 2]] = ubx[lay.z[-1, 2]] = 0.0  # so extending at constant speed is smooth
-    lbx[lay.x_knot[:, 0, :].ravel()] = ubx[lay.x_knot[:, 0, :].ravel()] = 0.0  # arm at rest
-    lbx[lay.force.ravel()], ubx[lay.force.ravel()] = 0.0, 1.0  # 0 <= N <= N_max
-    return lbx, ubx
-
-
-def _initial_guess(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray) -> np.ndarray:
-    """A smooth rest-to-rest ramp over a slow horizon, the arm quasi-statically following it."""
-    lay = nlp.layout
-    N = nlp.shape.intervals
-    T0 = PLAN_TIME_SCALE_FACTOR
-    h = T0 / N
-    w = np.zeros(lay.size)
-    w[lay.h] = h
-    t_knot = np.arange(N + 1) * h
-    s = t_knot / T0
-    w[lay.z[:, 0]] = s**2 * (3 - 2 * s)
-    w[lay.z[:, 1]] = 6 * s * (1 - s) / T0
-    w[lay.z[:, 2]] = (6 - 12 * s) / T0**2
-    w[lay.jerk] = -12 / T0**3
-    u = np.stack([np.cos(psi), np.sin(psi)], axis=1)  # (n, 2)
-    for k in range(N):
-        for m, tau in enumerate(nlp.tau):
-            sc = (k + tau) * h / T0
-            zc = sc**2 * (3 - 2 * sc)
-            vc = 6 * sc * (1 - sc) / T0
-            idx = lay.x_col[:, k, m, :]
-            w[idx[:, 0]] = u[:, 0] * zc
-            w[idx[:, 1]] = u[:, 1] * zc
-            w[idx[:, 3]] = u[:, 0] * vc
-            w[idx[:, 4]] = u[:, 1] * vc
-    w[lay.force.ravel()] = 0.5
-    return w
-
-
 @dataclass(frozen=True)
-class SolverRecord:
-    """How the NLP went (status, iterations, timings), like scipy's OdeResult."""
+class Attempt:
+    """One solve of the planning loop and what the verifier said of it."""
 
-    name: str
-    status: str
-    success: bool
-    iterations: int
-    solve_time: float
-    build_time: float
-    message: str
-    attempts: int = 1
+    psi: tuple[float, ...]  # planning directions, rad
+    force_bound: float  # bound the NLP enforced, N
+    duration: float  # s
+    verified_peak: float  # N
+    worst_psi: float  # rad
+    action: str  # "accept", "exchange", "tighten", "give up"
 
 
 @dataclass(frozen=True)
@@ -159,6 +116,8 @@ class Plan:
     verification : Verification
     solver : SolverRecord
     lower_bound : LowerBound
+    attempts : tuple of Attempt
+        The planning loop's history (exchange of ψ, tightening), for diagnosis.
     """
 
     status: str
@@ -175,6 +134,7 @@ class Plan:
     verification: Verification
     solver: SolverRecord
     lower_bound: LowerBound
+    attempts: tuple[Attempt, ...] = field(repr=False)
     knots: np.ndarray = field(repr=False)
     knot_states: np.ndarray = field(repr=False)
     knot_jerk: np.ndarray = field(repr=False)
@@ -202,23 +162,14 @@ def _cubic_eval(knots: np.ndarray, states: np.ndarray, jerk: np.ndarray, t: np.n
     return z, v, a
 
 
-@dataclass
-class _Solution:
-    key: np.ndarray  # request's NLP parameters without ψ (nondimensional)
-    psi: np.ndarray  # planning directions it ended with
-    x: np.ndarray
-    lam_g: np.ndarray
-    lam_x: np.ndarray
-
-
-def _copy_slot(nlp: BuiltNLP, sol: _Solution, src: int, dst: int) -> _Solution:
+def _copy_slot(nlp: BuiltNLP, sol: Solution, src: int, dst: int) -> Solution:
     """Start a newly exchanged-in direction from its nearest neighbour's trajectory."""
     lay = nlp.layout
     x, lam_x = sol.x.copy(), sol.lam_x.copy()
     for idx in (lay.x_col, lay.force):
         x[idx[dst]] = x[idx[src]]
         lam_x[idx[dst]] = lam_x[idx[src]]
-    return _Solution(sol.key, sol.psi, x, sol.lam_g, lam_x)
+    return Solution(sol.key, sol.psi, x, sol.lam_g, lam_x)
 
 
 def _angle_gap(a: float, grid: np.ndarray) -> float:
@@ -236,13 +187,13 @@ class Planner:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._memory: dict[Shape, list[_Solution]] = {}
+        self._memory: dict[Shape, list[Solution]] = {}
 
     def prepare(self, shape: Shape) -> BuiltNLP:
         """Build (or fetch) the solvers for ``shape``."""
         return get_nlp(shape)
 
-    def _nearest(self, shape: Shape, key: np.ndarray) -> _Solution | None:
+    def _nearest(self, shape: Shape, key: np.ndarray) -> Solution | None:
         memory = self._memory.get(shape, [])
         if not memory:
             return None
@@ -250,34 +201,10 @@ class Planner:
                 for m in memory]
         return memory[int(np.argmin(dist))]
 
-    def _remember(self, shape: Shape, sol: _Solution) -> None:
+    def _remember(self, shape: Shape, sol: Solution) -> None:
         memory = self._memory.setdefault(shape, [])
         memory.append(sol)
         del memory[:-NLP_WARM_MEMORY]
-
-    def _solve(self, nlp: BuiltNLP, data: ProblemData, psi: np.ndarray,
-               start: _Solution | None) -> tuple[_Solution, SolverRecord]:
-        lbx, ubx = _bounds(nlp, data)
-        args = {"p": np.concatenate([data.vector(), psi]), "lbx": lbx, "ubx": ubx,
-                "lbg": nlp.lbg, "ubg": nlp.ubg}
-        if start is not None:
-            solver, kind = nlp.warm_solver, "warm"
-            args.update(x0=np.clip(start.x, lbx, ubx), lam_g0=start.lam_g, lam_x0=start.lam_x)
-        else:
-            solver, kind = nlp.solver, "cold"
-            args.update(x0=np.clip(_initial_guess(nlp, data, psi), lbx, ubx))
-        t0 = time.perf_counter()
-        out = solver(**args)
-        elapsed = time.perf_counter() - t0
-        stats = solver.stats()
-        status = str(stats.get("return_status", "unknown"))
-        success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
-        sol = _Solution(data.vector(), psi.copy(), np.array(out["x"]).ravel(),
-                        np.array(out["lam_g"]).ravel(), np.array(out["lam_x"]).ravel())
-        rec = SolverRecord(name=f"ipopt (mumps, {kind} start)", status=status, success=success,
-                           iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,
-                           build_time=nlp.build_time, message=status)
-        return sol, rec
 
     def plan(self, robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
              psi_count: int = NLP_DEFAULT_PSI_COUNT, intervals: int = NLP_DEFAULT_INTERVALS,
@@ -308,16 +235,19 @@ class Planner:
         working = limits
         iterations = 0
         solve_time = 0.0
+        history: list[Attempt] = []
         with self._lock:
             data = problem_data(robot, chamfer, working, sample_period=sample_period,
                                 time_scale=scale)
             start = self._nearest(shape, data.vector()) if warm_start else None
             # A neighbour's final directions are where this arm's bound is likely to bind.
             psi = start.psi.copy() if start is not None else shape.psi.copy()
+            # Intervals estimated at ~1.3x the lower bound; none shorter than a servo period.
+            mesh = graded_mesh(intervals, floor=sample_period * intervals / (1.3 * scale))
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
-                sol, rec = self._solve(nlp, data, psi, start)
+                sol, rec = solve(nlp, data, psi, start, mesh)
                 if not rec.success and start is not None:
-                    sol, rec = self._solve(nlp, data, psi, None)  # cold retry
+                    sol, rec = solve(nlp, data, psi, None, mesh)  # cold retry
                 iterations += rec.iterations
                 solve_time += rec.solve_time
                 rec = SolverRecord(rec.name, rec.status, rec.success, iterations, solve_time,
@@ -326,13 +256,19 @@ class Planner:
                                         sample_period, verify_psi_count, bound)
                 v = result.verification
                 done = result.status == "optimal" or not rec.success or not v.reached_end
-                if done or attempt == PLAN_MAX_ATTEMPTS:
+                worst = float(np.mod(v.worst_psi, math.pi))
+                exchange = _angle_gap(worst, psi) > PLAN_EXCHANGE_MIN_GAP
+                action = "accept" if done else "give up" if attempt == PLAN_MAX_ATTEMPTS \
+                    else "exchange" if exchange else "tighten"
+                history.append(Attempt(tuple(float(x) for x in psi),
+                                       working.max_contact_force, result.duration, v.peak,
+                                       v.worst_psi, action))
+                if action in ("accept", "give up"):
                     if rec.success:
                         self._remember(shape, sol)
-                    return result
-                worst = float(np.mod(v.worst_psi, math.pi))
+                    return replace(result, attempts=tuple(history))
                 start = sol
-                if _angle_gap(worst, psi) > PLAN_EXCHANGE_MIN_GAP:
+                if exchange:
                     slot = int(np.argmin(result.predicted_force.max(axis=1)))
                     gaps = np.abs(np.angle(np.exp(2j * (psi - worst))))
                     gaps[slot] = np.inf
@@ -387,7 +323,7 @@ class Planner:
         return Plan(status=status, message=msg, duration=T, sample_period=sample_period,
                     t=t, z=z, z_velocity=v, z_acceleration=a, predicted_psi=psi,
                     predicted_force=pred_f, predicted_deflection=pred_d, verification=ver,
-                    solver=rec, lower_bound=bound, knots=knots, knot_states=states,
+                    solver=rec, lower_bound=bound, attempts=(), knots=knots, knot_states=states,
                     knot_jerk=jerk)
 
 
