@@ -2,6 +2,9 @@
 
 Sub-commands:
 
+* ``plan`` (the default): the fastest verified insertion for the default robot, or for the
+  request in ``--request FILE.json`` (the body of ``POST /v1/plans``); prints a short table,
+  or the JSON response with ``--json``; ``--csv FILE`` writes the trajectory table.
 * ``reproduce [--out DIR]``: the paper's Sect. IV-V for the default robot: PNG figures that
   correspond to Figs. 5-10 and a facts table.
 """
@@ -9,12 +12,89 @@ Sub-commands:
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
+import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
+import pydantic
+
+from app.convert import to_domain, to_response, trajectory_csv
+from schemas.plan import PlanRequest
+from solver.baselines import Baselines, baselines
 from solver.errors import SolverError
 from solver.params import Chamfer, ibm7545
+from solver.plan import Plan, plan
+
+
+def _speedup(duration: float, other: float | None) -> str:
+    if other is None or not math.isfinite(other):
+        return "n/a"
+    return f"{other / duration:.2f}x"
+
+
+def plan_table(p: Plan, base: Baselines | None) -> str:
+    """Human-readable summary of a plan and its baselines."""
+    ms = 1e3
+    v = p.verification
+    n = p.t.size
+    lines = [
+        f"status            {p.status}: {p.message}",
+        f"duration          {p.duration * ms:.3f} ms to Δz_end (lower bound "
+        f"{p.lower_bound.time * ms:.3f} ms); {n} samples at {p.sample_period * ms:g} ms",
+        f"verified peak     {v.peak:.2f} N at ψ = {math.degrees(v.worst_psi):.0f}° on "
+        f"{v.psi_count} directions (bound {v.force_bound:.2f} N, pass <= "
+        f"{v.force_bound * (1 + v.tolerance):.2f} N): {'PASS' if v.passed else 'FAIL'}",
+    ]
+    if base is not None:
+        cs = base.constant_speed
+        peak = f"{cs.verification.peak:.2f} N" if cs.verification else "none safe"
+        lines.append(f"constant speed    {cs.velocity * ms:.3f} mm/s, {cs.duration * ms:.2f} ms, "
+                     f"peak {peak}; speed-up {_speedup(p.duration, cs.duration)}")
+        pub, safe = base.step_synthesis.published, base.step_synthesis.safe
+        if pub.verification is not None:
+            ratio = pub.verification.peak / v.force_bound
+            lines.append(f"paper synthesis   as published {pub.duration * ms:.2f} ms, peak "
+                         f"{pub.verification.peak:.2f} N ({ratio:.2f}x the bound"
+                         f"{': unsafe' if not pub.verification.passed else ''})")
+        if safe is not None and safe.verification is not None:
+            lines.append(f"                  made safe (step {safe.step_force:.1f} N) "
+                         f"{safe.duration * ms:.2f} ms, peak {safe.verification.peak:.2f} N; "
+                         f"speed-up {_speedup(p.duration, safe.duration)}")
+    s = p.solver
+    lines.append(f"solver            {s.name}: {s.status}, {s.iterations} iterations in "
+                 f"{s.attempts} solve(s), solve {s.solve_time:.2f} s, build {s.build_time:.1f} s")
+    return "\n".join(lines)
+
+
+def _plan(args: argparse.Namespace) -> int:
+    raw = "{}" if args.request is None else Path(args.request).read_text(encoding="utf-8")
+    try:
+        req = PlanRequest.model_validate_json(raw)
+    except pydantic.ValidationError as exc:
+        for err in exc.errors():
+            loc = ".".join(str(x) for x in err["loc"])
+            print(f"error [invalid_request] {loc}: {err['msg']}", file=sys.stderr)
+        return 2
+    robot, chamfer, limits = to_domain(req)
+    o = req.options
+    p = plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
+             sample_period=o.sample_period, verify_psi_count=o.verify_psi_count)
+    base = None
+    if o.baselines and not args.no_baselines:
+        base = baselines(robot, chamfer, limits, horizon=3 * p.duration,
+                         psi_count=o.verify_psi_count)
+    if args.csv:
+        Path(args.csv).write_text(trajectory_csv(p), encoding="utf-8")
+    if args.json:
+        print(json.dumps(to_response(p, base, str(uuid.uuid4())).model_dump(), indent=2))
+    else:
+        print(plan_table(p, base))
+        if args.csv:
+            print(f"wrote {args.csv}")
+    return 0 if p.status == "optimal" else 1
 
 
 def _reproduce(args: argparse.Namespace) -> int:
@@ -34,6 +114,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Fastest verified peg-in-hole insertion for compliant SCARA robots.",
     )
     sub = parser.add_subparsers(dest="command")
+    pl = sub.add_parser("plan", help="plan the fastest verified insertion (default)")
+    pl.add_argument("--request", metavar="FILE.json", help="request body (POST /v1/plans)")
+    pl.add_argument("--json", action="store_true", help="print the JSON response")
+    pl.add_argument("--csv", metavar="FILE", help="write the trajectory table as CSV")
+    pl.add_argument("--no-baselines", action="store_true", help="skip the baselines")
+    pl.set_defaults(func=_plan)
     rep = sub.add_parser("reproduce", help="reproduce the paper's Figs. 5-10 and facts")
     rep.add_argument("--out", default="out/reproduce", help="output folder (default: %(default)s)")
     rep.set_defaults(func=_reproduce)
@@ -42,13 +128,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
+        argv = ["plan", *argv]  # plan is the default sub-command
     args = parser.parse_args(argv)
-    if not hasattr(args, "func"):
-        args = parser.parse_args(["reproduce", *(argv or [])])
     try:
         return int(args.func(args))
     except SolverError as exc:
-        print(f"error [{exc.code}]: {exc.message}", file=sys.stderr)
+        where = f" ({exc.field})" if exc.field else ""
+        print(f"error [{exc.code}]{where}: {exc.message}", file=sys.stderr)
         return 2
 
 

@@ -222,3 +222,21 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
         if evaluations > BASELINE_SPEED_HALVINGS + 2:
             break
     return StepSynthesisComparison(published, best, evaluations)
+
+
+@dataclass(frozen=True)
+class Baselines:
+    """Both baselines of one request."""
+
+    constant_speed: ConstantSpeedBaseline
+    step_synthesis: StepSynthesisComparison
+
+
+def baselines(robot: object, chamfer: Chamfer, limits: Limits, *, horizon: float,
+              psi_count: int = VERIFY_PSI_COUNT) -> Baselines:
+    """Compute and verify both baselines; ``horizon`` (s) bounds the step simulation."""
+    return Baselines(
+        best_constant_speed(robot, chamfer, limits, psi_count=psi_count),
+        paper_step_synthesis_made_safe(robot, chamfer, limits, horizon=horizon,
+                                       psi_count=psi_count),
+    )

@@ -311,9 +311,11 @@ class Planner:
         if not rec.success:
             status, msg = "not_converged", f"NLP did not converge: {rec.status}"
         elif ver.passed:
+            within = "within" if ver.peak <= ver.force_bound else \
+                f"within {ver.tolerance:.0%} of"
             status, msg = "optimal", (
                 f"minimum-time plan verified on {ver.psi_count} directions: peak "
-                f"{ver.peak:.2f} N <= {limits.max_contact_force:.2f} N")
+                f"{ver.peak:.2f} N is {within} the bound {ver.force_bound:.2f} N")
         elif ver.reached_end:
             status, msg = "unverified", (
                 f"verification failed: peak {ver.peak:.2f} N at ψ = "

@@ -1,0 +1,188 @@
+"""The public JSON contract (SI units). Every field is optional; defaults are preset ``ibm7545``.
+
+Bounds are physical sanity limits (a SCARA, a chamfered bore, a z axis), wide enough for any
+real cell and narrow enough to catch unit slips (mm for m, degrees for rad).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+TWO_PI = 2 * math.pi
+
+
+class Strict(BaseModel):
+    """Unknown fields are rejected; NaN and ±Infinity are rejected everywhere."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+Length = Annotated[float, Field(ge=0.0, le=2.0)]
+Mass = Annotated[float, Field(ge=0.0, le=500.0)]
+Offset = Annotated[float, Field(ge=-2.0, le=2.0)]
+Inertia = Annotated[float, Field(ge=0.0, le=100.0)]
+Stiffness = Annotated[float, Field(gt=0.0, le=1e8)]
+Damping = Annotated[float, Field(ge=0.0, le=1e5)]
+Angle = Annotated[float, Field(ge=-TWO_PI, le=TWO_PI)]
+
+
+class RobotIn(Strict):
+    """The arm: a planar 3R SCARA with torsional-spring joints (paper Eq. 8-11)."""
+
+    preset: Literal["ibm7545"] = Field(
+        "ibm7545", description="Preset whose values fill every field not given.")
+    link_lengths: tuple[Length, Length, Length] | None = Field(
+        None, description="l1, l2, l3, m (l3 = 0: peg on the roll axis); l1, l2 > 0.",
+        examples=[[0.40, 0.25, 0.0]])
+    link_masses: tuple[Mass, Mass, Mass] | None = Field(
+        None, description="m1, m2, m3, kg.", examples=[[10.0, 8.0, 2.5]])
+    link_com: tuple[Offset, Offset, Offset] | None = Field(
+        None, description="Centre of mass of each link along it, from its joint, m.",
+        examples=[[0.24, 0.15, 0.0]])
+    link_inertias: tuple[Inertia, Inertia, Inertia] | None = Field(
+        None, description="Inertia of each link about its centre of mass (vertical axis), "
+        "kg·m².", examples=[[0.152, 0.051, 0.005]])
+    payload_mass: float | None = Field(
+        None, ge=0.0, le=100.0, description="Point mass at the peg, kg.", examples=[0.0])
+    payload_inertia: float | None = Field(
+        None, ge=0.0, le=10.0, description="Payload inertia about the peg axis, kg·m².",
+        examples=[0.0])
+    joint_stiffness: tuple[Stiffness, Stiffness, Stiffness] | None = Field(
+        None, description="k1, k2, k3, N·m/rad.", examples=[[2.0e4, 1.0e4, 150.0]])
+    joint_damping: tuple[Damping, Damping, Damping] | None = Field(
+        None, description="d1, d2, d3, N·m·s/rad (not in the paper; 0 is undamped).",
+        examples=[[0.0, 0.0, 0.0]])
+    joint_angles: tuple[Angle, Angle, Angle] | None = Field(
+        None, description="θ0, held motor angles at first contact, rad; sin θ2 must not be "
+        "~0.", examples=[[0.0, 1.5707963, -0.7171558]])
+
+
+class PartIn(Strict):
+    """The chamfered hole and the peg-chamfer contact (paper Sect. II)."""
+
+    chamfer_angle: float | None = Field(None, gt=0.0, lt=math.pi / 2, description="α, from the "
+                                          "horizontal, rad.", examples=[0.7853982])
+    friction: float | None = Field(None, ge=0.0, le=2.0, description="μ, Coulomb friction "
+                                     "peg-chamfer.", examples=[0.1])
+    radius: float | None = Field(None, gt=0.0, le=0.5, description="R, nominal radius of the "
+                                   "mating parts, m.", examples=[0.005])
+    misalignment: float | None = Field(None, gt=0.0, le=0.01, description="e, lateral offset the "
+                                         "chamfer must absorb, m.", examples=[5e-5])
+    contact_stiffness: float | None = Field(None, ge=1e3, le=1e10, description="k_c: N = k_c cos α "
+                                              "max(0, δ) for a vertical penetration δ, N/m.",
+                                              examples=[1e7])
+    contact_damping: float | None = Field(None, ge=0.0, le=1e6, description="c_c, contact "
+                                            "damping (acts only in contact), N·s/m.",
+                                            examples=[0.0])
+
+
+class LimitsIn(Strict):
+    """The force bound and the z axis's limits."""
+
+    max_contact_force: float | None = Field(None, gt=0.0, le=1e4, description="N_max, bound on "
+                                              "the normal contact force, N.",
+                                              examples=[35.36])
+    max_z_velocity: float | None = Field(None, gt=0.0, le=5.0, description="m/s.",
+                                           examples=[0.05])
+    max_z_acceleration: float | None = Field(None, gt=0.0, le=1e3, description="m/s².",
+                                               examples=[50.0])
+    max_z_jerk: float | None = Field(None, gt=0.0, le=1e8, description="m/s³; null: the "
+                                       "acceleration may change by a_max per sample period.",
+                                       examples=[None])
+
+
+class OptionsIn(Strict):
+    """How to plan and verify."""
+
+    psi_count: int = Field(8, ge=2, le=32, description="Planning contact directions over "
+                           "[0, π) (the linear planning model is mirror-symmetric).")
+    intervals: int = Field(40, ge=10, le=160, description="Collocation intervals.")
+    sample_period: float = Field(0.001, ge=1e-5, le=0.01, description="Servo period of the "
+                                 "returned trajectory, s; its duration is rounded up to whole "
+                                 "periods.")
+    verify_psi_count: int = Field(72, ge=36, le=720, description="Directions over [0, 2π) on "
+                                  "which the plan is simulated independently.")
+    baselines: bool = Field(True, description="Also compute and verify the best constant-speed "
+                            "insertion and the paper's step synthesis (seconds more).")
+
+
+class PlanRequest(Strict):
+    """Body of ``POST /v1/plans``; every field is optional."""
+
+    robot: RobotIn = Field(default_factory=RobotIn)
+    part: PartIn = Field(default_factory=PartIn)
+    limits: LimitsIn = Field(default_factory=LimitsIn)
+    options: OptionsIn = Field(default_factory=OptionsIn)
+
+
+# ---------------------------------------------------------------------------------------------
+# Responses
+
+
+class Trajectory(BaseModel):
+    sample_period: float = Field(description="s")
+    t: list[float] = Field(description="Time from first contact, s.")
+    z: list[float] = Field(description="Insertion depth below first contact (positive down), m.")
+    z_velocity: list[float] = Field(description="m/s")
+    z_acceleration: list[float] = Field(description="m/s²")
+
+
+class Predicted(BaseModel):
+    psi: list[float] = Field(description="Planning directions, rad.")
+    peak_contact_force: list[float] = Field(description="Predicted peak normal force per "
+                                            "planning direction, N.")
+
+
+class VerificationOut(BaseModel):
+    psi_count: int = Field(description="Directions simulated over [0, 2π).")
+    peak_contact_force: float = Field(description="Largest simulated normal force, N.")
+    worst_psi: float = Field(description="Where it occurred, rad.")
+    force_bound: float = Field(description="N_max, N.")
+    passed: bool = Field(description="Peak within N_max (1 % tolerance) and Δz_end reached.")
+    method: str = Field(description="How the plan was verified.")
+
+
+class ConstantSpeedOut(BaseModel):
+    velocity: float = Field(description="Largest verified-safe cruise speed, m/s.")
+    duration: float | None = Field(description="Its time to Δz_end, s (null: none found).")
+    peak_contact_force: float | None = Field(description="Its verified peak force, N.")
+
+
+class StepSynthesisOut(BaseModel):
+    duration: float | None = Field(description="Time to Δz_end of the synthesis as published, "
+                                   "s.")
+    peak_contact_force: float | None = Field(description="Its verified peak force, N (above "
+                                             "the bound for a stiff contact).")
+    safe_duration: float | None = Field(description="The same synthesis with its step force "
+                                        "reduced until it verifies, s.")
+    safe_peak_contact_force: float | None = Field(description="Its verified peak force, N.")
+
+
+class BaselinesOut(BaseModel):
+    constant_speed: ConstantSpeedOut
+    paper_step_synthesis: StepSynthesisOut
+
+
+class SolverOut(BaseModel):
+    name: str
+    status: str
+    iterations: int
+    solve_time: float = Field(description="s")
+    build_time: float = Field(description="s")
+    attempts: int = Field(description="Solves of the plan/verify loop.")
+
+
+class PlanResponse(BaseModel):
+    status: Literal["optimal", "unverified", "not_converged"]
+    message: str
+    duration: float = Field(description="Time to reach Δz_end, s (not rounded).")
+    lower_bound: float = Field(description="Physical lower bound on the duration, s.")
+    trajectory: Trajectory
+    predicted: Predicted
+    verification: VerificationOut
+    baselines: BaselinesOut | None
+    solver: SolverOut
+    request_id: str
