@@ -7,6 +7,7 @@ Sub-commands:
   or the JSON response with ``--json``; ``--csv FILE`` writes the trajectory table.
 * ``reproduce [--out DIR]``: the paper's Sect. IV-V for the default robot: PNG figures that
   correspond to Figs. 5-10 and a facts table.
+* ``serve [--host H] [--port P]``: the HTTP service (uvicorn; settings from SCARA_INSERT_*).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import uuid
 from collections.abc import Sequence
@@ -108,6 +110,24 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.settings import get_settings
+
+    os.environ.setdefault("SCARA_INSERT_ANNOUNCE", "1")
+    if args.host:
+        os.environ["SCARA_INSERT_HOST"] = args.host
+    if args.port:
+        os.environ["SCARA_INSERT_PORT"] = str(args.port)
+    get_settings.cache_clear()
+    cfg = get_settings()
+    print(f"building solvers ({cfg.workers} worker(s)); /readyz turns 200 when done", flush=True)
+    uvicorn.run("app.main:app_factory", factory=True, host=cfg.host, port=cfg.port,
+                log_level=cfg.log_level, access_log=False)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="scara-insert",
@@ -123,6 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("reproduce", help="reproduce the paper's Figs. 5-10 and facts")
     rep.add_argument("--out", default="out/reproduce", help="output folder (default: %(default)s)")
     rep.set_defaults(func=_reproduce)
+    srv = sub.add_parser("serve", help="run the HTTP service (settings: SCARA_INSERT_* env)")
+    srv.add_argument("--host", help="bind address (default: SCARA_INSERT_HOST or 127.0.0.1)")
+    srv.add_argument("--port", type=int, help="port (default: SCARA_INSERT_PORT or 8000)")
+    srv.set_defaults(func=_serve)
     return parser
 
 

@@ -31,6 +31,7 @@ _SECTION = {
     **{f: "limits" for f in ("max_contact_force", "max_z_velocity", "max_z_acceleration",
                              "max_z_jerk")},
     **{f: "options" for f in ("psi_count", "intervals", "sample_period", "verify_psi_count")},
+    **{f: "profile" for f in ("t", "z", "z_velocity", "z_acceleration")},
 }
 
 

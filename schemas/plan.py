@@ -167,22 +167,25 @@ class BaselinesOut(BaseModel):
 
 
 class SolverOut(BaseModel):
-    name: str
-    status: str
-    iterations: int
+    name: str = Field(description="NLP solver and linear solver.")
+    status: str = Field(description="IPOPT's return status of the last solve.")
+    iterations: int = Field(description="IPOPT iterations over all solves of the plan.")
     solve_time: float = Field(description="s")
     build_time: float = Field(description="s")
     attempts: int = Field(description="Solves of the plan/verify loop.")
 
 
 class PlanResponse(BaseModel):
-    status: Literal["optimal", "unverified", "not_converged"]
-    message: str
+    status: Literal["optimal", "unverified", "not_converged"] = Field(
+        description="optimal: solved and verified; unverified: solved, but the independent "
+        "verification failed (never safe to run); not_converged: the NLP did not converge.")
+    message: str = Field(description="A sentence on the status.")
     duration: float = Field(description="Time to reach Δz_end, s (not rounded).")
     lower_bound: float = Field(description="Physical lower bound on the duration, s.")
     trajectory: Trajectory
     predicted: Predicted
     verification: VerificationOut
-    baselines: BaselinesOut | None
+    baselines: BaselinesOut | None = Field(description="Both baselines, verified the same "
+                                           "way (null when options.baselines is false).")
     solver: SolverOut
-    request_id: str
+    request_id: str = Field(description="Echoes X-Request-ID, or a new UUID.")

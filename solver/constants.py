@@ -93,7 +93,8 @@ STATIC_CHECK_PSI_COUNT = 720  # 0.5° over [0, 2π) for the static feasibility c
 BOUND_TIME_STEPS = 20_001  # samples of the impulse response over 4 slowest periods
 
 # --- Planner ------------------------------------------------------------------------------------
-PLAN_MAX_ATTEMPTS = 4  # first solve plus re-solves (exchange of ψ, then tightening)
+PLAN_MAX_ATTEMPTS = 6  # first solve plus re-solves (exchange of ψ, then tightening)
+PLAN_MAX_EXCHANGES = 3  # after these, only tighten: the worst ψ can wander between slots
 PLAN_EXCHANGE_MIN_GAP = 0.035  # rad (2°): a worst ψ closer than this to a planning ψ is not
 # exchanged in; the bound is tightened instead
 PLAN_TIGHTEN_MARGIN = 0.005  # extra relative margin when tightening after a failed check

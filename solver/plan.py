@@ -26,6 +26,7 @@ from solver.constants import (
     NLP_WARM_MEMORY,
     PLAN_EXCHANGE_MIN_GAP,
     PLAN_MAX_ATTEMPTS,
+    PLAN_MAX_EXCHANGES,
     PLAN_TIGHTEN_MARGIN,
     VERIFY_PSI_COUNT,
 )
@@ -215,8 +216,9 @@ class Planner:
         The force bound must hold for every ψ in [0, 2π), a semi-infinite constraint. It is
         enforced on ``psi_count`` planning directions; when the verifier finds the bound
         exceeded at a ψ between them, that ψ replaces the least-loaded planning direction
-        (an exchange method) and the NLP is solved again from the last solution; only a
-        violation at a planning direction itself tightens the bound instead.
+        (an exchange method) and the NLP is solved again from the last solution. A violation
+        at a planning direction itself, or one left after PLAN_MAX_EXCHANGES exchanges,
+        tightens the bound by the observed excess (plus a growing margin) instead.
 
         Raises
         ------
@@ -257,7 +259,9 @@ class Planner:
                 v = result.verification
                 done = result.status == "optimal" or not rec.success or not v.reached_end
                 worst = float(np.mod(v.worst_psi, math.pi))
-                exchange = _angle_gap(worst, psi) > PLAN_EXCHANGE_MIN_GAP
+                exchanges = sum(a.action == "exchange" for a in history)
+                exchange = _angle_gap(worst, psi) > PLAN_EXCHANGE_MIN_GAP and \
+                    exchanges < PLAN_MAX_EXCHANGES
                 action = "accept" if done else "give up" if attempt == PLAN_MAX_ATTEMPTS \
                     else "exchange" if exchange else "tighten"
                 history.append(Attempt(tuple(float(x) for x in psi),
@@ -276,7 +280,9 @@ class Planner:
                     psi = psi.copy()
                     psi[slot] = worst
                 else:
-                    ratio = limits.max_contact_force / v.peak * (1 - PLAN_TIGHTEN_MARGIN)
+                    tightenings = sum(a.action == "tighten" for a in history)
+                    margin = PLAN_TIGHTEN_MARGIN * (1 + tightenings)
+                    ratio = limits.max_contact_force / v.peak * (1 - margin)
                     working = working.replace(
                         max_contact_force=working.max_contact_force * ratio)
                     data = problem_data(robot, chamfer, working, sample_period=sample_period,

@@ -1,0 +1,109 @@
+"""The work a solver worker does: JSON-able dict in, JSON-able dict out, never an exception.
+
+Errors come back as ``{"error": code, "message": ..., "field": ...}`` so that a worker never
+dies of a bad request; only a crash or a kill ends it.
+"""
+
+from __future__ import annotations
+
+import math
+import traceback
+import uuid
+from typing import Any
+
+import numpy as np
+
+from app.convert import error_location, to_domain, to_response
+from schemas.plan import PlanRequest
+from schemas.tools import (
+    ResponseRequest,
+    ResponseSeries,
+    ResponsesOut,
+    VerificationRequest,
+    VerificationResult,
+)
+from solver.baselines import baselines
+from solver.errors import SolverError
+from solver.nlp import Shape
+from solver.plan import Planner
+from solver.profile import Profile
+from solver.response import step_responses
+from solver.verify import verify
+
+_PLANNER = Planner()
+
+
+def warm_up() -> None:
+    """Build the default shape's solvers and seed the warm-start memory (start-up)."""
+    _PLANNER.prepare(Shape(8, 40))
+    plan_job(PlanRequest().model_dump(mode="json") | {"options": {"baselines": False}})
+
+
+def _error(exc: SolverError) -> dict[str, Any]:
+    return {"error": exc.code, "message": exc.message, "loc": error_location(exc.field),
+            "kind": type(exc).__name__}
+
+
+def run(kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+    """Dispatch one job; every failure is returned as data."""
+    try:
+        if kind == "plan":
+            return plan_job(payload)
+        if kind == "responses":
+            return responses_job(payload)
+        if kind == "verifications":
+            return verification_job(payload)
+        if kind == "warm_up":
+            warm_up()
+            return {"ok": True}
+        return {"error": "unknown_job", "message": f"unknown job {kind!r}", "loc": []}
+    except SolverError as exc:
+        return _error(exc)
+    except Exception as exc:  # a bug, not a bad request: report it, keep the worker alive
+        return {"error": "internal_error", "message": f"{type(exc).__name__}: {exc}",
+                "loc": [], "trace": traceback.format_exc(limit=5)}
+
+
+def plan_job(payload: dict[str, Any]) -> dict[str, Any]:
+    req = PlanRequest.model_validate(payload)
+    robot, chamfer, limits = to_domain(req)
+    o = req.options
+    p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
+                      sample_period=o.sample_period, verify_psi_count=o.verify_psi_count)
+    base = baselines(robot, chamfer, limits, horizon=3 * p.duration,
+                     psi_count=o.verify_psi_count) if o.baselines else None
+    return to_response(p, base, payload.get("request_id", str(uuid.uuid4()))).model_dump(
+        mode="json")
+
+
+def responses_job(payload: dict[str, Any]) -> dict[str, Any]:
+    req = ResponseRequest.model_validate(payload)
+    robot, chamfer, limits = to_domain(req.as_plan_request())
+    magnitude = req.force if req.force is not None else \
+        limits.max_contact_force * chamfer.lateral_factor
+    psi = np.array(req.psi) if req.psi is not None else \
+        np.linspace(0.0, 2 * math.pi, req.psi_count, endpoint=False)
+    rs = step_responses(robot, magnitude, psi, duration=req.duration, samples=req.samples,
+                        chamfer=chamfer)
+    series = [ResponseSeries(
+        psi=float(r.psi[0]), dx=r.dx.tolist(), dy=r.dy.tolist(), dr=r.dr.tolist(),
+        phi=r.phi.tolist(), dz_compat=r.dz_compat.tolist() if r.dz_compat is not None else [],
+        tau=r.tau.T.tolist()) for r in rs]
+    return ResponsesOut(force=magnitude, t=rs[0].t.tolist(), responses=series).model_dump(
+        mode="json")
+
+
+def verification_job(payload: dict[str, Any]) -> dict[str, Any]:
+    req = VerificationRequest.model_validate(payload)
+    robot, chamfer, limits = to_domain(req.as_plan_request())
+    prof = req.profile
+    profile = Profile(np.array(prof.t), np.array(prof.z),
+                      None if prof.z_velocity is None else np.array(prof.z_velocity),
+                      None if prof.z_acceleration is None else np.array(prof.z_acceleration))
+    v = verify(robot, chamfer, limits, profile, psi_count=req.verify_psi_count)
+    return VerificationResult(
+        psi_count=v.psi_count, peak_contact_force=v.peak, worst_psi=v.worst_psi,
+        force_bound=v.force_bound, passed=v.passed, reached_end=v.reached_end,
+        horizon=v.horizon, psi=v.psi.tolist(),
+        peak_contact_force_per_psi=v.peak_contact_force.tolist(),
+    ).model_dump(mode="json")

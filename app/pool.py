@@ -1,0 +1,235 @@
+"""Solver worker pools: solving never blocks the event loop, and a worker's failure is contained.
+
+``ProcessPool`` keeps N worker processes, each holding its own built solvers (CasADi solver
+instances are not thread-safe, and a process can be killed). A job that exceeds its time limit
+or whose worker dies is answered with an error, and only that worker is replaced.
+``InlinePool`` runs jobs on one thread of the server process (tests, tiny deployments).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import multiprocessing as mp
+import os
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from multiprocessing.connection import Connection
+from typing import Any, Protocol
+
+
+class PoolError(Exception):
+    """Base class of the pool's failures (mapped to HTTP responses by the app)."""
+
+
+class PoolNotReady(PoolError):
+    """No worker has finished building its solvers yet."""
+
+
+class PoolBusy(PoolError):
+    """The queue of requests waiting for a worker is full."""
+
+
+class JobTimeout(PoolError):
+    """The job exceeded the solve time limit; its worker was replaced."""
+
+
+class WorkerCrashed(PoolError):
+    """The worker died while solving; it was replaced."""
+
+
+class Pool(Protocol):
+    ready: bool
+
+    async def start(self) -> None: ...
+    async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]: ...
+    async def stop(self) -> None: ...
+    def depth(self) -> int: ...
+    def worker_pids(self) -> list[int]: ...
+
+
+def _worker_main(conn: Connection) -> None:
+    """Worker process: build the solvers, then answer jobs until the pipe closes."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from app import jobs  # imported here: the parent never loads CasADi state for workers
+
+    jobs.warm_up()
+    conn.send(("ready", os.getpid()))
+    while True:
+        try:
+            kind, payload = conn.recv()
+        except (EOFError, OSError):
+            return
+        conn.send(("result", jobs.run(kind, payload)))
+
+
+class _Worker:
+    def __init__(self, ctx: Any) -> None:
+        self.conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_worker_main, args=(child,), daemon=True)
+        self.process.start()
+        child.close()
+
+    def kill(self) -> None:
+        with contextlib.suppress(Exception):
+            self.process.kill()
+            self.process.join(timeout=5)
+        with contextlib.suppress(Exception):
+            self.conn.close()
+
+
+class ProcessPool:
+    """N worker processes, a bounded wait queue, a per-job time limit."""
+
+    def __init__(self, workers: int, queue_size: int, timeout: float,
+                 ready_timeout: float = 600.0) -> None:
+        self._n = workers
+        self._queue_size = queue_size
+        self._timeout = timeout
+        self._ready_timeout = ready_timeout
+        self._ctx = mp.get_context("spawn")
+        self._idle: asyncio.Queue[_Worker] | None = None
+        self._all: set[_Worker] = set()
+        self._waiting = 0
+        self._running = 0
+        self._threads = ThreadPoolExecutor(max_workers=workers * 2 + 2,
+                                           thread_name_prefix="pool")
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stopped = False
+        self.ready = False
+
+    async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._idle = asyncio.Queue()
+        for _ in range(self._n):
+            self._spawn()
+
+    def _spawn(self) -> None:
+        worker = _Worker(self._ctx)
+        self._all.add(worker)
+        threading.Thread(target=self._await_ready, args=(worker,), daemon=True).start()
+
+    def _await_ready(self, worker: _Worker) -> None:
+        """Runs on a thread: wait for the worker's "ready", then hand it to the loop."""
+        try:
+            ok = worker.conn.poll(self._ready_timeout) and worker.conn.recv()[0] == "ready"
+        except (EOFError, OSError):
+            ok = False
+        if self._stopped or self._loop is None:
+            return
+        if ok:
+            self._loop.call_soon_threadsafe(self._became_ready, worker)
+        else:  # died or hung while building: replace it
+            worker.kill()
+            self._loop.call_soon_threadsafe(self._replace, worker)
+
+    def _became_ready(self, worker: _Worker) -> None:
+        self.ready = True
+        assert self._idle is not None
+        self._idle.put_nowait(worker)
+
+    def _replace(self, worker: _Worker) -> None:
+        self._all.discard(worker)
+        if not self._stopped:
+            self._spawn()
+
+    def depth(self) -> int:
+        """Requests waiting for a worker plus those being solved."""
+        return self._waiting + self._running
+
+    def worker_pids(self) -> list[int]:
+        return [w.process.pid for w in self._all if w.process.pid is not None]
+
+    def _roundtrip(self, worker: _Worker, kind: str, payload: dict[str, Any]
+                   ) -> tuple[str, dict[str, Any] | None]:
+        """Runs on a thread: send a job and wait for its answer (or the time limit)."""
+        try:
+            worker.conn.send((kind, payload))
+            if not worker.conn.poll(self._timeout):
+                return "timeout", None
+            tag, result = worker.conn.recv()
+            return tag, result
+        except (EOFError, OSError, BrokenPipeError):
+            return "crashed", None
+
+    async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+        if not self.ready:
+            raise PoolNotReady("the solvers are still being built")
+        if self._waiting >= self._queue_size + max(0, self._n - self._running):
+            raise PoolBusy("all workers are busy and the queue is full")
+        assert self._idle is not None and self._loop is not None
+        self._waiting += 1
+        try:
+            worker = await self._idle.get()
+        finally:
+            self._waiting -= 1
+        self._running += 1
+        try:
+            tag, result = await self._loop.run_in_executor(
+                self._threads, self._roundtrip, worker, kind, payload)
+        finally:
+            self._running -= 1
+        if tag == "result" and result is not None:
+            self._idle.put_nowait(worker)
+            return result
+        worker.kill()
+        self._replace(worker)
+        if tag == "timeout":
+            raise JobTimeout(f"the solve exceeded the time limit of {self._timeout:g} s")
+        raise WorkerCrashed("the solver worker died while solving this request")
+
+    async def stop(self) -> None:
+        self._stopped = True
+        for w in list(self._all):
+            w.kill()
+        self._all.clear()
+        self._threads.shutdown(wait=False, cancel_futures=True)
+
+
+class InlinePool:
+    """One solver thread in this process; the same contract as :class:`ProcessPool`."""
+
+    def __init__(self, queue_size: int, timeout: float, warm: bool = True) -> None:
+        self._queue_size = queue_size
+        self._timeout = timeout
+        self._warm = warm
+        self._threads = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solver")
+        self._pending = 0
+        self.ready = False
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        if self._warm:
+            from app import jobs
+
+            await loop.run_in_executor(self._threads, jobs.warm_up)
+        self.ready = True
+
+    def depth(self) -> int:
+        return self._pending
+
+    def worker_pids(self) -> list[int]:
+        return [os.getpid()]
+
+    async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+        if not self.ready:
+            raise PoolNotReady("the solvers are still being built")
+        if self._pending > self._queue_size:
+            raise PoolBusy("the solver is busy and the queue is full")
+        from app import jobs
+
+        loop = asyncio.get_running_loop()
+        self._pending += 1
+        t0 = time.perf_counter()
+        try:
+            return await asyncio.wait_for(
+                loop.run_in_executor(self._threads, jobs.run, kind, payload), self._timeout)
+        except TimeoutError:
+            raise JobTimeout(f"the solve exceeded the time limit of {self._timeout:g} s "
+                             f"({time.perf_counter() - t0:.0f} s)") from None
+        finally:
+            self._pending -= 1
+
+    async def stop(self) -> None:
+        self._threads.shutdown(wait=False, cancel_futures=True)

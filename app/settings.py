@@ -1,0 +1,42 @@
+"""Service settings from environment variables (prefix ``SCARA_INSERT_``)."""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Every knob of the service; see the README's table of environment variables."""
+
+    model_config = SettingsConfigDict(env_prefix="SCARA_INSERT_", extra="ignore")
+
+    workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1, le=64,
+                         description="Solver worker processes (each holds its built solvers).")
+    worker_mode: Literal["process", "inline"] = Field(
+        "process", description="process: a pool of worker processes; inline: one solver "
+        "thread in the server process (tests, tiny deployments).")
+    queue_size: int = Field(16, ge=0, le=10_000,
+                            description="Requests allowed to wait for a worker; more get 503.")
+    solve_timeout: float = Field(300.0, gt=0, le=3600,
+                                 description="Per-request time limit in a worker, s (504).")
+    cache_size: int = Field(256, ge=0, le=100_000,
+                            description="Responses kept for identical requests.")
+    token: str | None = Field(None, description="Bearer token required on /v1 routes if set.")
+    host: str = Field("127.0.0.1", description="Bind address of `scara-insert serve`.")
+    port: int = Field(8000, ge=1, le=65535, description="Port of `scara-insert serve`.")
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    max_body_bytes: int = Field(1_000_000, ge=1_000, description="Largest request body.")
+    retry_after: int = Field(5, ge=1, description="Retry-After (s) sent with 503.")
+    announce: bool = Field(False, description="Once ready, plan the default robot and print "
+                           "its summary (set by `scara-insert serve`).")
+
+
+@functools.cache
+def get_settings() -> Settings:
+    """The process's settings (a FastAPI dependency; tests override it)."""
+    return Settings()
