@@ -19,6 +19,8 @@ ENV PATH="/opt/venv/bin:$PATH" \
     SCARA_INSERT_PORT=8000 \
     PYTHONUNBUFFERED=1
 USER scara
+# a writable working directory (CasADi's JIT writes its generated sources there)
+WORKDIR /home/scara
 EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
     CMD python -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status == 200 else 1)"

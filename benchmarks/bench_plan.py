@@ -205,7 +205,17 @@ def section_convergence() -> None:
     print(f"\nT(40) / T(160) − 1 = {(res[40] / res[160] - 1) * 100:+.2f} % (target within 2 %)")
 
 
-def random_case(rng: np.random.Generator) -> tuple[RobotParams, Chamfer, Limits]:
+def static_capacity(robot: RobotParams, chamfer: Chamfer, limits: Limits) -> float:
+    """Smallest static lateral travel (m) over ψ at the force bound (cf. the diagnosis)."""
+    lin = linearize(robot)
+    psi = np.linspace(0.0, 2 * math.pi, 360, endpoint=False)
+    u = np.stack([np.cos(psi), np.sin(psi)])
+    d = lin.compliance @ u * limits.max_contact_force * chamfer.lateral_factor
+    return float(np.min(np.sum(d * u, axis=0)))
+
+
+def random_case(rng: np.random.Generator, feasible: bool = False
+                ) -> tuple[RobotParams, Chamfer, Limits]:
     base = ibm7545()
     robot = base.replace(
         joint_stiffness=tuple(np.array(base.joint_stiffness) * rng.uniform(0.5, 2.0, 3)),
@@ -216,20 +226,26 @@ def random_case(rng: np.random.Generator) -> tuple[RobotParams, Chamfer, Limits]
     chamfer = Chamfer(misalignment=rng.uniform(0.02e-3, 0.2e-3),
                       contact_stiffness=10 ** rng.uniform(6.0, 8.0))
     limits = Limits(max_contact_force=rng.uniform(10.0, 100.0))
+    if feasible:  # e drawn below what the arm can absorb at the bound
+        cap = static_capacity(robot, chamfer, limits)
+        e_max = min(0.2e-3, 0.9 * cap)
+        e_min = min(0.02e-3, 0.5 * e_max)
+        chamfer = chamfer.replace(misalignment=rng.uniform(e_min, e_max))
     return robot, chamfer, limits
 
 
-def section_robustness(n: int) -> None:
-    print(f"\n## 5. Robustness: {n} varied robots and parts\n")
+def section_robustness(n: int, feasible: bool = False) -> None:
+    print(f"\n## 5{'b' if feasible else 'a'}. Robustness: {n} varied robots and parts"
+          f"{' (misalignment below each arm static capacity)' if feasible else ''}\n")
     print("stiffness, masses, inertias x0.5-2; θ2 30-150°; e 0.02-0.2 mm; N_max 10-100 N; "
           "k_c 1e6-1e8 N/m\n")
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(4 if feasible else 3)
     planner = Planner()
     outcomes: dict[str, int] = {}
     times = []
     failures = []
     for i in range(n):
-        robot, chamfer, limits = random_case(rng)
+        robot, chamfer, limits = random_case(rng, feasible)
         t0 = time.perf_counter()
         try:
             p = planner.plan(robot, chamfer, limits)
@@ -265,6 +281,7 @@ def main() -> None:
         section_convergence()
     if "5" in args.sections:
         section_robustness(10 if args.quick else 60)
+        section_robustness(10 if args.quick else 50, feasible=True)
 
 
 if __name__ == "__main__":

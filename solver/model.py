@@ -17,9 +17,13 @@ Conventions
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import functools
+import glob
 import os
 import shutil
+import tempfile
 from dataclasses import dataclass
 from typing import Any
 
@@ -176,14 +180,35 @@ def jit_options() -> dict[str, Any]:
     """CasADi options that compile generated functions with the system C compiler.
 
     JIT makes integrator right-hand sides about 9x faster (measured; the SX virtual machine
-    interprets every operation). Without a C compiler (a slim container) the interpreted path
-    is used: same results, slower.
+    interprets every operation). Without a C compiler (a slim container), or without a
+    writable working directory, the interpreted path is used: same results, slower.
+
+    CasADi writes the generated C source of an integrator's functions to the working directory
+    (it ignores ``directory`` there); objects and libraries go to a private temporary folder.
+    The sources carry this process's id and are removed when it exits.
     """
     compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
     if compiler == "none" or shutil.which(compiler) is None:
         return {}
-    return {"jit": True, "compiler": "shell",
-            "jit_options": {"compiler": compiler, "flags": list(JIT_FLAGS), "verbose": False}}
+    cwd = os.getcwd()
+    if not os.access(cwd, os.W_OK):
+        return {}
+    try:
+        folder = tempfile.mkdtemp(prefix="scara_insert_jit_")
+    except OSError:
+        return {}
+    name = f"scara_jit_{os.getpid()}_"
+
+    def cleanup() -> None:
+        shutil.rmtree(folder, ignore_errors=True)
+        for leftover in glob.glob(os.path.join(cwd, glob.escape(name) + "*")):
+            with contextlib.suppress(OSError):
+                os.remove(leftover)
+
+    atexit.register(cleanup)
+    return {"jit": True, "compiler": "shell", "jit_name": name,
+            "jit_options": {"compiler": compiler, "flags": list(JIT_FLAGS), "verbose": False,
+                            "directory": folder}}
 
 
 @functools.cache

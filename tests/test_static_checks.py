@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import os
 import shutil
 import subprocess
 import sys
@@ -49,3 +50,32 @@ def test_solver_imports_point_inward() -> None:
                         top not in sys.stdlib_module_names:
                     offenders.append(f"{path.name}: import {name}")
     assert not offenders, offenders
+
+
+def test_jit_leaves_the_working_directory_clean(tmp_path: Path) -> None:
+    """CasADi's JIT writes C files; they must go to a private folder, not the cwd."""
+    code = ("import numpy as np; from solver.params import *; from solver.profile import Profile;"
+            "from solver.verify import verify; t = np.linspace(0, 0.05, 5);"
+            "verify(ibm7545(), Chamfer(), Limits(), Profile(t, 1e-3 * t))")
+    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=300, check=False,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert res.returncode == 0, res.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_jit_and_interpreted_verifier_agree(tmp_path: Path) -> None:
+    """The compiled right-hand side is the interpreted one: same peak force."""
+    code = ("import numpy as np; from solver.params import *; from solver.profile import Profile;"
+            "from solver.verify import verify; t = np.linspace(0, 0.03, 7);"
+            "print(repr(verify(ibm7545(), Chamfer(), Limits(), Profile(t, 2e-3 * t),"
+            " psi_count=36).peak))")
+    peaks = []
+    for compiler in ("gcc", "none"):
+        env = {**os.environ, "PYTHONPATH": str(ROOT),
+               "SCARA_INSERT_JIT_COMPILER": compiler}
+        res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                             text=True, timeout=300, check=False, env=env)
+        assert res.returncode == 0, res.stderr
+        peaks.append(float(res.stdout.strip().splitlines()[-1]))
+    assert peaks[0] == pytest.approx(peaks[1], rel=1e-6)
