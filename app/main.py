@@ -23,6 +23,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.pool import (
@@ -45,6 +46,7 @@ log = logging.getLogger("scara_insert")
 _STATUS = {
     "invalid_parameter": 422, "singular_configuration": 422, "infeasible_problem": 422,
     "self_locking_chamfer": 422, "misalignment_too_large": 422, "not_converged": 422,
+    "insertion_too_slow": 422,
     "unknown_job": 500, "internal_error": 500,
 }
 
@@ -70,6 +72,7 @@ class ServiceError(Exception):
 
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorOut, "description": "Malformed JSON."},
     401: {"model": ErrorOut, "description": "Missing or wrong bearer token."},
     413: {"model": ErrorOut, "description": "Request body too large."},
     422: {"model": ErrorOut, "description": "Invalid request (field path and reason), or a "
@@ -259,6 +262,14 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     async def on_service_error(request: Request, exc: ServiceError) -> JSONResponse:
         return error_response(request, exc)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def on_http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        """Framework errors (malformed JSON, unknown route, wrong method) in our format."""
+        code = {400: "bad_request", 404: "not_found", 405: "method_not_allowed"}.get(
+            exc.status_code, "http_error")
+        return error_response(request, ServiceError(exc.status_code, code, str(exc.detail),
+                                                    headers=getattr(exc, "headers", None)))
+
     @app.exception_handler(RequestValidationError)
     async def on_invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = [{"loc": list(e["loc"])[1:] if e["loc"] and e["loc"][0] == "body"
@@ -371,7 +382,9 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         return JSONResponse({"ready": ready}, status_code=200 if ready else 503,
                             headers=None if ready else {"Retry-After": str(cfg.retry_after)})
 
-    @app.get("/metrics", summary="Prometheus metrics")
+    @app.get("/metrics", summary="Prometheus metrics", response_class=PlainTextResponse,
+             responses={200: {"content": {"text/plain": {}},
+                              "description": "Prometheus text exposition format."}})
     async def prometheus() -> PlainTextResponse:
         return PlainTextResponse(generate_latest(metrics.registry).decode(),
                                  media_type="text/plain; version=0.0.4")

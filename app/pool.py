@@ -199,6 +199,8 @@ class InlinePool:
         self.ready = False
 
     async def start(self) -> None:
+        """Start (or restart after :meth:`stop`: an ASGI lifespan may run more than once)."""
+        self._threads = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solver")
         loop = asyncio.get_running_loop()
         if self._warm:
             from app import jobs
@@ -232,4 +234,5 @@ class InlinePool:
             self._pending -= 1
 
     async def stop(self) -> None:
+        self.ready = False
         self._threads.shutdown(wait=False, cancel_futures=True)

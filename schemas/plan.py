@@ -9,9 +9,19 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictInt
 
 TWO_PI = 2 * math.pi
+
+
+def _no_bool(value: object) -> object:
+    if isinstance(value, bool):  # JSON true/false is not a number, whatever Python says
+        raise ValueError("Input should be a number, not a boolean")
+    return value
+
+
+Real = Annotated[float, BeforeValidator(_no_bool)]
+"""A finite JSON number (integers accepted, booleans rejected); NaN/Infinity rejected by Strict."""
 
 
 class Strict(BaseModel):
@@ -20,13 +30,13 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
 
-Length = Annotated[float, Field(ge=0.0, le=2.0)]
-Mass = Annotated[float, Field(ge=0.0, le=500.0)]
-Offset = Annotated[float, Field(ge=-2.0, le=2.0)]
-Inertia = Annotated[float, Field(ge=0.0, le=100.0)]
-Stiffness = Annotated[float, Field(gt=0.0, le=1e8)]
-Damping = Annotated[float, Field(ge=0.0, le=1e5)]
-Angle = Annotated[float, Field(ge=-TWO_PI, le=TWO_PI)]
+Length = Annotated[Real, Field(ge=0.0, le=2.0)]
+Mass = Annotated[Real, Field(ge=0.0, le=500.0)]
+Offset = Annotated[Real, Field(ge=-2.0, le=2.0)]
+Inertia = Annotated[Real, Field(ge=0.0, le=100.0)]
+Stiffness = Annotated[Real, Field(gt=0.0, le=1e8)]
+Damping = Annotated[Real, Field(ge=0.0, le=1e5)]
+Angle = Annotated[Real, Field(ge=-TWO_PI, le=TWO_PI)]
 
 
 class RobotIn(Strict):
@@ -45,9 +55,9 @@ class RobotIn(Strict):
     link_inertias: tuple[Inertia, Inertia, Inertia] | None = Field(
         None, description="Inertia of each link about its centre of mass (vertical axis), "
         "kg·m².", examples=[[0.152, 0.051, 0.005]])
-    payload_mass: float | None = Field(
+    payload_mass: Real | None = Field(
         None, ge=0.0, le=100.0, description="Point mass at the peg, kg.", examples=[0.0])
-    payload_inertia: float | None = Field(
+    payload_inertia: Real | None = Field(
         None, ge=0.0, le=10.0, description="Payload inertia about the peg axis, kg·m².",
         examples=[0.0])
     joint_stiffness: tuple[Stiffness, Stiffness, Stiffness] | None = Field(
@@ -63,18 +73,18 @@ class RobotIn(Strict):
 class PartIn(Strict):
     """The chamfered hole and the peg-chamfer contact (paper Sect. II)."""
 
-    chamfer_angle: float | None = Field(None, gt=0.0, lt=math.pi / 2, description="α, from the "
+    chamfer_angle: Real | None = Field(None, gt=0.0, lt=math.pi / 2, description="α, from the "
                                           "horizontal, rad.", examples=[0.7853982])
-    friction: float | None = Field(None, ge=0.0, le=2.0, description="μ, Coulomb friction "
+    friction: Real | None = Field(None, ge=0.0, le=2.0, description="μ, Coulomb friction "
                                      "peg-chamfer.", examples=[0.1])
-    radius: float | None = Field(None, gt=0.0, le=0.5, description="R, nominal radius of the "
+    radius: Real | None = Field(None, gt=0.0, le=0.5, description="R, nominal radius of the "
                                    "mating parts, m.", examples=[0.005])
-    misalignment: float | None = Field(None, gt=0.0, le=0.01, description="e, lateral offset the "
+    misalignment: Real | None = Field(None, gt=0.0, le=0.01, description="e, lateral offset the "
                                          "chamfer must absorb, m.", examples=[5e-5])
-    contact_stiffness: float | None = Field(None, ge=1e3, le=1e10, description="k_c: N = k_c cos α "
+    contact_stiffness: Real | None = Field(None, ge=1e3, le=1e10, description="k_c: N = k_c cos α "
                                               "max(0, δ) for a vertical penetration δ, N/m.",
                                               examples=[1e7])
-    contact_damping: float | None = Field(None, ge=0.0, le=1e6, description="c_c, contact "
+    contact_damping: Real | None = Field(None, ge=0.0, le=1e6, description="c_c, contact "
                                             "damping (acts only in contact), N·s/m.",
                                             examples=[0.0])
 
@@ -82,14 +92,14 @@ class PartIn(Strict):
 class LimitsIn(Strict):
     """The force bound and the z axis's limits."""
 
-    max_contact_force: float | None = Field(None, gt=0.0, le=1e4, description="N_max, bound on "
+    max_contact_force: Real | None = Field(None, ge=1e-2, le=1e4, description="N_max, bound on "
                                               "the normal contact force, N.",
                                               examples=[35.36])
-    max_z_velocity: float | None = Field(None, gt=0.0, le=5.0, description="m/s.",
+    max_z_velocity: Real | None = Field(None, ge=1e-6, le=5.0, description="m/s.",
                                            examples=[0.05])
-    max_z_acceleration: float | None = Field(None, gt=0.0, le=1e3, description="m/s².",
+    max_z_acceleration: Real | None = Field(None, ge=1e-3, le=1e3, description="m/s².",
                                                examples=[50.0])
-    max_z_jerk: float | None = Field(None, gt=0.0, le=1e8, description="m/s³; null: the "
+    max_z_jerk: Real | None = Field(None, ge=1.0, le=1e8, description="m/s³; null: the "
                                        "acceleration may change by a_max per sample period.",
                                        examples=[None])
 
@@ -97,16 +107,17 @@ class LimitsIn(Strict):
 class OptionsIn(Strict):
     """How to plan and verify."""
 
-    psi_count: int = Field(8, ge=2, le=32, description="Planning contact directions over "
+    psi_count: StrictInt = Field(8, ge=2, le=32, description="Planning contact directions over "
                            "[0, π) (the linear planning model is mirror-symmetric).")
-    intervals: int = Field(40, ge=10, le=160, description="Collocation intervals.")
-    sample_period: float = Field(0.001, ge=1e-5, le=0.01, description="Servo period of the "
+    intervals: StrictInt = Field(40, ge=10, le=160, description="Collocation intervals.")
+    sample_period: Real = Field(0.001, ge=1e-5, le=0.01, description="Servo period of the "
                                  "returned trajectory, s; its duration is rounded up to whole "
                                  "periods.")
-    verify_psi_count: int = Field(72, ge=36, le=720, description="Directions over [0, 2π) on "
+    verify_psi_count: StrictInt = Field(72, ge=36, le=720, description="Directions over [0, 2π) on "
                                   "which the plan is simulated independently.")
-    baselines: bool = Field(True, description="Also compute and verify the best constant-speed "
-                            "insertion and the paper's step synthesis (seconds more).")
+    baselines: StrictBool = Field(True, description="Also compute and verify the best "
+                                  "constant-speed insertion and the paper's step synthesis "
+                                  "(seconds more).")
 
 
 class PlanRequest(Strict):

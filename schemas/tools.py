@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import math
 
-from pydantic import Field, model_validator
+from pydantic import Field, StrictInt, model_validator
 
-from schemas.plan import LimitsIn, PartIn, PlanRequest, RobotIn, Strict
+from schemas.plan import LimitsIn, PartIn, PlanRequest, Real, RobotIn, Strict
 
 
 class ResponseRequest(Strict):
@@ -16,15 +16,15 @@ class ResponseRequest(Strict):
     part: PartIn = Field(default_factory=PartIn, description="For Δz_compat (Eq. 2-7).")
     limits: LimitsIn = Field(default_factory=LimitsIn, description="max_contact_force sets "
                              "the default force.")
-    force: float | None = Field(None, gt=0.0, le=1e4, description="Lateral step force, N "
+    force: Real | None = Field(None, gt=0.0, le=1e4, description="Lateral step force, N "
                                 "(default N_max (sin α − μ cos α)).")
-    psi: list[float] | None = Field(None, min_length=1, max_length=72, description="Force "
+    psi: list[Real] | None = Field(None, min_length=1, max_length=72, description="Force "
                                     "directions in {H}, rad (or give psi_count).")
-    psi_count: int = Field(8, ge=1, le=72, description="Uniform directions over [0, 2π) "
+    psi_count: StrictInt = Field(8, ge=1, le=72, description="Uniform directions over [0, 2π) "
                            "when psi is not given.")
-    duration: float | None = Field(None, gt=0.0, le=1.0, description="Horizon, s (default: "
+    duration: Real | None = Field(None, gt=0.0, le=1.0, description="Horizon, s (default: "
                                    "one period of the lowest natural frequency).")
-    samples: int = Field(201, ge=2, le=2001, description="Time samples.")
+    samples: StrictInt = Field(201, ge=2, le=2001, description="Time samples.")
 
     @model_validator(mode="after")
     def _finite_psi(self) -> ResponseRequest:
@@ -56,11 +56,11 @@ class ResponsesOut(Strict):
 class ProfileIn(Strict):
     """A caller's insertion profile: depth below first contact vs time from first contact."""
 
-    t: list[float] = Field(min_length=2, max_length=100_000, description="s, from 0, "
+    t: list[Real] = Field(min_length=2, max_length=100_000, description="s, from 0, "
                            "increasing.")
-    z: list[float] = Field(min_length=2, max_length=100_000, description="m, z[0] = 0.")
-    z_velocity: list[float] | None = Field(None, description="m/s (optional).")
-    z_acceleration: list[float] | None = Field(None, description="m/s² (optional, needs "
+    z: list[Real] = Field(min_length=2, max_length=100_000, description="m, z[0] = 0.")
+    z_velocity: list[Real] | None = Field(None, description="m/s (optional).")
+    z_acceleration: list[Real] | None = Field(None, description="m/s² (optional, needs "
                                                "z_velocity).")
 
     @model_validator(mode="after")
@@ -80,7 +80,7 @@ class VerificationRequest(Strict):
     part: PartIn = Field(default_factory=PartIn)
     limits: LimitsIn = Field(default_factory=LimitsIn)
     profile: ProfileIn
-    verify_psi_count: int = Field(72, ge=36, le=720, description="Directions over [0, 2π).")
+    verify_psi_count: StrictInt = Field(72, ge=36, le=720, description="Directions over [0, 2π).")
 
     def as_plan_request(self) -> PlanRequest:
         return PlanRequest(robot=self.robot, part=self.part, limits=self.limits)

@@ -45,7 +45,9 @@ def kinematic_time(depth: float, limits: Limits) -> float:
     """Shortest rest-to-depth time of the z axis alone (speed, acceleration, jerk), s."""
     v, a, j = limits.max_z_velocity, limits.max_z_acceleration, limits.max_z_jerk
     lo, hi = 0.0, 1.0
-    while _reach(hi, v, a, j) < depth:
+    for _ in range(200):  # the limits are validated >= their floors: this ends in a few steps
+        if _reach(hi, v, a, j) >= depth:
+            break
         hi *= 2.0
     for _ in range(80):
         mid = 0.5 * (lo + hi)

@@ -40,6 +40,16 @@ RESPONSE_DEFAULT_PERIODS = 1.0
 PSI_STUDY_COUNT = 72  # 5° steps over [0, 2π)
 PAPER_PSI_GRID_DEG = (0.0, 22.5, 45.0, 67.5, 90.0, 112.5, 135.0, 157.5, 180.0)
 
+# Smallest physically meaningful limits: below these a plan would take hours (or overflow).
+MIN_Z_VELOCITY = 1e-6  # m/s
+MIN_Z_ACCELERATION = 1e-3  # m/s²
+MIN_Z_JERK = 1.0  # m/s³
+MIN_CONTACT_FORCE = 1e-2  # N
+
+# Longest chamfer stage handled: real insertions take milliseconds to seconds; longer ones are
+# unit slips, and would cost minutes of simulation.
+MAX_STAGE_DURATION = 10.0  # s
+
 # --- Force bound ------------------------------------------------------------------------------
 DEFAULT_FORCE_BOUND = 25.0 * math.sqrt(2.0)  # N: the paper's F = |(25, 25)| N
 

@@ -56,6 +56,12 @@ class MisalignmentTooLarge(InfeasibleProblem):
     code = "misalignment_too_large"
 
 
+class InsertionTooSlow(InfeasibleProblem):
+    """The limits make the chamfer stage longer than MAX_STAGE_DURATION (a unit slip?)."""
+
+    code = "insertion_too_slow"
+
+
 class NotConverged(SolverError, RuntimeError):
     """A numerical method did not converge (integrator or NLP); carries its status."""
 

@@ -199,8 +199,7 @@ def jit_options() -> dict[str, Any]:
         return {}
     name = f"scara_jit_{os.getpid()}_"
 
-    def cleanup() -> None:
-        shutil.rmtree(folder, ignore_errors=True)
+    def cleanup() -> None:  # the folder itself CasADi empties when its functions are freed
         for leftover in glob.glob(os.path.join(cwd, glob.escape(name) + "*")):
             with contextlib.suppress(OSError):
                 os.remove(leftover)

@@ -12,7 +12,15 @@ from typing import Any
 
 import numpy as np
 
-from solver.constants import DEFAULT_FORCE_BOUND, MAX_COM_OFFSET, MAX_JOINT_ANGLE
+from solver.constants import (
+    DEFAULT_FORCE_BOUND,
+    MAX_COM_OFFSET,
+    MAX_JOINT_ANGLE,
+    MIN_CONTACT_FORCE,
+    MIN_Z_ACCELERATION,
+    MIN_Z_JERK,
+    MIN_Z_VELOCITY,
+)
 from solver.errors import InvalidParameter, SelfLockingChamfer
 
 Triple = tuple[float, float, float]
@@ -226,13 +234,16 @@ class Limits:
     max_z_jerk: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("max_contact_force", "max_z_velocity", "max_z_acceleration"):
+        floors = {"max_contact_force": (MIN_CONTACT_FORCE, "N"),
+                  "max_z_velocity": (MIN_Z_VELOCITY, "m/s"),
+                  "max_z_acceleration": (MIN_Z_ACCELERATION, "m/s²")}
+        for name, (floor, unit) in floors.items():
             value = _finite(name, getattr(self, name))
-            _check(value > 0, name, "must be > 0")
+            _check(value >= floor, name, f"must be >= {floor:g} {unit}")
             object.__setattr__(self, name, value)
         if self.max_z_jerk is not None:
             jerk = _finite("max_z_jerk", self.max_z_jerk)
-            _check(jerk > 0, "max_z_jerk", "must be > 0 or null")
+            _check(jerk >= MIN_Z_JERK, "max_z_jerk", f"must be >= {MIN_Z_JERK:g} m/s³ or null")
             object.__setattr__(self, "max_z_jerk", jerk)
 
     def replace(self, **changes: Any) -> Limits:

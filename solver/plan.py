@@ -21,6 +21,7 @@ from solver.bounds import (
     lower_bound,
 )
 from solver.constants import (
+    MAX_STAGE_DURATION,
     NLP_DEFAULT_INTERVALS,
     NLP_DEFAULT_PSI_COUNT,
     NLP_WARM_MEMORY,
@@ -30,7 +31,7 @@ from solver.constants import (
     PLAN_TIGHTEN_MARGIN,
     VERIFY_PSI_COUNT,
 )
-from solver.errors import InvalidParameter
+from solver.errors import InsertionTooSlow, InvalidParameter
 from solver.model import linearize
 from solver.nlp import (
     BuiltNLP,
@@ -232,6 +233,11 @@ class Planner:
         shape = Shape(psi_count, intervals)
         check_static_feasibility(robot, chamfer, limits)
         bound = lower_bound(robot, chamfer, limits, shape.psi)
+        if bound.time > MAX_STAGE_DURATION:
+            raise InsertionTooSlow(
+                f"the chamfer stage cannot take less than {bound.time:.3g} s with these limits "
+                f"(more than {MAX_STAGE_DURATION:g} s): check the units of the z-axis limits "
+                "and the force bound", field="max_z_velocity")
         scale = max(bound.time, 1e-4)
         nlp = self.prepare(shape)
         working = limits

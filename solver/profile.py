@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from solver.constants import MAX_STAGE_DURATION
 from solver.errors import InvalidParameter
 
 _QUINTIC = np.array([  # rows: coefficients of s^0..s^5 for z0, v0 h, a0 h², z1, v1 h, a1 h²
@@ -69,6 +70,9 @@ class Profile:
             raise InvalidParameter("t must start at 0 s (first contact)", field="t")
         if np.any(np.diff(t) <= 0):
             raise InvalidParameter("t must increase strictly", field="t")
+        if t[-1] > MAX_STAGE_DURATION:
+            raise InvalidParameter(f"t must end within {MAX_STAGE_DURATION:g} s (the chamfer "
+                                   "stage takes milliseconds to seconds)", field="t")
         z = _vector("z", self.z, t.size)
         if abs(z[0]) > 1e-12:
             raise InvalidParameter("z must start at 0 m (depth below first contact)", field="z")

@@ -1,0 +1,52 @@
+"""Schema fuzzing (schemathesis) against the app's own OpenAPI document.
+
+Generated valid and invalid bodies on every route: no 5xx other than the documented 503/504,
+every response conforms to its documented schema. Bounded here; ``-m slow`` runs a longer one.
+"""
+
+from __future__ import annotations
+
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, settings
+from schemathesis.checks import not_a_server_error, positive_data_acceptance
+
+from app.main import create_app
+from app.settings import Settings
+
+# Real solving, with a short time limit: a slow generated plan must end in the documented 504.
+APP = create_app(Settings(worker_mode="inline", log_level="error", solve_timeout=4.0,
+                          queue_size=2, cache_size=16))
+schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
+
+ALLOWED_5XX = {503, 504}
+
+
+def _check(case: schemathesis.Case) -> None:
+    body = case.body
+    if isinstance(body, dict) and isinstance(body.get("options"), dict) and \
+            body["options"].get("baselines") is True:
+        body["options"]["baselines"] = False  # still valid; keeps the bounded run short
+    response = case.call()
+    assert response.status_code < 500 or response.status_code in ALLOWED_5XX, (
+        response.status_code, response.text[:500])
+    # every other check (schema conformance, negative data rejected, ...) stays on; the
+    # generic "no 5xx" one would flag the documented 503/504, which the line above allows
+    # positive_data_acceptance: a schema-valid but physically impossible request (a
+    # self-locking chamfer, a singular arm) is a documented 422
+    case.validate_response(response, excluded_checks=[not_a_server_error,
+                                                      positive_data_acceptance])
+
+
+@schema.parametrize()
+@settings(max_examples=5, deadline=None, derandomize=True,
+          suppress_health_check=list(HealthCheck))
+def test_fuzz_bounded(case: schemathesis.Case) -> None:
+    _check(case)
+
+
+@pytest.mark.slow
+@schema.parametrize()
+@settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck))
+def test_fuzz_long(case: schemathesis.Case) -> None:
+    _check(case)
