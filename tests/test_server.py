@@ -121,3 +121,31 @@ def test_killed_worker_is_replaced(server: tuple[str, subprocess.Popen[bytes]]) 
     assert ok.status_code == 200 and ok.json()["status"] == "optimal"
     new = _workers(proc.pid)
     assert len(new) == 1 and new != workers
+
+
+def test_time_limit_kills_and_replaces_the_worker() -> None:
+    """A job over the limit is answered JobTimeout at once; its worker is replaced."""
+    import asyncio
+
+    from app.pool import JobTimeout, ProcessPool
+
+    async def scenario() -> tuple[float, dict, list[int], list[int]]:
+        pool = ProcessPool(workers=1, queue_size=2, timeout=1.0)
+        await pool.start()
+        try:
+            while not pool.ready:
+                await asyncio.sleep(0.2)
+            first = pool.worker_pids()
+            t0 = time.monotonic()
+            with pytest.raises(JobTimeout):  # plan + baselines takes far longer than 1 s
+                await pool.submit("plan", {"part": {"misalignment": 5.5e-5}})
+            waited = time.monotonic() - t0
+            ok = await pool.submit("plan", {"options": {"baselines": False}})  # warm, < 1 s
+            return waited, ok, first, pool.worker_pids()
+        finally:
+            await pool.stop()
+
+    waited, ok, before, after = asyncio.run(scenario())
+    assert waited < 10.0
+    assert ok.get("status") == "optimal", ok
+    assert before != after

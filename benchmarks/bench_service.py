@@ -1,0 +1,239 @@
+"""Load test and latency benchmark of the real service on loopback. Prints tables.
+
+Run: ``.venv/bin/python benchmarks/bench_service.py [--duration 60] [--workers 2]``.
+
+* Load: a uvicorn server with a pool of worker processes on a free 127.0.0.1 port; clients
+  ramp up to 4x the worker count over the first quarter of the run, then hold, for a bounded
+  time, with a mix of cached (the default request) and fresh requests (small random changes).
+  Reports throughput, latency percentiles, the share of 503s, any 5xx outside 503/504, any
+  malformed response, any plan reported as passed that is not, and worker RSS before/after.
+* Latency: end-to-end HTTP p50/p95 for the default plan, cached and uncached, beside the
+  solver-only time measured in the same run, so the web layer's overhead is a difference.
+
+Traffic goes to 127.0.0.1 only; every loop is bounded in count and time and stops by itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from schemas.plan import PlanResponse  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def worker_pids(server: int) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().split()[3])
+                cmd = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if ppid == server and b"spawn_main" in cmd:
+                out.append(int(entry.name))
+    return out
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def start_server(workers: int, queue: int) -> tuple[subprocess.Popen[bytes], str]:
+    port = free_port()
+    env = {**os.environ, "SCARA_INSERT_WORKERS": str(workers),
+           "SCARA_INSERT_QUEUE_SIZE": str(queue), "SCARA_INSERT_LOG_LEVEL": "warning",
+           "SCARA_INSERT_WORKER_MODE": "process"}
+    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory",
+                             "app.main:app_factory", "--host", "127.0.0.1", "--port", str(port),
+                             "--log-level", "warning"], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.5)
+    proc.kill()
+    raise SystemExit("server not ready")
+
+
+def fresh_body(rng: random.Random) -> dict:
+    return {"part": {"misalignment": rng.uniform(4.0e-5, 6.0e-5)},
+            "robot": {"joint_stiffness": [2e4 * rng.uniform(0.9, 1.1), 1e4, 150.0]},
+            "options": {"baselines": False}}
+
+
+CACHED = {"options": {"baselines": False}}
+
+
+async def load(url: str, workers: int, duration: float, max_requests: int) -> dict:
+    clients = 4 * workers
+    rng = random.Random(5)
+    stats: dict[str, list] = {"lat": [], "status": [], "kind": []}
+    bad = {"malformed": 0, "undocumented_5xx": 0, "false_pass": 0}
+    stop_at = time.monotonic() + duration
+    sent = 0
+
+    async def client(i: int, start_delay: float) -> None:
+        nonlocal sent
+        await asyncio.sleep(start_delay)
+        async with httpx.AsyncClient(timeout=120) as c:
+            while time.monotonic() < stop_at and sent < max_requests:
+                sent += 1
+                cached = rng.random() < 0.5
+                body = CACHED if cached else fresh_body(rng)
+                t0 = time.perf_counter()
+                try:
+                    r = await c.post(f"{url}/v1/plans", json=body)
+                except httpx.HTTPError:
+                    bad["malformed"] += 1
+                    continue
+                stats["lat"].append(time.perf_counter() - t0)
+                stats["status"].append(r.status_code)
+                stats["kind"].append("cached" if cached else "fresh")
+                if r.status_code >= 500 and r.status_code not in (503, 504):
+                    bad["undocumented_5xx"] += 1
+                if r.status_code == 200:
+                    try:
+                        p = PlanResponse.model_validate(r.json())
+                    except Exception:
+                        bad["malformed"] += 1
+                        continue
+                    v = p.verification
+                    if (v.passed and v.peak_contact_force > v.force_bound * 1.01) or \
+                            (p.status == "optimal" and not v.passed):
+                        bad["false_pass"] += 1
+                elif r.status_code == 503:
+                    await asyncio.sleep(min(1.0, float(r.headers.get("retry-after", 1)) / 5))
+
+    ramp = duration / 4
+    await asyncio.gather(*[client(i, ramp * i / clients) for i in range(clients)])
+    return {"stats": stats, "bad": bad, "clients": clients}
+
+
+def pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(xs, q)) if xs else float("nan")
+
+
+def section_load(workers: int, duration: float) -> None:
+    print(f"\n## Load: {4 * workers} clients (4x {workers} workers), {duration:.0f} s, "
+          "50 % cached / 50 % fresh\n")
+    proc, url = start_server(workers, queue=2 * workers)
+    try:
+        pids = worker_pids(proc.pid)
+        httpx.post(f"{url}/v1/plans", json=CACHED, timeout=120)  # seed the cache
+        before = {p: rss_mb(p) for p in pids}
+        t0 = time.perf_counter()
+        res = asyncio.run(load(url, workers, duration, max_requests=20_000))
+        wall = time.perf_counter() - t0
+        after = {p: rss_mb(p) for p in worker_pids(proc.pid)}
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+    s, bad = res["stats"], res["bad"]
+    st = np.array(s["status"])
+    lat = np.array(s["lat"])
+    kinds = np.array(s["kind"])
+    print("| requests | throughput | p50 | p95 | p99 | 200 | 503 share | 504 | other 5xx | "
+          "malformed | false pass |\n|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"| {len(st)} | {len(st) / wall:.1f}/s | {pct(list(lat), 50) * 1e3:.0f} ms | "
+          f"{pct(list(lat), 95) * 1e3:.0f} ms | {pct(list(lat), 99) * 1e3:.0f} ms | "
+          f"{int(np.sum(st == 200))} | {np.mean(st == 503) * 100:.1f} % | "
+          f"{int(np.sum(st == 504))} | {bad['undocumented_5xx']} | {bad['malformed']} | "
+          f"{bad['false_pass']} |")
+    for kind in ("cached", "fresh"):
+        ok = (kinds == kind) & (st == 200)
+        print(f"\n{kind} 200s: {int(ok.sum())}, p50 {pct(list(lat[ok]), 50) * 1e3:.1f} ms, "
+              f"p95 {pct(list(lat[ok]), 95) * 1e3:.1f} ms")
+    print("\n| worker | RSS before | RSS after | growth |\n|---|---|---|---|")
+    for p, b in before.items():
+        a = after.get(p, float("nan"))
+        print(f"| {p} | {b:.0f} MB | {a:.0f} MB | {(a / b - 1) * 100:+.1f} % |")
+
+
+def section_latency(n: int) -> None:
+    print(f"\n## Latency: default plan, {n} requests each, 1 worker, measured in one run\n")
+    from solver.params import Chamfer, Limits, ibm7545
+    from solver.plan import Planner
+
+    planner = Planner()
+    planner.plan(ibm7545(), Chamfer(), Limits())
+    solver_only = []
+    rng = random.Random(7)
+    for _ in range(n):
+        e = rng.uniform(4.9e-5, 5.1e-5)
+        t0 = time.perf_counter()
+        planner.plan(ibm7545(), Chamfer(misalignment=e), Limits())
+        solver_only.append(time.perf_counter() - t0)
+    proc, url = start_server(1, queue=4)
+    try:
+        with httpx.Client(timeout=120) as c:
+            c.post(f"{url}/v1/plans", json=CACHED)
+            cached = []
+            for _ in range(n):
+                t0 = time.perf_counter()
+                c.post(f"{url}/v1/plans", json=CACHED)
+                cached.append(time.perf_counter() - t0)
+            uncached = []
+            for _ in range(n):
+                body = {"part": {"misalignment": rng.uniform(4.9e-5, 5.1e-5)},
+                        "options": {"baselines": False}}
+                t0 = time.perf_counter()
+                r = c.post(f"{url}/v1/plans", json=body)
+                uncached.append(time.perf_counter() - t0)
+                assert r.status_code == 200, r.text
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+    print("| path | p50 | p95 |\n|---|---|---|")
+    print(f"| solver only (plan + verification, in process) | {pct(solver_only, 50) * 1e3:.0f} ms "
+          f"| {pct(solver_only, 95) * 1e3:.0f} ms |")
+    print(f"| HTTP uncached | {pct(uncached, 50) * 1e3:.0f} ms | {pct(uncached, 95) * 1e3:.0f} "
+          "ms |")
+    print(f"| HTTP cached | {pct(cached, 50) * 1e3:.1f} ms | {pct(cached, 95) * 1e3:.1f} ms |")
+    print(f"\nweb-layer overhead (HTTP p50 − solver p50): "
+          f"{(pct(uncached, 50) - pct(solver_only, 50)) * 1e3:+.0f} ms")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--latency-requests", type=int, default=20)
+    ap.add_argument("--sections", default="LA")
+    args = ap.parse_args()
+    if "A" in args.sections:
+        section_latency(args.latency_requests)
+    if "L" in args.sections:
+        section_load(args.workers, args.duration)
+
+
+if __name__ == "__main__":
+    main()
