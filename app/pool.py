@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import multiprocessing as mp
 import os
+import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -52,6 +53,9 @@ class Pool(Protocol):
 def _worker_main(conn: Connection) -> None:
     """Worker process: build the solvers, then answer jobs until the pipe closes."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    # A worker may be killed (time limit, crash): run it in its own scratch folder so that
+    # nothing it writes (CasADi's JIT sources) is ever left in the server's directory.
+    os.chdir(tempfile.mkdtemp(prefix="scara_insert_worker_"))
     from app import jobs  # imported here: the parent never loads CasADi state for workers
 
     jobs.warm_up()
