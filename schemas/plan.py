@@ -147,12 +147,17 @@ class Predicted(BaseModel):
                                             "planning direction, N.")
 
 
-class VerificationOut(BaseModel):
+class VerificationSummary(BaseModel):
+    """What every verification reports (plans and caller-supplied profiles alike)."""
+
     psi_count: int = Field(description="Directions simulated over [0, 2π).")
     peak_contact_force: float = Field(description="Largest simulated normal force, N.")
     worst_psi: float = Field(description="Where it occurred, rad.")
     force_bound: float = Field(description="N_max, N.")
     passed: bool = Field(description="Peak within N_max (1 % tolerance) and Δz_end reached.")
+
+
+class VerificationOut(VerificationSummary):
     method: str = Field(description="How the plan was verified.")
 
 

@@ -6,7 +6,15 @@ import math
 
 from pydantic import Field, StrictInt, model_validator
 
-from schemas.plan import LimitsIn, PartIn, PlanRequest, Real, RobotIn, Strict
+from schemas.plan import (
+    LimitsIn,
+    PartIn,
+    PlanRequest,
+    Real,
+    RobotIn,
+    Strict,
+    VerificationSummary,
+)
 
 
 class ResponseRequest(Strict):
@@ -86,12 +94,7 @@ class VerificationRequest(Strict):
         return PlanRequest(robot=self.robot, part=self.part, limits=self.limits)
 
 
-class VerificationResult(Strict):
-    psi_count: int = Field(description="Directions simulated over [0, 2π).")
-    peak_contact_force: float = Field(description="N")
-    worst_psi: float = Field(description="rad")
-    force_bound: float = Field(description="N")
-    passed: bool = Field(description="Peak within N_max (1 % tolerance) and Δz_end reached.")
+class VerificationResult(VerificationSummary):
     reached_end: bool = Field(description="Whether the profile reaches Δz_end = e·tan α.")
     horizon: float = Field(description="End of the simulated chamfer stage, s.")
     psi: list[float] = Field(description="rad")
