@@ -86,10 +86,11 @@ def _plan(args: argparse.Namespace) -> int:
              sample_period=o.sample_period, verify_psi_count=o.verify_psi_count)
     base = None
     if o.baselines and not args.no_baselines:
-        base = baselines(robot, chamfer, limits, horizon=3 * p.duration,
+        base = baselines(robot, chamfer, limits, plan_duration=p.duration,
                          psi_count=o.verify_psi_count)
     if args.csv:
-        Path(args.csv).write_text(trajectory_csv(p), encoding="utf-8")
+        Path(args.csv).write_text(
+            trajectory_csv(p.t, p.z, p.z_velocity, p.z_acceleration), encoding="utf-8")
     if args.json:
         print(json.dumps(to_response(p, base, str(uuid.uuid4())).model_dump(), indent=2))
     else:

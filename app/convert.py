@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -104,9 +105,10 @@ def to_response(plan: Plan, base: Baselines | None, request_id: str) -> PlanResp
     )
 
 
-def trajectory_csv(plan: Plan) -> str:
+def trajectory_csv(t: Iterable[float], z: Iterable[float], z_velocity: Iterable[float],
+                   z_acceleration: Iterable[float]) -> str:
     """The trajectory table as CSV with header ``t,z,z_velocity,z_acceleration``."""
     rows = ["t,z,z_velocity,z_acceleration"]
-    rows += [f"{t:.9g},{z:.9g},{v:.9g},{a:.9g}" for t, z, v, a in
-             zip(plan.t, plan.z, plan.z_velocity, plan.z_acceleration, strict=True)]
+    rows += [f"{ti:.9g},{zi:.9g},{vi:.9g},{ai:.9g}" for ti, zi, vi, ai in
+             zip(t, z, z_velocity, z_acceleration, strict=True)]
     return "\n".join(rows) + "\n"

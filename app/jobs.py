@@ -40,8 +40,7 @@ def warm_up() -> None:
 
 
 def _error(exc: SolverError) -> dict[str, Any]:
-    return {"error": exc.code, "message": exc.message, "loc": error_location(exc.field),
-            "kind": type(exc).__name__}
+    return {"error": exc.code, "message": exc.message, "loc": error_location(exc.field)}
 
 
 def run(kind: str, payload: dict[str, Any]) -> dict[str, Any]:
@@ -53,9 +52,6 @@ def run(kind: str, payload: dict[str, Any]) -> dict[str, Any]:
             return responses_job(payload)
         if kind == "verifications":
             return verification_job(payload)
-        if kind == "warm_up":
-            warm_up()
-            return {"ok": True}
         return {"error": "unknown_job", "message": f"unknown job {kind!r}", "loc": []}
     except SolverError as exc:
         return _error(exc)
@@ -70,7 +66,7 @@ def plan_job(payload: dict[str, Any]) -> dict[str, Any]:
     o = req.options
     p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                       sample_period=o.sample_period, verify_psi_count=o.verify_psi_count)
-    base = baselines(robot, chamfer, limits, horizon=3 * p.duration,
+    base = baselines(robot, chamfer, limits, plan_duration=p.duration,
                      psi_count=o.verify_psi_count) if o.baselines else None
     return to_response(p, base, payload.get("request_id", str(uuid.uuid4()))).model_dump(
         mode="json")

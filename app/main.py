@@ -26,6 +26,7 @@ from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.convert import trajectory_csv
 from app.pool import (
     InlinePool,
     JobTimeout,
@@ -203,7 +204,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             await asyncio.sleep(0.5)
         req = PlanRequest()
         try:
-            result, _ = await run(None, "plan", req)
+            result, _ = await run("plan", req)
         except ServiceError as exc:
             print(f"default plan failed: {exc.error}: {exc.message}", flush=True)
             return
@@ -291,9 +292,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             raise ServiceError(401, "unauthorized", "a valid bearer token is required",
                                headers={"WWW-Authenticate": "Bearer"})
 
-    async def run(request: Request | None, kind: str, model: BaseModel,
-                  cacheable: bool = True) -> tuple[dict[str, Any], bool]:
-        key = _canonical(kind, model) if cacheable and cfg.cache_size else None
+    async def run(kind: str, model: BaseModel) -> tuple[dict[str, Any], bool]:
+        key = _canonical(kind, model) if cfg.cache_size else None
         if key is not None and key in cache:
             cache.move_to_end(key)
             metrics.cache_hits.inc()
@@ -330,18 +330,15 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         passed; ``unverified`` plans carry the reason. Identical requests are answered from
         a cache (header ``X-Cache: hit``)."""
         body = body or PlanRequest()
-        result, hit = await run(request, "plan", body)
+        result, hit = await run("plan", body)
         result = {**result, "request_id": request.state.request_id}
         if not hit:
             metrics.solve.observe(result["solver"]["solve_time"])
         headers = {"X-Cache": "hit" if hit else "miss"}
         if "text/csv" in request.headers.get("accept", ""):
             tr = result["trajectory"]
-            rows = ["t,z,z_velocity,z_acceleration"] + [
-                f"{t:.9g},{z:.9g},{v:.9g},{a:.9g}" for t, z, v, a in
-                zip(tr["t"], tr["z"], tr["z_velocity"], tr["z_acceleration"], strict=True)]
-            return PlainTextResponse("\n".join(rows) + "\n", media_type="text/csv",
-                                     headers=headers)
+            csv = trajectory_csv(tr["t"], tr["z"], tr["z_velocity"], tr["z_acceleration"])
+            return PlainTextResponse(csv, media_type="text/csv", headers=headers)
         return JSONResponse(result, headers=headers)
 
     @v1.post("/responses", response_model=ResponsesOut,
@@ -349,7 +346,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     async def create_responses(request: Request, body: ResponseRequest) -> JSONResponse:
         """The arm's response to a held lateral force along each ψ: Δx, Δy, Δr, φ, Δz_compat
         and joint torques over time."""
-        result, hit = await run(request, "responses", body)
+        result, hit = await run("responses", body)
         return JSONResponse(result, headers={"X-Cache": "hit" if hit else "miss"})
 
     @v1.post("/verifications", response_model=VerificationResult,
@@ -357,7 +354,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     async def create_verification(request: Request, body: VerificationRequest) -> JSONResponse:
         """Simulate a caller's profile (e.g. the motion the cell runs today) with the same
         verifier as every plan and report its peak contact force per direction."""
-        result, hit = await run(request, "verifications", body)
+        result, hit = await run("verifications", body)
         return JSONResponse(result, headers={"X-Cache": "hit" if hit else "miss"})
 
     @v1.get("/presets", summary="Built-in robots")

@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import casadi as ca
 
+from solver.bounds import static_travel
 from solver.errors import InfeasibleProblem
 from solver.model import linearize
 from solver.nlp import Shape, get_nlp
@@ -205,15 +206,6 @@ def section_convergence() -> None:
     print(f"\nT(40) / T(160) − 1 = {(res[40] / res[160] - 1) * 100:+.2f} % (target within 2 %)")
 
 
-def static_capacity(robot: RobotParams, chamfer: Chamfer, limits: Limits) -> float:
-    """Smallest static lateral travel (m) over ψ at the force bound (cf. the diagnosis)."""
-    lin = linearize(robot)
-    psi = np.linspace(0.0, 2 * math.pi, 360, endpoint=False)
-    u = np.stack([np.cos(psi), np.sin(psi)])
-    d = lin.compliance @ u * limits.max_contact_force * chamfer.lateral_factor
-    return float(np.min(np.sum(d * u, axis=0)))
-
-
 def random_case(rng: np.random.Generator, feasible: bool = False
                 ) -> tuple[RobotParams, Chamfer, Limits]:
     base = ibm7545()
@@ -227,7 +219,8 @@ def random_case(rng: np.random.Generator, feasible: bool = False
                       contact_stiffness=10 ** rng.uniform(6.0, 8.0))
     limits = Limits(max_contact_force=rng.uniform(10.0, 100.0))
     if feasible:  # e drawn below what the arm can absorb at the bound
-        cap = static_capacity(robot, chamfer, limits)
+        cap = float(static_travel(robot, chamfer, limits,
+                                  np.linspace(0.0, 2 * math.pi, 360, endpoint=False)).min())
         e_max = min(0.2e-3, 0.9 * cap)
         e_min = min(0.02e-3, 0.5 * e_max)
         chamfer = chamfer.replace(misalignment=rng.uniform(e_min, e_max))

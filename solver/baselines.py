@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from solver.constants import (
+    BASELINE_HORIZON_FACTOR,
     BASELINE_SPEED_HALVINGS,
     BASELINE_SPEED_RTOL,
     PSI_STUDY_COUNT,
@@ -232,11 +233,15 @@ class Baselines:
     step_synthesis: StepSynthesisComparison
 
 
-def baselines(robot: object, chamfer: Chamfer, limits: Limits, *, horizon: float,
+def baselines(robot: object, chamfer: Chamfer, limits: Limits, *, plan_duration: float,
               psi_count: int = VERIFY_PSI_COUNT) -> Baselines:
-    """Compute and verify both baselines; ``horizon`` (s) bounds the step simulation."""
+    """Compute and verify both baselines for a plan that takes ``plan_duration`` (s).
+
+    The step simulation of the synthesis covers BASELINE_HORIZON_FACTOR plan durations.
+    """
     return Baselines(
         best_constant_speed(robot, chamfer, limits, psi_count=psi_count),
-        paper_step_synthesis_made_safe(robot, chamfer, limits, horizon=horizon,
+        paper_step_synthesis_made_safe(robot, chamfer, limits,
+                                       horizon=BASELINE_HORIZON_FACTOR * plan_duration,
                                        psi_count=psi_count),
     )

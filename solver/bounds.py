@@ -129,6 +129,20 @@ def lower_bound(robot: RobotParams, chamfer: Chamfer, limits: Limits,
     return LowerBound(max(kin, dyn), kin, dyn, float(psi[j_worst]))
 
 
+def static_travel(robot: RobotParams, chamfer: Chamfer, limits: Limits, psi: np.ndarray
+                  ) -> np.ndarray:
+    """Static lateral travel Δr_l − (√(R² + Δr_t²) − R) (m) at the force bound, per ψ (rad).
+
+    The deflection is d = C u F_max with F_max = N_max (sin α − μ cos α) along u(ψ).
+    """
+    f_max = limits.max_contact_force * chamfer.lateral_factor
+    u = np.stack([np.cos(psi), np.sin(psi)])
+    d = linearize(robot).compliance @ u * f_max
+    r_l = np.sum(d * u, axis=0)
+    r_t = -d[0] * u[1] + d[1] * u[0]
+    return np.asarray(r_l - tangential_rise(r_t, chamfer.radius))
+
+
 def check_static_feasibility(robot: RobotParams, chamfer: Chamfer, limits: Limits) -> None:
     """Raise unless, in every ψ, the bound force can hold the peg at the end of the chamfer.
 
@@ -143,14 +157,8 @@ def check_static_feasibility(robot: RobotParams, chamfer: Chamfer, limits: Limit
     MisalignmentTooLarge
         With the worst ψ and the shortfall.
     """
-    f_max = limits.max_contact_force * chamfer.lateral_factor
-    lin = linearize(robot)
     psi = np.linspace(0.0, 2 * math.pi, STATIC_CHECK_PSI_COUNT, endpoint=False)
-    u = np.stack([np.cos(psi), np.sin(psi)])
-    d = lin.compliance @ u * f_max
-    r_l = np.sum(d * u, axis=0)
-    r_t = -d[0] * u[1] + d[1] * u[0]
-    travel = r_l - tangential_rise(r_t, chamfer.radius)
+    travel = static_travel(robot, chamfer, limits, psi)
     j = int(np.argmin(travel))
     if travel[j] < chamfer.misalignment:
         short = chamfer.misalignment - travel[j]

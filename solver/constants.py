@@ -110,6 +110,7 @@ PLAN_EXCHANGE_MIN_GAP = 0.035  # rad (2°): a worst ψ closer than this to a pla
 PLAN_TIGHTEN_MARGIN = 0.005  # extra relative margin when tightening after a failed check
 
 # --- Baselines ----------------------------------------------------------------------------------
+BASELINE_HORIZON_FACTOR = 3.0  # synthesis step simulation, in durations of the optimal plan
 BASELINE_SPEED_RTOL = 0.01  # bisection stops when the safe/unsafe speeds are 1 % apart
 BASELINE_SPEED_HALVINGS = 14  # v_max / 2^14 is the slowest speed tried
 SYNTHESIS_SAMPLES = 1201  # step-response samples over the synthesis horizon

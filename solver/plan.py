@@ -174,10 +174,15 @@ def _copy_slot(nlp: BuiltNLP, sol: Solution, src: int, dst: int) -> Solution:
     return Solution(sol.key, sol.psi, x, sol.lam_g, lam_x)
 
 
-def _angle_gap(a: float, grid: np.ndarray) -> float:
-    """Smallest distance (rad) from a to the grid, modulo π (the ψ ↔ ψ + π symmetry)."""
+def _angle_distances(a: float, grid: np.ndarray) -> np.ndarray:
+    """Distances (rad) from a to each grid angle, modulo π (the ψ ↔ ψ + π symmetry)."""
     d = np.mod(a - grid, math.pi)
-    return float(np.min(np.minimum(d, math.pi - d)))
+    return np.minimum(d, math.pi - d)
+
+
+def _angle_gap(a: float, grid: np.ndarray) -> float:
+    """Smallest distance (rad) from a to the grid, modulo π."""
+    return float(np.min(_angle_distances(a, grid)))
 
 
 class Planner:
@@ -280,7 +285,7 @@ class Planner:
                 start = sol
                 if exchange:
                     slot = int(np.argmin(result.predicted_force.max(axis=1)))
-                    gaps = np.abs(np.angle(np.exp(2j * (psi - worst))))
+                    gaps = _angle_distances(worst, psi)
                     gaps[slot] = np.inf
                     start = _copy_slot(nlp, sol, int(np.argmin(gaps)), slot)
                     psi = psi.copy()

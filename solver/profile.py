@@ -43,6 +43,18 @@ def _vector(name: str, value: object, n: int | None = None) -> np.ndarray:
     return arr
 
 
+def check_time_grid(t: object, name: str = "t") -> np.ndarray:
+    """A 1-D array of finite times (s) that starts at 0 and increases strictly, n >= 2."""
+    grid = _vector(name, t)
+    if grid.size < 2:
+        raise InvalidParameter(f"{name} must have at least 2 samples", field=name)
+    if grid[0] != 0.0:
+        raise InvalidParameter(f"{name} must start at 0 s (first contact)", field=name)
+    if np.any(np.diff(grid) <= 0):
+        raise InvalidParameter(f"{name} must increase strictly", field=name)
+    return grid
+
+
 @dataclass(frozen=True)
 class Profile:
     """Sampled insertion profile, SI units.
@@ -63,13 +75,7 @@ class Profile:
     a: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        t = _vector("t", self.t)
-        if t.size < 2:
-            raise InvalidParameter("t must have at least 2 samples", field="t")
-        if t[0] != 0.0:
-            raise InvalidParameter("t must start at 0 s (first contact)", field="t")
-        if np.any(np.diff(t) <= 0):
-            raise InvalidParameter("t must increase strictly", field="t")
+        t = check_time_grid(self.t)
         if t[-1] > MAX_STAGE_DURATION:
             raise InvalidParameter(f"t must end within {MAX_STAGE_DURATION:g} s (the chamfer "
                                    "stage takes milliseconds to seconds)", field="t")

@@ -29,6 +29,7 @@ from solver.errors import InvalidParameter, NotConverged
 from solver.geometry import compat_depth, wrap_angle
 from solver.model import get_model, jit_options, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, RobotParams
+from solver.profile import check_time_grid
 
 
 def _dae(steps_per_call: int) -> tuple[dict[str, ca.SX], np.ndarray]:
@@ -211,17 +212,6 @@ def _assemble(robot: RobotParams, t: np.ndarray, force: np.ndarray, x: np.ndarra
     return out
 
 
-def _check_grid(t: np.ndarray, name: str = "t") -> np.ndarray:
-    t = np.asarray(t, dtype=float)
-    if t.ndim != 1 or t.size < 2:
-        raise InvalidParameter(f"{name} must be a 1-D array of at least 2 times", field=name)
-    if not np.all(np.isfinite(t)):
-        raise InvalidParameter(f"{name} must be finite", field=name)
-    if t[0] != 0.0 or np.any(np.diff(t) <= 0):
-        raise InvalidParameter(f"{name} must start at 0 s and increase strictly", field=name)
-    return t
-
-
 def default_horizon(robot: RobotParams) -> float:
     """Response horizon (s): RESPONSE_DEFAULT_PERIODS periods of the lowest natural frequency."""
     f_low = float(linearize(robot).natural_frequencies()[0])
@@ -253,7 +243,7 @@ def force_response(robot: RobotParams, t: np.ndarray, force: np.ndarray,
     chamfer : Chamfer, optional
         When given, Δz_compat is computed (Eq. 2-7).
     """
-    t = _check_grid(t)
+    t = check_time_grid(t)
     force = np.asarray(force, dtype=float)
     if force.shape != (t.size, 2):
         raise InvalidParameter(f"force must have shape ({t.size}, 2), got {force.shape}",

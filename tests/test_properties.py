@@ -11,8 +11,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from solver.bounds import static_travel
 from solver.errors import InfeasibleProblem
-from solver.model import linearize
 from solver.params import Chamfer, Limits, ibm7545
 from solver.plan import Planner
 
@@ -33,11 +33,8 @@ def cases(draw: st.DrawFn) -> tuple:
                     max_z_jerk=draw(st.one_of(st.none(), st.floats(1e4, 1e6))))
     # misalignment as a fraction of what the arm absorbs at the bound: mostly feasible, some
     # not (those must be diagnosed)
-    lin = linearize(robot)
-    psi = np.linspace(0.0, 2 * math.pi, 360, endpoint=False)
-    u = np.stack([np.cos(psi), np.sin(psi)])
-    travel = np.sum(lin.compliance @ u * u, axis=0) * limits.max_contact_force * \
-        chamfer.lateral_factor
+    travel = static_travel(robot, chamfer, limits,
+                           np.linspace(0.0, 2 * math.pi, 360, endpoint=False))
     e = float(np.clip(draw(st.floats(0.1, 1.2)) * travel.min(), 0.02e-3, 0.2e-3))
     return robot, chamfer.replace(misalignment=e), limits
 
