@@ -13,13 +13,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from solver.axis import Motion, at_rest, effective_jerk, run_to_rest, velocity_change
 from solver.constants import (
     BASELINE_HORIZON_FACTOR,
     BASELINE_SPEED_HALVINGS,
     BASELINE_SPEED_RTOL,
+    DEFAULT_SAMPLE_PERIOD,
+    MIN_Z_VELOCITY,
     PSI_STUDY_COUNT,
     SYNTHESIS_PIECES,
     SYNTHESIS_SAMPLES,
@@ -32,49 +36,25 @@ from solver.response import paper_synthesis, step_responses
 from solver.verify import Verification, verify
 
 
-def constant_speed_profile(velocity: float, depth: float, limits: Limits) -> Profile:
-    """Rest-to-``velocity`` ramp at the axis limits (S-curve with a jerk limit), then cruise.
+def constant_speed_profile(velocity: float, chamfer: Chamfer, limits: Limits, *,
+                           sample_period: float = DEFAULT_SAMPLE_PERIOD) -> Profile:
+    """Up to ``velocity`` at the axis limits, held until the peg is in the bore, then seated.
 
-    Knots only at the phase changes: every piece is a polynomial of degree <= 3, which the
-    quintic Hermite form of :class:`Profile` reproduces exactly.
+    The speed is reached by a jerk-limited S-curve (the jerk limit, or a_max per servo period
+    without one) and held until z is past the chamfer's corner; from there the axis runs to
+    the seated depth and stops as fast as it can (:func:`solver.axis.run_to_rest`), as a plan
+    does. Knots only at the phase changes: every piece is a cubic, which the quintic Hermite
+    form of :class:`Profile` reproduces exactly.
     """
-    a_max, j_max = limits.max_z_acceleration, limits.max_z_jerk
-    if j_max is None:
-        t_a = velocity / a_max
-        phases = [(t_a, 0.0, a_max)]  # (duration, jerk, start acceleration)
-    else:
-        a_peak = min(a_max, math.sqrt(velocity * j_max))
-        t_j = a_peak / j_max
-        t_c = max(0.0, velocity / a_peak - t_j)
-        phases = [(t_j, j_max, 0.0), (t_c, 0.0, a_peak), (t_j, -j_max, a_peak)]
-    t, z, v, a = [0.0], [0.0], [0.0], [0.0 if j_max is not None else a_max]
-    for dur, jerk, a0 in phases:
-        if dur <= 0:
-            continue
-        z0, v0 = z[-1], v[-1]
-        t.append(t[-1] + dur)
-        z.append(z0 + v0 * dur + a0 * dur**2 / 2 + jerk * dur**3 / 6)
-        v.append(v0 + a0 * dur + jerk * dur**2 / 2)
-        a.append(a0 + jerk * dur)
-    a[-1] = 0.0
-    if z[-1] >= depth:  # the ramp alone reaches the depth: one accelerating piece suffices
-        return _ramp_only(velocity, depth, limits)
-    t.append(t[-1] + (depth - z[-1]) / velocity)
-    z.append(depth)
-    v.append(velocity)
-    a.append(0.0)
-    return Profile(np.array(t), np.array(z), np.array(v), np.array(a))
-
-
-def _ramp_only(velocity: float, depth: float, limits: Limits) -> Profile:
-    n = 64
-    t_end = 2 * depth / velocity  # generous; trimmed at the crossing by the verifier
-    t = np.linspace(0.0, t_end, n)
     a_max = limits.max_z_acceleration
-    t_a = velocity / a_max
-    z = np.where(t < t_a, 0.5 * a_max * t**2, 0.5 * a_max * t_a**2 + velocity * (t - t_a))
-    v = np.where(t < t_a, a_max * t, velocity)
-    return Profile(t, z, v)
+    j_max = effective_jerk(limits.max_z_jerk, a_max, sample_period)
+    motion = at_rest().then(velocity_change(0.0, velocity, a_max, j_max))
+    corner = chamfer.corner_depth(limits.max_contact_force)
+    z_ramp = float(motion.states[-1, 0])
+    if z_ramp < corner:
+        motion = motion.then([((corner - z_ramp) / velocity, 0.0)])
+    return run_to_rest(motion, chamfer.insertion_depth, limits.max_z_velocity, a_max,
+                       j_max).profile()
 
 
 @dataclass(frozen=True)
@@ -86,7 +66,7 @@ class ConstantSpeedBaseline:
     velocity : m/s
         Largest speed found safe (0 if none within BASELINE_SPEED_HALVINGS halvings).
     duration : s
-        Its time to Δz_end.
+        Its time to Δz_end (the chamfer stage).
     verification : Verification
         Its verification.
     rejected_velocity : m/s
@@ -103,21 +83,22 @@ class ConstantSpeedBaseline:
 
 
 def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
-                        psi_count: int = VERIFY_PSI_COUNT) -> ConstantSpeedBaseline:
+                        psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
+                        sample_period: float = DEFAULT_SAMPLE_PERIOD) -> ConstantSpeedBaseline:
     """Bisection on the cruise speed with the full verifier (see module docstring)."""
-    depth = chamfer.end_depth
     evaluations = 0
 
     def check(v: float) -> Verification:
         nonlocal evaluations
         evaluations += 1
-        return verify(robot, chamfer, limits, constant_speed_profile(v, depth, limits),  # type: ignore[arg-type]
-                      psi_count=psi_count)
+        profile = constant_speed_profile(v, chamfer, limits, sample_period=sample_period)
+        return verify(robot, chamfer, limits, profile,  # type: ignore[arg-type]
+                      psi_count=psi_count, tolerance=tolerance)
 
     hi = limits.max_z_velocity
     top = check(hi)
     if top.passed:
-        return ConstantSpeedBaseline(hi, top.horizon, top, None, evaluations)
+        return ConstantSpeedBaseline(hi, top.chamfer_time, top, None, evaluations)
     lo, lo_ver = hi, None
     for _ in range(BASELINE_SPEED_HALVINGS):
         lo /= 2
@@ -135,7 +116,7 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
             lo, lo_ver = mid, ver
         else:
             hi = mid
-    return ConstantSpeedBaseline(lo, lo_ver.horizon, lo_ver, hi, evaluations)
+    return ConstantSpeedBaseline(lo, lo_ver.chamfer_time, lo_ver, hi, evaluations)
 
 
 @dataclass(frozen=True)
@@ -170,10 +151,13 @@ class StepSynthesisComparison:
 
 def paper_step_synthesis(robot: object, chamfer: Chamfer, limits: Limits, *,
                          horizon: float, psi_count: int = VERIFY_PSI_COUNT,
-                         step_scale: float = 1.0) -> StepSynthesisBaseline:
+                         step_scale: float = 1.0, tolerance: float = 0.0,
+                         sample_period: float = DEFAULT_SAMPLE_PERIOD) -> StepSynthesisBaseline:
     """Synthesise (paper Sect. V) and verify; ``horizon`` (s) bounds the step simulation.
 
-    The step is ``step_scale`` times the allowed lateral force N_max (sin α − μ cos α).
+    The step is ``step_scale`` times the allowed lateral force N_max (sin α − μ cos α). The
+    paper stops at Δz_end; here the axis then holds its final speed until the peg is past the
+    corner and runs to the seated depth as a plan does, so that the whole motion is verified.
     """
     magnitude = step_scale * limits.max_contact_force * chamfer.lateral_factor
     psis = np.linspace(0.0, 2 * math.pi, PSI_STUDY_COUNT, endpoint=False)
@@ -186,34 +170,53 @@ def paper_step_synthesis(robot: object, chamfer: Chamfer, limits: Limits, *,
     # cost grows with the piece count, and the envelope is smooth.
     t = np.linspace(0.0, syn.duration, SYNTHESIS_PIECES + 1)
     v_fine = np.gradient(syn.z, syn.t)
-    profile = Profile(t, np.interp(t, syn.t, syn.z), np.interp(t, syn.t, v_fine))
+    z, v = np.interp(t, syn.t, syn.z), np.interp(t, syn.t, v_fine)
+    v_end = max(float(v[-1]), MIN_Z_VELOCITY)
+    corner = chamfer.corner_depth(limits.max_contact_force * (1 + tolerance))
+    start = Motion(np.array([t[-1]]), np.array([[z[-1], v_end, 0.0]]), np.zeros(0))
+    if corner > z[-1]:
+        start = start.then([((corner - z[-1]) / v_end, 0.0)])
+    a_max = limits.max_z_acceleration
+    tail = run_to_rest(start, chamfer.insertion_depth, limits.max_z_velocity, a_max,
+                       effective_jerk(limits.max_z_jerk, a_max, sample_period))
+    # every tail piece is a cubic: the cubic Hermite through (z, ż) at its knots is exact
+    profile = Profile(np.concatenate([t, tail.knots[1:]]),
+                      np.concatenate([z, tail.states[1:, 0]]),
+                      np.concatenate([v[:-1], [v_end], tail.states[1:, 1]]))
     try:
-        ver = verify(robot, chamfer, limits, profile, psi_count=psi_count)  # type: ignore[arg-type]
+        ver = verify(robot, chamfer, limits, profile,  # type: ignore[arg-type]
+                     psi_count=psi_count, tolerance=tolerance)
     except NotConverged:
         ver = None
     return StepSynthesisBaseline(syn.duration, magnitude, profile, ver)
 
 
 def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limits, *,
-                                   horizon: float, psi_count: int = VERIFY_PSI_COUNT
+                                   horizon: float, psi_count: int = VERIFY_PSI_COUNT,
+                                   tolerance: float = 0.0,
+                                   sample_period: float = DEFAULT_SAMPLE_PERIOD
                                    ) -> StepSynthesisComparison:
     """The published synthesis and the largest step scale (<= 1) whose plan verifies.
 
     Peak force scales almost linearly with the step size (linear arm, contact held), so the
     search starts at bound/peak and bisects to BASELINE_SPEED_RTOL.
     """
-    published = paper_step_synthesis(robot, chamfer, limits, horizon=horizon,
-                                     psi_count=psi_count)
+    if not chamfer.touches:  # c >= e: nothing to synthesise
+        nothing = StepSynthesisBaseline(0.0, 0.0, None, None)
+        return StepSynthesisComparison(nothing, None, 0)
+    extra: dict[str, Any] = {"psi_count": psi_count, "tolerance": tolerance,
+                             "sample_period": sample_period}
+    published = paper_step_synthesis(robot, chamfer, limits, horizon=horizon, **extra)
     evaluations = 1
     ver = published.verification
     if ver is None or ver.passed:
         return StepSynthesisComparison(published, published if ver else None, evaluations)
     hi, lo = 1.0, 0.0
     best: StepSynthesisBaseline | None = None
-    s = limits.max_contact_force / ver.peak
+    s = min(1.0, limits.max_contact_force / ver.peak)
     while hi - lo > BASELINE_SPEED_RTOL * max(lo, s):
         trial = paper_step_synthesis(robot, chamfer, limits, horizon=2 * horizon / s,
-                                     psi_count=psi_count, step_scale=s)
+                                     step_scale=s, **extra)
         evaluations += 1
         if trial.verification is not None and trial.verification.passed:
             lo, best = s, trial
@@ -234,14 +237,18 @@ class Baselines:
 
 
 def baselines(robot: object, chamfer: Chamfer, limits: Limits, *, plan_duration: float,
-              psi_count: int = VERIFY_PSI_COUNT) -> Baselines:
-    """Compute and verify both baselines for a plan that takes ``plan_duration`` (s).
+              psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
+              sample_period: float = DEFAULT_SAMPLE_PERIOD) -> Baselines:
+    """Compute and verify both baselines for a plan whose chamfer stage takes
+    ``plan_duration`` (s), with the plan's contact law, tolerance and servo period.
 
     The step simulation of the synthesis covers BASELINE_HORIZON_FACTOR plan durations.
     """
+    extra: dict[str, Any] = {"psi_count": psi_count, "tolerance": tolerance,
+                             "sample_period": sample_period}
     return Baselines(
-        best_constant_speed(robot, chamfer, limits, psi_count=psi_count),
+        best_constant_speed(robot, chamfer, limits, **extra),
         paper_step_synthesis_made_safe(robot, chamfer, limits,
                                        horizon=BASELINE_HORIZON_FACTOR * plan_duration,
-                                       psi_count=psi_count),
+                                       **extra),
     )

@@ -36,8 +36,8 @@ def hand_space(lin: Linearization) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def effective_misalignment(chamfer: Chamfer, limits: Limits) -> float:
-    """e_eff = e − N_max / (k_c sin α), m: lateral travel the peg needs at the least."""
-    return chamfer.misalignment - limits.max_contact_force / (
+    """e_eff = e − c − N_max / (k_c sin α), m: lateral travel the peg needs at the least."""
+    return chamfer.misalignment - chamfer.clearance - limits.max_contact_force / (
         chamfer.contact_stiffness * math.sin(chamfer.chamfer_angle))
 
 
@@ -73,8 +73,13 @@ def _reach(t: float, v: float, a: float, j: float | None) -> float:
     return z
 
 
-def impulse_response(lin: Linearization, psi: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Lateral impulse response h(t) along u(ψ) of the linearised arm, (n_psi, n_t), m/(N·s)."""
+def impulse_response(lin: Linearization, psi: np.ndarray, t: np.ndarray, *,
+                     vector: bool = False) -> np.ndarray:
+    """Lateral impulse response of the linearised arm to a unit impulse along u(ψ), m/(N·s).
+
+    Returns h(t) = uᵀ d(t), shape (n_psi, n_t), or with ``vector`` the whole deflection d(t),
+    shape (n_psi, 2, n_t).
+    """
     M_H, D_H, K_H = hand_space(lin)
     n = 3
     Minv = np.linalg.inv(M_H)
@@ -83,10 +88,12 @@ def impulse_response(lin: Linearization, psi: np.ndarray, t: np.ndarray) -> np.n
     Vinv = np.linalg.inv(V)
     u = np.stack([np.cos(psi), np.sin(psi), np.zeros_like(psi)])  # (3, n_psi)
     b = np.vstack([np.zeros((n, psi.size)), Minv @ u])  # input matrix columns
-    c = np.vstack([u, np.zeros((n, psi.size))])  # output d_l = uᵀ y
-    left = (c.T @ V)  # (n_psi, 6)
     right = (Vinv @ b)  # (6, n_psi)
     modes = np.exp(np.outer(lam, t))  # (6, n_t)
+    if vector:  # outputs Δx, Δy
+        return np.real(np.einsum("im,mp,mt->pit", V[0:2, :], right, modes))
+    c = np.vstack([u, np.zeros((n, psi.size))])  # output d_l = uᵀ y
+    left = (c.T @ V)  # (n_psi, 6)
     return np.real(np.einsum("pm,mp,mt->pt", left, right, modes))
 
 
@@ -115,8 +122,14 @@ def lower_bound(robot: RobotParams, chamfer: Chamfer, limits: Limits,
     # horizon: generous multiple of the slowest natural period
     horizon = 4.0 / float(lin.natural_frequencies()[0])
     t = np.linspace(0.0, horizon, BOUND_TIME_STEPS)
-    h = impulse_response(lin, psi, t)
-    reach = f_max * np.cumsum(np.maximum(h, 0.0), axis=1) * (t[1] - t[0])
+    if chamfer.geometry == "edge":
+        # The push n(t) is not along u; with |n| = 1 and G symmetric (reciprocity),
+        # uᵀd(t) <= F_max ∫ |G(σ) u| dσ, and |o| <= c + compression needs uᵀd >= e_eff.
+        gu = impulse_response(lin, psi, t, vector=True)
+        h = np.sqrt(np.sum(gu**2, axis=1))
+    else:
+        h = np.maximum(impulse_response(lin, psi, t), 0.0)
+    reach = f_max * np.cumsum(h, axis=1) * (t[1] - t[0])
     times = np.full(psi.size, np.inf)
     for j in range(psi.size):
         idx = np.flatnonzero(reach[j] >= e_eff)
@@ -131,13 +144,23 @@ def lower_bound(robot: RobotParams, chamfer: Chamfer, limits: Limits,
 
 def static_travel(robot: RobotParams, chamfer: Chamfer, limits: Limits, psi: np.ndarray
                   ) -> np.ndarray:
-    """Static lateral travel Δr_l − (√(R² + Δr_t²) − R) (m) at the force bound, per ψ (rad).
+    """Largest static lateral travel toward the hole (m) at the force bound, per ψ (rad).
 
-    The deflection is d = C u F_max with F_max = N_max (sin α − μ cos α) along u(ψ).
+    ``"paper"``: Δr_l − (√(R² + Δr_t²) − R) of the deflection d = C u F_max under
+    F_max = N_max (sin α − μ cos α) along u(ψ).
+
+    ``"edge"``: the peg rests at the bore's edge, o = c·n, pressed along n with F <= F_max, so
+    e·u = (F C + c I) n; the misalignments that can be absorbed fill the ellipse
+    (F_max C + c I)·disk. Its radius along u, minus c, is the travel (comparable with e − c).
     """
     f_max = limits.max_contact_force * chamfer.lateral_factor
     u = np.stack([np.cos(psi), np.sin(psi)])
-    d = linearize(robot).compliance @ u * f_max
+    compliance = linearize(robot).compliance
+    if chamfer.geometry == "edge":
+        ellipse = np.linalg.inv(f_max * compliance + chamfer.clearance * np.eye(2))
+        radius = 1.0 / np.sqrt(np.sum((ellipse @ u) ** 2, axis=0))
+        return np.asarray(radius - chamfer.clearance)
+    d = compliance @ u * f_max
     r_l = np.sum(d * u, axis=0)
     r_t = -d[0] * u[1] + d[1] * u[0]
     return np.asarray(r_l - tangential_rise(r_t, chamfer.radius))
@@ -146,9 +169,9 @@ def static_travel(robot: RobotParams, chamfer: Chamfer, limits: Limits, psi: np.
 def check_static_feasibility(robot: RobotParams, chamfer: Chamfer, limits: Limits) -> None:
     """Raise unless, in every ψ, the bound force can hold the peg at the end of the chamfer.
 
-    At the bound, the static deflection d = C u F_max gives Δr_l − (√(R² + Δr_t²) − R); if that
-    is below e for some ψ, the peg cannot be pushed across the chamfer there without exceeding
-    N_max, however slowly it goes.
+    At the bound, the static travel (:func:`static_travel`) must reach e − c in every ψ, or
+    the peg cannot be pushed across the chamfer there without exceeding N_max, however slowly
+    it goes.
 
     Raises
     ------
@@ -158,13 +181,18 @@ def check_static_feasibility(robot: RobotParams, chamfer: Chamfer, limits: Limit
         With the worst ψ and the shortfall.
     """
     psi = np.linspace(0.0, 2 * math.pi, STATIC_CHECK_PSI_COUNT, endpoint=False)
+    _ = chamfer.lateral_factor  # raises on a self-locking chamfer
+    if not chamfer.touches:
+        return
     travel = static_travel(robot, chamfer, limits, psi)
     j = int(np.argmin(travel))
-    if travel[j] < chamfer.misalignment:
-        short = chamfer.misalignment - travel[j]
+    need = chamfer.misalignment - chamfer.clearance
+    if travel[j] < need:
+        short = need - travel[j]
         raise MisalignmentTooLarge(
             f"misalignment too large: at ψ = {math.degrees(psi[j]):.1f}° the arm deflects only "
             f"{travel[j] * 1e3:.4f} mm under the force bound ({limits.max_contact_force:.4g} N), "
-            f"{short * 1e3:.4f} mm short of the misalignment {chamfer.misalignment * 1e3:.4g} mm",
+            f"{short * 1e3:.4f} mm short of the misalignment less the clearance, "
+            f"{need * 1e3:.4g} mm",
             field="misalignment",
         )

@@ -49,6 +49,13 @@ MIN_CONTACT_FORCE = 1e-2  # N
 # Longest chamfer stage handled: real insertions take milliseconds to seconds; longer ones are
 # unit slips, and would cost minutes of simulation.
 MAX_STAGE_DURATION = 10.0  # s
+# A profile handed in for verification: physically absurd samples are refused, not simulated
+MIN_SAMPLE_SPACING = 1e-6  # s
+MAX_PROFILE_DEPTH = 1.0  # m
+MAX_PROFILE_SPEED = 10.0  # m/s
+MAX_PROFILE_ACCELERATION = 1e4  # m/s²
+
+DEFAULT_SAMPLE_PERIOD = 1e-3  # s: servo period of the returned trajectory
 
 # --- Force bound ------------------------------------------------------------------------------
 DEFAULT_FORCE_BOUND = 25.0 * math.sqrt(2.0)  # N: the paper's F = |(25, 25)| N
@@ -64,6 +71,19 @@ VERIFY_MAX_STEPS = 500_000
 # --- Optimal control NLP ------------------------------------------------------------------------
 NLP_COLLOCATION_DEGREE = 3  # Radau IIA, order 5, stiffly accurate
 NLP_SMOOTHING = 1e-2  # ε of smax, in units of N_max: over-estimates N by ≤ 0.5 % of the bound
+# ε of the smooth min of cone and wall (units of N_max): over-estimates N by ≤ ε/2 = 0.125 %
+NLP_CORNER_SMOOTHING = 2e-2
+# ε_o of the edge law's |o| ≈ √(|o|² + ε_o²) (units of e): smooth where the peg crosses the
+# hole axis; over-states ρ, so over-states the force, by at most this (0.05 µm at the default)
+NLP_OFFSET_SMOOTHING = 1e-3
+# The peg never leaves the chamfer (or the wall) by more than this penetration in force units
+# (N_max): where the force is nearly zero anyway, z rides at the contact instead of lagging
+# anywhere below it. That costs nothing (riding at the contact is the deepest z there is) and
+# removes the flat directions a lost contact gives the NLP (IPOPT needed 500+ iterations).
+NLP_CONTACT_SLACK = 0.02
+# Exact (ℓ1) penalty on the terminal energy's excess over its cap, per unit of e·N_max, in units
+# of the time scale: large enough that the cap holds wherever it can
+NLP_ENERGY_PENALTY = 100.0
 NLP_JERK_REGULARISATION = 1e-6  # weight of mean squared scaled jerk (see ProblemData)
 NLP_MESH_GRADING = (0.125, 0.25, 0.5)  # first intervals, relative to the rest (force rise)
 NLP_DEFAULT_PSI_COUNT = 8  # planning directions over [0, π) (mirror-symmetric to [π, 2π))
@@ -95,7 +115,7 @@ NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
     "ipopt.warm_start_mult_bound_push": 1e-9,
     "ipopt.warm_start_slack_bound_push": 1e-9,
 }
-NLP_GUESS_HORIZON = 2.0  # cold-start ramp duration, in units of the time scale (lower bound)
+NLP_GUESS_HORIZON = 4.0  # cold-start ramp duration, in units of the time scale (lower bound)
 NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour warm starts
 
 # --- Bounds and diagnosis -----------------------------------------------------------------------
@@ -108,6 +128,11 @@ PLAN_MAX_EXCHANGES = 3  # after these, only tighten: the worst ψ can wander bet
 PLAN_EXCHANGE_MIN_GAP = 0.035  # rad (2°): a worst ψ closer than this to a planning ψ is not
 # exchanged in; the bound is tightened instead
 PLAN_TIGHTEN_MARGIN = 0.005  # extra relative margin when tightening after a failed check
+# The NLP caps each direction's lateral energy at the horizon's end at the rest level plus
+# (1 − this) of the way to the bore certificate's safe level; a failed certificate shrinks the
+# remaining share by PLAN_ENERGY_SHRINK.
+PLAN_ENERGY_MARGIN = 0.3
+PLAN_ENERGY_SHRINK = 0.7
 
 # --- Baselines ----------------------------------------------------------------------------------
 BASELINE_HORIZON_FACTOR = 3.0  # synthesis step simulation, in durations of the optimal plan
@@ -115,3 +140,20 @@ BASELINE_SPEED_RTOL = 0.01  # bisection stops when the safe/unsafe speeds are 1 
 BASELINE_SPEED_HALVINGS = 14  # v_max / 2^14 is the slowest speed tried
 SYNTHESIS_SAMPLES = 1201  # step-response samples over the synthesis horizon
 SYNTHESIS_PIECES = 48  # pieces of the resampled synthesis profile handed to the verifier
+
+# --- Contact geometry and the bore stage (MODEL.md §2a) -----------------------------------------
+# Relative allowance for the arm's second-order kinematics in the bore's energy certificate: the
+# spring energy of a deflection d is taken as (1 − this)·½ dᵀC⁻¹d. At bore deflections (< 0.1 mm)
+# the exact and first-order deflections differ by < 0.1 % (tests/test_model.py checks 1 % at the
+# much larger static deflection under the full bound).
+CERTIFICATE_NONLINEAR_MARGIN = 1e-2
+CERTIFICATE_CURVE_POINTS = 2048  # points on the curve s = s_max searched for the lowest energy
+# The bore stage is simulated for this many periods of the slowest lateral mode after z passes
+# the corner (the first rebounds are simulated and reported; the certificate covers the rest).
+VERIFY_SETTLE_PERIODS = 0.5
+VERIFY_BORE_POINTS = 1001  # force samples over the bore window (peaks refined by a parabola)
+VERIFY_REFINE_RESOLUTION = math.radians(0.1)  # continuous-ψ maximum located to this
+VERIFY_REFINE_FIRST_SPACING = math.radians(1.0)  # first refinement round's spacing
+VERIFY_REFINE_POINTS = 6  # new directions per local maximum per later refinement round
+VERIFY_REFINE_BATCH = 24  # directions per refinement call (fixed: one integrator is built)
+VERIFY_REFINE_SHARE = 0.9  # grid maxima at least this share of the largest are refined

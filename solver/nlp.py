@@ -12,10 +12,17 @@ Formulation (all in nondimensional variables; every physical number is a paramet
 * Each scenario's arm in hand coordinates y = J_H(θ0) Δθ = (Δx, Δy, ρ):
   M_H ÿ + D_H ẏ + K_H y = (F_l u_j, 0), M_H = J⁻ᵀ M J⁻¹ (and so on), collocated with Radau IIA
   of degree 3 (stiffly accurate: the contact adds a stiff lateral spring) in implicit form.
-* Contact: δ_j = z − Δz_compat,j (Eq. 4, projection form, with its second-order Δr_t term),
-  N_j = smax(k_c cos α (δ_j + (c_c/k_c) δ̇_j)), smax(x) = (x + √(x² + ε²))/2 ≥ max(0, x),
-  F_l = N_j (sin α − μ cos α). Contact loss (δ < 0) is allowed and carries (almost) no force;
-  the smoothing over-estimates N by at most ε/2 · N_max, on the safe side for the bound.
+* Contact (MODEL.md §2a, the same wedge of cone and bore as the verifier): the remaining offset
+  ρ_j of the peg from the hole axis and the push direction n_j come from the chosen law
+  ("edge": o = e·u − d, ρ = √(|o|² + ε_o²) ≥ |o|, n = o/ρ; "paper": ρ = e − (Δr_l − rise),
+  n = u), the penetration is min(cone, wall) with cone = (ρ − e + z/tan α) sin α and
+  wall = ρ − c, and N_j = smax(k_c (p + (c_c/k_c) ṗ)). The smooth min (plus half its ε) and
+  the smooth max, smax(x) = (x + √(x² + ε²))/2 ≥ max(0, x), both over-estimate the force, on
+  the safe side of the bound. F = N_j (sin α − μ cos α) n_j on the cone, N_j n_j on the wall
+  (blended by the smooth min's weight). Contact loss is allowed and carries (almost) no force.
+* The horizon ends where z is past the corner (Chamfer.corner_depth): from there only the bore
+  wall can touch and the z axis no longer matters. What the arm still does afterwards is bounded
+  by its energy (solver.certificate): E_j(T) <= the cap the planner sets per ψ.
 * 0 <= N_j <= N_max at every collocation point; |ż| <= v_max, |z̈| <= a_max, |jerk| <= j_max.
 * Time: one duration h_k per interval with equality links h_k = h_{k+1} (a free final time
   multiplying every equation would put a dense column in the KKT matrix). Minimise Σ h_k plus a
@@ -34,18 +41,22 @@ import numpy as np
 
 from solver.constants import (
     NLP_COLLOCATION_DEGREE,
+    NLP_CONTACT_SLACK,
+    NLP_CORNER_SMOOTHING,
+    NLP_ENERGY_PENALTY,
     NLP_GUESS_HORIZON,
     NLP_IPOPT_OPTIONS,
     NLP_IPOPT_WARM_OPTIONS,
     NLP_JERK_REGULARISATION,
     NLP_MESH_GRADING,
+    NLP_OFFSET_SMOOTHING,
     NLP_SMOOTHING,
 )
 from solver.errors import InvalidParameter
 
 # Parameter layout (nondimensional), see ProblemData.vector()
-_P_MATRICES = 27  # Ã, B̃, C̃ (3x3 each, column-major)
-_P_SCALARS = 6  # f = sin α − μ cos α, g, c̃, ρ = e/R, ε, jerk weight
+_P_MATRICES = 45  # Ã, B̃, C̃, M̃_E, K̃_E (3x3 each, column-major)
+_P_SCALARS = 9  # f = sin α − μ cos α, κ, sin α, c̃_c, e/R, ε, jerk weight, c/e, edge
 
 
 @dataclass(frozen=True)
@@ -75,14 +86,24 @@ class ProblemData:
     ----------
     A, B, C : (3, 3)
         Scaled M_H, D_H, K_H (rows scaled by the force bound, columns by the deflection scale).
+    M_E, K_E : (3, 3)
+        Scaled symmetric M_H and K_H of the energy, in units of e·N_max.
     lateral_factor : 1
         sin α − μ cos α.
-    gain : 1
-        δ̃ per unit of (z̃ − d̃·u): e k_c sin α / N_max.
+    kappa : 1
+        Force per unit of normal penetration in units of e: k_c e / N_max.
+    sin_alpha : 1
+        sin α.
     damping : 1
         c_c / (k_c t_s).
     rho : 1
         e / R.
+    clearance : 1
+        c / e.
+    edge : bool
+        The exact edge law (True) or the paper's (False).
+    z_final : 1
+        Depth of the horizon's end (past the corner) in units of e·tan α.
     v_max, a_max, j_max : 1
         z-axis limits in units of Δz_end and t_s.
     jerk_limited : bool
@@ -99,10 +120,16 @@ class ProblemData:
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
+    M_E: np.ndarray
+    K_E: np.ndarray
     lateral_factor: float
-    gain: float
+    kappa: float
+    sin_alpha: float
     damping: float
     rho: float
+    clearance: float
+    edge: bool
+    z_final: float
     v_max: float
     a_max: float
     j_max: float
@@ -111,11 +138,12 @@ class ProblemData:
     jerk_weight: float = NLP_JERK_REGULARISATION
 
     def vector(self, smoothing: float = NLP_SMOOTHING) -> np.ndarray:
-        """Parameter vector of the NLP, shape (33,)."""
+        """Parameter vector of the NLP, shape (54,)."""
         return np.concatenate([
             self.A.ravel(order="F"), self.B.ravel(order="F"), self.C.ravel(order="F"),
-            [self.lateral_factor, self.gain, self.damping, self.rho, smoothing,
-             self.jerk_weight],
+            self.M_E.ravel(order="F"), self.K_E.ravel(order="F"),
+            [self.lateral_factor, self.kappa, self.sin_alpha, self.damping, self.rho, smoothing,
+             self.jerk_weight, self.clearance, float(self.edge)],
         ])
 
 
@@ -129,6 +157,7 @@ class Layout:
     x_knot: np.ndarray  # (n_psi, N + 1, 6)
     x_col: np.ndarray  # (n_psi, N, d, 6)
     force: np.ndarray  # (n_psi, N, d)
+    slack: np.ndarray  # (n_psi,): excess of the terminal energy over its cap (>= 0, penalised)
     size: int
 
 
@@ -147,6 +176,7 @@ class BuiltNLP:
     layout: Layout
     lbg: np.ndarray
     ubg: np.ndarray
+    energy_rows: np.ndarray  # rows of g holding E_j(T), one per ψ (upper bound set per solve)
     tau: np.ndarray  # collocation points in (0, 1]
     build_time: float
 
@@ -205,7 +235,8 @@ def _layout(shape: Shape, d: int) -> Layout:
             force[j, k] = take(d)
         z[k + 1] = take(3)
         x_knot[:, k + 1, :] = x_col[:, k, d - 1, :]  # Radau: the last point is the interval end
-    return Layout(h, z, jerk, x_knot, x_col, force, next(counter))
+    slack = take(n)
+    return Layout(h, z, jerk, x_knot, x_col, force, slack, next(counter))
 
 
 def build(shape: Shape) -> BuiltNLP:
@@ -222,9 +253,13 @@ def build(shape: Shape) -> BuiltNLP:
     A = ca.reshape(p[0:9], 3, 3)
     B = ca.reshape(p[9:18], 3, 3)
     Cm = ca.reshape(p[18:27], 3, 3)
-    f_lat, gain, damp, rho, eps, jerk_weight = (p[27 + i] for i in range(_P_SCALARS))
+    M_E = ca.reshape(p[27:36], 3, 3)
+    K_E = ca.reshape(p[36:45], 3, 3)
+    f_lat, kappa, sin_a, damp, rho, eps, jerk_weight, clear, edge = (
+        p[_P_MATRICES + i] for i in range(_P_SCALARS))
 
     g: list[ca.SX] = []
+    touch: list[ca.SX] = []  # penetration in force units, kept above -NLP_CONTACT_SLACK
 
     def eq(expr: ca.SX) -> None:
         g.append(expr)
@@ -234,13 +269,31 @@ def build(shape: Shape) -> BuiltNLP:
     rise_expr = rt * rt * rh / (ca.sqrt(1 + rh * rh * rt * rt) + 1)
     rise = ca.Function("rise", [rt, rh], [rise_expr, ca.jacobian(rise_expr, rt)])
 
-    def contact(zz: ca.SX, zr: ca.SX, y: ca.SX, yr: ca.SX, c: ca.SX, s: ca.SX) -> ca.SX:
-        """Scaled normal force smax(δ̃ + c̃ δ̃') at one collocation point."""
+    def offset(y: ca.SX, yr: ca.SX, c: ca.SX, s: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+        """Remaining offset ρ̃, its rate, and the push direction n of both laws, blended."""
+        ox, oy = c - y[0], s - y[1]
+        rho_e = ca.sqrt(ox * ox + oy * oy + NLP_OFFSET_SMOOTHING**2)
+        rate_e = -(ox * yr[0] + oy * yr[1]) / rho_e
         r_l, r_t = y[0] * c + y[1] * s, -y[0] * s + y[1] * c
         rl_rate, rt_rate = yr[0] * c + yr[1] * s, -yr[0] * s + yr[1] * c
         up, slope = rise(r_t, rho)
-        x = gain * ((zz - r_l + up) + damp * (zr - rl_rate + slope * rt_rate))
-        return 0.5 * (x + ca.sqrt(x * x + eps * eps))
+        rho_p = 1 - r_l + up
+        rate_p = -rl_rate + slope * rt_rate
+        return (edge * rho_e + (1 - edge) * rho_p, edge * rate_e + (1 - edge) * rate_p,
+                edge * ox / rho_e + (1 - edge) * c, edge * oy / rho_e + (1 - edge) * s)
+
+    def contact(zz: ca.SX, zr: ca.SX, y: ca.SX, yr: ca.SX, c: ca.SX, s: ca.SX
+                ) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+        """Scaled normal force, lateral factor, push direction, penetration (force units)."""
+        r, r_rate, nx, ny = offset(y, yr, c, s)
+        cone = kappa * (r - 1 + zz + damp * (r_rate + zr)) * sin_a
+        wall = kappa * (r - clear + damp * r_rate)
+        gap = cone - wall
+        root = ca.sqrt(gap * gap + NLP_CORNER_SMOOTHING**2)
+        wedge = 0.5 * (cone + wall - root + NLP_CORNER_SMOOTHING)  # >= min(cone, wall)
+        on_cone = 0.5 * (1 - gap / root)
+        factor = on_cone * f_lat + (1 - on_cone)
+        return 0.5 * (wedge + ca.sqrt(wedge * wedge + eps * eps)), factor, nx, ny, wedge
 
     for k in range(N):
         h = w[lay.h[k]]
@@ -265,19 +318,41 @@ def build(shape: Shape) -> BuiltNLP:
                 y, yr = X[m + 1][0:3], X[m + 1][3:6]
                 dX = sum(Cmat[r, m + 1] * X[r] for r in range(d + 1))
                 nf = w[lay.force[j, k, m]]
-                load = ca.vertcat(nf * f_lat * c, nf * f_lat * s, 0)
+                force, factor, nx, ny, wedge = contact(zz, zr, y, yr, c, s)
+                load = ca.vertcat(nf * factor * nx, nf * factor * ny, 0)
                 eq(dX[0:3] - h * yr)
                 eq(A @ dX[3:6] - h * (load - B @ yr - Cm @ y))
-                eq(nf - contact(zz, zr, y, yr, c, s))
+                eq(nf - force)
+                touch.append(wedge)
+    touch_start = sum(int(e.numel()) for e in g)
+    g.extend(touch)
+    energy_start = sum(int(e.numel()) for e in g)
+    for j in range(n):  # lateral energy at the horizon's end, bounded by the planner's cap
+        c, s = ca.cos(psi_par[j]), ca.sin(psi_par[j])
+        xe = w[lay.x_knot[j, N]]
+        y, yr = xe[0:3], xe[3:6]
+        r, _, _, _ = offset(y, ca.SX.zeros(3), c, s)
+        pen = kappa * (r - clear)
+        wall = 0.5 * (pen + ca.sqrt(pen * pen + eps * eps)) / kappa  # >= max(0, ρ̃ − c̃)
+        eq(0.5 * yr.T @ M_E @ yr + 0.5 * y.T @ K_E @ y + 0.5 * kappa * wall**2
+           - w[lay.slack[j]])
 
-    objective = ca.sum1(w[lay.h]) + jerk_weight * ca.sumsqr(w[lay.jerk]) / N
+    objective = ca.sum1(w[lay.h]) + jerk_weight * ca.sumsqr(w[lay.jerk]) / N + \
+        NLP_ENERGY_PENALTY * ca.sum1(w[lay.slack])
     nlp = {"x": w, "p": ca.vertcat(p, psi_par, mesh), "f": objective, "g": ca.vertcat(*g)}
     solver = ca.nlpsol(f"insertion_{n}x{N}", "ipopt", nlp, NLP_IPOPT_OPTIONS)
     warm = ca.nlpsol(f"insertion_{n}x{N}_warm", "ipopt", nlp,
                      {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS})
     lbg = np.zeros(nlp["g"].numel())
     ubg = np.zeros(nlp["g"].numel())
-    return BuiltNLP(shape, solver, warm, lay, lbg, ubg, tau, time.perf_counter() - t0)
+    energy_rows = energy_start + np.arange(n)
+    touch_rows = np.arange(touch_start, energy_start)
+    lbg[touch_rows] = -NLP_CONTACT_SLACK
+    ubg[touch_rows] = np.inf
+    lbg[energy_rows] = -np.inf
+    ubg[energy_rows] = np.inf
+    return BuiltNLP(shape, solver, warm, lay, lbg, ubg, energy_rows, tau,
+                    time.perf_counter() - t0)
 
 
 @functools.lru_cache(maxsize=16)
@@ -323,11 +398,13 @@ def _bounds(nlp: BuiltNLP, data: ProblemData, mesh: np.ndarray
     lbx[lay.z[:, 2]], ubx[lay.z[:, 2]] = -data.a_max, data.a_max
     lbx[lay.jerk], ubx[lay.jerk] = -data.j_max, data.j_max
     lbx[lay.z[0]] = ubx[lay.z[0]] = 0.0  # from rest at first contact
-    lbx[lay.z[-1, 0]] = ubx[lay.z[-1, 0]] = 1.0  # Δz_end
+    lbx[lay.z[-1, 0]] = ubx[lay.z[-1, 0]] = data.z_final  # past the corner
+    lbx[lay.z[-1, 1]] = 0.0  # still going down: the bore run follows
     if data.jerk_limited:
         lbx[lay.z[-1, 2]] = ubx[lay.z[-1, 2]] = 0.0  # so extending at constant speed is smooth
     lbx[lay.x_knot[:, 0, :].ravel()] = ubx[lay.x_knot[:, 0, :].ravel()] = 0.0  # arm at rest
     lbx[lay.force.ravel()], ubx[lay.force.ravel()] = 0.0, 1.0  # 0 <= N <= N_max
+    lbx[lay.slack] = 0.0
     return lbx, ubx
 
 
@@ -362,7 +439,8 @@ def _initial_guess(nlp: BuiltNLP, psi: np.ndarray, mesh: np.ndarray) -> np.ndarr
 
 
 def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | None = None,
-          mesh: np.ndarray | None = None) -> tuple[Solution, SolverRecord]:
+          mesh: np.ndarray | None = None, energy_cap: np.ndarray | None = None
+          ) -> tuple[Solution, SolverRecord]:
     """Solve one instance: cold from a smooth ramp, or warm from a neighbour's solution.
 
     Parameters
@@ -376,6 +454,9 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
         Primal-dual point to warm-start from (same shape).
     mesh : (intervals,), optional
         Relative interval lengths (default :func:`graded_mesh`).
+    energy_cap : (psi_count,), optional
+        Upper bound on each scenario's lateral energy at the horizon's end, in units of
+        e·N_max (default: none).
     """
     psi = np.asarray(psi, dtype=float)
     if psi.shape != (nlp.shape.psi_count,):
@@ -384,9 +465,15 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     if mesh.shape != (nlp.shape.intervals,) or np.any(mesh <= 0):
         raise InvalidParameter("mesh must hold one positive length per interval", field="mesh")
     lbx, ubx = _bounds(nlp, data, mesh)
+    ubg = nlp.ubg.copy()
+    if energy_cap is not None:
+        cap = np.asarray(energy_cap, dtype=float)
+        if cap.shape != psi.shape:
+            raise InvalidParameter(f"energy_cap must have shape {psi.shape}", field="energy_cap")
+        ubg[nlp.energy_rows] = cap
     args = {"p": np.concatenate([data.vector(), psi, mesh]),
             "lbx": lbx, "ubx": ubx,
-            "lbg": nlp.lbg, "ubg": nlp.ubg}
+            "lbg": nlp.lbg, "ubg": ubg}
     if start is not None:
         solver, kind = nlp.warm_solver, "warm"
         args.update(x0=np.clip(start.x, lbx, ubx), lam_g0=start.lam_g, lam_x0=start.lam_x)

@@ -22,6 +22,7 @@ from solver.constants import (
     MIN_Z_VELOCITY,
 )
 from solver.errors import InvalidParameter, SelfLockingChamfer
+from solver.geometry import GEOMETRIES
 
 Triple = tuple[float, float, float]
 
@@ -159,6 +160,19 @@ class Chamfer:
         k_c > 0: normal force N = k_c·cos α·max(0, δ) for a vertical penetration δ.
     contact_damping : N·s/m
         c_c >= 0, damping of the contact (acts only while in contact, never pulls).
+    clearance : m
+        c >= 0, radial clearance between the peg (radius R) and the bore (radius R + c) below
+        the chamfer. The default, 10 µm, is a Ø10 mm H7/g6 sliding fit (ISO 286: 5-29 µm
+        diametral, 2.5-14.5 µm radial) near its mean; give your fit's *smallest* clearance for a
+        worst case. With c >= e the peg enters without touching the chamfer.
+    insertion_depth : m
+        Seated depth below first contact, > Δz_end: the plan ends there at rest. Default 10 mm,
+        one diameter of the default peg (dowel-pin engagement of 1-1.5 D).
+    geometry : {"edge", "paper"}
+        Contact law (MODEL.md §2a). ``"edge"`` (default): the exact contact of the peg's sharp
+        bottom edge with the cone, depth (e − |o|)·tan α and force along o/|o|, o = e·u − d.
+        ``"paper"``: Eq. 4 with R(t) = R and the force along ψ, kept to reproduce the paper;
+        it under-predicts the force of real parts (2-3x at the defaults).
     """
 
     chamfer_angle: float = math.radians(45.0)
@@ -167,10 +181,15 @@ class Chamfer:
     misalignment: float = 5e-5
     contact_stiffness: float = 1e7
     contact_damping: float = 0.0
+    clearance: float = 1e-5
+    insertion_depth: float = 1e-2
+    geometry: str = "edge"
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            object.__setattr__(self, f.name, _finite(f.name, getattr(self, f.name)))
+            if f.name != "geometry":
+                object.__setattr__(self, f.name, _finite(f.name, getattr(self, f.name)))
+        _check(self.geometry in GEOMETRIES, "geometry", f"must be one of {list(GEOMETRIES)}")
         _check(
             0 < self.chamfer_angle < math.pi / 2,
             "chamfer_angle",
@@ -181,11 +200,33 @@ class Chamfer:
         _check(self.misalignment > 0, "misalignment", "must be > 0 m")
         _check(self.contact_stiffness > 0, "contact_stiffness", "must be > 0 N/m")
         _check(self.contact_damping >= 0, "contact_damping", "must be >= 0 N·s/m")
+        _check(0 <= self.clearance <= self.radius, "clearance",
+               "must be >= 0 m and at most the radius (it is radial, in m)")
+        _check(self.insertion_depth > self.end_depth, "insertion_depth",
+               f"must be deeper than the end of the chamfer, Δz_end = (e − c)·tan α = "
+               f"{self.end_depth:.4g} m")
 
     @property
     def end_depth(self) -> float:
-        """Δz_end = e·tan α (m): insertion depth at which the chamfer stage ends."""
-        return self.misalignment * math.tan(self.chamfer_angle)
+        """Δz_end = (e − c)·tan α (m, 0 if c >= e): depth at which the chamfer face ends."""
+        return max(0.0, self.misalignment - self.clearance) * math.tan(self.chamfer_angle)
+
+    @property
+    def touches(self) -> bool:
+        """Whether the peg meets the chamfer at all (c < e)."""
+        return self.clearance < self.misalignment
+
+    def corner_depth(self, max_contact_force: float) -> float:
+        """Depth (m) below which the cone can no longer carry a contact within the bound.
+
+        Past the chamfer's end the peg's edge is inside the wedge of cone and bore; a wall
+        penetration s <= N_max/k_c is the cone's smaller share only above
+        Δz_end + tan α·(N_max/k_c)(1/sin α − 1). Below that, while the bound holds, only the
+        bore wall touches, whatever z does.
+        """
+        s_max = max_contact_force / self.contact_stiffness
+        a = self.chamfer_angle
+        return self.end_depth + math.tan(a) * s_max * (1 / math.sin(a) - 1)
 
     @property
     def lateral_factor(self) -> float:
@@ -276,6 +317,17 @@ def ibm7545() -> RobotParams:
     )
 
 
+def paper_chamfer() -> Chamfer:
+    """The paper's own part: Eq. 4 with R(t) = R (``geometry="paper"``) and no clearance.
+
+    The paper's synthesis stops at Δz_end = e·tan α; ``scara-insert reproduce`` and the tests of
+    the paper's facts use this part. It under-predicts the force of real parts: use the default
+    :class:`Chamfer` (``"edge"``) to plan.
+    """
+    return Chamfer(geometry="paper", clearance=0.0)
+
+
 PRESETS = {"ibm7545": ibm7545}
 
-__all__ = ["PRESETS", "ROBOT_PARAM_COUNT", "Chamfer", "Limits", "RobotParams", "ibm7545"]
+__all__ = ["PRESETS", "ROBOT_PARAM_COUNT", "Chamfer", "Limits", "RobotParams", "ibm7545",
+           "paper_chamfer"]

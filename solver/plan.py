@@ -14,22 +14,28 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from solver.axis import Motion, at_rest, effective_jerk, run_to_rest
 from solver.bounds import (
     LowerBound,
     check_static_feasibility,
     hand_space,
     lower_bound,
 )
+from solver.certificate import bore_energy
 from solver.constants import (
+    DEFAULT_SAMPLE_PERIOD,
     MAX_STAGE_DURATION,
     NLP_DEFAULT_INTERVALS,
     NLP_DEFAULT_PSI_COUNT,
     NLP_WARM_MEMORY,
+    PLAN_ENERGY_MARGIN,
+    PLAN_ENERGY_SHRINK,
     PLAN_EXCHANGE_MIN_GAP,
     PLAN_MAX_ATTEMPTS,
     PLAN_MAX_EXCHANGES,
     PLAN_TIGHTEN_MARGIN,
     VERIFY_PSI_COUNT,
+    VERIFY_REFINE_RESOLUTION,
 )
 from solver.errors import InsertionTooSlow, InvalidParameter
 from solver.model import linearize
@@ -45,14 +51,16 @@ from solver.nlp import (
 )
 from solver.params import Chamfer, Limits, RobotParams
 from solver.profile import Profile, servo_samples
-from solver.verify import Verification, verify
-
-DEFAULT_SAMPLE_PERIOD = 1e-3  # s
+from solver.verify import MAX_FORCE_TOLERANCE, Verification, verify
 
 
 def problem_data(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
-                 sample_period: float, time_scale: float) -> ProblemData:
-    """Nondimensionalise one request for the NLP (see :class:`solver.nlp.ProblemData`)."""
+                 sample_period: float, time_scale: float, horizon_depth: float
+                 ) -> ProblemData:
+    """Nondimensionalise one request for the NLP (see :class:`solver.nlp.ProblemData`).
+
+    ``horizon_depth`` (m) is where the NLP's horizon ends: past the chamfer's corner.
+    """
     lin = linearize(robot)
     M_H, D_H, K_H = hand_space(lin)
     e = chamfer.misalignment
@@ -63,21 +71,40 @@ def problem_data(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
     # which is ~1000x smaller and would otherwise leave that row near zero.
     W = np.diag([1 / n_max, 1 / n_max, 1 / (K_H[2, 2] * S[2, 2])])
     ts = time_scale
-    depth = chamfer.end_depth
+    alpha = chamfer.chamfer_angle
+    depth = e * math.tan(alpha)  # depth scale: the chamfer's end without clearance
     a_max = limits.max_z_acceleration
-    j_max = limits.max_z_jerk if limits.max_z_jerk is not None else a_max / sample_period
+    j_max = effective_jerk(limits.max_z_jerk, a_max, sample_period)
+    energy = e * n_max
     return ProblemData(
         A=W @ M_H @ S / ts**2, B=W @ D_H @ S / ts, C=W @ K_H @ S,
+        M_E=S @ M_H @ S / (ts**2 * energy), K_E=S @ K_H @ S / energy,
         lateral_factor=chamfer.lateral_factor,
-        gain=e * chamfer.contact_stiffness * math.sin(chamfer.chamfer_angle) / n_max,
+        kappa=e * chamfer.contact_stiffness / n_max,
+        sin_alpha=math.sin(alpha),
         damping=chamfer.contact_damping / (chamfer.contact_stiffness * ts),
         rho=e / chamfer.radius,
+        clearance=chamfer.clearance / e,
+        edge=chamfer.geometry == "edge",
+        z_final=horizon_depth / depth,
         v_max=limits.max_z_velocity * ts / depth,
         a_max=a_max * ts**2 / depth,
         j_max=j_max * ts**3 / depth,
         jerk_limited=limits.max_z_jerk is not None,
         time_scale=ts,
     )
+
+
+def energy_cap(robot: RobotParams, chamfer: Chamfer, force: float, psi: np.ndarray,
+               margin: float) -> np.ndarray:
+    """Cap on each planning direction's lateral energy at the horizon's end, units e·N_max.
+
+    The rest level plus (1 − margin) of the way to the safe level at ``force`` (N), so that
+    the bore's energy certificate (solver.certificate) holds with room for the verifier's
+    nonlinear arm.
+    """
+    rest, safe = bore_energy(linearize(robot), chamfer, psi, force)
+    return (rest + (1 - margin) * (safe - rest)) / (chamfer.misalignment * force)
 
 
 @dataclass(frozen=True)
@@ -105,10 +132,15 @@ class Plan:
     message : str
         A sentence on the status.
     duration : s
-        Time to reach Δz_end (the optimum T, not rounded).
+        The chamfer stage: first time z reaches Δz_end = (e − c)·tan α, where the contact
+        leaves the chamfer face (0 if c >= e).
+    total_duration : s
+        Until the peg is at rest at the seated depth (not rounded).
+    stages : tuple of (name, start s, end s)
+        ``chamfer`` and ``bore``.
     t, z, z_velocity, z_acceleration : (n,) s, m, m/s, m/s²
-        Samples at ``sample_period``; duration rounded up to whole periods; after T the axis
-        continues at its final speed (the peg is in the bore).
+        Samples at ``sample_period`` from first contact to rest at the seated depth (the
+        total duration rounded up to whole periods; the last samples are at rest).
     predicted_psi : (m,) rad
         Planning directions over [0, π).
     predicted_force : (m, n) N
@@ -125,6 +157,8 @@ class Plan:
     status: str
     message: str
     duration: float
+    total_duration: float
+    stages: tuple[tuple[str, float, float], ...]
     sample_period: float
     t: np.ndarray
     z: np.ndarray
@@ -137,31 +171,12 @@ class Plan:
     solver: SolverRecord
     lower_bound: LowerBound
     attempts: tuple[Attempt, ...] = field(repr=False)
-    knots: np.ndarray = field(repr=False)
-    knot_states: np.ndarray = field(repr=False)
-    knot_jerk: np.ndarray = field(repr=False)
+    motion: Motion = field(repr=False)  # the exact piecewise-cubic z(t) that was sampled
 
     @property
     def profile(self) -> Profile:
         """The sampled profile as the cell runs it."""
         return Profile(self.t, self.z, self.z_velocity, self.z_acceleration)
-
-
-def _cubic_eval(knots: np.ndarray, states: np.ndarray, jerk: np.ndarray, t: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The exact piecewise-cubic profile (z, ż, z̈) at t; constant speed after the last knot."""
-    k = np.clip(np.searchsorted(knots, t, side="right") - 1, 0, jerk.size - 1)
-    tau = t - knots[k]
-    z0, v0, a0, j = states[k, 0], states[k, 1], states[k, 2], jerk[k]
-    z = z0 + v0 * tau + a0 * tau**2 / 2 + j * tau**3 / 6
-    v = v0 + a0 * tau + j * tau**2 / 2
-    a = a0 + j * tau
-    after = t > knots[-1]
-    tail = t[after] - knots[-1]
-    z[after] = states[-1, 0] + states[-1, 1] * tail
-    v[after] = states[-1, 1]
-    a[after] = 0.0
-    return z, v, a
 
 
 def _copy_slot(nlp: BuiltNLP, sol: Solution, src: int, dst: int) -> Solution:
@@ -216,15 +231,22 @@ class Planner:
     def plan(self, robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
              psi_count: int = NLP_DEFAULT_PSI_COUNT, intervals: int = NLP_DEFAULT_INTERVALS,
              sample_period: float = DEFAULT_SAMPLE_PERIOD,
-             verify_psi_count: int = VERIFY_PSI_COUNT, warm_start: bool = True) -> Plan:
-        """Fastest insertion for one robot, part and limits, verified on ``verify_psi_count`` ψ.
+             verify_psi_count: int = VERIFY_PSI_COUNT, force_tolerance: float = 0.0,
+             warm_start: bool = True) -> Plan:
+        """Fastest insertion to the seated depth, verified on ``verify_psi_count`` ψ and refined.
+
+        The NLP plans from first contact until z is past the chamfer's corner, with the bore's
+        energy capped so that the arm's ringing afterwards provably stays within the bound
+        (:mod:`solver.certificate`); the z axis then runs to the seated depth and stops as fast
+        as its limits allow (:func:`solver.axis.run_to_rest`).
 
         The force bound must hold for every ψ in [0, 2π), a semi-infinite constraint. It is
         enforced on ``psi_count`` planning directions; when the verifier finds the bound
         exceeded at a ψ between them, that ψ replaces the least-loaded planning direction
         (an exchange method) and the NLP is solved again from the last solution. A violation
         at a planning direction itself, or one left after PLAN_MAX_EXCHANGES exchanges,
-        tightens the bound by the observed excess (plus a growing margin) instead.
+        tightens the bound by the observed excess (plus a growing margin) instead; a bore
+        whose energy certificate fails tightens the energy cap.
 
         Raises
         ------
@@ -235,6 +257,9 @@ class Planner:
         """
         if not (math.isfinite(sample_period) and 0 < sample_period <= 0.1):
             raise InvalidParameter("sample_period must be in (0, 0.1] s", field="sample_period")
+        if not (math.isfinite(force_tolerance) and 0 <= force_tolerance <= MAX_FORCE_TOLERANCE):
+            raise InvalidParameter(f"force_tolerance must be in [0, {MAX_FORCE_TOLERANCE}]",
+                                   field="force_tolerance")
         shape = Shape(psi_count, intervals)
         check_static_feasibility(robot, chamfer, limits)
         bound = lower_bound(robot, chamfer, limits, shape.psi)
@@ -243,38 +268,54 @@ class Planner:
                 f"the chamfer stage cannot take less than {bound.time:.3g} s with these limits "
                 f"(more than {MAX_STAGE_DURATION:g} s): check the units of the z-axis limits "
                 "and the force bound", field="max_z_velocity")
+        limit = limits.max_contact_force * (1 + force_tolerance)
+        corner = chamfer.corner_depth(limit)
+        if chamfer.insertion_depth <= corner:
+            raise InvalidParameter(f"insertion_depth must be deeper than the chamfer's corner, "
+                                   f"{corner:.4g} m", field="insertion_depth")
+        options = _Options(sample_period, verify_psi_count, force_tolerance)
+        if not chamfer.touches:  # c >= e: the peg drops in; only the z axis limits the motion
+            motion = self._seat(at_rest(), chamfer, limits, sample_period)
+            rec = SolverRecord("none", "no_contact", True, 0, 0.0, 0.0,
+                               "clearance >= misalignment: no contact, no NLP")
+            return self._assemble(motion, None, rec, robot, chamfer, limits, options, bound)
         scale = max(bound.time, 1e-4)
         nlp = self.prepare(shape)
         working = limits
+        margin = PLAN_ENERGY_MARGIN
         iterations = 0
         solve_time = 0.0
         history: list[Attempt] = []
         with self._lock:
             data = problem_data(robot, chamfer, working, sample_period=sample_period,
-                                time_scale=scale)
+                                time_scale=scale, horizon_depth=corner)
             start = self._nearest(shape, data.vector()) if warm_start else None
             # A neighbour's final directions are where this arm's bound is likely to bind.
             psi = start.psi.copy() if start is not None else shape.psi.copy()
             # Intervals estimated at ~1.3x the lower bound; none shorter than a servo period.
             mesh = graded_mesh(intervals, floor=sample_period * intervals / (1.3 * scale))
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
-                sol, rec = solve(nlp, data, psi, start, mesh)
+                cap = energy_cap(robot, chamfer, working.max_contact_force, psi, margin)
+                sol, rec = solve(nlp, data, psi, start, mesh, cap)
                 if not rec.success and start is not None:
-                    sol, rec = solve(nlp, data, psi, None, mesh)  # cold retry
+                    sol, rec = solve(nlp, data, psi, None, mesh, cap)  # cold retry
                 iterations += rec.iterations
                 solve_time += rec.solve_time
                 rec = SolverRecord(rec.name, rec.status, rec.success, iterations, solve_time,
                                    rec.build_time, rec.message, attempt)
-                result = self._assemble(nlp, data, sol.x, rec, robot, chamfer, limits, psi,
-                                        sample_period, verify_psi_count, bound)
+                horizon = _horizon_motion(nlp, data, sol.x, chamfer)
+                motion = self._seat(horizon, chamfer, limits, sample_period)
+                result = self._assemble(motion, (nlp, data, sol.x, psi), rec, robot, chamfer,
+                                        limits, options, bound)
                 v = result.verification
-                done = result.status == "optimal" or not rec.success or not v.reached_end
+                done = result.status == "optimal" or not rec.success or not v.reached_depth
                 worst = float(np.mod(v.worst_psi, math.pi))
                 exchanges = sum(a.action == "exchange" for a in history)
-                exchange = _angle_gap(worst, psi) > PLAN_EXCHANGE_MIN_GAP and \
+                force_ok = v.peak <= v.limit
+                exchange = not force_ok and _angle_gap(worst, psi) > PLAN_EXCHANGE_MIN_GAP and \
                     exchanges < PLAN_MAX_EXCHANGES
                 action = "accept" if done else "give up" if attempt == PLAN_MAX_ATTEMPTS \
-                    else "exchange" if exchange else "tighten"
+                    else "exchange" if exchange else "tighten" if not force_ok else "calm"
                 history.append(Attempt(tuple(float(x) for x in psi),
                                        working.max_contact_force, result.duration, v.peak,
                                        v.worst_psi, action))
@@ -283,67 +324,113 @@ class Planner:
                         self._remember(shape, sol)
                     return replace(result, attempts=tuple(history))
                 start = sol
-                if exchange:
+                if action == "exchange":
                     slot = int(np.argmin(result.predicted_force.max(axis=1)))
                     gaps = _angle_distances(worst, psi)
                     gaps[slot] = np.inf
                     start = _copy_slot(nlp, sol, int(np.argmin(gaps)), slot)
                     psi = psi.copy()
                     psi[slot] = worst
+                elif action == "calm":  # the bore's certificate failed: less energy at T
+                    margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
                 else:
                     tightenings = sum(a.action == "tighten" for a in history)
-                    margin = PLAN_TIGHTEN_MARGIN * (1 + tightenings)
-                    ratio = limits.max_contact_force / v.peak * (1 - margin)
+                    ratio = limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
                     working = working.replace(
                         max_contact_force=working.max_contact_force * ratio)
                     data = problem_data(robot, chamfer, working, sample_period=sample_period,
-                                        time_scale=scale)
+                                        time_scale=scale, horizon_depth=corner)
         raise AssertionError("unreachable")  # pragma: no cover
 
-    def _assemble(self, nlp: BuiltNLP, data: ProblemData, w: np.ndarray, rec: SolverRecord,
-                  robot: RobotParams, chamfer: Chamfer, limits: Limits, psi: np.ndarray,
-                  sample_period: float, verify_psi_count: int, bound: LowerBound) -> Plan:
-        lay = nlp.layout
-        ts, depth = data.time_scale, chamfer.end_depth
-        h = w[lay.h] * ts
-        knots = np.concatenate([[0.0], np.cumsum(h)])
-        states = w[lay.z] * np.array([depth, depth / ts, depth / ts**2])
-        jerk = w[lay.jerk] * depth / ts**3
-        T = float(knots[-1])
-        t = servo_samples(T, sample_period)
-        z, v, a = _cubic_eval(knots, states, jerk, t)
-        ver = verify(robot, chamfer, limits, Profile(t, z, v, a), psi_count=verify_psi_count)
-        # Predictions at the sample times, linear between collocation points.
-        n_psi = psi.size
-        t_all = np.concatenate([[0.0], (knots[:-1, None] + np.outer(h, nlp.tau)).ravel()])
-        force = np.concatenate([np.zeros((n_psi, 1)), w[lay.force].reshape(n_psi, -1)], axis=1)
-        defl = np.concatenate([np.zeros((n_psi, 1, 2)),
-                               w[lay.x_col[..., 0:2]].reshape(n_psi, -1, 2)], axis=1)
-        inside = np.minimum(t, T)
-        pred_f = limits.max_contact_force * np.stack(
-            [np.interp(inside, t_all, force[j]) for j in range(n_psi)])
-        pred_d = chamfer.misalignment * np.stack(
-            [np.stack([np.interp(inside, t_all, defl[j, :, i]) for i in range(2)], axis=1)
-             for j in range(n_psi)])
+    @staticmethod
+    def _seat(motion: Motion, chamfer: Chamfer, limits: Limits, sample_period: float
+              ) -> Motion:
+        a_max = limits.max_z_acceleration
+        return run_to_rest(motion, chamfer.insertion_depth, limits.max_z_velocity, a_max,
+                           effective_jerk(limits.max_z_jerk, a_max, sample_period))
+
+    def _assemble(self, motion: Motion,
+                  nlp_point: tuple[BuiltNLP, ProblemData, np.ndarray, np.ndarray] | None,
+                  rec: SolverRecord, robot: RobotParams, chamfer: Chamfer, limits: Limits,
+                  options: _Options, bound: LowerBound) -> Plan:
+        total = motion.duration
+        t = servo_samples(total, options.sample_period)
+        z, v, a = motion.evaluate(t)
+        ver = verify(robot, chamfer, limits, Profile(t, z, v, a),
+                     psi_count=options.verify_psi_count, tolerance=options.force_tolerance)
+        T = _crossing(motion, chamfer.end_depth) if chamfer.touches else 0.0
+        if nlp_point is None:
+            pred_psi, pred_f, pred_d = np.zeros(0), np.zeros((0, t.size)), np.zeros((0, t.size, 2))
+        else:
+            pred_psi, pred_f, pred_d = _predictions(*nlp_point, t, limits, chamfer)
         if not rec.success:
             status, msg = "not_converged", f"NLP did not converge: {rec.status}"
         elif ver.passed:
-            within = "within" if ver.peak <= ver.force_bound else \
-                f"within {ver.tolerance:.0%} of"
             status, msg = "optimal", (
-                f"minimum-time plan verified on {ver.psi_count} directions: peak "
-                f"{ver.peak:.2f} N is {within} the bound {ver.force_bound:.2f} N")
-        elif ver.reached_end:
-            status, msg = "unverified", (
-                f"verification failed: peak {ver.peak:.2f} N at ψ = "
-                f"{math.degrees(ver.worst_psi):.1f}° exceeds {limits.max_contact_force:.2f} N")
+                f"minimum-time plan verified ({chamfer.geometry} contact law, {ver.psi_count} "
+                f"directions refined to {math.degrees(VERIFY_REFINE_RESOLUTION):g}°): "
+                f"{ver.reason}")
         else:
-            status, msg = "unverified", "verification failed: the profile never reaches Δz_end"
-        return Plan(status=status, message=msg, duration=T, sample_period=sample_period,
-                    t=t, z=z, z_velocity=v, z_acceleration=a, predicted_psi=psi,
-                    predicted_force=pred_f, predicted_deflection=pred_d, verification=ver,
-                    solver=rec, lower_bound=bound, attempts=(), knots=knots, knot_states=states,
-                    knot_jerk=jerk)
+            status, msg = "unverified", f"verification failed: {ver.reason}"
+        return Plan(status=status, message=msg, duration=T, total_duration=total,
+                    stages=(("chamfer", 0.0, T), ("bore", T, total)),
+                    sample_period=options.sample_period, t=t, z=z, z_velocity=v,
+                    z_acceleration=a, predicted_psi=pred_psi, predicted_force=pred_f,
+                    predicted_deflection=pred_d, verification=ver, solver=rec,
+                    lower_bound=bound, attempts=(), motion=motion)
+
+
+@dataclass(frozen=True)
+class _Options:
+    sample_period: float
+    verify_psi_count: int
+    force_tolerance: float
+
+
+def _horizon_motion(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, chamfer: Chamfer
+                    ) -> Motion:
+    """The NLP's z(t) over its horizon, in SI units."""
+    lay = nlp.layout
+    ts, depth = data.time_scale, chamfer.misalignment * math.tan(chamfer.chamfer_angle)
+    knots = np.concatenate([[0.0], np.cumsum(w[lay.h] * ts)])
+    states = w[lay.z] * np.array([depth, depth / ts, depth / ts**2])
+    states[0] = 0.0
+    return Motion(knots, states, w[lay.jerk] * depth / ts**3)
+
+
+def _crossing(motion: Motion, depth: float) -> float:
+    """First time (s) the motion reaches ``depth`` (bisection on the exact cubic)."""
+    z = motion.states[:, 0]
+    k = int(np.flatnonzero(z >= depth)[0])
+    if k == 0:
+        return 0.0
+    lo, hi = float(motion.knots[k - 1]), float(motion.knots[k])
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if motion.evaluate(np.array([mid]))[0][0] < depth else (lo, mid)
+    return hi
+
+
+def _predictions(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, psi: np.ndarray,
+                 t: np.ndarray, limits: Limits, chamfer: Chamfer
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """NLP-predicted force (N) and deflection (m) per planning ψ at times t, linear between
+    collocation points and held after the horizon."""
+    lay = nlp.layout
+    h = w[lay.h] * data.time_scale
+    knots = np.concatenate([[0.0], np.cumsum(h)])
+    n_psi = psi.size
+    t_all = np.concatenate([[0.0], (knots[:-1, None] + np.outer(h, nlp.tau)).ravel()])
+    force = np.concatenate([np.zeros((n_psi, 1)), w[lay.force].reshape(n_psi, -1)], axis=1)
+    defl = np.concatenate([np.zeros((n_psi, 1, 2)),
+                           w[lay.x_col[..., 0:2]].reshape(n_psi, -1, 2)], axis=1)
+    inside = np.minimum(t, knots[-1])
+    pred_f = limits.max_contact_force * np.stack(
+        [np.interp(inside, t_all, force[j]) for j in range(n_psi)])
+    pred_d = chamfer.misalignment * np.stack(
+        [np.stack([np.interp(inside, t_all, defl[j, :, i]) for i in range(2)], axis=1)
+         for j in range(n_psi)])
+    return psi.copy(), pred_f, pred_d
 
 
 _DEFAULT_PLANNER = Planner()

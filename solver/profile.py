@@ -13,7 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solver.constants import MAX_STAGE_DURATION
+from solver.constants import (
+    MAX_PROFILE_ACCELERATION,
+    MAX_PROFILE_DEPTH,
+    MAX_PROFILE_SPEED,
+    MAX_STAGE_DURATION,
+    MIN_SAMPLE_SPACING,
+)
 from solver.errors import InvalidParameter
 
 _QUINTIC = np.array([  # rows: coefficients of s^0..s^5 for z0, v0 h, a0 h², z1, v1 h, a1 h²
@@ -76,6 +82,9 @@ class Profile:
 
     def __post_init__(self) -> None:
         t = check_time_grid(self.t)
+        if np.min(np.diff(t)) < MIN_SAMPLE_SPACING:
+            raise InvalidParameter(f"t must be spaced at least {MIN_SAMPLE_SPACING:g} s apart "
+                                   "(no servo runs faster)", field="t")
         if t[-1] > MAX_STAGE_DURATION:
             raise InvalidParameter(f"t must end within {MAX_STAGE_DURATION:g} s (the chamfer "
                                    "stage takes milliseconds to seconds)", field="t")
@@ -86,6 +95,12 @@ class Profile:
         a = None if self.a is None else _vector("z_acceleration", self.a, t.size)
         if a is not None and v is None:
             raise InvalidParameter("z_acceleration needs z_velocity", field="z_acceleration")
+        for name, arr, cap, unit in (("z", z, MAX_PROFILE_DEPTH, "m"),
+                                     ("z_velocity", v, MAX_PROFILE_SPEED, "m/s"),
+                                     ("z_acceleration", a, MAX_PROFILE_ACCELERATION, "m/s²")):
+            if arr is not None and np.max(np.abs(arr)) > cap:
+                raise InvalidParameter(f"{name} must stay within ±{cap:g} {unit} (an insertion "
+                                       "axis, not a unit slip)", field=name)
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "z", z)
         object.__setattr__(self, "v", v)

@@ -26,7 +26,7 @@ from solver.constants import (
     TIME_SCALE,
 )
 from solver.errors import InvalidParameter, NotConverged
-from solver.geometry import compat_depth, wrap_angle
+from solver.geometry import compat_depth_law, wrap_angle
 from solver.model import get_model, jit_options, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, RobotParams
 from solver.profile import check_time_grid
@@ -132,7 +132,9 @@ class LateralResponse:
         Discrepancy angle between force and deflection, wrapped to (−π, π] (Eq. 6). Where
         Δr = 0 (the start) it is the limit value: the direction of the initial acceleration.
     dz_compat : (n,) m or None
-        Insertion depth the deflection allows (Eq. 2-7), when a chamfer was given.
+        Insertion depth the deflection allows on the chamfer face, when a chamfer was given:
+        Eq. 2-7 with R(t) = R under ``geometry="paper"``, (e − |e·u − d|)·tan α under
+        ``"edge"`` (MODEL.md §2a).
     """
 
     t: np.ndarray
@@ -202,8 +204,8 @@ def _assemble(robot: RobotParams, t: np.ndarray, force: np.ndarray, x: np.ndarra
                 phi[undefined] = phi[np.flatnonzero(~undefined)[0]]
         dz = None
         if chamfer is not None:
-            dz = compat_depth(defl[j, :, 0], defl[j, :, 1], psi, chamfer.chamfer_angle,
-                              chamfer.radius)
+            dz = compat_depth_law(defl[j, :, 0], defl[j, :, 1], psi, chamfer.chamfer_angle,
+                                  chamfer.radius, chamfer.misalignment, chamfer.geometry)
         out.append(LateralResponse(
             t=t, force=force[j], psi=psi, dq=x[j, :, 0:3], dqd=x[j, :, 3:6], tau=tau[j],
             dx=defl[j, :, 0], dy=defl[j, :, 1], vx=rate[j, :, 0], vy=rate[j, :, 1], dr=dr,

@@ -1,14 +1,27 @@
-"""Independent verification of an insertion profile (MODEL.md §3).
+"""Independent verification of an insertion profile over the whole motion (MODEL.md §2a, §3).
 
-A plan is simulated, not trusted: for many contact directions ψ over all of [0, 2π) (not the
-planning grid), the full nonlinear arm (Eq. 8, M(θ), V(θ, θ̇), exact kinematics) is driven by
-the non-smooth compliant contact
+A plan is simulated, not trusted. For directions ψ over all of [0, 2π) (a uniform grid, then
+every local maximum refined to VERIFY_REFINE_RESOLUTION), the full nonlinear arm (Eq. 8, M(θ),
+V(θ, θ̇), exact kinematics) is driven by the non-smooth compliant contact of the chosen law:
 
-    δ = z(t) − Δz_compat(d, ψ),   N = cos α · max(0, k_c δ + c_c δ̇)  if δ > 0, else 0,
+    p = min(p_cone, p_wall)                      (the chamfer-and-bore wedge, solver.geometry)
+    N = max(0, k_c p + c_c ṗ)  if p > 0, else 0  (normal force; the bound applies to it)
+    F = N (sin α − μ cos α) n  on the cone,  N n  on the wall (its friction acts along z)
 
-and the lateral force N (sin α − μ cos α) along ψ (Eq. 1), with an adaptive integrator (CasADi
-cvodes, BDF, error-controlled; the kinks of the contact law are handled by step rejection).
-The peak N over the chamfer stage, [0, T] with z(T) = Δz_end, is compared with the bound.
+with an adaptive integrator (CasADi cvodes, BDF, error-controlled; kinks are handled by step
+rejection). The profile is the cell's: the quintic (cubic, linear) Hermite through its samples,
+held at its last sample afterwards (the axis stops).
+
+The motion is simulated in two windows:
+
+1. from first contact until z is past the corner for good (Chamfer.corner_depth): chamfer face,
+   corner and any wall contact on the way, with the profile's z(t);
+2. one slowest lateral period more in the bore, where (while the bound holds) only the wall
+   touches and z no longer matters; then the energy certificate of :mod:`solver.certificate`
+   bounds the wall force for all later time.
+
+A profile passes only if it reaches the seated depth, every number is finite, the simulated peak
+is within the bound (times 1 + tolerance, default 0) and so is the certificate's bound.
 
 Nothing here is shared with the NLP except the model equations: no collocation, no smoothing,
 no linearisation, no symmetry.
@@ -23,51 +36,83 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from solver.certificate import force_after
 from solver.constants import (
     ANGLE_SCALE,
     TIME_SCALE,
     VERIFY_ATOL,
-    VERIFY_FORCE_TOLERANCE,
+    VERIFY_BORE_POINTS,
     VERIFY_MAX_STEPS,
     VERIFY_OUTPUT_POINTS,
     VERIFY_PSI_COUNT,
+    VERIFY_REFINE_BATCH,
+    VERIFY_REFINE_FIRST_SPACING,
+    VERIFY_REFINE_POINTS,
+    VERIFY_REFINE_RESOLUTION,
+    VERIFY_REFINE_SHARE,
     VERIFY_RTOL,
+    VERIFY_SETTLE_PERIODS,
 )
 from solver.errors import InvalidParameter, NotConverged
-from solver.geometry import compat_depth
-from solver.model import get_model, jit_options, linearize
+from solver.geometry import offset, penetration
+from solver.model import Linearization, get_model, jit_options, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, Limits, RobotParams
 from solver.profile import POLY_ORDER, Profile
 
-_CHAMFER_PARAMS = 5  # α, μ, R, k_c, c_c
+_CHAMFER_PARAMS = 8  # α, μ, R, k_c, c_c, e, c, edge (1) or paper (0)
 _NO_KNOT = 1e12  # start time (TIME_SCALE units) of padding pieces: never reached
+_DENSE_PER_PIECE = 32  # samples per profile piece to find where z stays past the corner
+MAX_FORCE_TOLERANCE = 0.05  # largest accepted options.force_tolerance
+
+
+def chamfer_vector(chamfer: Chamfer) -> np.ndarray:
+    """The contact parameters of the verifier's integrators, shape (8,)."""
+    return np.array([chamfer.chamfer_angle, chamfer.friction, chamfer.radius,
+                     chamfer.contact_stiffness, chamfer.contact_damping, chamfer.misalignment,
+                     chamfer.clearance, 1.0 if chamfer.geometry == "edge" else 0.0])
 
 
 def contact_force_expr(d: ca.SX, d_rate: ca.SX, z: ca.SX, z_rate: ca.SX, psi: ca.SX,
-                       chamfer: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """Exact non-smooth normal contact force N (N) and lateral force F in {H0} (N).
+                       chamfer: ca.SX, *, wall_only: bool = False
+                       ) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """Exact non-smooth normal force N (N), lateral force F in {H0} (N), wall penetration (m).
 
     Parameters
     ----------
     d, d_rate : SX (2,)
         Hand deflection (m) and rate (m/s) in {H0}.
     z, z_rate : SX
-        Insertion depth (m) and rate (m/s).
+        Insertion depth (m) and rate (m/s); unused with ``wall_only``.
     psi : SX
-        Contact direction (rad).
-    chamfer : SX (5,)
-        (α, μ, R, k_c, c_c).
+        Direction of the initial misalignment (rad).
+    chamfer : SX (8,)
+        :func:`chamfer_vector`.
+    wall_only : bool
+        Only the bore wall (z is past the corner). Where the bound holds this is the exact law;
+        elsewhere it over-states the force (the wedge's force is the smaller of the two).
     """
-    alpha, mu, radius, k_c, c_c = (chamfer[i] for i in range(_CHAMFER_PARAMS))
+    alpha, mu, radius, k_c, c_c, e, c, edge = (chamfer[i] for i in range(_CHAMFER_PARAMS))
     dsym = ca.SX.sym("d", 2)
-    zc_of_d = compat_depth(dsym[0], dsym[1], psi, alpha, radius)
-    zc = ca.substitute(zc_of_d, dsym, d)
-    zc_rate = ca.substitute(ca.jtimes(zc_of_d, dsym, d_rate), dsym, d)
-    delta = z - zc
-    raw = ca.cos(alpha) * (k_c * delta + c_c * (z_rate - zc_rate))
-    normal = ca.if_else(delta > 0, ca.fmax(raw, 0), 0)
-    lateral = normal * (ca.sin(alpha) - mu * ca.cos(alpha))
-    return normal, lateral * ca.vertcat(ca.cos(psi), ca.sin(psi))
+    laws = []
+    for name in ("edge", "paper"):
+        rho_of_d, nx, ny = offset(dsym[0], dsym[1], psi, e, radius, name)
+        rate = ca.jtimes(rho_of_d, dsym, d_rate)
+        if name == "edge":  # |o| has no derivative at o = 0; there the force is zero anyway
+            rate = ca.if_else(rho_of_d > 0, rate, 0)
+        laws.append([ca.substitute(v, dsym, d) for v in (rho_of_d, rate, nx, ny)])
+    rho, rho_rate, nx, ny = (ca.if_else(edge > 0.5, a, b) for a, b in zip(*laws, strict=True))
+    p_cone, p_wall = penetration(rho, z, alpha, e, c)
+    if wall_only:
+        on_cone = ca.SX(0)
+        p, p_rate = p_wall, rho_rate
+    else:
+        on_cone = p_cone < p_wall
+        cone_rate = (rho_rate + z_rate * ca.cos(alpha) / ca.sin(alpha)) * ca.sin(alpha)
+        p = ca.if_else(on_cone, p_cone, p_wall)
+        p_rate = ca.if_else(on_cone, cone_rate, rho_rate)
+    normal = ca.if_else(p > 0, ca.fmax(k_c * p + c_c * p_rate, 0), 0)
+    factor = ca.if_else(on_cone, ca.sin(alpha) - mu * ca.cos(alpha), 1)
+    return normal, normal * factor * ca.vertcat(nx, ny), p_wall
 
 
 def _pieces(n_pieces: int) -> int:
@@ -75,25 +120,8 @@ def _pieces(n_pieces: int) -> int:
     return max(8, 1 << (n_pieces - 1).bit_length())
 
 
-@functools.cache
-def _verifier(n_pieces: int, n_psi: int) -> ca.Function:
-    """Integrator over the chamfer stage for a profile of ``n_pieces`` pieces, mapped over ψ.
-
-    The active piece is selected inside the right-hand side, so one cvodes call covers the
-    whole stage; the polynomial pieces join with continuous z and ż, which error control
-    handles without restarts.
-    """
-    model = get_model()
-    x = ca.SX.sym("x", 6)
-    s = ca.SX.sym("s")  # normalised time over the horizon
-    p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
-    ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
-    psi = ca.SX.sym("psi")
-    horizon = ca.SX.sym("horizon")  # TIME_SCALE units
-    knots = ca.SX.sym("knots", n_pieces)  # piece start times, TIME_SCALE units
-    coef = ca.SX.sym("coef", POLY_ORDER, n_pieces)  # per piece, local time in TIME_SCALE units
-
-    t = s * horizon
+def _profile_at(t: ca.SX, knots: ca.SX, coef: ca.SX, n_pieces: int) -> tuple[ca.SX, ca.SX]:
+    """z (m) and ż (m per TIME_SCALE) of the piecewise profile at t (TIME_SCALE units)."""
     z = ca.SX(0)
     z_rate = ca.SX(0)
     for k in range(n_pieces):  # one-hot selection of the active piece
@@ -102,15 +130,40 @@ def _verifier(n_pieces: int, n_psi: int) -> ca.Function:
         tau = t - knots[k]
         z += w * sum(coef[i, k] * tau**i for i in range(POLY_ORDER))
         z_rate += w * sum(i * coef[i, k] * tau ** (i - 1) for i in range(1, POLY_ORDER))
-    z_rate = z_rate / TIME_SCALE  # m per TIME_SCALE -> m/s
+    return z, z_rate
 
+
+@functools.cache
+def _integrator(n_pieces: int, n_psi: int) -> ca.Function:
+    """cvodes over one window, mapped over ψ.
+
+    ``n_pieces`` > 0: the chamfer window, the profile's pieces selected inside the right-hand
+    side (one call covers the window; the pieces join with continuous z and ż). ``n_pieces``
+    = 0: the bore window, wall only, z irrelevant. Parameters: robot (23), contact (8), ψ,
+    start and length of the window (TIME_SCALE units), then knots and coefficients.
+    """
+    model = get_model()
+    x = ca.SX.sym("x", 6)
+    s = ca.SX.sym("s")  # normalised time over the window
+    p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
+    ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
+    psi, start, length = ca.SX.sym("psi"), ca.SX.sym("start"), ca.SX.sym("length")
+    knots = ca.SX.sym("knots", n_pieces)  # piece start times, TIME_SCALE units
+    coef = ca.SX.sym("coef", POLY_ORDER, n_pieces)  # local time in TIME_SCALE units
     dq, dqd = x[0:3] * ANGLE_SCALE, x[3:6] * (ANGLE_SCALE / TIME_SCALE)
     d = model.deflection(dq, p)
     d_rate = model.deflection_rate(dq, dqd, p)
-    _, lateral = contact_force_expr(d, d_rate, z, z_rate, psi, ch)
-    ode = horizon * model.ode_scaled(x, lateral, p)
-    par = ca.vertcat(p, ch, psi, horizon, knots, ca.vec(coef))
-    grid = np.linspace(0.0, 1.0, VERIFY_OUTPUT_POINTS)[1:]
+    if n_pieces:
+        z, z_rate = _profile_at(start + s * length, knots, coef, n_pieces)
+        _, lateral, _ = contact_force_expr(d, d_rate, z, z_rate / TIME_SCALE, psi, ch)
+        points = VERIFY_OUTPUT_POINTS
+    else:
+        _, lateral, _ = contact_force_expr(d, d_rate, ca.SX(0), ca.SX(0), psi, ch,
+                                           wall_only=True)
+        points = VERIFY_BORE_POINTS
+    ode = length * model.ode_scaled(x, lateral, p)
+    par = ca.vertcat(p, ch, psi, start, length, knots, ca.vec(coef))
+    grid = np.linspace(0.0, 1.0, points)[1:]
     integ = ca.integrator(
         f"verify_{n_pieces}", "cvodes", {"x": x, "t": s, "p": par, "ode": ode}, 0.0, grid,
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
@@ -120,46 +173,82 @@ def _verifier(n_pieces: int, n_psi: int) -> ca.Function:
 
 
 @functools.cache
-def _force_evaluator(n_points: int) -> ca.Function:
-    """N at ``n_points`` states, from z(t), ż(t) evaluated outside (no piece selection)."""
+def _evaluator(n_points: int, wall_only: bool) -> ca.Function:
+    """N and the bore energy at ``n_points`` states, from z, ż evaluated outside."""
     model = get_model()
     x = ca.SX.sym("x", 6)
     p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
     ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
     psi, z, z_rate = ca.SX.sym("psi"), ca.SX.sym("z"), ca.SX.sym("z_rate")
     dq, dqd = x[0:3] * ANGLE_SCALE, x[3:6] * (ANGLE_SCALE / TIME_SCALE)
-    normal, _ = contact_force_expr(model.deflection(dq, p), model.deflection_rate(dq, dqd, p),
-                                   z, z_rate, psi, ch)
-    f = ca.Function("verify_force", [x, p, ch, psi, z, z_rate], [normal])
+    normal, _, p_wall = contact_force_expr(
+        model.deflection(dq, p), model.deflection_rate(dq, dqd, p), z, z_rate, psi, ch,
+        wall_only=wall_only)
+    energy = model.energy(dq, dqd, ca.SX.zeros(2), p) + \
+        0.5 * ch[3] * ca.fmax(p_wall, 0) ** 2
+    f = ca.Function("verify_force", [x, p, ch, psi, z, z_rate], [normal, energy],
+                    jit_options())
     return f.map(n_points)
+
+
+def _peak(force: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row peak of sampled forces (n, m), refined by a parabola through its neighbours.
+
+    The parabola's vertex is never below the sampled maximum: the bound is checked against a
+    value at least as large as what the samples show.
+    """
+    k = np.argmax(force, axis=1)
+    rows = np.arange(force.shape[0])
+    peak = force[rows, k].copy()
+    inner = (k > 0) & (k < force.shape[1] - 1)
+    r, kk = rows[inner], k[inner]
+    lo, mid, hi = force[r, kk - 1], force[r, kk], force[r, kk + 1]
+    curv = lo - 2 * mid + hi
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vertex = np.where(curv < 0, mid - (hi - lo) ** 2 / (8 * curv), mid)
+    peak[inner] = np.maximum(mid, vertex)
+    return peak, t[k]
 
 
 @dataclass(frozen=True)
 class Verification:
-    """Outcome of simulating a profile on a fine ψ grid with the non-smooth contact law.
+    """Outcome of simulating a profile over all ψ with the non-smooth contact law (SI units).
 
     Attributes
     ----------
     psi : (n,) rad
-        Directions simulated, uniform over [0, 2π).
+        The uniform grid simulated over [0, 2π).
     peak_contact_force : (n,) N
-        Largest normal contact force for each ψ over the chamfer stage.
+        Largest normal contact force per grid ψ over the simulated motion.
     peak_time : (n,) s
         When it occurred.
     peak : N
-        Largest over all ψ.
+        Largest over all of ψ: the grid, and every grid maximum refined to
+        VERIFY_REFINE_RESOLUTION.
     worst_psi : rad
         Where it occurred.
     force_bound : N
         N_max.
     tolerance : 1
-        Relative tolerance of the pass test (peak <= N_max·(1 + tolerance)).
+        The pass test is peak <= N_max·(1 + tolerance) (default 0: the bound is a bound).
     horizon : s
-        End of the simulated chamfer stage: first time z reaches Δz_end (or the profile's end).
+        End of the simulated motion.
     reached_end : bool
-        Whether the profile reaches Δz_end at all.
+        Whether the profile reaches Δz_end (the end of the chamfer face).
+    reached_depth : bool
+        Whether it reaches the seated depth and stays past the corner.
+    chamfer_time : s
+        First time z reaches Δz_end (the profile's end if never).
+    bore_bound : N
+        Bound on the wall force for all time after the simulated motion, over all ψ (energy
+        certificate; inf where the peg never gets into the bore).
+    geometry : str
+        The contact law simulated.
     passed : bool
-        reached_end and peak within the bound.
+    reason : str
+        A sentence on the verdict.
+    refined_psi, refined_peak : (m,) rad, N
+        Every direction simulated beyond the grid and its peak.
     """
 
     psi: np.ndarray
@@ -171,23 +260,226 @@ class Verification:
     tolerance: float
     horizon: float
     reached_end: bool
+    reached_depth: bool
+    chamfer_time: float
+    bore_bound: float
+    geometry: str
     passed: bool
+    reason: str
+    refined_psi: np.ndarray
+    refined_peak: np.ndarray
 
     @property
     def psi_count(self) -> int:
-        """Number of directions simulated."""
+        """Number of grid directions simulated."""
         return int(self.psi.size)
+
+    @property
+    def limit(self) -> float:
+        """The largest force that passes, N_max·(1 + tolerance), N."""
+        return self.force_bound * (1 + self.tolerance)
+
+
+@dataclass(frozen=True)
+class _Windows:
+    """Where the simulated motion is split (s) and the profile as integrator parameters."""
+
+    bore_start: float  # z is past the corner for good from here (= chamfer_end if never)
+    settle: float  # length of the bore window
+    in_bore: bool
+    knots: np.ndarray  # TIME_SCALE units, padded
+    coef: np.ndarray  # (POLY_ORDER, n_pieces), padded
+
+
+def _windows(profile: Profile, corner: float, settle: float) -> _Windows:
+    coef_si = profile.coefficients()
+    n = profile.t.size - 1
+    dense = np.concatenate([np.linspace(profile.t[k], profile.t[k + 1], _DENSE_PER_PIECE,
+                                        endpoint=False) for k in range(n)] + [profile.t[-1:]])
+    z_dense = profile.evaluate(dense)[0]
+    short = np.flatnonzero(z_dense < corner)
+    in_bore = short.size == 0 or short[-1] < dense.size - 1
+    if short.size == 0:
+        bore_start = 0.0
+    elif in_bore:
+        # z stays past the corner from the sample after the last one short of it: find the
+        # crossing in between by bisection on the interpolant
+        lo, hi = float(dense[short[-1]]), float(dense[short[-1] + 1])
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if profile.evaluate(np.array([mid]))[0][0] < corner else (lo, mid)
+        bore_start = hi
+    else:
+        bore_start = profile.duration + settle  # stuck: the first window runs to the end
+    used = min(n, int(np.searchsorted(profile.t, bore_start, side="right")))
+    n_pieces = _pieces(used + 1)
+    knots = np.full(n_pieces, _NO_KNOT)
+    coef = np.zeros((POLY_ORDER, n_pieces))
+    knots[:used] = profile.t[:used] / TIME_SCALE
+    coef[:, :used] = (coef_si[:used] * TIME_SCALE ** np.arange(POLY_ORDER)).T
+    if used == n:  # held at the last sample afterwards (the axis stops)
+        knots[used] = profile.t[-1] / TIME_SCALE
+        coef[0, used] = profile.z[-1]
+    return _Windows(bore_start, settle, bool(in_bore), knots, coef)
+
+
+def _simulate(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
+              win: _Windows, psis: np.ndarray, batch: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Peak force, its time and the bore bound for each ψ (simulated ``batch`` at a time)."""
+    n = psis.size
+    padded = np.concatenate([psis, np.full((-n) % batch, psis[0] if n else 0.0)])
+    peaks, times, bounds = [], [], []
+    ch = chamfer_vector(chamfer)
+    p = robot.vector()
+    for i in range(0, padded.size, batch):
+        chunk = padded[i:i + batch]
+        pk, tk, bk = _simulate_batch(p, ch, chamfer, lin, profile, win, chunk)
+        peaks.append(pk)
+        times.append(tk)
+        bounds.append(bk)
+    return (np.concatenate(peaks)[:n], np.concatenate(times)[:n], np.concatenate(bounds)[:n])
+
+
+def _run(integ: ca.Function, x0: np.ndarray, par: np.ndarray) -> np.ndarray:
+    try:
+        return np.array(integ(x0=x0, p=par)["xf"])
+    except RuntimeError as exc:
+        raise NotConverged(f"verification integrator failed: {exc}",
+                           status="integrator_failed") from exc
+
+
+@dataclass(frozen=True)
+class History:
+    """Simulated contact of one batch of directions over the verified motion (SI units).
+
+    Attributes
+    ----------
+    t : (n,) s
+    normal : (m, n) N
+        Normal contact force per ψ.
+    deflection : (m, n, 2) m
+        Exact hand deflection (Δx, Δy) in {H0} per ψ.
+    """
+
+    t: np.ndarray
+    normal: np.ndarray
+    deflection: np.ndarray
+
+
+def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linearization,
+                    profile: Profile, win: _Windows, psis: np.ndarray,
+                    histories: list[History] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    m = psis.size
+    n_pieces = win.knots.size
+    first = win.bore_start
+    common = [np.repeat(p[:, None], m, axis=1), np.repeat(ch[:, None], m, axis=1), psis[None, :]]
+    par = np.vstack([*common, np.zeros((1, m)), np.full((1, m), first / TIME_SCALE),
+                     np.repeat(win.knots[:, None], m, axis=1),
+                     np.repeat(win.coef.reshape(-1, order="F")[:, None], m, axis=1)])
+    n1 = VERIFY_OUTPUT_POINTS - 1
+    t1 = np.linspace(0.0, first, VERIFY_OUTPUT_POINTS)[1:]
+    if first > 0:
+        x1 = _run(_integrator(n_pieces, m), np.zeros((6, m)), par)  # (6, m·n1)
+        z, z_rate, _ = profile.evaluate(np.minimum(t1, profile.duration))
+        held = t1 > profile.duration
+        z_rate = np.where(held, 0.0, z_rate)
+        z = np.where(held, profile.z[-1], z)
+        f1, _ = (np.array(v).reshape(m, n1) for v in _evaluator(m * n1, False)(
+            x1, p, ch, np.repeat(psis, n1), np.tile(z, m), np.tile(z_rate, m)))
+        x_end = x1.reshape(6, m, n1)[:, :, -1]
+    else:
+        f1 = np.zeros((m, n1))
+        x_end = np.zeros((6, m))
+    peak, when = _peak(f1, t1)
+    bound = np.full(m, np.inf)
+    if win.in_bore:
+        n2 = VERIFY_BORE_POINTS - 1
+        par2 = np.vstack([*common, np.full((1, m), first / TIME_SCALE),
+                          np.full((1, m), win.settle / TIME_SCALE)])
+        x2 = _run(_integrator(0, m), x_end, par2)
+        f2, energy = (np.array(v).reshape(m, n2) for v in _evaluator(m * n2, True)(
+            x2, p, ch, np.repeat(psis, n2), 0.0, 0.0))
+        t2 = first + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]
+        peak2, when2 = _peak(f2, t2)
+        later = peak2 > peak
+        peak, when = np.where(later, peak2, peak), np.where(later, when2, when)
+        bound = force_after(lin, chamfer, psis, energy[:, -1])
+    if histories is not None:
+        model = get_model()
+        states = [x1.reshape(6, m, n1)] if first > 0 else []
+        times = [t1] if first > 0 else []
+        forces = [f1] if first > 0 else []
+        if win.in_bore:
+            states.append(x2.reshape(6, m, n2))
+            times.append(t2)
+            forces.append(f2)
+        x_all = np.concatenate(states, axis=2)
+        dq = x_all[0:3].reshape(3, -1) * ANGLE_SCALE
+        defl = np.array(model.deflection.map(dq.shape[1])(dq, p)).reshape(2, m, -1)
+        histories.append(History(np.concatenate(times), np.concatenate(forces, axis=1),
+                                 np.moveaxis(defl, 0, -1)))
+    bad = ~np.isfinite(peak)
+    peak[bad] = np.inf  # NaN counts as the worst, never as zero
+    return peak, when, bound
+
+
+def force_histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
+                    psi: np.ndarray, *, tolerance: float = 0.0) -> History:
+    """The verifier's simulated normal force and deflection for given directions ψ (rad).
+
+    Same windows and contact law as :func:`verify` (for plots and cross-checks).
+    """
+    psi = np.atleast_1d(np.asarray(psi, dtype=float))
+    lin = linearize(robot)
+    settle = VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
+    win = _windows(profile, chamfer.corner_depth(limits.max_contact_force * (1 + tolerance)),
+                   settle)
+    out: list[History] = []
+    _simulate_batch(robot.vector(), chamfer_vector(chamfer), chamfer, lin, profile, win, psi,
+                    out)
+    return out[0]
+
+
+def peak_forces(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
+                psi: np.ndarray, *, tolerance: float = 0.0, batch: int = VERIFY_REFINE_BATCH
+                ) -> np.ndarray:
+    """The verifier's peak normal force (N) for each direction ψ (rad), no refinement."""
+    psi = np.atleast_1d(np.asarray(psi, dtype=float))
+    lin = linearize(robot)
+    settle = VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
+    win = _windows(profile, chamfer.corner_depth(limits.max_contact_force * (1 + tolerance)),
+                   settle)
+    return _simulate(robot, chamfer, lin, profile, win, psi, batch)[0]
+
+
+def _local_maxima(values: np.ndarray) -> np.ndarray:
+    """Indices of the circular grid's local maxima (plateaus count once)."""
+    left, right = np.roll(values, 1), np.roll(values, -1)
+    return np.flatnonzero((values >= left) & (values > right))
 
 
 def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile, *,
-           psi_count: int = VERIFY_PSI_COUNT,
-           tolerance: float = VERIFY_FORCE_TOLERANCE) -> Verification:
-    """Simulate ``profile`` on ``psi_count`` directions over [0, 2π) and check the force bound.
+           psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0) -> Verification:
+    """Simulate ``profile`` over all ψ ∈ [0, 2π) through the whole motion; check the bound.
+
+    Parameters
+    ----------
+    robot, chamfer, limits
+        The arm, the part (its ``geometry`` selects the contact law) and the bound N_max.
+    profile : Profile
+        z(t) from first contact, as the cell runs it.
+    psi_count : int
+        Uniform directions over [0, 2π) before the maxima are refined.
+    tolerance : float
+        Relative excess over N_max that still passes, in [0, MAX_FORCE_TOLERANCE].
 
     Raises
     ------
     InvalidParameter
-        psi_count < 1, or an invalid robot configuration.
+        psi_count < 1, a tolerance out of range, a seated depth inside the corner, or an invalid
+        robot configuration.
     SelfLockingChamfer
         tan α <= μ.
     NotConverged
@@ -195,53 +487,99 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     """
     if psi_count < 1:
         raise InvalidParameter("verify_psi_count must be >= 1", field="verify_psi_count")
-    linearize(robot)
+    if not (math.isfinite(tolerance) and 0.0 <= tolerance <= MAX_FORCE_TOLERANCE):
+        raise InvalidParameter(f"force_tolerance must be in [0, {MAX_FORCE_TOLERANCE}]",
+                               field="force_tolerance")
+    lin = linearize(robot)
     _ = chamfer.lateral_factor  # raises on a self-locking chamfer
+    bound = limits.max_contact_force
+    limit = bound * (1 + tolerance)
+    corner = chamfer.corner_depth(limit)
+    if chamfer.insertion_depth <= corner:
+        raise InvalidParameter(f"insertion_depth must be deeper than the chamfer's corner, "
+                               f"{corner:.4g} m", field="insertion_depth")
+    settle = VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
+    win = _windows(profile, corner, settle)
     t_end = profile.crossing_time(chamfer.end_depth)
-    reached = t_end is not None
-    horizon = float(t_end if t_end is not None else profile.duration)
-    if horizon <= 0:
-        raise InvalidParameter("profile must take time to reach the chamfer's end depth",
-                               field="z")
-    n_real = int(np.searchsorted(profile.t, horizon, side="left"))
-    n_real = max(1, min(n_real, profile.t.size - 1))
-    n_pieces = _pieces(n_real)
-    knots = np.full(n_pieces, _NO_KNOT)
-    knots[:n_real] = profile.t[:n_real] / TIME_SCALE
-    coef = np.zeros((POLY_ORDER, n_pieces))
-    coef[:, :n_real] = (profile.coefficients()[:n_real] * TIME_SCALE ** np.arange(POLY_ORDER)).T
+    reached_end = t_end is not None
+    reached_depth = win.in_bore and profile.z[-1] >= chamfer.insertion_depth * (1 - 1e-9)
 
     psis = np.linspace(0.0, 2 * math.pi, psi_count, endpoint=False)
-    ch = [chamfer.chamfer_angle, chamfer.friction, chamfer.radius,
-          chamfer.contact_stiffness, chamfer.contact_damping]
-    par = np.vstack([
-        np.repeat(robot.vector()[:, None], psi_count, axis=1),
-        np.repeat(np.array(ch)[:, None], psi_count, axis=1),
-        psis[None, :],
-        np.full((1, psi_count), horizon / TIME_SCALE),
-        np.repeat(knots[:, None], psi_count, axis=1),
-        np.repeat(coef.reshape(-1, order="F")[:, None], psi_count, axis=1),
-    ])
-    integ = _verifier(n_pieces, psi_count)
-    try:
-        xf = np.array(integ(x0=np.zeros((6, psi_count)), p=par)["xf"])
-    except RuntimeError as exc:
-        raise NotConverged(f"verification integrator failed: {exc}",
-                           status="integrator_failed") from exc
-    n_out = VERIFY_OUTPUT_POINTS - 1
-    s_grid = np.linspace(0.0, 1.0, VERIFY_OUTPUT_POINTS)[1:]
-    z, z_rate, _ = profile.evaluate(s_grid * horizon)
-    normal = np.array(_force_evaluator(psi_count * n_out)(
-        xf, robot.vector(), ch, np.repeat(psis, n_out), np.tile(z, psi_count),
-        np.tile(z_rate, psi_count))).reshape(psi_count, n_out)
-    k_peak = np.argmax(normal, axis=1)
-    peaks = normal[np.arange(psi_count), k_peak]
-    worst = int(np.argmax(peaks))
-    peak = float(peaks[worst])
-    bound = limits.max_contact_force
+    peaks, times, bores = _simulate(robot, chamfer, lin, profile, win, psis, psi_count)
+    refined_psi, refined_peak, refined_bore = _refine(robot, chamfer, lin, profile, win, psis,
+                                                      peaks)
+    all_psi = np.concatenate([psis, refined_psi])
+    all_peak = np.concatenate([peaks, refined_peak])
+    worst = int(np.argmax(all_peak))
+    peak = float(all_peak[worst])
+    bore_bound = float(np.max(np.concatenate([bores, refined_bore])))
+    if not np.all(np.isfinite(all_peak)):
+        passed, reason = False, "the simulation produced non-finite forces"
+    elif not reached_depth:
+        passed, reason = False, (
+            "the profile stops in the chamfer" if not win.in_bore else
+            f"the profile does not reach the seated depth {chamfer.insertion_depth:.4g} m")
+    elif peak > limit:
+        passed, reason = False, (f"peak {peak:.2f} N at ψ = {math.degrees(all_psi[worst]):.1f}° "
+                                 f"exceeds {limit:.2f} N")
+    elif bore_bound > limit:
+        passed, reason = False, (
+            f"after the simulated motion the arm may still ring against the bore wall: the "
+            f"energy bound is {bore_bound:.2f} N > {limit:.2f} N")
+    else:
+        passed, reason = True, (
+            f"peak {peak:.2f} N at ψ = {math.degrees(all_psi[worst]):.1f}° within {limit:.2f} N; "
+            f"after {win.bore_start + settle:.4g} s the wall force is proven below "
+            f"{bore_bound:.2f} N for all time")
     return Verification(
-        psi=psis, peak_contact_force=peaks, peak_time=s_grid[k_peak] * horizon,
-        peak=peak, worst_psi=float(psis[worst]), force_bound=bound, tolerance=tolerance,
-        horizon=horizon, reached_end=reached,
-        passed=bool(reached and peak <= bound * (1 + tolerance)),
+        psi=psis, peak_contact_force=peaks, peak_time=times, peak=peak,
+        worst_psi=float(all_psi[worst]), force_bound=bound, tolerance=tolerance,
+        horizon=win.bore_start + (settle if win.in_bore else 0.0), reached_end=reached_end,
+        reached_depth=bool(reached_depth),
+        chamfer_time=float(t_end if t_end is not None else profile.duration),
+        bore_bound=bore_bound, geometry=chamfer.geometry, passed=passed, reason=reason,
+        refined_psi=refined_psi, refined_peak=refined_peak,
     )
+
+
+def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
+            win: _Windows, psis: np.ndarray, peaks: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Locate each significant grid maximum of the peak force over ψ to the resolution.
+
+    Each round simulates VERIFY_REFINE_POINTS directions spread over the bracket around every
+    maximum's best direction so far, then shrinks the bracket to the spacing of those points.
+    """
+    out_psi: list[np.ndarray] = []
+    out_peak: list[np.ndarray] = []
+    out_bore: list[np.ndarray] = []
+    if psis.size < 3 or not np.all(np.isfinite(peaks)) or np.max(peaks) <= 0:
+        empty = np.zeros(0)
+        return empty, empty, empty
+    maxima = [k for k in _local_maxima(peaks) if peaks[k] >= VERIFY_REFINE_SHARE * peaks.max()]
+    best_psi = psis[maxima].astype(float)
+    best_val = peaks[maxima].astype(float)
+    half = 2 * math.pi / psis.size  # bracket half-width: one grid spacing each side
+    # first round: VERIFY_REFINE_FIRST_SPACING across the whole bracket (the peak over ψ can
+    # have several humps between grid points); then VERIFY_REFINE_POINTS per round
+    count = max(VERIFY_REFINE_POINTS, math.ceil(2 * half / VERIFY_REFINE_FIRST_SPACING))
+    while half > VERIFY_REFINE_RESOLUTION:
+        offsets = np.linspace(-half, half, count + 2)[1:-1]
+        trial = np.mod((best_psi[:, None] + offsets[None, :]).ravel(), 2 * math.pi)
+        pk, _, bd = _simulate(robot, chamfer, lin, profile, win, trial, VERIFY_REFINE_BATCH)
+        out_psi.append(trial)
+        out_peak.append(pk)
+        out_bore.append(bd)
+        pk = pk.reshape(len(maxima), -1)
+        j = np.argmax(pk, axis=1)
+        better = pk[np.arange(len(maxima)), j] > best_val
+        best_psi = np.where(better, trial.reshape(len(maxima), -1)[np.arange(len(maxima)), j],
+                            best_psi)
+        best_val = np.maximum(best_val, pk[np.arange(len(maxima)), j])
+        half = offsets[1] - offsets[0]
+        count = VERIFY_REFINE_POINTS
+    return np.concatenate(out_psi), np.concatenate(out_peak), np.concatenate(out_bore)
+
+
+__all__ = ["MAX_FORCE_TOLERANCE", "History", "Verification", "chamfer_vector",
+           "contact_force_expr", "force_histories", "peak_forces", "verify"]

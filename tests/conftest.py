@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from solver.constants import DEFAULT_FORCE_BOUND
-from solver.params import Chamfer, RobotParams, ibm7545
+from solver.params import Chamfer, RobotParams, ibm7545, paper_chamfer
 from solver.response import LateralResponse, step_responses
 
 
@@ -21,6 +21,12 @@ def chamfer() -> Chamfer:
 
 
 @pytest.fixture(scope="session")
-def study(robot: RobotParams, chamfer: Chamfer) -> list[LateralResponse]:
+def paper_part() -> Chamfer:
+    """The paper's own contact law and no clearance (its synthesis stops at Δz_end)."""
+    return paper_chamfer()
+
+
+@pytest.fixture(scope="session")
+def study(robot: RobotParams, paper_part: Chamfer) -> list[LateralResponse]:
     psis = np.radians(np.arange(0.0, 360.0, 2.5))
-    return step_responses(robot, DEFAULT_FORCE_BOUND, psis, chamfer=chamfer, samples=1501)
+    return step_responses(robot, DEFAULT_FORCE_BOUND, psis, chamfer=paper_part, samples=1501)

@@ -1,0 +1,151 @@
+"""The z axis on its own: piecewise-constant-jerk motions, S-curves, the run to the seated depth.
+
+A :class:`Motion` is what the planner and the baselines hand to the cell before sampling: knots,
+the state (z, ż, z̈) at each knot and a constant jerk between knots, so every piece is a cubic
+that the quintic Hermite through (z, ż, z̈) samples at the knots reproduces exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from solver.errors import InfeasibleProblem
+from solver.profile import Profile
+
+_BISECTIONS = 100
+
+
+@dataclass(frozen=True)
+class Motion:
+    """Piecewise-cubic z(t) (SI units).
+
+    Attributes
+    ----------
+    knots : (n + 1,) s
+        Strictly increasing, from 0.
+    states : (n + 1, 3) m, m/s, m/s²
+        (z, ż, z̈) at the knots.
+    jerk : (n,) m/s³
+        Constant jerk on each piece.
+    """
+
+    knots: np.ndarray
+    states: np.ndarray
+    jerk: np.ndarray
+
+    @property
+    def duration(self) -> float:
+        """Last knot, s."""
+        return float(self.knots[-1])
+
+    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(z, ż, z̈) at times t (s); after the last knot at constant speed, z̈ = 0."""
+        t = np.asarray(t, dtype=float)
+        k = np.clip(np.searchsorted(self.knots, t, side="right") - 1, 0, self.jerk.size - 1)
+        tau = t - self.knots[k]
+        z0, v0, a0, j = (self.states[k, 0], self.states[k, 1], self.states[k, 2],
+                         self.jerk[k])
+        z = z0 + v0 * tau + a0 * tau**2 / 2 + j * tau**3 / 6
+        v = v0 + a0 * tau + j * tau**2 / 2
+        a = a0 + j * tau
+        after = t > self.knots[-1]
+        tail = t[after] - self.knots[-1]
+        z[after] = self.states[-1, 0] + self.states[-1, 1] * tail
+        v[after] = self.states[-1, 1]
+        a[after] = 0.0
+        return z, v, a
+
+    def profile(self) -> Profile:
+        """The exact profile: samples at the knots (every piece is a cubic)."""
+        return Profile(self.knots, self.states[:, 0], self.states[:, 1], self.states[:, 2])
+
+    def then(self, phases: list[tuple[float, float]]) -> Motion:
+        """This motion followed by ``phases`` [(duration s, jerk m/s³)] (empty ones dropped)."""
+        knots, states, jerk = list(self.knots), list(self.states), list(self.jerk)
+        for dur, j in phases:
+            if dur <= 0:
+                continue
+            z0, v0, a0 = states[-1]
+            states.append(np.array([z0 + v0 * dur + a0 * dur**2 / 2 + j * dur**3 / 6,
+                                    v0 + a0 * dur + j * dur**2 / 2, a0 + j * dur]))
+            knots.append(knots[-1] + dur)
+            jerk.append(j)
+        return Motion(np.array(knots), np.array(states), np.array(jerk))
+
+
+def at_rest() -> Motion:
+    """The empty motion at z = 0, at rest (a starting point for :meth:`Motion.then`)."""
+    return Motion(np.zeros(1), np.zeros((1, 3)), np.zeros(0))
+
+
+def velocity_change(v_from: float, v_to: float, a_max: float, j_max: float
+                    ) -> list[tuple[float, float]]:
+    """Jerk-limited, time-optimal change of speed with z̈ = 0 at both ends (phases)."""
+    dv = v_to - v_from
+    if dv == 0:
+        return []
+    sign = 1.0 if dv > 0 else -1.0
+    dv = abs(dv)
+    if dv >= a_max**2 / j_max:  # trapezoidal acceleration
+        t_j, t_h = a_max / j_max, dv / a_max - a_max / j_max
+    else:  # triangular
+        t_j, t_h = math.sqrt(dv / j_max), 0.0
+    return [(t_j, sign * j_max), (t_h, 0.0), (t_j, -sign * j_max)]
+
+
+def _span(phases: list[tuple[float, float]], v_from: float, v_to: float) -> float:
+    """Distance (m) of a symmetric velocity change: the mean speed times its duration."""
+    return 0.5 * (v_from + v_to) * sum(d for d, _ in phases)
+
+
+def run_to_rest(start: Motion, depth: float, v_max: float, a_max: float, j_max: float
+                ) -> Motion:
+    """``start`` followed by the fastest S-curve that ends at rest at ``depth`` (m).
+
+    From the end state (z0, v0, a0): the acceleration is first brought to zero at full jerk,
+    then the speed goes up to the largest v <= v_max from which a jerk-limited stop still ends
+    at ``depth``, cruises, and stops. That is the time-optimal rest-to-rest S-curve; from a
+    moving start it is within the first jerk ramp of optimal.
+
+    Raises
+    ------
+    InfeasibleProblem
+        The axis cannot stop by ``depth`` (field ``insertion_depth``).
+    """
+    a0 = float(start.states[-1, 2])
+    ramp = [(abs(a0) / j_max, -math.copysign(j_max, a0))] if a0 != 0 else []
+    first = start.then(ramp)
+    z1, v1 = float(first.states[-1, 0]), max(0.0, float(first.states[-1, 1]))
+    remaining = depth - z1
+
+    def needed(v: float) -> float:
+        return _span(velocity_change(v1, v, a_max, j_max), v1, v) + \
+            _span(velocity_change(v, 0.0, a_max, j_max), v, 0.0)
+
+    if needed(v1) > remaining * (1 + 1e-12):
+        raise InfeasibleProblem(
+            f"the z axis cannot stop by the seated depth: it is {remaining * 1e3:.4g} mm past "
+            f"the chamfer's end state and needs {needed(v1) * 1e3:.4g} mm to stop",
+            field="insertion_depth")
+    lo, hi = v1, max(v1, v_max)
+    if needed(hi) <= remaining:
+        lo = hi
+    for _ in range(_BISECTIONS if lo < hi else 0):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if needed(mid) <= remaining else (lo, mid)
+    v = lo
+    cruise = (remaining - needed(v)) / v if v > 0 else 0.0
+    phases = [*velocity_change(v1, v, a_max, j_max), (cruise, 0.0),
+              *velocity_change(v, 0.0, a_max, j_max)]
+    out = first.then(phases)
+    states = out.states.copy()
+    states[-1] = (depth, 0.0, 0.0)  # remove round-off: the plan ends exactly at rest
+    return Motion(out.knots, states, out.jerk)
+
+
+def effective_jerk(max_z_jerk: float | None, a_max: float, sample_period: float) -> float:
+    """The jerk bound used: the limit, or a_max per servo period when there is none (m/s³)."""
+    return max_z_jerk if max_z_jerk is not None else a_max / sample_period

@@ -1,0 +1,127 @@
+"""The independent verifier over the whole motion: contact laws, corner, bore, all of ψ."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from solver.baselines import constant_speed_profile
+from solver.certificate import bore_energy, force_after
+from solver.model import linearize
+from solver.params import Chamfer, Limits, RobotParams
+from solver.profile import Profile
+from solver.errors import InvalidParameter
+from solver.verify import _peak, force_histories, peak_forces, verify
+
+DATA = Path(__file__).parent / "data"
+
+
+def _plan_before_edge_law() -> Profile:
+    """The default plan as the product returned it before the edge law (T = 9.04 ms).
+
+    Planned and verified (35.53 N, "optimal") under the paper's law, up to Δz_end only, with
+    no clearance; recorded from that version of the code.
+    """
+    raw = json.loads((DATA / "plan_before_edge_law.json").read_text())
+    return Profile(np.array(raw["t"]), np.array(raw["z"]), np.array(raw["z_velocity"]),
+                   np.array(raw["z_acceleration"]))
+
+
+def test_the_plan_verified_under_the_paper_law_fails_under_the_edge_law(
+        robot: RobotParams) -> None:
+    """Regression test of MODEL.md §2a's finding: 81.8 N (2.3x) under the exact law."""
+    profile = _plan_before_edge_law()
+    lim = Limits()
+    part = Chamfer(clearance=0.0, insertion_depth=float(profile.z[-1]))  # the parts it was for
+    edge = verify(robot, part, lim, profile)
+    assert not edge.passed
+    assert edge.peak > 2.0 * lim.max_contact_force
+    # its chamfer stage alone already breaks the bound under the exact law
+    t_end = edge.chamfer_time
+    hist = force_histories(robot, part, lim, profile, np.radians([350.0]))
+    assert np.max(hist.normal[0][hist.t <= t_end]) > 2.0 * lim.max_contact_force
+
+
+def test_a_slow_constant_speed_passes_under_both_laws(robot: RobotParams) -> None:
+    lim = Limits()
+    for geometry in ("edge", "paper"):
+        part = Chamfer(geometry=geometry)
+        v = verify(robot, part, lim, constant_speed_profile(0.4e-3, part, lim))
+        assert v.passed, v.reason
+        assert 0 < v.peak <= lim.max_contact_force
+        assert v.reached_end and v.reached_depth
+        # the certificate bounds the force for all later time, so at least the simulated bore
+        # window's force, and the arm keeps pressing on the wall (its rest is misaligned)
+        assert v.peak_contact_force.min() > 0
+        assert math.isfinite(v.bore_bound) and v.bore_bound <= lim.max_contact_force
+
+
+def test_a_profile_that_stops_in_the_chamfer_never_passes(robot: RobotParams,
+                                                         chamfer: Chamfer) -> None:
+    lim = Limits()
+    t = np.linspace(0.0, 0.2, 41)
+    z = np.minimum(0.5 * chamfer.end_depth, 0.2e-3 * t)  # very slow, stops half-way down
+    v = verify(robot, chamfer, lim, Profile(t, z))
+    assert not v.passed and not v.reached_depth and not v.reached_end
+    assert "stops in the chamfer" in v.reason
+    assert v.peak <= lim.max_contact_force  # slow enough: the reason is the depth, not force
+
+
+@pytest.mark.parametrize(("t", "z", "v", "field"), [
+    ([0.0, 1e-300, 2e-300], [0.0, 1e-5, 1e-4], None, "t"),
+    ([0.0, 0.001, 0.002], [0.0, 1e308, 1e308], [0.0, 1e308, -1e308], "z"),
+    ([0.0, 0.001, 0.002], [0.0, 1e-5, 2e-5], [0.0, 50.0, 0.0], "z_velocity"),
+])
+def test_absurd_profiles_are_refused_not_passed(t: list[float], z: list[float],
+                                                v: list[float] | None, field: str) -> None:
+    """Samples that once read as 0 N (NaN forces counted as none) are named errors now."""
+    with pytest.raises(InvalidParameter) as info:
+        Profile(np.array(t), np.array(z), None if v is None else np.array(v))
+    assert info.value.field == field
+
+
+def test_a_nan_force_is_the_worst_force() -> None:
+    force = np.array([[0.0, 1.0, np.nan, 0.5], [0.0, 2.0, 1.0, 0.0]])
+    peak, _ = _peak(force, np.arange(4.0))
+    assert peak[1] >= 2.0  # the parabola through the samples never lowers the peak
+    assert not peak[0] <= 35.0  # NaN never passes a bound
+
+
+def test_worst_direction_between_grid_points_is_refined(robot: RobotParams) -> None:
+    """The reported worst ψ is within 0.1° of a 0.01° scan around it; the grid is 10° apart."""
+    lim = Limits()
+    part = Chamfer()
+    profile = constant_speed_profile(0.8e-3, part, lim)
+    v = verify(robot, part, lim, profile, psi_count=36)
+    coarse = np.radians(np.arange(0.0, 360.0, 1.0))
+    peaks = peak_forces(robot, part, lim, profile, coarse, batch=72)
+    assert v.peak >= peaks.max() - 1e-6 * peaks.max()  # nothing on a 1° scan above it
+    fine = v.worst_psi + np.radians(np.arange(-1.0, 1.0 + 1e-9, 0.01))
+    scan = peak_forces(robot, part, lim, profile, fine, batch=72)
+    best = float(fine[int(np.argmax(scan))])
+    gap = abs((v.worst_psi - best + math.pi) % (2 * math.pi) - math.pi)
+    assert math.degrees(gap) <= 0.1
+    assert v.peak >= scan.max() * (1 - 1e-4)
+    assert v.peak > v.peak_contact_force.max()  # the grid alone under-reports it
+
+
+def test_energy_certificate_round_trip_and_rest(robot: RobotParams, chamfer: Chamfer) -> None:
+    """force_after(safe level at F) = F; at the rest level it is the static resting force."""
+    lin = linearize(robot)
+    psi = np.radians(np.arange(0.0, 180.0, 15.0))
+    rest, safe = bore_energy(lin, chamfer, psi, 30.0)
+    np.testing.assert_allclose(force_after(lin, chamfer, psi, safe), 30.0, rtol=1e-6)
+    resting = force_after(lin, chamfer, psi, rest)
+    # the arm's springs hold the peg on the wall: about k·(e − c), between the principal
+    # stiffnesses' values
+    k = np.linalg.eigvalsh(np.linalg.inv(lin.compliance))
+    travel = chamfer.misalignment - chamfer.clearance
+    assert np.all(resting > 0.9 * k[0] * travel * (1 - 0.02))
+    assert np.all(resting < k[1] * travel)
+    assert np.all(force_after(lin, chamfer, psi, np.full(psi.size, np.nan)) == np.inf)
+    with pytest.raises(ValueError):
+        Chamfer(geometry="round")
