@@ -27,7 +27,7 @@ from app.convert import to_domain, to_response, trajectory_csv
 from schemas.plan import PlanRequest
 from solver.baselines import Baselines, baselines
 from solver.errors import SolverError
-from solver.params import Chamfer, ibm7545
+from solver.params import ibm7545, paper_chamfer
 from solver.plan import Plan, plan
 
 
@@ -44,11 +44,15 @@ def plan_table(p: Plan, base: Baselines | None) -> str:
     n = p.t.size
     lines = [
         f"status            {p.status}: {p.message}",
-        f"duration          {p.duration * ms:.3f} ms to Δz_end (lower bound "
-        f"{p.lower_bound.time * ms:.3f} ms); {n} samples at {p.sample_period * ms:g} ms",
-        f"verified peak     {v.peak:.2f} N at ψ = {math.degrees(v.worst_psi):.0f}° on "
-        f"{v.psi_count} directions (bound {v.force_bound:.2f} N, pass <= "
-        f"{v.force_bound * (1 + v.tolerance):.2f} N): {'PASS' if v.passed else 'FAIL'}",
+        f"contact law       {v.geometry}",
+        f"chamfer stage     {p.duration * ms:.3f} ms to Δz_end (lower bound "
+        f"{p.lower_bound.time * ms:.3f} ms)",
+        f"total             {p.total_duration * ms:.3f} ms to rest at the seated depth; "
+        f"{n} samples at {p.sample_period * ms:g} ms",
+        f"verified peak     {v.peak:.2f} N at ψ = {math.degrees(v.worst_psi):.1f}° "
+        f"({v.psi_count} directions, maxima refined; bound {v.force_bound:.2f} N, pass <= "
+        f"{v.limit:.2f} N): {'PASS' if v.passed else 'FAIL'}",
+        f"after the motion  bore wall force proven <= {v.bore_bound:.2f} N for all time",
     ]
     if base is not None:
         cs = base.constant_speed
@@ -83,11 +87,13 @@ def _plan(args: argparse.Namespace) -> int:
     robot, chamfer, limits = to_domain(req)
     o = req.options
     p = plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
-             sample_period=o.sample_period, verify_psi_count=o.verify_psi_count)
+             sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
+             force_tolerance=o.force_tolerance)
     base = None
     if o.baselines and not args.no_baselines:
         base = baselines(robot, chamfer, limits, plan_duration=p.duration,
-                         psi_count=o.verify_psi_count)
+                         psi_count=o.verify_psi_count, tolerance=o.force_tolerance,
+                         sample_period=o.sample_period)
     if args.csv:
         Path(args.csv).write_text(
             trajectory_csv(p.t, p.z, p.z_velocity, p.z_acceleration), encoding="utf-8")
@@ -103,7 +109,7 @@ def _plan(args: argparse.Namespace) -> int:
 def _reproduce(args: argparse.Namespace) -> int:
     from app.figures import reproduce  # matplotlib only for this sub-command
 
-    paths, table = reproduce(ibm7545(), Chamfer(), Path(args.out))
+    paths, table = reproduce(ibm7545(), paper_chamfer(), Path(args.out))
     print(table)
     print()
     for p in paths:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from typing import Any
 
 import numpy as np
 
@@ -14,13 +15,16 @@ from schemas.plan import (
     PlanResponse,
     Predicted,
     SolverOut,
+    Stage,
     StepSynthesisOut,
     Trajectory,
     VerificationOut,
 )
 from solver.baselines import Baselines
+from solver.constants import VERIFY_REFINE_RESOLUTION
 from solver.params import PRESETS, Chamfer, Limits, RobotParams
 from solver.plan import Plan
+from solver.verify import Verification
 
 # where each solver argument lives in the request, for error paths
 _SECTION = {
@@ -28,10 +32,12 @@ _SECTION = {
                             "payload_mass", "payload_inertia", "joint_stiffness",
                             "joint_damping", "joint_angles")},
     **{f: "part" for f in ("chamfer_angle", "friction", "radius", "misalignment",
-                           "contact_stiffness", "contact_damping")},
+                           "contact_stiffness", "contact_damping", "clearance",
+                           "insertion_depth", "geometry")},
     **{f: "limits" for f in ("max_contact_force", "max_z_velocity", "max_z_acceleration",
                              "max_z_jerk")},
-    **{f: "options" for f in ("psi_count", "intervals", "sample_period", "verify_psi_count")},
+    **{f: "options" for f in ("psi_count", "intervals", "sample_period", "verify_psi_count",
+                              "force_tolerance")},
     **{f: "profile" for f in ("t", "z", "z_velocity", "z_acceleration")},
 }
 
@@ -62,6 +68,24 @@ def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+def verification_fields(v: Verification) -> dict[str, Any]:
+    """The fields every verification reports (schemas.plan.VerificationSummary)."""
+    return {"psi_count": v.psi_count, "peak_contact_force": v.peak, "worst_psi": v.worst_psi,
+            "force_bound": v.force_bound, "force_limit": v.limit,
+            "bore_force_bound": _finite(v.bore_bound), "geometry": v.geometry,
+            "passed": v.passed, "reason": v.reason}
+
+
+def verification_method(v: Verification) -> str:
+    """How a profile was verified, in one sentence."""
+    return (f"full nonlinear arm (Eq. 8) with the non-smooth compliant contact "
+            f"({v.geometry} law: chamfer face, corner wedge and bore wall), adaptive BDF "
+            f"(cvodes), {v.psi_count} directions over [0, 2π) with every local maximum refined "
+            f"to {math.degrees(VERIFY_REFINE_RESOLUTION):g}°, the sampled trajectory "
+            f"interpolated by quintic Hermite and held at its last sample, simulated to "
+            f"{v.horizon * 1e3:.1f} ms and bounded for all later time by the arm's energy; "
+            f"pass: peak <= N_max·(1 + {v.tolerance:g})")
+
 def to_response(plan: Plan, base: Baselines | None, request_id: str) -> PlanResponse:
     """The response body for a plan and (optionally) its baselines."""
     v = plan.verification
@@ -84,19 +108,16 @@ def to_response(plan: Plan, base: Baselines | None, request_id: str) -> PlanResp
         status=plan.status,
         message=plan.message,
         duration=plan.duration,
+        total_duration=plan.total_duration,
+        stages=[Stage(name=n, start=a, end=b) for n, a, b in plan.stages],
         lower_bound=plan.lower_bound.time,
         trajectory=Trajectory(
             sample_period=plan.sample_period, t=plan.t.tolist(), z=plan.z.tolist(),
             z_velocity=plan.z_velocity.tolist(), z_acceleration=plan.z_acceleration.tolist()),
         predicted=Predicted(psi=plan.predicted_psi.tolist(),
-                            peak_contact_force=np.max(plan.predicted_force, axis=1).tolist()),
-        verification=VerificationOut(
-            psi_count=v.psi_count, peak_contact_force=v.peak, worst_psi=v.worst_psi,
-            force_bound=v.force_bound, passed=v.passed,
-            method=(f"nonlinear arm (Eq. 8) with the non-smooth compliant contact, adaptive "
-                    f"BDF (cvodes), {v.psi_count} directions over [0, 2π), the sampled "
-                    f"trajectory interpolated by quintic Hermite; pass: peak <= N_max·"
-                    f"(1 + {v.tolerance:g})")),
+                            peak_contact_force=np.max(plan.predicted_force, axis=1,
+                                                      initial=0.0).tolist()),
+        verification=VerificationOut(**verification_fields(v), method=verification_method(v)),
         baselines=baselines_out,
         solver=SolverOut(name=plan.solver.name, status=plan.solver.status,
                          iterations=plan.solver.iterations, solve_time=plan.solver.solve_time,

@@ -14,8 +14,12 @@ import numpy as np
 
 from solver.constants import DEFAULT_FORCE_BOUND, PAPER_PSI_GRID_DEG
 from solver.facts import PaperFacts, default_study, paper_facts
-from solver.params import Chamfer, RobotParams
+from solver.geometry import compat_depth_law
+from solver.params import Chamfer, Limits, RobotParams
+from solver.plan import plan
+from solver.profile import Profile
 from solver.response import LateralResponse, step_response, step_responses
+from solver.verify import force_histories, verify
 
 MS, MM, MRAD = 1e3, 1e3, 1e3
 _PAPER_PSI = 45.0  # the paper's Sect. IV example: F_x = F_y = 25 N
@@ -151,6 +155,72 @@ def fig10(rs: list[LateralResponse], facts: PaperFacts, chamfer: Chamfer, out: P
     return _save(fig, out, "fig10_synthesis.png")
 
 
+PLAN_BEFORE_EDGE_LAW = Path(__file__).parent / "data" / "plan_before_edge_law.json"
+
+
+def plan_before_edge_law() -> tuple[Profile, Chamfer]:
+    """The default plan the product returned before the edge law, and the part it was for.
+
+    Planned and verified (35.53 N, "optimal") under the paper's law up to Δz_end only, with no
+    clearance (T = 9.04 ms, 1 ms samples); recorded from that version of the code.
+    """
+    raw = json.loads(PLAN_BEFORE_EDGE_LAW.read_text(encoding="utf-8"))
+    profile = Profile(np.array(raw["t"]), np.array(raw["z"]), np.array(raw["z_velocity"]),
+                      np.array(raw["z_acceleration"]))
+    return profile, Chamfer(clearance=0.0, insertion_depth=float(profile.z[-1]))
+
+
+def _laws_column(robot: RobotParams, profile: Profile, part: Chamfer, ax: np.ndarray,
+                 title: str) -> str:
+    """Depth allowed and force predicted by both laws along ``profile`` (edge-worst ψ)."""
+    limits = Limits()
+    edge = verify(robot, part.replace(geometry="edge"), limits, profile)
+    paper = verify(robot, part.replace(geometry="paper"), limits, profile)
+    psi = edge.worst_psi
+    t_stop = min(edge.horizon, max(3 * edge.chamfer_time, edge.chamfer_time + 0.01)) * MS
+    for law, style, name in (("paper", "C0", "paper (R(t) = R)"), ("edge", "C3", "edge")):
+        case = part.replace(geometry=law)
+        h = force_histories(robot, case, limits, profile, np.array([psi]))
+        keep = h.t * MS <= t_stop
+        d = h.deflection[0][keep]
+        allowed = compat_depth_law(d[:, 0], d[:, 1], psi, case.chamfer_angle, case.radius,
+                                   case.misalignment, law)
+        ax[0].plot(h.t[keep] * MS, allowed * MM * 1e3, style, label=f"allowed, {name}")
+        ax[1].plot(h.t[keep] * MS, h.normal[0][keep], style, label=name)
+    t = np.linspace(0.0, t_stop / MS, 600)
+    z = np.interp(t, profile.t, profile.z) if t[-1] > profile.duration else \
+        profile.evaluate(t)[0]
+    ax[0].plot(t * MS, z * MM * 1e3, "k", lw=2, alpha=0.7, label="z(t) of the plan")
+    ax[0].axhline(part.end_depth * MM * 1e3, color="gray", ls=":", label="$Δz_{end}$")
+    ax[0].set_ylabel("depth [µm]")
+    ax[0].set_ylim(0.0, 2.5 * part.end_depth * MM * 1e3)  # the chamfer; z runs on past it
+    ax[0].set_title(f"{title}\nψ = {math.degrees(psi):.1f}° (worst under the edge law)",
+                    fontsize=9)
+    ax[1].axhline(limits.max_contact_force, color="k", ls="--", label="bound")
+    ax[1].set_ylabel("normal contact force [N]")
+    for a in ax:
+        a.legend(fontsize=7)
+    return (f"{title}: peak {paper.peak:.2f} N under the paper's law, {edge.peak:.2f} N under "
+            f"the edge law ({'passes' if edge.passed else 'fails'})")
+
+
+def fig11(robot: RobotParams, out: Path) -> tuple[Path, str]:
+    """Along two plans, the depth each contact law allows and the force each predicts.
+
+    Left: the plan made under the paper's law before the edge law existed (no clearance).
+    Right: today's default plan, made and verified under the edge law (default part).
+    """
+    fig, ax = plt.subplots(2, 2, figsize=(12, 7.5))
+    before, part = plan_before_edge_law()
+    notes = [_laws_column(robot, before, part, ax[:, 0],
+                          "the plan made under the paper's law (c = 0)")]
+    today = plan(robot, Chamfer(), Limits())
+    notes.append(_laws_column(robot, today.profile, Chamfer(), ax[:, 1],
+                              "today's default plan (edge law, c = 10 µm)"))
+    _grid(fig)
+    return _save(fig, out, "fig11_contact_laws.png"), "fig11: " + "; ".join(notes)
+
+
 def facts_rows(facts: PaperFacts, chamfer: Chamfer) -> list[tuple[str, str, str]]:
     """(quantity, model value, paper's statement) rows of the facts table."""
     deg = math.degrees
@@ -190,9 +260,13 @@ def reproduce(robot: RobotParams, chamfer: Chamfer, out: Path) -> tuple[list[Pat
                            chamfer=chamfer, samples=2001, duration=float(r45.t[-1]))
     paths = [fig5(r45, out), fig6(r45, out), fig7(r45, out), fig8(r45, facts, out),
              fig9(grid, out), fig10(worst, facts, chamfer, out)]
+    laws, note = fig11(robot, out)
+    paths.append(laws)
     rows = facts_rows(facts, chamfer)
-    table = "| quantity | this model | paper |\n|---|---|---|\n" + "\n".join(
-        f"| {a} | {b} | {c} |" for a, b, c in rows)
+    table = ("Figs. 5-10 and the facts use the paper's own contact law (part.geometry = "
+             "\"paper\", no clearance); fig11 compares it with the exact edge law.\n\n"
+             "| quantity | this model | paper |\n|---|---|---|\n" + "\n".join(
+                 f"| {a} | {b} | {c} |" for a, b, c in rows) + f"\n\n{note}")
     (out / "facts.md").write_text(table + "\n", encoding="utf-8")
     (out / "facts.json").write_text(json.dumps(
         {a: {"model": b, "paper": c} for a, b, c in rows}, indent=2, ensure_ascii=False) + "\n",

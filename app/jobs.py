@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from app.convert import error_location, to_domain, to_response
+from app.convert import error_location, to_domain, to_response, verification_fields
 from schemas.plan import PlanRequest
 from schemas.tools import (
     ResponseRequest,
@@ -65,9 +65,11 @@ def plan_job(payload: dict[str, Any]) -> dict[str, Any]:
     robot, chamfer, limits = to_domain(req)
     o = req.options
     p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
-                      sample_period=o.sample_period, verify_psi_count=o.verify_psi_count)
+                      sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
+                      force_tolerance=o.force_tolerance)
     base = baselines(robot, chamfer, limits, plan_duration=p.duration,
-                     psi_count=o.verify_psi_count) if o.baselines else None
+                     psi_count=o.verify_psi_count, tolerance=o.force_tolerance,
+                     sample_period=o.sample_period) if o.baselines else None
     return to_response(p, base, payload.get("request_id", str(uuid.uuid4()))).model_dump(
         mode="json")
 
@@ -96,10 +98,10 @@ def verification_job(payload: dict[str, Any]) -> dict[str, Any]:
     profile = Profile(np.array(prof.t), np.array(prof.z),
                       None if prof.z_velocity is None else np.array(prof.z_velocity),
                       None if prof.z_acceleration is None else np.array(prof.z_acceleration))
-    v = verify(robot, chamfer, limits, profile, psi_count=req.verify_psi_count)
+    v = verify(robot, chamfer, limits, profile, psi_count=req.verify_psi_count,
+               tolerance=req.force_tolerance)
     return VerificationResult(
-        psi_count=v.psi_count, peak_contact_force=v.peak, worst_psi=v.worst_psi,
-        force_bound=v.force_bound, passed=v.passed, reached_end=v.reached_end,
+        **verification_fields(v), reached_end=v.reached_end, reached_depth=v.reached_depth,
         horizon=v.horizon, psi=v.psi.tolist(),
         peak_contact_force_per_psi=v.peak_contact_force.tolist(),
     ).model_dump(mode="json")

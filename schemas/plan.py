@@ -87,6 +87,20 @@ class PartIn(Strict):
     contact_damping: Real | None = Field(None, ge=0.0, le=1e6, description="c_c, contact "
                                             "damping (acts only in contact), N·s/m.",
                                             examples=[0.0])
+    clearance: Real | None = Field(None, ge=0.0, le=0.01, description="c, radial clearance "
+                                   "between peg and bore below the chamfer, m. Default 10 µm "
+                                   "(a Ø10 mm H7/g6 sliding fit, 2.5-14.5 µm radial): give your "
+                                   "fit's smallest clearance. With c >= e nothing touches.",
+                                   examples=[1e-5])
+    insertion_depth: Real | None = Field(None, gt=0.0, le=0.5, description="Seated depth below "
+                                         "first contact, m; the plan ends there at rest. Must be "
+                                         "deeper than the chamfer's end, (e − c)·tan α. Default "
+                                         "10 mm.", examples=[0.01])
+    geometry: Literal["edge", "paper"] | None = Field(
+        None, description="Contact law. edge (default): the exact contact of the peg's sharp "
+        "bottom edge with the cone, depth (e − |o|)·tan α and force along o/|o|, o = e·u − d. "
+        "paper: the paper's Eq. 4 with R(t) = R and the force along ψ (under-predicts real "
+        "parts' forces 2-3x; kept to reproduce the paper).", examples=["edge"])
 
 
 class LimitsIn(Strict):
@@ -114,7 +128,11 @@ class OptionsIn(Strict):
                                  "returned trajectory, s; its duration is rounded up to whole "
                                  "periods.")
     verify_psi_count: StrictInt = Field(72, ge=36, le=720, description="Directions over [0, 2π) on "
-                                  "which the plan is simulated independently.")
+                                  "which the plan is simulated independently; every local "
+                                  "maximum is then refined to 0.1°.")
+    force_tolerance: Real = Field(0.0, ge=0.0, le=0.05, description="Relative excess over "
+                                  "max_contact_force that still passes verification (0: the "
+                                  "bound is a bound).")
     baselines: StrictBool = Field(True, description="Also compute and verify the best "
                                   "constant-speed insertion and the paper's step synthesis "
                                   "(seconds more).")
@@ -150,11 +168,22 @@ class Predicted(BaseModel):
 class VerificationSummary(BaseModel):
     """What every verification reports (plans and caller-supplied profiles alike)."""
 
-    psi_count: int = Field(description="Directions simulated over [0, 2π).")
-    peak_contact_force: float = Field(description="Largest simulated normal force, N.")
-    worst_psi: float = Field(description="Where it occurred, rad.")
+    psi_count: int = Field(description="Uniform directions simulated over [0, 2π) before the "
+                           "local maxima are refined to 0.1°.")
+    peak_contact_force: float = Field(description="Largest simulated normal force (chamfer, "
+                                      "corner and bore wall) over all of ψ, N.")
+    worst_psi: float = Field(description="Where it occurred (refined), rad.")
     force_bound: float = Field(description="N_max, N.")
-    passed: bool = Field(description="Peak within N_max (1 % tolerance) and Δz_end reached.")
+    force_limit: float = Field(description="The largest force that passes, "
+                               "N_max·(1 + force_tolerance), N.")
+    bore_force_bound: float | None = Field(description="Proven bound on the bore wall's force "
+                                           "for all time after the simulated motion (energy "
+                                           "certificate), N; null if the peg never gets into "
+                                           "the bore.")
+    geometry: Literal["edge", "paper"] = Field(description="Contact law simulated.")
+    passed: bool = Field(description="Seated depth reached, every number finite, peak and "
+                         "bore bound within force_limit.")
+    reason: str = Field(description="A sentence on the verdict.")
 
 
 class VerificationOut(VerificationSummary):
@@ -191,12 +220,25 @@ class SolverOut(BaseModel):
     attempts: int = Field(description="Solves of the plan/verify loop.")
 
 
+class Stage(BaseModel):
+    name: Literal["chamfer", "bore"] = Field(description="chamfer: first contact until the "
+                                             "contact leaves the chamfer face (z = Δz_end); "
+                                             "bore: from there to rest at the seated depth.")
+    start: float = Field(description="s")
+    end: float = Field(description="s")
+
+
 class PlanResponse(BaseModel):
     status: Literal["optimal", "unverified", "not_converged"] = Field(
         description="optimal: solved and verified; unverified: solved, but the independent "
         "verification failed (never safe to run); not_converged: the NLP did not converge.")
     message: str = Field(description="A sentence on the status.")
-    duration: float = Field(description="Time to reach Δz_end, s (not rounded).")
+    duration: float = Field(description="The chamfer stage: time to reach Δz_end = "
+                            "(e − c)·tan α, where the contact leaves the chamfer face, s (not "
+                            "rounded; 0 when c >= e).")
+    total_duration: float = Field(description="Until the peg is at rest at the seated depth, "
+                                  "s (not rounded).")
+    stages: list[Stage] = Field(description="The chamfer and bore stages.")
     lower_bound: float = Field(description="Physical lower bound on the duration, s.")
     trajectory: Trajectory
     predicted: Predicted

@@ -51,7 +51,9 @@ class ResponseSeries(Strict):
     dy: list[float] = Field(description="Hand deflection Δy in {H}, m.")
     dr: list[float] = Field(description="Δr (Eq. 12), m.")
     phi: list[float] = Field(description="Discrepancy angle φ, rad, in (−π, π].")
-    dz_compat: list[float] = Field(description="Compatible insertion depth (Eq. 4), m.")
+    dz_compat: list[float] = Field(description="Insertion depth the deflection allows on the "
+                                   "chamfer face under part.geometry (Eq. 4; edge: "
+                                   "(e − |e·u − d|)·tan α), m.")
     tau: list[list[float]] = Field(description="Joint torques τ1, τ2, τ3 (Eq. 10), N·m.")
 
 
@@ -89,13 +91,18 @@ class VerificationRequest(Strict):
     limits: LimitsIn = Field(default_factory=LimitsIn)
     profile: ProfileIn
     verify_psi_count: StrictInt = Field(72, ge=36, le=720, description="Directions over [0, 2π).")
+    force_tolerance: Real = Field(0.0, ge=0.0, le=0.05, description="Relative excess over "
+                                  "max_contact_force that still passes.")
 
     def as_plan_request(self) -> PlanRequest:
         return PlanRequest(robot=self.robot, part=self.part, limits=self.limits)
 
 
 class VerificationResult(VerificationSummary):
-    reached_end: bool = Field(description="Whether the profile reaches Δz_end = e·tan α.")
-    horizon: float = Field(description="End of the simulated chamfer stage, s.")
+    reached_end: bool = Field(description="Whether the profile reaches Δz_end = (e − c)·tan α.")
+    reached_depth: bool = Field(description="Whether it reaches the seated depth "
+                                "(part.insertion_depth) and stays in the bore.")
+    horizon: float = Field(description="End of the simulated motion, s (after it the energy "
+                           "certificate bounds the force).")
     psi: list[float] = Field(description="rad")
     peak_contact_force_per_psi: list[float] = Field(description="N")

@@ -7,7 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from solver.baselines import best_constant_speed, constant_speed_profile, paper_step_synthesis
+from solver.baselines import (
+    ConstantSpeedBaseline,
+    best_constant_speed,
+    constant_speed_profile,
+    paper_step_synthesis,
+)
 from solver.bounds import impulse_response, lower_bound
 from solver.errors import MisalignmentTooLarge, SelfLockingChamfer
 from solver.model import linearize
@@ -45,8 +50,10 @@ def test_one_dof_minimum_time_matches_analytic() -> None:
     data = ProblemData(
         A=np.diag([m * scale / ts**2, m * scale / ts**2, 1.0]),
         B=np.zeros((3, 3)), C=np.diag([k * scale, k * scale, 1.0]),
-        lateral_factor=f_lat, gain=e * k_c * math.sin(alpha) / n_max, damping=0.0,
-        rho=e / 5e-3, v_max=1.0 * ts / depth, a_max=1e4 * ts**2 / depth,
+        M_E=np.zeros((3, 3)), K_E=np.zeros((3, 3)),  # no energy cap: the chamfer stage alone
+        lateral_factor=f_lat, kappa=e * k_c / n_max, sin_alpha=math.sin(alpha), damping=0.0,
+        rho=e / 5e-3, clearance=0.0, edge=False, z_final=1.0,  # to Δz_end, paper's law
+        v_max=1.0 * ts / depth, a_max=1e4 * ts**2 / depth,
         j_max=1e9 * ts**3 / depth, jerk_limited=False, time_scale=ts, jerk_weight=0.0,
     )
     nlp = get_nlp(Shape(1, 40))
@@ -69,11 +76,21 @@ def test_impulse_response_bound_integrates_to_step_response(robot: RobotParams) 
 
 
 def test_default_plan_is_verified_and_above_lower_bound(default_plan: Plan) -> None:
+    """Under the exact edge law, through the corner and the bore, the bound as a bound."""
     assert default_plan.status == "optimal", default_plan.message
     v = default_plan.verification
-    assert v.passed and v.psi_count >= 72
-    assert v.peak <= v.force_bound * 1.01
+    assert v.geometry == "edge"
+    assert v.passed and v.psi_count >= 72 and v.tolerance == 0.0
+    assert v.peak <= v.force_bound
+    assert v.bore_bound <= v.force_bound
+    assert v.reached_end and v.reached_depth
+    assert v.refined_psi.size > 0  # the maxima over ψ were refined
     assert default_plan.duration >= default_plan.lower_bound.time
+    names = [s[0] for s in default_plan.stages]
+    assert names == ["chamfer", "bore"]
+    assert default_plan.stages[0][2] == pytest.approx(default_plan.duration)
+    assert default_plan.stages[1][2] == pytest.approx(default_plan.total_duration)
+    assert v.chamfer_time == pytest.approx(default_plan.duration, abs=default_plan.sample_period)
 
 
 def test_plan_never_beats_the_fine_grid_lower_bound(default_plan: Plan, robot: RobotParams,
@@ -89,9 +106,14 @@ def test_sampled_output_respects_limits(default_plan: Plan, chamfer: Chamfer) ->
     dt = p.sample_period
     assert dt == pytest.approx(1e-3)
     np.testing.assert_allclose(np.diff(p.t), dt, rtol=1e-9)
-    assert p.t[-1] >= p.duration and p.t[-1] - dt < p.duration  # rounded up to whole periods
+    assert p.t[-1] >= p.total_duration and p.t[-1] - dt < p.total_duration  # whole periods
     assert p.z[0] == 0 and p.z_velocity[0] == 0 and p.z_acceleration[0] == 0
-    assert p.z[-1] >= chamfer.end_depth
+    # ends at rest at the seated depth
+    assert p.z[-1] == pytest.approx(chamfer.insertion_depth, rel=1e-12)
+    assert p.z_velocity[-1] == pytest.approx(0.0, abs=1e-12)
+    assert p.z_acceleration[-1] == pytest.approx(0.0, abs=1e-9)
+    bore = p.t >= p.duration
+    assert np.all(np.diff(p.z[bore]) >= -1e-12)  # the peg never backs out of the bore
     assert np.all(np.abs(p.z_velocity) <= lim.max_z_velocity * (1 + 1e-6))
     assert np.all(np.abs(p.z_acceleration) <= lim.max_z_acceleration * (1 + 1e-6))
     # predicted forces within the bound on the planning grid
@@ -104,38 +126,73 @@ def test_jerk_limit_holds_on_knots(planner: Planner, robot: RobotParams,
     lim = Limits(max_z_jerk=2e5)
     p = planner.plan(robot, chamfer, lim)
     assert p.status == "optimal", p.message
-    assert np.all(np.abs(p.knot_jerk) <= lim.max_z_jerk * (1 + 1e-6))
-    assert abs(p.knot_states[-1, 2]) <= 1e-6 * lim.max_z_acceleration  # ends at a = 0
+    assert np.all(np.abs(p.motion.jerk) <= lim.max_z_jerk * (1 + 1e-6))
+    assert p.motion.states[-1, 0] == pytest.approx(chamfer.insertion_depth)
+    assert abs(p.motion.states[-1, 2]) <= 1e-9 and abs(p.motion.states[-1, 1]) <= 1e-12
     assert np.all(np.abs(p.z_acceleration) <= lim.max_z_acceleration * (1 + 1e-6))
 
 
 def test_verifier_catches_paper_synthesis_and_passes_slow_profile(
-        robot: RobotParams, chamfer: Chamfer) -> None:
+        robot: RobotParams, paper_part: Chamfer) -> None:
+    """MODEL.md §3's trap, under the paper's own law: the step synthesis reaches ~2x."""
     lim = Limits()
-    syn = paper_step_synthesis(robot, chamfer, lim, horizon=0.03)
+    syn = paper_step_synthesis(robot, paper_part, lim, horizon=0.03)
     assert syn.verification is not None
     assert not syn.verification.passed
     assert syn.verification.peak > 1.5 * lim.max_contact_force  # MODEL.md: close to 2x
-    slow = verify(robot, chamfer, lim, constant_speed_profile(0.5e-3, chamfer.end_depth, lim))
+    slow = verify(robot, paper_part, lim, constant_speed_profile(0.4e-3, paper_part, lim))
     assert slow.passed and slow.peak < lim.max_contact_force
 
 
-def test_constant_speed_bisection_neighbour_above_fails(robot: RobotParams,
-                                                      chamfer: Chamfer) -> None:
+@pytest.fixture(scope="module")
+def constant_speed(robot: RobotParams, chamfer: Chamfer) -> ConstantSpeedBaseline:
+    return best_constant_speed(robot, chamfer, Limits())
+
+
+def test_constant_speed_bisection_neighbour_above_fails(
+        robot: RobotParams, chamfer: Chamfer, constant_speed: ConstantSpeedBaseline) -> None:
     lim = Limits()
-    base = best_constant_speed(robot, chamfer, lim)
+    base = constant_speed
     assert base.verification is not None and base.verification.passed
     assert base.rejected_velocity is not None
     assert base.rejected_velocity / base.velocity <= 1.01 + 1e-9
     above = verify(robot, chamfer, lim,
-                   constant_speed_profile(base.rejected_velocity, chamfer.end_depth, lim))
+                   constant_speed_profile(base.rejected_velocity, chamfer, lim))
     assert not above.passed
 
 
-def test_plan_beats_both_baselines(default_plan: Plan, robot: RobotParams,
-                                   chamfer: Chamfer) -> None:
-    base = best_constant_speed(robot, chamfer, Limits())
-    assert default_plan.duration < base.duration
+def test_plan_beats_the_best_constant_speed(default_plan: Plan,
+                                            constant_speed: ConstantSpeedBaseline) -> None:
+    assert default_plan.duration < constant_speed.duration
+    assert constant_speed.verification is not None and constant_speed.verification.passed
+
+
+def test_no_contact_when_the_clearance_absorbs_the_misalignment(planner: Planner,
+                                                               robot: RobotParams) -> None:
+    """c >= e: the rigid z axis's time-optimal run to the seated depth, and zero force.
+
+    Rest to rest over D with v, a and the jerk a/dt (no jerk limit: a_max per servo period):
+    T = D/v + v/a + a/j when the cruise speed is reached.
+    """
+    part = Chamfer(clearance=6e-5)
+    lim = Limits()
+    p = planner.plan(robot, part, lim)
+    assert p.status == "optimal", p.message
+    v, a = lim.max_z_velocity, lim.max_z_acceleration
+    j = a / p.sample_period
+    assert p.total_duration == pytest.approx(part.insertion_depth / v + v / a + a / j,
+                                             rel=1e-9)
+    assert p.duration == 0.0 and p.predicted_psi.size == 0
+    assert p.verification.peak == 0.0 and p.verification.passed
+    assert p.verification.bore_bound < 1e-3  # N: nothing presses (bisection's floor)
+
+
+def test_paper_law_plan_is_verified_under_its_own_law(planner: Planner,
+                                                      robot: RobotParams) -> None:
+    """The paper's law stays selectable: planned and verified under it, through the bore."""
+    p = planner.plan(robot, Chamfer(geometry="paper"), Limits())
+    assert p.status == "optimal", p.message
+    assert p.verification.geometry == "paper" and p.verification.peak <= 35.36 + 1e-9
 
 
 def test_self_locking_chamfer_is_diagnosed(planner: Planner, robot: RobotParams) -> None:

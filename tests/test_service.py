@@ -55,11 +55,16 @@ def test_default_plan_contract(full_plan: dict[str, Any]) -> None:
                                                      ["paper_step_synthesis"])
     assert {"name", "iterations", "solve_time", "build_time"} <= set(full_plan["solver"])
     v = full_plan["verification"]
-    assert v["passed"] and v["psi_count"] == 72
-    assert v["peak_contact_force"] <= v["force_bound"] * 1.01
+    assert v["passed"] and v["psi_count"] == 72 and v["geometry"] == "edge"
+    assert v["peak_contact_force"] <= v["force_bound"] == v["force_limit"]
+    assert v["bore_force_bound"] <= v["force_bound"]
     tr = full_plan["trajectory"]
     assert tr["sample_period"] == 0.001 and tr["t"][0] == 0 and tr["z"][0] == 0
-    assert len(tr["t"]) == math.ceil(full_plan["duration"] / 0.001 - 1e-9) + 1
+    assert len(tr["t"]) == math.ceil(full_plan["total_duration"] / 0.001 - 1e-9) + 1
+    assert tr["z"][-1] == pytest.approx(0.01) and tr["z_velocity"][-1] == pytest.approx(0.0)
+    assert [s["name"] for s in full_plan["stages"]] == ["chamfer", "bore"]
+    assert full_plan["stages"][0]["end"] == pytest.approx(full_plan["duration"])
+    assert full_plan["stages"][1]["end"] == pytest.approx(full_plan["total_duration"])
     assert full_plan["duration"] < cs["duration"]
     assert full_plan["request_id"]
 
@@ -99,6 +104,12 @@ def test_csv_and_cache(client: TestClient) -> None:
          "singular_configuration"),
         ('{"robot": {"link_masses": [0, 0, 0], "link_inertias": [0, 0, 0]}}',
          ["robot", "link_inertias"], "invalid_parameter"),
+        ('{"part": {"geometry": "round"}}', ["part", "geometry"], "invalid_request"),
+        ('{"part": {"clearance": -1e-6}}', ["part", "clearance"], "invalid_request"),
+        ('{"part": {"insertion_depth": 2e-5}}', ["part", "insertion_depth"],
+         "invalid_parameter"),
+        ('{"options": {"force_tolerance": 0.2}}', ["options", "force_tolerance"],
+         "invalid_request"),
     ],
 )
 def test_documented_422s(client: TestClient, raw: str, loc: list[Any], error: str) -> None:
@@ -138,11 +149,14 @@ def test_verifications_route(client: TestClient, full_plan: dict[str, Any]) -> N
     assert ok.json()["passed"]
     assert ok.json()["peak_contact_force"] == pytest.approx(
         full_plan["verification"]["peak_contact_force"], rel=1e-6)
-    # today's motion: 5 mm/s constant speed through the chamfer
-    fast = client.post("/v1/verifications", json={"profile": {
-        "t": [0.0, 0.01, 0.02], "z": [0.0, 5e-5, 1e-4], "z_velocity": [0.005] * 3}})
+    # today's motion: 5 mm/s constant speed through the chamfer, seated 0.1 mm deep
+    fast = client.post("/v1/verifications", json={
+        "part": {"insertion_depth": 1e-4},
+        "profile": {"t": [0.0, 0.01, 0.02], "z": [0.0, 5e-5, 1e-4],
+                    "z_velocity": [0.005, 0.005, 0.0]}})
     assert fast.status_code == 200 and not fast.json()["passed"]
-    assert fast.json()["peak_contact_force"] > 35.36
+    assert fast.json()["peak_contact_force"] > 35.36 and fast.json()["reached_depth"]
+    assert "exceeds" in fast.json()["reason"]
     short = client.post("/v1/verifications", json={"profile": {"t": [0, 1], "z": [0]}})
     assert short.status_code == 422 and short.json()["error"] == "invalid_request"
     late = client.post("/v1/verifications", json={"profile": {"t": [0.1, 1], "z": [0, 1e-4]}})

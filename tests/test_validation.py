@@ -58,6 +58,10 @@ def test_massless_arm_is_rejected(robot: RobotParams) -> None:
         ({"radius": 0.0}, "radius"),
         ({"misalignment": -1e-5}, "misalignment"),
         ({"contact_stiffness": math.nan}, "contact_stiffness"),
+        ({"clearance": -1e-6}, "clearance"),
+        ({"clearance": 1.0}, "clearance"),
+        ({"insertion_depth": 3e-5}, "insertion_depth"),  # inside the chamfer (Δz_end 40 µm)
+        ({"geometry": "sphere"}, "geometry"),
     ],
 )
 def test_chamfer_rejects_bad_numbers(kwargs: dict, field: str) -> None:

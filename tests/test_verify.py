@@ -2,41 +2,26 @@
 
 from __future__ import annotations
 
-import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from app.figures import plan_before_edge_law
 from solver.baselines import constant_speed_profile
 from solver.certificate import bore_energy, force_after
+from solver.errors import InvalidParameter
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams
 from solver.profile import Profile
-from solver.errors import InvalidParameter
 from solver.verify import _peak, force_histories, peak_forces, verify
-
-DATA = Path(__file__).parent / "data"
-
-
-def _plan_before_edge_law() -> Profile:
-    """The default plan as the product returned it before the edge law (T = 9.04 ms).
-
-    Planned and verified (35.53 N, "optimal") under the paper's law, up to Δz_end only, with
-    no clearance; recorded from that version of the code.
-    """
-    raw = json.loads((DATA / "plan_before_edge_law.json").read_text())
-    return Profile(np.array(raw["t"]), np.array(raw["z"]), np.array(raw["z_velocity"]),
-                   np.array(raw["z_acceleration"]))
 
 
 def test_the_plan_verified_under_the_paper_law_fails_under_the_edge_law(
         robot: RobotParams) -> None:
     """Regression test of MODEL.md §2a's finding: 81.8 N (2.3x) under the exact law."""
-    profile = _plan_before_edge_law()
+    profile, part = plan_before_edge_law()  # recorded from the code before the edge law
     lim = Limits()
-    part = Chamfer(clearance=0.0, insertion_depth=float(profile.z[-1]))  # the parts it was for
     edge = verify(robot, part, lim, profile)
     assert not edge.passed
     assert edge.peak > 2.0 * lim.max_contact_force
