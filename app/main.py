@@ -189,7 +189,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         if state["pool"] is None:
             state["pool"] = (ProcessPool(cfg.workers, cfg.queue_size, cfg.solve_timeout)
                              if cfg.worker_mode == "process"
-                             else InlinePool(cfg.queue_size, cfg.solve_timeout))
+                             else InlinePool(cfg.queue_size, cfg.solve_timeout, cfg.warm_up))
         await state["pool"].start()
         log.info("started", extra={"fields": {"workers": cfg.workers, "mode": cfg.worker_mode}})
         task = asyncio.create_task(announce()) if cfg.announce else None

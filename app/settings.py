@@ -32,6 +32,9 @@ class Settings(BaseSettings):
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     max_body_bytes: int = Field(1_000_000, ge=1_000, description="Largest request body.")
     retry_after: int = Field(5, ge=1, description="Retry-After (s) sent with 503.")
+    warm_up: bool = Field(True, description="Inline mode: build the default shape's solvers "
+                          "and plan the default robot before /readyz turns 200 (worker "
+                          "processes always do).")
     announce: bool = Field(False, description="Once ready, plan the default robot and print "
                            "its summary (set by `scara-insert serve`).")
 

@@ -118,7 +118,11 @@ def run_to_rest(start: Motion, depth: float, v_max: float, a_max: float, j_max: 
     a0 = float(start.states[-1, 2])
     ramp = [(abs(a0) / j_max, -math.copysign(j_max, a0))] if a0 != 0 else []
     first = start.then(ramp)
-    z1, v1 = float(first.states[-1, 0]), max(0.0, float(first.states[-1, 1]))
+    z1, v1 = float(first.states[-1, 0]), float(first.states[-1, 1])
+    if not 0.0 <= v1 <= v_max * (1 + 1e-9):
+        raise InfeasibleProblem(
+            f"the bore run would start at {v1:.4g} m/s, outside [0, {v_max:.4g}] m/s",
+            field="max_z_velocity")
     remaining = depth - z1
 
     def needed(v: float) -> float:

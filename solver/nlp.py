@@ -400,8 +400,9 @@ def _bounds(nlp: BuiltNLP, data: ProblemData, mesh: np.ndarray
     lbx[lay.z[0]] = ubx[lay.z[0]] = 0.0  # from rest at first contact
     lbx[lay.z[-1, 0]] = ubx[lay.z[-1, 0]] = data.z_final  # past the corner
     lbx[lay.z[-1, 1]] = 0.0  # still going down: the bore run follows
-    if data.jerk_limited:
-        lbx[lay.z[-1, 2]] = ubx[lay.z[-1, 2]] = 0.0  # so extending at constant speed is smooth
+    # z̈(T) = 0: the bore run starts from a steady speed <= v_max (a ramp of z̈ to zero after T
+    # could overshoot v_max)
+    lbx[lay.z[-1, 2]] = ubx[lay.z[-1, 2]] = 0.0
     lbx[lay.x_knot[:, 0, :].ravel()] = ubx[lay.x_knot[:, 0, :].ravel()] = 0.0  # arm at rest
     lbx[lay.force.ravel()], ubx[lay.force.ravel()] = 0.0, 1.0  # 0 <= N <= N_max
     lbx[lay.slack] = 0.0

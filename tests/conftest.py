@@ -7,6 +7,7 @@ import pytest
 
 from solver.constants import DEFAULT_FORCE_BOUND
 from solver.params import Chamfer, RobotParams, ibm7545, paper_chamfer
+from solver.plan import Planner
 from solver.response import LateralResponse, step_responses
 
 
@@ -18,6 +19,12 @@ def robot() -> RobotParams:
 @pytest.fixture(scope="session")
 def chamfer() -> Chamfer:
     return Chamfer()
+
+
+@pytest.fixture(scope="session")
+def planner() -> Planner:
+    """One planner for the session: later plans warm-start from earlier ones, as in a worker."""
+    return Planner()
 
 
 @pytest.fixture(scope="session")

@@ -16,8 +16,13 @@ from app.settings import Settings
 
 # Real solving, with a short time limit: a slow generated plan must end in the documented 504.
 APP = create_app(Settings(worker_mode="inline", log_level="error", solve_timeout=4.0,
-                          queue_size=2, cache_size=16))
+                          queue_size=2, cache_size=16, warm_up=False))
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
+# A fresh plan takes tens of seconds today, and the inline solver thread finishes every timed-out
+# one before the next request: the bounded run fuzzes every other route (real verification
+# included), and POST /v1/plans only in the slow run. Real plans' responses are checked against
+# their schema in tests/test_service.py.
+BOUNDED = schema.exclude(path="/v1/plans")
 
 ALLOWED_5XX = {503, 504}
 
@@ -38,7 +43,7 @@ def _check(case: schemathesis.Case) -> None:
                                                       positive_data_acceptance])
 
 
-@schema.parametrize()
+@BOUNDED.parametrize()
 @settings(max_examples=5, deadline=None, derandomize=True,
           suppress_health_check=list(HealthCheck))
 def test_fuzz_bounded(case: schemathesis.Case) -> None:

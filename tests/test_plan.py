@@ -24,11 +24,6 @@ from solver.verify import verify
 
 
 @pytest.fixture(scope="module")
-def planner() -> Planner:
-    return Planner()
-
-
-@pytest.fixture(scope="module")
 def default_plan(planner: Planner, robot: RobotParams, chamfer: Chamfer) -> Plan:
     return planner.plan(robot, chamfer, Limits())
 

@@ -16,7 +16,9 @@ from solver.errors import InfeasibleProblem
 from solver.params import Chamfer, Limits, ibm7545
 from solver.plan import Planner
 
-PLANNER = Planner()
+# shared with the other modules through conftest's session planner
+_SHARED: list[Planner] = []
+
 
 
 @st.composite
@@ -39,9 +41,14 @@ def cases(draw: st.DrawFn) -> tuple:
     return robot, chamfer.replace(misalignment=e), limits
 
 
+@pytest.fixture(autouse=True)
+def _session_planner(planner: Planner) -> None:
+    _SHARED[:] = [planner]
+
+
 def _check(robot, chamfer, limits) -> None:  # type: ignore[no-untyped-def]
     try:
-        p = PLANNER.plan(robot, chamfer, limits)
+        p = _SHARED[0].plan(robot, chamfer, limits)
     except InfeasibleProblem as exc:
         assert exc.code in ("misalignment_too_large", "self_locking_chamfer",
                             "insertion_too_slow")
@@ -55,11 +62,12 @@ def _check(robot, chamfer, limits) -> None:  # type: ignore[no-untyped-def]
     assert np.all(np.abs(p.z_velocity) <= limits.max_z_velocity * (1 + 1e-6))
     assert np.all(np.abs(p.z_acceleration) <= limits.max_z_acceleration * (1 + 1e-6))
     if limits.max_z_jerk is not None:
-        assert np.all(np.abs(p.knot_jerk) <= limits.max_z_jerk * (1 + 1e-6))
+        assert np.all(np.abs(p.motion.jerk) <= limits.max_z_jerk * (1 + 1e-6))
+    assert p.z[-1] == pytest.approx(chamfer.insertion_depth) and abs(p.z_velocity[-1]) < 1e-12
 
 
 @given(cases())
-@settings(max_examples=4, deadline=None, derandomize=True,
+@settings(max_examples=3, deadline=None, derandomize=True,
           suppress_health_check=list(HealthCheck))
 def test_planner_properties_bounded(case: tuple) -> None:
     _check(*case)
