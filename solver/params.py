@@ -248,6 +248,19 @@ class Chamfer:
             )
         return factor
 
+    def checked_corner(self, max_contact_force: float) -> float:
+        """:meth:`corner_depth`, after checking that the seated depth lies below it (m).
+
+        Raises
+        ------
+        InvalidParameter
+            ``insertion_depth`` is not deeper than the corner.
+        """
+        corner = self.corner_depth(max_contact_force)
+        _check(self.insertion_depth > corner, "insertion_depth",
+               f"must be deeper than the chamfer's corner, {corner:.4g} m")
+        return corner
+
     def replace(self, **changes: Any) -> Chamfer:
         """Return a copy with some fields changed (validated again)."""
         return replace(self, **changes)

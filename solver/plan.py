@@ -269,10 +269,7 @@ class Planner:
                 f"(more than {MAX_STAGE_DURATION:g} s): check the units of the z-axis limits "
                 "and the force bound", field="max_z_velocity")
         limit = limits.max_contact_force * (1 + force_tolerance)
-        corner = chamfer.corner_depth(limit)
-        if chamfer.insertion_depth <= corner:
-            raise InvalidParameter(f"insertion_depth must be deeper than the chamfer's corner, "
-                                   f"{corner:.4g} m", field="insertion_depth")
+        corner = chamfer.checked_corner(limit)
         options = _Options(sample_period, verify_psi_count, force_tolerance)
         if not chamfer.touches:  # c >= e: the peg drops in; only the z axis limits the motion
             motion = self._seat(at_rest(), chamfer, limits, sample_period)

@@ -432,10 +432,7 @@ def force_histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profil
     Same windows and contact law as :func:`verify` (for plots and cross-checks).
     """
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
-    lin = linearize(robot)
-    settle = VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
-    win = _windows(profile, chamfer.corner_depth(limits.max_contact_force * (1 + tolerance)),
-                   settle)
+    lin, win = _setup(robot, chamfer, limits, profile, tolerance)
     out: list[History] = []
     _simulate_batch(robot.vector(), chamfer_vector(chamfer), chamfer, lin, profile, win, psi,
                     out)
@@ -447,11 +444,17 @@ def peak_forces(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: P
                 ) -> np.ndarray:
     """The verifier's peak normal force (N) for each direction ψ (rad), no refinement."""
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
+    lin, win = _setup(robot, chamfer, limits, profile, tolerance)
+    return _simulate(robot, chamfer, lin, profile, win, psi, batch)[0]
+
+
+def _setup(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
+           tolerance: float) -> tuple[Linearization, _Windows]:
+    """The linearisation (which validates the arm) and the simulated windows of a profile."""
     lin = linearize(robot)
     settle = VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
-    win = _windows(profile, chamfer.corner_depth(limits.max_contact_force * (1 + tolerance)),
-                   settle)
-    return _simulate(robot, chamfer, lin, profile, win, psi, batch)[0]
+    corner = chamfer.checked_corner(limits.max_contact_force * (1 + tolerance))
+    return lin, _windows(profile, corner, settle)
 
 
 def _local_maxima(values: np.ndarray) -> np.ndarray:
@@ -490,16 +493,10 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     if not (math.isfinite(tolerance) and 0.0 <= tolerance <= MAX_FORCE_TOLERANCE):
         raise InvalidParameter(f"force_tolerance must be in [0, {MAX_FORCE_TOLERANCE}]",
                                field="force_tolerance")
-    lin = linearize(robot)
     _ = chamfer.lateral_factor  # raises on a self-locking chamfer
     bound = limits.max_contact_force
     limit = bound * (1 + tolerance)
-    corner = chamfer.corner_depth(limit)
-    if chamfer.insertion_depth <= corner:
-        raise InvalidParameter(f"insertion_depth must be deeper than the chamfer's corner, "
-                               f"{corner:.4g} m", field="insertion_depth")
-    settle = VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
-    win = _windows(profile, corner, settle)
+    lin, win = _setup(robot, chamfer, limits, profile, tolerance)
     t_end = profile.crossing_time(chamfer.end_depth)
     reached_end = t_end is not None
     reached_depth = win.in_bore and profile.z[-1] >= chamfer.insertion_depth * (1 - 1e-9)
@@ -529,12 +526,12 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     else:
         passed, reason = True, (
             f"peak {peak:.2f} N at ψ = {math.degrees(all_psi[worst]):.1f}° within {limit:.2f} N; "
-            f"after {win.bore_start + settle:.4g} s the wall force is proven below "
+            f"after {win.bore_start + win.settle:.4g} s the wall force is proven below "
             f"{bore_bound:.2f} N for all time")
     return Verification(
         psi=psis, peak_contact_force=peaks, peak_time=times, peak=peak,
         worst_psi=float(all_psi[worst]), force_bound=bound, tolerance=tolerance,
-        horizon=win.bore_start + (settle if win.in_bore else 0.0), reached_end=reached_end,
+        horizon=win.bore_start + (win.settle if win.in_bore else 0.0), reached_end=reached_end,
         reached_depth=bool(reached_depth),
         chamfer_time=float(t_end if t_end is not None else profile.duration),
         bore_bound=bore_bound, geometry=chamfer.geometry, passed=passed, reason=reason,
