@@ -210,9 +210,11 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             return
         v, b = result["verification"], result["baselines"] or {}
         cs = b.get("constant_speed", {})
-        print(f"default plan (ibm7545): {result['status']}, T = {result['duration'] * 1e3:.3f} "
-              f"ms, verified peak {v['peak_contact_force']:.2f} N on {v['psi_count']} "
-              f"directions (bound {v['force_bound']:.2f} N); best constant speed "
+        print(f"default plan (ibm7545, {v['geometry']} contact law): {result['status']}, "
+              f"chamfer stage {result['duration'] * 1e3:.3f} ms, seated at rest after "
+              f"{result['total_duration'] * 1e3:.1f} ms, verified peak "
+              f"{v['peak_contact_force']:.2f} N over all ψ and the whole motion (bound "
+              f"{v['force_bound']:.2f} N); best constant speed "
               f"{(cs.get('duration') or float('nan')) * 1e3:.2f} ms\n"
               f"serving: POST http://{cfg.host}:{cfg.port}/v1/plans (the default plan is "
               f"cached), docs at http://{cfg.host}:{cfg.port}/docs", flush=True)
@@ -223,11 +225,14 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         summary="Fastest verified peg-in-hole insertion profiles for compliant SCARA robots.",
         description=(
             "Post robot, part and limits (SI units; every field optional, defaults are the "
-            "`ibm7545` preset) and get the minimum-time insertion depth profile z(t), sampled "
-            "at your servo period, with the peak contact force it predicts and how it was "
-            "verified: an independent simulation of the full nonlinear arm with a non-smooth "
-            "compliant contact on 72+ contact directions. A plan that fails that check is "
-            "never reported as passed."),
+            "`ibm7545` preset) and get the minimum-time insertion depth profile z(t) from "
+            "first contact to rest at the seated depth, sampled at your servo period, with "
+            "the peak contact force it predicts and how it was verified: an independent "
+            "simulation of the full nonlinear arm with the non-smooth contact of a sharp-edged "
+            "peg on the chamfer, its corner and the bore wall (part.geometry = edge; the "
+            "paper's simpler law is selectable), over all contact directions (72 and every "
+            "maximum refined to 0.1°), with the ringing after the motion bounded by the arm's "
+            "energy. A plan that fails that check is never reported as passed."),
         lifespan=lifespan,
     )
     if settings is not None:
