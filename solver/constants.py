@@ -133,6 +133,12 @@ PLAN_TIGHTEN_MARGIN = 0.005  # extra relative margin when tightening after a fai
 # remaining share by PLAN_ENERGY_SHRINK.
 PLAN_ENERGY_MARGIN = 0.3
 PLAN_ENERGY_SHRINK = 0.7
+# A verified plan whose peak and bore bound both stay this far below the limit is planned once
+# more with the NLP's margins eased (the force bound raised by the measured room, at most
+# PLAN_RELAX_FORCE; the energy margin times PLAN_RELAX_ENERGY); the faster verified plan wins.
+PLAN_RELAX_SLACK = 0.03
+PLAN_RELAX_FORCE = 0.15
+PLAN_RELAX_ENERGY = 0.4
 
 # --- Baselines ----------------------------------------------------------------------------------
 BASELINE_HORIZON_FACTOR = 3.0  # synthesis step simulation, in durations of the optimal plan

@@ -33,6 +33,9 @@ from solver.constants import (
     PLAN_EXCHANGE_MIN_GAP,
     PLAN_MAX_ATTEMPTS,
     PLAN_MAX_EXCHANGES,
+    PLAN_RELAX_ENERGY,
+    PLAN_RELAX_FORCE,
+    PLAN_RELAX_SLACK,
     PLAN_TIGHTEN_MARGIN,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_RESOLUTION,
@@ -96,15 +99,16 @@ def problem_data(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
 
 
 def energy_cap(robot: RobotParams, chamfer: Chamfer, force: float, psi: np.ndarray,
-               margin: float) -> np.ndarray:
-    """Cap on each planning direction's lateral energy at the horizon's end, units e·N_max.
+               margin: float, unit: float) -> np.ndarray:
+    """Cap on each planning direction's lateral energy at the horizon's end, units e·``unit``.
 
-    The rest level plus (1 − margin) of the way to the safe level at ``force`` (N), so that
-    the bore's energy certificate (solver.certificate) holds with room for the verifier's
-    nonlinear arm.
+    The rest level plus (1 − margin) of the way to the safe level at ``force`` (N, the force
+    the verifier's certificate must stay within), so that the bore's energy certificate
+    (solver.certificate) holds with room for the verifier's sampled profile and nonlinear arm.
+    ``unit`` (N) is the NLP's force scale (its working bound).
     """
     rest, safe = bore_energy(linearize(robot), chamfer, psi, force)
-    return (rest + (1 - margin) * (safe - rest)) / (chamfer.misalignment * force)
+    return (rest + (1 - margin) * (safe - rest)) / (chamfer.misalignment * unit)
 
 
 @dataclass(frozen=True)
@@ -283,6 +287,7 @@ class Planner:
         iterations = 0
         solve_time = 0.0
         history: list[Attempt] = []
+        best: tuple[Plan, Solution] | None = None  # a verified plan before a relaxed re-solve
         with self._lock:
             data = problem_data(robot, chamfer, working, sample_period=sample_period,
                                 time_scale=scale, horizon_depth=corner)
@@ -292,7 +297,7 @@ class Planner:
             # Intervals estimated at ~1.3x the lower bound; none shorter than a servo period.
             mesh = graded_mesh(intervals, floor=sample_period * intervals / (1.3 * scale))
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
-                cap = energy_cap(robot, chamfer, working.max_contact_force, psi, margin)
+                cap = energy_cap(robot, chamfer, limit, psi, margin, working.max_contact_force)
                 sol, rec = solve(nlp, data, psi, start, mesh, cap)
                 if not rec.success and start is not None:
                     sol, rec = solve(nlp, data, psi, None, mesh, cap)  # cold retry
@@ -305,14 +310,27 @@ class Planner:
                 result = self._assemble(motion, (nlp, data, sol.x, psi), rec, robot, chamfer,
                                         limits, options, bound)
                 v = result.verification
+                if best is not None:  # the relaxed re-solve: keep whichever verified is faster
+                    if result.status == "optimal" and result.duration < best[0].duration:
+                        best = (result, sol)
+                    history.append(Attempt(tuple(float(x) for x in psi),
+                                           working.max_contact_force, result.duration, v.peak,
+                                           v.worst_psi, "accept" if best[0] is result
+                                           else "keep the first"))
+                    self._remember(shape, best[1])
+                    return replace(best[0], attempts=tuple(history))
                 done = result.status == "optimal" or not rec.success or not v.reached_depth
                 worst = float(np.mod(v.worst_psi, math.pi))
                 exchanges = sum(a.action == "exchange" for a in history)
                 force_ok = v.peak <= v.limit
                 exchange = not force_ok and _angle_gap(worst, psi) > PLAN_EXCHANGE_MIN_GAP and \
                     exchanges < PLAN_MAX_EXCHANGES
-                action = "accept" if done else "give up" if attempt == PLAN_MAX_ATTEMPTS \
-                    else "exchange" if exchange else "tighten" if not force_ok else "calm"
+                slack = min(v.limit / max(v.peak, 1e-12), v.limit / max(v.bore_bound, 1e-12))
+                relax = result.status == "optimal" and slack > 1 + PLAN_RELAX_SLACK and \
+                    attempt < PLAN_MAX_ATTEMPTS
+                action = "relax" if relax else "accept" if done else \
+                    "give up" if attempt == PLAN_MAX_ATTEMPTS else \
+                    "exchange" if exchange else "tighten" if not force_ok else "calm"
                 history.append(Attempt(tuple(float(x) for x in psi),
                                        working.max_contact_force, result.duration, v.peak,
                                        v.worst_psi, action))
@@ -321,7 +339,19 @@ class Planner:
                         self._remember(shape, sol)
                     return replace(result, attempts=tuple(history))
                 start = sol
-                if action == "exchange":
+                if action == "relax":
+                    # Verified with room in force and in the bore: the NLP's own margins (the
+                    # energy cap's, the sampled profile's) cost time. Plan once more with them
+                    # eased by what the verifier measured; the faster verified plan is kept.
+                    best = (result, sol)
+                    margin *= PLAN_RELAX_ENERGY
+                    ratio = min(v.limit / max(v.peak, 1e-12), 1 + PLAN_RELAX_FORCE)
+                    working = working.replace(
+                        max_contact_force=working.max_contact_force * ratio *
+                        (1 - PLAN_TIGHTEN_MARGIN))
+                    data = problem_data(robot, chamfer, working, sample_period=sample_period,
+                                        time_scale=scale, horizon_depth=corner)
+                elif action == "exchange":
                     slot = int(np.argmin(result.predicted_force.max(axis=1)))
                     gaps = _angle_distances(worst, psi)
                     gaps[slot] = np.inf
