@@ -21,7 +21,7 @@ from schemas.plan import (
     VerificationOut,
 )
 from solver.baselines import Baselines
-from solver.constants import VERIFY_REFINE_RESOLUTION
+from solver.constants import VERIFY_REFINE_RESOLUTION, VERIFY_REFINE_SHARE
 from solver.params import PRESETS, Chamfer, Limits, RobotParams
 from solver.plan import Plan
 from solver.verify import Verification
@@ -80,8 +80,9 @@ def verification_method(v: Verification) -> str:
     """How a profile was verified, in one sentence."""
     return (f"full nonlinear arm (Eq. 8) with the non-smooth compliant contact "
             f"({v.geometry} law: chamfer face, corner wedge and bore wall), adaptive BDF "
-            f"(cvodes), {v.psi_count} directions over [0, 2π) with every local maximum refined "
-            f"to {math.degrees(VERIFY_REFINE_RESOLUTION):g}°, the sampled trajectory "
+            f"(cvodes), {v.psi_count} directions over [0, 2π) with every local maximum within "
+            f"{1 - VERIFY_REFINE_SHARE:.0%} of the largest refined to "
+            f"{math.degrees(VERIFY_REFINE_RESOLUTION):g}°, the sampled trajectory "
             f"interpolated by quintic Hermite and held at its last sample, simulated to "
             f"{v.horizon * 1e3:.1f} ms and bounded for all later time by the arm's energy; "
             f"pass: peak <= N_max·(1 + {v.tolerance:g})")

@@ -1,7 +1,8 @@
 """Independent verification of an insertion profile over the whole motion (MODEL.md §2a, §3).
 
 A plan is simulated, not trusted. For directions ψ over all of [0, 2π) (a uniform grid, then
-every local maximum refined to VERIFY_REFINE_RESOLUTION), the full nonlinear arm (Eq. 8, M(θ),
+every local maximum within 1 − VERIFY_REFINE_SHARE of the largest refined to
+VERIFY_REFINE_RESOLUTION), the full nonlinear arm (Eq. 8, M(θ),
 V(θ, θ̇), exact kinematics) is driven by the non-smooth compliant contact of the chosen law:
 
     p = min(p_cone, p_wall)                      (the chamfer-and-bore wedge, solver.geometry)
