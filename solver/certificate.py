@@ -19,8 +19,9 @@ V is convex in d (ρ is convex in d under both laws), and its minimum lies at th
 contact, s* ≈ k (e − c) / k_c, well inside the bound; so the smallest V over {s >= s_max} is
 attained on the curve s = s_max. If E is below that value, no later state has s >= s_max, and
 the wall force k_c s stays below k_c s_max. With contact damping, |ṡ| <= |ḋ| is bounded by the
-kinetic energy (at most E, since V >= 0), which bounds c_c ṡ too. η (CERTIFICATE_NONLINEAR_MARGIN) covers the
-arm's second-order kinematics, which the compliance C leaves out.
+kinetic energy (at most E, since V >= 0), which bounds c_c ṡ too. η
+(CERTIFICATE_NONLINEAR_MARGIN) covers the arm's second-order kinematics, which the compliance C
+leaves out.
 """
 
 from __future__ import annotations
