@@ -34,9 +34,11 @@ _PLANNER = Planner()
 
 
 def warm_up() -> None:
-    """Build the default shape's solvers and seed the warm-start memory (start-up)."""
+    """Build the default shape's solvers, seed the warm-start memory and compile the default
+    request's integrators (plan and verification, step response), at start-up."""
     _PLANNER.prepare(Shape(8, 40))
     plan_job(PlanRequest().model_dump(mode="json") | {"options": {"baselines": False}})
+    responses_job({})
 
 
 def _error(exc: SolverError) -> dict[str, Any]:

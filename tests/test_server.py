@@ -140,12 +140,12 @@ def test_time_limit_kills_and_replaces_the_worker() -> None:
             with pytest.raises(JobTimeout):  # plan + baselines takes far longer than 1 s
                 await pool.submit("plan", {"part": {"misalignment": 5.5e-5}})
             waited = time.monotonic() - t0
-            ok = await pool.submit("responses", {"samples": 21})  # well within 1 s
+            ok = await pool.submit("responses", {})  # compiled at warm-up: well within 1 s
             return waited, ok, first, pool.worker_pids()
         finally:
             await pool.stop()
 
     waited, ok, before, after = asyncio.run(scenario())
     assert waited < 10.0
-    assert len(ok.get("t", [])) == 21, ok  # the replacement worker serves
+    assert len(ok.get("t", [])) == 201, ok  # the replacement worker serves
     assert before != after
