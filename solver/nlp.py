@@ -105,9 +105,7 @@ class ProblemData:
     z_final : 1
         Depth of the horizon's end (past the corner) in units of e·tan α.
     v_max, a_max, j_max : 1
-        z-axis limits in units of Δz_end and t_s.
-    jerk_limited : bool
-        If True the profile must end with zero acceleration (so extending it is jerk-feasible).
+        z-axis limits in units of e·tan α (the depth scale) and t_s.
     time_scale : s
         t_s.
     jerk_weight : 1
@@ -133,7 +131,6 @@ class ProblemData:
     v_max: float
     a_max: float
     j_max: float
-    jerk_limited: bool
     time_scale: float
     jerk_weight: float = NLP_JERK_REGULARISATION
 

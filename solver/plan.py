@@ -93,7 +93,6 @@ def problem_data(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
         v_max=limits.max_z_velocity * ts / depth,
         a_max=a_max * ts**2 / depth,
         j_max=j_max * ts**3 / depth,
-        jerk_limited=limits.max_z_jerk is not None,
         time_scale=ts,
     )
 

@@ -49,7 +49,7 @@ def test_one_dof_minimum_time_matches_analytic() -> None:
         lateral_factor=f_lat, kappa=e * k_c / n_max, sin_alpha=math.sin(alpha), damping=0.0,
         rho=e / 5e-3, clearance=0.0, edge=False, z_final=1.0,  # to Δz_end, paper's law
         v_max=1.0 * ts / depth, a_max=1e4 * ts**2 / depth,
-        j_max=1e9 * ts**3 / depth, jerk_limited=False, time_scale=ts, jerk_weight=0.0,
+        j_max=1e9 * ts**3 / depth, time_scale=ts, jerk_weight=0.0,
     )
     nlp = get_nlp(Shape(1, 40))
     sol, rec = solve(nlp, data, np.array([0.0]))
