@@ -95,7 +95,9 @@ NLP_IPOPT_OPTIONS: dict[str, Any] = {
     "ipopt.sb": "yes",
     "ipopt.tol": 1e-7,
     "ipopt.acceptable_tol": 1e-5,
-    "ipopt.max_iter": 500,
+    # the soft landing in the bore takes a cold solve 450-600 iterations (measured: a cold
+    # jerk-limited default plan needed 577 over two solves and failed at 500)
+    "ipopt.max_iter": 1000,
     # monotone μ from a small start keeps warm starts warm (adaptive: same iterations, each
     # dearer because of its extra oracle solves)
     "ipopt.mu_strategy": "monotone",
