@@ -384,7 +384,9 @@ class Planner:
         z, v, a = motion.evaluate(t)
         ver = verify(robot, chamfer, limits, Profile(t, z, v, a),
                      psi_count=options.verify_psi_count, tolerance=options.force_tolerance)
-        T = _crossing(motion, chamfer.end_depth) if chamfer.touches else 0.0
+        # the cubic pieces are exact in the Hermite form at the knots: Profile's own bisection
+        crossing = motion.profile().crossing_time(chamfer.end_depth) if chamfer.touches else 0.0
+        T = float(crossing) if crossing is not None else motion.duration
         if nlp_point is None:
             pred_psi, pred_f, pred_d = np.zeros(0), np.zeros((0, t.size)), np.zeros((0, t.size, 2))
         else:
@@ -422,19 +424,6 @@ def _horizon_motion(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, chamfer: Ch
     states = w[lay.z] * np.array([depth, depth / ts, depth / ts**2])
     states[0] = 0.0
     return Motion(knots, states, w[lay.jerk] * depth / ts**3)
-
-
-def _crossing(motion: Motion, depth: float) -> float:
-    """First time (s) the motion reaches ``depth`` (bisection on the exact cubic)."""
-    z = motion.states[:, 0]
-    k = int(np.flatnonzero(z >= depth)[0])
-    if k == 0:
-        return 0.0
-    lo, hi = float(motion.knots[k - 1]), float(motion.knots[k])
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if motion.evaluate(np.array([mid]))[0][0] < depth else (lo, mid)
-    return hi
 
 
 def _predictions(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, psi: np.ndarray,
