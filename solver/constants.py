@@ -67,6 +67,7 @@ VERIFY_OUTPUT_POINTS = 501  # force samples over the chamfer stage (peak read on
 VERIFY_RTOL = 1e-8
 VERIFY_ATOL = 1e-10  # mrad and mrad/ms
 VERIFY_MAX_STEPS = 500_000
+VERIFY_THREADS = 2  # parallel directions (CasADi thread map; the CI machine has 2 cores)
 
 # --- Optimal control NLP ------------------------------------------------------------------------
 NLP_COLLOCATION_DEGREE = 3  # Radau IIA, order 5, stiffly accurate
@@ -117,7 +118,13 @@ NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
     "ipopt.warm_start_mult_bound_push": 1e-9,
     "ipopt.warm_start_slack_bound_push": 1e-9,
 }
-NLP_GUESS_HORIZON = 4.0  # cold-start ramp duration, in units of the time scale (lower bound)
+NLP_GUESS_HORIZON = 4.0  # nominal duration for the interval bounds, in time-scale units
+# Cold start: the planning model simulated with z ramping (over NLP_GUESS_RISE time units) to
+# NLP_GUESS_SPEED (depth units e·tan α per time unit, i.e. reaching Δz_end in ~6.7 lower bounds
+# at constant speed) while riding the contact; step NLP_GUESS_STEP / ω_max
+NLP_GUESS_SPEED = 0.15
+NLP_GUESS_RISE = 0.3
+NLP_GUESS_STEP = 0.02
 NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour warm starts
 
 # --- Bounds and diagnosis -----------------------------------------------------------------------
@@ -144,8 +151,8 @@ PLAN_RELAX_ENERGY = 0.4
 
 # --- Baselines ----------------------------------------------------------------------------------
 BASELINE_HORIZON_FACTOR = 3.0  # synthesis step simulation, in durations of the optimal plan
-BASELINE_SPEED_RTOL = 0.01  # bisection stops when the safe/unsafe speeds are 1 % apart
-BASELINE_SPEED_HALVINGS = 14  # v_max / 2^14 is the slowest speed tried
+BASELINE_SPEED_RTOL = 0.01  # the search stops when the safe/unsafe speeds are 1 % apart
+BASELINE_MAX_EVALUATIONS = 24  # verifier runs per baseline search at most
 SYNTHESIS_SAMPLES = 1201  # step-response samples over the synthesis horizon
 SYNTHESIS_PIECES = 48  # pieces of the resampled synthesis profile handed to the verifier
 
@@ -156,6 +163,9 @@ SYNTHESIS_PIECES = 48  # pieces of the resampled synthesis profile handed to the
 # much larger static deflection under the full bound).
 CERTIFICATE_NONLINEAR_MARGIN = 1e-2
 CERTIFICATE_CURVE_POINTS = 2048  # points on the curve s = s_max searched for the lowest energy
+# Golden-section and bisection steps on the wall penetration s (range e + c): 0.618^40 and 2^-40
+# of ~0.1 mm, far below a µN of force; the bisection keeps the upper end, so the bound stays one
+CERTIFICATE_SEARCH_STEPS = 40
 # The bore stage is simulated for this many periods of the slowest lateral mode after z passes
 # the corner (the first rebounds are simulated and reported; the certificate covers the rest).
 VERIFY_SETTLE_PERIODS = 0.5

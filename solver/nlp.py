@@ -45,6 +45,9 @@ from solver.constants import (
     NLP_CORNER_SMOOTHING,
     NLP_ENERGY_PENALTY,
     NLP_GUESS_HORIZON,
+    NLP_GUESS_RISE,
+    NLP_GUESS_SPEED,
+    NLP_GUESS_STEP,
     NLP_IPOPT_OPTIONS,
     NLP_IPOPT_WARM_OPTIONS,
     NLP_JERK_REGULARISATION,
@@ -178,6 +181,65 @@ class BuiltNLP:
     build_time: float
 
 
+@functools.cache
+def _rise() -> ca.Function:
+    """Eq. 3's rise √(R² + Δr_t²) − R in units of e, and its slope (ρ = e/R)."""
+    rt, rh = ca.SX.sym("rt"), ca.SX.sym("rho")
+    rise_expr = rt * rt * rh / (ca.sqrt(1 + rh * rh * rt * rt) + 1)
+    return ca.Function("rise", [rt, rh], [rise_expr, ca.jacobian(rise_expr, rt)])
+
+
+@dataclass(frozen=True)
+class _Law:
+    """The NLP's smooth contact law in scaled units (the parameters' symbols, or numbers)."""
+
+    f_lat: ca.SX
+    kappa: ca.SX
+    sin_a: ca.SX
+    damp: ca.SX
+    rho: ca.SX
+    eps: ca.SX
+    clear: ca.SX
+    edge: ca.SX
+
+    @staticmethod
+    def of(p: ca.SX) -> _Law:
+        """The law from the parameter vector's scalars (see ProblemData.vector)."""
+        f_lat, kappa, sin_a, damp, rho, eps, _, clear, edge = (
+            p[_P_MATRICES + i] for i in range(_P_SCALARS))
+        return _Law(f_lat, kappa, sin_a, damp, rho, eps, clear, edge)
+
+    def offset(self, y: ca.SX, yr: ca.SX, c: ca.SX, s: ca.SX
+               ) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+        """Remaining offset ρ̃, its rate, and the push direction n of both laws, blended."""
+        edge = self.edge
+        ox, oy = c - y[0], s - y[1]
+        rho_e = ca.sqrt(ox * ox + oy * oy + NLP_OFFSET_SMOOTHING**2)
+        rate_e = -(ox * yr[0] + oy * yr[1]) / rho_e
+        r_l, r_t = y[0] * c + y[1] * s, -y[0] * s + y[1] * c
+        rl_rate, rt_rate = yr[0] * c + yr[1] * s, -yr[0] * s + yr[1] * c
+        up, slope = _rise()(r_t, self.rho)
+        rho_p = 1 - r_l + up
+        rate_p = -rl_rate + slope * rt_rate
+        return (edge * rho_e + (1 - edge) * rho_p, edge * rate_e + (1 - edge) * rate_p,
+                edge * ox / rho_e + (1 - edge) * c, edge * oy / rho_e + (1 - edge) * s)
+
+    def contact(self, zz: ca.SX, zr: ca.SX, y: ca.SX, yr: ca.SX, c: ca.SX, s: ca.SX
+                ) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+        """Scaled normal force, lateral factor, push direction, penetration (force units)."""
+        kappa, damp = self.kappa, self.damp
+        r, r_rate, nx, ny = self.offset(y, yr, c, s)
+        cone = kappa * (r - 1 + zz + damp * (r_rate + zr)) * self.sin_a
+        wall = kappa * (r - self.clear + damp * r_rate)
+        gap = cone - wall
+        root = ca.sqrt(gap * gap + NLP_CORNER_SMOOTHING**2)
+        wedge = 0.5 * (cone + wall - root + NLP_CORNER_SMOOTHING)  # >= min(cone, wall)
+        on_cone = 0.5 * (1 - gap / root)
+        factor = on_cone * self.f_lat + (1 - on_cone)
+        eps = self.eps
+        return 0.5 * (wedge + ca.sqrt(wedge * wedge + eps * eps)), factor, nx, ny, wedge
+
+
 def graded_mesh(intervals: int, floor: float = 0.0) -> np.ndarray:
     """Relative interval lengths, mean 1: the first intervals are NLP_MESH_GRADING of the rest.
 
@@ -252,8 +314,7 @@ def build(shape: Shape) -> BuiltNLP:
     Cm = ca.reshape(p[18:27], 3, 3)
     M_E = ca.reshape(p[27:36], 3, 3)
     K_E = ca.reshape(p[36:45], 3, 3)
-    f_lat, kappa, sin_a, damp, rho, eps, jerk_weight, clear, edge = (
-        p[_P_MATRICES + i] for i in range(_P_SCALARS))
+    jerk_weight = p[_P_MATRICES + 6]
 
     g: list[ca.SX] = []
     touch: list[ca.SX] = []  # penetration in force units, kept above -NLP_CONTACT_SLACK
@@ -261,36 +322,7 @@ def build(shape: Shape) -> BuiltNLP:
     def eq(expr: ca.SX) -> None:
         g.append(expr)
 
-    # Eq. 3's rise √(R² + Δr_t²) − R in units of e, and its slope (ρ = e/R).
-    rt, rh = ca.SX.sym("rt"), ca.SX.sym("rho")
-    rise_expr = rt * rt * rh / (ca.sqrt(1 + rh * rh * rt * rt) + 1)
-    rise = ca.Function("rise", [rt, rh], [rise_expr, ca.jacobian(rise_expr, rt)])
-
-    def offset(y: ca.SX, yr: ca.SX, c: ca.SX, s: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
-        """Remaining offset ρ̃, its rate, and the push direction n of both laws, blended."""
-        ox, oy = c - y[0], s - y[1]
-        rho_e = ca.sqrt(ox * ox + oy * oy + NLP_OFFSET_SMOOTHING**2)
-        rate_e = -(ox * yr[0] + oy * yr[1]) / rho_e
-        r_l, r_t = y[0] * c + y[1] * s, -y[0] * s + y[1] * c
-        rl_rate, rt_rate = yr[0] * c + yr[1] * s, -yr[0] * s + yr[1] * c
-        up, slope = rise(r_t, rho)
-        rho_p = 1 - r_l + up
-        rate_p = -rl_rate + slope * rt_rate
-        return (edge * rho_e + (1 - edge) * rho_p, edge * rate_e + (1 - edge) * rate_p,
-                edge * ox / rho_e + (1 - edge) * c, edge * oy / rho_e + (1 - edge) * s)
-
-    def contact(zz: ca.SX, zr: ca.SX, y: ca.SX, yr: ca.SX, c: ca.SX, s: ca.SX
-                ) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
-        """Scaled normal force, lateral factor, push direction, penetration (force units)."""
-        r, r_rate, nx, ny = offset(y, yr, c, s)
-        cone = kappa * (r - 1 + zz + damp * (r_rate + zr)) * sin_a
-        wall = kappa * (r - clear + damp * r_rate)
-        gap = cone - wall
-        root = ca.sqrt(gap * gap + NLP_CORNER_SMOOTHING**2)
-        wedge = 0.5 * (cone + wall - root + NLP_CORNER_SMOOTHING)  # >= min(cone, wall)
-        on_cone = 0.5 * (1 - gap / root)
-        factor = on_cone * f_lat + (1 - on_cone)
-        return 0.5 * (wedge + ca.sqrt(wedge * wedge + eps * eps)), factor, nx, ny, wedge
+    law = _Law.of(p)
 
     for k in range(N):
         h = w[lay.h[k]]
@@ -315,7 +347,7 @@ def build(shape: Shape) -> BuiltNLP:
                 y, yr = X[m + 1][0:3], X[m + 1][3:6]
                 dX = sum(Cmat[r, m + 1] * X[r] for r in range(d + 1))
                 nf = w[lay.force[j, k, m]]
-                force, factor, nx, ny, wedge = contact(zz, zr, y, yr, c, s)
+                force, factor, nx, ny, wedge = law.contact(zz, zr, y, yr, c, s)
                 load = ca.vertcat(nf * factor * nx, nf * factor * ny, 0)
                 eq(dX[0:3] - h * yr)
                 eq(A @ dX[3:6] - h * (load - B @ yr - Cm @ y))
@@ -328,10 +360,10 @@ def build(shape: Shape) -> BuiltNLP:
         c, s = ca.cos(psi_par[j]), ca.sin(psi_par[j])
         xe = w[lay.x_knot[j, N]]
         y, yr = xe[0:3], xe[3:6]
-        r, _, _, _ = offset(y, ca.SX.zeros(3), c, s)
-        pen = kappa * (r - clear)
-        wall = 0.5 * (pen + ca.sqrt(pen * pen + eps * eps)) / kappa  # >= max(0, ρ̃ − c̃)
-        eq(0.5 * yr.T @ M_E @ yr + 0.5 * y.T @ K_E @ y + 0.5 * kappa * wall**2
+        r, _, _, _ = law.offset(y, ca.SX.zeros(3), c, s)
+        pen = law.kappa * (r - law.clear)
+        wall = 0.5 * (pen + ca.sqrt(pen * pen + law.eps**2)) / law.kappa  # >= max(0, ρ̃ − c̃)
+        eq(0.5 * yr.T @ M_E @ yr + 0.5 * y.T @ K_E @ y + 0.5 * law.kappa * wall**2
            - w[lay.slack[j]])
 
     objective = ca.sum1(w[lay.h]) + jerk_weight * ca.sumsqr(w[lay.jerk]) / N + \
@@ -406,40 +438,101 @@ def _bounds(nlp: BuiltNLP, data: ProblemData, mesh: np.ndarray
     return lbx, ubx
 
 
-def _ramp(s: np.ndarray, T0: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Quintic rest-to-rest ramp from 0 to 1 over T0 (z, ż, z̈ all zero at both ends)."""
-    z = s**3 * (10 - 15 * s + 6 * s**2)
-    v = 30 * s**2 * (1 - s) ** 2 / T0
-    a = 60 * s * (1 - s) * (1 - 2 * s) / T0**2
-    return z, v, a
+@functools.cache
+def _contact_function(n: int) -> ca.Function:
+    """The NLP's contact law as a Function over n directions (for the simulated guess).
+
+    (z, ż, y[3xn], ẏ[3xn], ψ[n], p) -> (N[1xn], load[3xn], ρ̃[1xn]), scaled units.
+    """
+    z, zr, psi = ca.SX.sym("z"), ca.SX.sym("zr"), ca.SX.sym("psi")
+    y, yr = ca.SX.sym("y", 3), ca.SX.sym("yr", 3)
+    p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
+    law = _Law.of(p)
+    c, s = ca.cos(psi), ca.sin(psi)
+    force, factor, nx, ny, _ = law.contact(z, zr, y, yr, c, s)
+    r, _, _, _ = law.offset(y, yr, c, s)
+    one = ca.Function("contact", [z, zr, y, yr, psi, p],
+                      [force, ca.vertcat(force * factor * nx, force * factor * ny, 0), r])
+    return one.map(n)  # z, ż and p broadcast
 
 
-def _initial_guess(nlp: BuiltNLP, psi: np.ndarray, mesh: np.ndarray) -> np.ndarray:
-    """A smooth rest-to-rest ramp over a slow horizon, the arm quasi-statically following it."""
+def _simulated_guess(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, mesh: np.ndarray
+                     ) -> np.ndarray:
+    """A primal point from simulating the planning model itself (scaled units).
+
+    The z axis ramps up to NLP_GUESS_SPEED (depth units per time unit) but never lags more
+    than half the NLP's contact slack behind the deepest contact: the peg rides the chamfer
+    as the NLP's touch rows ask, so the guess violates only the z-axis limits and the force
+    bound, not the contact. Every arm state, force and interval length comes from that one
+    simulation (semi-implicit Euler, NLP_GUESS_STEP of the fastest period). Measured on the
+    default: 79 IPOPT iterations instead of 416 from a ramp with the arm following it.
+    """
     lay = nlp.layout
-    N = nlp.shape.intervals
-    T0 = NLP_GUESS_HORIZON
-    h = T0 / N * mesh
+    n = psi.size
+    p = data.vector()
+    contact = _contact_function(n)
+    stiff = data.C + np.diag([data.kappa, data.kappa, 0.0])  # arm plus contact spring
+    omega = float(np.sqrt(np.max(np.abs(np.linalg.eigvals(np.linalg.solve(data.A, stiff))))))
+    dt = NLP_GUESS_STEP / max(omega, 1e-9)
+    a_inv = np.linalg.inv(data.A)
+    margin = 0.5 * NLP_CONTACT_SLACK / (data.kappa * data.sin_alpha)
+    speed, rise = NLP_GUESS_SPEED, NLP_GUESS_RISE
+    t_max = 50.0 * NLP_GUESS_HORIZON
+    y, yr = np.zeros((3, n)), np.zeros((3, n))
+    z = zr = t = 0.0
+    rows = [(0.0, 0.0, y, yr, np.zeros(n))]
+    while z < data.z_final and t < t_max:
+        force, load, _ = (np.array(v) for v in contact(z, zr, y, yr, psi, p))
+        yr = yr + dt * (a_inv @ (load - data.B @ yr - data.C @ y))
+        y = y + dt * yr
+        s = min(t / rise, 1.0)
+        z_new = z + dt * speed * s * s * (3 - 2 * s)
+        rho = np.array(contact(z, zr, y, yr, psi, p)[2]).ravel()
+        z_new = min(max(z_new, float(np.max(1 - rho)) - margin), data.z_final)
+        zr, z, t = (z_new - z) / dt, z_new, t + dt
+        rows.append((t, z, y, yr, force.ravel()))
+    tt = np.array([r[0] for r in rows])
+    zz = np.array([r[1] for r in rows])
+    Y = np.stack([r[2] for r in rows])  # (steps, 3, n)
+    YR = np.stack([r[3] for r in rows])
+    F = np.stack([r[4] for r in rows])  # (steps, n)
+    h = tt[-1] / nlp.shape.intervals * mesh
     knots = np.concatenate([[0.0], np.cumsum(h)])
     w = np.zeros(lay.size)
     w[lay.h] = h
-    z, v, a = _ramp(knots / T0, T0)
-    w[lay.z[:, 0]], w[lay.z[:, 1]], w[lay.z[:, 2]] = z, v, a
-    w[lay.jerk] = np.diff(a) / h
-    u = np.stack([np.cos(psi), np.sin(psi)], axis=1)  # (n, 2)
+    zk = np.interp(knots, tt, zz)
+    vk = np.gradient(zk, knots)
+    vk[0] = 0.0
+    ak = np.gradient(vk, knots)
+    ak[0] = ak[-1] = 0.0
+    w[lay.z[:, 0]], w[lay.z[:, 1]], w[lay.z[:, 2]] = zk, vk, ak
+    w[lay.jerk] = np.diff(ak) / h
     t_col = knots[:-1, None] + np.outer(h, nlp.tau)  # (N, d)
-    zc, vc, _ = _ramp(t_col / T0, T0)
-    for i in range(2):  # the peg follows the chamfer: Δr_l ≈ z in units of e
-        w[lay.x_col[..., i]] = u[:, i, None, None] * zc[None]
-        w[lay.x_col[..., 3 + i]] = u[:, i, None, None] * vc[None]
-    w[lay.force.ravel()] = 0.5
+    for j in range(n):
+        for i in range(3):
+            w[lay.x_col[j, ..., i]] = np.interp(t_col, tt, Y[:, i, j])
+            w[lay.x_col[j, ..., 3 + i]] = np.interp(t_col, tt, YR[:, i, j])
+        w[lay.force[j]] = np.interp(t_col, tt, F[:, j])
     return w
+
+
+def _feasible_slack(nlp: BuiltNLP, x0: np.ndarray, par: np.ndarray, cap: np.ndarray | None
+                    ) -> np.ndarray:
+    """Set the energy slacks of a primal point so that its energy rows hold."""
+    if cap is None:
+        return x0
+    g = np.array(nlp.solver.oracle()(x=x0, p=par)["g"]).ravel()
+    energy = g[nlp.energy_rows] + x0[nlp.layout.slack]
+    x0 = x0.copy()
+    x0[nlp.layout.slack] = np.maximum(energy - cap, 0.0)
+    return x0
 
 
 def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | None = None,
           mesh: np.ndarray | None = None, energy_cap: np.ndarray | None = None
           ) -> tuple[Solution, SolverRecord]:
-    """Solve one instance: cold from a smooth ramp, or warm from a neighbour's solution.
+    """Solve one instance: cold from a simulation of the planning model, or warm from a
+    neighbour's solution.
 
     Parameters
     ----------
@@ -477,7 +570,9 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
         args.update(x0=np.clip(start.x, lbx, ubx), lam_g0=start.lam_g, lam_x0=start.lam_x)
     else:
         solver, kind = nlp.solver, "cold"
-        args.update(x0=np.clip(_initial_guess(nlp, psi, mesh), lbx, ubx))
+        x0 = np.clip(_simulated_guess(nlp, data, psi, mesh), lbx, ubx)
+        cap_used = None if energy_cap is None else ubg[nlp.energy_rows]
+        args.update(x0=_feasible_slack(nlp, x0, args["p"], cap_used))
     t0 = time.perf_counter()
     out = solver(**args)
     elapsed = time.perf_counter() - t0
