@@ -30,44 +30,57 @@ import math
 
 import numpy as np
 
-from solver.constants import CERTIFICATE_CURVE_POINTS, CERTIFICATE_NONLINEAR_MARGIN
-from solver.geometry import offset, tangential_rise
+from solver.constants import (
+    CERTIFICATE_CURVE_POINTS,
+    CERTIFICATE_NONLINEAR_MARGIN,
+    CERTIFICATE_SEARCH_STEPS,
+)
+from solver.geometry import tangential_rise
 from solver.model import Linearization
 from solver.params import Chamfer
 
 
-def _curve(chamfer: Chamfer, psi: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Deflections d (2, m, n) on the curves of wall penetration s (m,) for directions ψ (m,)."""
+def _arm_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: np.ndarray
+                  ) -> np.ndarray:
+    """½ dᵀ C⁻¹ d (J) at the curve points of wall penetration s (m,), directions ψ (m,): (m, n).
+
+    The curve of all deflections d with ρ(d) = c + s: under ``"edge"`` the circle of radius c + s
+    about e·u (o = e·u − d at angle ψ + β); under ``"paper"`` Δr_l = e − c − s + rise(Δr_t),
+    parametrised by Δr_t. d = a·u + b·w (w ⟂ u), so dᵀ C⁻¹ d = a² q_uu + 2ab q_uw + b² q_ww.
+    """
     e, c = chamfer.misalignment, chamfer.clearance
-    u = np.stack([np.cos(psi), np.sin(psi)])[:, :, None]  # (2, m, 1)
+    u = np.stack([np.cos(psi), np.sin(psi)])  # (2, m)
     w = np.stack([-u[1], u[0]])
+    q_uu = np.einsum("im,ij,jm->m", u, stiffness, u)[:, None]
+    q_uw = np.einsum("im,ij,jm->m", u, stiffness, w)[:, None]
+    q_ww = np.einsum("im,ij,jm->m", w, stiffness, w)[:, None]
     n = CERTIFICATE_CURVE_POINTS
+    r = (c + s)[:, None]
     if chamfer.geometry == "edge":
-        beta = np.linspace(-math.pi, math.pi, n, endpoint=False)  # o at angle ψ + β
-        o = (c + s)[None, :, None] * (u * np.cos(beta) + w * np.sin(beta))
-        return np.asarray(e * u - o)
-    # paper: e − (Δr_l − rise(Δr_t)) = c + s, a curve parametrised by Δr_t
-    r_t = np.linspace(-4.0 * e, 4.0 * e, n)[None, :]
-    r_l = e - c - s[:, None] + tangential_rise(r_t, chamfer.radius)
-    return np.asarray(u * r_l + w * r_t)
+        beta = np.linspace(-math.pi, math.pi, n, endpoint=False)[None, :]
+        a, b = e - r * np.cos(beta), -r * np.sin(beta)
+    else:
+        b = np.linspace(-4.0 * e, 4.0 * e, n)[None, :]
+        a = e - r + tangential_rise(b, chamfer.radius)
+    return np.asarray(0.5 * (a * a * q_uu + 2 * a * b * q_uw + b * b * q_ww))
 
 
 def _min_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: np.ndarray
                   ) -> np.ndarray:
-    """min V over each curve s = const (one per ψ), refined around the best grid point, J."""
-    d = _curve(chamfer, psi, s)
-    rho, _, _ = offset(d[0], d[1], psi[:, None], chamfer.misalignment, chamfer.radius,
-                       chamfer.geometry)
-    wall = np.maximum(0.0, rho - chamfer.clearance)
-    arm = 0.5 * (1 - CERTIFICATE_NONLINEAR_MARGIN) * np.einsum("imn,ij,jmn->mn", d, stiffness, d)
-    v = arm + 0.5 * chamfer.contact_stiffness * wall**2
-    k = np.argmin(v, axis=1)
-    rows = np.arange(v.shape[0])
+    """min V over each curve s = const (one per ψ), refined around the best grid point, J.
+
+    On the curve ρ = c + s exactly, so the wall's share is ½ k_c max(0, s)² and only the arm's
+    varies along it.
+    """
+    arm = (1 - CERTIFICATE_NONLINEAR_MARGIN) * _arm_on_curve(stiffness, chamfer, psi, s)
+    k = np.argmin(arm, axis=1)
+    rows = np.arange(arm.shape[0])
     # the curve is smooth and the grid fine: a parabola through three points refines the min
-    lo, mid, hi = v[rows, k - 1], v[rows, k], v[rows, (k + 1) % v.shape[1]]
+    lo, mid, hi = arm[rows, k - 1], arm[rows, k], arm[rows, (k + 1) % arm.shape[1]]
     curv = lo - 2 * mid + hi
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(curv > 0, mid - (hi - lo) ** 2 / (8 * curv), mid)
+        low = np.where(curv > 0, mid - (hi - lo) ** 2 / (8 * curv), mid)
+    return np.asarray(low + 0.5 * chamfer.contact_stiffness * np.maximum(s, 0.0) ** 2)
 
 
 def bore_energy(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, force: float
@@ -94,11 +107,18 @@ def _resting_contact(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, u
                      ) -> np.ndarray:
     """The wall penetration s* in [0, upper] of the lowest energy, per ψ (ternary search)."""
     lo, hi = np.zeros(psi.size), np.full(psi.size, upper)
-    for _ in range(40):  # V_min(s) is unimodal in s
-        m1, m2 = lo + (hi - lo) / 3, hi - (hi - lo) / 3
-        left = _min_on_curve(stiffness, chamfer, psi, m1) < _min_on_curve(stiffness, chamfer,
-                                                                          psi, m2)
+    ratio = (math.sqrt(5) - 1) / 2  # golden section: one new evaluation per step
+    m1, m2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+    v1, v2 = (_min_on_curve(stiffness, chamfer, psi, m) for m in (m1, m2))
+    for _ in range(CERTIFICATE_SEARCH_STEPS):  # V_min(s) is unimodal in s
+        left = v1 < v2  # the minimum is in [lo, m2]
         hi, lo = np.where(left, m2, hi), np.where(left, lo, m1)
+        m_new = np.where(left, hi - ratio * (hi - lo), lo + ratio * (hi - lo))
+        v_new = _min_on_curve(stiffness, chamfer, psi, m_new)
+        m1, v1, m2, v2 = (np.where(left, m_new, m2), np.where(left, v_new, v2),
+                          np.where(left, m1, m_new), np.where(left, v1, v_new))
+        m1, m2, v1, v2 = (np.minimum(m1, m2), np.maximum(m1, m2),
+                          np.where(m1 <= m2, v1, v2), np.where(m1 <= m2, v2, v1))
     return 0.5 * (lo + hi)
 
 
@@ -119,7 +139,7 @@ def force_after(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, energy: n
     lo = _resting_contact(stiffness, chamfer, psi, chamfer.misalignment + chamfer.clearance)
     hi = np.full(psi.size, chamfer.misalignment + chamfer.clearance)
     beyond = _min_on_curve(stiffness, chamfer, psi, hi) <= e_safe  # no useful bound
-    for _ in range(50):
+    for _ in range(CERTIFICATE_SEARCH_STEPS):
         mid = 0.5 * (lo + hi)
         below = _min_on_curve(stiffness, chamfer, psi, mid) <= e_safe
         lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)

@@ -53,6 +53,7 @@ from solver.constants import (
     VERIFY_REFINE_SHARE,
     VERIFY_RTOL,
     VERIFY_SETTLE_PERIODS,
+    VERIFY_THREADS,
 )
 from solver.errors import InvalidParameter, NotConverged
 from solver.geometry import offset, penetration
@@ -170,26 +171,40 @@ def _integrator(n_pieces: int, n_psi: int) -> ca.Function:
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
          "show_eval_warnings": False, **jit_options()},
     )
-    return integ.map(n_psi)
+    return integ.map(n_psi, "thread", VERIFY_THREADS)
 
 
 @functools.cache
 def _evaluator(n_points: int, wall_only: bool) -> ca.Function:
-    """N and the bore energy at ``n_points`` states, from z, ż evaluated outside."""
+    """Normal force N at ``n_points`` states, from z, ż evaluated outside."""
     model = get_model()
     x = ca.SX.sym("x", 6)
     p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
     ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
     psi, z, z_rate = ca.SX.sym("psi"), ca.SX.sym("z"), ca.SX.sym("z_rate")
     dq, dqd = x[0:3] * ANGLE_SCALE, x[3:6] * (ANGLE_SCALE / TIME_SCALE)
-    normal, _, p_wall = contact_force_expr(
+    normal, _, _ = contact_force_expr(
         model.deflection(dq, p), model.deflection_rate(dq, dqd, p), z, z_rate, psi, ch,
         wall_only=wall_only)
+    f = ca.Function("verify_force", [x, p, ch, psi, z, z_rate], [normal], jit_options())
+    return f.map(n_points, "thread", VERIFY_THREADS)
+
+
+@functools.cache
+def _bore_energy(n_points: int) -> ca.Function:
+    """Lateral energy (J) of ``n_points`` bore states: the arm's plus the wall's spring."""
+    model = get_model()
+    x = ca.SX.sym("x", 6)
+    p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
+    ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
+    psi = ca.SX.sym("psi")
+    dq, dqd = x[0:3] * ANGLE_SCALE, x[3:6] * (ANGLE_SCALE / TIME_SCALE)
+    _, _, p_wall = contact_force_expr(
+        model.deflection(dq, p), model.deflection_rate(dq, dqd, p), ca.SX(0), ca.SX(0), psi,
+        ch, wall_only=True)
     energy = model.energy(dq, dqd, ca.SX.zeros(2), p) + \
         0.5 * ch[3] * ca.fmax(p_wall, 0) ** 2
-    f = ca.Function("verify_force", [x, p, ch, psi, z, z_rate], [normal, energy],
-                    jit_options())
-    return f.map(n_points)
+    return ca.Function("verify_energy", [x, p, ch, psi], [energy]).map(n_points)
 
 
 def _peak(force: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -387,8 +402,8 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
         held = t1 > profile.duration
         z_rate = np.where(held, 0.0, z_rate)
         z = np.where(held, profile.z[-1], z)
-        f1, _ = (np.array(v).reshape(m, n1) for v in _evaluator(m * n1, False)(
-            x1, p, ch, np.repeat(psis, n1), np.tile(z, m), np.tile(z_rate, m)))
+        f1 = np.array(_evaluator(m * n1, False)(
+            x1, p, ch, np.repeat(psis, n1), np.tile(z, m), np.tile(z_rate, m))).reshape(m, n1)
         x_end = x1.reshape(6, m, n1)[:, :, -1]
     else:
         f1 = np.zeros((m, n1))
@@ -400,13 +415,15 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
         par2 = np.vstack([*common, np.full((1, m), first / TIME_SCALE),
                           np.full((1, m), win.settle / TIME_SCALE)])
         x2 = _run(_integrator(0, m), x_end, par2)
-        f2, energy = (np.array(v).reshape(m, n2) for v in _evaluator(m * n2, True)(
-            x2, p, ch, np.repeat(psis, n2), 0.0, 0.0))
+        f2 = np.array(_evaluator(m * n2, True)(
+            x2, p, ch, np.repeat(psis, n2), 0.0, 0.0)).reshape(m, n2)
+        energy = np.array(_bore_energy(m)(x2.reshape(6, m, n2)[:, :, -1], p, ch,
+                                          psis)).ravel()
         t2 = first + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]
         peak2, when2 = _peak(f2, t2)
         later = peak2 > peak
         peak, when = np.where(later, peak2, peak), np.where(later, when2, when)
-        bound = force_after(lin, chamfer, psis, energy[:, -1])
+        bound = force_after(lin, chamfer, psis, energy)
     if histories is not None:
         model = get_model()
         states = [x1.reshape(6, m, n1)] if first > 0 else []
