@@ -2,7 +2,7 @@
 
 * Constant speed: the z axis accelerates from rest as hard as its limits allow to a speed v,
   then holds it. The best v is the largest whose verified peak force is within the bound,
-  found by bisection (the speed just above it fails, and is reported).
+  bracketed to 1 % (the speed just above it fails, and is reported).
 * The paper's step synthesis (Sect. V): the worst-case envelope over ψ of the compatible
   depth under a step lateral force of the allowed size, N_max (sin α − μ cos α). It assumes the
   force is there from the first instant; with a stiff contact it is not, and its verified peak
@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,7 +21,7 @@ import numpy as np
 from solver.axis import Motion, at_rest, effective_jerk, run_to_rest, velocity_change
 from solver.constants import (
     BASELINE_HORIZON_FACTOR,
-    BASELINE_SPEED_HALVINGS,
+    BASELINE_MAX_EVALUATIONS,
     BASELINE_SPEED_RTOL,
     DEFAULT_SAMPLE_PERIOD,
     MIN_Z_VELOCITY,
@@ -34,6 +35,72 @@ from solver.params import Chamfer, Limits
 from solver.profile import Profile
 from solver.response import paper_synthesis, step_responses
 from solver.verify import Verification, verify
+
+
+@dataclass(frozen=True)
+class Search:
+    """Outcome of :func:`largest_passing`."""
+
+    value: float  # largest x found to pass (0 if none)
+    passed: Verification | None  # its verification
+    rejected: float | None  # smallest x found to fail above it (None if the top passes)
+    evaluations: int
+
+
+def _score(ver: Verification | None) -> float:
+    """How far a verification is from its limit: the larger of peak and bore bound over it."""
+    if ver is None:
+        return math.inf
+    return max(ver.peak, ver.bore_bound) / ver.limit
+
+
+def largest_passing(check: Callable[[float], Verification | None], top: float, *,
+                    rtol: float = BASELINE_SPEED_RTOL) -> Search:
+    """The largest x in (0, top] whose verification passes, bracketed to ``rtol``.
+
+    For a speed (or a step size) the verified peak force is close to proportional to x: the
+    arm is linear near θ0 and so is the contact while it holds. So each new trial is where the
+    secant through the last two scores (peak over limit; through the origin at first) meets
+    1, placed just inside the bracket so that one trial on each side closes it: 3-5 verifier
+    runs where bisection from ``top`` took 10-14. Halving takes over when the model misleads
+    (three trials in a row on one side, a score that is not finite, a trial outside the
+    bracket), so the search is never slower than bisection by more than a constant.
+    ``check`` returns None when the verifier could not run (counted as failing).
+    """
+    evaluations = 0
+
+    def run(x: float) -> tuple[float, Verification | None]:
+        nonlocal evaluations
+        evaluations += 1
+        ver = check(x)
+        return _score(ver), ver
+
+    s_hi, ver = run(top)
+    if ver is not None and ver.passed:
+        return Search(top, ver, None, evaluations)
+    lo, lo_ver, s_lo = 0.0, None, 0.0
+    hi = top
+    last, streak = False, 0  # outcome of the last trial and how many in a row had it
+    while evaluations < BASELINE_MAX_EVALUATIONS and (lo_ver is None or hi - lo > rtol * lo):
+        if math.isfinite(s_hi) and s_hi > s_lo and streak < 3:
+            cross = lo + (1.0 - s_lo) * (hi - lo) / (s_hi - s_lo)  # the linear model's x
+            # just below the crossing (to pass), or just above a pass that is already close
+            near = lo_ver is not None and cross - lo <= 0.5 * rtol * lo
+            guess = lo * (1 + 0.9 * rtol) if near else cross * (1 - 0.45 * rtol)
+        else:  # the model misleads (three trials on one side): halve the bracket
+            guess = 0.5 * (lo + hi)
+            streak = 0
+        if not lo < guess < hi:
+            guess = 0.5 * (lo + hi)
+        s, ver = run(guess)
+        passed = ver is not None and ver.passed
+        streak = streak + 1 if passed == last else 1
+        last = passed
+        if passed:
+            lo, lo_ver, s_lo = guess, ver, s
+        else:
+            hi, s_hi = guess, s
+    return Search(lo, lo_ver, hi, evaluations)
 
 
 def constant_speed_profile(velocity: float, chamfer: Chamfer, limits: Limits, *,
@@ -64,7 +131,7 @@ class ConstantSpeedBaseline:
     Attributes
     ----------
     velocity : m/s
-        Largest speed found safe (0 if none within BASELINE_SPEED_HALVINGS halvings).
+        Largest speed found safe (0 if none within BASELINE_MAX_EVALUATIONS verifier runs).
     duration : s
         Its time to Δz_end (the chamfer stage).
     verification : Verification
@@ -85,38 +152,18 @@ class ConstantSpeedBaseline:
 def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
                         psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
                         sample_period: float = DEFAULT_SAMPLE_PERIOD) -> ConstantSpeedBaseline:
-    """Bisection on the cruise speed with the full verifier (see module docstring)."""
-    evaluations = 0
+    """The largest verified cruise speed, to BASELINE_SPEED_RTOL (see :func:`largest_passing`)."""
 
     def check(v: float) -> Verification:
-        nonlocal evaluations
-        evaluations += 1
         profile = constant_speed_profile(v, chamfer, limits, sample_period=sample_period)
         return verify(robot, chamfer, limits, profile,  # type: ignore[arg-type]
                       psi_count=psi_count, tolerance=tolerance)
 
-    hi = limits.max_z_velocity
-    top = check(hi)
-    if top.passed:
-        return ConstantSpeedBaseline(hi, top.chamfer_time, top, None, evaluations)
-    lo, lo_ver = hi, None
-    for _ in range(BASELINE_SPEED_HALVINGS):
-        lo /= 2
-        ver = check(lo)
-        if ver.passed:
-            lo_ver = ver
-            break
-        hi = lo
-    if lo_ver is None:
-        return ConstantSpeedBaseline(0.0, math.inf, None, lo, evaluations)
-    while (hi - lo) / lo > BASELINE_SPEED_RTOL:
-        mid = 0.5 * (lo + hi)
-        ver = check(mid)
-        if ver.passed:
-            lo, lo_ver = mid, ver
-        else:
-            hi = mid
-    return ConstantSpeedBaseline(lo, lo_ver.chamfer_time, lo_ver, hi, evaluations)
+    found = largest_passing(check, limits.max_z_velocity)
+    if found.passed is None:
+        return ConstantSpeedBaseline(0.0, math.inf, None, found.rejected, found.evaluations)
+    return ConstantSpeedBaseline(found.value, found.passed.chamfer_time, found.passed,
+                                 found.rejected, found.evaluations)
 
 
 @dataclass(frozen=True)
@@ -198,8 +245,8 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
                                    ) -> StepSynthesisComparison:
     """The published synthesis and the largest step scale (<= 1) whose plan verifies.
 
-    Peak force scales almost linearly with the step size (linear arm, contact held), so the
-    search starts at bound/peak and bisects to BASELINE_SPEED_RTOL.
+    Peak force scales almost linearly with the step size (linear arm, contact held):
+    :func:`largest_passing` (the published synthesis is its first trial, scale 1).
     """
     if not chamfer.touches:  # c >= e: nothing to synthesise
         nothing = StepSynthesisBaseline(0.0, 0.0, None, None)
@@ -211,21 +258,17 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
     ver = published.verification
     if ver is None or ver.passed:
         return StepSynthesisComparison(published, published if ver else None, evaluations)
-    hi, lo = 1.0, 0.0
-    best: StepSynthesisBaseline | None = None
-    s = min(1.0, limits.max_contact_force / ver.peak)
-    while hi - lo > BASELINE_SPEED_RTOL * max(lo, s):
-        trial = paper_step_synthesis(robot, chamfer, limits, horizon=2 * horizon / s,
-                                     step_scale=s, **extra)
-        evaluations += 1
-        if trial.verification is not None and trial.verification.passed:
-            lo, best = s, trial
-        else:
-            hi = s
-        s = 0.5 * (lo + hi)
-        if evaluations > BASELINE_SPEED_HALVINGS + 2:
-            break
-    return StepSynthesisComparison(published, best, evaluations)
+    trials: dict[float, StepSynthesisBaseline] = {}
+
+    def check(scale: float) -> Verification | None:
+        trial = paper_step_synthesis(robot, chamfer, limits, horizon=2 * horizon / scale,
+                                     step_scale=scale, **extra)
+        trials[scale] = trial
+        return trial.verification
+
+    found = largest_passing(check, 1.0)
+    best = trials[found.value] if found.passed is not None else None
+    return StepSynthesisComparison(published, best, evaluations + found.evaluations - 1)
 
 
 @dataclass(frozen=True)
