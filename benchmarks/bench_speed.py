@@ -1,0 +1,151 @@
+"""How long a fresh answer takes: an older revision and this tree, side by side in one run.
+
+Run: ``.venv/bin/python benchmarks/bench_speed.py [--rev REV] [--cases N]``. The older revision
+(default: the commit before the speed work) is checked out into a temporary git worktree and the
+same measurement runs there and here, one after the other, each in its own process (so neither
+inherits the other's compiled functions), on the default robot and N cases of the robustness
+suite (benchmarks/bench_plan.py, misalignment below each arm's static capacity). Per case:
+
+* fresh plan: a new Planner (no warm-start memory), the solver already built;
+* warm plan: the same Planner again with the joint stiffness changed by 5 % (a neighbour);
+* verification: the plan's profile through the verifier alone (continuous ψ, whole motion);
+* baselines: best constant speed and the paper's synthesis made safe, together;
+* the chamfer stage T of the fresh plan and its status (quality: T within 0.5 % or better).
+
+Times are wall-clock seconds on this machine, compare the two columns, not absolutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+BEFORE = "ca20947"  # the tree this work started from
+
+
+def _worker(cases: int) -> None:
+    """Measure in this process's tree; one JSON object per line on stdout."""
+    sys.path.insert(0, str(Path.cwd()))
+    sys.path.insert(0, str(Path.cwd() / "benchmarks"))
+    import numpy as np
+    from bench_plan import random_case
+
+    from solver.baselines import baselines
+    from solver.errors import InfeasibleProblem
+    from solver.nlp import Shape, get_nlp
+    from solver.params import Chamfer, Limits, ibm7545
+    from solver.plan import Planner
+    from solver.verify import verify
+
+    t0 = time.perf_counter()
+    get_nlp(Shape(8, 40))
+    print(json.dumps({"build": time.perf_counter() - t0}), flush=True)
+    rng = np.random.default_rng(4)
+    todo = [("default", ibm7545(), Chamfer(), Limits())]
+    for i in range(cases):
+        todo.append((f"case {i}", *random_case(rng, feasible=True)))
+    for name, robot, part, limits in todo:
+        row: dict[str, object] = {"case": name}
+        planner = Planner()
+        t0 = time.perf_counter()
+        try:
+            plan = planner.plan(robot, part, limits)
+        except InfeasibleProblem as exc:
+            row["status"] = f"diagnosed: {exc.code}"
+            print(json.dumps(row), flush=True)
+            continue
+        row.update(fresh=time.perf_counter() - t0, status=plan.status, T=plan.duration,
+                   iterations=plan.solver.iterations, peak=plan.verification.peak)
+        t0 = time.perf_counter()
+        verify(robot, part, limits, plan.profile)
+        row["verify"] = time.perf_counter() - t0
+        neighbour = robot.replace(joint_stiffness=tuple(
+            1.05 * k for k in robot.joint_stiffness))
+        t0 = time.perf_counter()
+        warm = planner.plan(neighbour, part, limits)
+        row.update(warm=time.perf_counter() - t0, warm_status=warm.status)
+        t0 = time.perf_counter()
+        base = baselines(robot, part, limits, plan_duration=plan.duration)
+        row["baselines"] = time.perf_counter() - t0
+        row["constant_speed_T"] = base.constant_speed.duration
+        print(json.dumps(row), flush=True)
+
+
+def _run(tree: Path, cases: int) -> tuple[float, list[dict[str, object]]]:
+    python = ROOT / ".venv" / "bin" / "python"
+    out = subprocess.run([str(python), str(ROOT / "benchmarks" / "bench_speed.py"), "--worker",
+                          "--cases", str(cases)], cwd=tree, capture_output=True, text=True,
+                         check=True)
+    rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
+    return float(rows[0]["build"]), rows[1:]
+
+
+def _p(values: list[float], q: float) -> str:
+    if not values:
+        return "n/a"
+    ordered = sorted(values)
+    k = min(len(ordered) - 1, max(0, math.ceil(q / 100 * len(ordered)) - 1))
+    return f"{ordered[k]:.2f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rev", default=BEFORE, help="the older revision to compare with")
+    ap.add_argument("--cases", type=int, default=5, help="robustness cases besides the default")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        _worker(args.cases)
+        return
+    with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmp:
+        old_tree = Path(tmp) / "before"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old_tree),
+                        args.rev], check=True, capture_output=True)
+        try:
+            results = {}
+            for label, tree in ((args.rev, old_tree), ("this tree", ROOT)):
+                t0 = time.perf_counter()
+                results[label] = _run(tree, args.cases)
+                print(f"{label}: measured in {time.perf_counter() - t0:.0f} s", flush=True)
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
+                            str(old_tree)], check=False, capture_output=True)
+    labels = list(results)
+    print(f"\n{len(results[labels[0]][1])} problems: the default and {args.cases} robustness "
+          "cases. p50 / p95 in seconds.\n")
+    print(f"| figure | {labels[0]} | {labels[1]} | ratio (p50) |\n|---|---|---|---|")
+    print(f"| solver build at start-up | {results[labels[0]][0]:.2f} | "
+          f"{results[labels[1]][0]:.2f} | {results[labels[0]][0] / results[labels[1]][0]:.2f}x |")
+    for key, name in (("fresh", "fresh plan (NLP + planning loop + its verifications)"),
+                      ("warm", "warm plan (a neighbour in memory)"),
+                      ("verify", "verification alone"), ("baselines", "both baselines"),
+                      ("iterations", "IPOPT iterations per fresh plan")):
+        cells = []
+        medians = []
+        for label in labels:
+            vals = [float(r[key]) for r in results[label][1] if key in r]  # type: ignore[arg-type]
+            cells.append(f"{_p(vals, 50)} / {_p(vals, 95)}")
+            medians.append(statistics.median(vals) if vals else math.nan)
+        print(f"| {name} | {cells[0]} | {cells[1]} | {medians[0] / medians[1]:.2f}x |")
+    print(f"\n| case | status ({labels[0]} / {labels[1]}) | T [ms] | T [ms] | ΔT | "
+          "best constant speed T [ms] |\n|---|---|---|---|---|---|")
+    for old, new in zip(results[labels[0]][1], results[labels[1]][1], strict=True):
+        if "T" not in old or "T" not in new:
+            print(f"| {old['case']} | {old['status']} / {new['status']} | | | | |")
+            continue
+        t_old, t_new = float(old["T"]), float(new["T"])  # type: ignore[arg-type]
+        print(f"| {old['case']} | {old['status']} / {new['status']} | {t_old * 1e3:.3f} | "
+              f"{t_new * 1e3:.3f} | {(t_new / t_old - 1) * 100:+.2f} % | "
+              f"{float(new['constant_speed_T']) * 1e3:.2f} |")  # type: ignore[arg-type]
+
+
+if __name__ == "__main__":
+    main()
