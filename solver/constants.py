@@ -32,6 +32,10 @@ MAX_JOINT_ANGLE = 2.0 * math.pi
 RESPONSE_RTOL = 1e-9
 RESPONSE_ATOL = 1e-10  # in mrad and mrad/ms (1e-13 rad)
 RESPONSE_MAX_STEPS = 200_000
+# Step responses are integrated RESPONSE_BATCH directions and RESPONSE_CHUNK_STEPS grid steps per
+# call: the one shape compiled for every request
+RESPONSE_BATCH = 24
+RESPONSE_CHUNK_STEPS = 400  # the default 401 samples: one call
 RESPONSE_DEFAULT_SAMPLES = 401
 # Default response horizon, in periods of the arm's lowest lateral natural frequency.
 RESPONSE_DEFAULT_PERIODS = 1.0
@@ -63,7 +67,9 @@ DEFAULT_FORCE_BOUND = 25.0 * math.sqrt(2.0)  # N: the paper's F = |(25, 25)| N
 # --- Independent verification -----------------------------------------------------------------
 VERIFY_PSI_COUNT = 72  # directions over [0, 2π), 5° apart; never the planning grid
 VERIFY_FORCE_TOLERANCE = 0.01  # a plan passes if its peak force <= N_max (1 + this)
-VERIFY_OUTPUT_POINTS = 501  # force samples over the chamfer stage (peak read on this grid)
+VERIFY_CHUNK_PIECES = 8  # profile pieces per integrator call (selected in its right-hand side)
+VERIFY_CHUNK_POINTS = 129  # force samples per chunk, both ends (8 pieces of 1 ms: 62.5 µs)
+VERIFY_BATCH = 24  # directions per integrator call: the only batch size ever built
 VERIFY_RTOL = 1e-8
 VERIFY_ATOL = 1e-10  # mrad and mrad/ms
 VERIFY_MAX_STEPS = 500_000
@@ -173,5 +179,4 @@ VERIFY_BORE_POINTS = 1001  # force samples over the bore window (peaks refined b
 VERIFY_REFINE_RESOLUTION = math.radians(0.1)  # continuous-ψ maximum located to this
 VERIFY_REFINE_FIRST_SPACING = math.radians(1.0)  # first refinement round's spacing
 VERIFY_REFINE_POINTS = 6  # new directions per local maximum per later refinement round
-VERIFY_REFINE_BATCH = 24  # directions per refinement call (fixed: one integrator is built)
 VERIFY_REFINE_SHARE = 0.9  # grid maxima at least this share of the largest are refined

@@ -19,6 +19,8 @@ import numpy as np
 from solver.constants import (
     ANGLE_SCALE,
     RESPONSE_ATOL,
+    RESPONSE_BATCH,
+    RESPONSE_CHUNK_STEPS,
     RESPONSE_DEFAULT_PERIODS,
     RESPONSE_DEFAULT_SAMPLES,
     RESPONSE_MAX_STEPS,
@@ -51,7 +53,11 @@ def _dae(steps_per_call: int) -> tuple[dict[str, ca.SX], np.ndarray]:
 
 @functools.cache
 def _integrator(steps_per_call: int, n_scenarios: int) -> ca.Function:
-    """cvodes over [0, 1] with ``steps_per_call`` uniform outputs, mapped over scenarios."""
+    """cvodes over [0, 1] with ``steps_per_call`` uniform outputs, mapped over scenarios.
+
+    Called with two shapes only, (1, 1) and (RESPONSE_CHUNK_STEPS, RESPONSE_BATCH): no request
+    makes the service compile another.
+    """
     dae, grid = _dae(steps_per_call)
     opts = {
         "reltol": RESPONSE_RTOL,
@@ -81,17 +87,30 @@ def _to_si(out: np.ndarray) -> np.ndarray:
 
 
 def _integrate_steps(robot: RobotParams, t: np.ndarray, force: np.ndarray) -> np.ndarray:
-    """Constant forces (n_s, 2) from rest on a uniform grid t; returns (n_s, n_t, 6), SI."""
+    """Constant forces (n_s, 2) from rest on a uniform grid t; returns (n_s, n_t, 6), SI.
+
+    RESPONSE_BATCH scenarios and RESPONSE_CHUNK_STEPS grid steps per integrator call (the grid
+    padded at its end, the scenarios with copies), cvodes restarting between chunks: exact for
+    a constant force, and one compiled integrator serves every request.
+    """
     n_s, n_t = force.shape[0], t.size
-    integ = _integrator(n_t - 1, n_s)
-    par = np.vstack([
-        np.repeat(robot.vector()[:, None], n_s, axis=1), force.T, force.T,
-        np.full((1, n_s), t[-1] / TIME_SCALE),
-    ])
-    xf = _run(integ, np.zeros((6, n_s)), par, 0.0)  # (6, n_s * (n_t - 1)), scenario-major
-    out = np.zeros((n_s, n_t, 6))
-    out[:, 1:, :] = xf.T.reshape(n_s, n_t - 1, 6)
-    return _to_si(out)
+    b, q = RESPONSE_BATCH, RESPONSE_CHUNK_STEPS
+    integ = _integrator(q, b)
+    chunks = -(-(n_t - 1) // q)
+    step = (t[-1] - t[0]) / (n_t - 1)
+    out = np.zeros((n_s, chunks * q + 1, 6))
+    for i in range(0, n_s, b):
+        f = force[i:i + b]
+        m = f.shape[0]
+        f = np.vstack([f, np.repeat(f[-1:], b - m, axis=0)])
+        par = np.vstack([np.repeat(robot.vector()[:, None], b, axis=1), f.T, f.T,
+                         np.full((1, b), q * step / TIME_SCALE)])
+        x = np.zeros((6, b))
+        for c in range(chunks):
+            xf = _run(integ, x, par, c * q * step).reshape(6, b, q)  # scenario-major
+            out[i:i + m, 1 + c * q:1 + (c + 1) * q, :] = np.moveaxis(xf[:, :m, :], 0, -1)
+            x = xf[:, :, -1]
+    return _to_si(out[:, :n_t, :])
 
 
 def _integrate_series(robot: RobotParams, t: np.ndarray, force: np.ndarray) -> np.ndarray:
@@ -166,8 +185,8 @@ def _force_direction(force: np.ndarray) -> np.ndarray:
 
 
 @functools.cache
-def _pointwise(n: int) -> ca.Function:
-    """Deflection, its rate, contact torque and deflection acceleration at n points at once."""
+def _pointwise_one() -> ca.Function:
+    """Deflection, its rate, contact torque and deflection acceleration at one point."""
     model = get_model()
     dq, dqd = ca.SX.sym("dq", 3), ca.SX.sym("dqd", 3)
     force, p = ca.SX.sym("F", 2), ca.SX.sym("p", ROBOT_PARAM_COUNT)
@@ -175,7 +194,12 @@ def _pointwise(n: int) -> ca.Function:
     f = ca.Function("pointwise", [dq, dqd, force, p], [
         model.deflection(dq, p), model.deflection_rate(dq, dqd, p),
         model.contact_torque(dq, force, p), model.deflection_rate(dq, ddq, p)])
-    return f.map(n)
+    return f
+
+
+def _pointwise(n: int) -> ca.Function:
+    """:func:`_pointwise_one` at n points at once (a map: nothing is compiled per n)."""
+    return _pointwise_one().map(n)
 
 
 def _assemble(robot: RobotParams, t: np.ndarray, force: np.ndarray, x: np.ndarray,

@@ -42,11 +42,12 @@ from solver.constants import (
     ANGLE_SCALE,
     TIME_SCALE,
     VERIFY_ATOL,
+    VERIFY_BATCH,
     VERIFY_BORE_POINTS,
+    VERIFY_CHUNK_PIECES,
+    VERIFY_CHUNK_POINTS,
     VERIFY_MAX_STEPS,
-    VERIFY_OUTPUT_POINTS,
     VERIFY_PSI_COUNT,
-    VERIFY_REFINE_BATCH,
     VERIFY_REFINE_FIRST_SPACING,
     VERIFY_REFINE_POINTS,
     VERIFY_REFINE_RESOLUTION,
@@ -62,8 +63,8 @@ from solver.params import ROBOT_PARAM_COUNT, Chamfer, Limits, RobotParams
 from solver.profile import POLY_ORDER, Profile
 
 _CHAMFER_PARAMS = 8  # α, μ, R, k_c, c_c, e, c, edge (1) or paper (0)
-_NO_KNOT = 1e12  # start time (TIME_SCALE units) of padding pieces: never reached
 _DENSE_PER_PIECE = 32  # samples per profile piece to find where z stays past the corner
+_NO_KNOT = 1e12  # start time (TIME_SCALE units) of padding pieces: never reached
 MAX_FORCE_TOLERANCE = 0.05  # largest accepted options.force_tolerance
 
 
@@ -117,66 +118,69 @@ def contact_force_expr(d: ca.SX, d_rate: ca.SX, z: ca.SX, z_rate: ca.SX, psi: ca
     return normal, normal * factor * ca.vertcat(nx, ny), p_wall
 
 
-def _pieces(n_pieces: int) -> int:
-    """Bucket a piece count to a power of two (>= 8) so few integrators are ever built."""
-    return max(8, 1 << (n_pieces - 1).bit_length())
-
-
-def _profile_at(t: ca.SX, knots: ca.SX, coef: ca.SX, n_pieces: int) -> tuple[ca.SX, ca.SX]:
-    """z (m) and ż (m per TIME_SCALE) of the piecewise profile at t (TIME_SCALE units)."""
+def _profile_at(t: ca.SX, knots: ca.SX, coef: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """z (m) and ż (m per TIME_SCALE) of a chunk of pieces at t (TIME_SCALE units)."""
     z = ca.SX(0)
     z_rate = ca.SX(0)
-    for k in range(n_pieces):  # one-hot selection of the active piece
-        nxt = knots[k + 1] if k + 1 < n_pieces else _NO_KNOT
+    n = knots.numel()
+    for k in range(n):  # one-hot selection of the active piece
+        nxt = knots[k + 1] if k + 1 < n else _NO_KNOT
         w = ca.if_else(ca.logic_and(t >= knots[k], t < nxt), 1, 0)
         tau = t - knots[k]
-        z += w * sum(coef[i, k] * tau**i for i in range(POLY_ORDER))
-        z_rate += w * sum(i * coef[i, k] * tau ** (i - 1) for i in range(1, POLY_ORDER))
+        for i in range(POLY_ORDER):
+            z += w * coef[i, k] * tau**i
+            if i:
+                z_rate += w * i * coef[i, k] * tau ** (i - 1)
     return z, z_rate
 
 
 @functools.cache
-def _integrator(n_pieces: int, n_psi: int) -> ca.Function:
-    """cvodes over one window, mapped over ψ.
+def _integrator(window: str) -> ca.Function:
+    """cvodes over VERIFY_CHUNK_PIECES pieces of the profile (``"chunk"``) or over the bore
+    window (``"bore"``), mapped over VERIFY_BATCH directions on VERIFY_THREADS threads.
 
-    ``n_pieces`` > 0: the chamfer window, the profile's pieces selected inside the right-hand
-    side (one call covers the window; the pieces join with continuous z and ż). ``n_pieces``
-    = 0: the bore window, wall only, z irrelevant. Parameters: robot (23), contact (8), ψ,
-    start and length of the window (TIME_SCALE units), then knots and coefficients.
+    These two are the only integrators the verifier ever builds, whatever the profile or the
+    direction count: a request cannot make it compile anything. A profile is integrated a
+    chunk at a time (the pieces are selected inside the right-hand side; they join with
+    continuous z and ż, and cvodes restarts between chunks). Parameters: robot (23), contact
+    (8), ψ, the length (TIME_SCALE units), and for a chunk its piece starts (TIME_SCALE units
+    from the chunk's start; padding pieces start at _NO_KNOT) and POLY_ORDER coefficients each
+    in local time (TIME_SCALE units).
     """
     model = get_model()
     x = ca.SX.sym("x", 6)
-    s = ca.SX.sym("s")  # normalised time over the window
+    s = ca.SX.sym("s")  # normalised time over the piece or window
     p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
     ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
-    psi, start, length = ca.SX.sym("psi"), ca.SX.sym("start"), ca.SX.sym("length")
-    knots = ca.SX.sym("knots", n_pieces)  # piece start times, TIME_SCALE units
-    coef = ca.SX.sym("coef", POLY_ORDER, n_pieces)  # local time in TIME_SCALE units
+    psi, length = ca.SX.sym("psi"), ca.SX.sym("length")
     dq, dqd = x[0:3] * ANGLE_SCALE, x[3:6] * (ANGLE_SCALE / TIME_SCALE)
     d = model.deflection(dq, p)
     d_rate = model.deflection_rate(dq, dqd, p)
-    if n_pieces:
-        z, z_rate = _profile_at(start + s * length, knots, coef, n_pieces)
+    if window == "chunk":
+        knots = ca.SX.sym("knots", VERIFY_CHUNK_PIECES)  # piece starts in the chunk, TIME_SCALE
+        coef = ca.SX.sym("coef", POLY_ORDER, VERIFY_CHUNK_PIECES)
+        z, z_rate = _profile_at(s * length, knots, coef)
         _, lateral, _ = contact_force_expr(d, d_rate, z, z_rate / TIME_SCALE, psi, ch)
-        points = VERIFY_OUTPUT_POINTS
+        points = VERIFY_CHUNK_POINTS
+        par = ca.vertcat(p, ch, psi, length, knots, ca.vec(coef))
     else:
         _, lateral, _ = contact_force_expr(d, d_rate, ca.SX(0), ca.SX(0), psi, ch,
                                            wall_only=True)
         points = VERIFY_BORE_POINTS
+        par = ca.vertcat(p, ch, psi, length)
     ode = length * model.ode_scaled(x, lateral, p)
-    par = ca.vertcat(p, ch, psi, start, length, knots, ca.vec(coef))
     grid = np.linspace(0.0, 1.0, points)[1:]
     integ = ca.integrator(
-        f"verify_{n_pieces}", "cvodes", {"x": x, "t": s, "p": par, "ode": ode}, 0.0, grid,
+        f"verify_{window}", "cvodes", {"x": x, "t": s, "p": par, "ode": ode}, 0.0, grid,
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
          "show_eval_warnings": False, **jit_options()},
     )
-    return integ.map(n_psi, "thread", VERIFY_THREADS)
+    return integ.map(VERIFY_BATCH, "thread", VERIFY_THREADS)
 
 
 @functools.cache
-def _evaluator(n_points: int, wall_only: bool) -> ca.Function:
-    """Normal force N at ``n_points`` states, from z, ż evaluated outside."""
+def _force_function(wall_only: bool) -> ca.Function:
+    """Normal force N at one state, from z, ż evaluated outside (compiled once)."""
     model = get_model()
     x = ca.SX.sym("x", 6)
     p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
@@ -186,12 +190,18 @@ def _evaluator(n_points: int, wall_only: bool) -> ca.Function:
     normal, _, _ = contact_force_expr(
         model.deflection(dq, p), model.deflection_rate(dq, dqd, p), z, z_rate, psi, ch,
         wall_only=wall_only)
-    f = ca.Function("verify_force", [x, p, ch, psi, z, z_rate], [normal], jit_options())
-    return f.map(n_points, "thread", VERIFY_THREADS)
+    return ca.Function("verify_force", [x, p, ch, psi, z, z_rate], [normal], jit_options())
+
+
+def _forces(wall_only: bool, x: np.ndarray, p: np.ndarray, ch: np.ndarray, psi: np.ndarray,
+            z: np.ndarray | float, z_rate: np.ndarray | float) -> np.ndarray:
+    """N at the states x (6, n) (n = psi.size), a map over the compiled force function."""
+    f = _force_function(wall_only).map(psi.size, "thread", VERIFY_THREADS)
+    return np.array(f(x, p, ch, psi, z, z_rate)).ravel()
 
 
 @functools.cache
-def _bore_energy(n_points: int) -> ca.Function:
+def _bore_energy() -> ca.Function:
     """Lateral energy (J) of ``n_points`` bore states: the arm's plus the wall's spring."""
     model = get_model()
     x = ca.SX.sym("x", 6)
@@ -204,13 +214,14 @@ def _bore_energy(n_points: int) -> ca.Function:
         ch, wall_only=True)
     energy = model.energy(dq, dqd, ca.SX.zeros(2), p) + \
         0.5 * ch[3] * ca.fmax(p_wall, 0) ** 2
-    return ca.Function("verify_energy", [x, p, ch, psi], [energy]).map(n_points)
+    return ca.Function("verify_energy", [x, p, ch, psi], [energy]).map(VERIFY_BATCH)
 
 
 def _peak(force: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-row peak of sampled forces (n, m), refined by a parabola through its neighbours.
+    """Per-row peak of sampled forces (n, m) at times t (m,), refined by a parabola.
 
-    The parabola's vertex is never below the sampled maximum: the bound is checked against a
+    The parabola through the largest sample and its neighbours (any spacing) gives the
+    vertex; it is never taken below the sampled maximum, so the bound is checked against a
     value at least as large as what the samples show.
     """
     k = np.argmax(force, axis=1)
@@ -219,10 +230,13 @@ def _peak(force: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     inner = (k > 0) & (k < force.shape[1] - 1)
     r, kk = rows[inner], k[inner]
     lo, mid, hi = force[r, kk - 1], force[r, kk], force[r, kk + 1]
-    curv = lo - 2 * mid + hi
+    h1, h2 = t[kk] - t[kk - 1], t[kk + 1] - t[kk]
     with np.errstate(invalid="ignore", divide="ignore"):
-        vertex = np.where(curv < 0, mid - (hi - lo) ** 2 / (8 * curv), mid)
-    peak[inner] = np.maximum(mid, vertex)
+        left, right = (mid - lo) / h1, (hi - mid) / h2
+        a = (right - left) / (h1 + h2)  # the parabola's leading coefficient
+        b = left + a * h1  # its slope at the middle sample
+        vertex = np.where(a < 0, mid - b * b / (4 * a), mid)
+    peak[inner] = np.maximum(mid, np.where(np.isfinite(vertex), vertex, mid))
     return peak, t[k]
 
 
@@ -298,13 +312,20 @@ class Verification:
 
 @dataclass(frozen=True)
 class _Windows:
-    """Where the simulated motion is split (s) and the profile as integrator parameters."""
+    """Where the simulated motion is split (s) and the first window's pieces."""
 
     bore_start: float  # z is past the corner for good from here (= chamfer_end if never)
     settle: float  # length of the bore window
     in_bore: bool
-    knots: np.ndarray  # TIME_SCALE units, padded
-    coef: np.ndarray  # (POLY_ORDER, n_pieces), padded
+    starts: np.ndarray  # (k,) s: start of each chunk of the first window
+    lengths: np.ndarray  # (k,) s
+    knots: np.ndarray  # (k, VERIFY_CHUNK_PIECES): piece starts from the chunk's, TIME_SCALE
+    coef: np.ndarray  # (k, POLY_ORDER, VERIFY_CHUNK_PIECES): local time in TIME_SCALE units
+
+    def times(self) -> np.ndarray:
+        """Output times (s) of the first window: VERIFY_CHUNK_POINTS − 1 per chunk."""
+        s = np.linspace(0.0, 1.0, VERIFY_CHUNK_POINTS)[1:]
+        return (self.starts[:, None] + self.lengths[:, None] * s[None, :]).ravel()
 
 
 def _windows(profile: Profile, corner: float, settle: float) -> _Windows:
@@ -327,30 +348,39 @@ def _windows(profile: Profile, corner: float, settle: float) -> _Windows:
         bore_start = hi
     else:
         bore_start = profile.duration + settle  # stuck: the first window runs to the end
-    used = min(n, int(np.searchsorted(profile.t, bore_start, side="right")))
-    n_pieces = _pieces(used + 1)
-    knots = np.full(n_pieces, _NO_KNOT)
-    coef = np.zeros((POLY_ORDER, n_pieces))
-    knots[:used] = profile.t[:used] / TIME_SCALE
-    coef[:, :used] = (coef_si[:used] * TIME_SCALE ** np.arange(POLY_ORDER)).T
-    if used == n:  # held at the last sample afterwards (the axis stops)
-        knots[used] = profile.t[-1] / TIME_SCALE
-        coef[0, used] = profile.z[-1]
-    return _Windows(bore_start, settle, bool(in_bore), knots, coef)
+    used = min(n, int(np.searchsorted(profile.t, bore_start, side="left")))
+    starts = list(profile.t[:used])
+    ends = list(np.minimum(profile.t[1:used + 1], bore_start))
+    coef = [c * TIME_SCALE ** np.arange(POLY_ORDER) for c in coef_si[:used]]
+    if bore_start > profile.duration:  # held at the last sample afterwards (the axis stops)
+        starts.append(profile.duration)
+        ends.append(bore_start)
+        coef.append(np.eye(POLY_ORDER)[0] * profile.z[-1])
+    q = VERIFY_CHUNK_PIECES
+    count = -(-len(starts) // q)  # chunks
+    chunk_start = np.array([starts[i * q] for i in range(count)])
+    chunk_end = np.array([ends[min(len(ends), (i + 1) * q) - 1] for i in range(count)])
+    knots = np.full((count, q), _NO_KNOT)
+    coefs = np.zeros((count, POLY_ORDER, q))
+    for j, (t0, c) in enumerate(zip(starts, coef, strict=True)):
+        knots[j // q, j % q] = (t0 - chunk_start[j // q]) / TIME_SCALE
+        coefs[j // q, :, j % q] = c
+    return _Windows(bore_start, settle, bool(in_bore), chunk_start, chunk_end - chunk_start,
+                    knots, coefs)
 
 
 def _simulate(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
-              win: _Windows, psis: np.ndarray, batch: int
+              win: _Windows, psis: np.ndarray, histories: list[History] | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Peak force, its time and the bore bound for each ψ (simulated ``batch`` at a time)."""
+    """Peak force, its time and the bore bound for each ψ (VERIFY_BATCH at a time)."""
     n = psis.size
-    padded = np.concatenate([psis, np.full((-n) % batch, psis[0] if n else 0.0)])
+    padded = np.concatenate([psis, np.full((-n) % VERIFY_BATCH, psis[0] if n else 0.0)])
     peaks, times, bounds = [], [], []
     ch = chamfer_vector(chamfer)
     p = robot.vector()
-    for i in range(0, padded.size, batch):
-        chunk = padded[i:i + batch]
-        pk, tk, bk = _simulate_batch(p, ch, chamfer, lin, profile, win, chunk)
+    for i in range(0, padded.size, VERIFY_BATCH):
+        chunk = padded[i:i + VERIFY_BATCH]
+        pk, tk, bk = _simulate_batch(p, ch, chamfer, lin, profile, win, chunk, histories)
         peaks.append(pk)
         times.append(tk)
         bounds.append(bk)
@@ -388,55 +418,55 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
                     histories: list[History] | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     m = psis.size
-    n_pieces = win.knots.size
-    first = win.bore_start
     common = [np.repeat(p[:, None], m, axis=1), np.repeat(ch[:, None], m, axis=1), psis[None, :]]
-    par = np.vstack([*common, np.zeros((1, m)), np.full((1, m), first / TIME_SCALE),
-                     np.repeat(win.knots[:, None], m, axis=1),
-                     np.repeat(win.coef.reshape(-1, order="F")[:, None], m, axis=1)])
-    n1 = VERIFY_OUTPUT_POINTS - 1
-    t1 = np.linspace(0.0, first, VERIFY_OUTPUT_POINTS)[1:]
-    if first > 0:
-        x1 = _run(_integrator(n_pieces, m), np.zeros((6, m)), par)  # (6, m·n1)
+    per_chunk = VERIFY_CHUNK_POINTS - 1
+    t1 = win.times()
+    n1 = t1.size
+    x_end = np.zeros((6, m))
+    states = []
+    chunk = _integrator("chunk")
+    for k in range(win.starts.size):  # cvodes restarts between chunks
+        par = np.vstack([*common, np.full((1, m), win.lengths[k] / TIME_SCALE),
+                         np.repeat(win.knots[k][:, None], m, axis=1),
+                         np.repeat(win.coef[k].reshape(-1, order="F")[:, None], m, axis=1)])
+        xk = _run(chunk, x_end, par).reshape(6, m, per_chunk)
+        states.append(xk)
+        x_end = xk[:, :, -1]
+    if n1:
+        x1 = np.concatenate(states, axis=2)  # (6, m, n1)
         z, z_rate, _ = profile.evaluate(np.minimum(t1, profile.duration))
         held = t1 > profile.duration
         z_rate = np.where(held, 0.0, z_rate)
         z = np.where(held, profile.z[-1], z)
-        f1 = np.array(_evaluator(m * n1, False)(
-            x1, p, ch, np.repeat(psis, n1), np.tile(z, m), np.tile(z_rate, m))).reshape(m, n1)
-        x_end = x1.reshape(6, m, n1)[:, :, -1]
+        f1 = _forces(False, x1.reshape(6, -1), p, ch, np.repeat(psis, n1), np.tile(z, m),
+                     np.tile(z_rate, m)).reshape(m, n1)
+        peak, when = _peak(f1, t1)
     else:
-        f1 = np.zeros((m, n1))
-        x_end = np.zeros((6, m))
-    peak, when = _peak(f1, t1)
+        f1 = np.zeros((m, 0))
+        peak, when = np.zeros(m), np.zeros(m)
     bound = np.full(m, np.inf)
     if win.in_bore:
         n2 = VERIFY_BORE_POINTS - 1
-        par2 = np.vstack([*common, np.full((1, m), first / TIME_SCALE),
-                          np.full((1, m), win.settle / TIME_SCALE)])
-        x2 = _run(_integrator(0, m), x_end, par2)
-        f2 = np.array(_evaluator(m * n2, True)(
-            x2, p, ch, np.repeat(psis, n2), 0.0, 0.0)).reshape(m, n2)
-        energy = np.array(_bore_energy(m)(x2.reshape(6, m, n2)[:, :, -1], p, ch,
-                                          psis)).ravel()
-        t2 = first + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]
+        par2 = np.vstack([*common, np.full((1, m), win.settle / TIME_SCALE)])
+        x2 = _run(_integrator("bore"), x_end, par2).reshape(6, m, n2)
+        f2 = _forces(True, x2.reshape(6, -1), p, ch, np.repeat(psis, n2), 0.0,
+                     0.0).reshape(m, n2)
+        energy = np.array(_bore_energy()(x2[:, :, -1], p, ch, psis)).ravel()
+        t2 = win.bore_start + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]
         peak2, when2 = _peak(f2, t2)
         later = peak2 > peak
         peak, when = np.where(later, peak2, peak), np.where(later, when2, when)
         bound = force_after(lin, chamfer, psis, energy)
     if histories is not None:
         model = get_model()
-        states = [x1.reshape(6, m, n1)] if first > 0 else []
-        times = [t1] if first > 0 else []
-        forces = [f1] if first > 0 else []
+        parts = [(x1, t1, f1)] if n1 else []
         if win.in_bore:
-            states.append(x2.reshape(6, m, n2))
-            times.append(t2)
-            forces.append(f2)
-        x_all = np.concatenate(states, axis=2)
+            parts.append((x2, t2, f2))
+        x_all = np.concatenate([s for s, _, _ in parts], axis=2)
         dq = x_all[0:3].reshape(3, -1) * ANGLE_SCALE
         defl = np.array(model.deflection.map(dq.shape[1])(dq, p)).reshape(2, m, -1)
-        histories.append(History(np.concatenate(times), np.concatenate(forces, axis=1),
+        histories.append(History(np.concatenate([t for _, t, _ in parts]),
+                                 np.concatenate([f for _, _, f in parts], axis=1),
                                  np.moveaxis(defl, 0, -1)))
     bad = ~np.isfinite(peak)
     peak[bad] = np.inf  # NaN counts as the worst, never as zero
@@ -452,18 +482,18 @@ def force_histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profil
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
     lin, win = _setup(robot, chamfer, limits, profile, tolerance)
     out: list[History] = []
-    _simulate_batch(robot.vector(), chamfer_vector(chamfer), chamfer, lin, profile, win, psi,
-                    out)
-    return out[0]
+    _simulate(robot, chamfer, lin, profile, win, psi, out)
+    n = psi.size
+    return History(out[0].t, np.concatenate([h.normal for h in out])[:n],
+                   np.concatenate([h.deflection for h in out])[:n])
 
 
 def peak_forces(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
-                psi: np.ndarray, *, tolerance: float = 0.0, batch: int = VERIFY_REFINE_BATCH
-                ) -> np.ndarray:
+                psi: np.ndarray, *, tolerance: float = 0.0) -> np.ndarray:
     """The verifier's peak normal force (N) for each direction ψ (rad), no refinement."""
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
     lin, win = _setup(robot, chamfer, limits, profile, tolerance)
-    return _simulate(robot, chamfer, lin, profile, win, psi, batch)[0]
+    return _simulate(robot, chamfer, lin, profile, win, psi)[0]
 
 
 def _setup(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
@@ -520,7 +550,7 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     reached_depth = win.in_bore and profile.z[-1] >= chamfer.insertion_depth * (1 - 1e-9)
 
     psis = np.linspace(0.0, 2 * math.pi, psi_count, endpoint=False)
-    peaks, times, bores = _simulate(robot, chamfer, lin, profile, win, psis, psi_count)
+    peaks, times, bores = _simulate(robot, chamfer, lin, profile, win, psis)
     refined_psi, refined_peak, refined_bore = _refine(robot, chamfer, lin, profile, win, psis,
                                                       peaks)
     all_psi = np.concatenate([psis, refined_psi])
@@ -581,7 +611,7 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     while half > VERIFY_REFINE_RESOLUTION:
         offsets = np.linspace(-half, half, count + 2)[1:-1]
         trial = np.mod((best_psi[:, None] + offsets[None, :]).ravel(), 2 * math.pi)
-        pk, _, bd = _simulate(robot, chamfer, lin, profile, win, trial, VERIFY_REFINE_BATCH)
+        pk, _, bd = _simulate(robot, chamfer, lin, profile, win, trial)
         out_psi.append(trial)
         out_peak.append(pk)
         out_bore.append(bd)

@@ -83,10 +83,10 @@ def test_worst_direction_between_grid_points_is_refined(robot: RobotParams) -> N
     profile = constant_speed_profile(0.8e-3, part, lim)
     v = verify(robot, part, lim, profile, psi_count=36)
     coarse = np.radians(np.arange(0.0, 360.0, 1.0))
-    peaks = peak_forces(robot, part, lim, profile, coarse, batch=72)
+    peaks = peak_forces(robot, part, lim, profile, coarse)
     assert v.peak >= peaks.max() - 1e-6 * peaks.max()  # nothing on a 1° scan above it
     fine = v.worst_psi + np.radians(np.arange(-1.0, 1.0 + 1e-9, 0.01))
-    scan = peak_forces(robot, part, lim, profile, fine, batch=72)
+    scan = peak_forces(robot, part, lim, profile, fine)
     best = float(fine[int(np.argmax(scan))])
     gap = abs((v.worst_psi - best + math.pi) % (2 * math.pi) - math.pi)
     assert math.degrees(gap) <= 0.1

@@ -1,0 +1,43 @@
+"""No request makes the solver compile: a fixed set of integrator shapes serves every input.
+
+Regression for the compile-time denial of service (a 1,000-sample profile took 116 s to build
+and compile; every verify_psi_count and every piece-count bucket built its own integrator).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from solver import response, verify
+from solver.baselines import constant_speed_profile
+from solver.params import Chamfer, Limits, RobotParams
+from solver.profile import Profile
+
+
+def test_verifier_integrators_do_not_depend_on_the_profile_or_the_direction_count(
+        robot: RobotParams, chamfer: Chamfer) -> None:
+    lim = Limits()
+    short = constant_speed_profile(0.8e-3, chamfer, lim)
+    # the same motion resampled finely: 600 pieces before the corner instead of a handful
+    t = np.linspace(0.0, short.duration, 3001)
+    z, v, a = short.evaluate(t)
+    fine = Profile(t, z, v, a)
+    first = verify.verify(robot, chamfer, lim, short, psi_count=36)
+    built = verify._integrator.cache_info().currsize
+    second = verify.verify(robot, chamfer, lim, fine, psi_count=41)
+    assert verify._integrator.cache_info().currsize == built <= 2
+    # and the fine resampling of the same motion is verified alike
+    assert abs(second.peak - first.peak) < 0.05
+
+
+def test_step_responses_compile_one_shape_for_any_sample_or_direction_count(
+        robot: RobotParams) -> None:
+    out = []
+    sizes = []
+    for count, samples in [(3, 201), (30, 1201), (1, 2)]:
+        psis = np.linspace(0.0, np.pi, count, endpoint=False)
+        out.append(response.step_responses(robot, 20.0, psis, duration=0.02, samples=samples))
+        sizes.append(response._integrator.cache_info().currsize)
+    assert sizes[0] == sizes[1] == sizes[2] <= 2
+    # the chunked integration agrees with itself across grids: the same instant, two grids
+    np.testing.assert_allclose(out[0][0].dx[-1], out[1][0].dx[-1], rtol=1e-6, atol=1e-12)
