@@ -80,8 +80,7 @@ def _worker(cases: int) -> None:
 
 
 def _run(tree: Path, cases: int) -> tuple[float, list[dict[str, object]]]:
-    python = ROOT / ".venv" / "bin" / "python"
-    out = subprocess.run([str(python), str(ROOT / "benchmarks" / "bench_speed.py"), "--worker",
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_speed.py"), "--worker",
                           "--cases", str(cases)], cwd=tree, capture_output=True, text=True,
                          check=True)
     rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]

@@ -132,6 +132,7 @@ NLP_GUESS_SPEED = 0.15
 NLP_GUESS_RISE = 0.3
 NLP_GUESS_STEP = 0.02
 NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour warm starts
+NLP_SHAPE_CACHE = 4  # NLP shapes (psi_count x intervals) kept built per process, LRU
 
 # --- Bounds and diagnosis -----------------------------------------------------------------------
 STATIC_CHECK_PSI_COUNT = 720  # 0.5° over [0, 2π) for the static feasibility check

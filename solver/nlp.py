@@ -53,6 +53,7 @@ from solver.constants import (
     NLP_JERK_REGULARISATION,
     NLP_MESH_GRADING,
     NLP_OFFSET_SMOOTHING,
+    NLP_SHAPE_CACHE,
     NLP_SMOOTHING,
 )
 from solver.errors import InvalidParameter
@@ -298,6 +299,39 @@ def _layout(shape: Shape, d: int) -> Layout:
     return Layout(h, z, jerk, x_knot, x_col, force, slack, next(counter))
 
 
+def _interval_function(tau: np.ndarray, Cmat: np.ndarray) -> ca.Function:
+    """Collocation residuals and penetrations of one interval and one direction.
+
+    (h, z-state[3] at the interval's start, jerk, X[6 x (d+1)] at the start and collocation
+    points, N[d], ψ, p) -> (residuals[7d], wedge[d]). Built once and called per interval and
+    direction, so the NLP's expression graph is assembled in C++ rather than traced in Python.
+    """
+    d = tau.size
+    h, jk, psi = ca.SX.sym("h"), ca.SX.sym("jerk"), ca.SX.sym("psi")
+    zs = ca.SX.sym("z", 3)
+    X = ca.SX.sym("X", 6, d + 1)
+    nf = ca.SX.sym("N", d)
+    p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
+    A = ca.reshape(p[0:9], 3, 3)
+    B = ca.reshape(p[9:18], 3, 3)
+    Cm = ca.reshape(p[18:27], 3, 3)
+    law = _Law.of(p)
+    c, s = ca.cos(psi), ca.sin(psi)
+    res, wedges = [], []
+    for m in range(d):
+        tm = tau[m] * h
+        zz = zs[0] + zs[1] * tm + zs[2] * tm**2 / 2 + jk * tm**3 / 6
+        zr = zs[1] + zs[2] * tm + jk * tm**2 / 2
+        y, yr = X[0:3, m + 1], X[3:6, m + 1]
+        dX = sum(Cmat[r, m + 1] * X[:, r] for r in range(d + 1))
+        force, factor, nx, ny, wedge = law.contact(zz, zr, y, yr, c, s)
+        load = ca.vertcat(nf[m] * factor * nx, nf[m] * factor * ny, 0)
+        res += [dX[0:3] - h * yr, A @ dX[3:6] - h * (load - B @ yr - Cm @ y), nf[m] - force]
+        wedges.append(wedge)
+    return ca.Function("interval", [h, zs, jk, X, nf, psi, p],
+                       [ca.vertcat(*res), ca.vertcat(*wedges)])
+
+
 def build(shape: Shape) -> BuiltNLP:
     """Formulate and construct the IPOPT solver for ``shape`` (seconds; do it once)."""
     t0 = time.perf_counter()
@@ -309,9 +343,6 @@ def build(shape: Shape) -> BuiltNLP:
     p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
     psi_par = ca.SX.sym("psi", n)
     mesh = ca.SX.sym("mesh", N)  # relative interval lengths (see graded_mesh)
-    A = ca.reshape(p[0:9], 3, 3)
-    B = ca.reshape(p[9:18], 3, 3)
-    Cm = ca.reshape(p[18:27], 3, 3)
     M_E = ca.reshape(p[27:36], 3, 3)
     K_E = ca.reshape(p[36:45], 3, 3)
     jerk_weight = p[_P_MATRICES + 6]
@@ -323,6 +354,7 @@ def build(shape: Shape) -> BuiltNLP:
         g.append(expr)
 
     law = _Law.of(p)
+    interval = _interval_function(tau, Cmat)
 
     for k in range(N):
         h = w[lay.h[k]]
@@ -338,21 +370,11 @@ def build(shape: Shape) -> BuiltNLP:
         if k + 1 < N:  # h_{k+1} / h_k = mesh_{k+1} / mesh_k: one degree of freedom, T
             eq(w[lay.h[k + 1]] * mesh[k] - h * mesh[k + 1])
         for j in range(n):
-            c, s = ca.cos(psi_par[j]), ca.sin(psi_par[j])
-            X = [w[lay.x_knot[j, k]]] + [w[lay.x_col[j, k, m]] for m in range(d)]
-            for m in range(d):
-                tm = tau[m] * h
-                zz = z0 + v0 * tm + a0 * tm**2 / 2 + jk * tm**3 / 6
-                zr = v0 + a0 * tm + jk * tm**2 / 2
-                y, yr = X[m + 1][0:3], X[m + 1][3:6]
-                dX = sum(Cmat[r, m + 1] * X[r] for r in range(d + 1))
-                nf = w[lay.force[j, k, m]]
-                force, factor, nx, ny, wedge = law.contact(zz, zr, y, yr, c, s)
-                load = ca.vertcat(nf * factor * nx, nf * factor * ny, 0)
-                eq(dX[0:3] - h * yr)
-                eq(A @ dX[3:6] - h * (load - B @ yr - Cm @ y))
-                eq(nf - force)
-                touch.append(wedge)
+            X = ca.horzcat(w[lay.x_knot[j, k]], *(w[lay.x_col[j, k, m]] for m in range(d)))
+            nf = ca.vertcat(*(w[lay.force[j, k, m]] for m in range(d)))
+            res, wedge = interval(h, ca.vertcat(z0, v0, a0), jk, X, nf, psi_par[j], p)
+            eq(res)
+            touch.append(wedge)
     touch_start = sum(int(e.numel()) for e in g)
     g.extend(touch)
     energy_start = sum(int(e.numel()) for e in g)
@@ -370,8 +392,12 @@ def build(shape: Shape) -> BuiltNLP:
         NLP_ENERGY_PENALTY * ca.sum1(w[lay.slack])
     nlp = {"x": w, "p": ca.vertcat(p, psi_par, mesh), "f": objective, "g": ca.vertcat(*g)}
     solver = ca.nlpsol(f"insertion_{n}x{N}", "ipopt", nlp, NLP_IPOPT_OPTIONS)
+    # the warm instance reuses the cold one's derivative functions (generating them again
+    # was half of the build time)
+    shared = {key: solver.get_function(name) for key, name in (
+        ("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"), ("grad_f", "nlp_grad_f"))}
     warm = ca.nlpsol(f"insertion_{n}x{N}_warm", "ipopt", nlp,
-                     {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS})
+                     {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS, **shared})
     lbg = np.zeros(nlp["g"].numel())
     ubg = np.zeros(nlp["g"].numel())
     energy_rows = energy_start + np.arange(n)
@@ -384,9 +410,10 @@ def build(shape: Shape) -> BuiltNLP:
                     time.perf_counter() - t0)
 
 
-@functools.lru_cache(maxsize=16)
+@functools.lru_cache(maxsize=NLP_SHAPE_CACHE)
 def get_nlp(shape: Shape) -> BuiltNLP:
-    """The process-wide solver for ``shape``, built on first use."""
+    """The process-wide solver for ``shape``, built on first use (the NLP_SHAPE_CACHE most
+    recently used are kept: each holds two IPOPT instances and their derivative graphs)."""
     return build(shape)
 
 
@@ -438,7 +465,7 @@ def _bounds(nlp: BuiltNLP, data: ProblemData, mesh: np.ndarray
     return lbx, ubx
 
 
-@functools.cache
+@functools.lru_cache(maxsize=NLP_SHAPE_CACHE)
 def _contact_function(n: int) -> ca.Function:
     """The NLP's contact law as a Function over n directions (for the simulated guess).
 

@@ -27,6 +27,7 @@ from solver.constants import (
     MAX_STAGE_DURATION,
     NLP_DEFAULT_INTERVALS,
     NLP_DEFAULT_PSI_COUNT,
+    NLP_SHAPE_CACHE,
     NLP_WARM_MEMORY,
     PLAN_ENERGY_MARGIN,
     PLAN_ENERGY_SHRINK,
@@ -227,9 +228,12 @@ class Planner:
         return memory[int(np.argmin(dist))]
 
     def _remember(self, shape: Shape, sol: Solution) -> None:
-        memory = self._memory.setdefault(shape, [])
+        memory = self._memory.pop(shape, [])
         memory.append(sol)
         del memory[:-NLP_WARM_MEMORY]
+        self._memory[shape] = memory  # most recently used last
+        while len(self._memory) > NLP_SHAPE_CACHE:  # as many shapes as get_nlp keeps
+            del self._memory[next(iter(self._memory))]
 
     def plan(self, robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
              psi_count: int = NLP_DEFAULT_PSI_COUNT, intervals: int = NLP_DEFAULT_INTERVALS,
