@@ -98,7 +98,8 @@ def _plan(args: argparse.Namespace) -> int:
         Path(args.csv).write_text(
             trajectory_csv(p.t, p.z, p.z_velocity, p.z_acceleration), encoding="utf-8")
     if args.json:
-        print(json.dumps(to_response(p, base, str(uuid.uuid4())).model_dump(), indent=2))
+        print(json.dumps(to_response(p, base, str(uuid.uuid4()), domain=(robot, chamfer, limits),
+                                     tolerance=o.force_tolerance).model_dump(), indent=2))
     else:
         print(plan_table(p, base))
         if args.csv:

@@ -10,21 +10,36 @@ import numpy as np
 
 from schemas.plan import (
     BaselinesOut,
+    BaselineTrajectories,
     ConstantSpeedOut,
+    ContactHistories,
+    ContactHistory,
+    Curve,
+    HoleOutline,
     PlanRequest,
     PlanResponse,
+    PlotData,
     Predicted,
+    ProfileSamples,
     SolverOut,
     Stage,
     StepSynthesisOut,
     Trajectory,
     VerificationOut,
+    VerifiedPeaks,
 )
-from solver.baselines import Baselines
-from solver.constants import VERIFY_REFINE_RESOLUTION, VERIFY_REFINE_SHARE
+from solver.baselines import Baselines, constant_speed_profile
+from solver.constants import (
+    VERIFY_REFINE_BATCH,
+    VERIFY_REFINE_RESOLUTION,
+    VERIFY_REFINE_SHARE,
+)
+from solver.errors import SolverError
+from solver.geometry import tangential_rise
 from solver.params import PRESETS, Chamfer, Limits, RobotParams
 from solver.plan import Plan
-from solver.verify import Verification
+from solver.profile import Profile
+from solver.verify import History, Verification, force_histories
 
 # where each solver argument lives in the request, for error paths
 _SECTION = {
@@ -87,8 +102,14 @@ def verification_method(v: Verification) -> str:
             f"{v.horizon * 1e3:.1f} ms and bounded for all later time by the arm's energy; "
             f"pass: peak <= N_max·(1 + {v.tolerance:g})")
 
-def to_response(plan: Plan, base: Baselines | None, request_id: str) -> PlanResponse:
-    """The response body for a plan and (optionally) its baselines."""
+def to_response(plan: Plan, base: Baselines | None, request_id: str, *,
+                domain: tuple[RobotParams, Chamfer, Limits] | None = None,
+                tolerance: float = 0.0) -> PlanResponse:
+    """The response body for a plan and (optionally) its baselines.
+
+    With ``domain`` (the robot, part and limits planned for) and the request's force
+    tolerance, ``plots`` is filled too (:func:`plot_data`); without, it is null.
+    """
     v = plan.verification
     baselines_out = None
     if base is not None:
@@ -124,6 +145,7 @@ def to_response(plan: Plan, base: Baselines | None, request_id: str) -> PlanResp
                          iterations=plan.solver.iterations, solve_time=plan.solver.solve_time,
                          build_time=plan.solver.build_time, attempts=plan.solver.attempts),
         request_id=request_id,
+        plots=None if domain is None else plot_data(plan, base, *domain, tolerance=tolerance),
     )
 
 
@@ -134,3 +156,120 @@ def trajectory_csv(t: Iterable[float], z: Iterable[float], z_velocity: Iterable[
     rows += [f"{ti:.9g},{zi:.9g},{vi:.9g},{ai:.9g}" for ti, zi, vi, ai in
              zip(t, z, z_velocity, z_acceleration, strict=True)]
     return "\n".join(rows) + "\n"
+
+
+# --- what the planner page plots (schemas.plan.PlotData) -------------------------------------
+
+_OUTLINE_POINTS = 181  # points per outline curve
+_CHAMFER_PLOT_POINTS = 200  # baseline samples over the chamfer stage, besides the servo grid
+
+
+def _series(values: Iterable[float]) -> list[float]:
+    """Plot series: 6 significant digits (µN on forces, nm on µm deflections)."""
+    return [float(f"{x:.6g}") for x in values]
+
+
+def _samples(profile: Profile, chamfer_time: float, period: float) -> ProfileSamples:
+    """A profile on _CHAMFER_PLOT_POINTS over its chamfer stage, then every servo period."""
+    end = profile.duration
+    t = np.unique(np.concatenate([
+        np.linspace(0.0, min(chamfer_time, end), _CHAMFER_PLOT_POINTS + 1),
+        np.arange(0.0, end, period), [end]]))
+    z, v, a = profile.evaluate(t)
+    return ProfileSamples(t=_series(t), z=_series(z), z_velocity=_series(v),
+                          z_acceleration=_series(a))
+
+
+def _baseline_trajectories(base: Baselines, chamfer: Chamfer, limits: Limits, period: float
+                           ) -> BaselineTrajectories:
+    cs = base.constant_speed
+    const = None
+    if cs.verification is not None and cs.velocity > 0 and math.isfinite(cs.duration):
+        const = _samples(constant_speed_profile(cs.velocity, chamfer, limits,
+                                                sample_period=period), cs.duration, period)
+    pub, safe = base.step_synthesis.published, base.step_synthesis.safe
+    return BaselineTrajectories(
+        constant_speed=const,
+        paper_step_synthesis=None if pub.profile is None else
+        _samples(pub.profile, pub.duration, period),
+        paper_step_synthesis_safe=None if safe is None or safe.profile is None else
+        _samples(safe.profile, safe.duration, period))
+
+
+def _histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
+               psi: np.ndarray, tolerance: float) -> History:
+    """force_histories in batches of VERIFY_REFINE_BATCH (padded), the verifier's refinement
+    size, so that no new integrator has to be built for a plot."""
+    parts = []
+    for i in range(0, psi.size, VERIFY_REFINE_BATCH):
+        chunk = psi[i:i + VERIFY_REFINE_BATCH]
+        padded = np.concatenate([chunk, np.full(VERIFY_REFINE_BATCH - chunk.size, chunk[0])])
+        h = force_histories(robot, chamfer, limits, profile, padded, tolerance=tolerance)
+        parts.append(History(h.t, h.normal[:chunk.size], h.deflection[:chunk.size]))
+    return History(parts[0].t, np.concatenate([p.normal for p in parts]),
+                   np.concatenate([p.deflection for p in parts]))
+
+
+def _outline(chamfer: Chamfer, psi: float, reach: float) -> HoleOutline:
+    """Curves ρ = e and ρ = c of the chosen law in deflection coordinates for direction ψ.
+
+    ``reach`` (m): half-width of the paper law's open curves along u⊥.
+    """
+    e, c = chamfer.misalignment, chamfer.clearance
+    u = np.array([math.cos(psi), math.sin(psi)])
+    w = np.array([-u[1], u[0]])
+
+    def curve(rho: float) -> Curve:
+        if chamfer.geometry == "edge":  # o = e·u − d on a circle of radius ρ
+            beta = np.linspace(0.0, 2 * math.pi, _OUTLINE_POINTS)
+            d = e * u[:, None] - rho * (np.outer(u, np.cos(beta)) + np.outer(w, np.sin(beta)))
+        else:  # paper: e − (Δr_l − rise(Δr_t)) = ρ
+            r_t = np.linspace(-reach, reach, _OUTLINE_POINTS)
+            r_l = e - rho + tangential_rise(r_t, chamfer.radius)
+            d = np.outer(u, r_l) + np.outer(w, r_t)
+        return Curve(x=_series(d[0]), y=_series(d[1]))
+
+    return HoleOutline(psi=psi, hole_axis=_series(e * u), chamfer_top=curve(e),
+                       bore=curve(max(c, 0.0)))
+
+
+def plot_data(plan: Plan, base: Baselines | None, robot: RobotParams, chamfer: Chamfer,
+              limits: Limits, *, tolerance: float = 0.0) -> PlotData:
+    """The series the planner page draws (schemas.plan.PlotData).
+
+    The contact histories are the verifier's own simulation (solver.verify.force_histories:
+    same windows, law and integrator) of the sampled plan for the worst ψ and the final
+    planning directions; a solver error there leaves them null rather than failing the plan.
+    """
+    v = plan.verification
+    period = plan.sample_period
+    history = None
+    reach = 2 * chamfer.misalignment
+    if chamfer.touches:
+        psi = np.concatenate([[v.worst_psi], plan.predicted_psi])
+        try:
+            h = _histories(robot, chamfer, limits, plan.profile, psi, tolerance)
+        except SolverError:
+            h = None
+        if h is not None:
+            d = h.deflection[0]
+            u = np.array([math.cos(v.worst_psi), math.sin(v.worst_psi)])
+            across = np.abs(d @ np.array([-u[1], u[0]]))
+            reach = max(reach, 1.2 * float(np.max(across, initial=0.0)))
+            history = ContactHistories(
+                t=_series(h.t),
+                worst=ContactHistory(psi=v.worst_psi, normal_force=_series(h.normal[0]),
+                                     deflection_x=_series(d[:, 0]),
+                                     deflection_y=_series(d[:, 1])),
+                planning=[ContactHistory(psi=float(p), normal_force=_series(f))
+                          for p, f in zip(psi[1:], h.normal[1:], strict=True)])
+    return PlotData(
+        baseline_trajectories=None if base is None else
+        _baseline_trajectories(base, chamfer, limits, period),
+        verified_peaks=VerifiedPeaks(
+            psi=v.psi.tolist(), peak_contact_force=v.peak_contact_force.tolist(),
+            refined_psi=v.refined_psi.tolist(),
+            refined_peak_contact_force=v.refined_peak.tolist()),
+        contact_history=history,
+        hole_outline=_outline(chamfer, v.worst_psi, reach),
+    )

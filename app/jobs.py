@@ -72,7 +72,8 @@ def plan_job(payload: dict[str, Any]) -> dict[str, Any]:
     base = baselines(robot, chamfer, limits, plan_duration=p.duration,
                      psi_count=o.verify_psi_count, tolerance=o.force_tolerance,
                      sample_period=o.sample_period) if o.baselines else None
-    return to_response(p, base, payload.get("request_id", str(uuid.uuid4()))).model_dump(
+    return to_response(p, base, payload.get("request_id", str(uuid.uuid4())),
+                       domain=(robot, chamfer, limits), tolerance=o.force_tolerance).model_dump(
         mode="json")
 
 

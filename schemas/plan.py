@@ -247,3 +247,102 @@ class PlanResponse(BaseModel):
                                            "way (null when options.baselines is false).")
     solver: SolverOut
     request_id: str = Field(description="Echoes X-Request-ID, or a new UUID.")
+    plots: PlotData | None = Field(None, description="What the planner page (GET /) plots: "
+                                   "baseline profiles, verified peak per ψ, the worst ψ's "
+                                   "force and deflection over time, the hole's outline.")
+
+
+# ---------------------------------------------------------------------------------------------
+# What the planner page plots (filled by the service; null where a field cannot be had). Series
+# are rounded to 6 significant digits.
+
+
+class ProfileSamples(BaseModel):
+    """A baseline's depth profile sampled for plotting (not a servo table)."""
+
+    t: list[float] = Field(description="Time from first contact, s: 200 points over its "
+                           "chamfer stage, then every sample_period, to rest.")
+    z: list[float] = Field(description="Insertion depth below first contact, m.")
+    z_velocity: list[float] = Field(description="m/s")
+    z_acceleration: list[float] = Field(description="m/s²")
+
+
+class BaselineTrajectories(BaseModel):
+    """z(t) of both baselines (the same profiles their verifications simulated)."""
+
+    constant_speed: ProfileSamples | None = Field(
+        None, description="The best constant speed (null if none was found safe).")
+    paper_step_synthesis: ProfileSamples | None = Field(
+        None, description="The paper's step synthesis as published (null if incomplete).")
+    paper_step_synthesis_safe: ProfileSamples | None = Field(
+        None, description="The synthesis with its step force reduced until it verifies (null "
+        "if none did).")
+
+
+class VerifiedPeaks(BaseModel):
+    """The verifier's peak normal contact force per direction ψ (the polar plot)."""
+
+    psi: list[float] = Field(description="The uniform grid over [0, 2π) "
+                             "(verification.psi_count directions), rad.")
+    peak_contact_force: list[float] = Field(description="Largest simulated normal force over "
+                                            "the whole motion per grid ψ, N.")
+    refined_psi: list[float] = Field(description="Every direction simulated beyond the grid "
+                                     "while refining the maxima, rad.")
+    refined_peak_contact_force: list[float] = Field(description="Its peak, N.")
+
+
+class ContactHistory(BaseModel):
+    """One direction's simulated contact over the verified motion."""
+
+    psi: float = Field(description="Direction of the initial misalignment, rad.")
+    normal_force: list[float] = Field(description="Normal contact force (chamfer face, corner "
+                                      "or bore wall) at contact_history.t, N.")
+    deflection_x: list[float] | None = Field(None, description="Hand deflection Δx in {H0} at "
+                                             "contact_history.t, m (worst ψ only).")
+    deflection_y: list[float] | None = Field(None, description="Hand deflection Δy in {H0}, m "
+                                             "(worst ψ only).")
+
+
+class ContactHistories(BaseModel):
+    """The verifier's simulation (same windows and law) for the worst ψ and the planning ψ."""
+
+    t: list[float] = Field(description="Output times, s: the chamfer window (from first "
+                           "contact until z is past the corner for good) then the bore window "
+                           "(half a slowest lateral period), as the verifier samples them; "
+                           "t = 0 (no force) is not included.")
+    worst: ContactHistory = Field(description="At verification.worst_psi, with its deflection.")
+    planning: list[ContactHistory] = Field(description="At the final planning directions "
+                                           "(predicted.psi, over [0, π)), force only.")
+
+
+class Curve(BaseModel):
+    x: list[float] = Field(description="Δx in {H0}, m.")
+    y: list[float] = Field(description="Δy in {H0}, m.")
+
+
+class HoleOutline(BaseModel):
+    """The hole as seen by the peg axis, in hand-deflection coordinates d = (Δx, Δy) in {H0},
+    for the worst ψ: d = 0 is the peg at first contact, e·u the hole axis."""
+
+    psi: float = Field(description="The direction drawn (verification.worst_psi), rad.")
+    hole_axis: list[float] = Field(description="(Δx, Δy) at which the peg axis is on the hole "
+                                   "axis (edge law: e·u), m.")
+    chamfer_top: Curve = Field(description="Where the chamfer face is first touched (z = 0): "
+                               "offset ρ = e from the hole axis.")
+    bore: Curve = Field(description="Where the chamfer face ends and the bore wall begins: "
+                        "ρ = c. Inside it the peg no longer touches the wall.")
+
+
+class PlotData(BaseModel):
+    """Everything the planner page plots beyond the trajectory and the summaries."""
+
+    baseline_trajectories: BaselineTrajectories | None = Field(
+        None, description="z(t) of both baselines (null when options.baselines is false).")
+    verified_peaks: VerifiedPeaks = Field(description="The verifier's peak force per ψ.")
+    contact_history: ContactHistories | None = Field(
+        None, description="Force (and, for the worst ψ, deflection) over time (null if the "
+        "peg never touches, c >= e).")
+    hole_outline: HoleOutline = Field(description="Chamfer and bore outline for the worst ψ.")
+
+
+PlanResponse.model_rebuild()  # plots refers to PlotData, defined after it
