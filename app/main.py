@@ -27,6 +27,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.convert import trajectory_csv
+from app.page import install as install_page
 from app.pool import (
     InlinePool,
     JobTimeout,
@@ -373,6 +374,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         return out
 
     app.include_router(v1)
+    install_page(app)  # GET / and /planner/ (app.page)
 
     @app.get("/healthz", summary="Alive")
     async def healthz() -> dict[str, str]:
