@@ -378,7 +378,7 @@ async function submitPlan(ev) {
         if (controller.signal.aborted) throw new DOMException("cancelled", "AbortError");
         continue;
       }
-      if (!res.ok || !json) { showError(res.status, json, text); break; }
+      if (!res.ok || !json) { showError(res.status, json, text); markStale(); break; }
       state.lastRequest = req;
       state.lastText = text;
       state.lastResponse = json;
@@ -402,9 +402,19 @@ const ms = (s) => s * 1e3;
 const deg = (r) => (r * 180) / Math.PI;
 const num = (x, d = 2) => (x === null || x === undefined ? "n/a" : x.toFixed(d));
 
+/** After a failed request, the plan still shown is the last one that succeeded: say so. */
+function markStale() {
+  if ($("result").hidden || !state.lastRequest) return;
+  $("result").classList.add("stale");
+  $("stale").textContent = `Below: the last plan that succeeded, for ${JSON.stringify(state.lastRequest)}.`;
+  $("stale").hidden = false;
+}
+
 function render(r, cache, elapsed) {
   $("empty").hidden = true;
   $("result").hidden = false;
+  $("result").classList.remove("stale");
+  $("stale").hidden = true;
   renderSummary(r, cache, elapsed);
   plotDepth(r);
   plotForce(r);
@@ -596,7 +606,7 @@ function plotPath(r) {
     traces.push({ x: [0], y: [0], mode: "markers", name: "first contact (d = 0)", marker: { size: 8, color: COLORS.bound } });
   }
   Plotly.newPlot("plot-path", traces, {
-    margin: { l: 60, r: 10, t: 20, b: 40 }, legend: { orientation: "h", y: -0.15 },
+    margin: { l: 60, r: 10, t: 20, b: 40 }, legend: { orientation: "h", y: -0.22 },
     xaxis: { title: { text: "Δx in {H0} (µm)" }, zeroline: false },
     yaxis: { title: { text: "Δy in {H0} (µm)" }, scaleanchor: "x", scaleratio: 1, zeroline: false },
   }, PLOT_CONFIG);
