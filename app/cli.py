@@ -118,6 +118,18 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def open_address(host: str, port: int) -> str:
+    """A URL a person can open for a server bound to ``host``: a wildcard bind (0.0.0.0, ::)
+    is not an address to browse to, so it becomes the loopback one."""
+    if host in ("", "0.0.0.0"):
+        host = "127.0.0.1"
+    elif host == "::":
+        host = "::1"
+    if ":" in host and not host.startswith("["):
+        host = f"[{host}]"
+    return f"http://{host}:{port}/"
+
+
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -131,6 +143,12 @@ def _serve(args: argparse.Namespace) -> int:
     get_settings.cache_clear()
     cfg = get_settings()
     print(f"building solvers ({cfg.workers} worker(s)); /readyz turns 200 when done", flush=True)
+    url = open_address(cfg.host, cfg.port)
+    wildcard = cfg.host in ("", "0.0.0.0", "::")
+    print(f"planner page: {url} (API docs: {url}docs)"
+          + (f"; bound to all interfaces ({cfg.host}): from another machine use this one's "
+             f"name or address, or the port a container publishes" if wildcard else ""),
+          flush=True)
     uvicorn.run("app.main:app_factory", factory=True, host=cfg.host, port=cfg.port,
                 log_level=cfg.log_level, access_log=False)
     return 0

@@ -266,3 +266,13 @@ def test_page_plans_the_default_and_shows_field_errors(live: dict[str, Any], bro
     print(f"\nbrowser part {time.monotonic() - t0:.1f} s; the fixture's cold default plan "
           f"{live['solve_seconds']:.1f} s")
 
+
+
+@pytest.mark.parametrize(("host", "url"), [
+    ("0.0.0.0", "http://127.0.0.1:8000/"), ("::", "http://[::1]:8000/"),
+    ("127.0.0.1", "http://127.0.0.1:8000/"), ("cell-pc", "http://cell-pc:8000/"),
+    ("fe80::1", "http://[fe80::1]:8000/")])
+def test_serve_prints_an_address_one_can_open(host: str, url: str) -> None:
+    from app.cli import open_address
+
+    assert open_address(host, 8000) == url
