@@ -276,3 +276,24 @@ def test_serve_prints_an_address_one_can_open(host: str, url: str) -> None:
     from app.cli import open_address
 
     assert open_address(host, 8000) == url
+
+
+@pytest.mark.parametrize("geometry", ["edge", "paper"])
+def test_hole_outline_is_where_the_law_puts_the_chamfer_and_the_bore(geometry: str) -> None:
+    """The outline's curves are ρ = e and ρ = c of the solver's own law (solver.geometry)."""
+    import numpy as np
+
+    from app.convert import _outline
+    from solver.geometry import offset
+    from solver.params import Chamfer
+
+    part = Chamfer(geometry=geometry)
+    psi = 1.1
+    o = _outline(part, psi, reach=4 * part.misalignment)
+    for curve, rho in ((o.chamfer_top, part.misalignment), (o.bore, part.clearance)):
+        got, _, _ = offset(np.array(curve.x), np.array(curve.y), psi, part.misalignment,
+                           part.radius, geometry)
+        assert got == pytest.approx(np.full(len(curve.x), rho), rel=1e-4, abs=1e-10)
+    axis, _, _ = offset(o.hole_axis[0], o.hole_axis[1], psi, part.misalignment, part.radius,
+                        geometry)
+    assert abs(float(axis)) < 1e-10
