@@ -30,7 +30,7 @@ FROM ${BASE}
 ARG JIT_COMPILER=gcc
 RUN if [ "$JIT_COMPILER" != none ]; then \
         apt-get update && apt-get install -y --no-install-recommends "$JIT_COMPILER" libc6-dev \
-        && rm -rf /var/lib/apt/lists/*; \
+        && apt-get clean && rm -rf /var/lib/apt/lists/*; \
     fi \
     && useradd --create-home --uid 10001 scara
 COPY --from=build /opt/venv /opt/venv
