@@ -641,17 +641,29 @@ async function loadPresets() {
   updatePlaceholders();
 }
 
+/** The OpenAPI document (with the token, should the service ever protect it); null if refused. */
+async function loadSchema() {
+  const { res, json, text } = await api("GET", "/openapi.json");
+  if (!res.ok || !json) { showError(res.status, json, text); return null; }
+  return json;
+}
+
 async function main() {
   $("token").value = sessionStorage.getItem(TOKEN_KEY) || "";
   $("token").addEventListener("change", () => {
     sessionStorage.setItem(TOKEN_KEY, $("token").value.trim());
     clearErrors();
-    loadPresets();
+    if (state.doc) loadPresets();
+    else start().catch((err) => showError(null, { error: "page", message: String(err) }));
   });
   checkReady();
-  const docRes = await fetch("/openapi.json");
-  if (!docRes.ok) { showError(docRes.status, null, await docRes.text()); return; }
-  state.doc = await docRes.json();
+  await start();
+}
+
+/** Everything that needs the schema: the form, the presets, the buttons (once). */
+async function start() {
+  state.doc = await loadSchema();
+  if (!state.doc) return;
   const defaults = await fetch("/planner/defaults.json");
   if (defaults.ok) state.defaults = await defaults.json();
   const presetSpec = fieldSpec(deref(schemaNamed("PlanRequest").properties.robot).properties.preset);
