@@ -29,17 +29,13 @@ from schemas.plan import (
     VerifiedPeaks,
 )
 from solver.baselines import Baselines, constant_speed_profile
-from solver.constants import (
-    VERIFY_REFINE_BATCH,
-    VERIFY_REFINE_RESOLUTION,
-    VERIFY_REFINE_SHARE,
-)
+from solver.constants import VERIFY_REFINE_RESOLUTION, VERIFY_REFINE_SHARE
 from solver.errors import SolverError
 from solver.geometry import tangential_rise
 from solver.params import PRESETS, Chamfer, Limits, RobotParams
 from solver.plan import Plan
 from solver.profile import Profile
-from solver.verify import History, Verification, force_histories
+from solver.verify import Verification, force_histories
 
 # where each solver argument lives in the request, for error paths
 _SECTION = {
@@ -196,20 +192,6 @@ def _baseline_trajectories(base: Baselines, chamfer: Chamfer, limits: Limits, pe
         _samples(safe.profile, safe.duration, period))
 
 
-def _histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
-               psi: np.ndarray, tolerance: float) -> History:
-    """force_histories in batches of VERIFY_REFINE_BATCH (padded), the verifier's refinement
-    size, so that no new integrator has to be built for a plot."""
-    parts = []
-    for i in range(0, psi.size, VERIFY_REFINE_BATCH):
-        chunk = psi[i:i + VERIFY_REFINE_BATCH]
-        padded = np.concatenate([chunk, np.full(VERIFY_REFINE_BATCH - chunk.size, chunk[0])])
-        h = force_histories(robot, chamfer, limits, profile, padded, tolerance=tolerance)
-        parts.append(History(h.t, h.normal[:chunk.size], h.deflection[:chunk.size]))
-    return History(parts[0].t, np.concatenate([p.normal for p in parts]),
-                   np.concatenate([p.deflection for p in parts]))
-
-
 def _outline(chamfer: Chamfer, psi: float, reach: float) -> HoleOutline:
     """Curves ρ = e and ρ = c of the chosen law in deflection coordinates for direction ψ.
 
@@ -248,7 +230,7 @@ def plot_data(plan: Plan, base: Baselines | None, robot: RobotParams, chamfer: C
     if chamfer.touches:
         psi = np.concatenate([[v.worst_psi], plan.predicted_psi])
         try:
-            h = _histories(robot, chamfer, limits, plan.profile, psi, tolerance)
+            h = force_histories(robot, chamfer, limits, plan.profile, psi, tolerance=tolerance)
         except SolverError:
             h = None
         if h is not None:
