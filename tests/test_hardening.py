@@ -1,0 +1,605 @@
+"""Issue 10: every input answered honestly, quickly and within bounded resources.
+
+One test (or a few) per numbered item of the issue. None of them solves anything: the app is
+driven with a fake pool, the process pool with a fake worker (tests/fake_worker.py), so the
+whole file runs in well under a minute.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.pool import JobTimeout, PoolBusy, ProcessPool
+from app.settings import Settings
+from schemas.plan import PlanRequest
+from tests import fake_worker
+
+ROOT = Path(__file__).resolve().parents[1]
+PORTS = range(8610, 8620)  # this worktree's ports for live servers
+
+
+class FakePool:
+    """A ready pool that answers (or fails, or waits) on demand and records every job."""
+
+    def __init__(self, result: Any = None, exc: Exception | None = None, delay: float = 0.0,
+                 ready: bool = True) -> None:
+        self.result, self.exc, self.delay, self.ready = result, exc, delay, ready
+        self.jobs: list[tuple[str, dict[str, Any]]] = []
+        self.cancelled = 0
+
+    async def start(self) -> None:
+        await asyncio.sleep(0)
+
+    async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+        self.jobs.append((kind, payload))
+        if self.exc is not None:
+            raise self.exc
+        try:
+            await asyncio.sleep(self.delay)
+        except asyncio.CancelledError:
+            self.cancelled += 1
+            raise
+        r = self.result
+        return dict(r(kind, payload) if callable(r) else (r or {"ok": 1}))
+
+    async def stop(self) -> None:
+        await asyncio.sleep(0)
+
+    def depth(self) -> int:
+        return 0
+
+    def worker_pids(self) -> list[int]:
+        return []
+
+
+def _app(pool: FakePool, **settings: Any) -> Any:
+    base: dict[str, Any] = {"worker_mode": "inline", "log_level": "warning", "warm_up": False}
+    return create_app(Settings(**(base | settings)), pool=pool)
+
+
+def _alive(pid: int) -> bool:
+    """Running (not a zombie) process."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
+def _wait_dead(pid: int, seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if not _alive(pid):
+            return True
+        time.sleep(0.05)
+    return not _alive(pid)
+
+
+async def _asgi(app: Any, method: str, path: str, receive: Any,
+                headers: list[tuple[bytes, bytes]] | None = None) -> list[dict[str, Any]]:
+    """Call the ASGI app once with a custom ``receive``; the messages it sent."""
+    sent: list[dict[str, Any]] = []
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1",
+             "method": method, "path": path, "raw_path": path.encode(), "query_string": b"",
+             "root_path": "", "scheme": "http", "server": ("127.0.0.1", 80),
+             "client": ("127.0.0.1", 1234),
+             "headers": headers or [(b"content-type", b"application/json")]}
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    await app(scope, receive, send)
+    return sent
+
+
+def _status(sent: list[dict[str, Any]]) -> int:
+    return int(next(m["status"] for m in sent if m["type"] == "http.response.start"))
+
+
+def _body(sent: list[dict[str, Any]]) -> dict[str, Any]:
+    return dict(json.loads(b"".join(m.get("body", b"") for m in sent
+                                    if m["type"] == "http.response.body")))
+
+
+# --- 1. False pass: physically absurd profiles are refused at the edge ---------------------
+
+ABSURD = [
+    ({"t": [0, 1e-300, 2e-300], "z": [0, 1e-5, 1e-4]}, ["profile", "t"]),
+    ({"t": [0, 0.001, 0.002], "z": [0, 1e308, 1e308], "z_velocity": [0, 1e308, -1e308]},
+     ["profile", "z"]),
+    ({"t": [0, 0.001, 0.002], "z": [0, 1e-4, 2e-4], "z_velocity": [0, 50.0, 0]},
+     ["profile", "z_velocity"]),
+    ({"t": [0, 0.001, 0.002], "z": [0, 1e-4, 2e-4], "z_velocity": [0, 0.1, 0],
+      "z_acceleration": [0, 1e6, 0]}, ["profile", "z_acceleration"]),
+    ({"t": [0, 0.001, 0.002], "z": [0, 0.5, 1e-4]}, ["profile", "z"]),  # 500 m/s between samples
+]
+
+
+@pytest.mark.parametrize(("profile", "loc"), ABSURD)
+def test_absurd_profiles_are_refused_at_the_edge(profile: dict[str, Any],
+                                                 loc: list[str]) -> None:
+    pool = FakePool(result={"passed": True})
+    with TestClient(_app(pool)) as c:
+        r = c.post("/v1/verifications", json={"profile": profile})
+    assert r.status_code == 422, r.text
+    assert r.json()["loc"][:2] == loc, r.json()
+    assert loc[1] in r.json()["message"]
+    assert not pool.jobs  # never simulated
+
+
+# --- 2 and 14. A worker and its children die together; its scratch folder goes with it ----
+
+@pytest.fixture
+def fake_workers(monkeypatch: pytest.MonkeyPatch) -> None:
+    import app.pool
+
+    monkeypatch.setattr(app.pool, "_worker_main", fake_worker.sleepy_worker)
+
+
+def test_timeout_kills_the_workers_children_and_scratch(fake_workers: None) -> None:
+    async def scenario() -> tuple[dict[str, Any], list[int]]:
+        pool = ProcessPool(workers=1, queue_size=1, timeout=1.0)
+        await pool.start()
+        try:
+            while not pool.ready:
+                await asyncio.sleep(0.05)
+            info = await pool.submit("spawn", {})
+            with pytest.raises(JobTimeout):
+                await pool.submit("sleep", {"seconds": 30})
+            return info, pool.worker_pids()
+        finally:
+            await pool.stop()
+
+    info, after = asyncio.run(scenario())
+    assert info["pid"] not in after
+    assert _wait_dead(info["pid"], 5)
+    assert _wait_dead(info["child"], 5), "the worker's child (a JIT compiler) outlived it"
+    scratch = Path(info["cwd"])
+    assert scratch.is_relative_to(tempfile.gettempdir()) and scratch != ROOT
+    assert not scratch.exists(), "the killed worker's scratch folder was left behind"
+
+
+def test_stop_kills_every_child(fake_workers: None) -> None:
+    async def scenario() -> dict[str, Any]:
+        pool = ProcessPool(workers=1, queue_size=1, timeout=30.0)
+        await pool.start()
+        while not pool.ready:
+            await asyncio.sleep(0.05)
+        info = await pool.submit("spawn", {})
+        await pool.stop()
+        return info
+
+    info = asyncio.run(scenario())
+    assert _wait_dead(info["pid"], 5)
+    assert _wait_dead(info["child"], 5)
+    assert not Path(info["cwd"]).exists()
+
+
+# --- 3. Bounded builds: fixed shapes at the edge; a cancelled job frees its worker --------
+
+@pytest.mark.parametrize(
+    ("route", "body", "loc"),
+    [
+        ("/v1/plans", {"options": {"verify_psi_count": 685}}, ["options", "verify_psi_count"]),
+        ("/v1/plans", {"options": {"psi_count": 9}}, ["options", "psi_count"]),
+        ("/v1/plans", {"options": {"intervals": 41}}, ["options", "intervals"]),
+        ("/v1/plans", {"options": {"sample_period": 1e-5}}, ["options", "sample_period"]),
+        ("/v1/verifications", {"verify_psi_count": 100,
+                               "profile": {"t": [0, 0.01], "z": [0, 1e-4]}},
+         ["verify_psi_count"]),
+        ("/v1/verifications", {"profile": {"t": [i * 1e-3 for i in range(5000)],
+                                           "z": [i * 1e-7 for i in range(5000)]}},
+         ["profile", "t"]),
+        ("/v1/responses", {"samples": 2001}, ["samples"]),
+    ],
+)
+def test_request_shapes_come_from_a_fixed_set(route: str, body: dict[str, Any],
+                                              loc: list[str]) -> None:
+    pool = FakePool()
+    with TestClient(_app(pool)) as c:
+        r = c.post(route, json=body)
+    assert r.status_code == 422, r.text
+    assert r.json()["loc"][: len(loc)] == loc
+    assert not pool.jobs
+
+
+def test_step_response_directions_are_bucketed() -> None:
+    """Any psi list is padded to a few fixed scenario counts (each is one integrator)."""
+    from app.jobs import PSI_BUCKETS, bucket_psi
+
+    seen = {len(bucket_psi([0.1] * n)) for n in range(1, 73)}
+    assert seen == set(PSI_BUCKETS)
+    assert bucket_psi([0.1, 0.2, 0.3])[:3] == [0.1, 0.2, 0.3]
+
+
+def test_cancelled_job_frees_its_worker(fake_workers: None) -> None:
+    async def scenario() -> tuple[list[int], list[int], dict[str, Any], float]:
+        pool = ProcessPool(workers=1, queue_size=1, timeout=60.0)
+        await pool.start()
+        try:
+            while not pool.ready:
+                await asyncio.sleep(0.05)
+            before = pool.worker_pids()
+            job = asyncio.create_task(pool.submit("sleep", {"seconds": 30}))
+            await asyncio.sleep(0.5)
+            job.cancel()
+            t0 = time.monotonic()
+            with pytest.raises(asyncio.CancelledError):
+                await job
+            while not pool.ready or not pool.worker_pids() or \
+                    pool.worker_pids() == before:
+                await asyncio.sleep(0.05)
+            ok = await asyncio.wait_for(pool.submit("sleep", {"seconds": 0}), 20)
+            return before, pool.worker_pids(), ok, time.monotonic() - t0
+        finally:
+            await pool.stop()
+
+    before, after, ok, waited = asyncio.run(scenario())
+    assert _wait_dead(before[0], 5), "the cancelled job's worker was left solving"
+    assert after != before and ok == {"slept": 0.0}
+    assert waited < 20
+
+
+def test_client_disconnect_cancels_its_job() -> None:
+    pool = FakePool(delay=30.0)
+    app = _app(pool)
+    body = json.dumps({"options": {"baselines": False}}).encode()
+
+    async def scenario() -> None:
+        first = True
+
+        async def receive() -> dict[str, Any]:
+            nonlocal first
+            if first:
+                first = False
+                return {"type": "http.request", "body": body, "more_body": False}
+            await asyncio.sleep(0.3)
+            return {"type": "http.disconnect"}
+
+        await asyncio.wait_for(_asgi(app, "POST", "/v1/plans", receive), 5)
+
+    asyncio.run(scenario())
+    assert pool.cancelled == 1
+
+
+# --- 4. Memory: the response cache is bounded by bytes -----------------------------------
+
+def test_response_cache_is_bounded_by_bytes() -> None:
+    big = [0.5] * 100_000  # ~0.5 MB of JSON per response
+
+    def answer(kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+        return {"force": payload["force"], "t": big, "responses": []}
+
+    pool = FakePool(result=answer)
+    with TestClient(_app(pool, cache_bytes=2_000_000, cache_size=256)) as c:
+        for i in range(10):
+            r = c.post("/v1/responses", json={"force": 1.0 + i})
+            assert r.status_code == 200 and r.headers["x-cache"] == "miss"
+        again = c.post("/v1/responses", json={"force": 1.0})
+        metrics = c.get("/metrics").text
+    assert again.headers["x-cache"] == "miss"  # evicted: 10 x 0.5 MB do not fit in 2 MB
+    held = next(float(line.split()[-1]) for line in metrics.splitlines()
+                if line.startswith("scara_cache_bytes "))
+    assert 0 < held <= 2_000_000
+
+
+def test_step_response_size_is_bounded() -> None:
+    pool = FakePool()
+    with TestClient(_app(pool)) as c:
+        r = c.post("/v1/responses", json={"psi_count": 72, "samples": 2001})
+    assert r.status_code == 422 and r.json()["loc"] == ["samples"]
+
+
+# --- 6. Authorization --------------------------------------------------------------------
+
+@pytest.mark.parametrize("header", [b"Bearer \xff", b"Bearer", b"Bearer ", b"Basic czNjcmV0",
+                                    b"s3cret", b"Bearer s3cret extra", b"Bearer nope"])
+def test_malformed_authorization_is_401(header: bytes) -> None:
+    with TestClient(_app(FakePool(), token="s3cret"), raise_server_exceptions=False) as c:
+        r = c.get("/v1/presets", headers={"Authorization": header})
+    assert r.status_code == 401, r.text
+    assert r.json()["error"] == "unauthorized" and r.json()["request_id"]
+    assert r.headers["www-authenticate"] == "Bearer"
+
+
+@pytest.mark.parametrize("scheme", ["Bearer", "bearer", "BEARER"])
+def test_bearer_scheme_is_case_insensitive(scheme: str) -> None:
+    with TestClient(_app(FakePool(), token="s3cret")) as c:
+        r = c.get("/v1/presets", headers={"Authorization": f"{scheme} s3cret"})
+    assert r.status_code == 200
+
+
+def test_metrics_can_be_protected() -> None:
+    with TestClient(_app(FakePool(), token="s3cret", protect_metrics=True)) as c:
+        assert c.get("/metrics").status_code == 401
+        ok = c.get("/metrics", headers={"Authorization": "Bearer s3cret"})
+        assert ok.status_code == 200 and "scara_requests_total" in ok.text
+        assert c.get("/healthz").status_code == 200
+
+
+# --- 7. Cheap rejections never queue ----------------------------------------------------
+
+@pytest.mark.parametrize(
+    ("route", "body", "error", "loc"),
+    [
+        ("/v1/verifications", {"profile": {"t": [0, 0], "z": [0, 0]}}, "invalid_parameter",
+         ["profile", "t"]),
+        ("/v1/verifications", {"profile": {"t": [0.1, 1], "z": [0, 1e-4]}},
+         "invalid_parameter", ["profile", "t"]),
+        ("/v1/plans", {"part": {"insertion_depth": 2e-5}}, "invalid_parameter",
+         ["part", "insertion_depth"]),
+        ("/v1/plans", {"part": {"chamfer_angle": 0.3, "friction": 0.5}},
+         "self_locking_chamfer", ["part", "friction"]),
+        ("/v1/plans", {"part": {"misalignment": 0.0003}}, "misalignment_too_large",
+         ["part", "misalignment"]),
+        ("/v1/plans", {"robot": {"joint_angles": [0, 0, 0]}}, "singular_configuration",
+         ["robot", "joint_angles", 1]),
+    ],
+)
+def test_cheap_rejections_skip_the_full_queue(route: str, body: dict[str, Any], error: str,
+                                              loc: list[Any]) -> None:
+    pool = FakePool(exc=PoolBusy("all workers are busy and the queue is full"))
+    with TestClient(_app(pool)) as c:
+        c.post(route, json=body)  # first call pays for imports and caches
+        times = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            r = c.post(route, json=body)
+            times.append(time.perf_counter() - t0)
+    assert r.status_code == 422, r.text
+    assert r.json()["error"] == error and r.json()["loc"][: len(loc)] == loc
+    assert sorted(times)[2] < 0.020, times
+    assert not pool.jobs
+
+
+# --- 8, 9, 10. Status codes as documented, all with request_id -------------------------
+
+def test_oversize_chunked_body_is_413() -> None:
+    def chunks() -> Iterator[bytes]:
+        yield b'{"part": {"friction": 0.1}, "pad": "'
+        for _ in range(50):
+            yield b"x" * 100_000
+        yield b'"}'
+
+    with TestClient(_app(FakePool())) as c:
+        r = c.post("/v1/plans", content=chunks(), headers={"content-type": "application/json"})
+    assert r.status_code == 413, r.text
+    assert r.json()["error"] == "body_too_large" and r.json()["request_id"]
+
+
+def test_oversize_declared_body_is_413_with_request_id() -> None:
+    with TestClient(_app(FakePool())) as c:
+        r = c.post("/v1/plans", content=b"{" + b" " * 2_000_000 + b"}",
+                   headers={"content-type": "application/json", "x-request-id": "big-1"})
+    assert r.status_code == 413
+    assert r.json()["request_id"] == "big-1" and r.headers["x-request-id"] == "big-1"
+
+
+@pytest.mark.parametrize("raw", [b'{"options":', b'{"part": {"friction": 0.1,}}', b"\xff\xfe",
+                                 b'{"part": {"friction": 0.1}, "part": {"friction": 0.2}}',
+                                 b'{"part": {"friction": 0.1, "friction": 0.2}}'])
+def test_malformed_json_and_duplicate_keys_are_400(raw: bytes) -> None:
+    pool = FakePool()
+    with TestClient(_app(pool)) as c:
+        r = c.post("/v1/plans", content=raw, headers={"content-type": "application/json"})
+    assert r.status_code == 400, r.text
+    assert r.json()["error"] in ("malformed_json", "duplicate_key")
+    assert r.json()["request_id"]
+    assert not pool.jobs
+
+
+def test_body_read_timeout_is_408() -> None:
+    app = _app(FakePool(), body_timeout=0.3)
+
+    async def scenario() -> list[dict[str, Any]]:
+        first = True
+
+        async def receive() -> dict[str, Any]:
+            nonlocal first
+            if first:
+                first = False
+                return {"type": "http.request", "body": b'{"part": ', "more_body": True}
+            await asyncio.sleep(3600)  # the client never sends the rest
+            return {"type": "http.disconnect"}
+
+        headers = [(b"content-type", b"application/json"), (b"content-length", b"100")]
+        return await asyncio.wait_for(_asgi(app, "POST", "/v1/plans", receive, headers), 5)
+
+    sent = asyncio.run(scenario())
+    assert _status(sent) == 408
+    assert _body(sent)["error"] == "body_timeout" and _body(sent)["request_id"]
+
+
+@pytest.mark.parametrize(
+    ("body", "loc"),
+    [({"part": {"misalignment": "5e-5"}}, ["part", "misalignment"]),
+     ({"limits": {"max_contact_force": "30"}}, ["limits", "max_contact_force"]),
+     ({"options": {"sample_period": "0.001"}}, ["options", "sample_period"]),
+     ({"robot": {"link_lengths": ["0.4", 0.25, 0.0]}}, ["robot", "link_lengths", 0]),
+     ({"part": {"friction": True}}, ["part", "friction"])],
+)
+def test_numbers_sent_as_strings_are_422(body: dict[str, Any], loc: list[Any]) -> None:
+    pool = FakePool()
+    with TestClient(_app(pool)) as c:
+        r = c.post("/v1/plans", json=body)
+    assert r.status_code == 422, r.text
+    assert r.json()["loc"] == loc
+    assert not pool.jobs
+
+
+# --- 11 and 14. A live server: graceful shutdown within the grace period, JSON logs ------
+
+def _port() -> int:
+    for port in PORTS:
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    pytest.skip("no free port in 8610-8619")
+
+
+def _serve_fake(port: int, **env: str) -> subprocess.Popen[bytes]:
+    """``scara-insert serve`` with fake workers (tests/fake_worker.py)."""
+    code = ("import app.pool, tests.fake_worker as f; app.pool._worker_main = f.sleepy_worker; "
+            f"from app.cli import main; main(['serve', '--port', '{port}'])")
+    full = {**os.environ, "SCARA_INSERT_WORKERS": "1", "SCARA_INSERT_ANNOUNCE": "0",
+            "SCARA_INSERT_LOG_LEVEL": "info", **env}
+    return subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=full,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _wait_ready(url: str, proc: subprocess.Popen[bytes], seconds: float = 30) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            break
+        time.sleep(0.1)
+    proc.kill()
+    pytest.fail(f"fake server not ready: {proc.communicate()[1].decode()[-2000:]}")
+
+
+def test_sigterm_cancels_in_flight_work_within_the_grace_period() -> None:
+    port = _port()
+    url = f"http://127.0.0.1:{port}"
+    proc = _serve_fake(port, SCARA_INSERT_SHUTDOWN_GRACE="1")
+    try:
+        _wait_ready(url, proc)
+        slow: dict[str, Any] = {}
+
+        def post() -> None:  # the fake worker sleeps 60 s on a plan that sets misalignment
+            try:
+                slow["r"] = httpx.post(f"{url}/v1/plans", json={"part": {"misalignment": 5e-5}},
+                                       timeout=90)
+            except httpx.HTTPError as exc:
+                slow["r"] = exc
+
+        t = threading.Thread(target=post)
+        t.start()
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=8)
+        except subprocess.TimeoutExpired:
+            pytest.fail("SIGTERM waited for the in-flight solve instead of the grace period")
+        took = time.monotonic() - t0
+        t.join(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    _, err = proc.communicate()
+    assert took < 5.0
+    lines = [line for line in err.decode().splitlines() if line.strip()]
+    assert lines, "the server logged nothing"
+    plain = []
+    for line in lines:
+        try:
+            json.loads(line)
+        except ValueError:
+            plain.append(line)
+    assert not plain, plain[:5]
+
+
+def test_killed_server_takes_its_workers_along() -> None:
+    port = _port()
+    url = f"http://127.0.0.1:{port}"
+    proc = _serve_fake(port)
+    try:
+        _wait_ready(url, proc)
+        workers = [int(e.name) for e in Path("/proc").iterdir() if e.name.isdigit()
+                   and _ppid(int(e.name)) == proc.pid]
+        assert workers
+        # keep the worker busy (the fake sleeps 60 s on this plan), as a solving one is
+        t = threading.Thread(target=lambda: _quietly(httpx.post, f"{url}/v1/plans",
+                                                      json={"part": {"misalignment": 5e-5}},
+                                                      timeout=30), daemon=True)
+        t.start()
+        time.sleep(1.0)
+        proc.kill()
+        proc.wait()
+        for pid in workers:
+            assert _wait_dead(pid, 5), "a worker outlived its server"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def _quietly(call: Any, *args: Any, **kwargs: Any) -> None:
+    try:
+        call(*args, **kwargs)
+    except httpx.HTTPError:
+        pass
+
+
+def _ppid(pid: int) -> int:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return -1
+
+
+# --- 12. Docs are self-hosted -------------------------------------------------------------
+
+def test_docs_reference_no_external_host() -> None:
+    import re
+
+    with TestClient(_app(FakePool())) as c:
+        for page in ("/docs", "/redoc"):
+            r = c.get(page)
+            assert r.status_code == 200
+            external = re.findall(r"(?:https?:)?//[A-Za-z0-9.-]+\.[A-Za-z]{2,}", r.text)
+            assert not external, (page, external)
+            assets = re.findall(r'(?:src|href)=["\']([^"\']+)["\']', r.text)
+            assert assets, page
+            for asset in assets:
+                assert c.get(asset).status_code == 200, asset
+
+
+# --- 13. /readyz means the default plan is cached ----------------------------------------
+
+def test_readyz_waits_for_the_default_plan() -> None:
+    pool = FakePool(result={"status": "optimal"}, delay=0.3)
+    with TestClient(_app(pool, warm_up=True)) as c:
+        deadline = time.monotonic() + 10
+        while c.get("/readyz").status_code != 200 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert c.get("/readyz").status_code == 200
+        r = c.post("/v1/plans", json={})
+    assert r.status_code == 200 and r.headers["x-cache"] == "hit"
+    assert pool.jobs == [("plan", PlanRequest().model_dump(mode="json"))]
+
+
+# --- 14. Request ids are capped ------------------------------------------------------------
+
+def test_request_id_is_capped() -> None:
+    with TestClient(_app(FakePool())) as c:
+        r = c.get("/healthz", headers={"X-Request-ID": "x" * 50_000})
+        ok = c.get("/healthz", headers={"X-Request-ID": "cell-7:run-42"})
+    assert 0 < len(r.headers["x-request-id"]) <= 128
+    assert ok.headers["x-request-id"] == "cell-7:run-42"
