@@ -7,21 +7,30 @@ real cell and narrow enough to catch unit slips (mm for m, degrees for rad).
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictInt
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat
 
 TWO_PI = 2 * math.pi
 
+Real = StrictFloat
+"""A JSON number (integers accepted); strings and booleans are refused, not coerced, and
+NaN/Infinity are refused by :class:`Strict`. Strict validation also keeps every bound a
+standard JSON Schema keyword (``minimum``, ``exclusiveMaximum``, ...) in the published contract.
+"""
 
-def _no_bool(value: object) -> object:
-    if isinstance(value, bool):  # JSON true/false is not a number, whatever Python says
-        raise ValueError("Input should be a number, not a boolean")
-    return value
-
-
-Real = Annotated[float, BeforeValidator(_no_bool)]
-"""A finite JSON number (integers accepted, booleans rejected); NaN/Infinity rejected by Strict."""
+# The solver builds one NLP per (psi_count, intervals) and one verifier per directions count:
+# requests choose among these few shapes, so none can make a worker build (and compile) a new
+# one. They are the shapes benchmarks/bench_plan.py measures.
+PlanPsiCount = Literal[4, 8, 16]
+PlanIntervals = Literal[20, 40, 80, 160]
+VerifyPsiCount = Literal[36, 72, 144]
+PLAN_PSI_COUNTS: tuple[int, ...] = get_args(PlanPsiCount)
+PLAN_INTERVALS: tuple[int, ...] = get_args(PlanIntervals)
+VERIFY_PSI_COUNTS: tuple[int, ...] = get_args(VerifyPsiCount)
+# Fastest servo period accepted, s: a finer one multiplies the samples the verifier must
+# integrate (one integrator per power-of-two piece count) without any executable benefit.
+MIN_SAMPLE_PERIOD = 1e-4
 
 
 class Strict(BaseModel):
@@ -121,15 +130,17 @@ class LimitsIn(Strict):
 class OptionsIn(Strict):
     """How to plan and verify."""
 
-    psi_count: StrictInt = Field(8, ge=2, le=32, description="Planning contact directions over "
-                           "[0, π) (the linear planning model is mirror-symmetric).")
-    intervals: StrictInt = Field(40, ge=10, le=160, description="Collocation intervals.")
-    sample_period: Real = Field(0.001, ge=1e-5, le=0.01, description="Servo period of the "
-                                 "returned trajectory, s; its duration is rounded up to whole "
-                                 "periods.")
-    verify_psi_count: StrictInt = Field(72, ge=36, le=720, description="Directions over [0, 2π) on "
-                                  "which the plan is simulated independently; every local "
-                                  "maximum is then refined to 0.1°.")
+    psi_count: PlanPsiCount = Field(
+        8, description="Planning contact directions over [0, π) (the linear planning model is "
+        "mirror-symmetric); one of a fixed set, each a prebuilt NLP shape.")
+    intervals: PlanIntervals = Field(
+        40, description="Collocation intervals; one of a fixed set (NLP shapes).")
+    sample_period: Real = Field(0.001, ge=MIN_SAMPLE_PERIOD, le=0.01, description="Servo "
+                                "period of the returned trajectory, s; its duration is rounded "
+                                "up to whole periods.")
+    verify_psi_count: VerifyPsiCount = Field(
+        72, description="Directions over [0, 2π) on which the plan is simulated "
+        "independently; every local maximum is then refined to 0.1°. One of a fixed set.")
     force_tolerance: Real = Field(0.0, ge=0.0, le=0.05, description="Relative excess over "
                                   "max_contact_force that still passes verification (0: the "
                                   "bound is a bound).")

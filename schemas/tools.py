@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
+from typing import Annotated, Literal, get_args
 
-from pydantic import Field, StrictInt, model_validator
+from pydantic import Field, StrictInt, ValidationInfo, field_validator
 
 from schemas.plan import (
+    TWO_PI,
     LimitsIn,
     PartIn,
     PlanRequest,
@@ -14,7 +16,31 @@ from schemas.plan import (
     RobotIn,
     Strict,
     VerificationSummary,
+    VerifyPsiCount,
 )
+from solver.constants import (
+    MAX_PROFILE_ACCELERATION,
+    MAX_PROFILE_DEPTH,
+    MAX_PROFILE_SPEED,
+    MAX_STAGE_DURATION,
+    MIN_SAMPLE_SPACING,
+)
+
+# Time samples of a step response: one integrator per count, and the response grows with
+# samples × directions (72 × 401 series ≈ 5 MB of JSON at most).
+ResponseSamples = Literal[51, 101, 201, 401]
+RESPONSE_SAMPLES: tuple[int, ...] = get_args(ResponseSamples)
+MAX_RESPONSE_DIRECTIONS = 72
+# Samples of a caller's profile: the verifier builds (and compiles) one integrator per
+# power-of-two piece count, and its build time grows with the count (minutes at 1,000).
+MAX_PROFILE_SAMPLES = 2048
+
+Psi = Annotated[Real, Field(ge=-TWO_PI, le=TWO_PI)]
+ProfileTime = Annotated[Real, Field(ge=0.0, le=MAX_STAGE_DURATION)]
+ProfileDepth = Annotated[Real, Field(ge=-MAX_PROFILE_DEPTH, le=MAX_PROFILE_DEPTH)]
+ProfileSpeed = Annotated[Real, Field(ge=-MAX_PROFILE_SPEED, le=MAX_PROFILE_SPEED)]
+ProfileAcceleration = Annotated[Real, Field(ge=-MAX_PROFILE_ACCELERATION,
+                                            le=MAX_PROFILE_ACCELERATION)]
 
 
 class ResponseRequest(Strict):
@@ -26,20 +52,14 @@ class ResponseRequest(Strict):
                              "the default force.")
     force: Real | None = Field(None, gt=0.0, le=1e4, description="Lateral step force, N "
                                 "(default N_max (sin α − μ cos α)).")
-    psi: list[Real] | None = Field(None, min_length=1, max_length=72, description="Force "
-                                    "directions in {H}, rad (or give psi_count).")
-    psi_count: StrictInt = Field(8, ge=1, le=72, description="Uniform directions over [0, 2π) "
-                           "when psi is not given.")
+    psi: list[Psi] | None = Field(None, min_length=1, max_length=MAX_RESPONSE_DIRECTIONS,
+                                  description="Force directions in {H}, rad (or give "
+                                  "psi_count).", examples=[[0.0, 0.7853982]])
+    psi_count: StrictInt = Field(8, ge=1, le=MAX_RESPONSE_DIRECTIONS, description="Uniform "
+                                 "directions over [0, 2π) when psi is not given.")
     duration: Real | None = Field(None, gt=0.0, le=1.0, description="Horizon, s (default: "
                                    "one period of the lowest natural frequency).")
-    samples: StrictInt = Field(201, ge=2, le=2001, description="Time samples.")
-
-    @model_validator(mode="after")
-    def _finite_psi(self) -> ResponseRequest:
-        if self.psi is not None and not all(math.isfinite(x) and abs(x) <= 2 * math.pi
-                                            for x in self.psi):
-            raise ValueError("psi must hold finite angles within ±2π rad")
-        return self
+    samples: ResponseSamples = Field(201, description="Time samples; one of a fixed set.")
 
     def as_plan_request(self) -> PlanRequest:
         return PlanRequest(robot=self.robot, part=self.part, limits=self.limits)
@@ -66,21 +86,49 @@ class ResponsesOut(Strict):
 class ProfileIn(Strict):
     """A caller's insertion profile: depth below first contact vs time from first contact."""
 
-    t: list[Real] = Field(min_length=2, max_length=100_000, description="s, from 0, "
-                           "increasing.")
-    z: list[Real] = Field(min_length=2, max_length=100_000, description="m, z[0] = 0.")
-    z_velocity: list[Real] | None = Field(None, description="m/s (optional).")
-    z_acceleration: list[Real] | None = Field(None, description="m/s² (optional, needs "
-                                               "z_velocity).")
+    t: list[ProfileTime] = Field(
+        min_length=2, max_length=MAX_PROFILE_SAMPLES, description="s, from 0, increasing, "
+        f"samples at least {MIN_SAMPLE_SPACING:g} s apart.", examples=[[0.0, 0.01, 0.02]])
+    z: list[ProfileDepth] = Field(
+        min_length=2, max_length=MAX_PROFILE_SAMPLES, description="m, z[0] = 0; between "
+        f"samples at most {MAX_PROFILE_SPEED:g} m/s on average.",
+        examples=[[0.0, 5e-5, 1e-4]])
+    z_velocity: list[ProfileSpeed] | None = Field(
+        None, min_length=2, max_length=MAX_PROFILE_SAMPLES, description="m/s (optional).",
+        examples=[[0.005, 0.005, 0.0]])
+    z_acceleration: list[ProfileAcceleration] | None = Field(
+        None, min_length=2, max_length=MAX_PROFILE_SAMPLES, description="m/s² (optional, "
+        "needs z_velocity).", examples=[None])
 
-    @model_validator(mode="after")
-    def _lengths(self) -> ProfileIn:
-        n = len(self.t)
-        for name in ("z", "z_velocity", "z_acceleration"):
-            value = getattr(self, name)
-            if value is not None and len(value) != n:
-                raise ValueError(f"{name} must have as many entries as t ({n})")
-        return self
+    @field_validator("t")
+    @classmethod
+    def _spacing(cls, t: list[float]) -> list[float]:
+        for k in range(len(t) - 1):
+            if t[k + 1] - t[k] < MIN_SAMPLE_SPACING:
+                raise ValueError(f"t must increase by at least {MIN_SAMPLE_SPACING:g} s per "
+                                 f"sample (t[{k}] = {t[k]:g} s, t[{k + 1}] = {t[k + 1]:g} s)")
+        return t
+
+    @field_validator("z", "z_velocity", "z_acceleration")
+    @classmethod
+    def _same_length(cls, value: list[float] | None, info: ValidationInfo
+                     ) -> list[float] | None:
+        t = info.data.get("t")
+        if value is not None and t is not None and len(value) != len(t):
+            raise ValueError(f"{info.field_name} must have as many entries as t ({len(t)})")
+        return value
+
+    @field_validator("z")
+    @classmethod
+    def _mean_speed(cls, z: list[float], info: ValidationInfo) -> list[float]:
+        t = info.data.get("t")
+        if t is None:
+            return z
+        for k in range(min(len(z), len(t)) - 1):
+            if abs(z[k + 1] - z[k]) > MAX_PROFILE_SPEED * (t[k + 1] - t[k]):
+                raise ValueError(f"z must not move faster than {MAX_PROFILE_SPEED:g} m/s on "
+                                 f"average between samples (t[{k}] to t[{k + 1}])")
+        return z
 
 
 class VerificationRequest(Strict):
@@ -90,7 +138,8 @@ class VerificationRequest(Strict):
     part: PartIn = Field(default_factory=PartIn)
     limits: LimitsIn = Field(default_factory=LimitsIn)
     profile: ProfileIn
-    verify_psi_count: StrictInt = Field(72, ge=36, le=720, description="Directions over [0, 2π).")
+    verify_psi_count: VerifyPsiCount = Field(72, description="Directions over [0, 2π); one of "
+                                             "a fixed set.")
     force_tolerance: Real = Field(0.0, ge=0.0, le=0.05, description="Relative excess over "
                                   "max_contact_force that still passes.")
 
