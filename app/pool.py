@@ -4,6 +4,11 @@
 instances are not thread-safe, and a process can be killed). A job that exceeds its time limit
 or whose worker dies is answered with an error, and only that worker is replaced.
 ``InlinePool`` runs jobs on one thread of the server process (tests, tiny deployments).
+
+Each worker leads its own process group, with its temporary files in its own scratch folder:
+killing it (time limit, cancelled job, shutdown) kills the group, so the C compilers CasADi's JIT
+starts die with it, and the pool removes the folder. A worker whose server has died (even by
+SIGKILL) notices within :data:`ORPHAN_POLL` seconds and kills its group itself.
 """
 
 from __future__ import annotations
@@ -12,9 +17,12 @@ import asyncio
 import contextlib
 import multiprocessing as mp
 import os
+import shutil
+import signal
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from multiprocessing.connection import Connection
 from typing import Any, Protocol
@@ -50,12 +58,40 @@ class Pool(Protocol):
     def worker_pids(self) -> list[int]: ...
 
 
+ORPHAN_POLL = 1.0  # s: how often a worker checks that its server is still alive
+SCRATCH_PREFIX = "scara_insert_worker_"
+KILL_JOIN_TIMEOUT = 5.0  # s: wait for a killed worker to be reaped
+
+
+def _worker_process(conn: Connection, scratch: str, server: int,
+                    main: Callable[[Connection], None]) -> None:
+    """Entry point of a worker process: own process group, own scratch folder, then ``main``.
+
+    ``main`` (normally :func:`_worker_main`) is passed in by the pool, so that tests can stand
+    in a job loop that does not build solvers.
+    """
+    os.setpgrp()  # the worker and everything it starts (JIT compilers) die together
+    # A worker may be killed at any moment: run it in its own scratch folder, with its
+    # temporary files in it too, so that nothing it writes (CasADi's JIT sources and objects)
+    # is left behind; the pool removes the folder.
+    os.chdir(scratch)
+    os.environ["TMPDIR"] = scratch
+    tempfile.tempdir = None  # forget the cached temp dir: use TMPDIR from now on
+    threading.Thread(target=_die_with_server, args=(server,), daemon=True,
+                     name="orphan-watch").start()
+    main(conn)
+
+
+def _die_with_server(server: int) -> None:
+    """Runs on a worker's thread: once the server is gone, kill this worker's whole group."""
+    while os.getppid() == server:
+        time.sleep(ORPHAN_POLL)
+    os.killpg(os.getpgrp(), signal.SIGKILL)
+
+
 def _worker_main(conn: Connection) -> None:
-    """Worker process: build the solvers, then answer jobs until the pipe closes."""
+    """Worker job loop: build the solvers, then answer jobs until the pipe closes."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    # A worker may be killed (time limit, crash): run it in its own scratch folder so that
-    # nothing it writes (CasADi's JIT sources) is ever left in the server's directory.
-    os.chdir(tempfile.mkdtemp(prefix="scara_insert_worker_"))
     from app import jobs  # imported here: the parent never loads CasADi state for workers
 
     jobs.warm_up()
@@ -71,16 +107,24 @@ def _worker_main(conn: Connection) -> None:
 class _Worker:
     def __init__(self, ctx: Any) -> None:
         self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_worker_main, args=(child,), daemon=True)
+        self.scratch = tempfile.mkdtemp(prefix=SCRATCH_PREFIX)
+        self.process = ctx.Process(target=_worker_process, daemon=True,
+                                   args=(child, self.scratch, os.getpid(), _worker_main))
         self.process.start()
         child.close()
 
     def kill(self) -> None:
+        """Kill the worker's process group (the worker and its compilers), remove its scratch."""
+        pid = self.process.pid
+        if pid is not None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(pid, signal.SIGKILL)
         with contextlib.suppress(Exception):
-            self.process.kill()
-            self.process.join(timeout=5)
+            self.process.kill()  # in case it died before leading its own group
+            self.process.join(timeout=KILL_JOIN_TIMEOUT)
         with contextlib.suppress(Exception):
             self.conn.close()
+        shutil.rmtree(self.scratch, ignore_errors=True)
 
 
 class ProcessPool:
@@ -172,6 +216,12 @@ class ProcessPool:
         try:
             tag, result = await self._loop.run_in_executor(
                 self._threads, self._roundtrip, worker, kind, payload)
+        except asyncio.CancelledError:
+            # nobody waits for this answer any more (client gone, shutdown): free the worker
+            # now instead of letting it solve for minutes
+            worker.kill()
+            self._replace(worker)
+            raise
         finally:
             self._running -= 1
         if tag == "result" and result is not None:
