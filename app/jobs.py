@@ -32,6 +32,18 @@ from solver.verify import verify
 
 _PLANNER = Planner()
 
+# Step responses integrate all directions in one mapped integrator, built once per direction
+# count: a request's directions are padded (repeating the last) to one of these counts.
+PSI_BUCKETS = (1, 8, 24, 72)
+
+
+def bucket_psi(psi: list[float]) -> list[float]:
+    """``psi`` padded with copies of its last direction to the next count in PSI_BUCKETS."""
+    size = next((b for b in PSI_BUCKETS if b >= len(psi)), None)
+    if size is None:
+        raise ValueError(f"at most {PSI_BUCKETS[-1]} directions, got {len(psi)}")
+    return psi + [psi[-1]] * (size - len(psi))
+
 
 def warm_up() -> None:
     """Build the default shape's solvers, seed the warm-start memory and compile the default
@@ -81,10 +93,10 @@ def responses_job(payload: dict[str, Any]) -> dict[str, Any]:
     robot, chamfer, limits = to_domain(req.as_plan_request())
     magnitude = req.force if req.force is not None else \
         limits.max_contact_force * chamfer.lateral_factor
-    psi = np.array(req.psi) if req.psi is not None else \
-        np.linspace(0.0, 2 * math.pi, req.psi_count, endpoint=False)
-    rs = step_responses(robot, magnitude, psi, duration=req.duration, samples=req.samples,
-                        chamfer=chamfer)
+    psi = list(req.psi) if req.psi is not None else \
+        np.linspace(0.0, 2 * math.pi, req.psi_count, endpoint=False).tolist()
+    rs = step_responses(robot, magnitude, np.array(bucket_psi(psi)), duration=req.duration,
+                        samples=req.samples, chamfer=chamfer)[: len(psi)]
     series = [ResponseSeries(
         psi=float(r.psi[0]), dx=r.dx.tolist(), dy=r.dy.tolist(), dr=r.dr.tolist(),
         phi=r.phi.tolist(), dz_compat=r.dz_compat.tolist() if r.dz_compat is not None else [],
