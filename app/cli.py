@@ -118,8 +118,11 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
+    import logging
+
     import uvicorn
 
+    from app.main import configure_logging
     from app.settings import get_settings
 
     os.environ.setdefault("SCARA_INSERT_ANNOUNCE", "1")
@@ -129,9 +132,16 @@ def _serve(args: argparse.Namespace) -> int:
         os.environ["SCARA_INSERT_PORT"] = str(args.port)
     get_settings.cache_clear()
     cfg = get_settings()
-    print(f"building solvers ({cfg.workers} worker(s)); /readyz turns 200 when done", flush=True)
+    configure_logging(cfg.log_level)  # JSON lines from the start, uvicorn's own included
+    logging.getLogger("scara_insert").info(
+        f"building solvers ({cfg.workers} worker(s)); /readyz turns 200 when the default "
+        "plan is cached")
+    # log_config=None: keep the JSON handlers instead of uvicorn's plain-text ones. After
+    # SIGTERM/SIGINT, requests still running after the grace period are cancelled (their
+    # workers killed), then the pool stops.
     uvicorn.run("app.main:app_factory", factory=True, host=cfg.host, port=cfg.port,
-                log_level=cfg.log_level, access_log=False)
+                log_level=cfg.log_level, access_log=False, log_config=None,
+                timeout_graceful_shutdown=cfg.shutdown_grace)
     return 0
 
 

@@ -26,11 +26,21 @@ class Settings(BaseSettings):
                                  description="Per-request time limit in a worker, s (504).")
     cache_size: int = Field(256, ge=0, le=100_000,
                             description="Responses kept for identical requests.")
+    cache_bytes: int = Field(64_000_000, ge=0, le=64_000_000_000,
+                             description="Total bytes of cached response bodies; an answer "
+                             "larger than this is not cached.")
     token: str | None = Field(None, description="Bearer token required on /v1 routes if set.")
+    protect_metrics: bool = Field(False, description="Require the bearer token on /metrics "
+                                  "too (if a token is set).")
     host: str = Field("127.0.0.1", description="Bind address of `scara-insert serve`.")
     port: int = Field(8000, ge=1, le=65535, description="Port of `scara-insert serve`.")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     max_body_bytes: int = Field(1_000_000, ge=1_000, description="Largest request body.")
+    body_timeout: float = Field(10.0, gt=0, le=600, description="Time allowed to receive a "
+                                "request body, s (408 after it).")
+    shutdown_grace: int = Field(10, ge=0, le=3600, description="On SIGTERM/SIGINT: stop "
+                                  "accepting, let in-flight requests finish for this long, s, "
+                                  "then cancel them (their workers are killed) and exit.")
     retry_after: int = Field(5, ge=1, description="Retry-After (s) sent with 503.")
     warm_up: bool = Field(True, description="Inline mode: build the default shape's solvers "
                           "and plan the default robot before /readyz turns 200 (worker "
