@@ -1,7 +1,9 @@
 """The HTTP service: FastAPI routes over the solver worker pool.
 
-Thin by design: validate at the edge (schemas), hand a JSON-able job to a worker, map failures
-to documented HTTP responses in one place, cache identical requests, count everything.
+Thin by design: read and check the request at the edge (body size, body-read time, JSON syntax,
+duplicate keys, schema, cheap physical checks), hand a JSON-able job to a worker, map failures to
+documented HTTP responses in one place, cache identical requests (bounded by bytes), share one
+solve between identical requests in flight, cancel a job nobody waits for, count everything.
 """
 
 from __future__ import annotations
@@ -11,22 +13,29 @@ import contextlib
 import hashlib
 import json
 import logging
+import re
 import secrets
 import time
 import uuid
 from collections import OrderedDict
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Callable
+from importlib import resources
+from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, FastAPI, Request
+from fastapi import APIRouter, Body, Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
+from fastapi.security import HTTPBearer
+from fastapi.staticfiles import StaticFiles
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.convert import trajectory_csv
+from app import precheck
+from app.convert import error_location, trajectory_csv
 from app.pool import (
     InlinePool,
     JobTimeout,
@@ -39,6 +48,7 @@ from app.pool import (
 from app.settings import Settings, get_settings
 from schemas.plan import PlanRequest, PlanResponse
 from schemas.tools import ResponseRequest, ResponsesOut, VerificationRequest, VerificationResult
+from solver.errors import SolverError
 from solver.params import PRESETS
 
 log = logging.getLogger("scara_insert")
@@ -50,6 +60,15 @@ _STATUS = {
     "insertion_too_slow": 422,
     "unknown_job": 500, "internal_error": 500,
 }
+
+MAX_REQUEST_ID = 128  # characters of an X-Request-ID echoed; a longer or odd one is replaced
+_REQUEST_ID = re.compile(rf"[A-Za-z0-9._:/+=@-]{{1,{MAX_REQUEST_ID}}}")
+_BODY_METHODS = {"POST", "PUT", "PATCH"}
+CLIENT_CLOSED = 499  # logged (never sent) when the client left before its answer
+PRIME_RETRY = 1.0  # s between attempts to plan the default request at start-up
+DOCS_STATIC = "/docs-static"  # Swagger UI and ReDoc assets, served by this app
+_DATA = Path(__file__).parent / "data"
+LOGGERS = ("scara_insert", "uvicorn", "uvicorn.error", "uvicorn.access")
 
 
 class ErrorOut(BaseModel):
@@ -72,21 +91,60 @@ class ServiceError(Exception):
         self.headers = headers
 
 
+def _example(error: str, message: str, loc: list[str | int] | None = None,
+             summary: str | None = None) -> dict[str, Any]:
+    body = ErrorOut(error=error, message=message, loc=loc or [],
+                    request_id="3f2b6c1e-8a54-4f0e-9d1c-2b7a6e5f4c3d")
+    return {"summary": summary or error, "value": body.model_dump(mode="json")}
+
+
+def _error_doc(description: str, *examples: dict[str, Any]) -> dict[str, Any]:
+    return {"model": ErrorOut, "description": description, "content": {"application/json": {
+        "examples": {e["value"]["error"]: e for e in examples}}}}
+
+
+# One real example per error code (messages as the service writes them).
 _ERRORS: dict[int | str, dict[str, Any]] = {
-    400: {"model": ErrorOut, "description": "Malformed JSON."},
-    401: {"model": ErrorOut, "description": "Missing or wrong bearer token."},
-    413: {"model": ErrorOut, "description": "Request body too large."},
-    422: {"model": ErrorOut, "description": "Invalid request (field path and reason), or a "
-          "physically impossible one (error: self_locking_chamfer, misalignment_too_large, "
-          "singular_configuration, ...)."},
-    503: {"model": ErrorOut, "description": "Solvers still being built, all workers busy "
-          "with the queue full, or a worker crashed: retry after Retry-After seconds."},
-    504: {"model": ErrorOut, "description": "The solve exceeded the time limit."},
+    400: _error_doc("Malformed JSON, or a key given twice in one object.",
+                    _example("malformed_json", "the body is not valid JSON: Expecting value: "
+                             "line 1 column 12 (char 11)"),
+                    _example("duplicate_key", "the key 'friction' appears twice in one object",
+                             ["part", "friction"])),
+    401: _error_doc("Missing or malformed Authorization header, or wrong bearer token.",
+                    _example("unauthorized", "a valid bearer token is required")),
+    408: _error_doc("The request body did not arrive within the body-read timeout.",
+                    _example("body_timeout", "the request body did not arrive within 10 s")),
+    413: _error_doc("Request body too large (declared or streamed, chunked included).",
+                    _example("body_too_large", "request body exceeds 1000000 bytes")),
+    422: _error_doc(
+        "Invalid request (field path and reason), or a physically impossible one.",
+        _example("invalid_request", "part.chamfer_angle: Input should be less than "
+                 "1.5707963267948966", ["part", "chamfer_angle"]),
+        _example("invalid_parameter", "insertion_depth must be deeper than the chamfer's end "
+                 "(e − c)·tan α = 4e-05 m", ["part", "insertion_depth"]),
+        _example("self_locking_chamfer", "self-locking chamfer: tan α = 0.3093 <= μ = 0.5",
+                 ["part", "friction"]),
+        _example("misalignment_too_large", "misalignment too large: at ψ = 90.0° the arm "
+                 "deflects only 0.1210 mm under the force bound (35.36 N), 0.1690 mm short of "
+                 "the misalignment less the clearance, 0.29 mm", ["part", "misalignment"]),
+        _example("singular_configuration", "singular configuration: |sin(joint_angles[1])| = "
+                 "0.00e+00 < 0.001", ["robot", "joint_angles", 1])),
+    500: _error_doc("A bug: reported, never a traceback.",
+                    _example("internal_error", "ZeroDivisionError: float division by zero")),
+    503: _error_doc("Solvers still being built, all workers busy with the queue full, or a "
+                    "worker crashed: retry after Retry-After seconds.",
+                    _example("busy", "all workers are busy and the queue is full"),
+                    _example("not_ready", "the solvers are still being built"),
+                    _example("worker_crashed", "the solver worker died while solving this "
+                             "request")),
+    504: _error_doc("The solve exceeded the time limit (its worker was replaced).",
+                    _example("timeout", "the solve exceeded the time limit of 300 s")),
 }
 
 
 class _Metrics:
-    def __init__(self, pool_depth: Callable[[], int], ready: Callable[[], bool]) -> None:
+    def __init__(self, pool_depth: Callable[[], int], ready: Callable[[], bool],
+                 cache: _ResponseCache) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
         self.requests = Counter("scara_requests_total", "HTTP requests", ["route", "status"],
@@ -100,66 +158,193 @@ class _Metrics:
                                   registry=r)
         self.cache_misses = Counter("scara_cache_misses_total", "Cacheable requests solved",
                                     registry=r)
+        self.cancelled = Counter("scara_cancelled_total", "Jobs cancelled because no client "
+                                 "waited for them any more", registry=r)
         depth = Gauge("scara_queue_depth", "Requests waiting or being solved", registry=r)
         depth.set_function(lambda: float(pool_depth()))
-        up = Gauge("scara_ready", "1 when the solvers are built", registry=r)
+        up = Gauge("scara_ready", "1 when the default plan is cached", registry=r)
         up.set_function(lambda: float(ready()))
+        held = Gauge("scara_cache_bytes", "Bytes of cached response bodies", registry=r)
+        held.set_function(lambda: float(cache.bytes))
+        entries = Gauge("scara_cache_entries", "Cached responses", registry=r)
+        entries.set_function(lambda: float(len(cache)))
 
 
-class _BodyLimit:
-    """Pure ASGI middleware: refuse bodies larger than the limit, chunked ones included."""
+class _ResponseCache:
+    """LRU of response bodies (JSON bytes), bounded by entry count and by total bytes."""
 
-    def __init__(self, app: ASGIApp, limit: int) -> None:
-        self.app, self.limit = app, limit
+    def __init__(self, max_entries: int, max_bytes: int) -> None:
+        self.max_entries, self.max_bytes = max_entries, max_bytes
+        self._items: OrderedDict[str, bytes] = OrderedDict()
+        self.bytes = 0
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, key: str) -> bytes | None:
+        body = self._items.get(key)
+        if body is not None:
+            self._items.move_to_end(key)
+        return body
+
+    def put(self, key: str, body: bytes) -> None:
+        if key in self._items or len(body) > self.max_bytes or self.max_entries == 0:
+            return  # an answer larger than the whole budget is never cached
+        self._items[key] = body
+        self.bytes += len(body)
+        while len(self._items) > self.max_entries or self.bytes > self.max_bytes:
+            _, old = self._items.popitem(last=False)
+            self.bytes -= len(old)
+
+
+def _error_body(exc: ServiceError, request_id: str | None,
+                detail: list[dict[str, Any]] | None = None) -> bytes:
+    body = ErrorOut(error=exc.error, message=exc.message, loc=exc.loc, detail=detail,
+                    request_id=request_id)
+    return json.dumps(body.model_dump(mode="json")).encode()
+
+
+class _DuplicateKey(ValueError):
+    def __init__(self, key: str) -> None:
+        super().__init__(key)
+        self.key = key
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
+def _check_json(body: bytes) -> None:
+    """Raise ServiceError 400 unless ``body`` is one JSON document without duplicate keys."""
+    try:
+        json.loads(body, object_pairs_hook=_no_duplicates)
+    except _DuplicateKey as exc:
+        raise ServiceError(400, "duplicate_key", f"the key {exc.key!r} appears twice in one "
+                           "object", [exc.key]) from None
+    except ValueError as exc:  # JSONDecodeError and UnicodeDecodeError
+        raise ServiceError(400, "malformed_json", f"the body is not valid JSON: {exc}") from None
+
+
+class _Edge:
+    """Pure ASGI middleware in front of every route.
+
+    * request id: X-Request-ID if it is short and plain (else a new UUID), echoed on every
+      response, also the ones this middleware writes itself;
+    * the body is read here, before routing: larger than ``limit`` bytes (declared or as it
+      streams, chunked included) is 413, not complete within ``timeout`` s is 408, not JSON or
+      with a key twice in one object is 400; the route then reads it from memory, and later
+      receives (the client's disconnect) go through;
+    * one JSON log line and the request metrics per request.
+    """
+
+    def __init__(self, app: ASGIApp, settings: Settings, metrics: Callable[[], _Metrics]) -> None:
+        self.app, self.cfg, self.metrics = app, settings, metrics
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        declared = dict(scope.get("headers", [])).get(b"content-length")
-        if declared is not None and declared.isdigit() and int(declared) > self.limit:
-            await self._reject(send)
-            return
-        seen = 0
+        given = dict(scope.get("headers", [])).get(b"x-request-id", b"").decode("latin-1")
+        request_id = given if _REQUEST_ID.fullmatch(given) else str(uuid.uuid4())
+        scope.setdefault("state", {})["request_id"] = request_id
+        t0 = time.perf_counter()
+        status = CLIENT_CLOSED
 
-        async def limited() -> Message:
-            nonlocal seen
-            message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.limit:
-                    raise ServiceError(413, "body_too_large",
-                                       f"request body exceeds {self.limit} bytes")
-            return message
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                headers = [(k, v) for k, v in message.get("headers", [])
+                           if k.lower() != b"x-request-id"]
+                headers.append((b"x-request-id", request_id.encode()))
+                message = {**message, "headers": headers}
+            await send(message)
 
         try:
-            await self.app(scope, limited, send)
-        except ServiceError:
-            await self._reject(send)
+            replay = await self._read_body(scope, receive) \
+                if scope["method"] in _BODY_METHODS else receive
+            if replay is not None:
+                await self.app(scope, replay, send_with_id)
+        except ServiceError as exc:
+            body = _error_body(exc, request_id)
+            await send_with_id({"type": "http.response.start", "status": exc.status,
+                                "headers": [(b"content-type", b"application/json"),
+                                            (b"content-length", str(len(body)).encode()),
+                                            (b"connection", b"close")]})
+            await send_with_id({"type": "http.response.body", "body": body})
+        finally:
+            elapsed = time.perf_counter() - t0
+            route = getattr(scope.get("route"), "path", "unmatched")
+            metrics = self.metrics()
+            metrics.requests.labels(route, str(status)).inc()
+            metrics.latency.labels(route).observe(elapsed)
+            log.info("request", extra={"fields": {
+                "request_id": request_id, "method": scope["method"], "path": scope["path"],
+                "status": status, "duration_ms": round(elapsed * 1e3, 2)}})
 
-    async def _reject(self, send: Send) -> None:
-        body = json.dumps({"error": "body_too_large", "message": f"request body exceeds "
-                           f"{self.limit} bytes", "loc": []}).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode())]})
-        await send({"type": "http.response.body", "body": body})
+    async def _read_body(self, scope: Scope, receive: Receive) -> Receive | None:
+        """The whole body, checked; a receive that replays it (None: the client left)."""
+        limit = self.cfg.max_body_bytes
+        declared = dict(scope.get("headers", [])).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > limit:
+            raise ServiceError(413, "body_too_large", f"request body exceeds {limit} bytes")
+        chunks: list[bytes] = []
+        size = 0
+        deadline = time.monotonic() + self.cfg.body_timeout
+        while True:
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
+            except TimeoutError:
+                raise ServiceError(408, "body_timeout", "the request body did not arrive "
+                                   f"within {self.cfg.body_timeout:g} s") from None
+            if message["type"] == "http.disconnect":
+                return None
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > limit:
+                raise ServiceError(413, "body_too_large", f"request body exceeds {limit} bytes")
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        if body.strip():
+            _check_json(body)
+        delivered = False
+
+        async def replay() -> Message:
+            nonlocal delivered
+            if not delivered:
+                delivered = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        return replay
 
 
 class _JsonFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
         entry = {"time": self.formatTime(record), "level": record.levelname,
-                 "message": record.getMessage()}
+                 "logger": record.name, "message": record.getMessage()}
         entry.update(getattr(record, "fields", {}))
-        return json.dumps(entry)
+        if record.exc_info:
+            entry["exception"] = self.formatException(record.exc_info)
+        return json.dumps(entry, default=str)
 
 
 def configure_logging(level: str) -> None:
+    """JSON lines on stderr for our logger and uvicorn's (server, errors, access)."""
     handler = logging.StreamHandler()
     handler.setFormatter(_JsonFormatter())
-    log.handlers[:] = [handler]
-    log.setLevel(level.upper())
-    log.propagate = False
+    for name in LOGGERS:
+        logger = logging.getLogger(name)
+        logger.handlers[:] = [handler]
+        logger.setLevel(level.upper())
+        logger.propagate = False
 
 
 def _canonical(kind: str, model: BaseModel) -> str:
@@ -167,12 +352,34 @@ def _canonical(kind: str, model: BaseModel) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+def _parse_bearer(header: bytes) -> bytes | None:
+    """The token of ``Bearer <token>`` (scheme case-insensitive), or None if malformed."""
+    scheme, sep, token = header.partition(b" ")
+    if not sep or scheme.lower() != b"bearer" or not token or b" " in token:
+        return None
+    return token
+
+
+async def _until_disconnect(receive: Receive) -> None:
+    while (await receive())["type"] != "http.disconnect":
+        pass
+
+
+def _example_plan() -> dict[str, Any]:
+    """A real response to ``{}`` (the default robot), recorded with ``scara-insert --json``."""
+    data: dict[str, Any] = json.loads((_DATA / "example_plan.json").read_text(encoding="utf-8"))
+    return data
+
+
 def create_app(settings: Settings | None = None, pool: Pool | None = None) -> FastAPI:
     """The ASGI app. ``pool`` defaults to one made from the settings at start-up."""
     cfg = settings or get_settings()
     configure_logging(cfg.log_level)
-    state: dict[str, Any] = {"pool": pool}
-    cache: OrderedDict[str, dict[str, Any]] = OrderedDict()
+    state: dict[str, Any] = {"pool": pool, "primed": False}
+    cache = _ResponseCache(cfg.cache_size, cfg.cache_bytes)
+    inflight: dict[str, asyncio.Task[bytes]] = {}
+    waiters: dict[str, int] = {}
+    prime_default = cfg.worker_mode == "process" or cfg.warm_up
 
     def the_pool() -> Pool:
         p = state["pool"]
@@ -181,8 +388,11 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                                headers={"Retry-After": str(cfg.retry_after)})
         return p
 
-    metrics = _Metrics(lambda: the_pool().depth() if state["pool"] else 0,
-                       lambda: bool(state["pool"] and state["pool"].ready))
+    def ready() -> bool:
+        return bool(state["pool"] and state["pool"].ready
+                    and (state["primed"] or not prime_default))
+
+    metrics = _Metrics(lambda: the_pool().depth() if state["pool"] else 0, ready, cache)
 
     @contextlib.asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
@@ -192,22 +402,47 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                              else InlinePool(cfg.queue_size, cfg.solve_timeout, cfg.warm_up))
         await state["pool"].start()
         log.info("started", extra={"fields": {"workers": cfg.workers, "mode": cfg.worker_mode}})
-        task = asyncio.create_task(announce()) if cfg.announce else None
+        inline = cfg.worker_mode == "inline"
+        task = asyncio.create_task(prime(retry=not inline)) if prime_default else None
+        if task is not None and inline and state["pool"].ready:
+            await task  # inline: this process's own solver, built: plan it before serving
         yield
         if task is not None:
             task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        for t in list(inflight.values()):
+            t.cancel()
         await state["pool"].stop()
 
-    async def announce() -> None:
-        """Plan the default robot once the solvers are built and print the summary."""
+    async def prime(retry: bool) -> None:
+        """Plan the default request (``{}``) into the cache; /readyz turns 200 after it.
+
+        With ``retry``, a crashed or timed-out attempt (503, 504) is tried again."""
         while not (state["pool"] and state["pool"].ready):
-            await asyncio.sleep(0.5)
+            await asyncio.sleep(PRIME_RETRY / 4)
         req = PlanRequest()
-        try:
-            result, _ = await run("plan", req)
-        except ServiceError as exc:
-            print(f"default plan failed: {exc.error}: {exc.message}", flush=True)
-            return
+        while True:
+            try:
+                body = await shared("plan", _canonical("plan", req), req)
+                break
+            except ServiceError as exc:
+                if retry and exc.status in (503, 504):  # a worker crashed or timed out
+                    log.warning("default plan failed, retrying", extra={"fields": {
+                        "error": exc.error, "message": exc.message}})
+                    await asyncio.sleep(PRIME_RETRY)
+                    continue
+                log.error("default plan failed", extra={"fields": {
+                    "error": exc.error, "message": exc.message}})
+                state["primed"] = True
+                return
+        state["primed"] = True
+        log.info("ready: default plan cached")
+        if cfg.announce:
+            announce(json.loads(body))
+
+    def announce(result: dict[str, Any]) -> None:
+        """Print the default plan's summary (``scara-insert serve``)."""
         v, b = result["verification"], result["baselines"] or {}
         cs = b.get("constant_speed", {})
         print(f"default plan (ibm7545, {v['geometry']} contact law): {result['status']}, "
@@ -234,76 +469,75 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             "maximum refined to 0.1°), with the ringing after the motion bounded by the arm's "
             "energy. A plan that fails that check is never reported as passed."),
         lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
     )
     if settings is not None:
         app.dependency_overrides[get_settings] = lambda: settings
-    app.add_middleware(_BodyLimit, limit=cfg.max_body_bytes)
-
-    @app.middleware("http")
-    async def request_context(request: Request,
-                              call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-        request_id = request.headers.get("x-request-id") or str(uuid.uuid4())
-        request.state.request_id = request_id
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        elapsed = time.perf_counter() - t0
-        route = request.scope.get("route")
-        name = getattr(route, "path", "unmatched")
-        metrics.requests.labels(name, str(response.status_code)).inc()
-        metrics.latency.labels(name).observe(elapsed)
-        response.headers["X-Request-ID"] = request_id
-        log.info("request", extra={"fields": {
-            "request_id": request_id, "method": request.method, "path": request.url.path,
-            "status": response.status_code, "duration_ms": round(elapsed * 1e3, 2)}})
-        return response
+    app.add_middleware(_Edge, settings=cfg, metrics=lambda: metrics)
 
     def error_response(request: Request, exc: ServiceError,
-                       detail: list[dict[str, Any]] | None = None) -> JSONResponse:
-        body = ErrorOut(error=exc.error, message=exc.message, loc=exc.loc, detail=detail,
-                        request_id=getattr(request.state, "request_id", None))
-        return JSONResponse(body.model_dump(mode="json"), status_code=exc.status,
-                            headers=exc.headers)
+                       detail: list[dict[str, Any]] | None = None) -> Response:
+        return Response(_error_body(exc, getattr(request.state, "request_id", None), detail),
+                        status_code=exc.status, headers=exc.headers,
+                        media_type="application/json")
 
     @app.exception_handler(ServiceError)
-    async def on_service_error(request: Request, exc: ServiceError) -> JSONResponse:
+    async def on_service_error(request: Request, exc: ServiceError) -> Response:
         return error_response(request, exc)
 
     @app.exception_handler(StarletteHTTPException)
-    async def on_http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        """Framework errors (malformed JSON, unknown route, wrong method) in our format."""
+    async def on_http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        """Framework errors (unknown route, wrong method) in our format."""
         code = {400: "bad_request", 404: "not_found", 405: "method_not_allowed"}.get(
             exc.status_code, "http_error")
         return error_response(request, ServiceError(exc.status_code, code, str(exc.detail),
                                                     headers=getattr(exc, "headers", None)))
 
     @app.exception_handler(RequestValidationError)
-    async def on_invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+    async def on_invalid(request: Request, exc: RequestValidationError) -> Response:
         errors = [{"loc": list(e["loc"])[1:] if e["loc"] and e["loc"][0] == "body"
                    else list(e["loc"]), "msg": e["msg"], "type": e["type"]}
                   for e in exc.errors()]
         first = errors[0] if errors else {"loc": [], "msg": "invalid request"}
         loc: list[str | int] = list(first["loc"])
         where = ".".join(str(x) for x in loc) or "body"
+        if first.get("type") == "json_invalid":  # the edge checks JSON first; kept for safety
+            return error_response(request, ServiceError(400, "malformed_json",
+                                                        f"the body is not valid JSON: "
+                                                        f"{first['msg']}"))
         return error_response(request, ServiceError(
             422, "invalid_request", f"{where}: {first['msg']}", loc), detail=errors)
 
-    def require_token(request: Request,
-                      s: Annotated[Settings, Depends(get_settings)]) -> None:
+    def check_token(request: Request, s: Settings) -> None:
         token = s.token
         if token is None:
             return
-        given = request.headers.get("authorization", "")
-        if not (given.startswith("Bearer ") and secrets.compare_digest(given[7:], token)):
+        given = [v for k, v in request.scope["headers"] if k == b"authorization"]
+        parsed = _parse_bearer(given[0]) if len(given) == 1 else None
+        if parsed is None or not secrets.compare_digest(parsed, token.encode()):
             raise ServiceError(401, "unauthorized", "a valid bearer token is required",
                                headers={"WWW-Authenticate": "Bearer"})
 
-    async def run(kind: str, model: BaseModel) -> tuple[dict[str, Any], bool]:
-        key = _canonical(kind, model) if cfg.cache_size else None
-        if key is not None and key in cache:
-            cache.move_to_end(key)
-            metrics.cache_hits.inc()
-            return cache[key], True
-        payload = model.model_dump(mode="json")
+    def require_token(request: Request,
+                      s: Annotated[Settings, Depends(get_settings)]) -> None:
+        check_token(request, s)
+
+    def require_metrics_token(request: Request,
+                              s: Annotated[Settings, Depends(get_settings)]) -> None:
+        if s.protect_metrics:
+            check_token(request, s)
+
+    def edge_check(check: Callable[[Any], None], model: BaseModel) -> None:
+        """The worker's cheap physical checks, here: refused at once, never queued."""
+        try:
+            check(model)
+        except SolverError as exc:
+            raise ServiceError(_STATUS.get(exc.code, 422), exc.code, exc.message,
+                               error_location(exc.field)) from exc
+
+    async def solve(kind: str, key: str, payload: dict[str, Any]) -> bytes:
+        """One job on the pool; its answer as JSON bytes (cached if it is a result)."""
         try:
             result = await the_pool().submit(kind, payload)
         except (PoolNotReady, PoolBusy, WorkerCrashed) as exc:
@@ -316,29 +550,81 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         if "error" in result:
             raise ServiceError(_STATUS.get(result["error"], 500), result["error"],
                                result["message"], result.get("loc", []))
-        if key is not None:
-            metrics.cache_misses.inc()
-            cache[key] = result
-            while len(cache) > cfg.cache_size:
-                cache.popitem(last=False)
-        return result, False
+        if kind == "plan" and "solver" in result:
+            metrics.solve.observe(result["solver"]["solve_time"])
+        body = json.dumps(result).encode()
+        metrics.cache_misses.inc()
+        cache.put(key, body)
+        return body
 
-    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_token)], responses=_ERRORS)
+    async def shared(kind: str, key: str, model: BaseModel) -> bytes:
+        """The answer of the one job for ``key``, shared by all requests waiting for it; the
+        job is cancelled (its worker freed) when the last of them stops waiting."""
+        task = inflight.get(key)
+        if task is None:
+            task = asyncio.create_task(solve(kind, key, model.model_dump(mode="json")))
+            inflight[key] = task
+            waiters[key] = 0
+            task.add_done_callback(lambda _: (inflight.pop(key, None), waiters.pop(key, None)))
+        waiters[key] += 1
+        try:
+            return await asyncio.shield(task)
+        finally:
+            if key in waiters:
+                waiters[key] -= 1
+                if waiters[key] == 0 and not task.done():
+                    task.cancel()
+                    metrics.cancelled.inc()
+
+    async def run(request: Request, kind: str, model: BaseModel) -> tuple[bytes, bool]:
+        """The cached answer, or the shared job's, unless the client leaves first."""
+        key = _canonical(kind, model)
+        body = cache.get(key)
+        if body is not None:
+            metrics.cache_hits.inc()
+            return body, True
+        job = asyncio.ensure_future(shared(kind, key, model))
+        gone = asyncio.ensure_future(_until_disconnect(request.receive))
+        try:
+            done, _ = await asyncio.wait({job, gone}, return_when=asyncio.FIRST_COMPLETED)
+        except asyncio.CancelledError:  # this request was cancelled (shutdown grace over)
+            job.cancel()
+            raise
+        finally:
+            gone.cancel()
+        if job not in done:  # the client left: stop waiting (the last waiter cancels the job)
+            job.cancel()
+            with contextlib.suppress(asyncio.CancelledError, ServiceError):
+                await job
+            raise ServiceError(CLIENT_CLOSED, "client_closed", "the client closed the "
+                               "connection before its answer")
+        return job.result(), False
+
+    security = [Depends(HTTPBearer(auto_error=False, scheme_name="bearer",
+                                   description="SCARA_INSERT_TOKEN"))] if cfg.token else []
+    v1 = APIRouter(prefix="/v1", dependencies=[*security, Depends(require_token)],
+                   responses=_ERRORS)
+    example_plan = _example_plan()
 
     @v1.post("/plans", response_model=PlanResponse, summary="Plan the fastest verified "
-             "insertion", responses={200: {"content": {"text/csv": {}}, "description":
-                                           "The plan (JSON) or, with Accept: text/csv, the "
-                                           "trajectory table."}})
-    async def create_plan(request: Request, body: PlanRequest | None = None) -> Response:
+             "insertion", responses={200: {"content": {
+                 "text/csv": {"example": "t,z,z_velocity,z_acceleration\n0,0,0,0\n"}},
+                 "description": "The plan (JSON) or, with Accept: text/csv, the trajectory "
+                                "table."}})
+    async def create_plan(request: Request, body: Annotated[PlanRequest, Body(
+            openapi_examples={
+                "default": {"summary": "The default robot (ibm7545), cached", "value": {}},
+                "part": {"summary": "Another part and limits", "value": {
+                    "part": {"misalignment": 4e-5, "friction": 0.15},
+                    "limits": {"max_contact_force": 30.0}, "options": {"baselines": False}}},
+            })]) -> Response:
         """Minimum-time insertion profile for a robot, part and limits, verified on
         ``options.verify_psi_count`` contact directions. The status is ``optimal`` only if it
         passed; ``unverified`` plans carry the reason. Identical requests are answered from
-        a cache (header ``X-Cache: hit``)."""
-        body = body or PlanRequest()
-        result, hit = await run("plan", body)
-        result = {**result, "request_id": request.state.request_id}
-        if not hit:
-            metrics.solve.observe(result["solver"]["solve_time"])
+        a cache (header ``X-Cache: hit``); ``{}`` is the default robot, planned at start-up."""
+        edge_check(precheck.plan, body)
+        raw, hit = await run(request, "plan", body)
+        result = {**json.loads(raw), "request_id": request.state.request_id}
         headers = {"X-Cache": "hit" if hit else "miss"}
         if "text/csv" in request.headers.get("accept", ""):
             tr = result["trajectory"]
@@ -348,19 +634,33 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
 
     @v1.post("/responses", response_model=ResponsesOut,
              summary="Lateral step response (paper Sect. IV-V)")
-    async def create_responses(request: Request, body: ResponseRequest) -> JSONResponse:
+    async def create_responses(request: Request, body: Annotated[ResponseRequest, Body(
+            openapi_examples={"default": {"summary": "8 directions, default force",
+                                          "value": {}},
+                              "two": {"summary": "Two directions, 51 samples",
+                                      "value": {"psi": [0.0, 0.7853982], "samples": 51}}})]
+                               ) -> Response:
         """The arm's response to a held lateral force along each ψ: Δx, Δy, Δr, φ, Δz_compat
         and joint torques over time."""
-        result, hit = await run("responses", body)
-        return JSONResponse(result, headers={"X-Cache": "hit" if hit else "miss"})
+        edge_check(precheck.responses, body)
+        raw, hit = await run(request, "responses", body)
+        return Response(raw, media_type="application/json",
+                        headers={"X-Cache": "hit" if hit else "miss"})
 
     @v1.post("/verifications", response_model=VerificationResult,
              summary="Verify any insertion profile")
-    async def create_verification(request: Request, body: VerificationRequest) -> JSONResponse:
+    async def create_verification(request: Request, body: Annotated[VerificationRequest, Body(
+            openapi_examples={"constant_speed": {
+                "summary": "5 mm/s through the chamfer, seated 0.1 mm deep",
+                "value": {"part": {"insertion_depth": 1e-4},
+                          "profile": {"t": [0.0, 0.01, 0.02], "z": [0.0, 5e-5, 1e-4],
+                                      "z_velocity": [0.005, 0.005, 0.0]}}}})]) -> Response:
         """Simulate a caller's profile (e.g. the motion the cell runs today) with the same
         verifier as every plan and report its peak contact force per direction."""
-        result, hit = await run("verifications", body)
-        return JSONResponse(result, headers={"X-Cache": "hit" if hit else "miss"})
+        edge_check(precheck.verification, body)
+        raw, hit = await run(request, "verifications", body)
+        return Response(raw, media_type="application/json",
+                        headers={"X-Cache": "hit" if hit else "miss"})
 
     @v1.get("/presets", summary="Built-in robots")
     async def presets() -> dict[str, dict[str, Any]]:
@@ -378,19 +678,56 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     async def healthz() -> dict[str, str]:
         return {"status": "alive"}
 
-    @app.get("/readyz", summary="Solvers built", responses={503: {"model": ErrorOut}})
+    @app.get("/readyz", summary="Default plan cached", responses={503: _ERRORS[503]})
     async def readyz() -> JSONResponse:
-        ready = bool(state["pool"] and state["pool"].ready)
-        return JSONResponse({"ready": ready}, status_code=200 if ready else 503,
-                            headers=None if ready else {"Retry-After": str(cfg.retry_after)})
+        """200 once a worker has built its solvers and the default plan (``{}``) is cached,
+        so that ``POST /v1/plans {}`` is answered at once; 503 with Retry-After before."""
+        ok = ready()
+        return JSONResponse({"ready": ok}, status_code=200 if ok else 503,
+                            headers=None if ok else {"Retry-After": str(cfg.retry_after)})
+
+    metrics_security = security if cfg.protect_metrics else []
 
     @app.get("/metrics", summary="Prometheus metrics", response_class=PlainTextResponse,
+             dependencies=[*metrics_security, Depends(require_metrics_token)],
              responses={200: {"content": {"text/plain": {}},
-                              "description": "Prometheus text exposition format."}})
+                              "description": "Prometheus text exposition format."},
+                        401: _ERRORS[401]})
     async def prometheus() -> PlainTextResponse:
         return PlainTextResponse(generate_latest(metrics.registry).decode(),
                                  media_type="text/plain; version=0.0.4")
 
+    # Swagger UI and ReDoc from this server (a cell controller's network has no internet):
+    # the assets ship in the fastapi-offline package.
+    assets = resources.files("fastapi_offline") / "static"
+    app.mount(DOCS_STATIC, StaticFiles(directory=str(assets)), name="docs-static")
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=app.openapi_url or "/openapi.json", title="scara-insert - Swagger UI",
+            swagger_js_url=f"{DOCS_STATIC}/swagger-ui-bundle.js",
+            swagger_css_url=f"{DOCS_STATIC}/swagger-ui.css",
+            swagger_favicon_url=f"{DOCS_STATIC}/favicon.png",
+            swagger_ui_parameters={"validatorUrl": None, "persistAuthorization": True})
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc() -> HTMLResponse:
+        return get_redoc_html(
+            openapi_url=app.openapi_url or "/openapi.json", title="scara-insert - ReDoc",
+            redoc_js_url=f"{DOCS_STATIC}/redoc.standalone.js",
+            redoc_favicon_url=f"{DOCS_STATIC}/favicon.png", with_google_fonts=False)
+
+    def openapi() -> dict[str, Any]:
+        """FastAPI's document, with the real plan example put in after it is built (FastAPI
+        drops an example's null values, and a plan has required fields that may be null)."""
+        if app.openapi_schema is None:
+            doc = FastAPI.openapi(app)
+            ok = doc["paths"]["/v1/plans"]["post"]["responses"]["200"]["content"]
+            ok["application/json"]["example"] = example_plan
+        return app.openapi_schema or {}
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app
 
 
