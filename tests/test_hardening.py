@@ -8,6 +8,7 @@ whole file runs in well under a minute.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
@@ -339,8 +340,8 @@ def test_metrics_can_be_protected() -> None:
 @pytest.mark.parametrize(
     ("route", "body", "error", "loc"),
     [
-        ("/v1/verifications", {"profile": {"t": [0, 0], "z": [0, 0]}}, "invalid_parameter",
-         ["profile", "t"]),
+        ("/v1/verifications", {"profile": {"t": [0, 0], "z": [0, 0]}}, "invalid_request",
+         ["profile", "t"]),  # the case: now refused by the schema (sample spacing)
         ("/v1/verifications", {"profile": {"t": [0.1, 1], "z": [0, 1e-4]}},
          "invalid_parameter", ["profile", "t"]),
         ("/v1/plans", {"part": {"insertion_depth": 2e-5}}, "invalid_parameter",
@@ -551,10 +552,8 @@ def test_killed_server_takes_its_workers_along() -> None:
 
 
 def _quietly(call: Any, *args: Any, **kwargs: Any) -> None:
-    try:
+    with contextlib.suppress(httpx.HTTPError):
         call(*args, **kwargs)
-    except httpx.HTTPError:
-        pass
 
 
 def _ppid(pid: int) -> int:

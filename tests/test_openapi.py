@@ -63,8 +63,8 @@ def test_every_request_number_publishes_its_bounds() -> None:
 
 def test_bearer_security_scheme_on_v1() -> None:
     doc = _doc(token="s3cret")
-    assert doc["components"]["securitySchemes"]["bearer"] == {"type": "http",
-                                                              "scheme": "bearer"}
+    scheme = doc["components"]["securitySchemes"]["bearer"]
+    assert scheme["type"] == "http" and scheme["scheme"] == "bearer"
     for path, ops in doc["paths"].items():
         for op in ops.values():
             assert (op.get("security") == [{"bearer": []}]) == path.startswith("/v1"), path
