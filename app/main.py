@@ -13,6 +13,7 @@ import contextlib
 import hashlib
 import json
 import logging
+import math
 import re
 import secrets
 import time
@@ -360,6 +361,17 @@ def _parse_bearer(header: bytes) -> bytes | None:
     return token
 
 
+def _json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON has no NaN/Infinity)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
+
+
 async def _until_disconnect(receive: Receive) -> None:
     while (await receive())["type"] != "http.disconnect":
         pass
@@ -552,7 +564,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                                result["message"], result.get("loc", []))
         if kind == "plan" and "solver" in result:
             metrics.solve.observe(result["solver"]["solve_time"])
-        body = json.dumps(result).encode()
+        body = json.dumps(_json_safe(result), allow_nan=False).encode()
         metrics.cache_misses.inc()
         cache.put(key, body)
         return body

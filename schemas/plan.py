@@ -181,8 +181,10 @@ class VerificationSummary(BaseModel):
 
     psi_count: int = Field(description="Uniform directions simulated over [0, 2π) before the "
                            "local maxima are refined to 0.1°.")
-    peak_contact_force: float = Field(description="Largest simulated normal force (chamfer, "
-                                      "corner and bore wall) over all of ψ, N.")
+    peak_contact_force: float | None = Field(description="Largest simulated normal force "
+                                             "(chamfer, corner and bore wall) over all of ψ, "
+                                             "N; null if the simulation produced non-finite "
+                                             "forces (never passed).")
     worst_psi: float = Field(description="Where it occurred (refined), rad.")
     force_bound: float = Field(description="N_max, N.")
     force_limit: float = Field(description="The largest force that passes, "

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import Annotated, Literal, get_args
 
 from pydantic import Field, StrictInt, ValidationInfo, field_validator
@@ -154,4 +153,5 @@ class VerificationResult(VerificationSummary):
     horizon: float = Field(description="End of the simulated motion, s (after it the energy "
                            "certificate bounds the force).")
     psi: list[float] = Field(description="rad")
-    peak_contact_force_per_psi: list[float] = Field(description="N")
+    peak_contact_force_per_psi: list[float | None] = Field(description="N; null where the "
+                                                           "simulation was not finite.")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -602,3 +603,19 @@ def test_request_id_is_capped() -> None:
         ok = c.get("/healthz", headers={"X-Request-ID": "cell-7:run-42"})
     assert 0 < len(r.headers["x-request-id"]) <= 128
     assert ok.headers["x-request-id"] == "cell-7:run-42"
+
+
+def test_non_finite_results_are_null_in_valid_json() -> None:
+    """A verification whose simulation blew up reports failure; its JSON stays JSON."""
+    failed = {"passed": False, "reason": "the simulation produced non-finite forces",
+              "peak_contact_force": float("inf"), "peak_contact_force_per_psi": [1.0, math.nan]}
+    with TestClient(_app(FakePool(result=failed))) as c:
+        r = c.post("/v1/verifications", json={"profile": {"t": [0, 0.01], "z": [0, 1e-4]}})
+    assert r.status_code == 200
+
+    def refuse(token: str) -> None:
+        raise ValueError(f"{token} is not JSON")
+
+    body = json.loads(r.content, parse_constant=refuse)
+    assert body["passed"] is False and body["peak_contact_force"] is None
+    assert body["peak_contact_force_per_psi"] == [1.0, None]
