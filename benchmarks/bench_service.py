@@ -1,12 +1,15 @@
 """Load test and latency benchmark of the real service on loopback. Prints tables.
 
-Run: ``.venv/bin/python benchmarks/bench_service.py [--duration 60] [--workers 2]``.
+Run: ``.venv/bin/python benchmarks/bench_service.py [--duration 60] [--workers 2]
+[--clients 32] [--kills 2] [--sections LA]``.
 
-* Load: a uvicorn server with a pool of worker processes on a free 127.0.0.1 port; clients
-  ramp up to 4x the worker count over the first quarter of the run, then hold, for a bounded
-  time, with a mix of cached (the default request) and fresh requests (small random changes).
-  Reports throughput, latency percentiles, the share of 503s, any 5xx outside 503/504, any
-  malformed response, any plan reported as passed that is not, and worker RSS before/after.
+* Load: a uvicorn server with a pool of worker processes on 127.0.0.1 (port 8611 or
+  ``--port``); clients (default 4x the worker count) ramp up over the first quarter of the run,
+  then hold, for a bounded time, with a mix of cached (the default request) and fresh requests
+  (small random changes). ``--kills N`` SIGKILLs a busy worker N times, evenly spread over the
+  run. Reports throughput, every status, latency percentiles of cached and fresh 200s, any 5xx
+  outside 503/504, any malformed response, any plan reported as passed that is not, and the RSS
+  of the server and its workers before and after (workers killed or replaced included).
 * Latency: end-to-end HTTP p50/p95 for the default plan, cached and uncached, beside the
   solver-only time measured in the same run, so the web layer's overhead is a difference.
 
@@ -62,14 +65,16 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def start_server(workers: int, queue: int) -> tuple[subprocess.Popen[bytes], str]:
-    port = free_port()
+def start_server(workers: int, queue: int, port: int | None = None
+                 ) -> tuple[subprocess.Popen[bytes], str]:
+    port = port or free_port()
     env = {**os.environ, "SCARA_INSERT_WORKERS": str(workers),
            "SCARA_INSERT_QUEUE_SIZE": str(queue), "SCARA_INSERT_LOG_LEVEL": "warning",
            "SCARA_INSERT_WORKER_MODE": "process"}
     proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory",
                              "app.main:app_factory", "--host", "127.0.0.1", "--port", str(port),
-                             "--log-level", "warning"], cwd=ROOT, env=env,
+                             "--log-level", "warning", "--timeout-graceful-shutdown", "10"],
+                            cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 600
@@ -93,8 +98,26 @@ def fresh_body(rng: random.Random) -> dict:
 CACHED = {"options": {"baselines": False}}
 
 
-async def load(url: str, workers: int, duration: float, max_requests: int) -> dict:
-    clients = 4 * workers
+def total_rss(server: int) -> tuple[float, int]:
+    """RSS of the server and its workers, MB, and the number of workers."""
+    pids = worker_pids(server)
+    return rss_mb(server) + sum(rss_mb(p) for p in pids), len(pids)
+
+
+async def kill_workers(server: int, kills: int, duration: float, log: list[str]) -> None:
+    """SIGKILL one worker at each of ``kills`` evenly spaced moments of the run."""
+    for k in range(kills):
+        await asyncio.sleep(duration / (kills + 1))
+        pids = worker_pids(server)
+        if pids:
+            os.kill(pids[0], signal.SIGKILL)
+            log.append(f"killed worker {pids[0]} at {(k + 1) * duration / (kills + 1):.0f} s")
+
+
+async def load(url: str, workers: int, duration: float, max_requests: int,
+               clients: int | None = None, kills: int = 0, server: int = 0) -> dict:
+    clients = clients or 4 * workers
+    killed: list[str] = []
     rng = random.Random(5)
     stats: dict[str, list] = {"lat": [], "status": [], "kind": []}
     bad = {"malformed": 0, "undocumented_5xx": 0, "false_pass": 0}
@@ -134,48 +157,52 @@ async def load(url: str, workers: int, duration: float, max_requests: int) -> di
                     await asyncio.sleep(min(1.0, float(r.headers.get("retry-after", 1)) / 5))
 
     ramp = duration / 4
-    await asyncio.gather(*[client(i, ramp * i / clients) for i in range(clients)])
-    return {"stats": stats, "bad": bad, "clients": clients}
+    await asyncio.gather(kill_workers(server, kills, duration, killed),
+                         *[client(i, ramp * i / clients) for i in range(clients)])
+    return {"stats": stats, "bad": bad, "clients": clients, "killed": killed}
 
 
 def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q)) if xs else float("nan")
 
 
-def section_load(workers: int, duration: float) -> None:
-    print(f"\n## Load: {4 * workers} clients (4x {workers} workers), {duration:.0f} s, "
-          "50 % cached / 50 % fresh\n")
-    proc, url = start_server(workers, queue=2 * workers)
+def section_load(workers: int, duration: float, clients: int | None = None, kills: int = 0,
+                 port: int | None = None) -> None:
+    n_clients = clients or 4 * workers
+    print(f"\n## Load: {n_clients} clients, {workers} workers, {duration:.0f} s, "
+          f"50 % cached / 50 % fresh, {kills} worker kill(s)\n")
+    proc, url = start_server(workers, queue=2 * workers, port=port)
     try:
-        pids = worker_pids(proc.pid)
-        httpx.post(f"{url}/v1/plans", json=CACHED, timeout=120)  # seed the cache
-        before = {p: rss_mb(p) for p in pids}
+        httpx.post(f"{url}/v1/plans", json=CACHED, timeout=300)  # seed the cache
+        before, n_before = total_rss(proc.pid)
         t0 = time.perf_counter()
-        res = asyncio.run(load(url, workers, duration, max_requests=20_000))
+        res = asyncio.run(load(url, workers, duration, max_requests=20_000, clients=clients,
+                               kills=kills, server=proc.pid))
         wall = time.perf_counter() - t0
-        after = {p: rss_mb(p) for p in worker_pids(proc.pid)}
+        time.sleep(2.0)
+        after, n_after = total_rss(proc.pid)
     finally:
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=30)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
     s, bad = res["stats"], res["bad"]
     st = np.array(s["status"])
     lat = np.array(s["lat"])
     kinds = np.array(s["kind"])
-    print("| requests | throughput | p50 | p95 | p99 | 200 | 503 share | 504 | other 5xx | "
-          "malformed | false pass |\n|---|---|---|---|---|---|---|---|---|---|---|")
-    print(f"| {len(st)} | {len(st) / wall:.1f}/s | {pct(list(lat), 50) * 1e3:.0f} ms | "
-          f"{pct(list(lat), 95) * 1e3:.0f} ms | {pct(list(lat), 99) * 1e3:.0f} ms | "
-          f"{int(np.sum(st == 200))} | {np.mean(st == 503) * 100:.1f} % | "
-          f"{int(np.sum(st == 504))} | {bad['undocumented_5xx']} | {bad['malformed']} | "
-          f"{bad['false_pass']} |")
+    for line in res["killed"]:
+        print(f"- {line}")
+    codes = ", ".join(f"{c}: {int(np.sum(st == c))}" for c in sorted(set(st.tolist())))
+    print("\n| requests | throughput | statuses | other 5xx | malformed | false pass |\n"
+          "|---|---|---|---|---|---|")
+    print(f"| {len(st)} | {len(st) / wall:.1f}/s | {codes} | {bad['undocumented_5xx']} | "
+          f"{bad['malformed']} | {bad['false_pass']} |")
+    print("\n| 200s | count | p50 | p95 |\n|---|---|---|---|")
     for kind in ("cached", "fresh"):
         ok = (kinds == kind) & (st == 200)
-        print(f"\n{kind} 200s: {int(ok.sum())}, p50 {pct(list(lat[ok]), 50) * 1e3:.1f} ms, "
-              f"p95 {pct(list(lat[ok]), 95) * 1e3:.1f} ms")
-    print("\n| worker | RSS before | RSS after | growth |\n|---|---|---|---|")
-    for p, b in before.items():
-        a = after.get(p, float("nan"))
-        print(f"| {p} | {b:.0f} MB | {a:.0f} MB | {(a / b - 1) * 100:+.1f} % |")
+        print(f"| {kind} | {int(ok.sum())} | {pct(list(lat[ok]), 50) * 1e3:.1f} ms | "
+              f"{pct(list(lat[ok]), 95) * 1e3:.1f} ms |")
+    print("\n| RSS, server + workers | before | after | change |\n|---|---|---|---|")
+    print(f"| {n_before} -> {n_after} workers | {before:.0f} MB | {after:.0f} MB | "
+          f"{(after / before - 1) * 100:+.1f} % |")
 
 
 def section_latency(n: int) -> None:
@@ -228,11 +255,14 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--latency-requests", type=int, default=20)
     ap.add_argument("--sections", default="LA")
+    ap.add_argument("--clients", type=int, default=None, help="default: 4x workers")
+    ap.add_argument("--kills", type=int, default=0, help="workers SIGKILLed during the load")
+    ap.add_argument("--port", type=int, default=8611)
     args = ap.parse_args()
     if "A" in args.sections:
         section_latency(args.latency_requests)
     if "L" in args.sections:
-        section_load(args.workers, args.duration)
+        section_load(args.workers, args.duration, args.clients, args.kills, args.port)
 
 
 if __name__ == "__main__":
