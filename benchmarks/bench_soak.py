@@ -52,7 +52,7 @@ def request(rng: random.Random) -> tuple[str, str, dict | bytes]:
             "part": {"insertion_depth": 1e-4},
             "profile": {"t": [0.0, 5e-5 / speed, 1e-4 / speed], "z": [0.0, 5e-5, 1e-4],
                         "z_velocity": [speed, speed, 0.0]}}
-    if x < 0.95:
+    if x < 0.99:
         bad = rng.choice([
             b'{"options":', b'{"part": {"friction": 0.1, "friction": 0.2}}',
             b'{"part": {"chamfer_angle": 2.0}}', b'{"part": {"misalignment": "5e-5"}}',
