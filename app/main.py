@@ -441,11 +441,11 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             except ServiceError as exc:
                 if retry and exc.status in (503, 504):  # a worker crashed or timed out
                     log.warning("default plan failed, retrying", extra={"fields": {
-                        "error": exc.error, "message": exc.message}})
+                        "error": exc.error, "reason": exc.message}})
                     await asyncio.sleep(PRIME_RETRY)
                     continue
                 log.error("default plan failed", extra={"fields": {
-                    "error": exc.error, "message": exc.message}})
+                    "error": exc.error, "reason": exc.message}})
                 state["primed"] = True
                 return
         state["primed"] = True

@@ -77,15 +77,17 @@ def _worker_process(conn: Connection, scratch: str, server: int,
     os.chdir(scratch)
     os.environ["TMPDIR"] = scratch
     tempfile.tempdir = None  # forget the cached temp dir: use TMPDIR from now on
-    threading.Thread(target=_die_with_server, args=(server,), daemon=True,
+    threading.Thread(target=_die_with_server, args=(server, scratch), daemon=True,
                      name="orphan-watch").start()
     main(conn)
 
 
-def _die_with_server(server: int) -> None:
-    """Runs on a worker's thread: once the server is gone, kill this worker's whole group."""
+def _die_with_server(server: int, scratch: str) -> None:
+    """Runs on a worker's thread: once the server is gone (it can no longer clean up after
+    this worker), remove the scratch folder and kill this worker's whole group."""
     while os.getppid() == server:
         time.sleep(ORPHAN_POLL)
+    shutil.rmtree(scratch, ignore_errors=True)
     os.killpg(os.getpgrp(), signal.SIGKILL)
 
 

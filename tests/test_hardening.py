@@ -534,8 +534,11 @@ def test_killed_server_takes_its_workers_along() -> None:
     try:
         _wait_ready(url, proc)
         workers = [int(e.name) for e in Path("/proc").iterdir() if e.name.isdigit()
-                   and _ppid(int(e.name)) == proc.pid]
+                   and _ppid(int(e.name)) == proc.pid
+                   and b"spawn_main" in (e / "cmdline").read_bytes()]
         assert workers
+        scratch = [Path(os.readlink(f"/proc/{pid}/cwd")) for pid in workers]
+        assert all(d.name.startswith("scara_insert_worker_") for d in scratch)
         # keep the worker busy (the fake sleeps 60 s on this plan), as a solving one is
         t = threading.Thread(target=lambda: _quietly(httpx.post, f"{url}/v1/plans",
                                                       json={"part": {"misalignment": 5e-5}},
@@ -546,6 +549,7 @@ def test_killed_server_takes_its_workers_along() -> None:
         proc.wait()
         for pid in workers:
             assert _wait_dead(pid, 5), "a worker outlived its server"
+        assert not any(d.exists() for d in scratch), "a dead server's worker left its scratch"
     finally:
         if proc.poll() is None:
             proc.kill()
