@@ -118,22 +118,13 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def open_address(host: str, port: int) -> str:
-    """A URL a person can open for a server bound to ``host``: a wildcard bind (0.0.0.0, ::)
-    is not an address to browse to, so it becomes the loopback one."""
-    if host in ("", "0.0.0.0"):
-        host = "127.0.0.1"
-    elif host == "::":
-        host = "::1"
-    if ":" in host and not host.startswith("["):
-        host = f"[{host}]"
-    return f"http://{host}:{port}/"
-
-
 def _serve(args: argparse.Namespace) -> int:
+    import logging
+
     import uvicorn
 
-    from app.settings import get_settings
+    from app.main import configure_logging
+    from app.settings import get_settings, open_address
 
     os.environ.setdefault("SCARA_INSERT_ANNOUNCE", "1")
     if args.host:
@@ -142,15 +133,21 @@ def _serve(args: argparse.Namespace) -> int:
         os.environ["SCARA_INSERT_PORT"] = str(args.port)
     get_settings.cache_clear()
     cfg = get_settings()
-    print(f"building solvers ({cfg.workers} worker(s)); /readyz turns 200 when done", flush=True)
+    configure_logging(cfg.log_level)  # JSON lines from the start, uvicorn's own included
+    log = logging.getLogger("scara_insert")
+    log.info(f"building solvers ({cfg.workers} worker(s)); /readyz turns 200 when the default "
+             "plan is cached")
     url = open_address(cfg.host, cfg.port)
     wildcard = cfg.host in ("", "0.0.0.0", "::")
-    print(f"planner page: {url} (API docs: {url}docs)"
-          + (f"; bound to all interfaces ({cfg.host}): from another machine use this one's "
-             f"name or address, or the port a container publishes" if wildcard else ""),
-          flush=True)
+    log.info(f"planner page: {url} (API docs: {url}docs)"
+             + (f"; bound to all interfaces ({cfg.host}): from another machine use this one's "
+                f"name or address, or the port a container publishes" if wildcard else ""))
+    # log_config=None: keep the JSON handlers instead of uvicorn's plain-text ones. After
+    # SIGTERM/SIGINT, requests still running after the grace period are cancelled (their
+    # workers killed), then the pool stops.
     uvicorn.run("app.main:app_factory", factory=True, host=cfg.host, port=cfg.port,
-                log_level=cfg.log_level, access_log=False)
+                log_level=cfg.log_level, access_log=False, log_config=None,
+                timeout_graceful_shutdown=cfg.shutdown_grace)
     return 0
 
 

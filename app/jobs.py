@@ -32,7 +32,6 @@ from solver.verify import verify
 
 _PLANNER = Planner()
 
-
 def warm_up() -> None:
     """Build the default shape's solvers, seed the warm-start memory and compile the default
     request's integrators (plan and verification, step response), at start-up."""
@@ -82,10 +81,11 @@ def responses_job(payload: dict[str, Any]) -> dict[str, Any]:
     robot, chamfer, limits = to_domain(req.as_plan_request())
     magnitude = req.force if req.force is not None else \
         limits.max_contact_force * chamfer.lateral_factor
-    psi = np.array(req.psi) if req.psi is not None else \
-        np.linspace(0.0, 2 * math.pi, req.psi_count, endpoint=False)
-    rs = step_responses(robot, magnitude, psi, duration=req.duration, samples=req.samples,
-                        chamfer=chamfer)
+    psi = list(req.psi) if req.psi is not None else \
+        np.linspace(0.0, 2 * math.pi, req.psi_count, endpoint=False).tolist()
+    # any direction count runs on the solver's one compiled shape (solver.response)
+    rs = step_responses(robot, magnitude, np.array(psi), duration=req.duration,
+                        samples=req.samples, chamfer=chamfer)
     series = [ResponseSeries(
         psi=float(r.psi[0]), dx=r.dx.tolist(), dy=r.dy.tolist(), dr=r.dr.tolist(),
         phi=r.phi.tolist(), dz_compat=r.dz_compat.tolist() if r.dz_compat is not None else [],

@@ -26,11 +26,21 @@ class Settings(BaseSettings):
                                  description="Per-request time limit in a worker, s (504).")
     cache_size: int = Field(256, ge=0, le=100_000,
                             description="Responses kept for identical requests.")
+    cache_bytes: int = Field(64_000_000, ge=0, le=64_000_000_000,
+                             description="Total bytes of cached response bodies; an answer "
+                             "larger than this is not cached.")
     token: str | None = Field(None, description="Bearer token required on /v1 routes if set.")
+    protect_metrics: bool = Field(False, description="Require the bearer token on /metrics "
+                                  "too (if a token is set).")
     host: str = Field("127.0.0.1", description="Bind address of `scara-insert serve`.")
     port: int = Field(8000, ge=1, le=65535, description="Port of `scara-insert serve`.")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     max_body_bytes: int = Field(1_000_000, ge=1_000, description="Largest request body.")
+    body_timeout: float = Field(10.0, gt=0, le=600, description="Time allowed to receive a "
+                                "request body, s (408 after it).")
+    shutdown_grace: int = Field(10, ge=0, le=3600, description="On SIGTERM/SIGINT: stop "
+                                  "accepting, let in-flight requests finish for this long, s, "
+                                  "then cancel them (their workers are killed) and exit.")
     retry_after: int = Field(5, ge=1, description="Retry-After (s) sent with 503.")
     warm_up: bool = Field(True, description="Inline mode: build the default shape's solvers "
                           "and plan the default robot before /readyz turns 200 (worker "
@@ -43,3 +53,15 @@ class Settings(BaseSettings):
 def get_settings() -> Settings:
     """The process's settings (a FastAPI dependency; tests override it)."""
     return Settings()
+
+
+def open_address(host: str, port: int) -> str:
+    """A URL a person can open for a server bound to ``host``: a wildcard bind (0.0.0.0, ::)
+    is not an address to browse to, so it becomes the loopback one."""
+    if host in ("", "0.0.0.0"):
+        host = "127.0.0.1"
+    elif host == "::":
+        host = "::1"
+    if ":" in host and not host.startswith("["):
+        host = f"[{host}]"
+    return f"http://{host}:{port}/"
