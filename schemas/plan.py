@@ -19,9 +19,10 @@ NaN/Infinity are refused by :class:`Strict`. Strict validation also keeps every 
 standard JSON Schema keyword (``minimum``, ``exclusiveMaximum``, ...) in the published contract.
 """
 
-# The solver builds one NLP per (psi_count, intervals) and one verifier per directions count:
-# requests choose among these few shapes, so none can make a worker build (and compile) a new
-# one. They are the shapes benchmarks/bench_plan.py measures.
+# The solver builds one NLP per (psi_count, intervals) (about 0.3-2.5 GB each; the most recently
+# used few are kept): requests choose among these few shapes, so none can make a worker build an
+# unbounded one. They are the shapes benchmarks/bench_plan.py measures. The verifier runs any
+# direction count on its one compiled shape; the set below keeps the cost of a request bounded.
 PlanPsiCount = Literal[4, 8, 16]
 PlanIntervals = Literal[20, 40, 80, 160]
 VerifyPsiCount = Literal[36, 72, 144]
