@@ -30,7 +30,7 @@ PLAN_PSI_COUNTS: tuple[int, ...] = get_args(PlanPsiCount)
 PLAN_INTERVALS: tuple[int, ...] = get_args(PlanIntervals)
 VERIFY_PSI_COUNTS: tuple[int, ...] = get_args(VerifyPsiCount)
 # Fastest servo period accepted, s: a finer one multiplies the samples the verifier must
-# integrate (one integrator per power-of-two piece count) without any executable benefit.
+# integrate (its cost grows with the piece count) without any executable benefit.
 MIN_SAMPLE_PERIOD = 1e-4
 
 

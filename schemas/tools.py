@@ -30,8 +30,8 @@ from solver.constants import (
 ResponseSamples = Literal[51, 101, 201, 401]
 RESPONSE_SAMPLES: tuple[int, ...] = get_args(ResponseSamples)
 MAX_RESPONSE_DIRECTIONS = 72
-# Samples of a caller's profile: the verifier builds (and compiles) one integrator per
-# power-of-two piece count, and its build time grows with the count (minutes at 1,000).
+# Samples of a caller's profile: the verifier's cost grows with the piece count (it compiles
+# nothing new, but integrates VERIFY_CHUNK_PIECES pieces per call).
 MAX_PROFILE_SAMPLES = 2048
 
 Psi = Annotated[Real, Field(ge=-TWO_PI, le=TWO_PI)]
