@@ -181,8 +181,15 @@ def test_page_plans_the_default_and_shows_field_errors(live: dict[str, Any], bro
     doc = httpx.get(f"{url}/openapi.json").json()
     part = doc["components"]["schemas"]["PartIn"]["properties"]
     assert page.text_content("[data-loc='part.friction'] .doc") == part["friction"]["description"]
-    assert page.text_content("[data-loc='options.psi_count'] .bounds") == \
-        "bounds integer [2, 32]"
+    options = doc["components"]["schemas"]["OptionsIn"]["properties"]
+    shown = page.eval_on_selector_all("select[data-loc='options.psi_count'] option",
+                                      "els => els.map(e => e.value)")
+    assert shown == ["", *map(str, options["psi_count"]["enum"])]  # (default), then the set
+    # a number chosen from a select is sent as a number (the API refuses "16")
+    page.select_option("select[data-loc='options.psi_count']", "16")
+    assert '"psi_count":16}' in page.text_content("#request-preview")
+    page.select_option("select[data-loc='options.psi_count']", "")
+    assert page.text_content("#request-preview") == "POST /v1/plans {}"
     assert page.text_content("[data-loc='part.chamfer_angle'] .bounds") == \
         "bounds (0, 1.5707963267948966) or empty"
     # /v1 wants the token: the page says so, then works with it

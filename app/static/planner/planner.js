@@ -214,7 +214,11 @@ function parseNumber(text) {
 
 function readField(f) {
   const { spec, inputs } = f;
-  if (spec.kind === "enum") return inputs[0].value === "" ? undefined : inputs[0].value;
+  if (spec.kind === "enum") {  // a select's value is text: give numbers back as numbers
+    if (inputs[0].value === "") return undefined;
+    const option = spec.options.find((o) => String(o) === inputs[0].value);
+    return option === undefined ? inputs[0].value : option;
+  }
   if (spec.kind === "bool") {
     return inputs[0].checked === (spec.default !== false) ? undefined : inputs[0].checked;
   }
