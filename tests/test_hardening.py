@@ -13,7 +13,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,43 +31,10 @@ from app.pool import JobTimeout, PoolBusy, ProcessPool
 from app.settings import Settings
 from schemas.plan import PlanRequest
 from tests import fake_worker
+from tests.helpers import FakePool, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PORTS = range(8610, 8620)  # this worktree's ports for live servers
-
-
-class FakePool:
-    """A ready pool that answers (or fails, or waits) on demand and records every job."""
-
-    def __init__(self, result: Any = None, exc: Exception | None = None, delay: float = 0.0,
-                 ready: bool = True) -> None:
-        self.result, self.exc, self.delay, self.ready = result, exc, delay, ready
-        self.jobs: list[tuple[str, dict[str, Any]]] = []
-        self.cancelled = 0
-
-    async def start(self) -> None:
-        await asyncio.sleep(0)
-
-    async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
-        self.jobs.append((kind, payload))
-        if self.exc is not None:
-            raise self.exc
-        try:
-            await asyncio.sleep(self.delay)
-        except asyncio.CancelledError:
-            self.cancelled += 1
-            raise
-        r = self.result
-        return dict(r(kind, payload) if callable(r) else (r or {"ok": 1}))
-
-    async def stop(self) -> None:
-        await asyncio.sleep(0)
-
-    def depth(self) -> int:
-        return 0
-
-    def worker_pids(self) -> list[int]:
-        return []
 
 
 def _app(pool: FakePool, **settings: Any) -> Any:
@@ -440,14 +406,10 @@ def test_numbers_sent_as_strings_are_422(body: dict[str, Any], loc: list[Any]) -
 # --- 11 and 14. A live server: graceful shutdown within the grace period, JSON logs ------
 
 def _port() -> int:
-    for port in PORTS:
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    pytest.skip("no free port in 8610-8619")
+    port = free_port(PORTS)
+    if port is None:
+        pytest.skip("no free port in 8610-8619")
+    return port
 
 
 def _serve_fake(port: int, **env: str) -> subprocess.Popen[bytes]:

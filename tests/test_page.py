@@ -16,7 +16,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -27,6 +26,8 @@ from typing import Any
 
 import httpx
 import pytest
+
+from tests.helpers import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 STATIC = ROOT / "app" / "static" / "planner"
@@ -40,14 +41,10 @@ SOLVE_SECONDS = 900  # a cold default plan with its baselines on two shared core
 
 
 def _port() -> int:
-    for port in PORTS:
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    pytest.fail(f"no free port in {PORTS.start}-{PORTS.stop - 1}")
+    port = free_port(PORTS)
+    if port is None:
+        pytest.fail(f"no free port in {PORTS.start}-{PORTS.stop - 1}")
+    return port
 
 
 def _shots() -> Path:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
 import math
 from collections.abc import Iterator
@@ -16,6 +15,7 @@ from app.main import create_app
 from app.pool import JobTimeout, PoolBusy, PoolNotReady, WorkerCrashed
 from app.settings import Settings
 from schemas.plan import PlanResponse
+from tests.helpers import FakePool
 
 FAST = {"options": {"baselines": False}}
 
@@ -196,37 +196,12 @@ def test_openapi_document_validates_and_describes_every_field(client: TestClient
 
 def test_token_is_required_when_set() -> None:
     app = create_app(Settings(worker_mode="inline", token="s3cret", log_level="warning"),
-                     pool=_FakePool(result={"ok": 1}))
+                     pool=FakePool(result={"ok": 1}))
     with TestClient(app) as c:
         assert c.get("/v1/presets").status_code == 401
         assert c.get("/v1/presets", headers={"Authorization": "Bearer nope"}).status_code == 401
         assert c.get("/v1/presets", headers={"Authorization": "Bearer s3cret"}).status_code == 200
         assert c.get("/healthz").status_code == 200  # probes stay open
-
-
-class _FakePool:
-    """A pool that fails (or answers) on demand, to test the error mapping."""
-
-    def __init__(self, exc: Exception | None = None, result: dict[str, Any] | None = None,
-                 ready: bool = True) -> None:
-        self.exc, self.result, self.ready = exc, result, ready
-
-    async def start(self) -> None:
-        await asyncio.sleep(0)
-
-    async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
-        if self.exc is not None:
-            raise self.exc
-        return self.result or {}
-
-    async def stop(self) -> None:
-        await asyncio.sleep(0)
-
-    def depth(self) -> int:
-        return 0
-
-    def worker_pids(self) -> list[int]:
-        return []
 
 
 @pytest.mark.parametrize(
@@ -236,7 +211,7 @@ class _FakePool:
 )
 def test_pool_failures_are_documented_responses(exc: Exception, status: int,
                                                  error: str) -> None:
-    app = create_app(Settings(worker_mode="inline", log_level="warning"), pool=_FakePool(exc))
+    app = create_app(Settings(worker_mode="inline", log_level="warning"), pool=FakePool(exc=exc))
     with TestClient(app) as c:
         r = c.post("/v1/plans", json=FAST)
         assert r.status_code == status and r.json()["error"] == error
@@ -246,7 +221,7 @@ def test_pool_failures_are_documented_responses(exc: Exception, status: int,
 
 def test_not_ready_service_answers_503_at_once() -> None:
     app = create_app(Settings(worker_mode="inline", log_level="warning"),
-                     pool=_FakePool(ready=False))
+                     pool=FakePool(ready=False))
     with TestClient(app) as c:
         assert c.get("/readyz").status_code == 503
         assert c.get("/healthz").status_code == 200
@@ -254,7 +229,7 @@ def test_not_ready_service_answers_503_at_once() -> None:
 
 def test_solver_failures_never_leak_tracebacks() -> None:
     boom = {"error": "internal_error", "message": "ZeroDivisionError: x", "loc": []}
-    app = create_app(Settings(worker_mode="inline", log_level="warning"), pool=_FakePool(
+    app = create_app(Settings(worker_mode="inline", log_level="warning"), pool=FakePool(
         result=boom))
     with TestClient(app) as c:
         r = c.post("/v1/plans", json=FAST)
