@@ -74,6 +74,7 @@ VERIFY_RTOL = 1e-8
 VERIFY_ATOL = 1e-10  # mrad and mrad/ms
 VERIFY_MAX_STEPS = 500_000
 VERIFY_THREADS = 2  # parallel directions (CasADi thread map; the CI machine has 2 cores)
+VERIFY_FORCE_MAPS = 8  # force-evaluation maps kept (one size per profile length and window)
 
 # --- Optimal control NLP ------------------------------------------------------------------------
 NLP_COLLOCATION_DEGREE = 3  # Radau IIA, order 5, stiffly accurate
@@ -110,6 +111,10 @@ NLP_IPOPT_OPTIONS: dict[str, Any] = {
     "ipopt.mu_strategy": "monotone",
     "ipopt.mu_init": 1e-3,
     "ipopt.linear_solver": "mumps",
+    # AMD ordering: the KKT matrix is laid out stage-wise (banded); measured on the default
+    # cold solve, 2.6-2.9 s against 3.4 s for MUMPS's automatic choice (METIS, PORD, QAMD,
+    # SCOTCH: 3.3-3.6 s); same iterates
+    "ipopt.mumps_pivot_order": 0,
     # The variables are nondimensional already; MUMPS's own scaling and permuting scaling
     # made each factorisation ~8x slower here (measured: 15 iterations 6.8 s -> 0.63 s).
     "ipopt.mumps_scaling": 0,
@@ -146,13 +151,17 @@ PLAN_EXCHANGE_MIN_GAP = 0.035  # rad (2°): a worst ψ closer than this to a pla
 PLAN_TIGHTEN_MARGIN = 0.005  # extra relative margin when tightening after a failed check
 # The NLP caps each direction's lateral energy at the horizon's end at the rest level plus
 # (1 − this) of the way to the bore certificate's safe level; a failed certificate shrinks the
-# remaining share by PLAN_ENERGY_SHRINK.
-PLAN_ENERGY_MARGIN = 0.3
-PLAN_ENERGY_SHRINK = 0.7
+# remaining share by PLAN_ENERGY_SHRINK. Measured on the default and 6 robustness cases: at a
+# margin of 0.12 the certificate held on the first solve in 4 of 7 (0.3 used to be eased to
+# 0.12 by a second, relaxed solve in those, for the same T within 0.2 %); a failure moves the
+# margin to ~0.3, where the planner used to start.
+PLAN_ENERGY_MARGIN = 0.12
+PLAN_ENERGY_SHRINK = 0.8
 # A verified plan whose peak and bore bound both stay this far below the limit is planned once
 # more with the NLP's margins eased (the force bound raised by the measured room, at most
 # PLAN_RELAX_FORCE; the energy margin times PLAN_RELAX_ENERGY); the faster verified plan wins.
-PLAN_RELAX_SLACK = 0.03
+# (At 3 % the default's re-solve, 3.1 % below in the bore, gained nothing and doubled its time.)
+PLAN_RELAX_SLACK = 0.05
 PLAN_RELAX_FORCE = 0.15
 PLAN_RELAX_ENERGY = 0.4
 

@@ -46,6 +46,7 @@ from solver.constants import (
     VERIFY_BORE_POINTS,
     VERIFY_CHUNK_PIECES,
     VERIFY_CHUNK_POINTS,
+    VERIFY_FORCE_MAPS,
     VERIFY_MAX_STEPS,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_FIRST_SPACING,
@@ -193,11 +194,17 @@ def _force_function(wall_only: bool) -> ca.Function:
     return ca.Function("verify_force", [x, p, ch, psi, z, z_rate], [normal], jit_options())
 
 
+@functools.lru_cache(maxsize=VERIFY_FORCE_MAPS)
+def _force_map(wall_only: bool, n: int) -> ca.Function:
+    """The force function mapped over n states. Building a map costs ~30 ms, as much as
+    evaluating it: every batch of one verification has the same n, so it is built once."""
+    return _force_function(wall_only).map(n, "thread", VERIFY_THREADS)
+
+
 def _forces(wall_only: bool, x: np.ndarray, p: np.ndarray, ch: np.ndarray, psi: np.ndarray,
             z: np.ndarray | float, z_rate: np.ndarray | float) -> np.ndarray:
     """N at the states x (6, n) (n = psi.size), a map over the compiled force function."""
-    f = _force_function(wall_only).map(psi.size, "thread", VERIFY_THREADS)
-    return np.array(f(x, p, ch, psi, z, z_rate)).ravel()
+    return np.array(_force_map(wall_only, psi.size)(x, p, ch, psi, z, z_rate)).ravel()
 
 
 @functools.cache
