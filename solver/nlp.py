@@ -606,7 +606,9 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     stats = solver.stats()
     status = str(stats.get("return_status", "unknown"))
     success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
-    sol = Solution(data.vector(), psi.copy(), np.array(out["x"]).ravel(),
+    # IPOPT relaxes every bound by its bound_relax_factor (1e-8): clip back, so that e.g. the
+    # final ż >= 0 holds exactly (−1.4e-10 m/s once made the bore run refuse the plan)
+    sol = Solution(data.vector(), psi.copy(), np.clip(np.array(out["x"]).ravel(), lbx, ubx),
                    np.array(out["lam_g"]).ravel(), np.array(out["lam_x"]).ravel())
     rec = SolverRecord(name="ipopt/mumps", status=status, success=success,
                        iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,

@@ -302,8 +302,10 @@ class Planner:
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
                 cap = energy_cap(robot, chamfer, limit, psi, margin, working.max_contact_force)
                 sol, rec = solve(nlp, data, psi, start, mesh, cap)
-                if not rec.success and start is not None:
-                    sol, rec = solve(nlp, data, psi, None, mesh, cap)  # cold retry
+                if not rec.success and start is not None:  # cold retry; both are counted
+                    iterations += rec.iterations
+                    solve_time += rec.solve_time
+                    sol, rec = solve(nlp, data, psi, None, mesh, cap)
                 iterations += rec.iterations
                 solve_time += rec.solve_time
                 rec = SolverRecord(rec.name, rec.status, rec.success, iterations, solve_time,
@@ -363,6 +365,9 @@ class Planner:
                     psi[slot] = worst
                 elif action == "calm":  # the bore's certificate failed: less energy at T
                     margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
+                    # cold: the old point breaks the lower cap, and a warm start from it ran
+                    # out of iterations (measured: 150 warm, then 121 cold)
+                    start = None
                 else:
                     tightenings = sum(a.action == "tighten" for a in history)
                     ratio = limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
