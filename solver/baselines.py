@@ -55,17 +55,22 @@ def _score(ver: Verification | None) -> float:
 
 
 def largest_passing(check: Callable[[float], Verification | None], top: float, *,
-                    rtol: float = BASELINE_SPEED_RTOL) -> Search:
+                    rtol: float = BASELINE_SPEED_RTOL,
+                    at_top: Verification | None = None) -> Search:
     """The largest x in (0, top] whose verification passes, bracketed to ``rtol``.
 
     For a speed (or a step size) the verified peak force is close to proportional to x: the
     arm is linear near θ0 and so is the contact while it holds. So each new trial is where the
-    secant through the last two scores (peak over limit; through the origin at first) meets
-    1, placed just inside the bracket so that one trial on each side closes it: 3-5 verifier
-    runs where bisection from ``top`` took 10-14. Halving takes over when the model misleads
-    (three trials in a row on one side, a score that is not finite, a trial outside the
+    line through the bracket's scores (peak over limit; the origin scores 0) meets 1, placed
+    just inside the bracket so that one trial on each side closes it. A score that bends
+    (the bore bound, a contact that opens) would leave that line falling short on one side
+    trial after trial, as in regula falsi; the Illinois rule halves the excess kept at the end
+    that stays, which restores fast convergence. Halving takes over when the model misleads
+    (four trials in a row on one side, a score that is not finite, a trial outside the
     bracket), so the search is never slower than bisection by more than a constant.
-    ``check`` returns None when the verifier could not run (counted as failing).
+    ``check`` returns None when the verifier could not run (counted as failing). ``at_top``
+    is a verification of ``top`` the caller already has (then ``check(top)`` is not run);
+    ``evaluations`` counts the calls of ``check``.
     """
     evaluations = 0
 
@@ -75,19 +80,19 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
         ver = check(x)
         return _score(ver), ver
 
-    s_hi, ver = run(top)
+    s_hi, ver = run(top) if at_top is None else (_score(at_top), at_top)
     if ver is not None and ver.passed:
         return Search(top, ver, None, evaluations)
-    lo, lo_ver, s_lo = 0.0, None, 0.0
-    hi = top
+    lo, lo_ver, f_lo = 0.0, None, -1.0  # f = score − 1 at the bracket's ends (Illinois-scaled)
+    hi, f_hi = top, s_hi - 1.0
     last, streak = False, 0  # outcome of the last trial and how many in a row had it
     while evaluations < BASELINE_MAX_EVALUATIONS and (lo_ver is None or hi - lo > rtol * lo):
-        if math.isfinite(s_hi) and s_hi > s_lo and streak < 3:
-            cross = lo + (1.0 - s_lo) * (hi - lo) / (s_hi - s_lo)  # the linear model's x
+        if math.isfinite(f_hi) and f_hi > 0 > f_lo and streak < 4:
+            cross = lo - f_lo * (hi - lo) / (f_hi - f_lo)  # where the line meets 1
             # just below the crossing (to pass), or just above a pass that is already close
             near = lo_ver is not None and cross - lo <= 0.5 * rtol * lo
             guess = lo * (1 + 0.9 * rtol) if near else cross * (1 - 0.45 * rtol)
-        else:  # the model misleads (three trials on one side): halve the bracket
+        else:  # the model misleads: halve the bracket
             guess = 0.5 * (lo + hi)
             streak = 0
         if not lo < guess < hi:
@@ -97,9 +102,13 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
         streak = streak + 1 if passed == last else 1
         last = passed
         if passed:
-            lo, lo_ver, s_lo = guess, ver, s
+            lo, lo_ver, f_lo = guess, ver, min(s - 1.0, -1e-12)
+            if streak >= 2:
+                f_hi *= 0.5  # Illinois: the failing end stayed twice
         else:
-            hi, s_hi = guess, s
+            hi, f_hi = guess, s - 1.0 if math.isfinite(s) else math.inf
+            if streak >= 2:
+                f_lo *= 0.5
     return Search(lo, lo_ver, hi, evaluations)
 
 
@@ -266,9 +275,10 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
         trials[scale] = trial
         return trial.verification
 
-    found = largest_passing(check, 1.0)
+    # the published synthesis is the search's first trial, scale 1: not verified twice
+    found = largest_passing(check, 1.0, at_top=ver)
     best = trials[found.value] if found.passed is not None else None
-    return StepSynthesisComparison(published, best, evaluations + found.evaluations - 1)
+    return StepSynthesisComparison(published, best, evaluations + found.evaluations)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,49 @@
+"""The baselines' search (solver.baselines.largest_passing) on analytic scores: a known answer."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+
+from solver.baselines import largest_passing
+from solver.constants import BASELINE_SPEED_RTOL
+
+
+def _verifier(crossing: float, curvature: float = 0.0) -> tuple[list[float], object]:
+    """A fake verifier: peak/limit = x/crossing (1 + curvature·(x − crossing)); passes below 1."""
+    calls: list[float] = []
+
+    def check(x: float) -> SimpleNamespace:
+        calls.append(x)
+        score = x / crossing * (1 + curvature * (x - crossing))
+        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=score <= 1.0)
+
+    return calls, check
+
+
+@pytest.mark.parametrize("crossing, curvature", [(0.37, 0.0), (0.37, 2.0), (0.05, -0.5), (0.9, 0.0)])
+def test_search_brackets_the_crossing(crossing: float, curvature: float) -> None:
+    calls, check = _verifier(crossing, curvature)
+    found = largest_passing(check, 1.0)  # type: ignore[arg-type]
+    assert found.passed is not None and found.passed.passed
+    assert found.value <= crossing < found.rejected  # type: ignore[operator]
+    assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
+    assert found.evaluations == len(calls)
+    assert len(calls) <= 8  # bisection from 1.0 to 1 % of 0.37 would take ~9
+
+
+def test_known_top_is_not_checked_again() -> None:
+    calls, check = _verifier(0.37)
+    top = check(1.0)
+    calls.clear()
+    found = largest_passing(check, 1.0, at_top=top)  # type: ignore[arg-type]
+    assert 1.0 not in calls
+    assert found.evaluations == len(calls)
+    assert found.value <= 0.37 < found.rejected  # type: ignore[operator]
+
+
+def test_a_passing_top_is_the_answer() -> None:
+    calls, check = _verifier(2.0)
+    found = largest_passing(check, 1.0)  # type: ignore[arg-type]
+    assert (found.value, found.rejected, calls) == (1.0, None, [1.0])
