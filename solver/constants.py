@@ -74,7 +74,6 @@ VERIFY_RTOL = 1e-8
 VERIFY_ATOL = 1e-10  # mrad and mrad/ms
 VERIFY_MAX_STEPS = 500_000
 VERIFY_THREADS = 2  # parallel directions (CasADi thread map; the CI machine has 2 cores)
-VERIFY_FORCE_MAPS = 8  # force-evaluation maps kept (one size per profile length and window)
 
 # --- Optimal control NLP ------------------------------------------------------------------------
 NLP_COLLOCATION_DEGREE = 3  # Radau IIA, order 5, stiffly accurate
@@ -178,7 +177,11 @@ SYNTHESIS_PIECES = 48  # pieces of the resampled synthesis profile handed to the
 # the exact and first-order deflections differ by < 0.1 % (tests/test_model.py checks 1 % at the
 # much larger static deflection under the full bound).
 CERTIFICATE_NONLINEAR_MARGIN = 1e-2
-CERTIFICATE_CURVE_POINTS = 2048  # points on the curve s = s_max searched for the lowest energy
+# Points on the curve s = s_max searched for the lowest energy, refined by a parabola. The
+# arm's energy along it is a degree-2 trigonometric polynomial (edge) or as smooth (paper): 512
+# points agree with 2048 to 7e-8 relative (measured, rest and safe levels and force bounds, both
+# laws), 10^5 times inside CERTIFICATE_NONLINEAR_MARGIN, at a third of the cost.
+CERTIFICATE_CURVE_POINTS = 512
 # Golden-section and bisection steps on the wall penetration s (range e + c): 0.618^40 and 2^-40
 # of ~0.1 mm, far below a µN of force; the bisection keeps the upper end, so the bound stays one
 CERTIFICATE_SEARCH_STEPS = 40

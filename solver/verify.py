@@ -46,7 +46,6 @@ from solver.constants import (
     VERIFY_BORE_POINTS,
     VERIFY_CHUNK_PIECES,
     VERIFY_CHUNK_POINTS,
-    VERIFY_FORCE_MAPS,
     VERIFY_MAX_STEPS,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_FIRST_SPACING,
@@ -62,6 +61,7 @@ from solver.geometry import offset, penetration
 from solver.model import Linearization, get_model, jit_options, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, Limits, RobotParams
 from solver.profile import POLY_ORDER, Profile
+from solver.vectorize import Vectorized
 
 _CHAMFER_PARAMS = 8  # α, μ, R, k_c, c_c, e, c, edge (1) or paper (0)
 _DENSE_PER_PIECE = 32  # samples per profile piece to find where z stays past the corner
@@ -180,8 +180,9 @@ def _integrator(window: str) -> ca.Function:
 
 
 @functools.cache
-def _force_function(wall_only: bool) -> ca.Function:
-    """Normal force N at one state, from z, ż evaluated outside (compiled once)."""
+def _force_function(wall_only: bool) -> Vectorized:
+    """Normal force N at many states, from z, ż evaluated outside (numpy over all points:
+    several times faster than CasADi's map here, see :mod:`solver.vectorize`)."""
     model = get_model()
     x = ca.SX.sym("x", 6)
     p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
@@ -191,20 +192,13 @@ def _force_function(wall_only: bool) -> ca.Function:
     normal, _, _ = contact_force_expr(
         model.deflection(dq, p), model.deflection_rate(dq, dqd, p), z, z_rate, psi, ch,
         wall_only=wall_only)
-    return ca.Function("verify_force", [x, p, ch, psi, z, z_rate], [normal], jit_options())
-
-
-@functools.lru_cache(maxsize=VERIFY_FORCE_MAPS)
-def _force_map(wall_only: bool, n: int) -> ca.Function:
-    """The force function mapped over n states. Building a map costs ~30 ms, as much as
-    evaluating it: every batch of one verification has the same n, so it is built once."""
-    return _force_function(wall_only).map(n, "thread", VERIFY_THREADS)
+    return Vectorized(ca.Function("verify_force", [x, p, ch, psi, z, z_rate], [normal]))
 
 
 def _forces(wall_only: bool, x: np.ndarray, p: np.ndarray, ch: np.ndarray, psi: np.ndarray,
             z: np.ndarray | float, z_rate: np.ndarray | float) -> np.ndarray:
-    """N at the states x (6, n) (n = psi.size), a map over the compiled force function."""
-    return np.array(_force_map(wall_only, psi.size)(x, p, ch, psi, z, z_rate)).ravel()
+    """N at the states x (6, n) (n = psi.size; z, ż of shape (n,) or scalars)."""
+    return _force_function(wall_only)(x, p, ch, psi, z, z_rate)[0].ravel()
 
 
 @functools.cache

@@ -1,0 +1,77 @@
+"""solver.vectorize: numpy evaluation of CasADi's own instruction list agrees with CasADi."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from solver.params import Chamfer, ibm7545
+from solver.vectorize import Vectorized
+from solver.verify import _force_function, chamfer_vector
+
+
+def _casadi(f: ca.Function, n: int, *args: np.ndarray | float) -> list[np.ndarray]:
+    out = f.map(n)(*args)
+    return [np.array(o) for o in (out if isinstance(out, tuple) else [out])]
+
+
+def test_every_listed_operation_matches_casadi() -> None:
+    x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    exprs = [-x, x * x, 2 * x, ca.sqrt(ca.fabs(x)), ca.exp(x), ca.log(ca.fabs(x) + 1),
+             ca.sin(x), ca.cos(x), ca.tan(x), ca.asin(ca.tanh(x)), ca.acos(ca.tanh(y)),
+             ca.atan(x), ca.sinh(x), ca.cosh(x), ca.tanh(x), ca.sign(x), ca.floor(x),
+             ca.ceil(x), 1 / x, ca.logic_not(x > 0), x + y, x - y, x * y, x / y,
+             ca.fabs(x) ** y, x ** 3, ca.fmin(x, y), ca.fmax(x, y), ca.atan2(x, y),
+             ca.hypot(x, y), ca.copysign(x, y), x < y, x <= y, x == y, x != y,
+             ca.logic_and(x > 0, y > 0), ca.logic_or(x > 0, y > 0), ca.if_else(x > y, x, 0)]
+    f = ca.Function("all_ops", [x, y], [ca.vertcat(*exprs)])
+    rng = np.random.default_rng(1)
+    xs, ys = rng.normal(size=500), rng.normal(size=500)
+    xs[:5] = ys[:5]  # ties, for the comparisons
+    got = Vectorized(f)(xs, ys)[0]
+    (want,) = _casadi(f, 500, xs[None, :], ys[None, :])
+    assert got.shape == want.shape
+    # numpy's and the C library's transcendental functions may differ in the last bits (acos
+    # near ±1 amplifies that to 5e-14 here): agreement to 1e-12, not bit for bit
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-300)
+
+
+def test_if_else_zero_keeps_casadis_semantics_for_inf() -> None:
+    x = ca.SX.sym("x")
+    f = ca.Function("gate", [x], [ca.if_else(x > 0, 1 / x, 0)])
+    got = Vectorized(f)(np.array([0.0, 2.0, -1.0]))[0].ravel()
+    assert got.tolist() == [0.0, 0.5, 0.0]
+
+
+def test_an_operation_not_listed_is_refused() -> None:
+    x = ca.SX.sym("x")
+    with pytest.raises(NotImplementedError, match="erf_fn"):
+        Vectorized(ca.Function("erf_fn", [x], [ca.erf(x)]))
+
+
+def test_shapes_are_checked_by_name() -> None:
+    x = ca.SX.sym("x", 2)
+    f = Vectorized(ca.Function("two", [x], [ca.sum1(x)]))
+    with pytest.raises(ValueError, match="two: input 0 must have 2 rows"):
+        f(np.zeros((3, 4)))
+    assert f(np.array([1.0, 2.0]))[0].tolist() == [[3.0]]  # the same at every point
+
+
+@pytest.mark.parametrize("geometry", ["edge", "paper"])
+@pytest.mark.parametrize("wall_only", [False, True])
+def test_verifier_forces_agree_with_casadi(geometry: str, wall_only: bool) -> None:
+    """The verifier's contact force: numpy and CasADi agree bit for bit on random states."""
+    model_f = _force_function(wall_only)
+    # the same expression as a CasADi function, evaluated by CasADi's map
+    rng = np.random.default_rng(2)
+    n = 2000
+    x = rng.normal(size=(6, n)) * 0.3
+    psi = rng.uniform(0, 2 * np.pi, n)
+    z = rng.uniform(-1e-5, 3e-5, n)
+    zr = rng.normal(size=n) * 1e-2
+    p, ch = ibm7545().vector(), chamfer_vector(Chamfer(geometry=geometry))
+    got = model_f(x, p, ch, psi, z, zr)[0].ravel()
+    want = np.array(model_f.source.map(n)(x, p, ch, psi, z, zr)).ravel()
+    assert np.mean(got > 0) > 0.3  # contact at many of the points: the test means something
+    np.testing.assert_array_equal(got, want)
