@@ -22,7 +22,8 @@ def _verifier(crossing: float, curvature: float = 0.0) -> tuple[list[float], obj
     return calls, check
 
 
-@pytest.mark.parametrize("crossing, curvature", [(0.37, 0.0), (0.37, 2.0), (0.05, -0.5), (0.9, 0.0)])
+@pytest.mark.parametrize("crossing, curvature",
+                         [(0.37, 0.0), (0.37, 2.0), (0.05, -0.5), (0.9, 0.0)])
 def test_search_brackets_the_crossing(crossing: float, curvature: float) -> None:
     calls, check = _verifier(crossing, curvature)
     found = largest_passing(check, 1.0)  # type: ignore[arg-type]
