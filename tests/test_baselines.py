@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from types import SimpleNamespace
 
 import pytest
@@ -10,7 +11,8 @@ from solver.baselines import largest_passing
 from solver.constants import BASELINE_SPEED_RTOL
 
 
-def _verifier(crossing: float, curvature: float = 0.0) -> tuple[list[float], object]:
+def _verifier(crossing: float, curvature: float = 0.0
+              ) -> tuple[list[float], Callable[[float], SimpleNamespace]]:
     """A fake verifier: peak/limit = x/crossing (1 + curvature·(x − crossing)); passes below 1."""
     calls: list[float] = []
 
