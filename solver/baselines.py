@@ -59,18 +59,18 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
                     at_top: Verification | None = None) -> Search:
     """The largest x in (0, top] whose verification passes, bracketed to ``rtol``.
 
-    For a speed (or a step size) the verified peak force is close to proportional to x: the
-    arm is linear near θ0 and so is the contact while it holds. So each new trial is where the
-    line through the bracket's scores (peak over limit; the origin scores 0) meets 1, placed
-    just inside the bracket so that one trial on each side closes it. A score that bends
-    (the bore bound, a contact that opens) would leave that line falling short on one side
-    trial after trial, as in regula falsi; the Illinois rule halves the excess kept at the end
-    that stays, which restores fast convergence. Halving takes over when the model misleads
-    (four trials in a row on one side, a score that is not finite, a trial outside the
-    bracket), so the search is never slower than bisection by more than a constant.
-    ``check`` returns None when the verifier could not run (counted as failing). ``at_top``
-    is a verification of ``top`` the caller already has (then ``check(top)`` is not run);
-    ``evaluations`` counts the calls of ``check``.
+    For a speed (or a step size) the verified peak force grows like a power of x, close to
+    the first: the arm is linear near θ0 and so is the contact while it holds. So each new
+    trial is where the line through the bracket's ends in log(score)-log(x) meets score 1
+    (score = peak or bore bound over the limit, whichever is larger; before a pass is found,
+    the power from the last two failures), placed just inside the bracket so that one trial on each side
+    closes it. A power law is found exactly that way; a linear secant in x crept up one side
+    for convex scores (24 trials without a bracket for score ∝ x³ from 60x above). Bisection
+    in log(x) takes over when the model misleads (three trials in a row on one side, a score
+    that is not finite or not positive, a trial outside the bracket), so the search is never
+    much slower than bisection. ``check`` returns None when the verifier could not run
+    (counted as failing). ``at_top`` is a verification of ``top`` the caller already has
+    (then ``check(top)`` is not run); ``evaluations`` counts the calls of ``check``.
     """
     evaluations = 0
 
@@ -83,32 +83,40 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     s_hi, ver = run(top) if at_top is None else (_score(at_top), at_top)
     if ver is not None and ver.passed:
         return Search(top, ver, None, evaluations)
-    lo, lo_ver, f_lo = 0.0, None, -1.0  # f = score − 1 at the bracket's ends (Illinois-scaled)
-    hi, f_hi = top, s_hi - 1.0
+    lo, lo_ver, s_lo = 0.0, None, 0.0
+    hi = top
+    far: tuple[float, float] | None = None  # the failure before hi, (x, score)
     last, streak = False, 0  # outcome of the last trial and how many in a row had it
     while evaluations < BASELINE_MAX_EVALUATIONS and (lo_ver is None or hi - lo > rtol * lo):
-        if math.isfinite(f_hi) and f_hi > 0 > f_lo and streak < 4:
-            cross = lo - f_lo * (hi - lo) / (f_hi - f_lo)  # where the line meets 1
+        modelled = math.isfinite(s_hi) and s_hi > 1.0 and streak < 3
+        if modelled and lo_ver is None:
+            # score ∝ x^b: b from the last two failures (1 after the first)
+            b = 1.0
+            if far is not None and math.isfinite(far[1]) and far[1] > s_hi:
+                b = min(max(math.log(far[1] / s_hi) / math.log(far[0] / hi), 0.25), 4.0)
+            cross = hi * math.exp(-math.log(s_hi) / b)
+        elif modelled and 0.0 < s_lo < 1.0:
+            g_lo, g_hi = math.log(s_lo), math.log(s_hi)
+            cross = math.exp(math.log(lo) + g_lo * math.log(lo / hi) / (g_hi - g_lo))
+        else:
+            cross = math.nan
+        if math.isfinite(cross):
             # just below the crossing (to pass), or just above a pass that is already close
             near = lo_ver is not None and cross - lo <= 0.5 * rtol * lo
             guess = lo * (1 + 0.9 * rtol) if near else cross * (1 - 0.45 * rtol)
-        else:  # the model misleads: halve the bracket
-            guess = 0.5 * (lo + hi)
+        else:  # the model misleads: bisect log(x) (x itself while nothing has passed)
+            guess = math.sqrt(lo * hi) if lo > 0 else 0.5 * hi
             streak = 0
         if not lo < guess < hi:
-            guess = 0.5 * (lo + hi)
+            guess = math.sqrt(lo * hi) if lo > 0 else 0.5 * hi
         s, ver = run(guess)
         passed = ver is not None and ver.passed
         streak = streak + 1 if passed == last else 1
         last = passed
         if passed:
-            lo, lo_ver, f_lo = guess, ver, min(s - 1.0, -1e-12)
-            if streak >= 2:
-                f_hi *= 0.5  # Illinois: the failing end stayed twice
+            lo, lo_ver, s_lo = guess, ver, s
         else:
-            hi, f_hi = guess, s - 1.0 if math.isfinite(s) else math.inf
-            if streak >= 2:
-                f_lo *= 0.5
+            far, hi, s_hi = (hi, s_hi), guess, s
     return Search(lo, lo_ver, hi, evaluations)
 
 

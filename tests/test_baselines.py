@@ -33,7 +33,7 @@ def test_search_brackets_the_crossing(crossing: float, curvature: float) -> None
     assert found.value <= crossing < found.rejected  # type: ignore[operator]
     assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
     assert found.evaluations == len(calls)
-    assert len(calls) <= 8  # bisection from 1.0 to 1 % of 0.37 would take ~9
+    assert len(calls) <= 8  # bisection from 1.0 to 1 % of 0.37 would take ~9 (and 13 for 0.05)
 
 
 def test_known_top_is_not_checked_again() -> None:
@@ -50,3 +50,21 @@ def test_a_passing_top_is_the_answer() -> None:
     calls, check = _verifier(2.0)
     found = largest_passing(check, 1.0)  # type: ignore[arg-type]
     assert (found.value, found.rejected, calls) == (1.0, None, [1.0])
+
+
+@pytest.mark.parametrize("power", [0.5, 0.85, 1.0, 1.5, 3.0])
+@pytest.mark.parametrize("crossing", [0.016, 0.37])
+def test_a_power_law_is_bracketed_in_four_trials(power: float, crossing: float) -> None:
+    """score = (x / crossing)^power: the log-log secant is exact for it (bisection from 1 to
+    1 % of 0.016 would take 13 trials)."""
+    calls: list[float] = []
+
+    def check(x: float) -> SimpleNamespace:
+        calls.append(x)
+        score = (x / crossing) ** power
+        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=score <= 1.0)
+
+    found = largest_passing(check, 1.0)  # type: ignore[arg-type]
+    assert found.value <= crossing < found.rejected  # type: ignore[operator]
+    assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
+    assert len(calls) <= 4
