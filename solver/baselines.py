@@ -63,14 +63,14 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     the first: the arm is linear near θ0 and so is the contact while it holds. So each new
     trial is where the line through the bracket's ends in log(score)-log(x) meets score 1
     (score = peak or bore bound over the limit, whichever is larger; before a pass is found,
-    the power from the last two failures), placed just inside the bracket so that one trial on each side
-    closes it. A power law is found exactly that way; a linear secant in x crept up one side
-    for convex scores (24 trials without a bracket for score ∝ x³ from 60x above). Bisection
-    in log(x) takes over when the model misleads (three trials in a row on one side, a score
-    that is not finite or not positive, a trial outside the bracket), so the search is never
-    much slower than bisection. ``check`` returns None when the verifier could not run
-    (counted as failing). ``at_top`` is a verification of ``top`` the caller already has
-    (then ``check(top)`` is not run); ``evaluations`` counts the calls of ``check``.
+    the power from the last two failures), placed just inside the bracket so that one trial
+    on each side closes it. A power law is found exactly that way; a linear secant in x
+    crept up one side for convex scores (24 trials without a bracket for score ∝ x³ from 60x
+    above). Bisection in log(x) takes over when the model misleads (three trials in a row on
+    one side, a score that is not finite or not positive, a trial outside the bracket), so
+    the search is never much slower than bisection. ``check`` returns None when the verifier
+    could not run (counted as failing). ``at_top`` is a verification of ``top`` the caller
+    already has (then ``check(top)`` is not run); ``evaluations`` counts calls of ``check``.
     """
     evaluations = 0
 
