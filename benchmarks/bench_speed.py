@@ -6,7 +6,8 @@ same measurement runs there and here, one after the other, each in its own proce
 inherits the other's compiled functions), on the default robot and N cases of the robustness
 suite (benchmarks/bench_plan.py, misalignment below each arm's static capacity). Per case:
 
-* fresh plan: a new Planner (no warm-start memory), the solver already built;
+* fresh plan: a new Planner (no warm-start memory), the solver already built and the
+  verifier's integrators compiled (as the service does before it is ready);
 * warm plan: the same Planner again with the joint stiffness changed by 5 % (a neighbour);
 * verification: the plan's profile through the verifier alone (continuous ψ, whole motion);
 * baselines: best constant speed and the paper's synthesis made safe, together;
@@ -38,7 +39,7 @@ def _worker(cases: int) -> None:
     import numpy as np
     from bench_plan import random_case
 
-    from solver.baselines import baselines
+    from solver.baselines import baselines, constant_speed_profile
     from solver.errors import InfeasibleProblem
     from solver.nlp import Shape, get_nlp
     from solver.params import Chamfer, Limits, ibm7545
@@ -47,7 +48,10 @@ def _worker(cases: int) -> None:
 
     t0 = time.perf_counter()
     get_nlp(Shape(8, 40))
-    print(json.dumps({"build": time.perf_counter() - t0}), flush=True)
+    build = time.perf_counter() - t0
+    # the verifier's integrators compiled, as the service does at start-up (not timed)
+    verify(ibm7545(), Chamfer(), Limits(), constant_speed_profile(1e-3, Chamfer(), Limits()))
+    print(json.dumps({"build": build}), flush=True)
     rng = np.random.default_rng(4)
     todo = [("default", ibm7545(), Chamfer(), Limits())]
     for i in range(cases):
