@@ -10,7 +10,8 @@ Run: ``.venv/bin/python benchmarks/bench_service.py [--duration 60] [--workers 2
   run. Reports throughput, every status, latency percentiles of cached and fresh 200s, any 5xx
   outside 503/504, any malformed response, any plan reported as passed that is not, and the RSS
   of the server and its workers before and after (workers killed or replaced included).
-* Latency: end-to-end HTTP p50/p95 for the default plan, cached and uncached, beside the
+* Latency: end-to-end HTTP p50/p95 for the default plan, cached, uncached, and uncached with
+  both baselines, beside the
   solver-only time measured in the same run, so the web layer's overhead is a difference.
 
 Traffic goes to 127.0.0.1 only; every loop is bounded in count and time and stops by itself.
@@ -205,7 +206,7 @@ def section_load(workers: int, duration: float, clients: int | None = None, kill
           f"{(after / before - 1) * 100:+.1f} % |")
 
 
-def section_latency(n: int) -> None:
+def section_latency(n: int, baseline_requests: int) -> None:
     print(f"\n## Latency: default plan, {n} requests each, 1 worker, measured in one run\n")
     from solver.params import Chamfer, Limits, ibm7545
     from solver.plan import Planner
@@ -236,6 +237,13 @@ def section_latency(n: int) -> None:
                 r = c.post(f"{url}/v1/plans", json=body)
                 uncached.append(time.perf_counter() - t0)
                 assert r.status_code == 200, r.text
+            with_baselines = []
+            for _ in range(baseline_requests):
+                body = {"part": {"misalignment": rng.uniform(4.9e-5, 5.1e-5)}}
+                t0 = time.perf_counter()
+                r = c.post(f"{url}/v1/plans", json=body)
+                with_baselines.append(time.perf_counter() - t0)
+                assert r.status_code == 200, r.text
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=30)
@@ -245,6 +253,8 @@ def section_latency(n: int) -> None:
     print(f"| HTTP uncached | {pct(uncached, 50) * 1e3:.0f} ms | {pct(uncached, 95) * 1e3:.0f} "
           "ms |")
     print(f"| HTTP cached | {pct(cached, 50) * 1e3:.1f} ms | {pct(cached, 95) * 1e3:.1f} ms |")
+    print(f"| HTTP uncached with both baselines ({baseline_requests} requests) | "
+          f"{pct(with_baselines, 50) * 1e3:.0f} ms | {pct(with_baselines, 95) * 1e3:.0f} ms |")
     print(f"\nweb-layer overhead (HTTP p50 − solver p50): "
           f"{(pct(uncached, 50) - pct(solver_only, 50)) * 1e3:+.0f} ms")
 
@@ -254,13 +264,15 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--latency-requests", type=int, default=20)
+    ap.add_argument("--baseline-requests", type=int, default=5,
+                    help="uncached requests with both baselines in the latency section")
     ap.add_argument("--sections", default="LA")
     ap.add_argument("--clients", type=int, default=None, help="default: 4x workers")
     ap.add_argument("--kills", type=int, default=0, help="workers SIGKILLed during the load")
     ap.add_argument("--port", type=int, default=8611)
     args = ap.parse_args()
     if "A" in args.sections:
-        section_latency(args.latency_requests)
+        section_latency(args.latency_requests, args.baseline_requests)
     if "L" in args.sections:
         section_load(args.workers, args.duration, args.clients, args.kills, args.port)
 
