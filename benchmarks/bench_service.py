@@ -11,8 +11,8 @@ Run: ``.venv/bin/python benchmarks/bench_service.py [--duration 60] [--workers 2
   outside 503/504, any malformed response, any plan reported as passed that is not, and the RSS
   of the server and its workers before and after (workers killed or replaced included).
 * Latency: end-to-end HTTP p50/p95 for the default plan, cached, uncached, and uncached with
-  both baselines, beside the
-  solver-only time measured in the same run, so the web layer's overhead is a difference.
+  both baselines, beside the solver-only time measured in the same run, so the web layer's
+  overhead is a difference.
 
 Traffic goes to 127.0.0.1 only; every loop is bounded in count and time and stops by itself.
 """
