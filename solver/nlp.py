@@ -556,8 +556,8 @@ def _feasible_slack(nlp: BuiltNLP, x0: np.ndarray, par: np.ndarray, cap: np.ndar
 
 
 def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | None = None,
-          mesh: np.ndarray | None = None, energy_cap: np.ndarray | None = None
-          ) -> tuple[Solution, SolverRecord]:
+          mesh: np.ndarray | None = None, energy_cap: np.ndarray | None = None, *,
+          use_duals: bool = True) -> tuple[Solution, SolverRecord]:
     """Solve one instance: cold from a simulation of the planning model, or warm from a
     neighbour's solution.
 
@@ -575,6 +575,10 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     energy_cap : (psi_count,), optional
         Upper bound on each scenario's lateral energy at the horizon's end, in units of
         e·N_max (default: none).
+    use_duals : bool
+        With ``start``: warm-start from its primal and dual point (True), or start the cold
+        instance (ordinary μ and bound pushes) from its primal point only, with the energy
+        slacks reset to hold the new cap (False; for a start that breaks a tightened bound).
     """
     psi = np.asarray(psi, dtype=float)
     if psi.shape != (nlp.shape.psi_count,):
@@ -592,12 +596,14 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     args = {"p": np.concatenate([data.vector(), psi, mesh]),
             "lbx": lbx, "ubx": ubx,
             "lbg": nlp.lbg, "ubg": ubg}
-    if start is not None:
+    if start is not None and use_duals:
         solver, kind = nlp.warm_solver, "warm"
         args.update(x0=np.clip(start.x, lbx, ubx), lam_g0=start.lam_g, lam_x0=start.lam_x)
     else:
-        solver, kind = nlp.solver, "cold"
-        x0 = np.clip(_simulated_guess(nlp, data, psi, mesh), lbx, ubx)
+        solver = nlp.solver
+        kind = "cold" if start is None else "cold from the last point"
+        guess = _simulated_guess(nlp, data, psi, mesh) if start is None else start.x
+        x0 = np.clip(guess, lbx, ubx)
         cap_used = None if energy_cap is None else ubg[nlp.energy_rows]
         args.update(x0=_feasible_slack(nlp, x0, args["p"], cap_used))
     t0 = time.perf_counter()

@@ -291,6 +291,7 @@ class Planner:
         solve_time = 0.0
         history: list[Attempt] = []
         best: tuple[Plan, Solution] | None = None  # a verified plan before a relaxed re-solve
+        primal_only = False  # the next solve starts the cold instance from ``start``
         with self._lock:
             data = problem_data(robot, chamfer, working, sample_period=sample_period,
                                 time_scale=scale, horizon_depth=corner)
@@ -301,7 +302,8 @@ class Planner:
             mesh = graded_mesh(intervals, floor=sample_period * intervals / (1.3 * scale))
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
                 cap = energy_cap(robot, chamfer, limit, psi, margin, working.max_contact_force)
-                sol, rec = solve(nlp, data, psi, start, mesh, cap)
+                sol, rec = solve(nlp, data, psi, start, mesh, cap, use_duals=not primal_only)
+                primal_only = False
                 if not rec.success and start is not None:  # cold retry; both are counted
                     iterations += rec.iterations
                     solve_time += rec.solve_time
@@ -365,9 +367,9 @@ class Planner:
                     psi[slot] = worst
                 elif action == "calm":  # the bore's certificate failed: less energy at T
                     margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
-                    # cold: the old point breaks the lower cap, and a warm start from it ran
-                    # out of iterations (measured: 150 warm, then 121 cold)
-                    start = None
+                    # the old point breaks the lower cap: a warm start from it (μ = 1e-6)
+                    # ran 1000 iterations, 52 s; the cold instance starts from its primal point
+                    primal_only = True
                 else:
                     tightenings = sum(a.action == "tighten" for a in history)
                     ratio = limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
