@@ -202,6 +202,12 @@ def _forces(wall_only: bool, x: np.ndarray, p: np.ndarray, ch: np.ndarray, psi: 
 
 
 @functools.cache
+def _deflection() -> Vectorized:
+    """The exact hand deflection (Δx, Δy) at many joint deflections (numpy over all points)."""
+    return Vectorized(get_model().deflection)
+
+
+@functools.cache
 def _bore_energy() -> ca.Function:
     """Lateral energy (J) of ``n_points`` bore states: the arm's plus the wall's spring."""
     model = get_model()
@@ -459,13 +465,12 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
         peak, when = np.where(later, peak2, peak), np.where(later, when2, when)
         bound = force_after(lin, chamfer, psis, energy)
     if histories is not None:
-        model = get_model()
         parts = [(x1, t1, f1)] if n1 else []
         if win.in_bore:
             parts.append((x2, t2, f2))
         x_all = np.concatenate([s for s, _, _ in parts], axis=2)
         dq = x_all[0:3].reshape(3, -1) * ANGLE_SCALE
-        defl = np.array(model.deflection.map(dq.shape[1])(dq, p)).reshape(2, m, -1)
+        defl = _deflection()(dq, p)[0].reshape(2, m, -1)
         histories.append(History(np.concatenate([t for _, t, _ in parts]),
                                  np.concatenate([f for _, _, f in parts], axis=1),
                                  np.moveaxis(defl, 0, -1)))

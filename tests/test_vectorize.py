@@ -75,3 +75,13 @@ def test_verifier_forces_agree_with_casadi(geometry: str, wall_only: bool) -> No
     want = np.array(model_f.source.map(n)(x, p, ch, psi, z, zr)).ravel()
     assert np.mean(got > 0) > 0.3  # contact at many of the points: the test means something
     np.testing.assert_array_equal(got, want)
+
+
+def test_verifier_deflections_agree_with_casadi() -> None:
+    from solver.model import get_model
+
+    f = get_model().deflection
+    dq = np.random.default_rng(3).normal(size=(3, 500)) * 1e-3
+    got = Vectorized(f)(dq, ibm7545().vector())[0]
+    want = np.array(f.map(500)(dq, ibm7545().vector()))
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-18)
