@@ -32,6 +32,7 @@ from solver.geometry import compat_depth_law, wrap_angle
 from solver.model import get_model, jit_options, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, RobotParams
 from solver.profile import check_time_grid
+from solver.vectorize import Vectorized
 
 
 def _dae(steps_per_call: int) -> tuple[dict[str, ca.SX], np.ndarray]:
@@ -197,9 +198,11 @@ def _pointwise_one() -> ca.Function:
     return f
 
 
-def _pointwise(n: int) -> ca.Function:
-    """:func:`_pointwise_one` at n points at once (a map: nothing is compiled per n)."""
-    return _pointwise_one().map(n)
+@functools.cache
+def _pointwise() -> Vectorized:
+    """:func:`_pointwise_one` at many points at once, by numpy (:mod:`solver.vectorize`;
+    measured 0.16 s instead of 0.61 s for CasADi's map over the synthesis's 72 x 1201)."""
+    return Vectorized(_pointwise_one())
 
 
 def _assemble(robot: RobotParams, t: np.ndarray, force: np.ndarray, x: np.ndarray,
@@ -208,7 +211,7 @@ def _assemble(robot: RobotParams, t: np.ndarray, force: np.ndarray, x: np.ndarra
     n_s, n_t = force.shape[0], t.size
     flat_x = x.reshape(-1, 6).T
     flat_f = force.reshape(-1, 2).T
-    defl, rate, tau, acc = (np.array(v).T.reshape(n_s, n_t, -1) for v in _pointwise(n_s * n_t)(
+    defl, rate, tau, acc = (v.T.reshape(n_s, n_t, -1) for v in _pointwise()(
         flat_x[0:3], flat_x[3:6], flat_f, robot.vector()))
     out = []
     for j in range(n_s):

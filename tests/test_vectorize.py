@@ -85,3 +85,16 @@ def test_verifier_deflections_agree_with_casadi() -> None:
     got = Vectorized(f)(dq, ibm7545().vector())[0]
     want = np.array(f.map(500)(dq, ibm7545().vector()))
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-18)
+
+
+def test_response_pointwise_agrees_with_casadi() -> None:
+    """Deflection, rate, torque and acceleration of the step responses (a 3x3 solve inside)."""
+    from solver.response import _pointwise_one
+
+    f = _pointwise_one()
+    rng = np.random.default_rng(4)
+    n = 400
+    args = (rng.normal(size=(3, n)) * 1e-3, rng.normal(size=(3, n)) * 1e-2,
+            rng.normal(size=(2, n)), ibm7545().vector())
+    for got, want in zip(Vectorized(f)(*args), f.map(n)(*args), strict=True):
+        np.testing.assert_allclose(got, np.array(want), rtol=1e-12, atol=1e-18)
