@@ -151,8 +151,8 @@ PLAN_TIGHTEN_MARGIN = 0.005  # extra relative margin when tightening after a fai
 # The NLP caps each direction's lateral energy at the horizon's end at the rest level plus
 # (1 − this) of the way to the bore certificate's safe level; a failed certificate shrinks the
 # remaining share by PLAN_ENERGY_SHRINK. Measured on the default and 6 robustness cases: at a
-# margin of 0.12 the certificate held on the first solve in 4 of 7 (0.3 used to be eased to
-# 0.12 by a second, relaxed solve in those, for the same T within 0.2 %); a failure moves the
+# margin of 0.12 the first solve verified in 4 of 7 (0.3 used to be eased to 0.12 by a
+# second, relaxed solve in those, for the same T within 0.21 %); a failed certificate moves the
 # margin to ~0.3, where the planner used to start.
 PLAN_ENERGY_MARGIN = 0.12
 PLAN_ENERGY_SHRINK = 0.8
