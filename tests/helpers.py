@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import subprocess
+import time
 from typing import Any
+
+import httpx
+import pytest
 
 
 def free_port(ports: range) -> int | None:
@@ -17,6 +22,28 @@ def free_port(ports: range) -> int | None:
                 continue
             return port
     return None
+
+
+def wait_ready(url: str, proc: subprocess.Popen[bytes], seconds: float, *,
+               poll: float = 0.5) -> None:
+    """Wait until ``GET url/readyz`` is 200; fail the test (and kill ``proc``) if the server
+    exits first or is not ready within ``seconds``, with its stderr tail if it was captured."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            break
+        time.sleep(poll)
+    exited = proc.poll() is not None
+    proc.kill()
+    err = proc.communicate()[1]  # reaps it; None unless stderr was a pipe
+    tail = err.decode(errors="replace")[-2000:] if err else ""
+    pytest.fail(("the server exited before it was ready" if exited else
+                 f"the server was not ready within {seconds:g} s") + (f": {tail}" if tail else ""))
 
 
 class FakePool:

@@ -31,7 +31,7 @@ from app.pool import JobTimeout, PoolBusy, ProcessPool
 from app.settings import Settings
 from schemas.plan import PlanRequest
 from tests import fake_worker
-from tests.helpers import FakePool, free_port
+from tests.helpers import FakePool, free_port, wait_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 PORTS = range(8610, 8620)  # this worktree's ports for live servers
@@ -422,27 +422,12 @@ def _serve_fake(port: int, **env: str) -> subprocess.Popen[bytes]:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
-def _wait_ready(url: str, proc: subprocess.Popen[bytes], seconds: float = 30) -> None:
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None:
-            break
-        time.sleep(0.1)
-    proc.kill()
-    pytest.fail(f"fake server not ready: {proc.communicate()[1].decode()[-2000:]}")
-
-
 def test_sigterm_cancels_in_flight_work_within_the_grace_period() -> None:
     port = _port()
     url = f"http://127.0.0.1:{port}"
     proc = _serve_fake(port, SCARA_INSERT_SHUTDOWN_GRACE="1")
     try:
-        _wait_ready(url, proc)
+        wait_ready(url, proc, 30, poll=0.1)
         slow: dict[str, Any] = {}
 
         def post() -> None:  # the fake worker sleeps 60 s on a plan that sets misalignment
@@ -485,7 +470,7 @@ def test_killed_server_takes_its_workers_along() -> None:
     url = f"http://127.0.0.1:{port}"
     proc = _serve_fake(port)
     try:
-        _wait_ready(url, proc)
+        wait_ready(url, proc, 30, poll=0.1)
         workers = [int(e.name) for e in Path("/proc").iterdir() if e.name.isdigit()
                    and _ppid(int(e.name)) == proc.pid
                    and b"spawn_main" in (e / "cmdline").read_bytes()]

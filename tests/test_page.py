@@ -27,7 +27,7 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.helpers import free_port
+from tests.helpers import free_port, wait_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 STATIC = ROOT / "app" / "static" / "planner"
@@ -66,17 +66,7 @@ def live() -> Iterator[dict[str, Any]]:
         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + SOLVE_SECONDS
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert proc.poll() is None, "the server exited"
-            time.sleep(0.5)
-        else:
-            pytest.fail("solvers were not built in time")
+        wait_ready(url, proc, SOLVE_SECONDS)
         t0 = time.monotonic()
         r = httpx.post(f"{url}/v1/plans", json={}, timeout=SOLVE_SECONDS,
                        headers={"Authorization": f"Bearer {TOKEN}"})

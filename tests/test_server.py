@@ -15,6 +15,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.helpers import wait_ready
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -68,24 +70,15 @@ def server() -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
         proc.kill()
 
 
-def _wait_ready(url: str, seconds: float = 300) -> None:
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-            return
-        time.sleep(0.5)
-    pytest.fail("solvers were not built in time")
-
-
 def test_startup_flood_is_answered_503_then_plans(server: tuple[str, subprocess.Popen[bytes]]
                                                  ) -> None:
-    url, _ = server
+    url, proc = server
     early = [httpx.post(f"{url}/v1/plans", json={}, timeout=10) for _ in range(5)]
     # solvers take seconds to build: every early request is answered at once, none hangs
     assert all(r.status_code in (200, 503) for r in early)
     if httpx.get(f"{url}/readyz", timeout=2).status_code != 200:
         assert any(r.status_code == 503 and r.headers.get("retry-after") for r in early)
-    _wait_ready(url)
+    wait_ready(url, proc, 300)
     r = httpx.post(f"{url}/v1/plans", json={"options": {"baselines": False}}, timeout=120)
     assert r.status_code == 200, r.text
     assert r.json()["status"] == "optimal" and r.json()["verification"]["passed"]
@@ -93,7 +86,7 @@ def test_startup_flood_is_answered_503_then_plans(server: tuple[str, subprocess.
 
 def test_killed_worker_is_replaced(server: tuple[str, subprocess.Popen[bytes]]) -> None:
     url, proc = server
-    _wait_ready(url)
+    wait_ready(url, proc, 300)
     workers = _workers(proc.pid)
     assert len(workers) == 1
     result: dict[str, httpx.Response] = {}
