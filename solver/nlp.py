@@ -597,11 +597,11 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
             "lbx": lbx, "ubx": ubx,
             "lbg": nlp.lbg, "ubg": ubg}
     if start is not None and use_duals:
-        solver, kind = nlp.warm_solver, "warm"
+        solver, kind = nlp.warm_solver, "warm start"
         args.update(x0=np.clip(start.x, lbx, ubx), lam_g0=start.lam_g, lam_x0=start.lam_x)
     else:
         solver = nlp.solver
-        kind = "cold" if start is None else "cold from the last point"
+        kind = "cold start" if start is None else "cold start from the last point"
         guess = _simulated_guess(nlp, data, psi, mesh) if start is None else start.x
         x0 = np.clip(guess, lbx, ubx)
         cap_used = None if energy_cap is None else ubg[nlp.energy_rows]
@@ -618,7 +618,7 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
                    np.array(out["lam_g"]).ravel(), np.array(out["lam_x"]).ravel())
     rec = SolverRecord(name="ipopt/mumps", status=status, success=success,
                        iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,
-                       build_time=nlp.build_time, message=f"{status} ({kind} start)")
+                       build_time=nlp.build_time, message=f"{status} ({kind})")
     return sol, rec
 
 

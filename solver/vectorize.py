@@ -11,7 +11,7 @@ in ``_UNARY`` or ``_BINARY`` is refused when the evaluator is built, never guess
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import casadi as ca
 import numpy as np
@@ -134,4 +134,4 @@ class Vectorized:
         return out
 
 
-__all__: Sequence[str] = ["Vectorized"]
+__all__ = ["Vectorized"]
