@@ -174,7 +174,7 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
     def check(v: float) -> Verification:
         profile = constant_speed_profile(v, chamfer, limits, sample_period=sample_period)
         return verify(robot, chamfer, limits, profile,  # type: ignore[arg-type]
-                      psi_count=psi_count, tolerance=tolerance)
+                      psi_count=psi_count, tolerance=tolerance, verdict_only=True)
 
     found = largest_passing(check, limits.max_z_velocity)
     if found.passed is None:
@@ -216,8 +216,12 @@ class StepSynthesisComparison:
 def paper_step_synthesis(robot: object, chamfer: Chamfer, limits: Limits, *,
                          horizon: float, psi_count: int = VERIFY_PSI_COUNT,
                          step_scale: float = 1.0, tolerance: float = 0.0,
-                         sample_period: float = DEFAULT_SAMPLE_PERIOD) -> StepSynthesisBaseline:
+                         sample_period: float = DEFAULT_SAMPLE_PERIOD,
+                         verdict_only: bool = False) -> StepSynthesisBaseline:
     """Synthesise (paper Sect. V) and verify; ``horizon`` (s) bounds the step simulation.
+
+    ``verdict_only`` is passed to :func:`solver.verify.verify`: a search's trial needs the
+    verdict, the published synthesis its worst direction.
 
     The step is ``step_scale`` times the allowed lateral force N_max (sin α − μ cos α). The
     paper stops at Δz_end; here the axis then holds its final speed until the peg is past the
@@ -249,7 +253,7 @@ def paper_step_synthesis(robot: object, chamfer: Chamfer, limits: Limits, *,
                       np.concatenate([v[:-1], [v_end], tail.states[1:, 1]]))
     try:
         ver = verify(robot, chamfer, limits, profile,  # type: ignore[arg-type]
-                     psi_count=psi_count, tolerance=tolerance)
+                     psi_count=psi_count, tolerance=tolerance, verdict_only=verdict_only)
     except NotConverged:
         ver = None
     return StepSynthesisBaseline(syn.duration, magnitude, profile, ver)
@@ -279,7 +283,7 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
 
     def check(scale: float) -> Verification | None:
         trial = paper_step_synthesis(robot, chamfer, limits, horizon=2 * horizon / scale,
-                                     step_scale=scale, **extra)
+                                     step_scale=scale, verdict_only=True, **extra)
         trials[scale] = trial
         return trial.verification
 

@@ -518,7 +518,8 @@ def _local_maxima(values: np.ndarray) -> np.ndarray:
 
 
 def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile, *,
-           psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0) -> Verification:
+           psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
+           verdict_only: bool = False) -> Verification:
     """Simulate ``profile`` over all ψ ∈ [0, 2π) through the whole motion; check the bound.
 
     Parameters
@@ -531,6 +532,12 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
         Uniform directions over [0, 2π) before the maxima are refined.
     tolerance : float
         Relative excess over N_max that still passes, in [0, MAX_FORCE_TOLERANCE].
+    verdict_only : bool
+        Skip the refinement around the grid's maxima when the uniform grid alone already
+        fails (a peak or a bore bound over the limit, or the seated depth not reached). The
+        refinement only adds directions, so it can only raise the peak and the bore bound:
+        the verdict is the same, and the reported peak is the grid's (a lower bound). For
+        searches that need the verdict and a score, not the worst direction of a failure.
 
     Raises
     ------
@@ -557,8 +564,13 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
 
     psis = np.linspace(0.0, 2 * math.pi, psi_count, endpoint=False)
     peaks, times, bores = _simulate(robot, chamfer, lin, profile, win, psis)
-    refined_psi, refined_peak, refined_bore = _refine(robot, chamfer, lin, profile, win, psis,
-                                                      peaks)
+    grid_fails = (not reached_depth or not np.all(np.isfinite(peaks))
+                  or max(float(np.max(peaks)), float(np.max(bores))) > limit)
+    if verdict_only and grid_fails:
+        refined_psi = refined_peak = refined_bore = np.zeros(0)
+    else:
+        refined_psi, refined_peak, refined_bore = _refine(robot, chamfer, lin, profile, win,
+                                                          psis, peaks)
     all_psi = np.concatenate([psis, refined_psi])
     all_peak = np.concatenate([peaks, refined_peak])
     worst = int(np.argmax(all_peak))

@@ -94,6 +94,26 @@ def test_worst_direction_between_grid_points_is_refined(robot: RobotParams) -> N
     assert v.peak > v.peak_contact_force.max()  # the grid alone under-reports it
 
 
+@pytest.mark.parametrize("speed", [0.4e-3, 1.2e-3])
+def test_verdict_only_gives_the_full_verdict(robot: RobotParams, speed: float) -> None:
+    """A grid that already fails skips the refinement; a pass is refined as always."""
+    lim = Limits()
+    part = Chamfer()
+    profile = constant_speed_profile(speed, part, lim)
+    full = verify(robot, part, lim, profile)
+    quick = verify(robot, part, lim, profile, verdict_only=True)
+    assert quick.passed == full.passed
+    np.testing.assert_array_equal(quick.peak_contact_force, full.peak_contact_force)
+    if full.passed:  # 0.4 mm/s: the same verification, refinement included
+        assert quick.refined_psi.size == full.refined_psi.size > 0
+        assert quick.peak == full.peak and quick.worst_psi == full.worst_psi
+    else:  # 1.2 mm/s: the grid's peak, a lower bound of the refined one, already too high
+        assert quick.refined_psi.size == 0 < full.refined_psi.size
+        assert quick.peak == full.peak_contact_force.max() <= full.peak
+        assert max(quick.peak, quick.bore_bound) > lim.max_contact_force
+        assert f"{lim.max_contact_force:.2f} N" in quick.reason
+
+
 def test_energy_certificate_round_trip_and_rest(robot: RobotParams, chamfer: Chamfer) -> None:
     """force_after(safe level at F) = F; at the rest level it is the static resting force."""
     lin = linearize(robot)
