@@ -47,6 +47,13 @@ class Search:
     evaluations: int
 
 
+class BelowRange(Exception):
+    """Raised by a search's check: nothing exists to verify at this x, nor at any smaller x.
+
+    (The paper's synthesis with a step too small to move the arm by e never reaches Δz_end.)
+    """
+
+
 def _score(ver: Verification | None) -> float:
     """How far a verification is from its limit: the larger of peak and bore bound over it."""
     if ver is None:
@@ -71,6 +78,12 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     the search is never much slower than bisection. ``check`` returns None when the verifier
     could not run (counted as failing). ``at_top`` is a verification of ``top`` the caller
     already has (then ``check(top)`` is not run); ``evaluations`` counts calls of ``check``.
+
+    ``check`` raises :class:`BelowRange` where no candidate exists (and none below): that x
+    becomes a floor, and the search keeps above it. When nothing has passed and the floor
+    and the smallest failure are ``rtol`` apart, no x passes (to that resolution) and the
+    search ends. Without this a search for a pass below the floor halved x (and, for the
+    synthesis, doubled its simulated horizon) for all BASELINE_MAX_EVALUATIONS trials.
     """
     evaluations = 0
 
@@ -80,14 +93,22 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
         ver = check(x)
         return _score(ver), ver
 
-    s_hi, ver = run(top) if at_top is None else (_score(at_top), at_top)
+    floor = 0.0  # largest x known to have no candidate
+    if at_top is None:
+        try:
+            s_hi, ver = run(top)
+        except BelowRange:
+            return Search(0.0, None, None, evaluations)
+    else:
+        s_hi, ver = _score(at_top), at_top
     if ver is not None and ver.passed:
         return Search(top, ver, None, evaluations)
     lo, lo_ver, s_lo = 0.0, None, 0.0
     hi = top
     far: tuple[float, float] | None = None  # the failure before hi, (x, score)
     last, streak = False, 0  # outcome of the last trial and how many in a row had it
-    while evaluations < BASELINE_MAX_EVALUATIONS and (lo_ver is None or hi - lo > rtol * lo):
+    while evaluations < BASELINE_MAX_EVALUATIONS and (lo_ver is None or hi - lo > rtol * lo) \
+            and not (lo_ver is None and floor > 0.0 and hi - floor <= rtol * floor):
         modelled = math.isfinite(s_hi) and s_hi > 1.0 and streak < 3
         if modelled and lo_ver is None:
             # score ∝ x^b: b from the last two failures (1 after the first)
@@ -107,9 +128,14 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
         else:  # the model misleads: bisect log(x) (x itself while nothing has passed)
             guess = math.sqrt(lo * hi) if lo > 0 else 0.5 * hi
             streak = 0
-        if not lo < guess < hi:
-            guess = math.sqrt(lo * hi) if lo > 0 else 0.5 * hi
-        s, ver = run(guess)
+        base = max(lo, floor)
+        if not base < guess < hi:
+            guess = math.sqrt(base * hi) if base > 0 else 0.5 * hi
+        try:
+            s, ver = run(guess)
+        except BelowRange:
+            floor = guess
+            continue
         passed = ver is not None and ver.passed
         streak = streak + 1 if passed == last else 1
         last = passed
@@ -267,7 +293,10 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
     """The published synthesis and the largest step scale (<= 1) whose plan verifies.
 
     Peak force scales almost linearly with the step size (linear arm, contact held):
-    :func:`largest_passing` (the published synthesis is its first trial, scale 1).
+    :func:`largest_passing` (the published synthesis is its first trial, scale 1). A step too
+    small to move the arm by e never completes the synthesis; the search stays above the
+    largest such scale it met, and when that and the smallest failing scale are within
+    BASELINE_SPEED_RTOL, there is no safe synthesis (``safe`` is None).
     """
     if not chamfer.touches:  # c >= e: nothing to synthesise
         nothing = StepSynthesisBaseline(0.0, 0.0, None, None)
@@ -284,6 +313,10 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
     def check(scale: float) -> Verification | None:
         trial = paper_step_synthesis(robot, chamfer, limits, horizon=2 * horizon / scale,
                                      step_scale=scale, verdict_only=True, **extra)
+        if trial.profile is None:
+            # the envelope never reached Δz_end within the (longer) horizon: the response to a
+            # smaller step is smaller still (the arm is linear near θ0), so none below does
+            raise BelowRange
         trials[scale] = trial
         return trial.verification
 

@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from solver.baselines import largest_passing
+from solver.baselines import BelowRange, largest_passing
 from solver.constants import BASELINE_SPEED_RTOL
 
 
@@ -68,3 +68,43 @@ def test_a_power_law_is_bracketed_in_four_trials(power: float, crossing: float) 
     assert found.value <= crossing < found.rejected  # type: ignore[operator]
     assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
     assert len(calls) <= 4
+
+
+def _floored(crossing: float, floor: float
+             ) -> tuple[list[float], Callable[[float], SimpleNamespace]]:
+    """A fake verifier with nothing to verify below ``floor`` (an incomplete synthesis)."""
+    calls, check = _verifier(crossing)
+
+    def floored(x: float) -> SimpleNamespace:
+        if x < floor:
+            calls.append(x)
+            raise BelowRange
+        return check(x)
+
+    return calls, floored
+
+
+def test_nothing_to_verify_below_a_floor_ends_the_search_without_a_pass() -> None:
+    """Crossing 0.05 below floor 0.3: every x that can be verified fails. The search used to
+    halve x for all 24 trials (the synthesis's horizon doubling each time)."""
+    calls, check = _floored(0.05, 0.3)
+    found = largest_passing(check, 1.0)  # type: ignore[arg-type]
+    assert found.passed is None and found.value == 0.0
+    assert found.rejected is not None and 0.3 <= found.rejected <= 0.3 * (1 + BASELINE_SPEED_RTOL)
+    assert found.evaluations == len(calls) <= 12
+    assert max(x for x in calls if x < 0.3) >= 0.3 / (1 + BASELINE_SPEED_RTOL)
+
+
+def test_a_floor_below_the_crossing_still_brackets_it() -> None:
+    calls, check = _floored(0.37, 0.3)
+    found = largest_passing(check, 1.0)  # type: ignore[arg-type]
+    assert found.passed is not None
+    assert 0.3 <= found.value <= 0.37 < found.rejected  # type: ignore[operator]
+    assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
+    assert found.evaluations == len(calls) <= 8
+
+
+def test_a_top_with_nothing_to_verify_is_no_pass() -> None:
+    calls, check = _floored(0.37, 2.0)
+    found = largest_passing(check, 1.0)  # type: ignore[arg-type]
+    assert (found.value, found.passed, found.rejected, calls) == (0.0, None, None, [1.0])

@@ -12,6 +12,7 @@ from solver.baselines import (
     best_constant_speed,
     constant_speed_profile,
     paper_step_synthesis,
+    paper_step_synthesis_made_safe,
 )
 from solver.bounds import impulse_response, lower_bound
 from solver.errors import MisalignmentTooLarge, SelfLockingChamfer
@@ -137,6 +138,19 @@ def test_verifier_catches_paper_synthesis_and_passes_slow_profile(
     assert syn.verification.peak > 1.5 * lim.max_contact_force  # MODEL.md: close to 2x
     slow = verify(robot, paper_part, lim, constant_speed_profile(0.4e-3, paper_part, lim))
     assert slow.passed and slow.peak < lim.max_contact_force
+
+
+def test_a_synthesis_that_no_safe_step_completes_ends_the_search(
+        robot: RobotParams, paper_part: Chamfer) -> None:
+    """Under the paper's law the default's synthesis peaks at ~4x the bound, and a step small
+    enough to be safe never moves the arm by e. The search used to halve the step (doubling
+    the simulated horizon) for all 24 trials: minutes, then the service's time limit."""
+    lim = Limits()
+    comp = paper_step_synthesis_made_safe(robot, paper_part, lim, horizon=0.03)
+    assert comp.published.verification is not None
+    assert comp.published.verification.peak > 3.0 * lim.max_contact_force
+    assert comp.safe is None
+    assert comp.evaluations <= 12
 
 
 @pytest.fixture(scope="module")
