@@ -410,9 +410,11 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     @contextlib.asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         if state["pool"] is None:
-            state["pool"] = (ProcessPool(cfg.workers, cfg.queue_size, cfg.solve_timeout)
+            state["pool"] = (ProcessPool(cfg.workers, cfg.queue_size, cfg.solve_timeout,
+                                         max_wait=cfg.max_wait or None)
                              if cfg.worker_mode == "process"
-                             else InlinePool(cfg.queue_size, cfg.solve_timeout, cfg.warm_up))
+                             else InlinePool(cfg.queue_size, cfg.solve_timeout, cfg.warm_up,
+                                             max_wait=cfg.max_wait or None))
         await state["pool"].start()
         log.info("started", extra={"fields": {"workers": cfg.workers, "mode": cfg.worker_mode}})
         inline = cfg.worker_mode == "inline"

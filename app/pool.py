@@ -37,7 +37,7 @@ class PoolNotReady(PoolError):
 
 
 class PoolBusy(PoolError):
-    """The queue of requests waiting for a worker is full."""
+    """The queue of requests waiting for a worker is full, or its expected wait too long."""
 
 
 class JobTimeout(PoolError):
@@ -59,8 +59,39 @@ class Pool(Protocol):
 
 
 ORPHAN_POLL = 1.0  # s: how often a worker checks that its server is still alive
+WAIT_SMOOTHING = 0.3  # weight of the newest job in the running mean of job times
 SCRATCH_PREFIX = "scara_insert_worker_"
 KILL_JOIN_TIMEOUT = 5.0  # s: wait for a killed worker to be reaped
+
+
+class WaitEstimate:
+    """How long a new request would wait for a worker, from a running mean of job times.
+
+    A request that finds every worker busy waits for the ``ahead`` requests queued before it
+    and then for one of the running jobs: about mean · (ahead + 1) / workers. Above ``limit``
+    (s) it is turned away at once (503 with Retry-After) instead of waiting in the queue: under
+    load a client learns in milliseconds that it should come back, rather than after minutes
+    that its answer was late. Before the first job has finished nothing is estimated.
+    """
+
+    def __init__(self, limit: float | None) -> None:
+        self.limit = limit
+        self.mean: float | None = None
+
+    def record(self, seconds: float) -> None:
+        """A job took ``seconds`` of wall time in its worker."""
+        self.mean = seconds if self.mean is None else (
+            WAIT_SMOOTHING * seconds + (1 - WAIT_SMOOTHING) * self.mean)
+
+    def admit(self, ahead: int, workers: int) -> None:
+        """Raise PoolBusy if a request with ``ahead`` others queued before it would wait
+        longer than the limit for one of ``workers`` busy workers."""
+        if self.limit is None or self.mean is None:
+            return
+        expected = self.mean * (ahead + 1) / max(workers, 1)
+        if expected > self.limit:
+            raise PoolBusy(f"every worker is busy: the expected wait (~{expected:.0f} s) is "
+                           f"longer than the limit of {self.limit:g} s")
 
 
 def _worker_process(conn: Connection, scratch: str, server: int,
@@ -133,9 +164,10 @@ class ProcessPool:
     """N worker processes, a bounded wait queue, a per-job time limit."""
 
     def __init__(self, workers: int, queue_size: int, timeout: float,
-                 ready_timeout: float = 600.0) -> None:
+                 ready_timeout: float = 600.0, max_wait: float | None = None) -> None:
         self._n = workers
         self._queue_size = queue_size
+        self._wait = WaitEstimate(max_wait)
         self._timeout = timeout
         self._ready_timeout = ready_timeout
         self._ctx = mp.get_context("spawn")
@@ -209,15 +241,19 @@ class ProcessPool:
         if self._waiting >= self._queue_size + max(0, self._n - self._running):
             raise PoolBusy("all workers are busy and the queue is full")
         assert self._idle is not None and self._loop is not None
+        if self._waiting or self._idle.empty():
+            self._wait.admit(self._waiting, self._n)
         self._waiting += 1
         try:
             worker = await self._idle.get()
         finally:
             self._waiting -= 1
         self._running += 1
+        t0 = time.perf_counter()
         try:
             tag, result = await self._loop.run_in_executor(
                 self._threads, self._roundtrip, worker, kind, payload)
+            self._wait.record(time.perf_counter() - t0)
         except asyncio.CancelledError:
             # nobody waits for this answer any more (client gone, shutdown): free the worker
             # now instead of letting it solve for minutes
@@ -246,8 +282,10 @@ class ProcessPool:
 class InlinePool:
     """One solver thread in this process; the same contract as :class:`ProcessPool`."""
 
-    def __init__(self, queue_size: int, timeout: float, warm: bool = True) -> None:
+    def __init__(self, queue_size: int, timeout: float, warm: bool = True,
+                 max_wait: float | None = None) -> None:
         self._queue_size = queue_size
+        self._wait = WaitEstimate(max_wait)
         self._timeout = timeout
         self._warm = warm
         self._threads = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solver")
@@ -275,14 +313,18 @@ class InlinePool:
             raise PoolNotReady("the solvers are still being built")
         if self._pending > self._queue_size:
             raise PoolBusy("the solver is busy and the queue is full")
+        if self._pending:
+            self._wait.admit(self._pending - 1, 1)
         from app import jobs
 
         loop = asyncio.get_running_loop()
         self._pending += 1
         t0 = time.perf_counter()
         try:
-            return await asyncio.wait_for(
+            result = await asyncio.wait_for(
                 loop.run_in_executor(self._threads, jobs.run, kind, payload), self._timeout)
+            self._wait.record(time.perf_counter() - t0)
+            return result
         except TimeoutError:
             raise JobTimeout(f"the solve exceeded the time limit of {self._timeout:g} s "
                              f"({time.perf_counter() - t0:.0f} s)") from None

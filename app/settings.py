@@ -22,6 +22,11 @@ class Settings(BaseSettings):
         "thread in the server process (tests, tiny deployments).")
     queue_size: int = Field(16, ge=0, le=10_000,
                             description="Requests allowed to wait for a worker; more get 503.")
+    max_wait: float = Field(
+        5.0, ge=0, le=3600,
+        description="Longest expected wait for a busy worker, s (estimated from recent job "
+        "times): a request that would wait longer gets 503 with Retry-After at once instead "
+        "of queueing. 0: no limit, only queue_size bounds the queue.")
     solve_timeout: float = Field(300.0, gt=0, le=3600,
                                  description="Per-request time limit in a worker, s (504).")
     cache_size: int = Field(256, ge=0, le=100_000,

@@ -27,7 +27,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from app.pool import JobTimeout, PoolBusy, ProcessPool
+from app.pool import JobTimeout, PoolBusy, ProcessPool, WaitEstimate
 from app.settings import Settings
 from schemas.plan import PlanRequest
 from tests import fake_worker
@@ -186,6 +186,44 @@ def test_request_shapes_come_from_a_fixed_set(route: str, body: dict[str, Any],
     assert r.status_code == 422, r.text
     assert r.json()["loc"][: len(loc)] == loc
     assert not pool.jobs
+
+
+def test_wait_estimate_turns_away_what_would_wait_too_long() -> None:
+    est = WaitEstimate(limit=3.0)
+    est.admit(ahead=100, workers=1)  # nothing measured yet: nothing refused
+    est.record(2.0)
+    est.record(4.0)  # running mean: 0.3·4 + 0.7·2
+    assert est.mean == pytest.approx(2.6)
+    est.admit(ahead=1, workers=2)  # 2.6 s · 2 / 2 workers
+    with pytest.raises(PoolBusy, match="expected wait"):
+        est.admit(ahead=2, workers=2)  # 3.9 s
+    WaitEstimate(limit=None).admit(ahead=10_000, workers=1)  # no limit set
+
+
+def test_a_request_that_would_wait_too_long_is_turned_away_at_once(fake_workers: None) -> None:
+    async def scenario() -> tuple[dict[str, Any], float, dict[str, Any]]:
+        pool = ProcessPool(workers=1, queue_size=8, timeout=30.0, max_wait=1.5)
+        await pool.start()
+        try:
+            while not pool.ready:
+                await asyncio.sleep(0.05)
+            await pool.submit("sleep", {"seconds": 1.0})  # the mean job time: ~1 s
+            busy = asyncio.create_task(pool.submit("sleep", {"seconds": 1.0}))
+            await asyncio.sleep(0.1)
+            queued = asyncio.create_task(pool.submit("sleep", {"seconds": 0}))  # ~1 s wait
+            await asyncio.sleep(0.1)
+            t0 = time.monotonic()
+            with pytest.raises(PoolBusy):  # two ahead of it: ~2 s > 1.5 s
+                await pool.submit("sleep", {"seconds": 0})
+            refused_after = time.monotonic() - t0
+            await busy
+            return await queued, refused_after, await pool.submit("sleep", {"seconds": 0})
+        finally:
+            await pool.stop()
+
+    queued, refused_after, later = asyncio.run(scenario())
+    assert queued == {"slept": 0.0} and later == {"slept": 0.0}  # the queue still serves
+    assert refused_after < 0.5  # at once, not after waiting
 
 
 def test_cancelled_job_frees_its_worker(fake_workers: None) -> None:
