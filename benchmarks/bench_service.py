@@ -66,12 +66,14 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def start_server(workers: int, queue: int, port: int | None = None
-                 ) -> tuple[subprocess.Popen[bytes], str]:
+def start_server(workers: int, queue: int, port: int | None = None,
+                 max_wait: float | None = None) -> tuple[subprocess.Popen[bytes], str]:
     port = port or free_port()
     env = {**os.environ, "SCARA_INSERT_WORKERS": str(workers),
            "SCARA_INSERT_QUEUE_SIZE": str(queue), "SCARA_INSERT_LOG_LEVEL": "warning",
            "SCARA_INSERT_WORKER_MODE": "process"}
+    if max_wait is not None:
+        env["SCARA_INSERT_MAX_WAIT"] = str(max_wait)
     proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory",
                              "app.main:app_factory", "--host", "127.0.0.1", "--port", str(port),
                              "--log-level", "warning", "--timeout-graceful-shutdown", "10"],
@@ -168,11 +170,13 @@ def pct(xs: list[float], q: float) -> float:
 
 
 def section_load(workers: int, duration: float, clients: int | None = None, kills: int = 0,
-                 port: int | None = None) -> None:
+                 port: int | None = None, max_wait: float | None = None) -> None:
     n_clients = clients or 4 * workers
+    wait = "the service's default" if max_wait is None else f"{max_wait:g} s"
     print(f"\n## Load: {n_clients} clients, {workers} workers, {duration:.0f} s, "
-          f"50 % cached / 50 % fresh, {kills} worker kill(s)\n")
-    proc, url = start_server(workers, queue=2 * workers, port=port)
+          f"50 % cached / 50 % fresh, {kills} worker kill(s), queue {2 * workers}, "
+          f"max_wait {wait}\n")
+    proc, url = start_server(workers, queue=2 * workers, port=port, max_wait=max_wait)
     try:
         httpx.post(f"{url}/v1/plans", json=CACHED, timeout=300)  # seed the cache
         before, n_before = total_rss(proc.pid)
@@ -270,11 +274,14 @@ def main() -> None:
     ap.add_argument("--clients", type=int, default=None, help="default: 4x workers")
     ap.add_argument("--kills", type=int, default=0, help="workers SIGKILLed during the load")
     ap.add_argument("--port", type=int, default=8611)
+    ap.add_argument("--max-wait", type=float, default=None,
+                    help="SCARA_INSERT_MAX_WAIT for the load section (0: no limit)")
     args = ap.parse_args()
     if "A" in args.sections:
         section_latency(args.latency_requests, args.baseline_requests)
     if "L" in args.sections:
-        section_load(args.workers, args.duration, args.clients, args.kills, args.port)
+        section_load(args.workers, args.duration, args.clients, args.kills, args.port,
+                     args.max_wait)
 
 
 if __name__ == "__main__":
