@@ -230,6 +230,8 @@ def _check_json(body: bytes) -> None:
                            "object", [exc.key]) from None
     except ValueError as exc:  # JSONDecodeError and UnicodeDecodeError
         raise ServiceError(400, "malformed_json", f"the body is not valid JSON: {exc}") from None
+    except RecursionError:  # [[[[... thousands deep: no request of ours nests beyond a few
+        raise ServiceError(400, "malformed_json", "the body is nested too deeply") from None
 
 
 class _Edge:

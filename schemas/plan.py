@@ -11,6 +11,8 @@ from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat
 
+from solver.constants import MIN_MISALIGNMENT
+
 TWO_PI = 2 * math.pi
 
 Real = StrictFloat
@@ -89,8 +91,9 @@ class PartIn(Strict):
                                      "peg-chamfer.", examples=[0.1])
     radius: Real | None = Field(None, gt=0.0, le=0.5, description="R, nominal radius of the "
                                    "mating parts, m.", examples=[0.005])
-    misalignment: Real | None = Field(None, gt=0.0, le=0.01, description="e, lateral offset the "
-                                         "chamfer must absorb, m.", examples=[5e-5])
+    misalignment: Real | None = Field(None, ge=MIN_MISALIGNMENT, le=0.01, description="e, "
+                                         "lateral offset the chamfer must absorb, m (at "
+                                         "least a micrometre).", examples=[5e-5])
     contact_stiffness: Real | None = Field(None, ge=1e3, le=1e10, description="k_c: N = k_c cos α "
                                               "max(0, δ) for a vertical penetration δ, N/m.",
                                               examples=[1e7])

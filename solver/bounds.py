@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solver.constants import BOUND_TIME_STEPS, STATIC_CHECK_PSI_COUNT
-from solver.errors import MisalignmentTooLarge
+from solver.constants import BOUND_TIME_STEPS, MAX_STAGE_DURATION, STATIC_CHECK_PSI_COUNT
+from solver.errors import InsertionTooSlow, MisalignmentTooLarge
 from solver.geometry import tangential_rise
 from solver.model import Linearization, linearize
 from solver.params import Chamfer, Limits, RobotParams
@@ -166,6 +166,21 @@ def static_travel(robot: RobotParams, chamfer: Chamfer, limits: Limits, psi: np.
     return np.asarray(r_l - tangential_rise(r_t, chamfer.radius))
 
 
+def check_motion_time(chamfer: Chamfer, limits: Limits, duration: float | None = None) -> None:
+    """Raise InsertionTooSlow if the motion to the seated depth cannot end within
+    MAX_STAGE_DURATION: at least insertion_depth / max_z_velocity, or ``duration`` (s) if given.
+    """
+    least = chamfer.insertion_depth / limits.max_z_velocity
+    need = least if duration is None else duration
+    if need > MAX_STAGE_DURATION:
+        raise InsertionTooSlow(
+            f"the motion to the seated depth {chamfer.insertion_depth:.4g} m takes "
+            f"{'at least ' if duration is None else ''}{need:.3g} s at max_z_velocity "
+            f"{limits.max_z_velocity:.4g} m/s, more than {MAX_STAGE_DURATION:g} s: check the "
+            "units of part.insertion_depth and limits.max_z_velocity",
+            field="max_z_velocity")
+
+
 def check_static_feasibility(robot: RobotParams, chamfer: Chamfer, limits: Limits) -> None:
     """Raise unless, in every ψ, the bound force can hold the peg at the end of the chamfer.
 
@@ -182,6 +197,7 @@ def check_static_feasibility(robot: RobotParams, chamfer: Chamfer, limits: Limit
     """
     psi = np.linspace(0.0, 2 * math.pi, STATIC_CHECK_PSI_COUNT, endpoint=False)
     _ = chamfer.lateral_factor  # raises on a self-locking chamfer
+    check_motion_time(chamfer, limits)
     if not chamfer.touches:
         return
     travel = static_travel(robot, chamfer, limits, psi)
@@ -191,8 +207,8 @@ def check_static_feasibility(robot: RobotParams, chamfer: Chamfer, limits: Limit
         short = need - travel[j]
         raise MisalignmentTooLarge(
             f"misalignment too large: at ψ = {math.degrees(psi[j]):.1f}° the arm deflects only "
-            f"{travel[j] * 1e3:.4f} mm under the force bound ({limits.max_contact_force:.4g} N), "
-            f"{short * 1e3:.4f} mm short of the misalignment less the clearance, "
-            f"{need * 1e3:.4g} mm",
+            f"{travel[j] * 1e6:.4g} µm under the force bound ({limits.max_contact_force:.4g} N), "
+            f"{short * 1e6:.3g} µm short of the misalignment less the clearance, "
+            f"{need * 1e6:.4g} µm",
             field="misalignment",
         )

@@ -27,6 +27,15 @@ MASS_MATRIX_REL_TOL = 1e-12
 # Largest |c_i| (m) and |θ0_i| (rad) accepted: guards against unit slips (mm for m, deg for rad).
 MAX_COM_OFFSET = 2.0
 MAX_JOINT_ANGLE = 2.0 * math.pi
+# Slowest natural frequency of the arm about θ0 accepted, Hz. Industrial SCARAs ring at
+# 5-50 Hz (the default 13-29 Hz); below 1 Hz the numbers are a unit slip (N·mm/rad for
+# N·m/rad, g·m² for kg·m²), and the verifier, which follows the bore for half the slowest
+# period, would simulate minutes (measured: 1 N·m/rad joints 91 s, 1e-3 the 300 s limit).
+MIN_NATURAL_FREQUENCY = 1.0
+# Smallest misalignment e accepted, m: below a micrometre the chamfer has nothing to absorb
+# that the contact's own compression (N_max/k_c: 3.5 µm at the defaults) does not, and the
+# scaled problem degenerates (measured: 1e-14 m hit the 300 s limit, 5e-324 m an IPOPT error).
+MIN_MISALIGNMENT = 1e-6
 
 # --- Adaptive integration (CasADi cvodes, in scaled units) ------------------------------------
 RESPONSE_RTOL = 1e-9

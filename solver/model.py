@@ -35,6 +35,7 @@ from solver.constants import (
     JIT_COMPILER_ENV,
     JIT_FLAGS,
     MASS_MATRIX_REL_TOL,
+    MIN_NATURAL_FREQUENCY,
     SINGULARITY_SIN_TOL,
     TIME_SCALE,
 )
@@ -273,7 +274,8 @@ def linearize(robot: RobotParams) -> Linearization:
     SingularConfiguration
         If sin θ2 ≈ 0 (arm stretched or folded): J_H is rank-deficient.
     InvalidParameter
-        If M(θ0) is not positive definite (e.g. a joint with no inertia behind it).
+        If M(θ0) is not positive definite (e.g. a joint with no inertia behind it), or the
+        slowest natural frequency is below MIN_NATURAL_FREQUENCY (a unit slip).
     """
     sin2 = float(np.sin(robot.joint_angles[1]))
     if abs(sin2) < SINGULARITY_SIN_TOL:
@@ -297,4 +299,13 @@ def linearize(robot: RobotParams) -> Linearization:
     J_H = np.array(model.hand_jacobian(zero, p))
     K = np.diag(robot.joint_stiffness)
     C = (J_H @ np.linalg.solve(K, J_H.T))[:2, :2]
-    return Linearization(M=M, K=K, D=np.diag(robot.joint_damping), J_H=J_H, compliance=C)
+    lin = Linearization(M=M, K=K, D=np.diag(robot.joint_damping), J_H=J_H, compliance=C)
+    slowest = float(lin.natural_frequencies()[0])
+    if not slowest >= MIN_NATURAL_FREQUENCY:
+        raise InvalidParameter(
+            f"the arm's slowest natural frequency about θ0 is {slowest:.3g} Hz, below "
+            f"{MIN_NATURAL_FREQUENCY:g} Hz: no robot arm is that soft (check the units: joint "
+            "stiffness in N·m/rad, masses in kg, inertias in kg·m²)",
+            field="joint_stiffness",
+        )
+    return lin

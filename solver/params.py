@@ -17,6 +17,7 @@ from solver.constants import (
     MAX_COM_OFFSET,
     MAX_JOINT_ANGLE,
     MIN_CONTACT_FORCE,
+    MIN_MISALIGNMENT,
     MIN_Z_ACCELERATION,
     MIN_Z_JERK,
     MIN_Z_VELOCITY,
@@ -197,7 +198,8 @@ class Chamfer:
         )
         _check(self.friction >= 0, "friction", "must be >= 0")
         _check(self.radius > 0, "radius", "must be > 0 m")
-        _check(self.misalignment > 0, "misalignment", "must be > 0 m")
+        _check(self.misalignment >= MIN_MISALIGNMENT, "misalignment",
+               f"must be >= {MIN_MISALIGNMENT:g} m (a micrometre; it is in m, not mm)")
         _check(self.contact_stiffness > 0, "contact_stiffness", "must be > 0 N/m")
         _check(self.contact_damping >= 0, "contact_damping", "must be >= 0 N·s/m")
         _check(0 <= self.clearance <= self.radius, "clearance",

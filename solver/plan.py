@@ -17,6 +17,7 @@ import numpy as np
 from solver.axis import Motion, at_rest, effective_jerk, run_to_rest
 from solver.bounds import (
     LowerBound,
+    check_motion_time,
     check_static_feasibility,
     hand_space,
     lower_bound,
@@ -391,6 +392,7 @@ class Planner:
                   rec: SolverRecord, robot: RobotParams, chamfer: Chamfer, limits: Limits,
                   options: _Options, bound: LowerBound) -> Plan:
         total = motion.duration
+        check_motion_time(chamfer, limits, total)  # a Profile would refuse it, naming its t
         t = servo_samples(total, options.sample_period)
         z, v, a = motion.evaluate(t)
         ver = verify(robot, chamfer, limits, Profile(t, z, v, a),

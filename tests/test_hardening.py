@@ -348,6 +348,18 @@ def test_metrics_can_be_protected() -> None:
          ["part", "misalignment"]),
         ("/v1/plans", {"robot": {"joint_angles": [0, 0, 0]}}, "singular_configuration",
          ["robot", "joint_angles", 1]),
+        # an arm below 1 Hz (1 N·m/rad joints) once took 91 s, 1e-3 N·m/rad the 300 s limit
+        ("/v1/plans", {"robot": {"joint_stiffness": [1.0, 1.0, 1.0]}}, "invalid_parameter",
+         ["robot", "joint_stiffness"]),
+        # 50 s to the seated depth: once an error about a "profile.t" the request never sent
+        ("/v1/plans", {"part": {"insertion_depth": 0.5}, "limits": {"max_z_velocity": 0.01}},
+         "insertion_too_slow", ["limits", "max_z_velocity"]),
+        ("/v1/plans", {"part": {"clearance": 1e-4, "insertion_depth": 0.1},
+                       "limits": {"max_z_velocity": 0.001}},
+         "insertion_too_slow", ["limits", "max_z_velocity"]),
+        ("/v1/verifications", {"robot": {"joint_stiffness": [2e4, 1e4, 1e-6]},
+                               "profile": {"t": [0, 1e-3], "z": [0, 1e-6]}},
+         "invalid_parameter", ["robot", "joint_stiffness"]),
     ],
 )
 def test_cheap_rejections_skip_the_full_queue(route: str, body: dict[str, Any], error: str,
@@ -390,6 +402,8 @@ def test_oversize_declared_body_is_413_with_request_id() -> None:
 
 
 @pytest.mark.parametrize("raw", [b'{"options":', b'{"part": {"friction": 0.1,}}', b"\xff\xfe",
+                                 b'{"part": ' + b"[" * 5000 + b"]" * 5000 + b"}",  # was a 500
+
                                  b'{"part": {"friction": 0.1}, "part": {"friction": 0.2}}',
                                  b'{"part": {"friction": 0.1, "friction": 0.2}}'])
 def test_malformed_json_and_duplicate_keys_are_400(raw: bytes) -> None:

@@ -43,6 +43,16 @@ def test_singular_configuration(robot: RobotParams, theta2: float) -> None:
         step_response(bad, 10.0, 0.0)
 
 
+@pytest.mark.parametrize("stiffness", [(1.0, 1.0, 1.0), (2e4, 1e4, 1e-6)])
+def test_an_arm_slower_than_1_hz_is_a_unit_slip(robot: RobotParams,
+                                                stiffness: tuple[float, float, float]) -> None:
+    soft = robot.replace(joint_stiffness=stiffness)
+    with pytest.raises(InvalidParameter, match="Hz") as info:
+        linearize(soft)
+    assert info.value.field == "joint_stiffness"
+    assert linearize(robot).natural_frequencies()[0] > 10.0  # the default rings at 13 Hz
+
+
 def test_massless_arm_is_rejected(robot: RobotParams) -> None:
     bad = robot.replace(link_masses=(0.0, 0.0, 0.0), link_inertias=(0.0, 0.0, 0.0))
     with pytest.raises(InvalidParameter, match="positive definite"):
@@ -57,6 +67,7 @@ def test_massless_arm_is_rejected(robot: RobotParams) -> None:
         ({"friction": -0.1}, "friction"),
         ({"radius": 0.0}, "radius"),
         ({"misalignment": -1e-5}, "misalignment"),
+        ({"misalignment": 5e-324}, "misalignment"),  # denormal: once an IPOPT bound error
         ({"contact_stiffness": math.nan}, "contact_stiffness"),
         ({"clearance": -1e-6}, "clearance"),
         ({"clearance": 1.0}, "clearance"),
