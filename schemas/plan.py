@@ -11,7 +11,7 @@ from typing import Annotated, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat
 
-from solver.constants import MIN_MISALIGNMENT
+from solver.constants import MAX_CONTACT_STIFFNESS, MIN_MISALIGNMENT
 
 TWO_PI = 2 * math.pi
 
@@ -94,9 +94,11 @@ class PartIn(Strict):
     misalignment: Real | None = Field(None, ge=MIN_MISALIGNMENT, le=0.01, description="e, "
                                          "lateral offset the chamfer must absorb, m (at "
                                          "least a micrometre).", examples=[5e-5])
-    contact_stiffness: Real | None = Field(None, ge=1e3, le=1e10, description="k_c: N = k_c cos α "
-                                              "max(0, δ) for a vertical penetration δ, N/m.",
-                                              examples=[1e7])
+    contact_stiffness: Real | None = Field(None, ge=1e3, le=MAX_CONTACT_STIFFNESS,
+                                           description="k_c: N = k_c cos α max(0, δ) for a "
+                                           "vertical penetration δ, N/m (stiffer contacts are "
+                                           "not resolved by the planner's mesh).",
+                                           examples=[1e7])
     contact_damping: Real | None = Field(None, ge=0.0, le=1e6, description="c_c, contact "
                                             "damping (acts only in contact), N·s/m.",
                                             examples=[0.0])

@@ -36,6 +36,13 @@ MIN_NATURAL_FREQUENCY = 1.0
 # that the contact's own compression (N_max/k_c: 3.5 µm at the defaults) does not, and the
 # scaled problem degenerates (measured: 1e-14 m hit the 300 s limit, 5e-324 m an IPOPT error).
 MIN_MISALIGNMENT = 1e-6
+# Stiffest contact k_c accepted, N/m. The planning NLP's collocation mesh (40 intervals over
+# the chamfer stage) does not resolve a stiffer contact's own mode, and its stiffly accurate
+# Radau scheme damps what it does not resolve, so it under-predicts the ringing in the bore
+# and the verifier refuses plan after plan: measured on the default arm, 3e7 and 1e8 N/m
+# ended unverified after 6 solves (54-55 s), 1e9 ran past 150 s and 1e10 hit the 300 s limit.
+# Up to 1e8 the answer is honest and bounded; above it, it is refused instead of a 504.
+MAX_CONTACT_STIFFNESS = 1e8
 
 # --- Adaptive integration (CasADi cvodes, in scaled units) ------------------------------------
 RESPONSE_RTOL = 1e-9

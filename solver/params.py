@@ -15,6 +15,7 @@ import numpy as np
 from solver.constants import (
     DEFAULT_FORCE_BOUND,
     MAX_COM_OFFSET,
+    MAX_CONTACT_STIFFNESS,
     MAX_JOINT_ANGLE,
     MIN_CONTACT_FORCE,
     MIN_MISALIGNMENT,
@@ -200,7 +201,9 @@ class Chamfer:
         _check(self.radius > 0, "radius", "must be > 0 m")
         _check(self.misalignment >= MIN_MISALIGNMENT, "misalignment",
                f"must be >= {MIN_MISALIGNMENT:g} m (a micrometre; it is in m, not mm)")
-        _check(self.contact_stiffness > 0, "contact_stiffness", "must be > 0 N/m")
+        _check(0 < self.contact_stiffness <= MAX_CONTACT_STIFFNESS, "contact_stiffness",
+               f"must be > 0 and <= {MAX_CONTACT_STIFFNESS:g} N/m (a stiffer contact's own "
+               "mode is not resolved by the planner)")
         _check(self.contact_damping >= 0, "contact_damping", "must be >= 0 N·s/m")
         _check(0 <= self.clearance <= self.radius, "clearance",
                "must be >= 0 m and at most the radius (it is radial, in m)")

@@ -69,6 +69,7 @@ def test_massless_arm_is_rejected(robot: RobotParams) -> None:
         ({"misalignment": -1e-5}, "misalignment"),
         ({"misalignment": 5e-324}, "misalignment"),  # denormal: once an IPOPT bound error
         ({"contact_stiffness": math.nan}, "contact_stiffness"),
+        ({"contact_stiffness": 1e10}, "contact_stiffness"),  # once the 300 s limit
         ({"clearance": -1e-6}, "clearance"),
         ({"clearance": 1.0}, "clearance"),
         ({"insertion_depth": 3e-5}, "insertion_depth"),  # inside the chamfer (Δz_end 40 µm)
