@@ -63,7 +63,8 @@ def _score(ver: Verification | None) -> float:
 
 def largest_passing(check: Callable[[float], Verification | None], top: float, *,
                     rtol: float = BASELINE_SPEED_RTOL,
-                    at_top: Verification | None = None) -> Search:
+                    at_top: Verification | None = None,
+                    start: float | None = None) -> Search:
     """The largest x in (0, top] whose verification passes, bracketed to ``rtol``.
 
     For a speed (or a step size) the verified peak force grows like a power of x, close to
@@ -84,6 +85,12 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     and the smallest failure are ``rtol`` apart, no x passes (to that resolution) and the
     search ends. Without this a search for a pass below the floor halved x (and, for the
     synthesis, doubled its simulated horizon) for all BASELINE_MAX_EVALUATIONS trials.
+
+    ``start`` in (0, top) is an estimate of the answer to try first. It only moves the first
+    trial: a failure there bounds the bracket from above (``top`` is then never run), a pass
+    from below (``top`` is run next, as without it), so the answer is the same either way.
+    A trial at ``top`` far above the answer costs the most (the default arm at v_max: 3.0 s
+    of 8.3 s) and misleads the power model (its chamfer time is mostly the ramp).
     """
     evaluations = 0
 
@@ -94,17 +101,28 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
         return _score(ver), ver
 
     floor = 0.0  # largest x known to have no candidate
-    if at_top is None:
-        try:
-            s_hi, ver = run(top)
-        except BelowRange:
-            return Search(0.0, None, None, evaluations)
-    else:
-        s_hi, ver = _score(at_top), at_top
-    if ver is not None and ver.passed:
-        return Search(top, ver, None, evaluations)
     lo, lo_ver, s_lo = 0.0, None, 0.0
-    hi = top
+    hi, s_hi = top, math.nan
+    if at_top is None and start is not None and 0.0 < start < top:
+        try:
+            s, ver = run(start)
+        except BelowRange:
+            floor = start
+        else:
+            if ver is not None and ver.passed:
+                lo, lo_ver, s_lo = start, ver, s
+            else:
+                hi, s_hi = start, s
+    if hi == top:
+        if at_top is None:
+            try:
+                s_hi, ver = run(top)
+            except BelowRange:
+                return Search(lo, lo_ver, top if lo_ver is not None else None, evaluations)
+        else:
+            s_hi, ver = _score(at_top), at_top
+        if ver is not None and ver.passed:
+            return Search(top, ver, None, evaluations)
     far: tuple[float, float] | None = None  # the failure before hi, (x, score)
     last, streak = False, 0  # outcome of the last trial and how many in a row had it
     while evaluations < BASELINE_MAX_EVALUATIONS and (lo_ver is None or hi - lo > rtol * lo) \
@@ -194,15 +212,24 @@ class ConstantSpeedBaseline:
 
 def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
                         psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
-                        sample_period: float = DEFAULT_SAMPLE_PERIOD) -> ConstantSpeedBaseline:
-    """The largest verified cruise speed, to BASELINE_SPEED_RTOL (see :func:`largest_passing`)."""
+                        sample_period: float = DEFAULT_SAMPLE_PERIOD,
+                        start_duration: float | None = None) -> ConstantSpeedBaseline:
+    """The largest verified cruise speed, to BASELINE_SPEED_RTOL (see :func:`largest_passing`).
+
+    ``start_duration`` (s), e.g. the optimal plan's chamfer stage, makes the search's first
+    trial the speed that covers Δz_end in that time, instead of v_max: the same answer, in
+    fewer and cheaper trials (see ``start`` in :func:`largest_passing`).
+    """
 
     def check(v: float) -> Verification:
         profile = constant_speed_profile(v, chamfer, limits, sample_period=sample_period)
         return verify(robot, chamfer, limits, profile,  # type: ignore[arg-type]
                       psi_count=psi_count, tolerance=tolerance, verdict_only=True)
 
-    found = largest_passing(check, limits.max_z_velocity)
+    start = None
+    if start_duration is not None and start_duration > 0 and chamfer.end_depth > 0:
+        start = chamfer.end_depth / start_duration
+    found = largest_passing(check, limits.max_z_velocity, start=start)
     if found.passed is None:
         return ConstantSpeedBaseline(0.0, math.inf, None, found.rejected, found.evaluations)
     return ConstantSpeedBaseline(found.value, found.passed.chamfer_time, found.passed,
@@ -345,7 +372,7 @@ def baselines(robot: object, chamfer: Chamfer, limits: Limits, *, plan_duration:
     extra: dict[str, Any] = {"psi_count": psi_count, "tolerance": tolerance,
                              "sample_period": sample_period}
     return Baselines(
-        best_constant_speed(robot, chamfer, limits, **extra),
+        best_constant_speed(robot, chamfer, limits, start_duration=plan_duration, **extra),
         paper_step_synthesis_made_safe(robot, chamfer, limits,
                                        horizon=BASELINE_HORIZON_FACTOR * plan_duration,
                                        **extra),

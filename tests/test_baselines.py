@@ -108,3 +108,32 @@ def test_a_top_with_nothing_to_verify_is_no_pass() -> None:
     calls, check = _floored(0.37, 2.0)
     found = largest_passing(check, 1.0)  # type: ignore[arg-type]
     assert (found.value, found.passed, found.rejected, calls) == (0.0, None, None, [1.0])
+
+
+@pytest.mark.parametrize("start", [0.2, 0.36, 0.5, 0.9])
+def test_a_start_moves_the_first_trial_not_the_answer(start: float) -> None:
+    """A start below the crossing (a pass) or above it (a failure): the same bracket."""
+    calls, check = _verifier(0.37, 2.0)
+    found = largest_passing(check, 1.0, start=start)  # type: ignore[arg-type]
+    assert calls[0] == start
+    assert found.passed is not None and found.passed.passed
+    assert found.value <= 0.37 < found.rejected  # type: ignore[operator]
+    assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
+    assert found.evaluations == len(calls)
+    # a failing start bounds the bracket: the top is never run
+    assert (1.0 in calls) == (start < 0.37)
+
+
+def test_a_passing_start_still_finds_a_passing_top() -> None:
+    calls, check = _verifier(2.0)
+    found = largest_passing(check, 1.0, start=0.3)  # type: ignore[arg-type]
+    assert (found.value, found.rejected, calls) == (1.0, None, [0.3, 1.0])
+
+
+def test_a_start_with_nothing_to_verify_becomes_the_floor() -> None:
+    calls, check = _floored(0.37, 0.3)
+    found = largest_passing(check, 1.0, start=0.1)  # type: ignore[arg-type]
+    assert calls[:2] == [0.1, 1.0]
+    assert found.passed is not None
+    assert 0.3 <= found.value <= 0.37 < found.rejected  # type: ignore[operator]
+    assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]

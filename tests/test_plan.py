@@ -154,8 +154,10 @@ def test_a_synthesis_that_no_safe_step_completes_ends_the_search(
 
 
 @pytest.fixture(scope="module")
-def constant_speed(robot: RobotParams, chamfer: Chamfer) -> ConstantSpeedBaseline:
-    return best_constant_speed(robot, chamfer, Limits())
+def constant_speed(robot: RobotParams, chamfer: Chamfer,
+                   default_plan: Plan) -> ConstantSpeedBaseline:
+    # started from the plan's chamfer time, as the service's baselines are
+    return best_constant_speed(robot, chamfer, Limits(), start_duration=default_plan.duration)
 
 
 def test_constant_speed_bisection_neighbour_above_fails(
