@@ -65,14 +65,14 @@ def _arm_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: n
     return np.asarray(0.5 * (a * a * q_uu + 2 * a * b * q_uw + b * b * q_ww))
 
 
-def _min_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: np.ndarray
-                  ) -> np.ndarray:
+def _min_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: np.ndarray,
+                  margin: float = CERTIFICATE_NONLINEAR_MARGIN) -> np.ndarray:
     """min V over each curve s = const (one per ψ), refined around the best grid point, J.
 
     On the curve ρ = c + s exactly, so the wall's share is ½ k_c max(0, s)² and only the arm's
-    varies along it.
+    varies along it. ``margin`` is η (0: the linear model's own energy).
     """
-    arm = (1 - CERTIFICATE_NONLINEAR_MARGIN) * _arm_on_curve(stiffness, chamfer, psi, s)
+    arm = (1 - margin) * _arm_on_curve(stiffness, chamfer, psi, s)
     k = np.argmin(arm, axis=1)
     rows = np.arange(arm.shape[0])
     # the curve is smooth and the grid fine: a parabola through three points refines the min
@@ -83,14 +83,18 @@ def _min_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: n
     return np.asarray(low + 0.5 * chamfer.contact_stiffness * np.maximum(s, 0.0) ** 2)
 
 
-def bore_energy(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, force: float
-                ) -> tuple[np.ndarray, np.ndarray]:
+def bore_energy(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, force: float, *,
+                model_rest: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Rest and safe energy levels (J) per direction ψ (rad) for a wall force ``force`` (N).
 
     Returns
     -------
     rest : (m,) J
-        Lowest energy of any state (the peg resting on the wall).
+        Lowest energy of any state (the peg resting on the wall), as the certificate counts it
+        (the arm's share less η); with ``model_rest``, the linear model's own lowest energy:
+        the floor of the planning NLP's terminal energy. The allowance η takes a share of the
+        window between the two levels that grows like k_c (the window shrinks like 1/k_c):
+        7 % at the default's 1e7 N/m, 36 % at 5e7, 73 % at 1e8 (measured, default arm).
     safe : (m,) J
         Lowest energy of a state whose wall force reaches ``force``: a bore state with less
         energy stays below that force for all later time (without contact damping).
@@ -98,8 +102,9 @@ def bore_energy(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, force: fl
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
     stiffness = np.linalg.inv(lin.compliance)
     s_max = np.full(psi.size, force / chamfer.contact_stiffness)
-    rest = _min_on_curve(stiffness, chamfer, psi, _resting_contact(stiffness, chamfer, psi,
-                                                                   float(s_max[0])))
+    resting = _resting_contact(stiffness, chamfer, psi, float(s_max[0]))
+    rest = _min_on_curve(stiffness, chamfer, psi, resting,
+                         0.0 if model_rest else CERTIFICATE_NONLINEAR_MARGIN)
     return rest, _min_on_curve(stiffness, chamfer, psi, s_max)
 
 

@@ -36,12 +36,14 @@ MIN_NATURAL_FREQUENCY = 1.0
 # that the contact's own compression (N_max/k_c: 3.5 µm at the defaults) does not, and the
 # scaled problem degenerates (measured: 1e-14 m hit the 300 s limit, 5e-324 m an IPOPT error).
 MIN_MISALIGNMENT = 1e-6
-# Stiffest contact k_c accepted, N/m. The planning NLP's collocation mesh (40 intervals over
-# the chamfer stage) does not resolve a stiffer contact's own mode, and its stiffly accurate
-# Radau scheme damps what it does not resolve, so it under-predicts the ringing in the bore
-# and the verifier refuses plan after plan: measured on the default arm, 3e7 and 1e8 N/m
-# ended unverified after 6 solves (54-55 s), 1e9 ran past 150 s and 1e10 hit the 300 s limit.
-# Up to 1e8 the answer is honest and bounded; above it, it is refused instead of a 504.
+# Stiffest contact k_c accepted, N/m. Above it the verifier's bore certificate cannot pass and
+# the answer takes minutes: measured on the default arm, 1e9 ran past 150 s and 1e10 hit the
+# 300 s limit. Below it the answer is bounded (~1 min) and honest. Measured on the default arm:
+# verified plans up to 5e7 N/m (3e7 and 5e7 used to end unverified: the NLP paid its energy
+# penalty instead of meeting the cap, see NLP_ENERGY_PENALTY); 7e7 and 1e8 end `unverified`,
+# because the certificate's allowance η for the arm's second-order kinematics
+# (CERTIFICATE_NONLINEAR_MARGIN) takes 51-73 % of the narrow window between resting on the
+# wall and pressing it at N_max, which shrinks like 1/k_c (solver.certificate.bore_energy).
 MAX_CONTACT_STIFFNESS = 1e8
 
 # --- Adaptive integration (CasADi cvodes, in scaled units) ------------------------------------
@@ -105,7 +107,11 @@ NLP_OFFSET_SMOOTHING = 1e-3
 # removes the flat directions a lost contact gives the NLP (IPOPT needed 500+ iterations).
 NLP_CONTACT_SLACK = 0.02
 # Exact (ℓ1) penalty on the terminal energy's excess over its cap, per unit of e·N_max, in units
-# of the time scale: large enough that the cap holds wherever it can
+# of the time scale: the first solve's weight. The cap holds only where this exceeds the cap's
+# multiplier, which grows with the contact stiffness: at 5e7 N/m the default arm's NLP kept a 4 %
+# excess at 3 directions through 6 ever lower caps (unverified), met every cap at 1e4. A weight
+# of 1e4 from the start conditions the NLP badly (robustness case 2: 78 -> 640 iterations), so
+# the planner raises it only when a solve paid it (PLAN_PENALTY_GROWTH).
 NLP_ENERGY_PENALTY = 100.0
 NLP_JERK_REGULARISATION = 1e-6  # weight of mean squared scaled jerk (see ProblemData)
 NLP_MESH_GRADING = (0.125, 0.25, 0.5)  # first intervals, relative to the rest (force rise)
@@ -172,6 +178,12 @@ PLAN_TIGHTEN_MARGIN = 0.005  # extra relative margin when tightening after a fai
 # margin to ~0.3, where the planner used to start.
 PLAN_ENERGY_MARGIN = 0.12
 PLAN_ENERGY_SHRINK = 0.8
+# A failed certificate after a solve that left an energy above its cap by more than this share
+# of the cap raises the penalty by PLAN_PENALTY_GROWTH (up to PLAN_PENALTY_MAX) instead of
+# lowering the cap
+PLAN_CAP_EXCESS = 1e-3
+PLAN_PENALTY_GROWTH = 10.0
+PLAN_PENALTY_MAX = 1e5
 # A verified plan whose peak and bore bound both stay this far below the limit is planned once
 # more with the NLP's margins eased (the force bound raised by the measured room, at most
 # PLAN_RELAX_FORCE; the energy margin times PLAN_RELAX_ENERGY); the faster verified plan wins.

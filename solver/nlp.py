@@ -343,6 +343,7 @@ def build(shape: Shape) -> BuiltNLP:
     p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
     psi_par = ca.SX.sym("psi", n)
     mesh = ca.SX.sym("mesh", N)  # relative interval lengths (see graded_mesh)
+    penalty = ca.SX.sym("energy_penalty")  # weight of the energy caps' ℓ1 penalty
     M_E = ca.reshape(p[27:36], 3, 3)
     K_E = ca.reshape(p[36:45], 3, 3)
     jerk_weight = p[_P_MATRICES + 6]
@@ -389,8 +390,9 @@ def build(shape: Shape) -> BuiltNLP:
            - w[lay.slack[j]])
 
     objective = ca.sum1(w[lay.h]) + jerk_weight * ca.sumsqr(w[lay.jerk]) / N + \
-        NLP_ENERGY_PENALTY * ca.sum1(w[lay.slack])
-    nlp = {"x": w, "p": ca.vertcat(p, psi_par, mesh), "f": objective, "g": ca.vertcat(*g)}
+        penalty * ca.sum1(w[lay.slack])
+    nlp = {"x": w, "p": ca.vertcat(p, psi_par, mesh, penalty), "f": objective,
+           "g": ca.vertcat(*g)}
     solver = ca.nlpsol(f"insertion_{n}x{N}", "ipopt", nlp, NLP_IPOPT_OPTIONS)
     # the warm instance reuses the cold one's derivative functions (generating them again
     # was half of the build time)
@@ -557,7 +559,8 @@ def _feasible_slack(nlp: BuiltNLP, x0: np.ndarray, par: np.ndarray, cap: np.ndar
 
 def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | None = None,
           mesh: np.ndarray | None = None, energy_cap: np.ndarray | None = None, *,
-          use_duals: bool = True) -> tuple[Solution, SolverRecord]:
+          use_duals: bool = True, energy_penalty: float = NLP_ENERGY_PENALTY
+          ) -> tuple[Solution, SolverRecord]:
     """Solve one instance: cold from a simulation of the planning model, or warm from a
     neighbour's solution.
 
@@ -579,6 +582,10 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
         With ``start``: warm-start from its primal and dual point (True), or start the cold
         instance (ordinary μ and bound pushes) from its primal point only, with the energy
         slacks reset to hold the new cap (False; for a start that breaks a tightened bound).
+    energy_penalty : float
+        Weight of the caps' exact (ℓ1) penalty, time-scale units per unit of e·N_max. The cap
+        holds wherever it can only if this exceeds the cap's multiplier, which grows with the
+        contact stiffness (see :func:`energy_excess`).
     """
     psi = np.asarray(psi, dtype=float)
     if psi.shape != (nlp.shape.psi_count,):
@@ -593,7 +600,10 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
         if cap.shape != psi.shape:
             raise InvalidParameter(f"energy_cap must have shape {psi.shape}", field="energy_cap")
         ubg[nlp.energy_rows] = cap
-    args = {"p": np.concatenate([data.vector(), psi, mesh]),
+    if not (math.isfinite(energy_penalty) and energy_penalty > 0):
+        raise InvalidParameter("energy_penalty must be positive and finite",
+                               field="energy_penalty")
+    args = {"p": np.concatenate([data.vector(), psi, mesh, [energy_penalty]]),
             "lbx": lbx, "ubx": ubx,
             "lbg": nlp.lbg, "ubg": ubg}
     if start is not None and use_duals:
@@ -620,6 +630,16 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
                        iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,
                        build_time=nlp.build_time, message=f"{status} ({kind})")
     return sol, rec
+
+
+def energy_excess(nlp: BuiltNLP, sol: Solution, energy_cap: np.ndarray) -> float:
+    """Largest excess of a solution's terminal energy over its cap, relative to the cap.
+
+    The caps are soft (an exact ℓ1 penalty keeps the NLP feasible when one cannot be met); a
+    positive excess means the penalty was cheaper for the NLP than the cap.
+    """
+    cap = np.asarray(energy_cap, dtype=float)
+    return float(np.max(sol.x[nlp.layout.slack] / np.maximum(cap, 1e-12)))
 
 
 def duration(nlp: BuiltNLP, sol: Solution, data: ProblemData) -> float:

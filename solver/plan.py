@@ -28,13 +28,17 @@ from solver.constants import (
     MAX_STAGE_DURATION,
     NLP_DEFAULT_INTERVALS,
     NLP_DEFAULT_PSI_COUNT,
+    NLP_ENERGY_PENALTY,
     NLP_SHAPE_CACHE,
     NLP_WARM_MEMORY,
+    PLAN_CAP_EXCESS,
     PLAN_ENERGY_MARGIN,
     PLAN_ENERGY_SHRINK,
     PLAN_EXCHANGE_MIN_GAP,
     PLAN_MAX_ATTEMPTS,
     PLAN_MAX_EXCHANGES,
+    PLAN_PENALTY_GROWTH,
+    PLAN_PENALTY_MAX,
     PLAN_RELAX_ENERGY,
     PLAN_RELAX_FORCE,
     PLAN_RELAX_SLACK,
@@ -50,6 +54,7 @@ from solver.nlp import (
     Shape,
     Solution,
     SolverRecord,
+    energy_excess,
     get_nlp,
     graded_mesh,
     solve,
@@ -106,9 +111,13 @@ def energy_cap(robot: RobotParams, chamfer: Chamfer, force: float, psi: np.ndarr
     The rest level plus (1 − margin) of the way to the safe level at ``force`` (N, the force
     the verifier's certificate must stay within), so that the bore's energy certificate
     (solver.certificate) holds with room for the verifier's sampled profile and nonlinear arm.
+    The rest level is the linear model's (the lowest terminal energy the NLP can reach), not
+    the certificate's, which is lower by its allowance η: from there a cap, and every lower
+    cap after a failed certificate, stays above what the NLP can reach (at 1e8 N/m the
+    certificate's rest level sat 73 % of the way up, and lowered caps fell below the floor).
     ``unit`` (N) is the NLP's force scale (its working bound).
     """
-    rest, safe = bore_energy(linearize(robot), chamfer, psi, force)
+    rest, safe = bore_energy(linearize(robot), chamfer, psi, force, model_rest=True)
     return (rest + (1 - margin) * (safe - rest)) / (chamfer.misalignment * unit)
 
 
@@ -288,6 +297,7 @@ class Planner:
         nlp = self.prepare(shape)
         working = limits
         margin = PLAN_ENERGY_MARGIN
+        penalty = NLP_ENERGY_PENALTY
         iterations = 0
         solve_time = 0.0
         history: list[Attempt] = []
@@ -303,12 +313,13 @@ class Planner:
             mesh = graded_mesh(intervals, floor=sample_period * intervals / (1.3 * scale))
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
                 cap = energy_cap(robot, chamfer, limit, psi, margin, working.max_contact_force)
-                sol, rec = solve(nlp, data, psi, start, mesh, cap, use_duals=not primal_only)
+                sol, rec = solve(nlp, data, psi, start, mesh, cap, use_duals=not primal_only,
+                                 energy_penalty=penalty)
                 primal_only = False
                 if not rec.success and start is not None:  # cold retry; both are counted
                     iterations += rec.iterations
                     solve_time += rec.solve_time
-                    sol, rec = solve(nlp, data, psi, None, mesh, cap)
+                    sol, rec = solve(nlp, data, psi, None, mesh, cap, energy_penalty=penalty)
                 iterations += rec.iterations
                 solve_time += rec.solve_time
                 rec = SolverRecord(rec.name, rec.status, rec.success, iterations, solve_time,
@@ -367,7 +378,13 @@ class Planner:
                     psi = psi.copy()
                     psi[slot] = worst
                 elif action == "calm":  # the bore's certificate failed: less energy at T
-                    margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
+                    if energy_excess(nlp, sol, cap) > PLAN_CAP_EXCESS and \
+                            penalty < PLAN_PENALTY_MAX:
+                        # the NLP paid the penalty rather than meet the cap (a stiff contact
+                        # makes the cap dear): a lower cap would be ignored the same way
+                        penalty *= PLAN_PENALTY_GROWTH
+                    else:
+                        margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
                     # the old point breaks the lower cap: a warm start from it (μ = 1e-6)
                     # ran 1000 iterations, 52 s; the cold instance starts from its primal point
                     primal_only = True

@@ -15,11 +15,12 @@ from solver.baselines import (
     paper_step_synthesis_made_safe,
 )
 from solver.bounds import impulse_response, lower_bound
+from solver.constants import PLAN_CAP_EXCESS, PLAN_ENERGY_MARGIN
 from solver.errors import MisalignmentTooLarge, SelfLockingChamfer
 from solver.model import linearize
-from solver.nlp import ProblemData, Shape, duration, get_nlp, solve
+from solver.nlp import ProblemData, Shape, duration, energy_excess, get_nlp, graded_mesh, solve
 from solver.params import Chamfer, Limits, RobotParams
-from solver.plan import Plan, Planner
+from solver.plan import Plan, Planner, energy_cap, problem_data
 from solver.response import force_response
 from solver.verify import verify
 
@@ -216,3 +217,39 @@ def test_misalignment_too_large_names_direction(planner: Planner, robot: RobotPa
         planner.plan(robot, Chamfer(misalignment=3e-4), Limits())
     assert "ψ = " in info.value.message and "short" in info.value.message
     assert info.value.field == "misalignment"
+
+
+def test_the_energy_penalty_is_what_makes_the_cap_hold(robot: RobotParams,
+                                                       chamfer: Chamfer) -> None:
+    """The caps are soft (an ℓ1 penalty). The default's first solve meets them at the default
+    weight; at a weight far below the caps' multipliers the NLP pays instead, and is faster.
+    (A contact 3-5x stiffer made the default weight too small: solves that kept an excess
+    through ever lower caps, so the planner now raises the weight when a solve paid it.)"""
+    lim = Limits()
+    shape = Shape(8, 40)
+    nlp = get_nlp(shape)
+    bound = lower_bound(robot, chamfer, lim, shape.psi)
+    scale = max(bound.time, 1e-4)
+    data = problem_data(robot, chamfer, lim, sample_period=1e-3, time_scale=scale,
+                        horizon_depth=chamfer.checked_corner(lim.max_contact_force))
+    cap = energy_cap(robot, chamfer, lim.max_contact_force, shape.psi, PLAN_ENERGY_MARGIN,
+                     lim.max_contact_force)
+    mesh = graded_mesh(shape.intervals, floor=1e-3 * shape.intervals / (1.3 * scale))
+    held, rec = solve(nlp, data, shape.psi, None, mesh, cap)
+    assert rec.success, rec.status
+    paid, rec = solve(nlp, data, shape.psi, None, mesh, cap, energy_penalty=1e-2)
+    assert rec.success, rec.status
+    assert energy_excess(nlp, held, cap) <= PLAN_CAP_EXCESS
+    assert energy_excess(nlp, paid, cap) > 10 * PLAN_CAP_EXCESS
+    assert duration(nlp, paid, data) < duration(nlp, held, data)
+
+
+@pytest.mark.slow
+def test_a_contact_three_times_stiffer_gets_a_verified_plan(planner: Planner,
+                                                            robot: RobotParams,
+                                                            chamfer: Chamfer) -> None:
+    """At 3e7 N/m the plan used to end unverified after 6 solves (the NLP paid the energy
+    penalty rather than meet its cap, and each lower cap was ignored the same way)."""
+    p = planner.plan(robot, chamfer.replace(contact_stiffness=3e7), Limits())
+    assert p.status == "optimal", p.message
+    assert p.verification.passed and p.verification.bore_bound <= p.verification.force_bound

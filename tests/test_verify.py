@@ -10,6 +10,7 @@ import pytest
 from app.figures import plan_before_edge_law
 from solver.baselines import constant_speed_profile
 from solver.certificate import bore_energy, force_after
+from solver.constants import CERTIFICATE_NONLINEAR_MARGIN
 from solver.errors import InvalidParameter
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams
@@ -128,5 +129,24 @@ def test_energy_certificate_round_trip_and_rest(robot: RobotParams, chamfer: Cha
     assert np.all(resting > 0.9 * k[0] * travel * (1 - 0.02))
     assert np.all(resting < k[1] * travel)
     assert np.all(force_after(lin, chamfer, psi, np.full(psi.size, np.nan)) == np.inf)
+    # the linear model's own rest level: above the certificate's by its allowance η
+    # (CERTIFICATE_NONLINEAR_MARGIN of the arm's energy), below the safe level
+    model, _ = bore_energy(lin, chamfer, psi, 30.0, model_rest=True)
+    np.testing.assert_allclose(model - rest, CERTIFICATE_NONLINEAR_MARGIN * model, rtol=0.05)
+    assert np.all(model < safe)
+
+
+def test_the_certificates_allowance_eats_a_stiff_walls_window(robot: RobotParams) -> None:
+    """The window between resting on the wall and pressing it at N_max shrinks like 1/k_c; η
+    does not: the share of the window below the linear model's rest level grows with k_c."""
+    lin = linearize(robot)
+    psi = np.radians(np.arange(0.0, 180.0, 22.5))
+    shares = []
+    for k_c in (1e7, 3e7, 1e8):
+        part = Chamfer(contact_stiffness=k_c)
+        rest, safe = bore_energy(lin, part, psi, 35.36)
+        model, _ = bore_energy(lin, part, psi, 35.36, model_rest=True)
+        shares.append(float(np.max((model - rest) / (safe - rest))))
+    assert shares[0] < 0.1 < shares[1] < 0.5 < shares[2] < 1.0
     with pytest.raises(ValueError):
         Chamfer(geometry="round")
