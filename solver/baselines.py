@@ -127,7 +127,12 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     last, streak = False, 0  # outcome of the last trial and how many in a row had it
     while evaluations < BASELINE_MAX_EVALUATIONS and (lo_ver is None or hi - lo > rtol * lo) \
             and not (lo_ver is None and floor > 0.0 and hi - floor <= rtol * floor):
-        modelled = math.isfinite(s_hi) and s_hi > 1.0 and streak < 3
+        # A bracket within (1 + rtol)² closes at its middle in log(x) whichever way that trial
+        # goes; a guess just below the crossing closes it only if it passes (measured: one
+        # trial of eight saved on the default arm).
+        closing = lo_ver is not None and hi <= lo * (1 + rtol) ** 2
+        modelled = not closing and math.isfinite(s_hi) and s_hi > 1.0 and streak < 3
+        cross = math.nan
         if modelled and lo_ver is None:
             # score ∝ x^b: b from the last two failures (1 after the first)
             b = 1.0
@@ -137,8 +142,6 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
         elif modelled and 0.0 < s_lo < 1.0:
             g_lo, g_hi = math.log(s_lo), math.log(s_hi)
             cross = math.exp(math.log(lo) + g_lo * math.log(lo / hi) / (g_hi - g_lo))
-        else:
-            cross = math.nan
         if math.isfinite(cross):
             # just below the crossing (to pass), or just above a pass that is already close
             near = lo_ver is not None and cross - lo <= 0.5 * rtol * lo
