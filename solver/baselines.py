@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,6 +22,8 @@ import numpy as np
 from solver.axis import Motion, at_rest, effective_jerk, run_to_rest, velocity_change
 from solver.constants import (
     BASELINE_HORIZON_FACTOR,
+    BASELINE_ISLAND_PROBES,
+    BASELINE_ISLAND_SCORE,
     BASELINE_MAX_EVALUATIONS,
     BASELINE_SPEED_RTOL,
     DEFAULT_SAMPLE_PERIOD,
@@ -88,17 +91,28 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
 
     ``start`` in (0, top) is an estimate of the answer to try first. It only moves the first
     trial: a failure there bounds the bracket from above (``top`` is then never run), a pass
-    from below (``top`` is run next, as without it), so the answer is the same either way.
-    A trial at ``top`` far above the answer costs the most (the default arm at v_max: 3.0 s
-    of 8.3 s) and misleads the power model (its chamfer time is mostly the ramp).
+    from below (``top`` is run next, as without it). A first trial at ``top`` far above the
+    answer misleads the power model (at v_max the chamfer time is mostly the ramp).
+
+    The score need not grow with x everywhere: a constant speed whose chamfer stage ends in
+    step with the arm's ringing leaves it calmer at the corner (robustness case 4: 89.9-98 ms
+    pass, 101 ms fails, 103.5 ms passes). Once the bracket is closed, the middles of the
+    widest gaps between two failures above it whose scores are both within
+    BASELINE_ISLAND_SCORE of the limit are tried (BASELINE_ISLAND_PROBES of them at most); a
+    pass there is bracketed in turn. So the answer is the largest pass found, not a proof
+    that nothing faster passes: an island the samples do not hint at can be missed.
     """
     evaluations = 0
+    failures: list[tuple[float, float]] = []  # every failing trial, (x, score)
 
     def run(x: float) -> tuple[float, Verification | None]:
         nonlocal evaluations
         evaluations += 1
         ver = check(x)
-        return _score(ver), ver
+        score = _score(ver)
+        if ver is None or not ver.passed:
+            failures.append((x, score))
+        return score, ver
 
     floor = 0.0  # largest x known to have no candidate
     lo, lo_ver, s_lo = 0.0, None, 0.0
@@ -121,50 +135,73 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
                 return Search(lo, lo_ver, top if lo_ver is not None else None, evaluations)
         else:
             s_hi, ver = _score(at_top), at_top
+            if not at_top.passed:
+                failures.append((top, s_hi))
         if ver is not None and ver.passed:
             return Search(top, ver, None, evaluations)
-    far: tuple[float, float] | None = None  # the failure before hi, (x, score)
-    last, streak = False, 0  # outcome of the last trial and how many in a row had it
-    while evaluations < BASELINE_MAX_EVALUATIONS and (lo_ver is None or hi - lo > rtol * lo) \
-            and not (lo_ver is None and floor > 0.0 and hi - floor <= rtol * floor):
-        # A bracket within (1 + rtol)² closes at its middle in log(x) whichever way that trial
-        # goes; a guess just below the crossing closes it only if it passes (measured: one
-        # trial of eight saved on the default arm).
-        closing = lo_ver is not None and hi <= lo * (1 + rtol) ** 2
-        modelled = not closing and math.isfinite(s_hi) and s_hi > 1.0 and streak < 3
-        cross = math.nan
-        if modelled and lo_ver is None:
-            # score ∝ x^b: b from the last two failures (1 after the first)
-            b = 1.0
-            if far is not None and math.isfinite(far[1]) and far[1] > s_hi:
-                b = min(max(math.log(far[1] / s_hi) / math.log(far[0] / hi), 0.25), 4.0)
-            cross = hi * math.exp(-math.log(s_hi) / b)
-        elif modelled and 0.0 < s_lo < 1.0:
-            g_lo, g_hi = math.log(s_lo), math.log(s_hi)
-            cross = math.exp(math.log(lo) + g_lo * math.log(lo / hi) / (g_hi - g_lo))
-        if math.isfinite(cross):
-            # just below the crossing (to pass), or just above a pass that is already close
-            near = lo_ver is not None and cross - lo <= 0.5 * rtol * lo
-            guess = lo * (1 + 0.9 * rtol) if near else cross * (1 - 0.45 * rtol)
-        else:  # the model misleads: bisect log(x) (x itself while nothing has passed)
-            guess = math.sqrt(lo * hi) if lo > 0 else 0.5 * hi
-            streak = 0
-        base = max(lo, floor)
-        if not base < guess < hi:
-            guess = math.sqrt(base * hi) if base > 0 else 0.5 * hi
+    probed: set[tuple[float, float]] = set()
+    while True:
+        far: tuple[float, float] | None = None  # the failure before hi, (x, score)
+        last, streak = False, 0  # outcome of the last trial and how many in a row had it
+        while evaluations < BASELINE_MAX_EVALUATIONS and \
+                (lo_ver is None or hi - lo > rtol * lo) and \
+                not (lo_ver is None and floor > 0.0 and hi - floor <= rtol * floor):
+            # A bracket within (1 + rtol)² closes at its middle in log(x) whichever way that
+            # trial goes; a guess just below the crossing closes it only if it passes
+            # (measured: one trial of eight saved on the default arm).
+            closing = lo_ver is not None and hi <= lo * (1 + rtol) ** 2
+            modelled = not closing and math.isfinite(s_hi) and s_hi > 1.0 and streak < 3
+            cross = math.nan
+            if modelled and lo_ver is None:
+                # score ∝ x^b: b from the last two failures (1 after the first)
+                b = 1.0
+                if far is not None and math.isfinite(far[1]) and far[1] > s_hi:
+                    b = min(max(math.log(far[1] / s_hi) / math.log(far[0] / hi), 0.25), 4.0)
+                cross = hi * math.exp(-math.log(s_hi) / b)
+            elif modelled and 0.0 < s_lo < 1.0:
+                g_lo, g_hi = math.log(s_lo), math.log(s_hi)
+                cross = math.exp(math.log(lo) + g_lo * math.log(lo / hi) / (g_hi - g_lo))
+            if math.isfinite(cross):
+                # just below the crossing (to pass), or just above a pass that is already close
+                near = lo_ver is not None and cross - lo <= 0.5 * rtol * lo
+                guess = lo * (1 + 0.9 * rtol) if near else cross * (1 - 0.45 * rtol)
+            else:  # the model misleads: bisect log(x) (x itself while nothing has passed)
+                guess = math.sqrt(lo * hi) if lo > 0 else 0.5 * hi
+                streak = 0
+            base = max(lo, floor)
+            if not base < guess < hi:
+                guess = math.sqrt(base * hi) if base > 0 else 0.5 * hi
+            try:
+                s, ver = run(guess)
+            except BelowRange:
+                floor = guess
+                continue
+            passed = ver is not None and ver.passed
+            streak = streak + 1 if passed == last else 1
+            last = passed
+            if passed:
+                lo, lo_ver, s_lo = guess, ver, s
+            else:
+                far, hi, s_hi = (hi, s_hi), guess, s
+        if lo_ver is None or evaluations >= BASELINE_MAX_EVALUATIONS:
+            break
+        # a pass between two near-failures above the bracket (see above)
+        above = sorted(f for f in failures if f[0] > lo)
+        gaps = [(a, b, sb) for (a, sa), (b, sb) in itertools.pairwise(above)
+                if b > a * (1 + rtol) ** 2 and (a, b) not in probed
+                and max(sa, sb) <= 1 + BASELINE_ISLAND_SCORE]
+        if not gaps or len(probed) >= BASELINE_ISLAND_PROBES:
+            break
+        a, b, s_b = max(gaps, key=lambda g: g[1] / g[0])  # the widest first
+        probed.add((a, b))
         try:
-            s, ver = run(guess)
-        except BelowRange:
-            floor = guess
+            s, ver = run(math.sqrt(a * b))
+        except BelowRange:  # pragma: no cover - no floor lies above a pass
             continue
-        passed = ver is not None and ver.passed
-        streak = streak + 1 if passed == last else 1
-        last = passed
-        if passed:
-            lo, lo_ver, s_lo = guess, ver, s
-        else:
-            far, hi, s_hi = (hi, s_hi), guess, s
-    return Search(lo, lo_ver, hi, evaluations)
+        if ver is not None and ver.passed:  # bracket the island: (this pass, b)
+            lo, lo_ver, s_lo, hi, s_hi = math.sqrt(a * b), ver, s, b, s_b
+    smallest_above = min((f[0] for f in failures if f[0] > lo), default=None)
+    return Search(lo, lo_ver, hi if lo_ver is None else smallest_above, evaluations)
 
 
 def constant_speed_profile(velocity: float, chamfer: Chamfer, limits: Limits, *,

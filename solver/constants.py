@@ -196,6 +196,13 @@ PLAN_RELAX_ENERGY = 0.4
 BASELINE_HORIZON_FACTOR = 3.0  # synthesis step simulation, in durations of the optimal plan
 BASELINE_SPEED_RTOL = 0.01  # the search stops when the safe/unsafe speeds are 1 % apart
 BASELINE_MAX_EVALUATIONS = 24  # verifier runs per baseline search at most
+# A gap between two failing speeds above the bracket is tried at its middle when both scores
+# are within this of the limit (robustness case 4: a pass island at 89.9-98 ms between
+# failures of score 1.084 and 1.011; its constant speed had been reported 15 % slower)
+BASELINE_ISLAND_SCORE = 0.1
+# Such gaps tried per search, the widest first: every gap of a slowly rising score (case 3)
+# took all 24 trials; 2 probes cost ~0.7 s where no island is
+BASELINE_ISLAND_PROBES = 2
 SYNTHESIS_SAMPLES = 1201  # step-response samples over the synthesis horizon
 SYNTHESIS_PIECES = 48  # pieces of the resampled synthesis profile handed to the verifier
 

@@ -137,3 +137,22 @@ def test_a_start_with_nothing_to_verify_becomes_the_floor() -> None:
     assert found.passed is not None
     assert 0.3 <= found.value <= 0.37 < found.rejected  # type: ignore[operator]
     assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
+
+
+def test_a_pass_island_above_the_bracket_is_found() -> None:
+    """A score that hovers near the limit and dips below it on [0.40, 0.5] (a constant speed
+    whose chamfer stage ends in step with the arm's ringing): the widest gap between
+    near-limit failures is tried first (and fails here), the next one holds the island, whose
+    top is then the answer, and the failure just above it is the rejected x."""
+    calls: list[float] = []
+
+    def check(x: float) -> SimpleNamespace:
+        calls.append(x)
+        score = (x / 0.37) ** 0.1 * (0.97 if 0.40 <= x <= 0.5 else 1.0)
+        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=score <= 1.0)
+
+    found = largest_passing(check, 1.0)  # type: ignore[arg-type]
+    assert found.passed is not None
+    assert 0.5 / (1 + BASELINE_SPEED_RTOL) <= found.value <= 0.5 < found.rejected  # type: ignore[operator]
+    assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
+    assert found.evaluations == len(calls) <= 24
