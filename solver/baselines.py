@@ -1,8 +1,10 @@
 """Baselines an optimal plan is compared with, each checked by the same verifier.
 
 * Constant speed: the z axis accelerates from rest as hard as its limits allow to a speed v,
-  then holds it. The best v is the largest whose verified peak force is within the bound,
-  bracketed to 1 % (the speed just above it fails, and is reported).
+  then holds it. The best v is the largest found whose verified peak force is within the
+  bound, bracketed to 1 % (the speed just above it fails, and is reported). The verified peak
+  is not monotone in v (a stage that ends in step with the arm's ringing leaves it calmer),
+  so "largest found" is what the search can promise (see :func:`largest_passing`).
 * The paper's step synthesis (Sect. V): the worst-case envelope over ψ of the compatible
   depth under a step lateral force of the allowed size, N_max (sin α − μ cos α). It assumes the
   force is there from the first instant; with a stiff contact it is not, and its verified peak
