@@ -158,6 +158,12 @@ NLP_GUESS_SPEED = 0.15
 NLP_GUESS_RISE = 0.3
 NLP_GUESS_STEP = 0.02
 NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour warm starts
+# A remembered solution this close to a request (the planner's relative distance of their NLP
+# parameters) also hands over what its planning loop learned: the working force bound, the
+# energy margin and the cap's penalty. Measured: joint stiffness x1.05 is 0.10 away, x1.2 0.37,
+# contact stiffness x1.1 0.05-0.14, N_max x1.1 0.20-0.26; the nearest other robustness case is
+# 1.2-3.8 away.
+PLAN_INHERIT_DISTANCE = 0.5
 NLP_SHAPE_CACHE = 4  # NLP shapes (psi_count x intervals) kept built per process, LRU
 
 # --- Bounds and diagnosis -----------------------------------------------------------------------

@@ -35,6 +35,7 @@ from solver.constants import (
     PLAN_ENERGY_MARGIN,
     PLAN_ENERGY_SHRINK,
     PLAN_EXCHANGE_MIN_GAP,
+    PLAN_INHERIT_DISTANCE,
     PLAN_MAX_ATTEMPTS,
     PLAN_MAX_EXCHANGES,
     PLAN_PENALTY_GROWTH,
@@ -193,6 +194,17 @@ class Plan:
         return Profile(self.t, self.z, self.z_velocity, self.z_acceleration)
 
 
+@dataclass(frozen=True)
+class _Memory:
+    """A solution the planner remembers, and what its planning loop had learned by then."""
+
+    key: np.ndarray  # the request's NLP parameters at its own N_max (what requests are matched by)
+    solution: Solution
+    force_ratio: float  # the bound the NLP enforced, over the request's N_max
+    margin: float  # the energy caps' margin
+    penalty: float  # the caps' penalty weight
+
+
 def _copy_slot(nlp: BuiltNLP, sol: Solution, src: int, dst: int) -> Solution:
     """Start a newly exchanged-in direction from its nearest neighbour's trajectory."""
     lay = nlp.layout
@@ -217,29 +229,36 @@ def _angle_gap(a: float, grid: np.ndarray) -> float:
 class Planner:
     """Holds the built NLP solvers (one pair per shape) and a warm-start memory.
 
+    A request starts from the nearest remembered solution (primal and dual point, planning
+    directions); from one within PLAN_INHERIT_DISTANCE it also takes what that plan's loop
+    learned (working force bound, energy margin, penalty), so a neighbour is not tightened and
+    calmed again solve by solve.
+
     CasADi solver instances are not safe to call from several threads at once, so a call of
     :meth:`plan` holds the planner's lock while it solves.
     """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._memory: dict[Shape, list[Solution]] = {}
+        self._memory: dict[Shape, list[_Memory]] = {}
 
     def prepare(self, shape: Shape) -> BuiltNLP:
         """Build (or fetch) the solvers for ``shape``."""
         return get_nlp(shape)
 
-    def _nearest(self, shape: Shape, key: np.ndarray) -> Solution | None:
+    def _nearest(self, shape: Shape, key: np.ndarray) -> tuple[_Memory, float] | None:
+        """The remembered solution closest to ``key`` and its relative distance."""
         memory = self._memory.get(shape, [])
         if not memory:
             return None
         dist = [float(np.linalg.norm((m.key - key) / (np.abs(m.key) + np.abs(key) + 1e-9)))
                 for m in memory]
-        return memory[int(np.argmin(dist))]
+        k = int(np.argmin(dist))
+        return memory[k], dist[k]
 
-    def _remember(self, shape: Shape, sol: Solution) -> None:
+    def _remember(self, shape: Shape, entry: _Memory) -> None:
         memory = self._memory.pop(shape, [])
-        memory.append(sol)
+        memory.append(entry)
         del memory[:-NLP_WARM_MEMORY]
         self._memory[shape] = memory  # most recently used last
         while len(self._memory) > NLP_SHAPE_CACHE:  # as many shapes as get_nlp keeps
@@ -301,14 +320,31 @@ class Planner:
         iterations = 0
         solve_time = 0.0
         history: list[Attempt] = []
-        best: tuple[Plan, Solution] | None = None  # a verified plan before a relaxed re-solve
+        best: tuple[Plan, _Memory] | None = None  # a verified plan before a relaxed re-solve
         primal_only = False  # the next solve starts the cold instance from ``start``
         with self._lock:
             data = problem_data(robot, chamfer, working, sample_period=sample_period,
                                 time_scale=scale, horizon_depth=corner)
-            start = self._nearest(shape, data.vector()) if warm_start else None
+            key = data.vector()
+            near = self._nearest(shape, key) if warm_start else None
+            start = near[0].solution if near is not None else None
+            if near is not None and near[1] <= PLAN_INHERIT_DISTANCE:
+                # A close neighbour's loop already found how far its NLP's margins must give
+                # (tightened bound, calmer bore, dearer penalty): start there rather than
+                # repeat those solves (robustness case 0 at joint stiffness x1.05: 3 solves).
+                learned = near[0]
+                margin, penalty = learned.margin, learned.penalty
+                working = limits.replace(
+                    max_contact_force=limits.max_contact_force * learned.force_ratio)
+                data = problem_data(robot, chamfer, working, sample_period=sample_period,
+                                    time_scale=scale, horizon_depth=corner)
             # A neighbour's final directions are where this arm's bound is likely to bind.
             psi = start.psi.copy() if start is not None else shape.psi.copy()
+
+            def memory(sol: Solution) -> _Memory:  # the loop's state as it is now
+                return _Memory(key, sol, working.max_contact_force / limits.max_contact_force,
+                               margin, penalty)
+
             # Intervals estimated at ~1.3x the lower bound; none shorter than a servo period.
             mesh = graded_mesh(intervals, floor=sample_period * intervals / (1.3 * scale))
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
@@ -331,7 +367,7 @@ class Planner:
                 v = result.verification
                 if best is not None:  # the relaxed re-solve: keep whichever verified is faster
                     if result.status == "optimal" and result.duration < best[0].duration:
-                        best = (result, sol)
+                        best = (result, memory(sol))
                     history.append(Attempt(tuple(float(x) for x in psi),
                                            working.max_contact_force, result.duration, v.peak,
                                            v.worst_psi, "accept" if best[0] is result
@@ -355,14 +391,14 @@ class Planner:
                                        v.worst_psi, action))
                 if action in ("accept", "give up"):
                     if rec.success:
-                        self._remember(shape, sol)
+                        self._remember(shape, memory(sol))
                     return replace(result, attempts=tuple(history))
                 start = sol
                 if action == "relax":
                     # Verified with room in force and in the bore: the NLP's own margins (the
                     # energy cap's, the sampled profile's) cost time. Plan once more with them
                     # eased by what the verifier measured; the faster verified plan is kept.
-                    best = (result, sol)
+                    best = (result, memory(sol))
                     margin *= PLAN_RELAX_ENERGY
                     ratio = min(v.limit / max(v.peak, 1e-12), 1 + PLAN_RELAX_FORCE)
                     working = working.replace(

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+import solver.plan as plan_module
 from solver.baselines import (
     ConstantSpeedBaseline,
     best_constant_speed,
@@ -15,7 +17,12 @@ from solver.baselines import (
     paper_step_synthesis_made_safe,
 )
 from solver.bounds import impulse_response, lower_bound
-from solver.constants import PLAN_CAP_EXCESS, PLAN_ENERGY_MARGIN
+from solver.constants import (
+    NLP_ENERGY_PENALTY,
+    PLAN_CAP_EXCESS,
+    PLAN_ENERGY_MARGIN,
+    PLAN_INHERIT_DISTANCE,
+)
 from solver.errors import MisalignmentTooLarge, SelfLockingChamfer
 from solver.model import linearize
 from solver.nlp import ProblemData, Shape, duration, energy_excess, get_nlp, graded_mesh, solve
@@ -242,6 +249,60 @@ def test_the_energy_penalty_is_what_makes_the_cap_hold(robot: RobotParams,
     assert energy_excess(nlp, held, cap) <= PLAN_CAP_EXCESS
     assert energy_excess(nlp, paid, cap) > 10 * PLAN_CAP_EXCESS
     assert duration(nlp, paid, data) < duration(nlp, held, data)
+
+
+def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
+                                                            chamfer: Chamfer,
+                                                            monkeypatch: pytest.MonkeyPatch
+                                                            ) -> None:
+    """A warm start from a remembered plan within PLAN_INHERIT_DISTANCE also takes what its
+    loop learned: working bound, energy margin, penalty. (Without it robustness case 0 at
+    joint stiffness x1.05 calmed and tightened again, 3 solves; case 4 took 4.) A request
+    further away takes only the primal-dual point."""
+    planner = Planner()
+    limits = Limits()
+    n_max = limits.max_contact_force
+    assert planner.plan(robot, chamfer, limits).status == "optimal"
+    ((shape, memory),) = planner._memory.items()
+    # as if this plan's loop had tightened the bound by 2 % and calmed the bore a little
+    memory[-1] = replace(memory[-1], force_ratio=0.98, margin=0.2, penalty=1e3)
+    solves: list[tuple[np.ndarray, float]] = []  # (energy caps, penalty) of every solve
+
+    def recorded(*args: object, **kwargs: object) -> object:
+        solves.append((np.array(args[5]), float(kwargs["energy_penalty"])))  # type: ignore
+        if stop:
+            raise _Stop
+        return solve(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(plan_module, "solve", recorded)
+    stop = False
+    near = robot.replace(joint_stiffness=tuple(1.05 * k for k in robot.joint_stiffness))
+    warm = planner.plan(near, chamfer, limits)
+    assert warm.status == "optimal", warm.message
+    assert warm.attempts[0].force_bound == pytest.approx(0.98 * n_max)
+    psi = np.array(warm.attempts[0].psi)
+    assert solves[0][1] == 1e3
+    assert solves[0][0] == pytest.approx(
+        energy_cap(near, chamfer, n_max, psi, 0.2, 0.98 * n_max), rel=1e-12)
+
+    far = robot.replace(joint_stiffness=tuple(2.0 * k for k in robot.joint_stiffness))
+    key = problem_data(far, chamfer, limits, sample_period=1e-3,
+                       time_scale=max(lower_bound(far, chamfer, limits, shape.psi).time, 1e-4),
+                       horizon_depth=chamfer.checked_corner(n_max)).vector()
+    found = planner._nearest(shape, key)
+    assert found is not None and found[1] > PLAN_INHERIT_DISTANCE
+    solves.clear()
+    stop = True  # only the first solve's inputs matter here
+    with pytest.raises(_Stop):
+        planner.plan(far, chamfer, limits)
+    assert solves[0][1] == NLP_ENERGY_PENALTY
+    assert solves[0][0] == pytest.approx(
+        energy_cap(far, chamfer, n_max, found[0].solution.psi, PLAN_ENERGY_MARGIN, n_max),
+        rel=1e-12)
+
+
+class _Stop(Exception):
+    pass
 
 
 @pytest.mark.slow
