@@ -35,7 +35,6 @@ from solver.constants import (
     PLAN_ENERGY_MARGIN,
     PLAN_ENERGY_SHRINK,
     PLAN_EXCHANGE_MIN_GAP,
-    PLAN_INHERIT_DISTANCE,
     PLAN_MAX_ATTEMPTS,
     PLAN_MAX_EXCHANGES,
     PLAN_PENALTY_GROWTH,
@@ -44,6 +43,7 @@ from solver.constants import (
     PLAN_RELAX_FORCE,
     PLAN_RELAX_SLACK,
     PLAN_TIGHTEN_MARGIN,
+    PLAN_WARM_DISTANCE,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_RESOLUTION,
 )
@@ -229,10 +229,10 @@ def _angle_gap(a: float, grid: np.ndarray) -> float:
 class Planner:
     """Holds the built NLP solvers (one pair per shape) and a warm-start memory.
 
-    A request starts from the nearest remembered solution (primal and dual point, planning
-    directions); from one within PLAN_INHERIT_DISTANCE it also takes what that plan's loop
-    learned (working force bound, energy margin, penalty), so a neighbour is not tightened and
-    calmed again solve by solve.
+    A request within PLAN_WARM_DISTANCE of a remembered solution starts from it (primal and
+    dual point, planning directions) and from what that plan's loop learned (working force
+    bound, energy margin, penalty), so a neighbour is not tightened and calmed again solve by
+    solve. Farther requests start cold: from a far solution IPOPT needs more iterations.
 
     CasADi solver instances are not safe to call from several threads at once, so a call of
     :meth:`plan` holds the planner's lock while it solves.
@@ -255,6 +255,12 @@ class Planner:
                 for m in memory]
         k = int(np.argmin(dist))
         return memory[k], dist[k]
+
+    def _neighbour(self, shape: Shape, key: np.ndarray) -> _Memory | None:
+        """The remembered solution to warm-start from: the nearest, if within
+        PLAN_WARM_DISTANCE (from a farther one IPOPT takes more iterations than cold)."""
+        near = self._nearest(shape, key)
+        return near[0] if near is not None and near[1] <= PLAN_WARM_DISTANCE else None
 
     def _remember(self, shape: Shape, entry: _Memory) -> None:
         memory = self._memory.pop(shape, [])
@@ -326,13 +332,12 @@ class Planner:
             data = problem_data(robot, chamfer, working, sample_period=sample_period,
                                 time_scale=scale, horizon_depth=corner)
             key = data.vector()
-            near = self._nearest(shape, key) if warm_start else None
-            start = near[0].solution if near is not None else None
-            if near is not None and near[1] <= PLAN_INHERIT_DISTANCE:
+            learned = self._neighbour(shape, key) if warm_start else None
+            start = learned.solution if learned is not None else None
+            if learned is not None:
                 # A close neighbour's loop already found how far its NLP's margins must give
                 # (tightened bound, calmer bore, dearer penalty): start there rather than
                 # repeat those solves (robustness case 0 at joint stiffness x1.05: 3 solves).
-                learned = near[0]
                 margin, penalty = learned.margin, learned.penalty
                 working = limits.replace(
                     max_contact_force=limits.max_contact_force * learned.force_ratio)

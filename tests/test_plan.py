@@ -21,7 +21,7 @@ from solver.constants import (
     NLP_ENERGY_PENALTY,
     PLAN_CAP_EXCESS,
     PLAN_ENERGY_MARGIN,
-    PLAN_INHERIT_DISTANCE,
+    PLAN_WARM_DISTANCE,
 )
 from solver.errors import MisalignmentTooLarge, SelfLockingChamfer
 from solver.model import linearize
@@ -255,10 +255,11 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
                                                             chamfer: Chamfer,
                                                             monkeypatch: pytest.MonkeyPatch
                                                             ) -> None:
-    """A warm start from a remembered plan within PLAN_INHERIT_DISTANCE also takes what its
+    """A warm start from a remembered plan within PLAN_WARM_DISTANCE also takes what its
     loop learned: working bound, energy margin, penalty. (Without it robustness case 0 at
     joint stiffness x1.05 calmed and tightened again, 3 solves; case 4 took 4.) A request
-    further away takes only the primal-dual point."""
+    farther away starts cold, as a new planner would (from a far solution IPOPT took up to
+    12x more iterations)."""
     planner = Planner()
     limits = Limits()
     n_max = limits.max_contact_force
@@ -266,10 +267,10 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     ((shape, memory),) = planner._memory.items()
     # as if this plan's loop had tightened the bound by 2 % and calmed the bore a little
     memory[-1] = replace(memory[-1], force_ratio=0.98, margin=0.2, penalty=1e3)
-    solves: list[tuple[np.ndarray, float]] = []  # (energy caps, penalty) of every solve
+    solves: list[tuple[object, np.ndarray, float]] = []  # (start, caps, penalty) per solve
 
     def recorded(*args: object, **kwargs: object) -> object:
-        solves.append((np.array(args[5]), float(kwargs["energy_penalty"])))  # type: ignore
+        solves.append((args[3], np.array(args[5]), float(kwargs["energy_penalty"])))  # type: ignore
         if stop:
             raise _Stop
         return solve(*args, **kwargs)  # type: ignore[arg-type]
@@ -281,8 +282,8 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     assert warm.status == "optimal", warm.message
     assert warm.attempts[0].force_bound == pytest.approx(0.98 * n_max)
     psi = np.array(warm.attempts[0].psi)
-    assert solves[0][1] == 1e3
-    assert solves[0][0] == pytest.approx(
+    assert solves[0][0] is not None and solves[0][2] == 1e3
+    assert solves[0][1] == pytest.approx(
         energy_cap(near, chamfer, n_max, psi, 0.2, 0.98 * n_max), rel=1e-12)
 
     far = robot.replace(joint_stiffness=tuple(2.0 * k for k in robot.joint_stiffness))
@@ -290,15 +291,14 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
                        time_scale=max(lower_bound(far, chamfer, limits, shape.psi).time, 1e-4),
                        horizon_depth=chamfer.checked_corner(n_max)).vector()
     found = planner._nearest(shape, key)
-    assert found is not None and found[1] > PLAN_INHERIT_DISTANCE
+    assert found is not None and found[1] > PLAN_WARM_DISTANCE
     solves.clear()
     stop = True  # only the first solve's inputs matter here
     with pytest.raises(_Stop):
         planner.plan(far, chamfer, limits)
-    assert solves[0][1] == NLP_ENERGY_PENALTY
-    assert solves[0][0] == pytest.approx(
-        energy_cap(far, chamfer, n_max, found[0].solution.psi, PLAN_ENERGY_MARGIN, n_max),
-        rel=1e-12)
+    assert solves[0][0] is None and solves[0][2] == NLP_ENERGY_PENALTY
+    assert solves[0][1] == pytest.approx(
+        energy_cap(far, chamfer, n_max, shape.psi, PLAN_ENERGY_MARGIN, n_max), rel=1e-12)
 
 
 class _Stop(Exception):
