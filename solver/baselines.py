@@ -16,7 +16,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -27,6 +27,7 @@ from solver.constants import (
     BASELINE_ISLAND_PROBES,
     BASELINE_ISLAND_SCORE,
     BASELINE_MAX_EVALUATIONS,
+    BASELINE_REFINE_NEAR,
     BASELINE_SPEED_RTOL,
     DEFAULT_SAMPLE_PERIOD,
     MIN_Z_VELOCITY,
@@ -39,7 +40,7 @@ from solver.errors import NotConverged
 from solver.params import Chamfer, Limits
 from solver.profile import Profile
 from solver.response import paper_synthesis, step_responses
-from solver.verify import Verification, verify
+from solver.verify import Verification, refine, verify
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,9 @@ def _score(ver: Verification | None) -> float:
 def largest_passing(check: Callable[[float], Verification | None], top: float, *,
                     rtol: float = BASELINE_SPEED_RTOL,
                     at_top: Verification | None = None,
-                    start: float | None = None) -> Search:
+                    start: float | None = None,
+                    confirm: Callable[[float, Verification], Verification] | None = None
+                    ) -> Search:
     """The largest x in (0, top] whose verification passes, bracketed to ``rtol``.
 
     For a speed (or a step size) the verified peak force grows like a power of x, close to
@@ -103,29 +106,75 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     BASELINE_ISLAND_SCORE of the limit are tried (BASELINE_ISLAND_PROBES of them at most); a
     pass there is bracketed in turn. So the answer is the largest pass found, not a proof
     that nothing faster passes: an island the samples do not hint at can be missed.
+
+    ``check`` may return provisional results (``final`` False: a uniform grid that passed,
+    ``verify(..., grid_only=True)``) when ``confirm(x, provisional)`` completes them. The
+    refinement can only raise a score, and near the limit it decides the verdict (on the
+    default arm it raised the bracket's scores by up to 3 %, more than the bracket's width):
+    a provisional pass scoring above 1 / (1 + BASELINE_REFINE_NEAR) is confirmed at once.
+    One further below stays provisional, and is confirmed only if it ends as the answer (a
+    trial's refinement costs as much as its grid). If the answer then fails, it becomes the
+    smallest failure and the search resumes below it. The answer returned is always
+    confirmed.
     """
     evaluations = 0
     failures: list[tuple[float, float]] = []  # every failing trial, (x, score)
+    passes: list[tuple[float, float, Verification]] = []  # every (provisional) pass
+
+    def holds(ver: Verification | None) -> bool:
+        """A pass, or a provisional one (its uniform grid passed)."""
+        return ver is not None and (ver.passed or not ver.final)
+
+    def refined(x: float, provisional: Verification) -> Verification:
+        nonlocal evaluations
+        if confirm is None:
+            raise ValueError("check returned a provisional pass and there is no confirm")
+        evaluations += 1
+        return confirm(x, provisional)
 
     def run(x: float) -> tuple[float, Verification | None]:
         nonlocal evaluations
         evaluations += 1
         ver = check(x)
+        if ver is not None and not ver.final and \
+                _score(ver) * (1 + BASELINE_REFINE_NEAR) > 1.0:
+            ver = refined(x, ver)
         score = _score(ver)
-        if ver is None or not ver.passed:
+        if holds(ver):
+            passes.append((x, score, ver))  # type: ignore[arg-type]
+        else:
             failures.append((x, score))
         return score, ver
 
     floor = 0.0  # largest x known to have no candidate
     lo, lo_ver, s_lo = 0.0, None, 0.0
     hi, s_hi = top, math.nan
+
+    def confirmed() -> bool:
+        """Refine the answer lo if it is provisional; if it then fails, fall back to the
+        largest pass below it. True when lo is confirmed or there is no pass at all."""
+        nonlocal lo, lo_ver, s_lo, hi, s_hi
+        while lo_ver is not None and not lo_ver.final:
+            full = refined(lo, lo_ver)
+            passes[:] = [p for p in passes if p[0] != lo]
+            if full.passed:
+                lo_ver, s_lo = full, _score(full)
+                passes.append((lo, s_lo, full))
+                return True
+            failures.append((lo, _score(full)))
+            hi, s_hi = lo, _score(full)
+            lo, s_lo, lo_ver = max(passes, key=lambda p: p[0], default=(0.0, 0.0, None))
+            if evaluations < BASELINE_MAX_EVALUATIONS:
+                return False  # search the new bracket
+        return True
+
     if at_top is None and start is not None and 0.0 < start < top:
         try:
             s, ver = run(start)
         except BelowRange:
             floor = start
         else:
-            if ver is not None and ver.passed:
+            if holds(ver):
                 lo, lo_ver, s_lo = start, ver, s
             else:
                 hi, s_hi = start, s
@@ -134,13 +183,19 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
             try:
                 s_hi, ver = run(top)
             except BelowRange:
+                while not confirmed():  # settle on a confirmed pass below, if any
+                    pass
                 return Search(lo, lo_ver, top if lo_ver is not None else None, evaluations)
         else:
             s_hi, ver = _score(at_top), at_top
-            if not at_top.passed:
+            if holds(at_top):
+                passes.append((top, s_hi, at_top))
+            else:
                 failures.append((top, s_hi))
-        if ver is not None and ver.passed:
-            return Search(top, ver, None, evaluations)
+        if holds(ver):
+            lo, lo_ver, s_lo = top, ver, s_hi
+            if confirmed() and lo == top:
+                return Search(top, lo_ver, None, evaluations)
     probed: set[tuple[float, float]] = set()
     while True:
         far: tuple[float, float] | None = None  # the failure before hi, (x, score)
@@ -178,7 +233,7 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
             except BelowRange:
                 floor = guess
                 continue
-            passed = ver is not None and ver.passed
+            passed = holds(ver)
             streak = streak + 1 if passed == last else 1
             last = passed
             if passed:
@@ -186,21 +241,25 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
             else:
                 far, hi, s_hi = (hi, s_hi), guess, s
         if lo_ver is None or evaluations >= BASELINE_MAX_EVALUATIONS:
-            break
+            if confirmed():
+                break
+            continue
         # a pass between two near-failures above the bracket (see above)
         above = sorted(f for f in failures if f[0] > lo)
         gaps = [(a, b, sb) for (a, sa), (b, sb) in itertools.pairwise(above)
                 if b > a * (1 + rtol) ** 2 and (a, b) not in probed
                 and max(sa, sb) <= 1 + BASELINE_ISLAND_SCORE]
         if not gaps or len(probed) >= BASELINE_ISLAND_PROBES:
-            break
+            if confirmed():
+                break
+            continue
         a, b, s_b = max(gaps, key=lambda g: g[1] / g[0])  # the widest first
         probed.add((a, b))
         try:
             s, ver = run(math.sqrt(a * b))
         except BelowRange:  # pragma: no cover - no floor lies above a pass
             continue
-        if ver is not None and ver.passed:  # bracket the island: (this pass, b)
+        if holds(ver):  # bracket the island: (this pass, b)
             lo, lo_ver, s_lo, hi, s_hi = math.sqrt(a * b), ver, s, b, s_b
     smallest_above = min((f[0] for f in failures if f[0] > lo), default=None)
     return Search(lo, lo_ver, hi if lo_ver is None else smallest_above, evaluations)
@@ -263,15 +322,20 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
     fewer and cheaper trials (see ``start`` in :func:`largest_passing`).
     """
 
+    def profile(v: float) -> Profile:
+        return constant_speed_profile(v, chamfer, limits, sample_period=sample_period)
+
     def check(v: float) -> Verification:
-        profile = constant_speed_profile(v, chamfer, limits, sample_period=sample_period)
-        return verify(robot, chamfer, limits, profile,  # type: ignore[arg-type]
-                      psi_count=psi_count, tolerance=tolerance, verdict_only=True)
+        return verify(robot, chamfer, limits, profile(v),  # type: ignore[arg-type]
+                      psi_count=psi_count, tolerance=tolerance, grid_only=True)
+
+    def confirm(v: float, grid: Verification) -> Verification:
+        return refine(robot, chamfer, limits, profile(v), grid)  # type: ignore[arg-type]
 
     start = None
     if start_duration is not None and start_duration > 0 and chamfer.end_depth > 0:
         start = chamfer.end_depth / start_duration
-    found = largest_passing(check, limits.max_z_velocity, start=start)
+    found = largest_passing(check, limits.max_z_velocity, start=start, confirm=confirm)
     if found.passed is None:
         return ConstantSpeedBaseline(0.0, math.inf, None, found.rejected, found.evaluations)
     return ConstantSpeedBaseline(found.value, found.passed.chamfer_time, found.passed,
@@ -312,11 +376,11 @@ def paper_step_synthesis(robot: object, chamfer: Chamfer, limits: Limits, *,
                          horizon: float, psi_count: int = VERIFY_PSI_COUNT,
                          step_scale: float = 1.0, tolerance: float = 0.0,
                          sample_period: float = DEFAULT_SAMPLE_PERIOD,
-                         verdict_only: bool = False) -> StepSynthesisBaseline:
+                         grid_only: bool = False) -> StepSynthesisBaseline:
     """Synthesise (paper Sect. V) and verify; ``horizon`` (s) bounds the step simulation.
 
-    ``verdict_only`` is passed to :func:`solver.verify.verify`: a search's trial needs the
-    verdict, the published synthesis its worst direction.
+    ``grid_only`` is passed to :func:`solver.verify.verify`: a search's trial needs the
+    verdict on the grid (its answer is refined), the published synthesis its worst direction.
 
     The step is ``step_scale`` times the allowed lateral force N_max (sin α − μ cos α). The
     paper stops at Δz_end; here the axis then holds its final speed until the peg is past the
@@ -348,7 +412,7 @@ def paper_step_synthesis(robot: object, chamfer: Chamfer, limits: Limits, *,
                       np.concatenate([v[:-1], [v_end], tail.states[1:, 1]]))
     try:
         ver = verify(robot, chamfer, limits, profile,  # type: ignore[arg-type]
-                     psi_count=psi_count, tolerance=tolerance, verdict_only=verdict_only)
+                     psi_count=psi_count, tolerance=tolerance, grid_only=grid_only)
     except NotConverged:
         ver = None
     return StepSynthesisBaseline(syn.duration, magnitude, profile, ver)
@@ -381,7 +445,7 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
 
     def check(scale: float) -> Verification | None:
         trial = paper_step_synthesis(robot, chamfer, limits, horizon=2 * horizon / scale,
-                                     step_scale=scale, verdict_only=True, **extra)
+                                     step_scale=scale, grid_only=True, **extra)
         if trial.profile is None:
             # the envelope never reached Δz_end within the (longer) horizon: the response to a
             # smaller step is smaller still (the arm is linear near θ0), so none below does
@@ -389,8 +453,14 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
         trials[scale] = trial
         return trial.verification
 
+    def confirm(scale: float, grid: Verification) -> Verification:
+        trial = trials[scale]
+        full = refine(robot, chamfer, limits, trial.profile, grid)  # type: ignore[arg-type]
+        trials[scale] = replace(trial, verification=full)
+        return full
+
     # the published synthesis is the search's first trial, scale 1: not verified twice
-    found = largest_passing(check, 1.0, at_top=ver)
+    found = largest_passing(check, 1.0, at_top=ver, confirm=confirm)
     best = trials[found.value] if found.passed is not None else None
     return StepSynthesisComparison(published, best, evaluations + found.evaluations)
 

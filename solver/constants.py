@@ -204,6 +204,10 @@ PLAN_RELAX_ENERGY = 0.4
 BASELINE_HORIZON_FACTOR = 3.0  # synthesis step simulation, in durations of the optimal plan
 BASELINE_SPEED_RTOL = 0.01  # the search stops when the safe/unsafe speeds are 1 % apart
 BASELINE_MAX_EVALUATIONS = 24  # verifier runs per baseline search at most
+# A search trial whose uniform ψ grid passes is refined at once only when its score is within
+# this of the limit (where the refinement can flip it: it raised the default arm's bracket
+# by up to 3 %); a pass further below is refined only if it ends as the answer.
+BASELINE_REFINE_NEAR = 0.05
 # A gap between two failing speeds above the bracket is tried at its middle when both scores
 # are within this of the limit (robustness case 4: a pass island at 89.9-98 ms between
 # failures of score 1.084 and 1.011; its constant speed had been reported 15 % slower)

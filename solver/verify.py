@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -286,6 +286,9 @@ class Verification:
         A sentence on the verdict.
     refined_psi, refined_peak : (m,) rad, N
         Every direction simulated beyond the grid and its peak.
+    final : bool
+        False for a grid that passed under ``verify(..., grid_only=True)``: not a verdict
+        until :func:`refine` completes it (``passed`` is False meanwhile).
     """
 
     psi: np.ndarray
@@ -305,6 +308,7 @@ class Verification:
     reason: str
     refined_psi: np.ndarray
     refined_peak: np.ndarray
+    final: bool = True
 
     @property
     def psi_count(self) -> int:
@@ -519,7 +523,7 @@ def _local_maxima(values: np.ndarray) -> np.ndarray:
 
 def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile, *,
            psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
-           verdict_only: bool = False) -> Verification:
+           grid_only: bool = False) -> Verification:
     """Simulate ``profile`` over all ψ ∈ [0, 2π) through the whole motion; check the bound.
 
     Parameters
@@ -532,12 +536,13 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
         Uniform directions over [0, 2π) before the maxima are refined.
     tolerance : float
         Relative excess over N_max that still passes, in [0, MAX_FORCE_TOLERANCE].
-    verdict_only : bool
-        Skip the refinement around the grid's maxima when the uniform grid alone already
-        fails (a peak or a bore bound over the limit, or the seated depth not reached). The
-        refinement only adds directions, so it can only raise the peak and the bore bound:
-        the verdict is the same, and the reported peak is the grid's (a lower bound). For
-        searches that need the verdict and a score, not the worst direction of a failure.
+    grid_only : bool
+        Stop after the uniform grid, for searches that need many verdicts and one verified
+        answer. A grid that fails (a peak or a bore bound over the limit, or the seated depth
+        not reached) is the final verdict: the refinement only adds directions, so it can only
+        raise the peak and the bore bound; the reported peak is the grid's (a lower bound). A
+        grid that passes gives a provisional result (``final`` and ``passed`` False) that
+        :func:`refine` completes.
 
     Raises
     ------
@@ -555,27 +560,54 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
         raise InvalidParameter(f"force_tolerance must be in [0, {MAX_FORCE_TOLERANCE}]",
                                field="force_tolerance")
     _ = chamfer.lateral_factor  # raises on a self-locking chamfer
-    bound = limits.max_contact_force
-    limit = bound * (1 + tolerance)
     lin, win = _setup(robot, chamfer, limits, profile, tolerance)
-    t_end = profile.crossing_time(chamfer.end_depth)
-    reached_end = t_end is not None
-    reached_depth = win.in_bore and profile.z[-1] >= chamfer.insertion_depth * (1 - 1e-9)
-
     psis = np.linspace(0.0, 2 * math.pi, psi_count, endpoint=False)
     peaks, times, bores = _simulate(robot, chamfer, lin, profile, win, psis)
-    grid_fails = (not reached_depth or not np.all(np.isfinite(peaks))
-                  or max(float(np.max(peaks)), float(np.max(bores))) > limit)
-    if verdict_only and grid_fails:
-        refined_psi = refined_peak = refined_bore = np.zeros(0)
-    else:
-        refined_psi, refined_peak, refined_bore = _refine(robot, chamfer, lin, profile, win,
-                                                          psis, peaks)
+    grid = _verdict(chamfer, limits, profile, win, tolerance, psis, peaks, times,
+                    float(np.max(bores)), np.zeros(0), np.zeros(0), final=True)
+    if not grid_only:
+        return _refined(robot, chamfer, limits, profile, lin, win, grid)
+    if not grid.passed:
+        return grid  # final: the refinement could only raise what already fails
+    return replace(grid, passed=False, final=False, reason=(
+        f"passes on the grid of {psi_count} directions (peak {grid.peak:.2f} N); its maxima "
+        "over ψ are not refined yet"))
+
+
+def refine(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
+           grid: Verification) -> Verification:
+    """Complete a provisional ``verify(..., grid_only=True)`` of the same ``profile``: refine
+    its maxima over ψ and give the verdict. (A final verification is returned as it is.)"""
+    if grid.final:
+        return grid
+    lin, win = _setup(robot, chamfer, limits, profile, grid.tolerance)
+    return _refined(robot, chamfer, limits, profile, lin, win, grid)
+
+
+def _refined(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
+             lin: Linearization, win: _Windows, grid: Verification) -> Verification:
+    """The grid's verification with every significant maximum over ψ refined."""
+    psi, pk, bore = _refine(robot, chamfer, lin, profile, win, grid.psi,
+                            grid.peak_contact_force)
+    return _verdict(chamfer, limits, profile, win, grid.tolerance, grid.psi,
+                    grid.peak_contact_force, grid.peak_time,
+                    max(grid.bore_bound, float(np.max(bore, initial=-np.inf))), psi, pk,
+                    final=True)
+
+
+def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
+             tolerance: float, psis: np.ndarray, peaks: np.ndarray, times: np.ndarray,
+             bore_bound: float, refined_psi: np.ndarray, refined_peak: np.ndarray, *,
+             final: bool) -> Verification:
+    """The verification of simulated peaks (grid and refined) and bore bound (max over ψ)."""
+    bound = limits.max_contact_force
+    limit = bound * (1 + tolerance)
+    t_end = profile.crossing_time(chamfer.end_depth)
+    reached_depth = win.in_bore and profile.z[-1] >= chamfer.insertion_depth * (1 - 1e-9)
     all_psi = np.concatenate([psis, refined_psi])
     all_peak = np.concatenate([peaks, refined_peak])
     worst = int(np.argmax(all_peak))
     peak = float(all_peak[worst])
-    bore_bound = float(np.max(np.concatenate([bores, refined_bore])))
     if not np.all(np.isfinite(all_peak)):
         passed, reason = False, "the simulation produced non-finite forces"
     elif not reached_depth:
@@ -597,11 +629,11 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     return Verification(
         psi=psis, peak_contact_force=peaks, peak_time=times, peak=peak,
         worst_psi=float(all_psi[worst]), force_bound=bound, tolerance=tolerance,
-        horizon=win.bore_start + (win.settle if win.in_bore else 0.0), reached_end=reached_end,
-        reached_depth=bool(reached_depth),
+        horizon=win.bore_start + (win.settle if win.in_bore else 0.0),
+        reached_end=t_end is not None, reached_depth=bool(reached_depth),
         chamfer_time=float(t_end if t_end is not None else profile.duration),
         bore_bound=bore_bound, geometry=chamfer.geometry, passed=passed, reason=reason,
-        refined_psi=refined_psi, refined_peak=refined_peak,
+        refined_psi=refined_psi, refined_peak=refined_peak, final=final,
     )
 
 
@@ -645,4 +677,4 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
 
 
 __all__ = ["MAX_FORCE_TOLERANCE", "History", "Verification", "chamfer_vector",
-           "contact_force_expr", "force_histories", "peak_forces", "verify"]
+           "contact_force_expr", "force_histories", "peak_forces", "refine", "verify"]

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 
 from solver.baselines import BelowRange, largest_passing
-from solver.constants import BASELINE_SPEED_RTOL
+from solver.constants import BASELINE_REFINE_NEAR, BASELINE_SPEED_RTOL
 
 
 def _verifier(crossing: float, curvature: float = 0.0
@@ -19,7 +19,8 @@ def _verifier(crossing: float, curvature: float = 0.0
     def check(x: float) -> SimpleNamespace:
         calls.append(x)
         score = x / crossing * (1 + curvature * (x - crossing))
-        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=score <= 1.0)
+        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=score <= 1.0,
+                               final=True)
 
     return calls, check
 
@@ -62,7 +63,8 @@ def test_a_power_law_is_bracketed_in_four_trials(power: float, crossing: float) 
     def check(x: float) -> SimpleNamespace:
         calls.append(x)
         score = (x / crossing) ** power
-        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=score <= 1.0)
+        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=score <= 1.0,
+                               final=True)
 
     found = largest_passing(check, 1.0)  # type: ignore[arg-type]
     assert found.value <= crossing < found.rejected  # type: ignore[operator]
@@ -149,10 +151,66 @@ def test_a_pass_island_above_the_bracket_is_found() -> None:
     def check(x: float) -> SimpleNamespace:
         calls.append(x)
         score = (x / 0.37) ** 0.1 * (0.97 if 0.40 <= x <= 0.5 else 1.0)
-        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=score <= 1.0)
+        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=score <= 1.0,
+                               final=True)
 
     found = largest_passing(check, 1.0)  # type: ignore[arg-type]
     assert found.passed is not None
     assert 0.5 / (1 + BASELINE_SPEED_RTOL) <= found.value <= 0.5 < found.rejected  # type: ignore[operator]
     assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
     assert found.evaluations == len(calls) <= 24
+
+
+def _provisional(crossing: float, refined: float
+                 ) -> tuple[list[float], list[float], Callable[..., SimpleNamespace],
+                            Callable[..., SimpleNamespace]]:
+    """A fake grid verifier (score x / crossing, provisional where it passes) and its
+    refinement, which raises the score by ``refined`` (relative), as more directions can."""
+    checks: list[float] = []
+    confirms: list[float] = []
+
+    def check(x: float) -> SimpleNamespace:
+        checks.append(x)
+        score = x / crossing
+        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=False,
+                               final=score > 1.0)
+
+    def confirm(x: float, grid: SimpleNamespace) -> SimpleNamespace:
+        assert not grid.final and grid.peak == x / crossing  # the trial's own grid
+        confirms.append(x)
+        score = x / crossing * (1 + refined)
+        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=score <= 1.0,
+                               final=True)
+
+    return checks, confirms, check, confirm
+
+
+@pytest.mark.parametrize("raised", [1e-4, 0.03, 0.08])
+@pytest.mark.parametrize("start", [None, 0.1])
+def test_a_provisional_search_refines_near_the_limit_and_its_answer(raised: float,
+                                                                    start: float | None
+                                                                    ) -> None:
+    """Grid passes near the limit are refined at once, those further below only if they end
+    as the answer; the answer always holds refined, and the bracket is the refined score's.
+    A refinement that raises the score by 8 % (over BASELINE_REFINE_NEAR) fails answers the
+    grid passed: the search resumes below them."""
+    checks, confirms, check, confirm = _provisional(0.37, raised)
+    found = largest_passing(check, 1.0, confirm=confirm, start=start)  # type: ignore[arg-type]
+    assert found.passed is not None and found.passed.passed and found.passed.final
+    assert found.value in confirms
+    for x in confirms:
+        if x != found.value and x / 0.37 * (1 + BASELINE_REFINE_NEAR) <= 1.0:
+            # refined further below the limit only as the search's answer, which failed
+            assert raised > BASELINE_REFINE_NEAR and x / 0.37 * (1 + raised) > 1.0
+    if start is not None:
+        assert checks[0] == start and start not in confirms  # far below: left provisional
+    crossing = 0.37 / (1 + raised)  # where the refined score is 1
+    assert found.value <= crossing < found.rejected  # type: ignore[operator]
+    assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
+    assert found.evaluations == len(checks) + len(confirms) <= 24
+
+
+def test_a_provisional_pass_needs_a_confirm() -> None:
+    _, _, check, _ = _provisional(0.37, 0.0)
+    with pytest.raises(ValueError, match="confirm"):
+        largest_passing(check, 1.0)  # type: ignore[arg-type]

@@ -15,7 +15,7 @@ from solver.errors import InvalidParameter
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams
 from solver.profile import Profile
-from solver.verify import _peak, force_histories, peak_forces, verify
+from solver.verify import _peak, force_histories, peak_forces, refine, verify
 
 
 def test_the_plan_verified_under_the_paper_law_fails_under_the_edge_law(
@@ -96,21 +96,29 @@ def test_worst_direction_between_grid_points_is_refined(robot: RobotParams) -> N
 
 
 @pytest.mark.parametrize("speed", [0.4e-3, 1.2e-3])
-def test_verdict_only_gives_the_full_verdict(robot: RobotParams, speed: float) -> None:
-    """A grid that already fails skips the refinement; a pass is refined as always."""
+def test_a_grid_only_verification_is_final_when_it_fails_and_refined_to_the_full_one(
+        robot: RobotParams, speed: float) -> None:
+    """A grid that already fails is the verdict (the refinement only adds directions); a grid
+    that passes is provisional, and refining it gives exactly the full verification."""
     lim = Limits()
     part = Chamfer()
     profile = constant_speed_profile(speed, part, lim)
     full = verify(robot, part, lim, profile)
-    quick = verify(robot, part, lim, profile, verdict_only=True)
-    assert quick.passed == full.passed
+    quick = verify(robot, part, lim, profile, grid_only=True)
     np.testing.assert_array_equal(quick.peak_contact_force, full.peak_contact_force)
-    if full.passed:  # 0.4 mm/s: the same verification, refinement included
-        assert quick.refined_psi.size == full.refined_psi.size > 0
-        assert quick.peak == full.peak and quick.worst_psi == full.worst_psi
+    assert quick.refined_psi.size == 0 < full.refined_psi.size
+    assert quick.peak == full.peak_contact_force.max() <= full.peak
+    if full.passed:  # 0.4 mm/s: not a verdict until refined, then the same verification
+        assert not quick.passed and not quick.final and "not refined" in quick.reason
+        done = refine(robot, part, lim, profile, quick)
+        assert done.final and done.passed
+        for name in ("peak", "worst_psi", "bore_bound", "reason", "horizon", "chamfer_time"):
+            assert getattr(done, name) == getattr(full, name), name
+        np.testing.assert_array_equal(done.refined_psi, full.refined_psi)
+        np.testing.assert_array_equal(done.refined_peak, full.refined_peak)
     else:  # 1.2 mm/s: the grid's peak, a lower bound of the refined one, already too high
-        assert quick.refined_psi.size == 0 < full.refined_psi.size
-        assert quick.peak == full.peak_contact_force.max() <= full.peak
+        assert quick.final and not quick.passed
+        assert refine(robot, part, lim, profile, quick) is quick
         assert max(quick.peak, quick.bore_bound) > lim.max_contact_force
         assert f"{lim.max_contact_force:.2f} N" in quick.reason
 
