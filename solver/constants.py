@@ -173,7 +173,10 @@ STATIC_CHECK_PSI_COUNT = 720  # 0.5° over [0, 2π) for the static feasibility c
 BOUND_TIME_STEPS = 20_001  # samples of the impulse response over 4 slowest periods
 
 # --- Planner ------------------------------------------------------------------------------------
-PLAN_MAX_ATTEMPTS = 6  # first solve plus re-solves (exchange of ψ, then tightening)
+# First solve plus re-solves (exchange of ψ, tightening, calming). The default arm with a
+# misalignment of 65 µm (x1.3) needs 7: calm, calm, 3 exchanges, tighten, then a verified plan
+# (T 43.8 ms, 73 s); at 6 it ended unverified. The robustness suite needs at most 6.
+PLAN_MAX_ATTEMPTS = 8
 PLAN_MAX_EXCHANGES = 3  # after these, only tighten: the worst ψ can wander between slots
 PLAN_EXCHANGE_MIN_GAP = 0.035  # rad (2°): a worst ψ closer than this to a planning ψ is not
 # exchanged in; the bound is tightened instead

@@ -306,6 +306,17 @@ class _Stop(Exception):
 
 
 @pytest.mark.slow
+def test_a_larger_misalignment_gets_a_verified_plan(robot: RobotParams,
+                                                    chamfer: Chamfer) -> None:
+    """At e = 65 µm (x1.3) the loop needs 7 solves (two calms, three exchanges, a tightening):
+    with 6 allowed the plan ended unverified."""
+    p = Planner().plan(robot, chamfer.replace(misalignment=1.3 * chamfer.misalignment),
+                       Limits())
+    assert p.status == "optimal", p.message
+    assert p.verification.passed
+
+
+@pytest.mark.slow
 def test_a_contact_three_times_stiffer_gets_a_verified_plan(planner: Planner,
                                                             robot: RobotParams,
                                                             chamfer: Chamfer) -> None:
