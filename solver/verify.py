@@ -564,7 +564,7 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     psis = np.linspace(0.0, 2 * math.pi, psi_count, endpoint=False)
     peaks, times, bores = _simulate(robot, chamfer, lin, profile, win, psis)
     grid = _verdict(chamfer, limits, profile, win, tolerance, psis, peaks, times,
-                    float(np.max(bores)), np.zeros(0), np.zeros(0), final=True)
+                    float(np.max(bores)), np.zeros(0), np.zeros(0))
     if not grid_only:
         return _refined(robot, chamfer, limits, profile, lin, win, grid)
     if not grid.passed:
@@ -591,14 +591,13 @@ def _refined(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Prof
                             grid.peak_contact_force)
     return _verdict(chamfer, limits, profile, win, grid.tolerance, grid.psi,
                     grid.peak_contact_force, grid.peak_time,
-                    max(grid.bore_bound, float(np.max(bore, initial=-np.inf))), psi, pk,
-                    final=True)
+                    max(grid.bore_bound, float(np.max(bore, initial=-np.inf))), psi, pk)
 
 
 def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
              tolerance: float, psis: np.ndarray, peaks: np.ndarray, times: np.ndarray,
-             bore_bound: float, refined_psi: np.ndarray, refined_peak: np.ndarray, *,
-             final: bool) -> Verification:
+             bore_bound: float, refined_psi: np.ndarray, refined_peak: np.ndarray
+             ) -> Verification:
     """The verification of simulated peaks (grid and refined) and bore bound (max over ψ)."""
     bound = limits.max_contact_force
     limit = bound * (1 + tolerance)
@@ -633,7 +632,7 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
         reached_end=t_end is not None, reached_depth=bool(reached_depth),
         chamfer_time=float(t_end if t_end is not None else profile.duration),
         bore_bound=bore_bound, geometry=chamfer.geometry, passed=passed, reason=reason,
-        refined_psi=refined_psi, refined_peak=refined_peak, final=final,
+        refined_psi=refined_psi, refined_peak=refined_peak,
     )
 
 
