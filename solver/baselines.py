@@ -110,8 +110,9 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     ``check`` may return provisional results (``final`` False: a uniform grid that passed,
     ``verify(..., grid_only=True)``) when ``confirm(x, provisional)`` completes them. The
     refinement can only raise a score, and near the limit it decides the verdict (on the
-    default arm it raised the bracket's scores by up to 3 %, more than the bracket's width):
-    a provisional pass scoring above 1 / (1 + BASELINE_REFINE_NEAR) is confirmed at once.
+    robustness suite it raised near-limit trials' scores by up to 1.3 %, more than the
+    bracket's width): a provisional pass scoring above 1 / (1 + BASELINE_REFINE_NEAR) is
+    confirmed at once.
     One further below stays provisional, and is confirmed only if it ends as the answer (a
     trial's refinement costs as much as its grid). If the answer then fails, it becomes the
     smallest failure and the search resumes below it. The answer returned is always

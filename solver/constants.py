@@ -208,8 +208,9 @@ BASELINE_HORIZON_FACTOR = 3.0  # synthesis step simulation, in durations of the 
 BASELINE_SPEED_RTOL = 0.01  # the search stops when the safe/unsafe speeds are 1 % apart
 BASELINE_MAX_EVALUATIONS = 24  # verifier runs per baseline search at most
 # A search trial whose uniform ψ grid passes is refined at once only when its score is within
-# this of the limit (where the refinement can flip it: it raised the default arm's bracket
-# by up to 3 %); a pass further below is refined only if it ends as the answer.
+# this of the limit, where the refinement can flip it (measured on the default and robustness
+# cases 0-5: it raised near-limit trials' scores by 0-1.3 %, against a 1 % bracket); a pass
+# further below is refined only if it ends as the answer.
 BASELINE_REFINE_NEAR = 0.05
 # A gap between two failing speeds above the bracket is tried at its middle when both scores
 # are within this of the limit (robustness case 4: a pass island at 89.9-98 ms between
