@@ -60,7 +60,9 @@ def plan_table(p: Plan, base: Baselines | None) -> str:
         lines.append(f"constant speed    {cs.velocity * ms:.3f} mm/s, {cs.duration * ms:.2f} ms, "
                      f"peak {peak}; speed-up {_speedup(p.duration, cs.duration)}")
         pub, safe = base.step_synthesis.published, base.step_synthesis.safe
-        if pub.verification is not None:
+        if pub.verification is None:
+            lines.append(f"paper synthesis   none: {pub.reason}")
+        else:
             ratio = pub.verification.peak / v.force_bound
             lines.append(f"paper synthesis   as published {pub.duration * ms:.2f} ms, peak "
                          f"{pub.verification.peak:.2f} N ({ratio:.2f}x the bound"

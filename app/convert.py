@@ -120,7 +120,8 @@ def to_response(plan: Plan, base: Baselines | None, request_id: str, *,
                 peak_contact_force=pub.verification.peak if pub.verification else None,
                 safe_duration=_finite(safe.duration) if safe else None,
                 safe_peak_contact_force=safe.verification.peak
-                if safe and safe.verification else None),
+                if safe and safe.verification else None,
+                reason=pub.reason or None),
         )
     return PlanResponse(
         status=plan.status,

@@ -223,6 +223,9 @@ class StepSynthesisOut(BaseModel):
     safe_duration: float | None = Field(description="The same synthesis with its step force "
                                         "reduced until it verifies, s.")
     safe_peak_contact_force: float | None = Field(description="Its verified peak force, N.")
+    reason: str | None = Field(None, description="Why the published synthesis has no verified "
+                               "duration (e.g. its worst-case depth never reaches Δz_end); "
+                               "null when it has one.")
 
 
 class BaselinesOut(BaseModel):

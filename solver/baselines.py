@@ -356,12 +356,15 @@ class StepSynthesisBaseline:
     profile : Profile or None
         The synthesised z(t) (None if incomplete).
     verification : Verification or None
+    reason : str
+        Why there is no profile or no verification ("" when there are both).
     """
 
     duration: float
     step_force: float
     profile: Profile | None
     verification: Verification | None
+    reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -393,7 +396,15 @@ def paper_step_synthesis(robot: object, chamfer: Chamfer, limits: Limits, *,
                            duration=horizon, samples=SYNTHESIS_SAMPLES)
     syn = paper_synthesis(study, chamfer.end_depth)
     if not syn.complete:
-        return StepSynthesisBaseline(math.inf, magnitude, None, None)
+        deepest = f"{float(np.max(syn.z, initial=0.0)) * 1e6:.3g} µm"
+        short = f"short of Δz_end = {chamfer.end_depth * 1e6:.3g} µm"
+        turns = syn.duration < study[0].t[-1]  # a first peak before the horizon's end
+        return StepSynthesisBaseline(math.inf, magnitude, None, None, (
+            f"under a {magnitude:.3g} N step the worst-case compatible depth turns back at "
+            f"{deepest} (ψ = {math.degrees(syn.worst_psi) % 360:.0f}°), {short}: the paper's "
+            "synthesis ends there, before the chamfer's end" if turns else
+            f"under a {magnitude:.3g} N step the worst-case compatible depth reaches only "
+            f"{deepest} in the simulated {horizon:.3g} s, {short}"))
     # Resample the envelope on a few pieces with slopes from the fine envelope: the verifier's
     # cost grows with the piece count, and the envelope is smooth.
     t = np.linspace(0.0, syn.duration, SYNTHESIS_PIECES + 1)
@@ -414,8 +425,8 @@ def paper_step_synthesis(robot: object, chamfer: Chamfer, limits: Limits, *,
     try:
         ver = verify(robot, chamfer, limits, profile,  # type: ignore[arg-type]
                      psi_count=psi_count, tolerance=tolerance, grid_only=grid_only)
-    except NotConverged:
-        ver = None
+    except NotConverged as exc:
+        return StepSynthesisBaseline(syn.duration, magnitude, profile, None, exc.message)
     return StepSynthesisBaseline(syn.duration, magnitude, profile, ver)
 
 
@@ -433,7 +444,8 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
     BASELINE_SPEED_RTOL, there is no safe synthesis (``safe`` is None).
     """
     if not chamfer.touches:  # c >= e: nothing to synthesise
-        nothing = StepSynthesisBaseline(0.0, 0.0, None, None)
+        nothing = StepSynthesisBaseline(0.0, 0.0, None, None,
+                                        "the clearance absorbs the misalignment: no contact")
         return StepSynthesisComparison(nothing, None, 0)
     extra: dict[str, Any] = {"psi_count": psi_count, "tolerance": tolerance,
                              "sample_period": sample_period}

@@ -148,6 +148,21 @@ def test_verifier_catches_paper_synthesis_and_passes_slow_profile(
     assert slow.passed and slow.peak < lim.max_contact_force
 
 
+def test_a_synthesis_that_never_reaches_the_chamfer_end_says_why(robot: RobotParams,
+                                                                 chamfer: Chamfer) -> None:
+    """Under the edge law the default arm's worst-case compatible depth under the allowed
+    step turns back at ~30 µm, short of Δz_end = 40 µm; a short horizon is named as such."""
+    lim = Limits()
+    syn = paper_step_synthesis(robot, chamfer, lim, horizon=0.075)
+    assert syn.profile is None and syn.verification is None and syn.duration == math.inf
+    assert "turns back" in syn.reason and "Δz_end = 40 µm" in syn.reason
+    short = paper_step_synthesis(robot, chamfer, lim, horizon=0.002)
+    assert short.profile is None and "in the simulated 0.002 s" in short.reason
+    complete = paper_step_synthesis(robot, chamfer.replace(geometry="paper", clearance=0.0),
+                                    lim, horizon=0.075)
+    assert complete.profile is not None and complete.reason == ""
+
+
 def test_a_synthesis_that_no_safe_step_completes_ends_the_search(
         robot: RobotParams, paper_part: Chamfer) -> None:
     """Under the paper's law the default's synthesis peaks at ~4x the bound, and a step small

@@ -51,8 +51,11 @@ def test_default_plan_contract(full_plan: dict[str, Any]) -> None:
         full_plan["verification"])
     cs = full_plan["baselines"]["constant_speed"]
     assert {"velocity", "duration", "peak_contact_force"} <= set(cs)
-    assert {"duration", "peak_contact_force"} <= set(full_plan["baselines"]
-                                                     ["paper_step_synthesis"])
+    syn = full_plan["baselines"]["paper_step_synthesis"]
+    assert {"duration", "peak_contact_force", "reason"} <= set(syn)
+    # the default's synthesis ends short of Δz_end (its worst-case depth turns back): the
+    # response says so instead of leaving every number null without a word
+    assert syn["duration"] is None and "turns back" in syn["reason"]
     assert {"name", "iterations", "solve_time", "build_time"} <= set(full_plan["solver"])
     v = full_plan["verification"]
     assert v["passed"] and v["psi_count"] == 72 and v["geometry"] == "edge"
