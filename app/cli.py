@@ -49,10 +49,11 @@ def plan_table(p: Plan, base: Baselines | None) -> str:
         f"{p.lower_bound.time * ms:.3f} ms)",
         f"total             {p.total_duration * ms:.3f} ms to rest at the seated depth; "
         f"{n} samples at {p.sample_period * ms:g} ms",
-        f"verified peak     {v.peak:.2f} N at ψ = {math.degrees(v.worst_psi):.1f}° "
-        f"({v.psi_count} directions, maxima refined; bound {v.force_bound:.2f} N, pass <= "
-        f"{v.limit:.2f} N): {'PASS' if v.passed else 'FAIL'}",
-        f"after the motion  bore wall force proven <= {v.bore_bound:.2f} N for all time",
+        f"verified peak     {v.peak:.2f} N at ψ = {math.degrees(v.worst_psi):.1f}° up to the "
+        f"bore's entry at {v.bore_entry * ms:.2f} ms ({v.psi_count} directions, maxima "
+        f"refined; bound {v.force_bound:.2f} N, pass <= {v.limit:.2f} N): "
+        f"{'PASS' if v.passed else 'FAIL'}",
+        f"in the bore       wall force proven <= {v.bore_bound:.2f} N for all time",
     ]
     if base is not None:
         cs = base.constant_speed

@@ -83,7 +83,8 @@ def verification_fields(v: Verification) -> dict[str, Any]:
     """The fields every verification reports (schemas.plan.VerificationSummary)."""
     return {"psi_count": v.psi_count, "peak_contact_force": v.peak, "worst_psi": v.worst_psi,
             "force_bound": v.force_bound, "force_limit": v.limit,
-            "bore_force_bound": _finite(v.bore_bound), "geometry": v.geometry,
+            "bore_force_bound": _finite(v.bore_bound),
+            "bore_entry_time": _finite(v.bore_entry), "geometry": v.geometry,
             "passed": v.passed, "reason": v.reason}
 
 

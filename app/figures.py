@@ -177,10 +177,15 @@ def _laws_column(robot: RobotParams, profile: Profile, part: Chamfer, ax: np.nda
     edge = verify(robot, part.replace(geometry="edge"), limits, profile)
     paper = verify(robot, part.replace(geometry="paper"), limits, profile)
     psi = edge.worst_psi
-    t_stop = min(edge.horizon, max(3 * edge.chamfer_time, edge.chamfer_time + 0.01)) * MS
-    for law, style, name in (("paper", "C0", "paper (R(t) = R)"), ("edge", "C3", "edge")):
+    laws = (("paper", "C0", "paper (R(t) = R)"), ("edge", "C3", "edge"))
+    hist = {law: force_histories(robot, part.replace(geometry=law), limits, profile,
+                                 np.array([psi])) for law, _, _ in laws}
+    # the histories run through the bore window
+    t_stop = min(float(hist["edge"].t[-1]),
+                 max(3 * edge.chamfer_time, edge.chamfer_time + 0.01)) * MS
+    for law, style, name in laws:
         case = part.replace(geometry=law)
-        h = force_histories(robot, case, limits, profile, np.array([psi]))
+        h = hist[law]
         keep = h.t * MS <= t_stop
         d = h.deflection[0][keep]
         allowed = compat_depth_law(d[:, 0], d[:, 1], psi, case.chamfer_angle, case.radius,

@@ -188,17 +188,25 @@ class VerificationSummary(BaseModel):
     psi_count: int = Field(description="Uniform directions simulated over [0, 2π) before the "
                            "local maxima are refined to 0.1°.")
     peak_contact_force: float | None = Field(description="Largest simulated normal force "
-                                             "(chamfer, corner and bore wall) over all of ψ, "
+                                             "(chamfer face, corner and any wall contact on "
+                                             "the way) up to the bore's entry, over all of ψ, "
                                              "N; null if the simulation produced non-finite "
-                                             "forces (never passed).")
+                                             "forces (never passed). The predicted worst "
+                                             "force is the larger of this and "
+                                             "bore_force_bound.")
     worst_psi: float = Field(description="Where it occurred (refined), rad.")
     force_bound: float = Field(description="N_max, N.")
     force_limit: float = Field(description="The largest force that passes, "
                                "N_max·(1 + force_tolerance), N.")
     bore_force_bound: float | None = Field(description="Proven bound on the bore wall's force "
-                                           "for all time after the simulated motion (energy "
-                                           "certificate), N; null if the peg never gets into "
-                                           "the bore.")
+                                           "for all time from the bore's entry (energy "
+                                           "certificate; where it fails, a simulated bore "
+                                           "window and the certificate at its end), N; null if "
+                                           "the peg never gets into the bore.")
+    bore_entry_time: float | None = Field(description="When z passes the corner for good, s "
+                                          "from first contact: peak_contact_force covers the "
+                                          "motion up to here, bore_force_bound from here on; "
+                                          "null if the peg never gets into the bore.")
     geometry: Literal["edge", "paper"] = Field(description="Contact law simulated.")
     passed: bool = Field(description="Seated depth reached, every number finite, peak and "
                          "bore bound within force_limit.")

@@ -242,11 +242,18 @@ CERTIFICATE_CURVE_POINTS = 512
 # Golden-section and bisection steps on the wall penetration s (range e + c): 0.618^40 and 2^-40
 # of ~0.1 mm, far below a µN of force; the bisection keeps the upper end, so the bound stays one
 CERTIFICATE_SEARCH_STEPS = 40
-# The bore stage is simulated for this many periods of the slowest lateral mode after z passes
-# the corner (the first rebounds are simulated and reported; the certificate covers the rest).
+# Where the energy certificate at the bore's entry does not pass (solver.verify), the bore is
+# simulated for this many periods of the slowest lateral mode after z passes the corner, and the
+# certificate taken at its end; the contact histories always show this window.
 VERIFY_SETTLE_PERIODS = 0.5
 VERIFY_BORE_POINTS = 1001  # force samples over the bore window (peaks refined by a parabola)
 VERIFY_REFINE_RESOLUTION = math.radians(0.1)  # continuous-ψ maximum located to this
 VERIFY_REFINE_FIRST_SPACING = math.radians(1.0)  # first refinement round's spacing
 VERIFY_REFINE_POINTS = 6  # new directions per local maximum per later refinement round
 VERIFY_REFINE_SHARE = 0.9  # grid maxima at least this share of the largest are refined
+# After a refinement round, maxima below this share of the largest of their kind (peak force or
+# bore bound) are dropped: the share above lets a 5° grid cell hide an 11 % gain, and a bracket
+# of the first round's 1° spacing hides proportionally less (under the same smoothness, 0.4 %
+# for a quadratic maximum). An optimal plan's peaks and bounds are nearly equal at every
+# planning direction, so up to 32 maxima pass the share (robustness case 4: 352 directions).
+VERIFY_REFINE_KEEP = 0.99

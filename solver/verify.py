@@ -17,9 +17,19 @@ The motion is simulated in two windows:
 
 1. from first contact until z is past the corner for good (Chamfer.corner_depth): chamfer face,
    corner and any wall contact on the way, with the profile's z(t);
-2. one slowest lateral period more in the bore, where (while the bound holds) only the wall
-   touches and z no longer matters; then the energy certificate of :mod:`solver.certificate`
-   bounds the wall force for all later time.
+2. the bore, where (while the bound holds) only the wall touches and z no longer matters: the
+   lateral motion is autonomous and its energy never grows, so the energy certificate of
+   :mod:`solver.certificate` at the bore's entry bounds the wall force for all later time.
+   Only for a direction where that bound fails (damping may take enough energy out) is half a
+   slowest lateral period more simulated; its simulated peak, then the certificate at its end,
+   bound the bore there instead if that is lower. (Measured on the default and robustness
+   cases 0-5, all undamped: the simulated rebounds stayed below the entry certificate, which
+   equals the window end's to 1e-5, and the window was half of the integration.) The contact
+   histories always include the window.
+
+So the peak per direction is the simulated peak up to the bore's entry, and the bore bound
+covers the bore; the verdict compares both with the limit, and the refinement locates the
+maxima over ψ of both.
 
 A profile passes only if it reaches the seated depth, every number is finite, the simulated peak
 is within the bound (times 1 + tolerance, default 0) and so is the certificate's bound.
@@ -49,6 +59,7 @@ from solver.constants import (
     VERIFY_MAX_STEPS,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_FIRST_SPACING,
+    VERIFY_REFINE_KEEP,
     VERIFY_REFINE_POINTS,
     VERIFY_REFINE_RESOLUTION,
     VERIFY_REFINE_SHARE,
@@ -256,12 +267,13 @@ class Verification:
     psi : (n,) rad
         The uniform grid simulated over [0, 2π).
     peak_contact_force : (n,) N
-        Largest normal contact force per grid ψ over the simulated motion.
+        Largest simulated normal contact force per grid ψ up to the bore's entry (chamfer face,
+        corner and any wall contact on the way; ``bore_bound`` covers the bore).
     peak_time : (n,) s
         When it occurred.
     peak : N
-        Largest over all of ψ: the grid, and every grid maximum refined to
-        VERIFY_REFINE_RESOLUTION.
+        Largest over all of ψ: the grid, and every grid maximum (of the peak or of the bore
+        bound) refined to VERIFY_REFINE_RESOLUTION.
     worst_psi : rad
         Where it occurred.
     force_bound : N
@@ -269,7 +281,8 @@ class Verification:
     tolerance : 1
         The pass test is peak <= N_max·(1 + tolerance) (default 0: the bound is a bound).
     horizon : s
-        End of the simulated motion.
+        End of the simulated motion (the bore's entry, or the end of its window where one
+        was simulated).
     reached_end : bool
         Whether the profile reaches Δz_end (the end of the chamfer face).
     reached_depth : bool
@@ -277,8 +290,14 @@ class Verification:
     chamfer_time : s
         First time z reaches Δz_end (the profile's end if never).
     bore_bound : N
-        Bound on the wall force for all time after the simulated motion, over all ψ (energy
-        certificate; inf where the peg never gets into the bore).
+        Bound on the wall force for all time from the bore's entry, over all ψ (energy
+        certificate, or a simulated bore window and the certificate at its end; inf where the
+        peg never gets into the bore).
+    grid_bore_bound : (n,) N
+        The bound per grid ψ.
+    bore_entry : s
+        When z passes the corner for good (inf if never): ``peak`` covers the motion up to
+        here, ``bore_bound`` from here on.
     geometry : str
         The contact law simulated.
     passed : bool
@@ -303,6 +322,8 @@ class Verification:
     reached_depth: bool
     chamfer_time: float
     bore_bound: float
+    grid_bore_bound: np.ndarray
+    bore_entry: float
     geometry: str
     passed: bool
     reason: str
@@ -327,6 +348,7 @@ class _Windows:
 
     bore_start: float  # z is past the corner for good from here (= chamfer_end if never)
     settle: float  # length of the bore window
+    limit: float  # N: a batch's bore window is simulated only if its certificate exceeds this
     in_bore: bool
     starts: np.ndarray  # (k,) s: start of each chunk of the first window
     lengths: np.ndarray  # (k,) s
@@ -339,7 +361,7 @@ class _Windows:
         return (self.starts[:, None] + self.lengths[:, None] * s[None, :]).ravel()
 
 
-def _windows(profile: Profile, corner: float, settle: float) -> _Windows:
+def _windows(profile: Profile, corner: float, settle: float, limit: float) -> _Windows:
     coef_si = profile.coefficients()
     n = profile.t.size - 1
     dense = np.concatenate([np.linspace(profile.t[k], profile.t[k + 1], _DENSE_PER_PIECE,
@@ -376,26 +398,31 @@ def _windows(profile: Profile, corner: float, settle: float) -> _Windows:
     for j, (t0, c) in enumerate(zip(starts, coef, strict=True)):
         knots[j // q, j % q] = (t0 - chunk_start[j // q]) / TIME_SCALE
         coefs[j // q, :, j % q] = c
-    return _Windows(bore_start, settle, bool(in_bore), chunk_start, chunk_end - chunk_start,
-                    knots, coefs)
+    return _Windows(bore_start, settle, limit, bool(in_bore), chunk_start,
+                    chunk_end - chunk_start, knots, coefs)
 
 
 def _simulate(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
               win: _Windows, psis: np.ndarray, histories: list[History] | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Peak force, its time and the bore bound for each ψ (VERIFY_BATCH at a time)."""
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """Peak force, its time and the bore bound for each ψ (VERIFY_BATCH at a time), and
+    whether any bore window was simulated (always with ``histories``)."""
     n = psis.size
     padded = np.concatenate([psis, np.full((-n) % VERIFY_BATCH, psis[0] if n else 0.0)])
     peaks, times, bounds = [], [], []
     ch = chamfer_vector(chamfer)
     p = robot.vector()
+    any_window = False
     for i in range(0, padded.size, VERIFY_BATCH):
         chunk = padded[i:i + VERIFY_BATCH]
-        pk, tk, bk = _simulate_batch(p, ch, chamfer, lin, profile, win, chunk, histories)
+        pk, tk, bk, window = _simulate_batch(p, ch, chamfer, lin, profile, win, chunk,
+                                             histories)
         peaks.append(pk)
         times.append(tk)
         bounds.append(bk)
-    return (np.concatenate(peaks)[:n], np.concatenate(times)[:n], np.concatenate(bounds)[:n])
+        any_window |= window
+    return (np.concatenate(peaks)[:n], np.concatenate(times)[:n], np.concatenate(bounds)[:n],
+            any_window)
 
 
 def _run(integ: ca.Function, x0: np.ndarray, par: np.ndarray) -> np.ndarray:
@@ -426,8 +453,8 @@ class History:
 
 def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linearization,
                     profile: Profile, win: _Windows, psis: np.ndarray,
-                    histories: list[History] | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    histories: list[History] | None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     m = psis.size
     common = [np.repeat(p[:, None], m, axis=1), np.repeat(ch[:, None], m, axis=1), psis[None, :]]
     per_chunk = VERIFY_CHUNK_POINTS - 1
@@ -456,7 +483,18 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
         f1 = np.zeros((m, 0))
         peak, when = np.zeros(m), np.zeros(m)
     bound = np.full(m, np.inf)
+    simulated = False  # the bore window
     if win.in_bore:
+        # From the bore's entry on, the lateral motion is autonomous and its energy never
+        # grows (solver.certificate): the certificate of the entry state bounds the wall
+        # force for all later time. Only where that bound fails (damping may take enough
+        # energy out) is the bore window simulated: its simulated force, then the
+        # certificate at its end, bound the bore instead, where that is lower.
+        bound = force_after(lin, chamfer, psis,
+                            np.array(_bore_energy()(x_end, p, ch, psis)).ravel())
+        need = ~(bound <= win.limit)
+        simulated = histories is not None or bool(np.any(need))
+    if simulated:
         n2 = VERIFY_BORE_POINTS - 1
         par2 = np.vstack([*common, np.full((1, m), win.settle / TIME_SCALE)])
         x2 = _run(_integrator("bore"), x_end, par2).reshape(6, m, n2)
@@ -464,13 +502,11 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
                      0.0).reshape(m, n2)
         energy = np.array(_bore_energy()(x2[:, :, -1], p, ch, psis)).ravel()
         t2 = win.bore_start + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]
-        peak2, when2 = _peak(f2, t2)
-        later = peak2 > peak
-        peak, when = np.where(later, peak2, peak), np.where(later, when2, when)
-        bound = force_after(lin, chamfer, psis, energy)
+        after = np.maximum(_peak(f2, t2)[0], force_after(lin, chamfer, psis, energy))
+        bound = np.where(need, np.minimum(bound, after), bound)
     if histories is not None:
         parts = [(x1, t1, f1)] if n1 else []
-        if win.in_bore:
+        if simulated:
             parts.append((x2, t2, f2))
         x_all = np.concatenate([s for s, _, _ in parts], axis=2)
         dq = x_all[0:3].reshape(3, -1) * ANGLE_SCALE
@@ -480,7 +516,7 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
                                  np.moveaxis(defl, 0, -1)))
     bad = ~np.isfinite(peak)
     peak[bad] = np.inf  # NaN counts as the worst, never as zero
-    return peak, when, bound
+    return peak, when, np.where(np.isnan(bound), np.inf, bound), simulated
 
 
 def force_histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
@@ -511,8 +547,8 @@ def _setup(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     """The linearisation (which validates the arm) and the simulated windows of a profile."""
     lin = linearize(robot)
     settle = VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
-    corner = chamfer.checked_corner(limits.max_contact_force * (1 + tolerance))
-    return lin, _windows(profile, corner, settle)
+    limit = limits.max_contact_force * (1 + tolerance)
+    return lin, _windows(profile, chamfer.checked_corner(limit), settle, limit)
 
 
 def _local_maxima(values: np.ndarray) -> np.ndarray:
@@ -562,9 +598,9 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     _ = chamfer.lateral_factor  # raises on a self-locking chamfer
     lin, win = _setup(robot, chamfer, limits, profile, tolerance)
     psis = np.linspace(0.0, 2 * math.pi, psi_count, endpoint=False)
-    peaks, times, bores = _simulate(robot, chamfer, lin, profile, win, psis)
-    grid = _verdict(chamfer, limits, profile, win, tolerance, psis, peaks, times,
-                    float(np.max(bores)), np.zeros(0), np.zeros(0))
+    peaks, times, bores, window = _simulate(robot, chamfer, lin, profile, win, psis)
+    grid = _verdict(chamfer, limits, profile, win, tolerance, psis, peaks, times, bores,
+                    win.bore_start + (win.settle if window else 0.0), np.zeros(0), np.zeros(0))
     if not grid_only:
         return _refined(robot, chamfer, limits, profile, lin, win, grid)
     if not grid.passed:
@@ -587,18 +623,22 @@ def refine(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
 def _refined(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
              lin: Linearization, win: _Windows, grid: Verification) -> Verification:
     """The grid's verification with every significant maximum over ψ refined."""
-    psi, pk, bore = _refine(robot, chamfer, lin, profile, win, grid.psi,
-                            grid.peak_contact_force)
+    psi, pk, bore, window = _refine(robot, chamfer, lin, profile, win, grid.psi,
+                                    grid.peak_contact_force, grid.grid_bore_bound)
+    horizon = max(grid.horizon, win.bore_start + (win.settle if window else 0.0))
     return _verdict(chamfer, limits, profile, win, grid.tolerance, grid.psi,
-                    grid.peak_contact_force, grid.peak_time,
-                    max(grid.bore_bound, float(np.max(bore, initial=-np.inf))), psi, pk)
+                    grid.peak_contact_force, grid.peak_time, grid.grid_bore_bound, horizon,
+                    psi, pk, max(grid.bore_bound, float(np.max(bore, initial=-np.inf))))
 
 
 def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
              tolerance: float, psis: np.ndarray, peaks: np.ndarray, times: np.ndarray,
-             bore_bound: float, refined_psi: np.ndarray, refined_peak: np.ndarray
-             ) -> Verification:
-    """The verification of simulated peaks (grid and refined) and bore bound (max over ψ)."""
+             bores: np.ndarray, horizon: float, refined_psi: np.ndarray,
+             refined_peak: np.ndarray, bore_bound: float | None = None) -> Verification:
+    """The verification of simulated peaks (grid and refined) and bore bounds (per grid ψ;
+    ``bore_bound`` is their maximum with the refined directions', the grid's if None)."""
+    if bore_bound is None:
+        bore_bound = float(np.max(bores))
     bound = limits.max_contact_force
     limit = bound * (1 + tolerance)
     t_end = profile.crossing_time(chamfer.end_depth)
@@ -618,61 +658,84 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
                                  f"exceeds {limit:.2f} N")
     elif bore_bound > limit:
         passed, reason = False, (
-            f"after the simulated motion the arm may still ring against the bore wall: the "
-            f"energy bound is {bore_bound:.2f} N > {limit:.2f} N")
+            f"in the bore the arm may ring against the wall: the bound from its energy is "
+            f"{bore_bound:.2f} N > {limit:.2f} N")
     else:
         passed, reason = True, (
             f"peak {peak:.2f} N at ψ = {math.degrees(all_psi[worst]):.1f}° within {limit:.2f} N; "
-            f"after {win.bore_start + win.settle:.4g} s the wall force is proven below "
+            f"from the bore's entry at {win.bore_start:.4g} s the wall force is proven below "
             f"{bore_bound:.2f} N for all time")
     return Verification(
         psi=psis, peak_contact_force=peaks, peak_time=times, peak=peak,
         worst_psi=float(all_psi[worst]), force_bound=bound, tolerance=tolerance,
-        horizon=win.bore_start + (win.settle if win.in_bore else 0.0),
+        horizon=horizon,
         reached_end=t_end is not None, reached_depth=bool(reached_depth),
         chamfer_time=float(t_end if t_end is not None else profile.duration),
-        bore_bound=bore_bound, geometry=chamfer.geometry, passed=passed, reason=reason,
-        refined_psi=refined_psi, refined_peak=refined_peak,
+        bore_bound=bore_bound, grid_bore_bound=bores,
+        bore_entry=win.bore_start if win.in_bore else math.inf, geometry=chamfer.geometry,
+        passed=passed, reason=reason, refined_psi=refined_psi, refined_peak=refined_peak,
     )
 
 
 def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
-            win: _Windows, psis: np.ndarray, peaks: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Locate each significant grid maximum of the peak force over ψ to the resolution.
+            win: _Windows, psis: np.ndarray, peaks: np.ndarray, bores: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """Locate each significant grid maximum over ψ of the peak force and of the bore bound
+    to the resolution: every local maximum of either within VERIFY_REFINE_SHARE of its own
+    largest (both are reported).
 
     Each round simulates VERIFY_REFINE_POINTS directions spread over the bracket around every
     maximum's best direction so far, then shrinks the bracket to the spacing of those points.
+    Returns the directions, their peak forces and bore bounds, and whether a bore window was
+    simulated.
     """
     out_psi: list[np.ndarray] = []
     out_peak: list[np.ndarray] = []
     out_bore: list[np.ndarray] = []
-    if psis.size < 3 or not np.all(np.isfinite(peaks)) or np.max(peaks) <= 0:
-        empty = np.zeros(0)
-        return empty, empty, empty
-    maxima = [k for k in _local_maxima(peaks) if peaks[k] >= VERIFY_REFINE_SHARE * peaks.max()]
-    best_psi = psis[maxima].astype(float)
-    best_val = peaks[maxima].astype(float)
+    empty = np.zeros(0)
+    if psis.size < 3 or not np.all(np.isfinite(peaks)):
+        return empty, empty, empty, False
+    # tracks: (kind, grid index); kind 0 follows the peak force, 1 the bore bound
+    tracks = [(kind, k) for kind, values in ((0, peaks), (1, bores))
+              if np.all(np.isfinite(values)) and np.max(values) > 0
+              for k in _local_maxima(values) if values[k] >= VERIFY_REFINE_SHARE * values.max()]
+    if not tracks:
+        return empty, empty, empty, False
+    kinds = np.array([kind for kind, _ in tracks])
+    best_psi = psis[[k for _, k in tracks]].astype(float)
+    best_val = np.where(kinds == 0, peaks[[k for _, k in tracks]],
+                        bores[[k for _, k in tracks]]).astype(float)
     half = 2 * math.pi / psis.size  # bracket half-width: one grid spacing each side
     # first round: VERIFY_REFINE_FIRST_SPACING across the whole bracket (the peak over ψ can
     # have several humps between grid points); then VERIFY_REFINE_POINTS per round
     count = max(VERIFY_REFINE_POINTS, math.ceil(2 * half / VERIFY_REFINE_FIRST_SPACING))
+    any_window = False
     while half > VERIFY_REFINE_RESOLUTION:
+        rows = np.arange(kinds.size)
         offsets = np.linspace(-half, half, count + 2)[1:-1]
-        trial = np.mod((best_psi[:, None] + offsets[None, :]).ravel(), 2 * math.pi)
-        pk, _, bd = _simulate(robot, chamfer, lin, profile, win, trial)
+        wanted = np.mod(best_psi[:, None] + offsets[None, :], 2 * math.pi)
+        # a peak's and a bore bound's maximum often share a direction: simulate it once
+        trial, where = np.unique(wanted, return_inverse=True)
+        pk, _, bd, window = _simulate(robot, chamfer, lin, profile, win, trial)
+        any_window |= window
         out_psi.append(trial)
         out_peak.append(pk)
         out_bore.append(bd)
-        pk = pk.reshape(len(maxima), -1)
-        j = np.argmax(pk, axis=1)
-        better = pk[np.arange(len(maxima)), j] > best_val
-        best_psi = np.where(better, trial.reshape(len(maxima), -1)[np.arange(len(maxima)), j],
-                            best_psi)
-        best_val = np.maximum(best_val, pk[np.arange(len(maxima)), j])
+        where = where.reshape(wanted.shape)
+        value = np.where(kinds[:, None] == 0, pk[where], bd[where])
+        j = np.argmax(value, axis=1)
+        better = value[rows, j] > best_val
+        best_psi = np.where(better, wanted[rows, j], best_psi)
+        best_val = np.maximum(best_val, value[rows, j])
         half = offsets[1] - offsets[0]
         count = VERIFY_REFINE_POINTS
-    return np.concatenate(out_psi), np.concatenate(out_peak), np.concatenate(out_bore)
+        # a maximum this far below the largest of its kind cannot overtake it in the
+        # narrower bracket (see VERIFY_REFINE_KEEP)
+        top = np.array([best_val[kinds == k].max() for k in kinds])
+        keep = best_val >= VERIFY_REFINE_KEEP * top
+        kinds, best_psi, best_val = kinds[keep], best_psi[keep], best_val[keep]
+    return (np.concatenate(out_psi), np.concatenate(out_peak), np.concatenate(out_bore),
+            any_window)
 
 
 __all__ = ["MAX_FORCE_TOLERANCE", "History", "Verification", "chamfer_vector",

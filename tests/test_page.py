@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 
 from tests.helpers import free_port, wait_ready
@@ -106,9 +107,13 @@ def test_plot_fields_of_the_default_plan(live: dict[str, Any]) -> None:
     worst = h["worst"]
     assert worst["psi"] == v["worst_psi"]
     assert len(worst["normal_force"]) == len(h["t"]) == len(worst["deflection_x"])
-    # the sampled force reaches the reported peak (which a parabola refines between samples)
-    assert 0.99 * v["peak_contact_force"] <= max(worst["normal_force"]) \
+    # up to the bore's entry the sampled force reaches the reported peak (which a parabola
+    # refines between samples); the bore window after it stays under the bore's bound
+    t, force = np.array(h["t"]), np.array(worst["normal_force"])
+    entry = t <= v["bore_entry_time"]
+    assert 0.99 * v["peak_contact_force"] <= force[entry].max() \
         <= v["peak_contact_force"] * (1 + 1e-5)
+    assert 0.0 < force[~entry].max() <= v["bore_force_bound"]
     assert [c["psi"] for c in h["planning"]] == pytest.approx(plan["predicted"]["psi"])
     assert all(max(c["normal_force"]) <= v["force_limit"] * (1 + 1e-5) for c in h["planning"])
     # edge law: the chamfer's top edge is the circle of radius e about the hole axis e·u,

@@ -165,13 +165,15 @@ def test_a_synthesis_that_never_reaches_the_chamfer_end_says_why(robot: RobotPar
 
 def test_a_synthesis_that_no_safe_step_completes_ends_the_search(
         robot: RobotParams, paper_part: Chamfer) -> None:
-    """Under the paper's law the default's synthesis peaks at ~4x the bound, and a step small
-    enough to be safe never moves the arm by e. The search used to halve the step (doubling
-    the simulated horizon) for all 24 trials: minutes, then the service's time limit."""
+    """Under the paper's law the default's synthesis peaks at ~1.9x the bound before the bore
+    (whose certificate allows ~5x), and a step small enough to be safe never moves the arm by
+    e. The search used to halve the step (doubling the simulated horizon) for all 24 trials:
+    minutes, then the service's time limit."""
     lim = Limits()
     comp = paper_step_synthesis_made_safe(robot, paper_part, lim, horizon=0.03)
     assert comp.published.verification is not None
-    assert comp.published.verification.peak > 3.0 * lim.max_contact_force
+    assert comp.published.verification.peak > 1.5 * lim.max_contact_force
+    assert comp.published.verification.bore_bound > 3.0 * lim.max_contact_force
     assert comp.safe is None
     assert comp.evaluations <= 12
 

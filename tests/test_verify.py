@@ -40,10 +40,44 @@ def test_a_slow_constant_speed_passes_under_both_laws(robot: RobotParams) -> Non
         assert v.passed, v.reason
         assert 0 < v.peak <= lim.max_contact_force
         assert v.reached_end and v.reached_depth
-        # the certificate bounds the force for all later time, so at least the simulated bore
-        # window's force, and the arm keeps pressing on the wall (its rest is misaligned)
+        # the arm keeps pressing on the wall (its rest is misaligned)
         assert v.peak_contact_force.min() > 0
         assert math.isfinite(v.bore_bound) and v.bore_bound <= lim.max_contact_force
+
+
+@pytest.mark.parametrize("speed", [0.4e-3, 0.8e-3])
+def test_the_bore_entrys_certificate_bounds_the_simulated_bore(robot: RobotParams,
+                                                               speed: float) -> None:
+    """Undamped, the bore's energy is conserved: the certificate at its entry bounds the
+    simulated rebounds, so the bore window is simulated only where that bound fails (0.8 mm/s:
+    35.37 N against 35.36 N), and there its own bound is no larger."""
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(speed, part, lim)
+    v = verify(robot, part, lim, profile, psi_count=24)
+    worst = np.array([v.psi[int(np.argmax(v.grid_bore_bound))]])
+    hist = force_histories(robot, part, lim, profile, worst)  # always through the window
+    inside = hist.t > v.bore_entry
+    assert hist.t[-1] > v.bore_entry and np.max(hist.normal[0][inside]) > 0
+    assert np.max(hist.normal[0][inside]) <= v.grid_bore_bound.max()
+    assert np.max(hist.normal[0][~inside]) <= v.peak * (1 + 1e-9)
+    if v.bore_bound <= lim.max_contact_force:
+        assert v.horizon == v.bore_entry  # nothing simulated past the entry
+    else:
+        assert v.horizon > v.bore_entry and not v.passed
+
+
+def test_the_bore_bounds_maximum_over_psi_is_refined(robot: RobotParams) -> None:
+    """The bore bound and the peak of a verification on its 5° grid, refined, are at least
+    those of a 1° grid (the same verifier on 360 directions, not refined). The bore bound over
+    ψ has a cusp here: its maximum (27.90 N at 27°) sits 6° from a dip to 17 N. A 10° grid
+    misses it by 1.7 % (and the peak by 2.6 %); the 5° grid does not."""
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(0.6e-3, part, lim)
+    v = verify(robot, part, lim, profile)
+    scan = verify(robot, part, lim, profile, psi_count=360, grid_only=True)
+    assert v.bore_bound >= scan.grid_bore_bound.max() * (1 - 1e-9)
+    assert v.peak >= scan.peak_contact_force.max() * (1 - 1e-9)
+    assert v.bore_bound > v.grid_bore_bound.max()  # the grid alone under-reports it
 
 
 def test_a_profile_that_stops_in_the_chamfer_never_passes(robot: RobotParams,

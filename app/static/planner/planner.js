@@ -441,10 +441,10 @@ function renderSummary(r, cache, elapsed) {
   ` to rest at the seated depth; ${r.trajectory.t.length} samples at ${ms(r.trajectory.sample_period)} ms`);
   row("verified peak", el("span", { id: "peak", "data-value": String(v.peak_contact_force),
     text: `${v.peak_contact_force.toFixed(2)} N` }),
-  ` at ψ = ${deg(v.worst_psi).toFixed(1)}° (${v.geometry} law, ${v.psi_count} directions, maxima refined); bound ${v.force_bound.toFixed(2)} N, passes ≤ ${v.force_limit.toFixed(2)} N: `,
+  ` at ψ = ${deg(v.worst_psi).toFixed(1)}°${v.bore_entry_time === null ? "" : ` up to the bore's entry at ${ms(v.bore_entry_time).toFixed(2)} ms`} (${v.geometry} law, ${v.psi_count} directions, maxima refined); bound ${v.force_bound.toFixed(2)} N, passes ≤ ${v.force_limit.toFixed(2)} N: `,
   el("b", { text: v.passed ? "PASS" : "FAIL" }));
-  row("after the motion", v.bore_force_bound === null ? "the peg never gets into the bore" :
-    `bore wall force proven ≤ ${v.bore_force_bound.toFixed(2)} N for all later time`);
+  row("in the bore", v.bore_force_bound === null ? "the peg never gets into the bore" :
+    `wall force proven ≤ ${v.bore_force_bound.toFixed(2)} N for all time from its entry`);
   const b = r.baselines;
   if (b) {
     const cs = b.constant_speed;
