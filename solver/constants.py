@@ -239,9 +239,11 @@ CERTIFICATE_NONLINEAR_MARGIN = 1e-2
 # points agree with 2048 to 7e-8 relative (measured, rest and safe levels and force bounds, both
 # laws), 10^5 times inside CERTIFICATE_NONLINEAR_MARGIN, at a third of the cost.
 CERTIFICATE_CURVE_POINTS = 512
-# Golden-section and bisection steps on the wall penetration s (range e + c): 0.618^40 and 2^-40
-# of ~0.1 mm, far below a µN of force; the bisection keeps the upper end, so the bound stays one
-CERTIFICATE_SEARCH_STEPS = 40
+# Golden-section and bisection steps on the wall penetration s (range e + c): 0.618^30 and 2^-30
+# of ~0.1 mm are 5e-11 and 1e-13 m, about a µN of wall force at 1e7 N/m (the resting contact only
+# brackets the bisection); the bisection keeps the upper end, so the bound stays one. (40 steps
+# were a fifth of a verification's time.)
+CERTIFICATE_SEARCH_STEPS = 30
 # Where the energy certificate at the bore's entry does not pass (solver.verify), the bore is
 # simulated for this many periods of the slowest lateral mode after z passes the corner, and the
 # certificate taken at its end; the contact histories always show this window.
