@@ -94,13 +94,7 @@ VERIFY_MAX_STEPS = 500_000
 VERIFY_THREADS = 2  # parallel directions (CasADi thread map; the CI machine has 2 cores)
 
 # --- Optimal control NLP ------------------------------------------------------------------------
-# Radau IIA of degree 2 (order 3, stiffly accurate). Every plan is still verified on the full
-# model, which is what catches a contact mode the mesh does not resolve (MODEL.md §5). Measured
-# against degree 3 (order 5) on the default and robustness cases 0-5, cold, one run each: fresh
-# plans 3.8 / 11.2 / 2.9 / 4.3 / 3.6 / 29.8 / 15.8 s against 6.3 / 11.6 / 3.9 / 5.0 / 4.1 /
-# 39.6 / 25.6 s, all verified, T the same or shorter (default 24.64 against 24.83 ms; case 3
-# +0.26 %). 32 intervals at degree 2 were faster still but left case 5 unverified.
-NLP_COLLOCATION_DEGREE = 2
+NLP_COLLOCATION_DEGREE = 3  # Radau IIA, order 5, stiffly accurate
 NLP_SMOOTHING = 1e-2  # ε of smax, in units of N_max: over-estimates N by ≤ 0.5 % of the bound
 # ε of the smooth min of cone and wall (units of N_max): over-estimates N by ≤ ε/2 = 0.125 %
 NLP_CORNER_SMOOTHING = 2e-2

@@ -11,8 +11,7 @@ Formulation (all in nondimensional variables; every physical number is a paramet
   checks all of [0, 2π) on the full nonlinear model.
 * Each scenario's arm in hand coordinates y = J_H(θ0) Δθ = (Δx, Δy, ρ):
   M_H ÿ + D_H ẏ + K_H y = (F_l u_j, 0), M_H = J⁻ᵀ M J⁻¹ (and so on), collocated with Radau IIA
-  of degree NLP_COLLOCATION_DEGREE (stiffly accurate: the contact adds a stiff lateral spring)
-  in implicit form.
+  of degree 3 (stiffly accurate: the contact adds a stiff lateral spring) in implicit form.
 * Contact (MODEL.md §2a, the same wedge of cone and bore as the verifier): the remaining offset
   ρ_j of the peg from the hole axis and the push direction n_j come from the chosen law
   ("edge": o = e·u − d, ρ = √(|o|² + ε_o²) ≥ |o|, n = o/ρ; "paper": ρ = e − (Δr_l − rise),
