@@ -51,6 +51,9 @@ def plan_table(p: Plan, base: Baselines | None) -> str:
         f"{n} samples at {p.sample_period * ms:g} ms",
         f"verified peak     {v.peak:.2f} N at ψ = {math.degrees(v.worst_psi):.1f}° up to the "
         f"bore's entry at {v.bore_entry * ms:.2f} ms ({v.psi_count} directions, maxima "
+        if math.isfinite(v.bore_entry) else
+        f"verified peak     {v.peak:.2f} N at ψ = {math.degrees(v.worst_psi):.1f}° (never in "
+        f"the bore; {v.psi_count} directions, maxima "
         f"refined; bound {v.force_bound:.2f} N, pass <= {v.limit:.2f} N): "
         f"{'PASS' if v.passed else 'FAIL'}",
         f"in the bore       wall force proven <= {v.bore_bound:.2f} N for all time",

@@ -484,7 +484,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             "simulation of the full nonlinear arm with the non-smooth contact of a sharp-edged "
             "peg on the chamfer, its corner and the bore wall (part.geometry = edge; the "
             "paper's simpler law is selectable), over all contact directions (72 and every "
-            "maximum refined to 0.1°), with the ringing after the motion bounded by the arm's "
+            "maximum refined to 0.1°), with the ringing in the bore bounded by the arm's "
             "energy. A plan that fails that check is never reported as passed."),
         lifespan=lifespan,
         docs_url=None,

@@ -220,17 +220,20 @@ class VerificationOut(VerificationSummary):
 class ConstantSpeedOut(BaseModel):
     velocity: float = Field(description="Largest verified-safe cruise speed, m/s.")
     duration: float | None = Field(description="Its time to Δz_end, s (null: none found).")
-    peak_contact_force: float | None = Field(description="Its verified peak force, N.")
+    peak_contact_force: float | None = Field(description="Its verified peak force up to the "
+                                             "bore's entry, N (the bore's bound passed too).")
 
 
 class StepSynthesisOut(BaseModel):
     duration: float | None = Field(description="Time to Δz_end of the synthesis as published, "
                                    "s.")
-    peak_contact_force: float | None = Field(description="Its verified peak force, N (above "
-                                             "the bound for a stiff contact).")
+    peak_contact_force: float | None = Field(description="Its verified peak force up to the "
+                                             "bore's entry, N (above the bound for a stiff "
+                                             "contact).")
     safe_duration: float | None = Field(description="The same synthesis with its step force "
                                         "reduced until it verifies, s.")
-    safe_peak_contact_force: float | None = Field(description="Its verified peak force, N.")
+    safe_peak_contact_force: float | None = Field(description="Its verified peak force up to "
+                                                  "the bore's entry, N.")
     reason: str | None = Field(None, description="Why the published synthesis has no verified "
                                "duration (e.g. its worst-case depth never reaches Δz_end); "
                                "null when it has one.")
@@ -314,8 +317,8 @@ class VerifiedPeaks(BaseModel):
 
     psi: list[float] = Field(description="The uniform grid over [0, 2π) "
                              "(verification.psi_count directions), rad.")
-    peak_contact_force: list[float] = Field(description="Largest simulated normal force over "
-                                            "the whole motion per grid ψ, N.")
+    peak_contact_force: list[float] = Field(description="Largest simulated normal force up "
+                                            "to the bore's entry per grid ψ, N.")
     refined_psi: list[float] = Field(description="Every direction simulated beyond the grid "
                                      "while refining the maxima, rad.")
     refined_peak_contact_force: list[float] = Field(description="Its peak, N.")

@@ -150,8 +150,9 @@ class VerificationResult(VerificationSummary):
     reached_end: bool = Field(description="Whether the profile reaches Δz_end = (e − c)·tan α.")
     reached_depth: bool = Field(description="Whether it reaches the seated depth "
                                 "(part.insertion_depth) and stays in the bore.")
-    horizon: float = Field(description="End of the simulated motion, s (after it the energy "
-                           "certificate bounds the force).")
+    horizon: float = Field(description="End of the simulated motion, s: the bore's entry, or "
+                           "half a slowest lateral period later where the entry's energy "
+                           "certificate did not pass.")
     psi: list[float] = Field(description="rad")
     peak_contact_force_per_psi: list[float | None] = Field(description="N; null where the "
                                                            "simulation was not finite.")

@@ -102,15 +102,16 @@ def bore_energy(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, force: fl
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
     stiffness = np.linalg.inv(lin.compliance)
     s_max = np.full(psi.size, force / chamfer.contact_stiffness)
-    resting = _resting_contact(stiffness, chamfer, psi, float(s_max[0]))
+    resting = 0.5 * np.add(*_resting_contact(stiffness, chamfer, psi, float(s_max[0])))
     rest = _min_on_curve(stiffness, chamfer, psi, resting,
                          0.0 if model_rest else CERTIFICATE_NONLINEAR_MARGIN)
     return rest, _min_on_curve(stiffness, chamfer, psi, s_max)
 
 
 def _resting_contact(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, upper: float
-                     ) -> np.ndarray:
-    """The wall penetration s* in [0, upper] of the lowest energy, per ψ (ternary search)."""
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """A bracket (lo, hi) of the wall penetration s* in [0, upper] of the lowest energy, per ψ
+    (golden-section search)."""
     lo, hi = np.zeros(psi.size), np.full(psi.size, upper)
     ratio = (math.sqrt(5) - 1) / 2  # golden section: one new evaluation per step
     m1, m2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
@@ -124,7 +125,7 @@ def _resting_contact(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, u
                           np.where(left, m1, m_new), np.where(left, v1, v_new))
         m1, m2, v1, v2 = (np.minimum(m1, m2), np.maximum(m1, m2),
                           np.where(m1 <= m2, v1, v2), np.where(m1 <= m2, v2, v1))
-    return 0.5 * (lo + hi)
+    return lo, hi
 
 
 def force_after(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, energy: np.ndarray
@@ -141,7 +142,9 @@ def force_after(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, energy: n
     finite = np.isfinite(energy)
     e_safe = np.where(finite, energy, 0.0)
     # V_min(s) falls to the resting contact s* and rises after it: bisect above s*
-    lo = _resting_contact(stiffness, chamfer, psi, chamfer.misalignment + chamfer.clearance)
+    # from the bracket's upper end, at or above s*: a bisection from below s* could end
+    # below it, under-stating the bound
+    lo = _resting_contact(stiffness, chamfer, psi, chamfer.misalignment + chamfer.clearance)[1]
     hi = np.full(psi.size, chamfer.misalignment + chamfer.clearance)
     beyond = _min_on_curve(stiffness, chamfer, psi, hi) <= e_safe  # no useful bound
     for _ in range(CERTIFICATE_SEARCH_STEPS):

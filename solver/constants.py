@@ -234,9 +234,9 @@ CERTIFICATE_NONLINEAR_MARGIN = 1e-2
 # laws), 10^5 times inside CERTIFICATE_NONLINEAR_MARGIN, at a third of the cost.
 CERTIFICATE_CURVE_POINTS = 512
 # Golden-section and bisection steps on the wall penetration s (range e + c): 0.618^30 and 2^-30
-# of ~0.1 mm are 5e-11 and 1e-13 m, about a µN of wall force at 1e7 N/m (the resting contact only
-# brackets the bisection); the bisection keeps the upper end, so the bound stays one. (40 steps
-# were a fifth of a verification's time.)
+# of ~0.1 mm are 5e-11 and 1e-13 m (0.5 mN and 1 µN of wall force at 1e7 N/m). The bisection
+# starts from the golden bracket's upper end and keeps its own upper end, so the bound stays one
+# (at rest it is over-stated by up to the first). 40 steps were a fifth of a verification.
 CERTIFICATE_SEARCH_STEPS = 30
 # Where the energy certificate at the bore's entry does not pass (solver.verify), the bore is
 # simulated for this many periods of the slowest lateral mode after z passes the corner, and the
@@ -247,9 +247,7 @@ VERIFY_REFINE_RESOLUTION = math.radians(0.1)  # continuous-ψ maximum located to
 VERIFY_REFINE_FIRST_SPACING = math.radians(1.0)  # first refinement round's spacing
 VERIFY_REFINE_POINTS = 6  # new directions per local maximum per later refinement round
 VERIFY_REFINE_SHARE = 0.9  # grid maxima at least this share of the largest are refined
-# After a refinement round, maxima below this share of the largest of their kind (peak force or
-# bore bound) are dropped: the share above lets a 5° grid cell hide an 11 % gain, and a bracket
-# of the first round's 1° spacing hides proportionally less (under the same smoothness, 0.4 %
-# for a quadratic maximum). An optimal plan's peaks and bounds are nearly equal at every
-# planning direction, so up to 32 maxima pass the share (robustness case 4: 352 directions).
-VERIFY_REFINE_KEEP = 0.99
+# After each refinement round, a maximum further below the largest of its kind (peak force or
+# bore bound) than this share scaled by the new bracket over the grid's is dropped: an optimal
+# plan's peaks and bounds are nearly equal at every planning direction, so up to 32 maxima pass
+# the share (robustness case 4: 352 directions, 238 with the drop).

@@ -59,7 +59,6 @@ from solver.constants import (
     VERIFY_MAX_STEPS,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_FIRST_SPACING,
-    VERIFY_REFINE_KEEP,
     VERIFY_REFINE_POINTS,
     VERIFY_REFINE_RESOLUTION,
     VERIFY_REFINE_SHARE,
@@ -502,8 +501,11 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
                      0.0).reshape(m, n2)
         energy = np.array(_bore_energy()(x2[:, :, -1], p, ch, psis)).ravel()
         t2 = win.bore_start + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]
-        after = np.maximum(_peak(f2, t2)[0], force_after(lin, chamfer, psis, energy))
-        bound = np.where(need, np.minimum(bound, after), bound)
+        rebound = _peak(f2, t2)[0]
+        after = np.maximum(rebound, force_after(lin, chamfer, psis, energy))
+        # where the entry's bound held, a simulated rebound is still evidence (never above it,
+        # unless the certificate's allowance for the nonlinear arm fell short)
+        bound = np.where(need, np.minimum(bound, after), np.maximum(bound, rebound))
     if histories is not None:
         parts = [(x1, t1, f1)] if n1 else []
         if simulated:
@@ -685,8 +687,9 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     largest (both are reported).
 
     Each round simulates VERIFY_REFINE_POINTS directions spread over the bracket around every
-    maximum's best direction so far, then shrinks the bracket to the spacing of those points.
-    Returns the directions, their peak forces and bore bounds, and whether a bore window was
+    maximum's best direction so far, then shrinks the bracket to the spacing of those points
+    and drops the maxima that can no longer overtake the largest of their kind. Returns the
+    directions, their peak forces and bore bounds, and whether a bore window was
     simulated.
     """
     out_psi: list[np.ndarray] = []
@@ -705,7 +708,7 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     best_psi = psis[[k for _, k in tracks]].astype(float)
     best_val = np.where(kinds == 0, peaks[[k for _, k in tracks]],
                         bores[[k for _, k in tracks]]).astype(float)
-    half = 2 * math.pi / psis.size  # bracket half-width: one grid spacing each side
+    half = grid_half = 2 * math.pi / psis.size  # bracket half-width: one grid spacing a side
     # first round: VERIFY_REFINE_FIRST_SPACING across the whole bracket (the peak over ψ can
     # have several humps between grid points); then VERIFY_REFINE_POINTS per round
     count = max(VERIFY_REFINE_POINTS, math.ceil(2 * half / VERIFY_REFINE_FIRST_SPACING))
@@ -729,10 +732,11 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
         best_val = np.maximum(best_val, value[rows, j])
         half = offsets[1] - offsets[0]
         count = VERIFY_REFINE_POINTS
-        # a maximum this far below the largest of its kind cannot overtake it in the
-        # narrower bracket (see VERIFY_REFINE_KEEP)
+        # A maximum cannot overtake the largest of its kind from further below than the share
+        # rule allows a grid cell to hide, scaled down linearly (a cusp, not a parabola) to
+        # the new bracket: 10 % over 5° is 1.8 % over the first round's 0.9°.
         top = np.array([best_val[kinds == k].max() for k in kinds])
-        keep = best_val >= VERIFY_REFINE_KEEP * top
+        keep = best_val >= (1 - (1 - VERIFY_REFINE_SHARE) * half / grid_half) * top
         kinds, best_psi, best_val = kinds[keep], best_psi[keep], best_val[keep]
     return (np.concatenate(out_psi), np.concatenate(out_peak), np.concatenate(out_bore),
             any_window)

@@ -45,12 +45,12 @@ def test_a_slow_constant_speed_passes_under_both_laws(robot: RobotParams) -> Non
         assert math.isfinite(v.bore_bound) and v.bore_bound <= lim.max_contact_force
 
 
-@pytest.mark.parametrize("speed", [0.4e-3, 0.8e-3])
+@pytest.mark.parametrize(("speed", "bore_passes"), [(0.4e-3, True), (1.0e-3, False)])
 def test_the_bore_entrys_certificate_bounds_the_simulated_bore(robot: RobotParams,
-                                                               speed: float) -> None:
+                                                               speed: float,
+                                                               bore_passes: bool) -> None:
     """Undamped, the bore's energy is conserved: the certificate at its entry bounds the
-    simulated rebounds, so the bore window is simulated only where that bound fails (0.8 mm/s:
-    35.37 N against 35.36 N), and there its own bound is no larger."""
+    simulated rebounds, so the bore window is simulated only where that bound fails."""
     lim, part = Limits(), Chamfer()
     profile = constant_speed_profile(speed, part, lim)
     v = verify(robot, part, lim, profile, psi_count=24)
@@ -60,7 +60,8 @@ def test_the_bore_entrys_certificate_bounds_the_simulated_bore(robot: RobotParam
     assert hist.t[-1] > v.bore_entry and np.max(hist.normal[0][inside]) > 0
     assert np.max(hist.normal[0][inside]) <= v.grid_bore_bound.max()
     assert np.max(hist.normal[0][~inside]) <= v.peak * (1 + 1e-9)
-    if v.bore_bound <= lim.max_contact_force:
+    assert (v.bore_bound <= lim.max_contact_force) == bore_passes
+    if bore_passes:
         assert v.horizon == v.bore_entry  # nothing simulated past the entry
     else:
         assert v.horizon > v.bore_entry and not v.passed
