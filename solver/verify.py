@@ -602,7 +602,8 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     psis = np.linspace(0.0, 2 * math.pi, psi_count, endpoint=False)
     peaks, times, bores, window = _simulate(robot, chamfer, lin, profile, win, psis)
     grid = _verdict(chamfer, limits, profile, win, tolerance, psis, peaks, times, bores,
-                    win.bore_start + (win.settle if window else 0.0), np.zeros(0), np.zeros(0))
+                    win.bore_start + (win.settle if window else 0.0), np.zeros(0), np.zeros(0),
+                    np.zeros(0))
     if not grid_only:
         return _refined(robot, chamfer, limits, profile, lin, win, grid)
     if not grid.passed:
@@ -630,17 +631,15 @@ def _refined(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Prof
     horizon = max(grid.horizon, win.bore_start + (win.settle if window else 0.0))
     return _verdict(chamfer, limits, profile, win, grid.tolerance, grid.psi,
                     grid.peak_contact_force, grid.peak_time, grid.grid_bore_bound, horizon,
-                    psi, pk, max(grid.bore_bound, float(np.max(bore, initial=-np.inf))))
+                    psi, pk, bore)
 
 
 def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
              tolerance: float, psis: np.ndarray, peaks: np.ndarray, times: np.ndarray,
              bores: np.ndarray, horizon: float, refined_psi: np.ndarray,
-             refined_peak: np.ndarray, bore_bound: float | None = None) -> Verification:
-    """The verification of simulated peaks (grid and refined) and bore bounds (per grid ψ;
-    ``bore_bound`` is their maximum with the refined directions', the grid's if None)."""
-    if bore_bound is None:
-        bore_bound = float(np.max(bores))
+             refined_peak: np.ndarray, refined_bore: np.ndarray) -> Verification:
+    """The verification of simulated peaks and bore bounds (grid, per ψ, and refined)."""
+    bore_bound = float(np.max(np.concatenate([bores, refined_bore])))
     bound = limits.max_contact_force
     limit = bound * (1 + tolerance)
     t_end = profile.crossing_time(chamfer.end_depth)
