@@ -42,6 +42,8 @@ def plan_table(p: Plan, base: Baselines | None) -> str:
     ms = 1e3
     v = p.verification
     n = p.t.size
+    where = (f"up to the bore's entry at {v.bore_entry * ms:.2f} ms"
+             if math.isfinite(v.bore_entry) else "(never in the bore)")
     lines = [
         f"status            {p.status}: {p.message}",
         f"contact law       {v.geometry}",
@@ -49,13 +51,9 @@ def plan_table(p: Plan, base: Baselines | None) -> str:
         f"{p.lower_bound.time * ms:.3f} ms)",
         f"total             {p.total_duration * ms:.3f} ms to rest at the seated depth; "
         f"{n} samples at {p.sample_period * ms:g} ms",
-        f"verified peak     {v.peak:.2f} N at ψ = {math.degrees(v.worst_psi):.1f}° up to the "
-        f"bore's entry at {v.bore_entry * ms:.2f} ms ({v.psi_count} directions, maxima "
-        if math.isfinite(v.bore_entry) else
-        f"verified peak     {v.peak:.2f} N at ψ = {math.degrees(v.worst_psi):.1f}° (never in "
-        f"the bore; {v.psi_count} directions, maxima "
-        f"refined; bound {v.force_bound:.2f} N, pass <= {v.limit:.2f} N): "
-        f"{'PASS' if v.passed else 'FAIL'}",
+        f"verified peak     {v.peak:.2f} N at ψ = {math.degrees(v.worst_psi):.1f}° {where} "
+        f"({v.psi_count} directions, maxima refined; bound {v.force_bound:.2f} N, pass <= "
+        f"{v.limit:.2f} N): {'PASS' if v.passed else 'FAIL'}",
         f"in the bore       wall force proven <= {v.bore_bound:.2f} N for all time",
     ]
     if base is not None:

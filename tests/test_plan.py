@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import solver.plan as plan_module
+from app.cli import plan_table
 from solver.baselines import (
     ConstantSpeedBaseline,
     best_constant_speed,
@@ -342,3 +343,10 @@ def test_a_contact_three_times_stiffer_gets_a_verified_plan(planner: Planner,
     p = planner.plan(robot, chamfer.replace(contact_stiffness=3e7), Limits())
     assert p.status == "optimal", p.message
     assert p.verification.passed and p.verification.bore_bound <= p.verification.force_bound
+
+
+def test_the_console_summary_states_the_verdict_and_what_the_peak_covers(
+        default_plan: Plan) -> None:
+    line = next(x for x in plan_table(default_plan, None).splitlines()
+                if x.startswith("verified peak"))
+    assert "up to the bore's entry at" in line and line.endswith(": PASS"), line
