@@ -84,6 +84,7 @@ def verification_fields(v: Verification) -> dict[str, Any]:
     return {"psi_count": v.psi_count, "peak_contact_force": v.peak, "worst_psi": v.worst_psi,
             "force_bound": v.force_bound, "force_limit": v.limit,
             "bore_force_bound": _finite(v.bore_bound),
+            "bore_worst_psi": v.bore_worst_psi if math.isfinite(v.bore_bound) else None,
             "bore_entry_time": _finite(v.bore_entry), "geometry": v.geometry,
             "passed": v.passed, "reason": v.reason}
 

@@ -203,6 +203,9 @@ class VerificationSummary(BaseModel):
                                            "certificate; where it fails, a simulated bore "
                                            "window and the certificate at its end), N; null if "
                                            "the peg never gets into the bore.")
+    bore_worst_psi: float | None = Field(description="Where bore_force_bound occurred "
+                                         "(refined), rad; null if the peg never gets into "
+                                         "the bore.")
     bore_entry_time: float | None = Field(description="When z passes the corner for good, s "
                                           "from first contact: peak_contact_force covers the "
                                           "motion up to here, bore_force_bound from here on; "

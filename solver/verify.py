@@ -294,6 +294,9 @@ class Verification:
         peg never gets into the bore).
     grid_bore_bound : (n,) N
         The bound per grid ψ.
+    bore_worst_psi : rad
+        Where ``bore_bound`` occurred (grid or refined; the first grid ψ if the peg never gets
+        into the bore).
     bore_entry : s
         When z passes the corner for good (inf if never): ``peak`` covers the motion up to
         here, ``bore_bound`` from here on.
@@ -322,6 +325,7 @@ class Verification:
     chamfer_time: float
     bore_bound: float
     grid_bore_bound: np.ndarray
+    bore_worst_psi: float
     bore_entry: float
     geometry: str
     passed: bool
@@ -639,7 +643,9 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
              bores: np.ndarray, horizon: float, refined_psi: np.ndarray,
              refined_peak: np.ndarray, refined_bore: np.ndarray) -> Verification:
     """The verification of simulated peaks and bore bounds (grid, per ψ, and refined)."""
-    bore_bound = float(np.max(np.concatenate([bores, refined_bore])))
+    all_bore = np.concatenate([bores, refined_bore])
+    bore_worst = int(np.argmax(all_bore))
+    bore_bound = float(all_bore[bore_worst])
     bound = limits.max_contact_force
     limit = bound * (1 + tolerance)
     t_end = profile.crossing_time(chamfer.end_depth)
@@ -660,7 +666,7 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
     elif bore_bound > limit:
         passed, reason = False, (
             f"in the bore the arm may ring against the wall: the bound from its energy is "
-            f"{bore_bound:.2f} N > {limit:.2f} N")
+            f"{bore_bound:.2f} N > {limit:.2f} N at ψ = {math.degrees(all_psi[bore_worst]):.1f}°")
     else:
         passed, reason = True, (
             f"peak {peak:.2f} N at ψ = {math.degrees(all_psi[worst]):.1f}° within {limit:.2f} N; "
@@ -672,7 +678,7 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
         horizon=horizon,
         reached_end=t_end is not None, reached_depth=bool(reached_depth),
         chamfer_time=float(t_end if t_end is not None else profile.duration),
-        bore_bound=bore_bound, grid_bore_bound=bores,
+        bore_bound=bore_bound, grid_bore_bound=bores, bore_worst_psi=float(all_psi[bore_worst]),
         bore_entry=win.bore_start if win.in_bore else math.inf, geometry=chamfer.geometry,
         passed=passed, reason=reason, refined_psi=refined_psi, refined_peak=refined_peak,
     )

@@ -79,6 +79,11 @@ def test_the_bore_bounds_maximum_over_psi_is_refined(robot: RobotParams) -> None
     assert v.bore_bound >= scan.grid_bore_bound.max() * (1 - 1e-9)
     assert v.peak >= scan.peak_contact_force.max() * (1 - 1e-9)
     assert v.bore_bound > v.grid_bore_bound.max()  # the grid alone under-reports it
+    # and the reported place of the bound is the 1° scan's: within half its step and the
+    # refinement's resolution (the peak's maximum, 27.9°, is not: 0.9° from the scan's 27°)
+    scan_worst = scan.psi[int(np.argmax(scan.grid_bore_bound))]
+    gap = abs((v.bore_worst_psi - scan_worst + math.pi) % (2 * math.pi) - math.pi)
+    assert gap <= math.radians(0.5 + 0.1)
 
 
 def test_a_profile_that_stops_in_the_chamfer_never_passes(robot: RobotParams,

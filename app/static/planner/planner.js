@@ -444,7 +444,7 @@ function renderSummary(r, cache, elapsed) {
   ` at ψ = ${deg(v.worst_psi).toFixed(1)}°${v.bore_entry_time === null ? "" : ` up to the bore's entry at ${ms(v.bore_entry_time).toFixed(2)} ms`} (${v.geometry} law, ${v.psi_count} directions, maxima refined); bound ${v.force_bound.toFixed(2)} N, passes ≤ ${v.force_limit.toFixed(2)} N: `,
   el("b", { text: v.passed ? "PASS" : "FAIL" }));
   row("in the bore", v.bore_force_bound === null ? "the peg never gets into the bore" :
-    `wall force proven ≤ ${v.bore_force_bound.toFixed(2)} N for all time from its entry`);
+    `wall force proven ≤ ${v.bore_force_bound.toFixed(2)} N for all time from its entry (largest at ψ = ${deg(v.bore_worst_psi).toFixed(1)}°)`);
   const b = r.baselines;
   if (b) {
     const cs = b.constant_speed;
