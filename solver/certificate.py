@@ -26,12 +26,15 @@ leaves out.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 
 from solver.constants import (
+    CERTIFICATE_CACHE,
     CERTIFICATE_CURVE_POINTS,
+    CERTIFICATE_MAX_STEPS,
     CERTIFICATE_NONLINEAR_MARGIN,
     CERTIFICATE_SEARCH_STEPS,
 )
@@ -111,7 +114,20 @@ def bore_energy(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, force: fl
 def _resting_contact(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, upper: float
                      ) -> tuple[np.ndarray, np.ndarray]:
     """A bracket (lo, hi) of the wall penetration s* in [0, upper] of the lowest energy, per ψ
-    (golden-section search)."""
+    (golden-section search; the same arm, part and directions are searched once: a
+    verification's grid and every search trial on the same arm share them)."""
+    lo, hi = _cached_resting(stiffness.tobytes(), chamfer, psi.tobytes(), upper)
+    return lo.copy(), hi.copy()
+
+
+@functools.lru_cache(maxsize=CERTIFICATE_CACHE)
+def _cached_resting(stiffness: bytes, chamfer: Chamfer, psi: bytes, upper: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    return _golden(np.frombuffer(stiffness).reshape(2, 2), chamfer, np.frombuffer(psi), upper)
+
+
+def _golden(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, upper: float
+            ) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = np.zeros(psi.size), np.full(psi.size, upper)
     ratio = (math.sqrt(5) - 1) / 2  # golden section: one new evaluation per step
     m1, m2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
@@ -144,13 +160,39 @@ def force_after(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, energy: n
     # V_min(s) falls to the resting contact s* and rises after it: bisect above s*
     # from the bracket's upper end, at or above s*: a bisection from below s* could end
     # below it, under-stating the bound
-    lo = _resting_contact(stiffness, chamfer, psi, chamfer.misalignment + chamfer.clearance)[1]
-    hi = np.full(psi.size, chamfer.misalignment + chamfer.clearance)
-    beyond = _min_on_curve(stiffness, chamfer, psi, hi) <= e_safe  # no useful bound
-    for _ in range(CERTIFICATE_SEARCH_STEPS):
-        mid = 0.5 * (lo + hi)
-        below = _min_on_curve(stiffness, chamfer, psi, mid) <= e_safe
-        lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+    span = chamfer.misalignment + chamfer.clearance
+    lo = _resting_contact(stiffness, chamfer, psi, span)[1]
+    hi = np.full(psi.size, span)
+    f_lo = _min_on_curve(stiffness, chamfer, psi, lo) - e_safe
+    f_hi = _min_on_curve(stiffness, chamfer, psi, hi) - e_safe
+    beyond = f_hi <= 0  # no useful bound
+    # The crossing V_min(s) = E is bracketed by [lo, hi] (V_min(lo) <= E < V_min(hi)) and
+    # found by false position with the Illinois rule: superlinear on a smooth V_min, and the
+    # bracket, whose upper end is the bound, never loses the crossing. A step that would
+    # leave the bracket, or a lower end already above E (at rest), bisects instead.
+    tol = span * 0.5**CERTIFICATE_SEARCH_STEPS
+    side = np.zeros(psi.size)  # which end the last step kept: -1 lo, +1 hi
+    for _ in range(CERTIFICATE_MAX_STEPS):
+        open_ = hi - lo > tol
+        if not np.any(open_):
+            break
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mid = hi - f_hi * (hi - lo) / (f_hi - f_lo)
+        bad = ~((mid > lo) & (mid < hi)) | (f_lo > 0)
+        mid = np.where(bad, 0.5 * (lo + hi), mid)
+        # a step that lands within tol of an end is moved to tol inside it: the bracket then
+        # closes from that side in the next step, not by ever smaller false-position steps
+        mid = np.clip(mid, lo + 0.5 * tol, hi - 0.5 * tol)
+        mid = np.where(open_, mid, hi)
+        f_mid = _min_on_curve(stiffness, chamfer, psi, mid) - e_safe
+        below = (f_mid <= 0) & open_
+        above = (f_mid > 0) & open_
+        # Illinois: an end kept twice in a row has its value halved
+        f_hi = np.where(below & (side == -1), 0.5 * f_hi, f_hi)
+        f_lo = np.where(above & (side == 1), 0.5 * f_lo, f_lo)
+        lo, f_lo = np.where(below, mid, lo), np.where(below, f_mid, f_lo)
+        hi, f_hi = np.where(above, mid, hi), np.where(above, f_mid, f_hi)
+        side = np.where(below, -1, np.where(above, 1, side))
     force = k_c * hi
     if chamfer.contact_damping > 0:
         # ½ θ̇ᵀMθ̇ >= ½ ḋᵀ G⁻¹ ḋ with the lateral mobility G = (J_H M⁻¹ J_Hᵀ)[:2, :2], and the

@@ -238,6 +238,14 @@ CERTIFICATE_CURVE_POINTS = 512
 # starts from the golden bracket's upper end and keeps its own upper end, so the bound stays one
 # (at rest it is over-stated by up to the first). 40 steps were a fifth of a verification.
 CERTIFICATE_SEARCH_STEPS = 30
+# The bound's search is false position (Illinois) on that bracket, to the bisection's final
+# width: 9-17 steps instead of 30 (measured: the default's and robustness cases' arms, both laws,
+# energies from 1 % of the way from rest to the safe level to twice it); at the rest level itself
+# it bisects. It ends after this many at most (wherever it stops, its upper end is a bound)
+CERTIFICATE_MAX_STEPS = 30
+# Resting-contact searches kept per process (keyed by arm, part and directions): a
+# verification's grid, and every search trial and planning attempt on the same arm, repeat it
+CERTIFICATE_CACHE = 64
 # Where the energy certificate at the bore's entry does not pass (solver.verify), the bore is
 # simulated for this many periods of the slowest lateral mode after z passes the corner, and the
 # certificate taken at its end; the contact histories always show this window.

@@ -9,7 +9,7 @@ import pytest
 
 from app.figures import plan_before_edge_law
 from solver.baselines import constant_speed_profile
-from solver.certificate import bore_energy, force_after
+from solver.certificate import _min_on_curve, bore_energy, force_after
 from solver.constants import CERTIFICATE_NONLINEAR_MARGIN
 from solver.errors import InvalidParameter
 from solver.model import linearize
@@ -182,6 +182,26 @@ def test_energy_certificate_round_trip_and_rest(robot: RobotParams, chamfer: Cha
     model, _ = bore_energy(lin, chamfer, psi, 30.0, model_rest=True)
     np.testing.assert_allclose(model - rest, CERTIFICATE_NONLINEAR_MARGIN * model, rtol=0.05)
     assert np.all(model < safe)
+
+
+@pytest.mark.parametrize("geometry", ["edge", "paper"])
+def test_the_certificates_bound_is_the_crossing_from_above(robot: RobotParams,
+                                                          geometry: str) -> None:
+    """force_after is k_c times the upper end of a bracket of the crossing V_min(s) = E (false
+    position, the Illinois rule): V_min there is above E, and 10 µN less is not, for energies
+    from just above rest to far above the safe level."""
+    lin = linearize(robot)
+    part = Chamfer(geometry=geometry)  # type: ignore[arg-type]
+    psi = np.radians(np.arange(0.0, 360.0, 17.0))
+    stiffness = np.linalg.inv(lin.compliance)
+    rest, safe = bore_energy(lin, part, psi, 30.0)
+    for share in (0.01, 0.5, 1.0, 3.0):
+        energy = rest + share * (safe - rest)
+        force = force_after(lin, part, psi, energy)
+        s = force / part.contact_stiffness
+        assert np.all(_min_on_curve(stiffness, part, psi, s) > energy)
+        assert np.all(_min_on_curve(stiffness, part, psi, s - 1e-5 / part.contact_stiffness)
+                      <= energy)
 
 
 def test_the_certificates_allowance_eats_a_stiff_walls_window(robot: RobotParams) -> None:
