@@ -266,6 +266,15 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     return Search(lo, lo_ver, hi if lo_ver is None else smallest_above, evaluations)
 
 
+def _closest(scores: np.ndarray | None, ver: Verification, psi_count: int) -> np.ndarray:
+    """Per grid direction, the latest trial's larger of peak force and bore bound there (N):
+    its directions are grid directions, all of them or the screened ones."""
+    out = np.zeros(psi_count) if scores is None else scores.copy()
+    index = np.rint(ver.psi * psi_count / (2 * math.pi)).astype(int) % psi_count
+    out[index] = np.maximum(ver.peak_contact_force, ver.grid_bore_bound)
+    return out
+
+
 def constant_speed_profile(velocity: float, chamfer: Chamfer, limits: Limits, *,
                            sample_period: float = DEFAULT_SAMPLE_PERIOD) -> Profile:
     """Up to ``velocity`` at the axis limits, held until the peg is in the bore, then seated.
@@ -326,9 +335,17 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
     def profile(v: float) -> Profile:
         return constant_speed_profile(v, chamfer, limits, sample_period=sample_period)
 
+    # where the trials so far came closest to the limit, per grid direction: the next trial
+    # simulates those first and stops there if they fail (see ``priority`` in verify)
+    closest: np.ndarray | None = None
+
     def check(v: float) -> Verification:
-        return verify(robot, chamfer, limits, profile(v),  # type: ignore[arg-type]
-                      psi_count=psi_count, tolerance=tolerance, grid_only=True)
+        nonlocal closest
+        ver = verify(robot, chamfer, limits, profile(v),  # type: ignore[arg-type]
+                     psi_count=psi_count, tolerance=tolerance, grid_only=True,
+                     priority=closest)
+        closest = _closest(closest, ver, psi_count)
+        return ver
 
     def confirm(v: float, grid: Verification) -> Verification:
         return refine(robot, chamfer, limits, profile(v), grid)  # type: ignore[arg-type]

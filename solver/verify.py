@@ -557,6 +557,25 @@ def _setup(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     return lin, _windows(profile, chamfer.checked_corner(limit), settle, limit)
 
 
+def _screen(priority: np.ndarray, count: int) -> np.ndarray:
+    """``count`` grid indices around the local maxima of ``priority`` (circular): every
+    maximum, then the neighbours of each at distance 1, 2, ..., the higher maxima first, so
+    that every hump of the scores over ψ is represented, not only the highest one."""
+    n = priority.size
+    peaks = _local_maxima(priority)
+    if peaks.size == 0:  # a constant: no maximum
+        peaks = np.array([int(np.argmax(priority))])
+    peaks = peaks[np.argsort(-priority[peaks], kind="stable")]
+    chosen: dict[int, None] = {}  # insertion-ordered set
+    for width in range(n):
+        for k in peaks:
+            for j in ((k - width) % n, (k + width) % n):
+                chosen.setdefault(int(j))
+                if len(chosen) == count:
+                    return np.sort(np.fromiter(chosen, dtype=int))
+    return np.sort(np.fromiter(chosen, dtype=int))  # pragma: no cover - count <= n
+
+
 def _local_maxima(values: np.ndarray) -> np.ndarray:
     """Indices of the circular grid's local maxima (plateaus count once)."""
     left, right = np.roll(values, 1), np.roll(values, -1)
@@ -565,7 +584,7 @@ def _local_maxima(values: np.ndarray) -> np.ndarray:
 
 def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile, *,
            psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
-           grid_only: bool = False) -> Verification:
+           grid_only: bool = False, priority: np.ndarray | None = None) -> Verification:
     """Simulate ``profile`` over all ψ ∈ [0, 2π) through the whole motion; check the bound.
 
     Parameters
@@ -585,6 +604,14 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
         raise the peak and the bore bound; the reported peak is the grid's (a lower bound). A
         grid that passes gives a provisional result (``final`` and ``passed`` False) that
         :func:`refine` completes.
+    priority : (psi_count,) array, optional
+        With ``grid_only``: a score per grid direction (e.g. a similar profile's peak force or
+        bore bound there). The VERIFY_BATCH highest-scoring directions are simulated first,
+        and if they already fail, that is the final verdict (more directions could only raise
+        what fails); ``psi`` and the per-direction arrays then hold only those directions.
+        Otherwise the rest of the grid follows, and the result is the same as without it.
+        A search's failing trials, most of them close to the limit where the last trial was,
+        cost a third as much.
 
     Raises
     ------
@@ -601,10 +628,31 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     if not (math.isfinite(tolerance) and 0.0 <= tolerance <= MAX_FORCE_TOLERANCE):
         raise InvalidParameter(f"force_tolerance must be in [0, {MAX_FORCE_TOLERANCE}]",
                                field="force_tolerance")
+    if priority is not None:
+        priority = np.asarray(priority, dtype=float)
+        if priority.shape != (psi_count,) or not np.all(np.isfinite(priority)):
+            raise InvalidParameter(f"priority must hold {psi_count} finite numbers, one per "
+                                   "grid direction", field="priority")
     _ = chamfer.lateral_factor  # raises on a self-locking chamfer
     lin, win = _setup(robot, chamfer, limits, profile, tolerance)
     psis = np.linspace(0.0, 2 * math.pi, psi_count, endpoint=False)
-    peaks, times, bores, window = _simulate(robot, chamfer, lin, profile, win, psis)
+    if grid_only and priority is not None and psi_count > VERIFY_BATCH:
+        first = _screen(priority, VERIFY_BATCH)
+        screened = _simulate(robot, chamfer, lin, profile, win, psis[first])
+        part = _verdict(chamfer, limits, profile, win, tolerance, psis[first], screened[0],
+                        screened[1], screened[2],
+                        win.bore_start + (win.settle if screened[3] else 0.0), np.zeros(0),
+                        np.zeros(0), np.zeros(0))
+        if not part.passed:
+            return part  # final: the other directions could only raise what fails
+        rest = np.setdiff1d(np.arange(psi_count), first)
+        others = _simulate(robot, chamfer, lin, profile, win, psis[rest])
+        peaks, times, bores = (np.empty(psi_count) for _ in range(3))
+        for out, i in ((screened, first), (others, rest)):
+            peaks[i], times[i], bores[i] = out[0], out[1], out[2]
+        window = screened[3] or others[3]
+    else:
+        peaks, times, bores, window = _simulate(robot, chamfer, lin, profile, win, psis)
     grid = _verdict(chamfer, limits, profile, win, tolerance, psis, peaks, times, bores,
                     win.bore_start + (win.settle if window else 0.0), np.zeros(0), np.zeros(0),
                     np.zeros(0))

@@ -10,7 +10,7 @@ import pytest
 from app.figures import plan_before_edge_law
 from solver.baselines import constant_speed_profile
 from solver.certificate import _min_on_curve, bore_energy, force_after
-from solver.constants import CERTIFICATE_NONLINEAR_MARGIN
+from solver.constants import CERTIFICATE_NONLINEAR_MARGIN, VERIFY_BATCH
 from solver.errors import InvalidParameter
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams
@@ -161,6 +161,35 @@ def test_a_grid_only_verification_is_final_when_it_fails_and_refined_to_the_full
         assert refine(robot, part, lim, profile, quick) is quick
         assert max(quick.peak, quick.bore_bound) > lim.max_contact_force
         assert f"{lim.max_contact_force:.2f} N" in quick.reason
+
+
+@pytest.mark.parametrize("speed", [0.4e-3, 1.2e-3])
+def test_a_screened_grid_stops_at_a_failure_and_otherwise_is_the_grid(robot: RobotParams,
+                                                                      speed: float) -> None:
+    """With a priority per grid direction (here the profile's own grid, as a search's last
+    trial would give it), the directions around its maxima are simulated first: a failure
+    there is the verdict, on VERIFY_BATCH directions only, and genuine (their simulated force
+    is over the bound); a pass there continues to the same grid as without it."""
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(speed, part, lim)
+    grid = verify(robot, part, lim, profile, grid_only=True)
+    score = np.maximum(grid.peak_contact_force, grid.grid_bore_bound)
+    screened = verify(robot, part, lim, profile, grid_only=True, priority=score)
+    if grid.final:  # 1.2 mm/s fails
+        assert screened.final and not screened.passed
+        assert screened.psi_count == VERIFY_BATCH
+        assert set(np.round(screened.psi, 12)) < set(np.round(grid.psi, 12))
+        # the grid's worst direction is among the screened ones, with the same verdict
+        assert max(screened.peak, screened.bore_bound) == max(grid.peak, grid.bore_bound)
+        assert max(screened.peak, screened.bore_bound) > lim.max_contact_force
+    else:  # 0.4 mm/s passes: the whole grid, the same numbers
+        assert not screened.final
+        np.testing.assert_array_equal(screened.psi, grid.psi)
+        np.testing.assert_array_equal(screened.peak_contact_force, grid.peak_contact_force)
+        np.testing.assert_array_equal(screened.grid_bore_bound, grid.grid_bore_bound)
+    with pytest.raises(InvalidParameter) as info:
+        verify(robot, part, lim, profile, grid_only=True, priority=score[:-1])
+    assert info.value.field == "priority"
 
 
 def test_energy_certificate_round_trip_and_rest(robot: RobotParams, chamfer: Chamfer) -> None:
