@@ -348,7 +348,8 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
         return ver
 
     def confirm(v: float, grid: Verification) -> Verification:
-        return refine(robot, chamfer, limits, profile(v), grid)  # type: ignore[arg-type]
+        return refine(robot, chamfer, limits, profile(v), grid,  # type: ignore[arg-type]
+                      stop_at_failure=True)
 
     start = None
     if start_duration is not None and start_duration > 0 and chamfer.end_depth > 0:
@@ -485,7 +486,8 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
 
     def confirm(scale: float, grid: Verification) -> Verification:
         trial = trials[scale]
-        full = refine(robot, chamfer, limits, trial.profile, grid)  # type: ignore[arg-type]
+        full = refine(robot, chamfer, limits, trial.profile, grid,  # type: ignore[arg-type]
+                      stop_at_failure=True)
         trials[scale] = replace(trial, verification=full)
         return full
 

@@ -666,20 +666,27 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
 
 
 def refine(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
-           grid: Verification) -> Verification:
+           grid: Verification, *, stop_at_failure: bool = False) -> Verification:
     """Complete a provisional ``verify(..., grid_only=True)`` of the same ``profile``: refine
-    its maxima over ψ and give the verdict. (A final verification is returned as it is.)"""
+    its maxima over ψ and give the verdict. (A final verification is returned as it is.)
+
+    ``stop_at_failure``: stop refining after the first round that finds a peak or a bore
+    bound over the limit (the verdict, for a search that needs only that; the reported peak
+    is then a lower bound of the refined one, and its direction located to that round's
+    spacing)."""
     if grid.final:
         return grid
     lin, win = _setup(robot, chamfer, limits, profile, grid.tolerance)
-    return _refined(robot, chamfer, limits, profile, lin, win, grid)
+    return _refined(robot, chamfer, limits, profile, lin, win, grid,
+                    grid.limit if stop_at_failure else math.inf)
 
 
 def _refined(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
-             lin: Linearization, win: _Windows, grid: Verification) -> Verification:
+             lin: Linearization, win: _Windows, grid: Verification,
+             stop_above: float = math.inf) -> Verification:
     """The grid's verification with every significant maximum over ψ refined."""
     psi, pk, bore, window = _refine(robot, chamfer, lin, profile, win, grid.psi,
-                                    grid.peak_contact_force, grid.grid_bore_bound)
+                                    grid.peak_contact_force, grid.grid_bore_bound, stop_above)
     horizon = max(grid.horizon, win.bore_start + (win.settle if window else 0.0))
     return _verdict(chamfer, limits, profile, win, grid.tolerance, grid.psi,
                     grid.peak_contact_force, grid.peak_time, grid.grid_bore_bound, horizon,
@@ -733,7 +740,8 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
 
 
 def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
-            win: _Windows, psis: np.ndarray, peaks: np.ndarray, bores: np.ndarray
+            win: _Windows, psis: np.ndarray, peaks: np.ndarray, bores: np.ndarray,
+            stop_above: float = math.inf
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     """Locate each significant grid maximum over ψ of the peak force and of the bore bound
     to the resolution: every local maximum of either within VERIFY_REFINE_SHARE of its own
@@ -743,7 +751,7 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     maximum's best direction so far, then shrinks the bracket to the spacing of those points
     and drops the maxima that can no longer overtake the largest of their kind. Returns the
     directions, their peak forces and bore bounds, and whether a bore window was
-    simulated.
+    simulated. A round that finds a value over ``stop_above`` (N) is the last.
     """
     out_psi: list[np.ndarray] = []
     out_peak: list[np.ndarray] = []
@@ -783,6 +791,8 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
         better = value[rows, j] > best_val
         best_psi = np.where(better, wanted[rows, j], best_psi)
         best_val = np.maximum(best_val, value[rows, j])
+        if not np.all(best_val <= stop_above):
+            break
         half = offsets[1] - offsets[0]
         count = VERIFY_REFINE_POINTS
         # A maximum cannot overtake the largest of its kind from further below than the share

@@ -192,6 +192,32 @@ def test_a_screened_grid_stops_at_a_failure_and_otherwise_is_the_grid(robot: Rob
     assert info.value.field == "priority"
 
 
+def test_a_refinement_that_stops_at_a_failure_has_the_same_verdict(robot: RobotParams) -> None:
+    """At 0.6 mm/s the 5° grid under-reports the bore bound's maximum over ψ by 1.7 % (27.45
+    against 27.91 N, see above): with the bound 0.5 % above the grid's worst, the grid passes
+    and its refinement fails. Stopped at the first failing round it fails too, on fewer
+    directions, at a force over the limit and no higher than the full refinement's; a
+    refinement that passes is never cut short."""
+    part = Chamfer()
+    profile = constant_speed_profile(0.6e-3, part, Limits())
+    coarse = verify(robot, part, Limits(), profile, grid_only=True)
+    lim = Limits(max_contact_force=1.005 * max(coarse.peak, coarse.bore_bound))
+    grid = verify(robot, part, lim, profile, grid_only=True)
+    assert not grid.final
+    full = refine(robot, part, lim, profile, grid)
+    short = refine(robot, part, lim, profile, grid, stop_at_failure=True)
+    assert not full.passed and not short.passed
+    assert short.refined_psi.size < full.refined_psi.size
+    worst = max(short.peak, short.bore_bound)
+    assert lim.max_contact_force < worst <= max(full.peak, full.bore_bound)
+    relaxed = Limits(max_contact_force=1.1 * max(full.peak, full.bore_bound))
+    grid = verify(robot, part, relaxed, profile, grid_only=True)
+    passed = refine(robot, part, relaxed, profile, grid, stop_at_failure=True)
+    assert passed.passed
+    np.testing.assert_array_equal(passed.refined_psi,
+                                  refine(robot, part, relaxed, profile, grid).refined_psi)
+
+
 def test_energy_certificate_round_trip_and_rest(robot: RobotParams, chamfer: Chamfer) -> None:
     """force_after(safe level at F) = F; at the rest level it is the static resting force."""
     lin = linearize(robot)
