@@ -157,6 +157,7 @@ NLP_GUESS_HORIZON = 4.0  # nominal duration for the interval bounds, in time-sca
 NLP_GUESS_SPEED = 0.15
 NLP_GUESS_RISE = 0.3
 NLP_GUESS_STEP = 0.02
+NLP_GUESS_CHUNK = 512  # guess steps per call (the default's guess takes ~2900)
 NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour warm starts
 # A request warm-starts from the nearest remembered solution only within this distance (the
 # planner's relative distance of their NLP parameters), and then also takes what that plan's

@@ -44,6 +44,7 @@ from solver.constants import (
     NLP_CONTACT_SLACK,
     NLP_CORNER_SMOOTHING,
     NLP_ENERGY_PENALTY,
+    NLP_GUESS_CHUNK,
     NLP_GUESS_HORIZON,
     NLP_GUESS_RISE,
     NLP_GUESS_SPEED,
@@ -468,21 +469,47 @@ def _bounds(nlp: BuiltNLP, data: ProblemData, mesh: np.ndarray
 
 
 @functools.lru_cache(maxsize=NLP_SHAPE_CACHE)
-def _contact_function(n: int) -> ca.Function:
-    """The NLP's contact law as a Function over n directions (for the simulated guess).
+def _guess_steps(n: int) -> ca.Function:
+    """NLP_GUESS_CHUNK steps of the simulated guess over n directions, in one call.
 
-    (z, ż, y[3xn], ẏ[3xn], ψ[n], p) -> (N[1xn], load[3xn], ρ̃[1xn]), scaled units.
+    One step (semi-implicit Euler of the planning model, the z axis riding the contact; see
+    :func:`_simulated_guess`) maps s = (t, z, ż, y[3n], ẏ[3n]) to the next s and the normal
+    forces N[n] at s; parameters (ψ[n], p, dt, speed, rise, margin, z_final). Stepping in C++
+    rather than a Python loop: the guess took 0.4 s of a cold default plan (~2900 steps).
     """
-    z, zr, psi = ca.SX.sym("z"), ca.SX.sym("zr"), ca.SX.sym("psi")
-    y, yr = ca.SX.sym("y", 3), ca.SX.sym("yr", 3)
+    psi = ca.SX.sym("psi", n)
     p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
+    dt, speed, rise, margin, z_final = (ca.SX.sym(k) for k in (
+        "dt", "speed", "rise", "margin", "z_final"))
+    state = ca.SX.sym("s", 3 + 6 * n)
+    t, z, zr = state[0], state[1], state[2]
+    y = ca.reshape(state[3:3 + 3 * n], 3, n)
+    yr = ca.reshape(state[3 + 3 * n:], 3, n)
+    A = ca.reshape(p[0:9], 3, 3)
+    B = ca.reshape(p[9:18], 3, 3)
+    Cm = ca.reshape(p[18:27], 3, 3)
     law = _Law.of(p)
-    c, s = ca.cos(psi), ca.sin(psi)
-    force, factor, nx, ny, _ = law.contact(z, zr, y, yr, c, s)
-    r, _, _, _ = law.offset(y, yr, c, s)
-    one = ca.Function("contact", [z, zr, y, yr, psi, p],
-                      [force, ca.vertcat(force * factor * nx, force * factor * ny, 0), r])
-    return one.map(n)  # z, ż and p broadcast
+    forces, y_new, yr_new, reach = [], [], [], []
+    for j in range(n):
+        c, s = ca.cos(psi[j]), ca.sin(psi[j])
+        force, factor, nx, ny, _ = law.contact(z, zr, y[:, j], yr[:, j], c, s)
+        load = ca.vertcat(force * factor * nx, force * factor * ny, 0)
+        yr_j = yr[:, j] + dt * ca.solve(A, load - B @ yr[:, j] - Cm @ y[:, j])
+        y_j = y[:, j] + dt * yr_j
+        # the deepest contact after the arm's step (ż of the old step, as the NLP's guess had)
+        r, _, _, _ = law.offset(y_j, yr_j, c, s)
+        forces.append(force)
+        y_new.append(y_j)
+        yr_new.append(yr_j)
+        reach.append(1 - r)
+    ramp = ca.fmin(t / rise, 1.0)
+    z_next = z + dt * speed * ramp * ramp * (3 - 2 * ramp)
+    z_next = ca.fmin(ca.fmax(z_next, ca.mmax(ca.vertcat(*reach)) - margin), z_final)
+    nxt = ca.vertcat(t + dt, z_next, (z_next - z) / dt, ca.vec(ca.horzcat(*y_new)),
+                     ca.vec(ca.horzcat(*yr_new)))
+    step = ca.Function("guess_step", [state, psi, p, dt, speed, rise, margin, z_final],
+                       [nxt, ca.vertcat(*forces)])
+    return step.mapaccum("guess_steps", NLP_GUESS_CHUNK)
 
 
 def _simulated_guess(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, mesh: np.ndarray
@@ -499,32 +526,28 @@ def _simulated_guess(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, mesh: np
     lay = nlp.layout
     n = psi.size
     p = data.vector()
-    contact = _contact_function(n)
     stiff = data.C + np.diag([data.kappa, data.kappa, 0.0])  # arm plus contact spring
     omega = float(np.sqrt(np.max(np.abs(np.linalg.eigvals(np.linalg.solve(data.A, stiff))))))
     dt = NLP_GUESS_STEP / max(omega, 1e-9)
-    a_inv = np.linalg.inv(data.A)
     margin = 0.5 * NLP_CONTACT_SLACK / (data.kappa * data.sin_alpha)
-    speed, rise = NLP_GUESS_SPEED, NLP_GUESS_RISE
     t_max = 50.0 * NLP_GUESS_HORIZON
-    y, yr = np.zeros((3, n)), np.zeros((3, n))
-    z = zr = t = 0.0
-    rows = [(0.0, 0.0, y, yr, np.zeros(n))]
-    while z < data.z_final and t < t_max:
-        force, load, _ = (np.array(v) for v in contact(z, zr, y, yr, psi, p))
-        yr = yr + dt * (a_inv @ (load - data.B @ yr - data.C @ y))
-        y = y + dt * yr
-        s = min(t / rise, 1.0)
-        z_new = z + dt * speed * s * s * (3 - 2 * s)
-        rho = np.array(contact(z, zr, y, yr, psi, p)[2]).ravel()
-        z_new = min(max(z_new, float(np.max(1 - rho)) - margin), data.z_final)
-        zr, z, t = (z_new - z) / dt, z_new, t + dt
-        rows.append((t, z, y, yr, force.ravel()))
-    tt = np.array([r[0] for r in rows])
-    zz = np.array([r[1] for r in rows])
-    Y = np.stack([r[2] for r in rows])  # (steps, 3, n)
-    YR = np.stack([r[3] for r in rows])
-    F = np.stack([r[4] for r in rows])  # (steps, n)
+    steps = _guess_steps(n)
+    states, forces = [np.zeros((3 + 6 * n, 1))], []
+    while states[-1][1, -1] < data.z_final and states[-1][0, -1] < t_max:
+        s, f = steps(states[-1][:, -1], psi, p, dt, NLP_GUESS_SPEED, NLP_GUESS_RISE, margin,
+                     data.z_final)
+        states.append(np.array(s))
+        forces.append(np.array(f))
+    S = np.concatenate(states, axis=1)  # (3 + 6n, 1 + steps)
+    F = np.concatenate(forces, axis=1)  # (n, steps): at the state before each step
+    # stop where the Python loop stopped: at the first state with z at the end or t past t_max
+    done = np.flatnonzero((S[1] >= data.z_final) | (S[0] >= t_max))
+    last = int(done[0]) if done.size else S.shape[1] - 1
+    tt, zz = S[0, :last + 1], S[1, :last + 1]
+    Y = S[3:3 + 3 * n, :last + 1].reshape(n, 3, -1, order="C")
+    YR = S[3 + 3 * n:, :last + 1].reshape(n, 3, -1, order="C")
+    # forces stored with each new state, the first state's as zero
+    FF = np.concatenate([np.zeros((n, 1)), F[:, :last]], axis=1)
     h = tt[-1] / nlp.shape.intervals * mesh
     knots = np.concatenate([[0.0], np.cumsum(h)])
     w = np.zeros(lay.size)
@@ -539,9 +562,9 @@ def _simulated_guess(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, mesh: np
     t_col = knots[:-1, None] + np.outer(h, nlp.tau)  # (N, d)
     for j in range(n):
         for i in range(3):
-            w[lay.x_col[j, ..., i]] = np.interp(t_col, tt, Y[:, i, j])
-            w[lay.x_col[j, ..., 3 + i]] = np.interp(t_col, tt, YR[:, i, j])
-        w[lay.force[j]] = np.interp(t_col, tt, F[:, j])
+            w[lay.x_col[j, ..., i]] = np.interp(t_col, tt, Y[j, i])
+            w[lay.x_col[j, ..., 3 + i]] = np.interp(t_col, tt, YR[j, i])
+        w[lay.force[j]] = np.interp(t_col, tt, FF[j])
     return w
 
 

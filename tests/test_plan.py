@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+import solver.nlp as nlp_module
 import solver.plan as plan_module
 from app.cli import plan_table
 from solver.baselines import (
@@ -19,6 +20,7 @@ from solver.baselines import (
 )
 from solver.bounds import impulse_response, lower_bound
 from solver.constants import (
+    NLP_CONTACT_SLACK,
     NLP_ENERGY_PENALTY,
     PLAN_CAP_EXCESS,
     PLAN_ENERGY_MARGIN,
@@ -267,6 +269,34 @@ def test_the_energy_penalty_is_what_makes_the_cap_hold(robot: RobotParams,
     assert energy_excess(nlp, held, cap) <= PLAN_CAP_EXCESS
     assert energy_excess(nlp, paid, cap) > 10 * PLAN_CAP_EXCESS
     assert duration(nlp, paid, data) < duration(nlp, held, data)
+
+
+def test_the_cold_start_rides_the_contact_from_rest_to_the_horizons_end(
+        robot: RobotParams, chamfer: Chamfer) -> None:
+    """The simulated guess (stepped in C++, NLP_GUESS_CHUNK steps a call) starts at rest,
+    ends at the horizon's depth, never backs out and has forces >= 0. Its simulation keeps
+    the peg on the chamfer within half the contact slack; on the mesh, where z is the cubic
+    through the knots rather than the simulated z, the touch rows hold except around the
+    corner (measured on the default: 940 of 960, all but one in the last two intervals)."""
+    lim = Limits()
+    shape = Shape(8, 40)
+    nlp = get_nlp(shape)
+    bound = lower_bound(robot, chamfer, lim, shape.psi)
+    data = problem_data(robot, chamfer, lim, sample_period=1e-3,
+                        time_scale=max(bound.time, 1e-4),
+                        horizon_depth=chamfer.checked_corner(lim.max_contact_force))
+    mesh = graded_mesh(shape.intervals)
+    w = nlp_module._simulated_guess(nlp, data, shape.psi, mesh)
+    lay = nlp.layout
+    assert w[lay.z[0, 0]] == 0.0 and w[lay.z[-1, 0]] == pytest.approx(data.z_final)
+    assert np.all(w[lay.x_knot[:, 0, :]] == 0.0) and np.all(w[lay.force] >= 0.0)
+    assert np.all(np.diff(w[lay.z[:, 0]]) >= -1e-12)  # the peg never backs out
+    par = np.concatenate([data.vector(), shape.psi, mesh, [NLP_ENERGY_PENALTY]])
+    g = np.array(nlp.solver.oracle()(x=w, p=par)["g"]).ravel()
+    touch = nlp.lbg == -NLP_CONTACT_SLACK
+    assert touch.sum() == shape.psi_count * shape.intervals * len(nlp.tau)
+    held = (g[touch] >= -NLP_CONTACT_SLACK).reshape(shape.intervals, -1)
+    assert held[:-2].mean() > 0.99 and held.mean() > 0.95
 
 
 def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
