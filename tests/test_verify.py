@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+import solver.verify as verify_module
 from app.figures import plan_before_edge_law
 from solver.baselines import constant_speed_profile
 from solver.certificate import _min_on_curve, bore_energy, force_after
-from solver.constants import CERTIFICATE_NONLINEAR_MARGIN, VERIFY_BATCH
+from solver.constants import CERTIFICATE_NONLINEAR_MARGIN, VERIFY_BATCH, VERIFY_SETTLE_PERIODS
 from solver.errors import InvalidParameter
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams
@@ -65,6 +67,27 @@ def test_the_bore_entrys_certificate_bounds_the_simulated_bore(robot: RobotParam
         assert v.horizon == v.bore_entry  # nothing simulated past the entry
     else:
         assert v.horizon > v.bore_entry and not v.passed
+
+
+@pytest.mark.parametrize(("joint_damping", "contact_damping"), [(2.0, 0.0), (0.0, 500.0)])
+def test_a_damped_bores_bound_from_its_window_holds_past_it(
+        robot: RobotParams, monkeypatch: pytest.MonkeyPatch, joint_damping: float,
+        contact_damping: float) -> None:
+    """With damping the entry's certificate can fail where the bore window, and the lower
+    certificate at its end (damping took energy out), pass: at 1.0 mm/s and c_c = 500 N·s/m
+    the plan passes only that way. The bound so found must hold for all later time: a bore
+    simulated 8x longer than the verified window stays under it at the worst directions."""
+    arm = replace(robot, joint_damping=(joint_damping,) * 3)
+    lim, part = Limits(), Chamfer(contact_damping=contact_damping)
+    profile = constant_speed_profile(1.0e-3, part, lim)
+    v = verify(arm, part, lim, profile, psi_count=24)
+    assert v.horizon > v.bore_entry  # some entry bound failed: the window was simulated
+    assert v.passed == (contact_damping > 0)
+    monkeypatch.setattr(verify_module, "VERIFY_SETTLE_PERIODS", 8 * VERIFY_SETTLE_PERIODS)
+    worst = v.psi[np.argsort(v.grid_bore_bound)[-3:]]
+    hist = force_histories(arm, part, lim, profile, worst)
+    assert hist.t[-1] - v.bore_entry > 7 * (v.horizon - v.bore_entry)
+    assert np.max(hist.normal[:, hist.t > v.bore_entry]) <= v.bore_bound
 
 
 def test_the_bore_bounds_maximum_over_psi_is_refined(robot: RobotParams) -> None:
