@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictFloat
 
 from solver.constants import MAX_CONTACT_STIFFNESS, MIN_MISALIGNMENT
 
@@ -25,12 +25,25 @@ standard JSON Schema keyword (``minimum``, ``exclusiveMaximum``, ...) in the pub
 # used few are kept): requests choose among these few shapes, so none can make a worker build an
 # unbounded one. They are the shapes benchmarks/bench_plan.py measures. The verifier runs any
 # direction count on its one compiled shape; the set below keeps the cost of a request bounded.
-PlanPsiCount = Literal[4, 8, 16]
-PlanIntervals = Literal[20, 40, 80, 160]
-VerifyPsiCount = Literal[36, 72, 144]
-PLAN_PSI_COUNTS: tuple[int, ...] = get_args(PlanPsiCount)
-PLAN_INTERVALS: tuple[int, ...] = get_args(PlanIntervals)
-VERIFY_PSI_COUNTS: tuple[int, ...] = get_args(VerifyPsiCount)
+_PlanPsiCounts = Literal[4, 8, 16]
+_PlanIntervals = Literal[20, 40, 80, 160]
+_VerifyPsiCounts = Literal[36, 72, 144]
+PLAN_PSI_COUNTS: tuple[int, ...] = get_args(_PlanPsiCounts)
+PLAN_INTERVALS: tuple[int, ...] = get_args(_PlanIntervals)
+VERIFY_PSI_COUNTS: tuple[int, ...] = get_args(_VerifyPsiCounts)
+
+
+def _whole(value: object) -> object:
+    """A count is a JSON integer: 8.0 (equal to 8, so a Literal alone takes it) and true are
+    refused, not read as 8 and 1."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError("must be an integer (no fraction, no exponent, not a boolean)")
+    return value
+
+
+PlanPsiCount = Annotated[_PlanPsiCounts, BeforeValidator(_whole)]
+PlanIntervals = Annotated[_PlanIntervals, BeforeValidator(_whole)]
+VerifyPsiCount = Annotated[_VerifyPsiCounts, BeforeValidator(_whole)]
 # Fastest servo period accepted, s: a finer one multiplies the samples the verifier must
 # integrate (its cost grows with the piece count) without any executable benefit.
 MIN_SAMPLE_PERIOD = 1e-4

@@ -99,6 +99,11 @@ def test_csv_and_cache(client: TestClient) -> None:
         ('{"part": {"chamfer_angle": 45}}', ["part", "chamfer_angle"], "invalid_request"),
         ('{"bogus": 1}', ["bogus"], "invalid_request"),
         ('{"options": {"psi_count": 1000}}', ["options", "psi_count"], "invalid_request"),
+        # equal to 8 but not an integer: refused, not read as 8
+        ('{"options": {"psi_count": 8.0}}', ["options", "psi_count"], "invalid_request"),
+        ('{"options": {"intervals": 4e1}}', ["options", "intervals"], "invalid_request"),
+        ('{"options": {"verify_psi_count": true}}', ["options", "verify_psi_count"],
+         "invalid_request"),
         ('{"part": {"chamfer_angle": 0.3, "friction": 0.5}}', ["part", "friction"],
          "self_locking_chamfer"),
         ('{"part": {"misalignment": 0.0003}}', ["part", "misalignment"],
