@@ -54,8 +54,9 @@ def plan_table(p: Plan, base: Baselines | None) -> str:
         f"verified peak     {v.peak:.2f} N at ψ = {math.degrees(v.worst_psi):.1f}° {where} "
         f"({v.psi_count} directions, maxima refined; bound {v.force_bound:.2f} N, pass <= "
         f"{v.limit:.2f} N): {'PASS' if v.passed else 'FAIL'}",
-        f"in the bore       wall force proven <= {v.bore_bound:.2f} N for all time "
-        f"(largest at ψ = {math.degrees(v.bore_worst_psi):.1f}°)",
+        f"in the bore       wall force proven <= {v.bore_bound:.2f} N for all time" + (
+            f" (largest at ψ = {math.degrees(v.bore_worst_psi):.1f}°)"
+            if math.isfinite(v.bore_bound) else ""),
     ]
     if base is not None:
         cs = base.constant_speed

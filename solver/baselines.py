@@ -271,7 +271,10 @@ def _closest(scores: np.ndarray | None, ver: Verification, psi_count: int) -> np
     its directions are grid directions, all of them or the screened ones."""
     out = np.zeros(psi_count) if scores is None else scores.copy()
     index = np.rint(ver.psi * psi_count / (2 * math.pi)).astype(int) % psi_count
-    out[index] = np.maximum(ver.peak_contact_force, ver.grid_bore_bound)
+    # a non-finite peak or bound (a failed simulation, no bound had) ranks first; the others
+    # keep an older trial's scores after a screened failure (they only order the next screen)
+    score = np.maximum(ver.peak_contact_force, ver.grid_bore_bound)
+    out[index] = np.where(np.isfinite(score), score, np.finfo(float).max)
     return out
 
 

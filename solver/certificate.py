@@ -171,17 +171,18 @@ def force_after(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, energy: n
     # bracket, whose upper end is the bound, never loses the crossing. A step that would
     # leave the bracket, or a lower end already above E (at rest), bisects instead.
     tol = span * 0.5**CERTIFICATE_SEARCH_STEPS
-    side = np.zeros(psi.size)  # which end the last step kept: -1 lo, +1 hi
+    side = np.zeros(psi.size)  # which end the last step moved: -1 lo, +1 hi
+    searched = finite & ~beyond  # the others are inf whatever the bracket
     for _ in range(CERTIFICATE_MAX_STEPS):
-        open_ = hi - lo > tol
+        open_ = (hi - lo > tol) & searched
         if not np.any(open_):
             break
         with np.errstate(invalid="ignore", divide="ignore"):
             mid = hi - f_hi * (hi - lo) / (f_hi - f_lo)
         bad = ~((mid > lo) & (mid < hi)) | (f_lo > 0)
         mid = np.where(bad, 0.5 * (lo + hi), mid)
-        # a step that lands within tol of an end is moved to tol inside it: the bracket then
-        # closes from that side in the next step, not by ever smaller false-position steps
+        # a step that lands within tol/2 of an end is moved to tol/2 inside it: the bracket
+        # then closes from that side, not by ever smaller false-position steps
         mid = np.clip(mid, lo + 0.5 * tol, hi - 0.5 * tol)
         mid = np.where(open_, mid, hi)
         f_mid = _min_on_curve(stiffness, chamfer, psi, mid) - e_safe

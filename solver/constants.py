@@ -198,8 +198,8 @@ PLAN_PENALTY_GROWTH = 10.0
 PLAN_PENALTY_MAX = 1e5
 # A verified plan whose peak and bore bound both stay this far below the limit is planned once
 # more with the NLP's margins eased (the force bound raised by the measured room, at most
-# PLAN_RELAX_FORCE; the energy margin times PLAN_RELAX_ENERGY, unless a failed certificate
-# lowered it); the faster verified plan wins.
+# PLAN_RELAX_FORCE; the energy margin times PLAN_RELAX_ENERGY, unless failed certificates
+# raised it above PLAN_ENERGY_MARGIN); the faster verified plan wins.
 # (At 3 % the default's re-solve, 3.1 % below in the bore, gained nothing and doubled its time.)
 PLAN_RELAX_SLACK = 0.05
 PLAN_RELAX_FORCE = 0.15

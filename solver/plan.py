@@ -404,10 +404,11 @@ class Planner:
                     # energy cap's, the sampled profile's) cost time. Plan once more with them
                     # eased by what the verifier measured; the faster verified plan is kept.
                     best = (result, memory(sol))
-                    # but not an energy margin that failed certificates taught the loop: on
-                    # robustness case 5 (3 calms) easing it failed the bore again, a solve of
-                    # 173 iterations for nothing; kept, the relaxed solve took 16
-                    if not any(a.action == "calm" for a in history):
+                    # but not an energy margin that failed certificates raised (here or in
+                    # the neighbour it was learned from): on robustness case 5 (3 calms)
+                    # easing it failed the bore again, a solve of 173 iterations for nothing;
+                    # kept, the relaxed solve took 16
+                    if margin <= PLAN_ENERGY_MARGIN:
                         margin *= PLAN_RELAX_ENERGY
                     ratio = min(v.limit / max(v.peak, 1e-12), 1 + PLAN_RELAX_FORCE)
                     working = working.replace(

@@ -606,12 +606,14 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
         :func:`refine` completes.
     priority : (psi_count,) array, optional
         With ``grid_only``: a score per grid direction (e.g. a similar profile's peak force or
-        bore bound there). The VERIFY_BATCH highest-scoring directions are simulated first,
-        and if they already fail, that is the final verdict (more directions could only raise
-        what fails); ``psi`` and the per-direction arrays then hold only those directions.
-        Otherwise the rest of the grid follows, and the result is the same as without it.
-        A search's failing trials, most of them close to the limit where the last trial was,
-        cost a third as much.
+        bore bound there). VERIFY_BATCH directions around its local maxima (each maximum, then
+        their neighbours, the higher first) are simulated first, and if they already fail,
+        that is the final verdict (more directions could only raise what fails); ``psi`` and
+        the per-direction arrays then hold only those directions. Otherwise the rest of the
+        grid follows: the same directions as without it, with the same peaks; a bore bound
+        can differ where a batch simulated its bore window (a rebound above the entry's
+        certificate raises it), so batches differ. A search's failing trials, most of them
+        close to the limit where the last trial was, cost a third as much.
 
     Raises
     ------

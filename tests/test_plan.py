@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -22,6 +23,7 @@ from solver.bounds import impulse_response, lower_bound
 from solver.constants import (
     NLP_CONTACT_SLACK,
     NLP_ENERGY_PENALTY,
+    NLP_GUESS_CHUNK,
     PLAN_CAP_EXCESS,
     PLAN_ENERGY_MARGIN,
     PLAN_WARM_DISTANCE,
@@ -273,11 +275,13 @@ def test_the_energy_penalty_is_what_makes_the_cap_hold(robot: RobotParams,
 
 def test_the_cold_start_rides_the_contact_from_rest_to_the_horizons_end(
         robot: RobotParams, chamfer: Chamfer) -> None:
-    """The simulated guess (stepped in C++, NLP_GUESS_CHUNK steps a call) starts at rest,
-    ends at the horizon's depth, never backs out and has forces >= 0. Its simulation keeps
-    the peg on the chamfer within half the contact slack; on the mesh, where z is the cubic
-    through the knots rather than the simulated z, the touch rows hold except around the
-    corner (measured on the default: 940 of 960, all but one in the last two intervals)."""
+    """The simulated guess, stepped in C++ (NLP_GUESS_CHUNK steps a call), is the same
+    semi-implicit Euler as a plain Python loop over the NLP's own contact law (one chunk, two
+    directions: states and the forces stored with them); on the NLP's mesh it ends at the
+    horizon's depth, never backs out, and keeps the peg on the chamfer as the touch rows ask,
+    except around the corner where z is the cubic through the knots rather than the simulated
+    z (measured on the default: 940 of 960 rows hold, all but one failure in the last two
+    intervals)."""
     lim = Limits()
     shape = Shape(8, 40)
     nlp = get_nlp(shape)
@@ -285,14 +289,48 @@ def test_the_cold_start_rides_the_contact_from_rest_to_the_horizons_end(
     data = problem_data(robot, chamfer, lim, sample_period=1e-3,
                         time_scale=max(bound.time, 1e-4),
                         horizon_depth=chamfer.checked_corner(lim.max_contact_force))
+    p = data.vector()
+    # the reference loop
+    zs, zrs, ps = ca.SX.sym("z"), ca.SX.sym("zr"), ca.SX.sym("psi")
+    ys, yrs, par = ca.SX.sym("y", 3), ca.SX.sym("yr", 3), ca.SX.sym("p", p.size)
+    law = nlp_module._Law.of(par)
+    f, factor, nx, ny, _ = law.contact(zs, zrs, ys, yrs, ca.cos(ps), ca.sin(ps))
+    rho = law.offset(ys, yrs, ca.cos(ps), ca.sin(ps))[0]
+    contact = ca.Function("c", [zs, zrs, ys, yrs, ps, par],
+                          [f, ca.vertcat(f * factor * nx, f * factor * ny, 0), rho])
+    A, B, C = (p[9 * i:9 * i + 9].reshape(3, 3, order="F") for i in range(3))
+    psi = np.array([0.3, 2.0])
+    dt, speed, rise, margin = 2e-3, 0.15, 0.3, 1e-3
+    y, yr = np.zeros((3, 2)), np.zeros((3, 2))
+    t = z = zr = 0.0
+    states, forces = [], []
+    for _ in range(NLP_GUESS_CHUNK):
+        out = [contact(z, zr, y[:, j], yr[:, j], psi[j], p) for j in range(2)]
+        forces.append([float(o[0]) for o in out])
+        for j in range(2):
+            load = np.array(out[j][1]).ravel()
+            yr[:, j] += dt * np.linalg.solve(A, load - B @ yr[:, j] - C @ y[:, j])
+            y[:, j] += dt * yr[:, j]
+        ramp = min(t / rise, 1.0)
+        z_new = z + dt * speed * ramp * ramp * (3 - 2 * ramp)
+        reach = max(1 - float(contact(z, zr, y[:, j], yr[:, j], psi[j], p)[2])
+                    for j in range(2))
+        z_new = min(max(z_new, reach - margin), data.z_final)
+        t, z, zr = t + dt, z_new, (z_new - z) / dt
+        states.append(np.concatenate([[t, z, zr], y.T.ravel(), yr.T.ravel()]))
+    s_out, f_out = nlp_module._guess_steps(2)(np.zeros(15), psi, p, dt, speed, rise, margin,
+                                              data.z_final)
+    np.testing.assert_allclose(np.array(s_out).T, np.array(states), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.array(f_out).T, np.array(forces), rtol=1e-9, atol=1e-12)
+    assert np.max(np.array(forces)) > 0 and z > 0  # the chunk reached the contact
+    # the guess on the NLP's mesh
     mesh = graded_mesh(shape.intervals)
     w = nlp_module._simulated_guess(nlp, data, shape.psi, mesh)
     lay = nlp.layout
-    assert w[lay.z[0, 0]] == 0.0 and w[lay.z[-1, 0]] == pytest.approx(data.z_final)
-    assert np.all(w[lay.x_knot[:, 0, :]] == 0.0) and np.all(w[lay.force] >= 0.0)
+    assert w[lay.z[-1, 0]] == pytest.approx(data.z_final)
     assert np.all(np.diff(w[lay.z[:, 0]]) >= -1e-12)  # the peg never backs out
-    par = np.concatenate([data.vector(), shape.psi, mesh, [NLP_ENERGY_PENALTY]])
-    g = np.array(nlp.solver.oracle()(x=w, p=par)["g"]).ravel()
+    g = np.array(nlp.solver.oracle()(x=w, p=np.concatenate(
+        [p, shape.psi, mesh, [NLP_ENERGY_PENALTY]]))["g"]).ravel()
     touch = nlp.lbg == -NLP_CONTACT_SLACK
     assert touch.sum() == shape.psi_count * shape.intervals * len(nlp.tau)
     held = (g[touch] >= -NLP_CONTACT_SLACK).reshape(shape.intervals, -1)

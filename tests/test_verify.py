@@ -10,7 +10,7 @@ import pytest
 
 import solver.verify as verify_module
 from app.figures import plan_before_edge_law
-from solver.baselines import constant_speed_profile
+from solver.baselines import _closest, constant_speed_profile
 from solver.certificate import _min_on_curve, bore_energy, force_after
 from solver.constants import CERTIFICATE_NONLINEAR_MARGIN, VERIFY_BATCH, VERIFY_SETTLE_PERIODS
 from solver.errors import InvalidParameter
@@ -87,6 +87,7 @@ def test_a_damped_bores_bound_from_its_window_holds_past_it(
     worst = v.psi[np.argsort(v.grid_bore_bound)[-3:]]
     hist = force_histories(arm, part, lim, profile, worst)
     assert hist.t[-1] - v.bore_entry > 7 * (v.horizon - v.bore_entry)
+    assert math.isfinite(v.bore_bound)
     assert np.max(hist.normal[:, hist.t > v.bore_entry]) <= v.bore_bound
 
 
@@ -198,6 +199,7 @@ def test_a_screened_grid_stops_at_a_failure_and_otherwise_is_the_grid(robot: Rob
     grid = verify(robot, part, lim, profile, grid_only=True)
     score = np.maximum(grid.peak_contact_force, grid.grid_bore_bound)
     screened = verify(robot, part, lim, profile, grid_only=True, priority=score)
+    assert grid.final == (speed > 1e-3)
     if grid.final:  # 1.2 mm/s fails
         assert screened.final and not screened.passed
         assert screened.psi_count == VERIFY_BATCH
@@ -213,12 +215,19 @@ def test_a_screened_grid_stops_at_a_failure_and_otherwise_is_the_grid(robot: Rob
     with pytest.raises(InvalidParameter) as info:
         verify(robot, part, lim, profile, grid_only=True, priority=score[:-1])
     assert info.value.field == "priority"
+    # a trial whose simulation failed somewhere (a non-finite peak) ranks that direction first
+    # for the next trial, and the next trial still runs
+    broken = grid.peak_contact_force.copy()
+    broken[5] = np.inf
+    ranked = _closest(None, replace(grid, peak_contact_force=broken), grid.psi_count)
+    assert np.all(np.isfinite(ranked)) and int(np.argmax(ranked)) == 5
+    verify(robot, part, lim, profile, grid_only=True, priority=ranked)
 
 
 def test_a_refinement_that_stops_at_a_failure_has_the_same_verdict(robot: RobotParams) -> None:
-    """At 0.6 mm/s the 5° grid under-reports the bore bound's maximum over ψ by 1.7 % (27.45
-    against 27.91 N, see above): with the bound 0.5 % above the grid's worst, the grid passes
-    and its refinement fails. Stopped at the first failing round it fails too, on fewer
+    """At 0.6 mm/s the 5° grid alone under-reports the bore bound's maximum over ψ by 1.7 %
+    (27.45 against the refined 27.91 N): with the bound 0.5 % above the grid's worst, the grid
+    passes and its refinement fails. Stopped at the first failing round it fails too, on fewer
     directions, at a force over the limit and no higher than the full refinement's; a
     refinement that passes is never cut short."""
     part = Chamfer()
