@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from solver.constants import MIN_SAMPLE_SPACING
 from solver.errors import InfeasibleProblem
 from solver.profile import Profile
 
@@ -141,6 +142,11 @@ def run_to_rest(start: Motion, depth: float, v_max: float, a_max: float, j_max: 
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if needed(mid) <= remaining else (lo, mid)
     v = lo
+    if v > v1 and math.sqrt((v - v1) / j_max) < MIN_SAMPLE_SPACING:
+        # a speed-up whose jerk phases are shorter than any servo period (the NLP ends a hair
+        # below v_max: 2e-9 m/s made two 0.2 µs pieces, which no profile accepts): cruise at
+        # v1 instead, slower by that hair
+        v = v1
     cruise = (remaining - needed(v)) / v if v > 0 else 0.0
     phases = [*velocity_change(v1, v, a_max, j_max), (cruise, 0.0),
               *velocity_change(v, 0.0, a_max, j_max)]

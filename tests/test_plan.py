@@ -12,6 +12,7 @@ import pytest
 import solver.nlp as nlp_module
 import solver.plan as plan_module
 from app.cli import plan_table
+from solver.axis import Motion, run_to_rest
 from solver.baselines import (
     ConstantSpeedBaseline,
     best_constant_speed,
@@ -21,6 +22,7 @@ from solver.baselines import (
 )
 from solver.bounds import impulse_response, lower_bound
 from solver.constants import (
+    MIN_SAMPLE_SPACING,
     NLP_CONTACT_SLACK,
     NLP_ENERGY_PENALTY,
     NLP_GUESS_CHUNK,
@@ -335,6 +337,21 @@ def test_the_cold_start_rides_the_contact_from_rest_to_the_horizons_end(
     assert touch.sum() == shape.psi_count * shape.intervals * len(nlp.tau)
     held = (g[touch] >= -NLP_CONTACT_SLACK).reshape(shape.intervals, -1)
     assert held[:-2].mean() > 0.99 and held.mean() > 0.95
+
+
+def test_the_bore_run_from_a_hair_below_the_speed_limit_is_a_valid_profile() -> None:
+    """Found by the long property test: a horizon ending 2e-9 m/s below v_max made the bore
+    run speed up in two 0.2 µs jerk pieces, a profile no servo runs (InvalidParameter from
+    inside the planner). It cruises at the speed it has instead."""
+    v_max, a_max, j_max = 0.05, 50.0, 5e4
+    start = Motion(np.array([0.0, 1e-3]), np.array([[0.0, 0.0, 0.0], [5e-5, v_max - 2e-9, 0.0]]),
+                   np.array([0.0]))
+    run = run_to_rest(start, 2e-3, v_max, a_max, j_max)
+    assert np.min(np.diff(run.knots)) >= MIN_SAMPLE_SPACING
+    run.profile()  # accepted
+    assert np.all(run.states[:, 1] <= v_max) and np.all(run.states[-1] == (2e-3, 0.0, 0.0))
+    _, v, a = run.evaluate(np.linspace(0.0, run.duration, 20001))
+    assert np.max(v) <= v_max and np.max(np.abs(a)) <= a_max * (1 + 1e-12)
 
 
 def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
