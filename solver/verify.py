@@ -358,6 +358,11 @@ class _Windows:
     knots: np.ndarray  # (k, VERIFY_CHUNK_PIECES): piece starts from the chunk's, TIME_SCALE
     coef: np.ndarray  # (k, POLY_ORDER, VERIFY_CHUNK_PIECES): local time in TIME_SCALE units
 
+    def horizon(self, window: bool) -> float:
+        """End of the simulated motion (s): the bore's entry, or its window's end if the
+        window was simulated."""
+        return self.bore_start + (self.settle if window else 0.0)
+
     def times(self) -> np.ndarray:
         """Output times (s) of the first window: VERIFY_CHUNK_POINTS − 1 per chunk."""
         s = np.linspace(0.0, 1.0, VERIFY_CHUNK_POINTS)[1:]
@@ -643,8 +648,7 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
         screened = _simulate(robot, chamfer, lin, profile, win, psis[first])
         part = _verdict(chamfer, limits, profile, win, tolerance, psis[first], screened[0],
                         screened[1], screened[2],
-                        win.bore_start + (win.settle if screened[3] else 0.0), np.zeros(0),
-                        np.zeros(0), np.zeros(0))
+                        win.horizon(screened[3]), np.zeros(0), np.zeros(0), np.zeros(0))
         if not part.passed:
             return part  # final: the other directions could only raise what fails
         rest = np.setdiff1d(np.arange(psi_count), first)
@@ -656,8 +660,7 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     else:
         peaks, times, bores, window = _simulate(robot, chamfer, lin, profile, win, psis)
     grid = _verdict(chamfer, limits, profile, win, tolerance, psis, peaks, times, bores,
-                    win.bore_start + (win.settle if window else 0.0), np.zeros(0), np.zeros(0),
-                    np.zeros(0))
+                    win.horizon(window), np.zeros(0), np.zeros(0), np.zeros(0))
     if not grid_only:
         return _refined(robot, chamfer, limits, profile, lin, win, grid)
     if not grid.passed:
@@ -689,7 +692,7 @@ def _refined(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Prof
     """The grid's verification with every significant maximum over ψ refined."""
     psi, pk, bore, window = _refine(robot, chamfer, lin, profile, win, grid.psi,
                                     grid.peak_contact_force, grid.grid_bore_bound, stop_above)
-    horizon = max(grid.horizon, win.bore_start + (win.settle if window else 0.0))
+    horizon = max(grid.horizon, win.horizon(window))
     return _verdict(chamfer, limits, profile, win, grid.tolerance, grid.psi,
                     grid.peak_contact_force, grid.peak_time, grid.grid_bore_bound, horizon,
                     psi, pk, bore)

@@ -354,30 +354,28 @@ def test_the_bore_run_from_a_hair_below_the_speed_limit_is_a_valid_profile() -> 
     assert np.max(v) <= v_max and np.max(np.abs(a)) <= a_max * (1 + 1e-12)
 
 
-def _kinematic_bound_case(robot: RobotParams) -> tuple[RobotParams, Chamfer, Limits]:
+@pytest.fixture(scope="module")
+def kinematic_bound_plan(robot: RobotParams) -> Plan:
     """Found by the long property test: joint 1 twice as stiff, link 3 twice as heavy,
-    θ2 = 49°, e = 47.6 µm, k_c = 1e6 N/m, N_max 74 N, no jerk limit: a ~1.75 ms plan that
-    reaches v_max."""
+    θ2 = 49°, e = 47.6 µm, k_c = 1e6 N/m, N_max 74 N (v_max 0.05 m/s), no jerk limit: a
+    ~1.75 ms plan that reaches v_max. Planned once, cold (a fresh Planner)."""
     arm = robot.replace(joint_stiffness=(4e4, 1e4, 150.0), link_masses=(10.0, 8.0, 5.0),
                         joint_angles=(0.0, 0.8552113334772214, -0.71715578964447))
     part = Chamfer(misalignment=4.762205784832277e-05, contact_stiffness=1e6)
-    return arm, part, Limits(max_contact_force=74.0)
+    return Planner().plan(arm, part, Limits(max_contact_force=74.0))
 
 
-def test_a_kinematic_bound_plan_is_planned_not_crashed(robot: RobotParams) -> None:
+def test_a_kinematic_bound_plan_is_planned_not_crashed(kinematic_bound_plan: Plan) -> None:
     """Its horizon ended 2e-9 m/s below v_max and the bore run's speed-up (two 0.2 µs pieces)
     raised InvalidParameter about a field `t` from inside the planner."""
-    arm, part, lim = _kinematic_bound_case(robot)
-    p = Planner().plan(arm, part, lim)
-    assert p.status == "optimal" and p.verification.passed
+    assert kinematic_bound_plan.status == "optimal" and kinematic_bound_plan.verification.passed
 
 
 @pytest.mark.xfail(strict=True, reason="ż is bounded at the NLP's knots only: inside an "
                    "interval it peaks 5.4e-5 over v_max here (issue 9's note)")
-def test_a_kinematic_bound_plan_keeps_the_speed_limit_between_knots(robot: RobotParams) -> None:
-    arm, part, lim = _kinematic_bound_case(robot)
-    p = Planner().plan(arm, part, lim)
-    assert np.max(np.abs(p.z_velocity)) <= lim.max_z_velocity * (1 + 1e-6)
+def test_a_kinematic_bound_plan_keeps_the_speed_limit_between_knots(
+        kinematic_bound_plan: Plan) -> None:
+    assert np.max(np.abs(kinematic_bound_plan.z_velocity)) <= Limits().max_z_velocity * (1 + 1e-6)
 
 
 def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
