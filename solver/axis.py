@@ -59,6 +59,31 @@ class Motion:
         a[after] = 0.0
         return z, v, a
 
+    def peak_speed(self) -> float:
+        """Largest |ż| over the whole motion, exactly (m/s).
+
+        ż is quadratic on a piece, so besides the knots it has one candidate per piece: the
+        vertex at τ = −z̈₀/j, where z̈ changes sign inside the piece.
+        """
+        v0, a0, j = self.states[:-1, 1], self.states[:-1, 2], self.jerk
+        h = np.diff(self.knots)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tau = np.where(j != 0, -a0 / j, -1.0)
+        inside = (tau > 0) & (tau < h)
+        vertex = np.where(inside, v0 + a0 * tau + j * tau**2 / 2, 0.0)
+        return float(max(np.max(np.abs(self.states[:, 1])), np.max(np.abs(vertex), initial=0.0)))
+
+    def dilated(self, factor: float) -> Motion:
+        """The same path run ``factor`` (>= 1) times slower: z(t / factor).
+
+        Speeds scale by 1/factor, accelerations by 1/factor², jerks by 1/factor³, so every
+        z-axis limit the motion met still holds.
+        """
+        if not (math.isfinite(factor) and factor >= 1.0):
+            raise ValueError(f"factor must be finite and >= 1, got {factor!r}")
+        scale = np.array([1.0, 1.0 / factor, 1.0 / factor**2])
+        return Motion(self.knots * factor, self.states * scale, self.jerk / factor**3)
+
     def profile(self) -> Profile:
         """The exact profile: samples at the knots (every piece is a cubic)."""
         return Profile(self.knots, self.states[:, 0], self.states[:, 1], self.states[:, 2])

@@ -365,10 +365,11 @@ class Planner:
                 solve_time += rec.solve_time
                 rec = SolverRecord(rec.name, rec.status, rec.success, iterations, solve_time,
                                    rec.build_time, rec.message, attempt)
-                horizon = _horizon_motion(nlp, data, sol.x, chamfer)
+                horizon, slower = _within_speed(_horizon_motion(nlp, data, sol.x, chamfer),
+                                                limits.max_z_velocity)
                 motion = self._seat(horizon, chamfer, limits, sample_period)
-                result = self._assemble(motion, (nlp, data, sol.x, psi), rec, robot, chamfer,
-                                        limits, options, bound)
+                result = self._assemble(motion, (nlp, data, sol.x, psi, slower), rec, robot,
+                                        chamfer, limits, options, bound)
                 v = result.verification
                 if best is not None:  # the relaxed re-solve: keep whichever verified is faster
                     if result.status == "optimal" and result.duration < best[0].duration:
@@ -451,7 +452,8 @@ class Planner:
                            effective_jerk(limits.max_z_jerk, a_max, sample_period))
 
     def _assemble(self, motion: Motion,
-                  nlp_point: tuple[BuiltNLP, ProblemData, np.ndarray, np.ndarray] | None,
+                  nlp_point: tuple[BuiltNLP, ProblemData, np.ndarray, np.ndarray, float]
+                  | None,
                   rec: SolverRecord, robot: RobotParams, chamfer: Chamfer, limits: Limits,
                   options: _Options, bound: LowerBound) -> Plan:
         total = motion.duration
@@ -476,6 +478,9 @@ class Planner:
                 f"{ver.reason}")
         else:
             status, msg = "unverified", f"verification failed: {ver.reason}"
+        if nlp_point is not None and nlp_point[4] > 1.0:
+            msg += (f"; the NLP's horizon is stretched in time by {(nlp_point[4] - 1) * 100:.2g} "
+                    "% to keep the speed limit between its knots")
         return Plan(status=status, message=msg, duration=T, total_duration=total,
                     stages=(("chamfer", 0.0, T), ("bore", T, total)),
                     sample_period=options.sample_period, t=t, z=z, z_velocity=v,
@@ -502,13 +507,30 @@ def _horizon_motion(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, chamfer: Ch
     return Motion(knots, states, w[lay.jerk] * depth / ts**3)
 
 
+def _within_speed(horizon: Motion, v_max: float) -> tuple[Motion, float]:
+    """The horizon, run slower where its speed exceeds ``v_max`` between knots, and the factor.
+
+    The NLP bounds ż at its knots only; inside a piece whose z̈ changes sign ż peaks at
+    v0 + z̈0²/(2|j|), measured up to 6e-5 relative over v_max on kinematic-bound plans. Running
+    the whole horizon peak/v_max times slower (:meth:`Motion.dilated`) meets every z-axis limit
+    at a cost in T of that same ratio. Per-interval rows in the NLP cost up to 2.5x in IPOPT
+    iterations on the robustness suite (issue 9's note), for the same 6e-5.
+    """
+    peak = horizon.peak_speed()
+    if peak <= v_max:
+        return horizon, 1.0
+    factor = peak / v_max
+    return horizon.dilated(factor), factor
+
+
 def _predictions(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, psi: np.ndarray,
-                 t: np.ndarray, limits: Limits, chamfer: Chamfer
+                 slower: float, t: np.ndarray, limits: Limits, chamfer: Chamfer
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """NLP-predicted force (N) and deflection (m) per planning ψ at times t, linear between
-    collocation points and held after the horizon."""
+    collocation points and held after the horizon; on the time axis of the executed horizon,
+    ``slower`` (>= 1) times the NLP's (:func:`_within_speed`)."""
     lay = nlp.layout
-    h = w[lay.h] * data.time_scale
+    h = w[lay.h] * data.time_scale * slower
     knots = np.concatenate([[0.0], np.cumsum(h)])
     n_psi = psi.size
     t_all = np.concatenate([[0.0], (knots[:-1, None] + np.outer(h, nlp.tau)).ravel()])

@@ -371,11 +371,43 @@ def test_a_kinematic_bound_plan_is_planned_not_crashed(kinematic_bound_plan: Pla
     assert kinematic_bound_plan.status == "optimal" and kinematic_bound_plan.verification.passed
 
 
-@pytest.mark.xfail(strict=True, reason="ż is bounded at the NLP's knots only: inside an "
-                   "interval it peaks 5.4e-5 over v_max here (issue 9's note)")
 def test_a_kinematic_bound_plan_keeps_the_speed_limit_between_knots(
         kinematic_bound_plan: Plan) -> None:
-    assert np.max(np.abs(kinematic_bound_plan.z_velocity)) <= Limits().max_z_velocity * (1 + 1e-6)
+    """The NLP bounds ż at its knots only; inside an interval it peaked 5.4e-5 over v_max here.
+    The executed motion keeps v_max everywhere, not just at the servo samples, and says it was
+    stretched."""
+    p, v_max = kinematic_bound_plan, Limits().max_z_velocity
+    assert p.motion.peak_speed() <= v_max * (1 + 1e-12)
+    assert np.max(np.abs(p.z_velocity)) <= v_max * (1 + 1e-12)
+    assert "stretched in time" in p.message
+
+
+def test_peak_speed_is_the_exact_maximum_of_a_motion() -> None:
+    """Against a dense sampling: a piece whose z̈ changes sign peaks between its knots."""
+    m = Motion(np.zeros(1), np.zeros((1, 3)), np.zeros(0)).then(
+        [(1e-3, 4e4), (2e-3, -4e4), (1e-3, 4e4), (0.5e-3, 0.0)])
+    _, v, _ = m.evaluate(np.linspace(0.0, m.duration, 400001))
+    assert np.max(np.abs(m.states[:, 1])) < 0.95 * np.max(np.abs(v))  # the knots miss it
+    assert m.peak_speed() == pytest.approx(np.max(np.abs(v)), rel=1e-9)
+    assert m.peak_speed() >= np.max(np.abs(v))
+
+
+def test_a_dilated_motion_is_the_same_path_slower() -> None:
+    """z(t / λ): the same depths, speeds / λ, accelerations / λ², jerks / λ³."""
+    m = Motion(np.zeros(1), np.zeros((1, 3)), np.zeros(0)).then(
+        [(1e-3, 4e4), (2e-3, -4e4), (1e-3, 4e4)])
+    lam = 1.25
+    d = m.dilated(lam)
+    t = np.linspace(0.0, m.duration, 101)
+    z0, v0, a0 = m.evaluate(t)
+    z1, v1, a1 = d.evaluate(lam * t)
+    np.testing.assert_allclose(z1, z0, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(v1, v0 / lam, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(a1, a0 / lam**2, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(d.jerk, m.jerk / lam**3)
+    assert d.peak_speed() == pytest.approx(m.peak_speed() / lam, rel=1e-12)
+    with pytest.raises(ValueError, match="factor"):
+        m.dilated(0.9)
 
 
 def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
