@@ -87,6 +87,7 @@ VERIFY_PSI_COUNT = 72  # directions over [0, 2π), 5° apart; never the planning
 VERIFY_FORCE_TOLERANCE = 0.01  # a plan passes if its peak force <= N_max (1 + this)
 VERIFY_CHUNK_PIECES = 8  # profile pieces per integrator call (selected in its right-hand side)
 VERIFY_CHUNK_POINTS = 129  # force samples per chunk, both ends (8 pieces of 1 ms: 62.5 µs)
+VERIFY_MAX_PIECE = 1e-3  # s: longer profile pieces are split, so samples are <= 62.5 µs apart
 VERIFY_BATCH = 24  # directions per integrator call: the only batch size ever built
 VERIFY_RTOL = 1e-8
 VERIFY_ATOL = 1e-10  # mrad and mrad/ms
@@ -252,7 +253,10 @@ CERTIFICATE_CACHE = 64
 # simulated for this many periods of the slowest lateral mode after z passes the corner, and the
 # certificate taken at its end; the contact histories always show this window.
 VERIFY_SETTLE_PERIODS = 0.5
-VERIFY_BORE_POINTS = 1001  # force samples over the bore window (peaks refined by a parabola)
+VERIFY_BORE_POINTS = 1001  # force samples over the bore window
+# sampled local maxima of at least this share of a direction's largest are searched between
+# samples (a corner of N(t) can hide between them: measured 0.25 % at 62.5 µs spacing)
+VERIFY_PEAK_CANDIDATE_SHARE = 0.5
 VERIFY_REFINE_RESOLUTION = math.radians(0.1)  # continuous-ψ maximum located to this
 VERIFY_REFINE_FIRST_SPACING = math.radians(1.0)  # first refinement round's spacing
 VERIFY_REFINE_POINTS = 6  # new directions per local maximum per later refinement round

@@ -27,6 +27,11 @@ The motion is simulated in two windows:
    equals the window end's to 1e-5, and the window was half of the integration.) The contact
    histories always include the window.
 
+The force is sampled at most 62.5 µs apart (VERIFY_MAX_PIECE, VERIFY_CHUNK_POINTS), and the
+peak is searched between the samples (:func:`_continuous_peak`): the corner where the contact
+passes from the cone to the wall is located and valued from the force's rates, smooth maxima
+by a cubic Hermite.
+
 So the peak per direction is the simulated peak up to the bore's entry, and the bore bound
 covers the bore; the verdict compares both with the limit, and the refinement locates the
 maxima over ψ of both.
@@ -41,7 +46,9 @@ no linearisation, no symmetry.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import casadi as ca
@@ -56,7 +63,9 @@ from solver.constants import (
     VERIFY_BORE_POINTS,
     VERIFY_CHUNK_PIECES,
     VERIFY_CHUNK_POINTS,
+    VERIFY_MAX_PIECE,
     VERIFY_MAX_STEPS,
+    VERIFY_PEAK_CANDIDATE_SHARE,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_FIRST_SPACING,
     VERIFY_REFINE_POINTS,
@@ -86,24 +95,12 @@ def chamfer_vector(chamfer: Chamfer) -> np.ndarray:
                      chamfer.clearance, 1.0 if chamfer.geometry == "edge" else 0.0])
 
 
-def contact_force_expr(d: ca.SX, d_rate: ca.SX, z: ca.SX, z_rate: ca.SX, psi: ca.SX,
-                       chamfer: ca.SX, *, wall_only: bool = False
-                       ) -> tuple[ca.SX, ca.SX, ca.SX]:
-    """Exact non-smooth normal force N (N), lateral force F in {H0} (N), wall penetration (m).
-
-    Parameters
-    ----------
-    d, d_rate : SX (2,)
-        Hand deflection (m) and rate (m/s) in {H0}.
-    z, z_rate : SX
-        Insertion depth (m) and rate (m/s); unused with ``wall_only``.
-    psi : SX
-        Direction of the initial misalignment (rad).
-    chamfer : SX (8,)
-        :func:`chamfer_vector`.
-    wall_only : bool
-        Only the bore wall (z is past the corner). Where the bound holds this is the exact law;
-        elsewhere it over-states the force (the wedge's force is the smaller of the two).
+def _contact_terms(d: ca.SX, d_rate: ca.SX, z: ca.SX, z_rate: ca.SX, psi: ca.SX,
+                   chamfer: ca.SX, *, wall_only: bool = False
+                   ) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """:func:`contact_force_expr`'s terms and p_cone − p_wall (m): the face that carries the
+    contact changes where it changes sign, a corner of N(t) (the wedge is the smaller of the
+    two penetrations). Arguments as for :func:`contact_force_expr`.
     """
     alpha, mu, radius, k_c, c_c, e, c, edge = (chamfer[i] for i in range(_CHAMFER_PARAMS))
     dsym = ca.SX.sym("d", 2)
@@ -126,7 +123,31 @@ def contact_force_expr(d: ca.SX, d_rate: ca.SX, z: ca.SX, z_rate: ca.SX, psi: ca
         p_rate = ca.if_else(on_cone, cone_rate, rho_rate)
     normal = ca.if_else(p > 0, ca.fmax(k_c * p + c_c * p_rate, 0), 0)
     factor = ca.if_else(on_cone, ca.sin(alpha) - mu * ca.cos(alpha), 1)
-    return normal, normal * factor * ca.vertcat(nx, ny), p_wall
+    return normal, normal * factor * ca.vertcat(nx, ny), p_wall, p_cone - p_wall
+
+
+def contact_force_expr(d: ca.SX, d_rate: ca.SX, z: ca.SX, z_rate: ca.SX, psi: ca.SX,
+                       chamfer: ca.SX, *, wall_only: bool = False
+                       ) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """Exact non-smooth normal force N (N), lateral force F in {H0} (N), wall penetration (m).
+
+    Parameters
+    ----------
+    d, d_rate : SX (2,)
+        Hand deflection (m) and rate (m/s) in {H0}.
+    z, z_rate : SX
+        Insertion depth (m) and rate (m/s); unused with ``wall_only``.
+    psi : SX
+        Direction of the initial misalignment (rad).
+    chamfer : SX (8,)
+        :func:`chamfer_vector`.
+    wall_only : bool
+        Only the bore wall (z is past the corner). Where the bound holds this is the exact law;
+        elsewhere it over-states the force (the wedge's force is the smaller of the two).
+    """
+    normal, lateral, p_wall, _ = _contact_terms(d, d_rate, z, z_rate, psi, chamfer,
+                                                wall_only=wall_only)
+    return normal, lateral, p_wall
 
 
 def _profile_at(t: ca.SX, knots: ca.SX, coef: ca.SX) -> tuple[ca.SX, ca.SX]:
@@ -212,6 +233,78 @@ def _forces(wall_only: bool, x: np.ndarray, p: np.ndarray, ch: np.ndarray, psi: 
 
 
 @functools.cache
+def _rate_function(wall_only: bool) -> Vectorized:
+    """N (N), dN/dt (N/s) and p_cone − p_wall (m) at many states, from z, ż, z̈ evaluated
+    outside: the derivative along the arm's own dynamics (ẋ from the ODE) and the profile.
+
+    Differentiating the non-smooth law gives the derivative of the branch active at the
+    state, which is what a one-sided extrapolation to a corner of N(t) needs.
+    """
+    model = get_model()
+    x = ca.SX.sym("x", 6)
+    p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
+    ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
+    psi, z, z_rate, z_acc = (ca.SX.sym(k) for k in ("psi", "z", "z_rate", "z_acc"))
+    dq, dqd = x[0:3] * ANGLE_SCALE, x[3:6] * (ANGLE_SCALE / TIME_SCALE)
+    normal, lateral, _, switch = _contact_terms(
+        model.deflection(dq, p), model.deflection_rate(dq, dqd, p), z, z_rate, psi, ch,
+        wall_only=wall_only)
+    x_rate = model.ode_scaled(x, lateral, p) / TIME_SCALE  # x per second
+    rate = ca.jtimes(normal, x, x_rate) + ca.jacobian(normal, z) * z_rate + \
+        ca.jacobian(normal, z_rate) * z_acc
+    if wall_only:
+        switch = ca.SX(1.0)  # one face: no corner
+    return Vectorized(ca.Function("verify_force_rate", [x, p, ch, psi, z, z_rate, z_acc],
+                                  [normal, rate, switch]))
+
+
+def _corner_peak(t: np.ndarray, force: np.ndarray, rate: np.ndarray, switch: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Largest N(t) inside each sample interval [t_a, t_b], from values, rates and the face
+    indicator at both ends (arrays (..., 2)); and where it occurs.
+
+    An interval where p_cone − p_wall changes sign holds a corner of N(t), where the contact
+    passes from one face to the other (the cone's corner): its time is found by linear
+    interpolation of that smooth indicator, and each side's value there by extrapolating its
+    own tangent; the larger is taken (contact damping makes N jump at the corner). Any other
+    interval is smooth: the maximum of the cubic Hermite through both ends. Sampling alone
+    misses a corner by its slope times the distance to the nearest sample (measured: 0.1 N of
+    41.9 N at 62.5 µs spacing, with slopes of +48 and −10 N/ms either side).
+    """
+    ta, tb = t[..., 0], t[..., 1]
+    fa, fb = force[..., 0], force[..., 1]
+    ra, rb = rate[..., 0], rate[..., 1]
+    ga, gb = switch[..., 0], switch[..., 1]
+    h = tb - ta
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corner = (ga < 0) != (gb < 0)
+        ts = ta + h * np.clip(ga / (ga - gb), 0.0, 1.0)
+        at_corner = np.maximum(fa + ra * (ts - ta), fb + rb * (ts - tb))
+        # cubic Hermite in s = (t − ta)/h: f(s) = fa + m_a s + c2 s² + c3 s³
+        ma, mb = ra * h, rb * h
+        c2 = 3 * (fb - fa) - 2 * ma - mb
+        c3 = 2 * (fa - fb) + ma + mb
+        best_f, best_s = np.maximum(fa, fb), np.where(fb > fa, 1.0, 0.0)
+        # critical points: m_a + 2 c2 s + 3 c3 s² = 0
+        qa, qb, qc = 3 * c3, 2 * c2, ma
+        disc = qb * qb - 4 * qa * qc
+        root = np.sqrt(np.maximum(disc, 0.0))
+        linear = np.abs(qa) < 1e-12 * (np.abs(qb) + np.abs(qc) + 1e-300)
+        for cand in ((-qb + root) / (2 * qa), (-qb - root) / (2 * qa), -qc / qb):
+            cand = np.where(linear, -qc / qb, cand)
+            ok = np.isfinite(cand) & (cand > 0) & (cand < 1) & (disc >= 0)
+            val = fa + ma * cand + c2 * cand**2 + c3 * cand**3
+            take = ok & (val > best_f)
+            best_f = np.where(take, val, best_f)
+            best_s = np.where(take, cand, best_s)
+        value = np.where(corner, np.maximum(at_corner, np.maximum(fa, fb)), best_f)
+        when = np.where(corner, ts, ta + best_s * h)
+    bad = ~np.isfinite(value)
+    value = np.where(bad, np.maximum(fa, fb), value)
+    return value, np.where(bad, np.where(fb > fa, tb, ta), when)
+
+
+@functools.cache
 def _deflection() -> Vectorized:
     """The exact hand deflection (Δx, Δy) at many joint deflections (numpy over all points)."""
     return Vectorized(get_model().deflection)
@@ -255,6 +348,51 @@ def _peak(force: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         vertex = np.where(a < 0, mid - b * b / (4 * a), mid)
     peak[inner] = np.maximum(mid, np.where(np.isfinite(vertex), vertex, mid))
     return peak, t[k]
+
+
+def _continuous_peak(force: np.ndarray, t: np.ndarray,
+                     rates: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row largest N(t) between the samples (n, m) at times t (m,), and when.
+
+    Around every sampled local maximum of at least VERIFY_PEAK_CANDIDATE_SHARE of its row's
+    largest, both adjacent intervals are searched (:func:`_corner_peak`) with the rates and
+    face indicators ``rates(rows, cols)`` returns at those samples. Never below the sampled
+    maximum (the parabola :func:`_peak` fits is not taken: it overshoots a corner, 41.97 N
+    for a 41.9 N one); a non-finite sample stays the row's (worst) value.
+    """
+    n, m = force.shape
+    if m < 2:
+        return _peak(force, t)
+    k = np.argmax(force, axis=1)  # a NaN sample is its row's maximum
+    peak, when = force[np.arange(n), k], t[k]
+    inner = np.zeros((n, m), dtype=bool)
+    inner[:, 1:-1] = (force[:, 1:-1] >= force[:, :-2]) & (force[:, 1:-1] >= force[:, 2:])
+    inner[:, 0] = force[:, 0] >= force[:, 1]
+    inner[:, -1] = force[:, -1] >= force[:, -2]
+    top = np.max(force, axis=1, keepdims=True)
+    rows, cols = np.nonzero(inner & (force >= VERIFY_PEAK_CANDIDATE_SHARE * top) & (top > 0))
+    if rows.size == 0:
+        return peak, when
+    # the intervals (c − 1, c) and (c, c + 1), where they exist
+    r = np.concatenate([rows, rows])
+    a = np.concatenate([cols - 1, cols])
+    keep = (a >= 0) & (a + 1 < m)
+    r, a = r[keep], a[keep]
+    pts, back = np.unique(np.stack([r, a, r, a + 1], axis=1).reshape(-1, 2), axis=0,
+                          return_inverse=True)
+    rate, switch = rates(pts[:, 0], pts[:, 1])
+    back = back.reshape(-1, 2)
+    value, at = _corner_peak(t[np.stack([a, a + 1], axis=1)],
+                             force[r[:, None], np.stack([a, a + 1], axis=1)],
+                             rate[back], switch[back])
+    order = np.argsort(value, kind="stable")
+    best = np.full(n, -np.inf)
+    best_t = np.zeros(n)
+    best[r[order]] = value[order]  # the largest of each row is assigned last
+    best_t[r[order]] = at[order]
+    better = best > peak
+    return np.where(better, best, peak), np.where(better, best_t, when)
 
 
 @dataclass(frozen=True)
@@ -369,6 +507,35 @@ class _Windows:
         return (self.starts[:, None] + self.lengths[:, None] * s[None, :]).ravel()
 
 
+def _split_pieces(starts: list[float], ends: list[float], coef: list[np.ndarray]
+                  ) -> tuple[list[float], list[float], list[np.ndarray]]:
+    """Pieces no longer than VERIFY_MAX_PIECE (s), each in its own local time.
+
+    The force is sampled VERIFY_CHUNK_POINTS times per chunk of VERIFY_CHUNK_PIECES pieces, so
+    the pieces' length sets the sampling: a constant-speed baseline of a few long pieces was
+    sampled every 0.8 ms, coarser than the contact's own period, and its peak was off by up to
+    11 % (against a 16x denser sampling). Splitting a polynomial is exact: its coefficients are
+    re-expanded about each new start (TIME_SCALE units, as ``coef``).
+    """
+    out_s: list[float] = []
+    out_e: list[float] = []
+    out_c: list[np.ndarray] = []
+    powers = np.arange(POLY_ORDER)
+    binom = np.array([[math.comb(k, i) for k in powers] for i in powers], dtype=float)
+    for t0, t1, c in zip(starts, ends, coef, strict=True):
+        parts = max(1, math.ceil((t1 - t0) / VERIFY_MAX_PIECE * (1 - 1e-12)))
+        edges = np.linspace(t0, t1, parts + 1)
+        for a, b in itertools.pairwise(edges):
+            shift = (a - t0) / TIME_SCALE
+            # c'_i = Σ_k c_k C(k, i) shift^(k − i)
+            pw = np.where(powers[None, :] >= powers[:, None],
+                          shift ** np.maximum(powers[None, :] - powers[:, None], 0), 0.0)
+            out_s.append(float(a))
+            out_e.append(float(b))
+            out_c.append((binom * pw) @ c)
+    return out_s, out_e, out_c
+
+
 def _windows(profile: Profile, corner: float, settle: float, limit: float) -> _Windows:
     coef_si = profile.coefficients()
     n = profile.t.size - 1
@@ -397,6 +564,7 @@ def _windows(profile: Profile, corner: float, settle: float, limit: float) -> _W
         starts.append(profile.duration)
         ends.append(bore_start)
         coef.append(np.eye(POLY_ORDER)[0] * profile.z[-1])
+    starts, ends, coef = _split_pieces(starts, ends, coef)
     q = VERIFY_CHUNK_PIECES
     count = -(-len(starts) // q)  # chunks
     chunk_start = np.array([starts[i * q] for i in range(count)])
@@ -480,13 +648,21 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
         x_end = xk[:, :, -1]
     if n1:
         x1 = np.concatenate(states, axis=2)  # (6, m, n1)
-        z, z_rate, _ = profile.evaluate(np.minimum(t1, profile.duration))
+        z, z_rate, z_acc = profile.evaluate(np.minimum(t1, profile.duration))
         held = t1 > profile.duration
         z_rate = np.where(held, 0.0, z_rate)
         z = np.where(held, profile.z[-1], z)
+        z_acc = np.where(held, 0.0, z_acc)
         f1 = _forces(False, x1.reshape(6, -1), p, ch, np.repeat(psis, n1), np.tile(z, m),
                      np.tile(z_rate, m)).reshape(m, n1)
-        peak, when = _peak(f1, t1)
+
+        def chamfer_rates(rows: np.ndarray, cols: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+            _, rate, switch = _rate_function(False)(x1[:, rows, cols], p, ch, psis[rows],
+                                                     z[cols], z_rate[cols], z_acc[cols])
+            return rate.ravel(), switch.ravel()
+
+        peak, when = _continuous_peak(f1, t1, chamfer_rates)
     else:
         f1 = np.zeros((m, 0))
         peak, when = np.zeros(m), np.zeros(m)
@@ -510,7 +686,12 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
                      0.0).reshape(m, n2)
         energy = np.array(_bore_energy()(x2[:, :, -1], p, ch, psis)).ravel()
         t2 = win.bore_start + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]
-        rebound = _peak(f2, t2)[0]
+        def bore_rates(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            _, rate, switch = _rate_function(True)(x2[:, rows, cols], p, ch, psis[rows], 0.0,
+                                                    0.0, 0.0)
+            return rate.ravel(), np.broadcast_to(switch.ravel(), rows.shape)
+
+        rebound = _continuous_peak(f2, t2, bore_rates)[0]
         after = np.maximum(rebound, force_after(lin, chamfer, psis, energy))
         # where the entry's bound held, a simulated rebound is still evidence (never above it,
         # unless the certificate's allowance for the nonlinear arm fell short)

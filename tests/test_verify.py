@@ -141,6 +141,96 @@ def test_a_nan_force_is_the_worst_force() -> None:
     assert not peak[0] <= 35.0  # NaN never passes a bound
 
 
+def _sampled(fn, rate, switch, t):  # type: ignore[no-untyped-def]
+    """Samples of a test function and its callback for verify_module._continuous_peak."""
+    force = fn(t)[None, :]
+
+    def rates(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return rate(t[cols]), switch(t[cols])
+
+    return force, rates
+
+
+@pytest.mark.parametrize("corner", [0.43, 0.5, 0.9, 1.37])
+def test_a_corner_between_samples_is_found_exactly(corner: float) -> None:
+    """N rises on the cone at 48 N/ms and falls on the wall at 10 N/ms (the slopes measured at
+    a robustness case's corner): the samples miss the corner by up to 0.5 N, and the sampled
+    parabola either misses it or overshoots; the face change and the one-sided tangents find
+    it."""
+    t = np.arange(0.0, 3.0, 0.0625) * 1e-3  # 62.5 µs apart
+    ts, top, up, down = corner * 1e-3, 41.9, 48e3, 10e3
+    force, rates = _sampled(lambda x: np.where(x < ts, top + up * (x - ts), top - down * (x - ts)),
+                            lambda x: np.where(x < ts, up, -down), lambda x: x - ts, t)
+    peak, when = verify_module._continuous_peak(force, t, rates)
+    assert peak[0] == pytest.approx(top, rel=1e-12) and when[0] == pytest.approx(ts, rel=1e-9)
+    if corner != 0.5:  # off the samples, the sampled parabola is off (short or over)
+        assert abs(verify_module._peak(force, t)[0][0] - top) > 0.02
+
+
+def test_a_jump_at_the_corner_keeps_the_larger_side() -> None:
+    """Contact damping makes N jump where the face changes: the sup is the side that is
+    higher there, whichever it is."""
+    t = np.arange(0.0, 2.0, 0.0625) * 1e-3
+    ts = 0.93e-3
+    for before, after in ((40.0, 38.0), (38.0, 40.0)):
+        force, rates = _sampled(
+            lambda x, b=before, a=after: np.where(x < ts, b + 48e3 * (x - ts), a - 10e3 * (x - ts)),
+            lambda x: np.where(x < ts, 48e3, -10e3), lambda x: x - ts, t)
+        peak, _ = verify_module._continuous_peak(force, t, rates)
+        assert peak[0] == pytest.approx(max(before, after), rel=1e-12)
+
+
+def test_a_smooth_maximum_between_samples_is_the_hermite_maximum() -> None:
+    """A cubic is its own Hermite interpolant: its maximum is found exactly."""
+    t = np.arange(0.0, 2.0, 0.0625) * 1e-3
+    t0 = 0.97e-3
+
+    def fn(x: np.ndarray) -> np.ndarray:
+        u = (x - t0) * 1e3
+        return 30.0 - 40.0 * u**2 + 5.0 * u**3
+
+    def slope(x: np.ndarray) -> np.ndarray:
+        u = (x - t0) * 1e3
+        return 1e3 * (-80.0 * u + 15.0 * u**2)
+
+    force, rates = _sampled(fn, slope, lambda x: np.ones_like(x), t)
+    peak, when = verify_module._continuous_peak(force, t, rates)
+    assert peak[0] == pytest.approx(30.0, rel=1e-12) and when[0] == pytest.approx(t0, abs=1e-12)
+    assert peak[0] >= force.max()
+
+
+def test_split_pieces_are_the_same_polynomial() -> None:
+    """A 5 ms piece in 1 ms pieces, each re-expanded about its own start: the same z(t)."""
+    rng = np.random.default_rng(1)
+    coef = rng.normal(size=6)
+    s, e, c = verify_module._split_pieces([0.002], [0.007], [coef])
+    assert len(s) == 5 and np.allclose(np.diff(s), 1e-3) and e[-1] == 0.007
+    for a, b, ck in zip(s, e, c, strict=True):
+        tt = np.linspace(a, b, 7)
+        want = np.polyval(coef[::-1], (tt - 0.002) / 1e-3)
+        np.testing.assert_allclose(np.polyval(ck[::-1], (tt - a) / 1e-3), want, rtol=1e-12,
+                                   atol=1e-12)
+
+
+def test_the_peak_does_not_depend_on_the_sampling(robot: RobotParams,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """A constant speed has a few long pieces: sampled per chunk of pieces, its force was
+    sampled every 0.8 ms and its peak at 1e8 N/m was 11 % off a 16x denser sampling. With
+    pieces of at most 1 ms and the peak searched between samples, the two agree."""
+    lim, part = Limits(), Chamfer(contact_stiffness=1e8)
+    profile = constant_speed_profile(0.4e-3, part, lim)
+    usual = verify(robot, part, lim, profile, psi_count=24, grid_only=True)
+    try:
+        monkeypatch.setattr(verify_module, "VERIFY_CHUNK_POINTS",
+                            16 * (verify_module.VERIFY_CHUNK_POINTS - 1) + 1)
+        verify_module._integrator.cache_clear()
+        dense = verify(robot, part, lim, profile, psi_count=24, grid_only=True)
+    finally:
+        monkeypatch.undo()
+        verify_module._integrator.cache_clear()
+    assert usual.peak == pytest.approx(dense.peak, rel=1e-4)
+
+
 def test_worst_direction_between_grid_points_is_refined(robot: RobotParams) -> None:
     """The reported worst ψ is within 0.1° of a 0.01° scan around it; the grid is 10° apart."""
     lim = Limits()
