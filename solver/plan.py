@@ -508,7 +508,8 @@ def _horizon_motion(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, chamfer: Ch
 
 
 def _within_speed(horizon: Motion, v_max: float) -> tuple[Motion, float]:
-    """The horizon, run slower where its speed exceeds ``v_max`` between knots, and the factor.
+    """The horizon, all of it run slower if its speed exceeds ``v_max`` between knots, and the
+    factor (>= 1).
 
     The NLP bounds ż at its knots only; inside a piece whose z̈ changes sign ż peaks at
     v0 + z̈0²/(2|j|), measured up to 6e-5 relative over v_max on kinematic-bound plans. Running
@@ -517,7 +518,7 @@ def _within_speed(horizon: Motion, v_max: float) -> tuple[Motion, float]:
     iterations on the robustness suite (issue 9's note), for the same 6e-5.
     """
     peak = horizon.peak_speed()
-    if peak <= v_max:
+    if not peak > v_max:  # within the limit, or not finite (refused downstream, by field)
         return horizon, 1.0
     factor = peak / v_max
     return horizon.dilated(factor), factor

@@ -27,10 +27,11 @@ The motion is simulated in two windows:
    equals the window end's to 1e-5, and the window was half of the integration.) The contact
    histories always include the window.
 
-The force is sampled at most 62.5 µs apart (VERIFY_MAX_PIECE, VERIFY_CHUNK_POINTS), and the
-peak is searched between the samples (:func:`_continuous_peak`): the corner where the contact
-passes from the cone to the wall is located and valued from the force's rates, smooth maxima
-by a cubic Hermite.
+Up to the bore's entry the force is sampled at most 62.5 µs apart (VERIFY_MAX_PIECE,
+VERIFY_CHUNK_POINTS; the bore window has VERIFY_BORE_POINTS over its length), and the peak is
+estimated between the samples (:func:`_continuous_peak`): the corner where the contact passes
+from the cone to the wall, and the jump where damped contact starts, are located and valued
+from the force's rates, smooth maxima by a cubic Hermite.
 
 So the peak per direction is the simulated peak up to the bore's entry, and the bore bound
 covers the bore; the verdict compares both with the limit, and the refinement locates the
@@ -98,9 +99,10 @@ def chamfer_vector(chamfer: Chamfer) -> np.ndarray:
 def _contact_terms(d: ca.SX, d_rate: ca.SX, z: ca.SX, z_rate: ca.SX, psi: ca.SX,
                    chamfer: ca.SX, *, wall_only: bool = False
                    ) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
-    """:func:`contact_force_expr`'s terms and p_cone − p_wall (m): the face that carries the
-    contact changes where it changes sign, a corner of N(t) (the wedge is the smaller of the
-    two penetrations). Arguments as for :func:`contact_force_expr`.
+    """:func:`contact_force_expr`'s terms and its events (2,): p_cone − p_wall (m), where the
+    face that carries the contact changes (a corner of N(t): the wedge is the smaller of the
+    two penetrations), and the penetration p (m), where contact starts or ends (with contact
+    damping N jumps there). Arguments as for :func:`contact_force_expr`.
     """
     alpha, mu, radius, k_c, c_c, e, c, edge = (chamfer[i] for i in range(_CHAMFER_PARAMS))
     dsym = ca.SX.sym("d", 2)
@@ -123,7 +125,7 @@ def _contact_terms(d: ca.SX, d_rate: ca.SX, z: ca.SX, z_rate: ca.SX, psi: ca.SX,
         p_rate = ca.if_else(on_cone, cone_rate, rho_rate)
     normal = ca.if_else(p > 0, ca.fmax(k_c * p + c_c * p_rate, 0), 0)
     factor = ca.if_else(on_cone, ca.sin(alpha) - mu * ca.cos(alpha), 1)
-    return normal, normal * factor * ca.vertcat(nx, ny), p_wall, p_cone - p_wall
+    return normal, normal * factor * ca.vertcat(nx, ny), p_wall, ca.vertcat(p_cone - p_wall, p)
 
 
 def contact_force_expr(d: ca.SX, d_rate: ca.SX, z: ca.SX, z_rate: ca.SX, psi: ca.SX,
@@ -234,8 +236,9 @@ def _forces(wall_only: bool, x: np.ndarray, p: np.ndarray, ch: np.ndarray, psi: 
 
 @functools.cache
 def _rate_function(wall_only: bool) -> Vectorized:
-    """N (N), dN/dt (N/s) and p_cone − p_wall (m) at many states, from z, ż, z̈ evaluated
-    outside: the derivative along the arm's own dynamics (ẋ from the ODE) and the profile.
+    """N (N), dN/dt (N/s) and the events (2,) of :func:`_contact_terms` (m) at many states,
+    from z, ż, z̈ evaluated outside: the derivative along the arm's own dynamics (ẋ from the
+    ODE) and the profile.
 
     Differentiating the non-smooth law gives the derivative of the branch active at the
     state, which is what a one-sided extrapolation to a corner of N(t) needs.
@@ -246,62 +249,99 @@ def _rate_function(wall_only: bool) -> Vectorized:
     ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
     psi, z, z_rate, z_acc = (ca.SX.sym(k) for k in ("psi", "z", "z_rate", "z_acc"))
     dq, dqd = x[0:3] * ANGLE_SCALE, x[3:6] * (ANGLE_SCALE / TIME_SCALE)
-    normal, lateral, _, switch = _contact_terms(
+    normal, lateral, _, events = _contact_terms(
         model.deflection(dq, p), model.deflection_rate(dq, dqd, p), z, z_rate, psi, ch,
         wall_only=wall_only)
     x_rate = model.ode_scaled(x, lateral, p) / TIME_SCALE  # x per second
     rate = ca.jtimes(normal, x, x_rate) + ca.jacobian(normal, z) * z_rate + \
         ca.jacobian(normal, z_rate) * z_acc
-    if wall_only:
-        switch = ca.SX(1.0)  # one face: no corner
+    if wall_only:  # one face: no corner
+        events = ca.vertcat(ca.SX(1.0) + 0 * events[1], events[1])
     return Vectorized(ca.Function("verify_force_rate", [x, p, ch, psi, z, z_rate, z_acc],
-                                  [normal, rate, switch]))
+                                  [normal, rate, events]))
 
 
-def _corner_peak(t: np.ndarray, force: np.ndarray, rate: np.ndarray, switch: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Largest N(t) inside each sample interval [t_a, t_b], from values, rates and the face
-    indicator at both ends (arrays (..., 2)); and where it occurs.
+def _corner_peak(t: np.ndarray, force: np.ndarray, rate: np.ndarray, events: np.ndarray,
+                 kinked: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Largest N(t) inside each sample interval [t_1, t_2], and where it occurs.
 
-    An interval where p_cone − p_wall changes sign holds a corner of N(t), where the contact
-    passes from one face to the other (the cone's corner): its time is found by linear
-    interpolation of that smooth indicator, and each side's value there by extrapolating its
-    own tangent; the larger is taken (contact damping makes N jump at the corner). Any other
-    interval is smooth: the maximum of the cubic Hermite through both ends. Sampling alone
-    misses a corner by its slope times the distance to the nearest sample (measured: 0.1 N of
-    41.9 N at 62.5 µs spacing, with slopes of +48 and −10 N/ms either side).
+    Parameters
+    ----------
+    t, force : (k, 4)
+        Times (s) and N (N) of the samples 0..3: the interval's ends 1, 2 and their outer
+        neighbours 0, 3 (a missing neighbour repeats its end).
+    rate : (k, 4)
+        dN/dt (N/s) at the same samples.
+    events : (k, 4, 2)
+        p_cone − p_wall and the penetration (m): where one changes sign inside the interval,
+        N(t) has a corner (the contact changes face) or a jump (contact starts with damping).
+    kinked : bool
+        N' may have corners between samples (contact damping: N depends on ż, so N'' jumps
+        with the profile's jerk at its knots).
+
+    Candidates, all taken (never below the end samples):
+
+    * without an event inside, the maximum of the cubic Hermite through both ends (a smooth
+      maximum);
+    * with ``kinked``, where N rises at one end and falls at the other, the intersection of
+      the ends' tangents: an upper bound wherever N is concave between them, exact for a
+      corner between two straight sides (a review measured the Hermite 0.43 % short at a
+      knot with damping); without, this would over-state a smooth maximum by ~N''h²/8;
+    * at each event (located by linear interpolation of its smooth indicator), each side's
+      value extrapolated from its end to the event, to first and second order (the curvature
+      from the outer neighbour, if it lies on the same side): the larger, since contact
+      damping makes N jump there. Sampling alone missed such a corner by 0.1 N of 41.9 N at
+      62.5 µs spacing (slopes of +48 and −10 N/ms either side).
+
+    This is an estimate, not a bound: a side that is convex beyond what its neighbour shows
+    can still lie above it, by its curvature times the squared distance to a sample.
     """
-    ta, tb = t[..., 0], t[..., 1]
-    fa, fb = force[..., 0], force[..., 1]
-    ra, rb = rate[..., 0], rate[..., 1]
-    ga, gb = switch[..., 0], switch[..., 1]
+    t0, ta, tb, t3 = (t[:, i] for i in range(4))
+    f0, fa, fb, f3 = (force[:, i] for i in range(4))
+    ra, rb = rate[:, 1], rate[:, 2]
     h = tb - ta
-    with np.errstate(invalid="ignore", divide="ignore"):
-        corner = (ga < 0) != (gb < 0)
-        ts = ta + h * np.clip(ga / (ga - gb), 0.0, 1.0)
-        at_corner = np.maximum(fa + ra * (ts - ta), fb + rb * (ts - tb))
+    cands: list[tuple[np.ndarray, np.ndarray]] = [(fa, ta), (fb, tb)]
+    # an event inside: N is not smooth there, and a Hermite through a corner overshoots it
+    smooth = np.all((events[:, 1] < 0) == (events[:, 2] < 0), axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         # cubic Hermite in s = (t − ta)/h: f(s) = fa + m_a s + c2 s² + c3 s³
         ma, mb = ra * h, rb * h
         c2 = 3 * (fb - fa) - 2 * ma - mb
         c3 = 2 * (fa - fb) + ma + mb
-        best_f, best_s = np.maximum(fa, fb), np.where(fb > fa, 1.0, 0.0)
-        # critical points: m_a + 2 c2 s + 3 c3 s² = 0
-        qa, qb, qc = 3 * c3, 2 * c2, ma
+        qa, qb, qc = 3 * c3, 2 * c2, ma  # f'(s) h = qc + qb s + qa s²
         disc = qb * qb - 4 * qa * qc
         root = np.sqrt(np.maximum(disc, 0.0))
         linear = np.abs(qa) < 1e-12 * (np.abs(qb) + np.abs(qc) + 1e-300)
-        for cand in ((-qb + root) / (2 * qa), (-qb - root) / (2 * qa), -qc / qb):
-            cand = np.where(linear, -qc / qb, cand)
-            ok = np.isfinite(cand) & (cand > 0) & (cand < 1) & (disc >= 0)
-            val = fa + ma * cand + c2 * cand**2 + c3 * cand**3
-            take = ok & (val > best_f)
-            best_f = np.where(take, val, best_f)
-            best_s = np.where(take, cand, best_s)
-        value = np.where(corner, np.maximum(at_corner, np.maximum(fa, fb)), best_f)
-        when = np.where(corner, ts, ta + best_s * h)
-    bad = ~np.isfinite(value)
-    value = np.where(bad, np.maximum(fa, fb), value)
-    return value, np.where(bad, np.where(fb > fa, tb, ta), when)
+        for sc in ((-qb + root) / (2 * qa), (-qb - root) / (2 * qa)):
+            sc = np.where(linear, -qc / qb, sc)
+            ok = smooth & np.isfinite(sc) & (sc > 0) & (sc < 1) & (linear | (disc >= 0))
+            cands.append((np.where(ok, fa + ma * sc + c2 * sc**2 + c3 * sc**3, -np.inf),
+                          ta + np.where(ok, sc, 0.0) * h))
+        # the ends' tangents, where N rises at one and falls at the other
+        tx = np.clip((fb - fa + ra * ta - rb * tb) / (ra - rb), ta, tb)
+        cands.append((np.where(kinked & (ra > 0) & (rb < 0), fa + ra * (tx - ta), -np.inf), tx))
+        # events: each side extrapolated to where its indicator changes sign
+        h0, h3 = ta - t0, t3 - tb
+        same0 = np.all((events[:, 0] < 0) == (events[:, 1] < 0), axis=-1) & (h0 > 0)
+        same3 = np.all((events[:, 3] < 0) == (events[:, 2] < 0), axis=-1) & (h3 > 0)
+        k0 = np.where(same0, 2 * (f0 - fa + ra * h0) / h0**2, 0.0)  # curvature left of ta
+        k3 = np.where(same3, 2 * (f3 - fb - rb * h3) / h3**2, 0.0)  # right of tb
+        for e in range(events.shape[-1]):
+            ga, gb = events[:, 1, e], events[:, 2, e]
+            te = ta + h * np.clip(ga / (ga - gb), 0.0, 1.0)
+            da, db = te - ta, te - tb
+            side_a = fa + ra * da + np.maximum(0.0, k0 * da * da / 2)
+            side_b = fb + rb * db + np.maximum(0.0, k3 * db * db / 2)
+            cands.append((np.where((ga < 0) != (gb < 0), np.maximum(side_a, side_b), -np.inf),
+                          te))
+    values = np.stack([np.where(np.isfinite(v), v, -np.inf) for v, _ in cands], axis=-1)
+    times = np.stack([w for _, w in cands], axis=-1)
+    best = np.argmax(values, axis=-1)
+    rows = np.arange(values.shape[0])
+    value = values[rows, best]
+    # NaN ends stay NaN (the worst value, later inf), never a finite candidate
+    value = np.where(np.isnan(fa) | np.isnan(fb), np.nan, value)
+    return value, times[rows, best]
 
 
 @functools.cache
@@ -351,13 +391,14 @@ def _peak(force: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _continuous_peak(force: np.ndarray, t: np.ndarray,
-                     rates: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     rates: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+                     kinked: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Per-row largest N(t) between the samples (n, m) at times t (m,), and when.
 
     Around every sampled local maximum of at least VERIFY_PEAK_CANDIDATE_SHARE of its row's
-    largest, both adjacent intervals are searched (:func:`_corner_peak`) with the rates and
-    face indicators ``rates(rows, cols)`` returns at those samples. Never below the sampled
+    largest, both adjacent intervals are searched (:func:`_corner_peak`) with the rates (k,)
+    and events (k, 2) ``rates(rows, cols)`` returns at those samples and their neighbours
+    (``kinked``: see :func:`_corner_peak`). Never below the sampled
     maximum (the parabola :func:`_peak` fits is not taken: it overshoots a corner, 41.97 N
     for a 41.9 N one); a non-finite sample stays the row's (worst) value.
     """
@@ -374,23 +415,25 @@ def _continuous_peak(force: np.ndarray, t: np.ndarray,
     rows, cols = np.nonzero(inner & (force >= VERIFY_PEAK_CANDIDATE_SHARE * top) & (top > 0))
     if rows.size == 0:
         return peak, when
-    # the intervals (c − 1, c) and (c, c + 1), where they exist
+    # the intervals (c − 1, c) and (c, c + 1), where they exist, with their outer neighbours
     r = np.concatenate([rows, rows])
     a = np.concatenate([cols - 1, cols])
     keep = (a >= 0) & (a + 1 < m)
     r, a = r[keep], a[keep]
-    pts, back = np.unique(np.stack([r, a, r, a + 1], axis=1).reshape(-1, 2), axis=0,
+    cols4 = np.stack([np.maximum(a - 1, 0), a, a + 1, np.minimum(a + 2, m - 1)], axis=1)
+    pts, back = np.unique(np.stack([np.repeat(r, 4), cols4.ravel()], axis=1), axis=0,
                           return_inverse=True)
-    rate, switch = rates(pts[:, 0], pts[:, 1])
-    back = back.reshape(-1, 2)
-    value, at = _corner_peak(t[np.stack([a, a + 1], axis=1)],
-                             force[r[:, None], np.stack([a, a + 1], axis=1)],
-                             rate[back], switch[back])
-    order = np.argsort(value, kind="stable")
+    rate, events = rates(pts[:, 0], pts[:, 1])
+    back = back.reshape(-1, 4)
+    value, at = _corner_peak(t[cols4], force[r[:, None], cols4], rate[back], events[back],
+                             kinked)
+    # the largest candidate of each row (NaN first: a NaN row keeps its sampled NaN)
+    order = np.lexsort((np.nan_to_num(value, nan=np.inf), r))
+    last = order[np.r_[r[order][1:] != r[order][:-1], True]]
     best = np.full(n, -np.inf)
     best_t = np.zeros(n)
-    best[r[order]] = value[order]  # the largest of each row is assigned last
-    best_t[r[order]] = at[order]
+    best[r[last]] = value[last]
+    best_t[r[last]] = at[last]
     better = best > peak
     return np.where(better, best, peak), np.where(better, best_t, when)
 
@@ -658,11 +701,11 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
 
         def chamfer_rates(rows: np.ndarray, cols: np.ndarray
                           ) -> tuple[np.ndarray, np.ndarray]:
-            _, rate, switch = _rate_function(False)(x1[:, rows, cols], p, ch, psis[rows],
+            _, rate, events = _rate_function(False)(x1[:, rows, cols], p, ch, psis[rows],
                                                      z[cols], z_rate[cols], z_acc[cols])
-            return rate.ravel(), switch.ravel()
+            return rate.ravel(), events.T
 
-        peak, when = _continuous_peak(f1, t1, chamfer_rates)
+        peak, when = _continuous_peak(f1, t1, chamfer_rates, chamfer.contact_damping > 0)
     else:
         f1 = np.zeros((m, 0))
         peak, when = np.zeros(m), np.zeros(m)
@@ -686,12 +729,18 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
                      0.0).reshape(m, n2)
         energy = np.array(_bore_energy()(x2[:, :, -1], p, ch, psis)).ravel()
         t2 = win.bore_start + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]
-        def bore_rates(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            _, rate, switch = _rate_function(True)(x2[:, rows, cols], p, ch, psis[rows], 0.0,
-                                                    0.0, 0.0)
-            return rate.ravel(), np.broadcast_to(switch.ravel(), rows.shape)
+        # the entry state is the window's first sample: the interval up to the next one is
+        # searched too (the chamfer window ends there)
+        x2e = np.concatenate([x_end[:, :, None], x2], axis=2)
+        t2e = np.concatenate([[win.bore_start], t2])
+        f2e = np.concatenate([_forces(True, x_end, p, ch, psis, 0.0, 0.0)[:, None], f2], axis=1)
 
-        rebound = _continuous_peak(f2, t2, bore_rates)[0]
+        def bore_rates(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            _, rate, events = _rate_function(True)(x2e[:, rows, cols], p, ch, psis[rows], 0.0,
+                                                    0.0, 0.0)
+            return rate.ravel(), events.T
+
+        rebound = _continuous_peak(f2e, t2e, bore_rates)[0]
         after = np.maximum(rebound, force_after(lin, chamfer, psis, energy))
         # where the entry's bound held, a simulated rebound is still evidence (never above it,
         # unless the certificate's allowance for the nonlinear arm fell short)

@@ -141,12 +141,15 @@ def test_a_nan_force_is_the_worst_force() -> None:
     assert not peak[0] <= 35.0  # NaN never passes a bound
 
 
-def _sampled(fn, rate, switch, t):  # type: ignore[no-untyped-def]
-    """Samples of a test function and its callback for verify_module._continuous_peak."""
+def _sampled(fn, rate, switch, t, touch=None):  # type: ignore[no-untyped-def]
+    """Samples of a test function and its callback for verify_module._continuous_peak: the
+    face indicator ``switch`` and the penetration ``touch`` (in contact by default)."""
     force = fn(t)[None, :]
 
     def rates(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return rate(t[cols]), switch(t[cols])
+        x = t[cols]
+        p = np.ones_like(x) if touch is None else touch(x)
+        return rate(x), np.stack([switch(x), p], axis=1)
 
     return force, rates
 
@@ -178,6 +181,49 @@ def test_a_jump_at_the_corner_keeps_the_larger_side() -> None:
             lambda x: np.where(x < ts, 48e3, -10e3), lambda x: x - ts, t)
         peak, _ = verify_module._continuous_peak(force, t, rates)
         assert peak[0] == pytest.approx(max(before, after), rel=1e-12)
+
+
+def test_a_jump_where_contact_starts_is_found() -> None:
+    """With contact damping N jumps from 0 to c_c ṗ where the penetration turns positive, then
+    falls: the sup is the jump, found from the contact side's tangent (a review found the
+    samples' 33.8 N reported for a 40 N jump)."""
+    t = np.arange(0.0, 2.0, 0.0625) * 1e-3
+    to = 0.91e-3
+    force, rates = _sampled(lambda x: np.where(x < to, 0.0, 40.0 - 200e3 * (x - to)),
+                            lambda x: np.where(x < to, 0.0, -200e3), lambda x: np.ones_like(x),
+                            t, touch=lambda x: x - to)
+    peak, when = verify_module._continuous_peak(force, t, rates)
+    assert peak[0] == pytest.approx(40.0, rel=1e-12) and when[0] == pytest.approx(to, rel=1e-9)
+
+
+def test_a_kink_in_the_slope_is_bounded_by_the_tangents() -> None:
+    """At a profile knot with contact damping, N'' jumps: N rises at 31 N/ms and falls at
+    5.6 N/ms right after (as a review measured). Between two samples the cubic Hermite is
+    short of the corner; the ends' tangents meet at it."""
+    t = np.arange(0.0, 2.0, 0.0625) * 1e-3
+    tk = 1.03e-3
+    force, rates = _sampled(
+        lambda x: np.where(x < tk, 8.0 + 31.3e3 * (x - tk), 8.0 - 5.6e3 * (x - tk)),
+        lambda x: np.where(x < tk, 31.3e3, -5.6e3), lambda x: np.ones_like(x), t)
+    peak, _ = verify_module._continuous_peak(force, t, rates, kinked=True)
+    assert peak[0] == pytest.approx(8.0, rel=1e-12)
+    assert verify_module._continuous_peak(force, t, rates)[0][0] < 8.0 - 0.01  # Hermite only
+
+
+def test_a_convex_side_of_a_corner_is_extrapolated_to_second_order() -> None:
+    """The cone side curves up into the corner: its tangent alone is short by ½ N'' Δ²; the
+    curvature from the sample before it recovers the corner's value."""
+    t = np.arange(0.0, 3.0, 0.0625) * 1e-3
+    ts, top = 1.29e-3, 41.9
+
+    def cone(x: np.ndarray) -> np.ndarray:
+        return top + 48e3 * (x - ts) + 0.5 * 2e7 * (x - ts) ** 2
+
+    force, rates = _sampled(lambda x: np.where(x < ts, cone(x), top - 10e3 * (x - ts)),
+                            lambda x: np.where(x < ts, 48e3 + 2e7 * (x - ts), -10e3),
+                            lambda x: x - ts, t)
+    peak, _ = verify_module._continuous_peak(force, t, rates)
+    assert peak[0] == pytest.approx(top, rel=1e-9)
 
 
 def test_a_smooth_maximum_between_samples_is_the_hermite_maximum() -> None:
