@@ -88,6 +88,7 @@ VERIFY_FORCE_TOLERANCE = 0.01  # a plan passes if its peak force <= N_max (1 + t
 VERIFY_CHUNK_PIECES = 8  # profile pieces per integrator call (selected in its right-hand side)
 VERIFY_CHUNK_POINTS = 129  # force samples per chunk, both ends (8 pieces of 1 ms: 62.5 µs)
 VERIFY_MAX_PIECE = 1e-3  # s: longer profile pieces are split, so samples are <= 62.5 µs apart
+VERIFY_MAX_PIECES = 4096  # ... unless the window would then hold more pieces than this
 VERIFY_BATCH = 24  # directions per integrator call: the only batch size ever built
 VERIFY_RTOL = 1e-8
 VERIFY_ATOL = 1e-10  # mrad and mrad/ms

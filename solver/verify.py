@@ -65,6 +65,7 @@ from solver.constants import (
     VERIFY_CHUNK_PIECES,
     VERIFY_CHUNK_POINTS,
     VERIFY_MAX_PIECE,
+    VERIFY_MAX_PIECES,
     VERIFY_MAX_STEPS,
     VERIFY_PEAK_CANDIDATE_SHARE,
     VERIFY_PSI_COUNT,
@@ -552,7 +553,8 @@ class _Windows:
 
 def _split_pieces(starts: list[float], ends: list[float], coef: list[np.ndarray]
                   ) -> tuple[list[float], list[float], list[np.ndarray]]:
-    """Pieces no longer than VERIFY_MAX_PIECE (s), each in its own local time.
+    """Pieces no longer than VERIFY_MAX_PIECE (s), each in its own local time (longer ones
+    only where that would make more than about VERIFY_MAX_PIECES).
 
     The force is sampled VERIFY_CHUNK_POINTS times per chunk of VERIFY_CHUNK_PIECES pieces, so
     the pieces' length sets the sampling: a constant-speed baseline of a few long pieces was
@@ -563,10 +565,13 @@ def _split_pieces(starts: list[float], ends: list[float], coef: list[np.ndarray]
     out_s: list[float] = []
     out_e: list[float] = []
     out_c: list[np.ndarray] = []
+    # a caller's profile may last 10 s: no more than VERIFY_MAX_PIECES pieces in all (2x the
+    # 2048 samples a profile may have), coarser pieces rather than unbounded work
+    longest = max(VERIFY_MAX_PIECE, (ends[-1] - starts[0]) / VERIFY_MAX_PIECES if starts else 0.0)
     powers = np.arange(POLY_ORDER)
     binom = np.array([[math.comb(k, i) for k in powers] for i in powers], dtype=float)
     for t0, t1, c in zip(starts, ends, coef, strict=True):
-        parts = max(1, math.ceil((t1 - t0) / VERIFY_MAX_PIECE * (1 - 1e-12)))
+        parts = max(1, math.ceil((t1 - t0) / longest * (1 - 1e-12)))
         edges = np.linspace(t0, t1, parts + 1)
         for a, b in itertools.pairwise(edges):
             shift = (a - t0) / TIME_SCALE

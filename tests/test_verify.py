@@ -258,6 +258,14 @@ def test_split_pieces_are_the_same_polynomial() -> None:
                                    atol=1e-12)
 
 
+def test_splitting_a_long_window_is_bounded() -> None:
+    """A caller's 10 s, two-sample profile would be 10,000 pieces of 1 ms (5x the work of the
+    longest profile the API takes); it is cut into at most VERIFY_MAX_PIECES + 1."""
+    s, e, _ = verify_module._split_pieces([0.0], [10.0], [np.zeros(6)])
+    assert len(s) <= verify_module.VERIFY_MAX_PIECES + 1 and e[-1] == 10.0
+    assert np.allclose(np.array(e[:-1]), np.array(s[1:]))
+
+
 def test_the_peak_does_not_depend_on_the_sampling(robot: RobotParams,
                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     """A constant speed has a few long pieces: sampled per chunk of pieces, its force was
