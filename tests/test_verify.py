@@ -449,3 +449,19 @@ def test_the_certificates_allowance_eats_a_stiff_walls_window(robot: RobotParams
     assert shares[0] < 0.1 < shares[1] < 0.5 < shares[2] < 1.0
     with pytest.raises(ValueError):
         Chamfer(geometry="round")
+
+
+@pytest.mark.parametrize("speed", [1e-3, 0.2e-3])
+def test_the_stated_sample_spacing_is_what_the_verifier_sampled(robot: RobotParams,
+                                                                speed: float) -> None:
+    """Every plan's method states the force samples' largest spacing up to the bore: the
+    verifier's own histories hold no wider gap."""
+    from app.convert import _spacing, verification_method
+
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(speed, part, lim)
+    v = verify(robot, part, lim, profile, psi_count=24, grid_only=True)
+    h = force_histories(robot, part, lim, profile, np.array([0.0]))
+    t = np.concatenate([[0.0], h.t[h.t <= v.bore_entry]])
+    assert np.max(np.diff(t)) <= _spacing(v) * (1 + 1e-9)
+    assert f"{_spacing(v) * 1e6:.3g} µs" in verification_method(v)
