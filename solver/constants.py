@@ -76,6 +76,7 @@ MIN_SAMPLE_SPACING = 1e-6  # s
 MAX_PROFILE_DEPTH = 1.0  # m
 MAX_PROFILE_SPEED = 10.0  # m/s
 MAX_PROFILE_ACCELERATION = 1e4  # m/s²
+PROFILE_CHECK_POINTS = 33  # per piece: where an interpolant is checked against the caps above
 
 DEFAULT_SAMPLE_PERIOD = 1e-3  # s: servo period of the returned trajectory
 
@@ -89,6 +90,9 @@ VERIFY_CHUNK_PIECES = 8  # profile pieces per integrator call (selected in its r
 VERIFY_CHUNK_POINTS = 129  # force samples per chunk, both ends (8 pieces of 1 ms: 62.5 µs)
 VERIFY_MAX_PIECE = 1e-3  # s: longer profile pieces are split, so samples are <= 62.5 µs apart
 VERIFY_MAX_PIECES = 4096  # ... unless the window would then hold more pieces than this
+# m: a profile may pass the seated depth by this much between samples (the default plan's
+# quintic samples do by 17 nm); deeper is the hole's bottom, which the verifier does not model
+VERIFY_SEATED_OVERSHOOT = 1e-6
 VERIFY_BATCH = 24  # directions per integrator call: the only batch size ever built
 VERIFY_RTOL = 1e-8
 VERIFY_ATOL = 1e-10  # mrad and mrad/ms

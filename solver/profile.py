@@ -19,6 +19,7 @@ from solver.constants import (
     MAX_PROFILE_SPEED,
     MAX_STAGE_DURATION,
     MIN_SAMPLE_SPACING,
+    PROFILE_CHECK_POINTS,
 )
 from solver.errors import InvalidParameter
 
@@ -105,6 +106,29 @@ class Profile:
         object.__setattr__(self, "z", z)
         object.__setattr__(self, "v", v)
         object.__setattr__(self, "a", a)
+        if v is not None:
+            self._check_between_samples("z_acceleration" if a is not None else "z_velocity")
+
+    def _check_between_samples(self, field: str) -> None:
+        """The interpolant, not just the samples, within the caps (PROFILE_CHECK_POINTS per
+        piece). A quintic through samples that are each within them can still leave them:
+        a last sample's z̈ of 1e4 m/s² made the verified motion plunge 29.8 km between the
+        last two samples (found by an attack on the service)."""
+        s = np.linspace(0.0, 1.0, PROFILE_CHECK_POINTS)
+        tt = (self.t[:-1, None] + np.diff(self.t)[:, None] * s[None, :]).ravel()
+        values = self.evaluate(tt)
+        for name, arr, cap, unit in zip(
+                ("z", "ż", "z̈"), values,
+                (MAX_PROFILE_DEPTH, MAX_PROFILE_SPEED, MAX_PROFILE_ACCELERATION),
+                ("m", "m/s", "m/s²"), strict=True):
+            worst = int(np.argmax(np.abs(arr)))
+            if not abs(arr[worst]) <= cap:
+                k = worst // PROFILE_CHECK_POINTS
+                raise InvalidParameter(
+                    f"between t[{k}] and t[{k + 1}] the interpolated profile (quintic or cubic "
+                    f"Hermite through the samples) reaches {name} = {arr[worst]:.4g} {unit}, "
+                    f"beyond ±{cap:g} {unit}: the samples' derivatives do not fit their "
+                    "positions", field=field)
 
     @property
     def duration(self) -> float:

@@ -58,6 +58,7 @@ import numpy as np
 from solver.certificate import force_after
 from solver.constants import (
     ANGLE_SCALE,
+    MIN_SAMPLE_SPACING,
     TIME_SCALE,
     VERIFY_ATOL,
     VERIFY_BATCH,
@@ -74,6 +75,7 @@ from solver.constants import (
     VERIFY_REFINE_RESOLUTION,
     VERIFY_REFINE_SHARE,
     VERIFY_RTOL,
+    VERIFY_SEATED_OVERSHOOT,
     VERIFY_SETTLE_PERIODS,
     VERIFY_THREADS,
 )
@@ -539,6 +541,7 @@ class _Windows:
     lengths: np.ndarray  # (k,) s
     knots: np.ndarray  # (k, VERIFY_CHUNK_PIECES): piece starts from the chunk's, TIME_SCALE
     coef: np.ndarray  # (k, POLY_ORDER, VERIFY_CHUNK_PIECES): local time in TIME_SCALE units
+    deepest: float = 0.0  # m: the largest z of the interpolated profile
 
     def horizon(self, window: bool) -> float:
         """End of the simulated motion (s): the bore's entry, or its window's end if the
@@ -584,6 +587,31 @@ def _split_pieces(starts: list[float], ends: list[float], coef: list[np.ndarray]
     return out_s, out_e, out_c
 
 
+def _chunks(lengths: np.ndarray) -> list[list[int]]:
+    """Consecutive pieces grouped into integrator chunks of at most VERIFY_CHUNK_PIECES, none
+    longer than VERIFY_CHUNK_PIECES times its shortest piece.
+
+    A chunk is sampled uniformly (VERIFY_CHUNK_POINTS over its length), so every piece gets
+    at least (VERIFY_CHUNK_POINTS − 1) / VERIFY_CHUNK_PIECES = 16 sample intervals: a 10 µs
+    jab between 1 ms pieces fell wholly between two samples 47 µs apart and a 70.8 N spike
+    passed as 20.2 N (an attack on the service found it). Pieces shorter than
+    MIN_SAMPLE_SPACING (only the cut at the bore's entry can be) do not count as shortest.
+    """
+    groups: list[list[int]] = []
+    total = shortest = 0.0
+    for j, length in enumerate(lengths):
+        size = max(float(length), MIN_SAMPLE_SPACING)
+        if groups and len(groups[-1]) < VERIFY_CHUNK_PIECES and \
+                total + length <= VERIFY_CHUNK_PIECES * min(shortest, size) * (1 + 1e-9):
+            groups[-1].append(j)
+            total += length
+            shortest = min(shortest, size)
+        else:
+            groups.append([j])
+            total, shortest = float(length), size
+    return groups
+
+
 def _windows(profile: Profile, corner: float, settle: float, limit: float) -> _Windows:
     coef_si = profile.coefficients()
     n = profile.t.size - 1
@@ -614,16 +642,18 @@ def _windows(profile: Profile, corner: float, settle: float, limit: float) -> _W
         coef.append(np.eye(POLY_ORDER)[0] * profile.z[-1])
     starts, ends, coef = _split_pieces(starts, ends, coef)
     q = VERIFY_CHUNK_PIECES
-    count = -(-len(starts) // q)  # chunks
-    chunk_start = np.array([starts[i * q] for i in range(count)])
-    chunk_end = np.array([ends[min(len(ends), (i + 1) * q) - 1] for i in range(count)])
+    groups = _chunks(np.array(ends) - np.array(starts))
+    count = len(groups)
+    chunk_start = np.array([starts[g[0]] for g in groups])
+    chunk_end = np.array([ends[g[-1]] for g in groups])
     knots = np.full((count, q), _NO_KNOT)
     coefs = np.zeros((count, POLY_ORDER, q))
-    for j, (t0, c) in enumerate(zip(starts, coef, strict=True)):
-        knots[j // q, j % q] = (t0 - chunk_start[j // q]) / TIME_SCALE
-        coefs[j // q, :, j % q] = c
+    for i, g in enumerate(groups):
+        for slot, j in enumerate(g):
+            knots[i, slot] = (starts[j] - chunk_start[i]) / TIME_SCALE
+            coefs[i, :, slot] = coef[j]
     return _Windows(bore_start, settle, limit, bool(in_bore), chunk_start,
-                    chunk_end - chunk_start, knots, coefs)
+                    chunk_end - chunk_start, knots, coefs, float(np.max(z_dense)))
 
 
 def _simulate(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
@@ -955,6 +985,11 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
         passed, reason = False, (
             "the profile stops in the chamfer" if not win.in_bore else
             f"the profile does not reach the seated depth {chamfer.insertion_depth:.4g} m")
+    elif win.deepest > chamfer.insertion_depth + VERIFY_SEATED_OVERSHOOT:
+        # the bore model has no bottom: what the peg does there is not verified
+        passed, reason = False, (
+            f"the profile goes {(win.deepest - chamfer.insertion_depth) * 1e6:.4g} µm past the "
+            f"seated depth {chamfer.insertion_depth:.4g} m (into the hole's bottom)")
     elif peak > limit:
         passed, reason = False, (f"peak {peak:.2f} N at ψ = {math.degrees(all_psi[worst]):.1f}° "
                                  f"exceeds {limit:.2f} N")

@@ -465,3 +465,58 @@ def test_the_stated_sample_spacing_is_what_the_verifier_sampled(robot: RobotPara
     t = np.concatenate([[0.0], h.t[h.t <= v.bore_entry]])
     assert np.max(np.diff(t)) <= _spacing(v) * (1 + 1e-9)
     assert f"{_spacing(v) * 1e6:.3g} µs" in verification_method(v)
+
+
+def test_an_interpolant_that_leaves_the_caps_is_refused() -> None:
+    """Samples each within the caps whose derivatives do not fit their positions: a last z̈
+    of 1e4 m/s² made the quintic plunge 29.8 km between the last two samples, and the
+    service verified it (an attack found it). Refused, naming the field and the interval."""
+    t = np.array([0.0, 0.01, 10.0])
+    z = np.array([0.0, 1e-4, 0.01])
+    v = np.array([0.0, 0.01, 0.0])
+    Profile(t, z, v, np.zeros(3))  # the same samples with z̈ = 0 are fine
+    with pytest.raises(InvalidParameter, match=r"between t\[1\] and t\[2\]") as info:
+        Profile(t, z, v, np.array([0.0, 0.0, 1e4]))
+    assert info.value.field == "z_acceleration"
+
+
+def test_a_profile_past_the_seated_depth_never_passes(robot: RobotParams) -> None:
+    """The bore has no bottom in the verifier's model: a profile that goes deeper than the
+    seated depth is not verified there, so it does not pass; 1 µm short of the allowance it
+    still does (the default plan's own samples overshoot by 17 nm)."""
+    lim, part = Limits(), Chamfer()
+    base = constant_speed_profile(0.6e-3, part, lim)  # passes
+    for extra, passes in ((0.99 * verify_module.VERIFY_SEATED_OVERSHOOT, True),
+                          (10e-6, False)):
+        z = base.z.copy()
+        z[-1] += extra
+        v = verify(robot, part, lim, Profile(base.t, z, base.v, base.a), psi_count=24)
+        assert v.passed is passes
+        if not passes:
+            assert "past the seated depth" in v.reason
+
+
+def test_a_short_jab_between_long_pieces_is_sampled(robot: RobotParams) -> None:
+    """A 10 µm jab at 1 m/s in two 10 µs pieces, then 0.15 s and 0.2 s pieces: sampled per
+    chunk of pieces, its samples were 47 µs apart, the jab's 70.8 N fell between them and the
+    profile passed at 20.2 N (an attack on the service found it). The same motion with the
+    jab cut into ten pieces gives the same peak."""
+    lim, part = Limits(), Chamfer()
+    t = np.array([0.0, 1e-5, 2e-5, 0.15002, 0.34882])
+    z = np.array([0.0, 1e-5, 0.0, 6e-5, 0.01])
+    tt = np.concatenate([np.linspace(0.0, 2e-5, 11), t[3:]])
+    coarse = verify(robot, part, lim, Profile(t, z), psi_count=24, grid_only=True)
+    dense = verify(robot, part, lim, Profile(tt, np.interp(tt, t, z)), psi_count=24,
+                   grid_only=True)
+    assert not coarse.passed and coarse.peak > 1.5 * lim.max_contact_force
+    assert coarse.peak == pytest.approx(dense.peak, rel=1e-3)
+
+
+def test_every_chunk_samples_each_of_its_pieces_16_times() -> None:
+    lengths = np.array([1e-3] * 10 + [1e-5, 1e-5] + [0.15, 0.2] + [3e-4] * 9)
+    groups = verify_module._chunks(lengths)
+    assert [j for g in groups for j in g] == list(range(lengths.size))
+    for g in groups:
+        spacing = lengths[g].sum() / (verify_module.VERIFY_CHUNK_POINTS - 1)
+        assert len(g) <= verify_module.VERIFY_CHUNK_PIECES
+        assert spacing <= lengths[g].min() / 16 * (1 + 1e-9)
