@@ -215,7 +215,8 @@ class VerificationSummary(BaseModel):
                                            "for all time from the bore's entry (energy "
                                            "certificate; where it fails, a simulated bore "
                                            "window and the certificate at its end), N; null if "
-                                           "the peg never gets into the bore.")
+                                           "the peg never gets into the bore, or if no finite "
+                                           "bound was found (the verification then fails).")
     bore_worst_psi: float | None = Field(description="Where bore_force_bound occurred "
                                          "(refined), rad; null if the peg never gets into "
                                          "the bore.")

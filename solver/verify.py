@@ -37,8 +37,10 @@ So the peak per direction is the simulated peak up to the bore's entry, and the 
 covers the bore; the verdict compares both with the limit, and the refinement locates the
 maxima over ψ of both.
 
-A profile passes only if it reaches the seated depth, every number is finite, the simulated peak
-is within the bound (times 1 + tolerance, default 0) and so is the certificate's bound.
+A profile passes only if it reaches the seated depth and goes no deeper than
+VERIFY_SEATED_OVERSHOOT past it (the bore has no bottom here), every number is finite, the
+simulated peak is within the bound (times 1 + tolerance, default 0) and so is the
+certificate's bound.
 
 Nothing here is shared with the NLP except the model equations: no collocation, no smoothing,
 no linearisation, no symmetry.
