@@ -29,14 +29,7 @@ from schemas.plan import (
     VerifiedPeaks,
 )
 from solver.baselines import Baselines, constant_speed_profile
-from solver.constants import (
-    VERIFY_CHUNK_PIECES,
-    VERIFY_CHUNK_POINTS,
-    VERIFY_MAX_PIECE,
-    VERIFY_MAX_PIECES,
-    VERIFY_REFINE_RESOLUTION,
-    VERIFY_REFINE_SHARE,
-)
+from solver.constants import VERIFY_REFINE_RESOLUTION, VERIFY_REFINE_SHARE
 from solver.errors import SolverError
 from solver.geometry import tangential_rise
 from solver.params import PRESETS, Chamfer, Limits, RobotParams
@@ -96,13 +89,6 @@ def verification_fields(v: Verification) -> dict[str, Any]:
             "passed": v.passed, "reason": v.reason}
 
 
-def _spacing(v: Verification) -> float:
-    """Largest time between the verifier's force samples up to the bore's entry, s."""
-    window = v.bore_entry if math.isfinite(v.bore_entry) else v.horizon
-    piece = max(VERIFY_MAX_PIECE, window / VERIFY_MAX_PIECES)
-    return piece * VERIFY_CHUNK_PIECES / (VERIFY_CHUNK_POINTS - 1)
-
-
 def verification_method(v: Verification) -> str:
     """How a profile was verified, in one sentence."""
     return (f"full nonlinear arm (Eq. 8) with the non-smooth compliant contact "
@@ -111,7 +97,7 @@ def verification_method(v: Verification) -> str:
             f"{1 - VERIFY_REFINE_SHARE:.0%} of the largest refined to "
             f"{math.degrees(VERIFY_REFINE_RESOLUTION):g}°, the sampled trajectory "
             f"interpolated by quintic Hermite and held at its last sample, simulated to "
-            f"{v.horizon * 1e3:.1f} ms (force sampled at most {_spacing(v) * 1e6:.3g} µs "
+            f"{v.horizon * 1e3:.1f} ms (force sampled at most {v.sample_spacing * 1e6:.3g} µs "
             f"apart up to the bore, its peak located between samples from dN/dt, the "
             f"cone-to-wall corner included) and "
             f"bounded for all later time by the arm's energy; "

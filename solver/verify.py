@@ -241,7 +241,7 @@ def _forces(wall_only: bool, x: np.ndarray, p: np.ndarray, ch: np.ndarray, psi: 
 
 @functools.cache
 def _rate_function(wall_only: bool) -> Vectorized:
-    """N (N), dN/dt (N/s) and the events (2,) of :func:`_contact_terms` (m) at many states,
+    """dN/dt (N/s) and the events (2,) of :func:`_contact_terms` (m) at many states,
     from z, ż, z̈ evaluated outside: the derivative along the arm's own dynamics (ẋ from the
     ODE) and the profile.
 
@@ -261,9 +261,9 @@ def _rate_function(wall_only: bool) -> Vectorized:
     rate = ca.jtimes(normal, x, x_rate) + ca.jacobian(normal, z) * z_rate + \
         ca.jacobian(normal, z_rate) * z_acc
     if wall_only:  # one face: no corner
-        events = ca.vertcat(ca.SX(1.0) + 0 * events[1], events[1])
+        events = ca.vertcat(1.0, events[1])
     return Vectorized(ca.Function("verify_force_rate", [x, p, ch, psi, z, z_rate, z_acc],
-                                  [normal, rate, events]))
+                                  [rate, events]))
 
 
 def _corner_peak(t: np.ndarray, force: np.ndarray, rate: np.ndarray, events: np.ndarray,
@@ -372,29 +372,6 @@ def _bore_energy() -> ca.Function:
     return ca.Function("verify_energy", [x, p, ch, psi], [energy]).map(VERIFY_BATCH)
 
 
-def _peak(force: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-row peak of sampled forces (n, m) at times t (m,), refined by a parabola.
-
-    The parabola through the largest sample and its neighbours (any spacing) gives the
-    vertex; it is never taken below the sampled maximum, so the bound is checked against a
-    value at least as large as what the samples show.
-    """
-    k = np.argmax(force, axis=1)
-    rows = np.arange(force.shape[0])
-    peak = force[rows, k].copy()
-    inner = (k > 0) & (k < force.shape[1] - 1)
-    r, kk = rows[inner], k[inner]
-    lo, mid, hi = force[r, kk - 1], force[r, kk], force[r, kk + 1]
-    h1, h2 = t[kk] - t[kk - 1], t[kk + 1] - t[kk]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        left, right = (mid - lo) / h1, (hi - mid) / h2
-        a = (right - left) / (h1 + h2)  # the parabola's leading coefficient
-        b = left + a * h1  # its slope at the middle sample
-        vertex = np.where(a < 0, mid - b * b / (4 * a), mid)
-    peak[inner] = np.maximum(mid, np.where(np.isfinite(vertex), vertex, mid))
-    return peak, t[k]
-
-
 def _continuous_peak(force: np.ndarray, t: np.ndarray,
                      rates: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
                      kinked: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -403,15 +380,15 @@ def _continuous_peak(force: np.ndarray, t: np.ndarray,
     Around every sampled local maximum of at least VERIFY_PEAK_CANDIDATE_SHARE of its row's
     largest, both adjacent intervals are searched (:func:`_corner_peak`) with the rates (k,)
     and events (k, 2) ``rates(rows, cols)`` returns at those samples and their neighbours
-    (``kinked``: see :func:`_corner_peak`). Never below the sampled
-    maximum (the parabola :func:`_peak` fits is not taken: it overshoots a corner, 41.97 N
-    for a 41.9 N one); a non-finite sample stays the row's (worst) value.
+    (``kinked``: see :func:`_corner_peak`). Never below the sampled maximum (a parabola
+    through the samples is not: it overshot a 41.9 N corner at 41.97 N); a non-finite sample
+    stays the row's (worst) value.
     """
     n, m = force.shape
-    if m < 2:
-        return _peak(force, t)
     k = np.argmax(force, axis=1)  # a NaN sample is its row's maximum
     peak, when = force[np.arange(n), k], t[k]
+    if m < 2:
+        return peak, when
     inner = np.zeros((n, m), dtype=bool)
     inner[:, 1:-1] = (force[:, 1:-1] >= force[:, :-2]) & (force[:, 1:-1] >= force[:, 2:])
     inner[:, 0] = force[:, 0] >= force[:, 1]
@@ -486,6 +463,8 @@ class Verification:
     bore_entry : s
         When z passes the corner for good (inf if never): ``peak`` covers the motion up to
         here, ``bore_bound`` from here on.
+    sample_spacing : s
+        The largest time between the force samples up to the bore's entry.
     geometry : str
         The contact law simulated.
     passed : bool
@@ -513,6 +492,7 @@ class Verification:
     grid_bore_bound: np.ndarray
     bore_worst_psi: float
     bore_entry: float
+    sample_spacing: float
     geometry: str
     passed: bool
     reason: str
@@ -543,12 +523,17 @@ class _Windows:
     lengths: np.ndarray  # (k,) s
     knots: np.ndarray  # (k, VERIFY_CHUNK_PIECES): piece starts from the chunk's, TIME_SCALE
     coef: np.ndarray  # (k, POLY_ORDER, VERIFY_CHUNK_PIECES): local time in TIME_SCALE units
-    deepest: float = 0.0  # m: the largest z of the interpolated profile
+    deepest: float  # m: the largest z of the interpolated profile
 
     def horizon(self, window: bool) -> float:
         """End of the simulated motion (s): the bore's entry, or its window's end if the
         window was simulated."""
         return self.bore_start + (self.settle if window else 0.0)
+
+    @property
+    def sample_spacing(self) -> float:
+        """Largest time between the first window's output times, s (uniform per chunk)."""
+        return float(np.max(self.lengths, initial=0.0)) / (VERIFY_CHUNK_POINTS - 1)
 
     def times(self) -> np.ndarray:
         """Output times (s) of the first window: VERIFY_CHUNK_POINTS − 1 per chunk."""
@@ -738,8 +723,8 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
 
         def chamfer_rates(rows: np.ndarray, cols: np.ndarray
                           ) -> tuple[np.ndarray, np.ndarray]:
-            _, rate, events = _rate_function(False)(x1[:, rows, cols], p, ch, psis[rows],
-                                                     z[cols], z_rate[cols], z_acc[cols])
+            rate, events = _rate_function(False)(x1[:, rows, cols], p, ch, psis[rows],
+                                                  z[cols], z_rate[cols], z_acc[cols])
             return rate.ravel(), events.T
 
         peak, when = _continuous_peak(f1, t1, chamfer_rates, chamfer.contact_damping > 0)
@@ -773,8 +758,8 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
         f2e = np.concatenate([_forces(True, x_end, p, ch, psis, 0.0, 0.0)[:, None], f2], axis=1)
 
         def bore_rates(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            _, rate, events = _rate_function(True)(x2e[:, rows, cols], p, ch, psis[rows], 0.0,
-                                                    0.0, 0.0)
+            rate, events = _rate_function(True)(x2e[:, rows, cols], p, ch, psis[rows], 0.0,
+                                                 0.0, 0.0)
             return rate.ravel(), events.T
 
         rebound = _continuous_peak(f2e, t2e, bore_rates)[0]
@@ -1011,7 +996,8 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
         reached_end=t_end is not None, reached_depth=bool(reached_depth),
         chamfer_time=float(t_end if t_end is not None else profile.duration),
         bore_bound=bore_bound, grid_bore_bound=bores, bore_worst_psi=float(all_psi[bore_worst]),
-        bore_entry=win.bore_start if win.in_bore else math.inf, geometry=chamfer.geometry,
+        bore_entry=win.bore_start if win.in_bore else math.inf,
+        sample_spacing=win.sample_spacing, geometry=chamfer.geometry,
         passed=passed, reason=reason, refined_psi=refined_psi, refined_peak=refined_peak,
     )
 

@@ -17,7 +17,7 @@ from solver.errors import InvalidParameter
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams
 from solver.profile import Profile
-from solver.verify import _peak, force_histories, peak_forces, refine, verify
+from solver.verify import force_histories, peak_forces, refine, verify
 
 
 def test_the_plan_verified_under_the_paper_law_fails_under_the_edge_law(
@@ -136,8 +136,13 @@ def test_absurd_profiles_are_refused_not_passed(t: list[float], z: list[float],
 
 def test_a_nan_force_is_the_worst_force() -> None:
     force = np.array([[0.0, 1.0, np.nan, 0.5], [0.0, 2.0, 1.0, 0.0]])
-    peak, _ = _peak(force, np.arange(4.0))
-    assert peak[1] >= 2.0  # the parabola through the samples never lowers the peak
+    t = np.arange(4.0)
+
+    def rates(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros(rows.size), np.ones((rows.size, 2))
+
+    peak, _ = verify_module._continuous_peak(force, t, rates)
+    assert peak[1] >= 2.0  # the search between samples never lowers the peak
     assert not peak[0] <= 35.0  # NaN never passes a bound
 
 
@@ -166,8 +171,8 @@ def test_a_corner_between_samples_is_found_exactly(corner: float) -> None:
                             lambda x: np.where(x < ts, up, -down), lambda x: x - ts, t)
     peak, when = verify_module._continuous_peak(force, t, rates)
     assert peak[0] == pytest.approx(top, rel=1e-12) and when[0] == pytest.approx(ts, rel=1e-9)
-    if corner != 0.5:  # off the samples, the sampled parabola is off (short or over)
-        assert abs(verify_module._peak(force, t)[0][0] - top) > 0.02
+    if corner != 0.5:  # off the samples, the samples alone are short of it
+        assert force.max() < top - 0.04
 
 
 def test_a_jump_at_the_corner_keeps_the_larger_side() -> None:
@@ -456,15 +461,15 @@ def test_the_stated_sample_spacing_is_what_the_verifier_sampled(robot: RobotPara
                                                                 speed: float) -> None:
     """Every plan's method states the force samples' largest spacing up to the bore: the
     verifier's own histories hold no wider gap."""
-    from app.convert import _spacing, verification_method
+    from app.convert import verification_method
 
     lim, part = Limits(), Chamfer()
     profile = constant_speed_profile(speed, part, lim)
     v = verify(robot, part, lim, profile, psi_count=24, grid_only=True)
     h = force_histories(robot, part, lim, profile, np.array([0.0]))
     t = np.concatenate([[0.0], h.t[h.t <= v.bore_entry]])
-    assert np.max(np.diff(t)) <= _spacing(v) * (1 + 1e-9)
-    assert f"{_spacing(v) * 1e6:.3g} µs" in verification_method(v)
+    assert np.max(np.diff(t)) <= v.sample_spacing * (1 + 1e-9)
+    assert f"{v.sample_spacing * 1e6:.3g} µs" in verification_method(v)
 
 
 def test_an_interpolant_that_leaves_the_caps_is_refused() -> None:
