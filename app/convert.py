@@ -89,11 +89,16 @@ def verification_fields(v: Verification) -> dict[str, Any]:
             "passed": v.passed, "reason": v.reason}
 
 
+_INTEGRATION = {"adams": "adaptive Adams (cvodes; the arm in contact is not stiff)",
+                "bdf": "adaptive BDF (cvodes; the arm in contact is stiff)"}
+
+
 def verification_method(v: Verification) -> str:
     """How a profile was verified, in one sentence."""
     return (f"full nonlinear arm (Eq. 8) with the non-smooth compliant contact "
-            f"({v.geometry} law: chamfer face, corner wedge and bore wall), adaptive BDF "
-            f"(cvodes), {v.psi_count} directions over [0, 2π) with every local maximum within "
+            f"({v.geometry} law: chamfer face, corner wedge and bore wall), "
+            f"{_INTEGRATION[v.integration]}, {v.psi_count} directions over [0, 2π) with "
+            f"every local maximum within "
             f"{1 - VERIFY_REFINE_SHARE:.0%} of the largest refined to "
             f"{math.degrees(VERIFY_REFINE_RESOLUTION):g}°, the sampled trajectory "
             f"interpolated by quintic Hermite and held at its last sample, simulated to "

@@ -28,6 +28,7 @@ from solver.nlp import Shape
 from solver.plan import Planner
 from solver.profile import Profile
 from solver.response import step_responses
+from solver.verify import prepare as prepare_verifier
 from solver.verify import verify
 
 _PLANNER = Planner()
@@ -36,6 +37,7 @@ def warm_up() -> None:
     """Build the default shape's solvers, seed the warm-start memory and compile the default
     request's integrators (plan and verification, step response), at start-up."""
     _PLANNER.prepare(Shape(8, 40))
+    prepare_verifier()
     plan_job(PlanRequest().model_dump(mode="json") | {"options": {"baselines": False}})
     responses_job({})
 

@@ -1,10 +1,11 @@
 """How long a fresh answer takes: an older revision and this tree, side by side in one run.
 
-Run: ``.venv/bin/python benchmarks/bench_speed.py [--rev REV] [--cases N]``. The older revision
-(default: the commit before the speed work) is checked out into a temporary git worktree and the
-same measurement runs there and here, one after the other, each in its own process (so neither
-inherits the other's compiled functions), on the default robot and N cases of the robustness
-suite (benchmarks/bench_plan.py, misalignment below each arm's static capacity). Per case:
+Run: ``.venv/bin/python benchmarks/bench_speed.py [--rev REV ...] [--cases N]``. Each older
+revision (default: the commit before the speed work; ``--rev`` may be given several times) is
+checked out into a temporary git worktree and the same measurement runs there and here, one after
+the other, each in its own process (so none inherits another's compiled functions), on the
+default robot and N cases of the robustness suite (benchmarks/bench_plan.py, misalignment below
+each arm's static capacity). Per case:
 
 * fresh plan: a new Planner (no warm-start memory), the solver already built and the
   verifier's integrators compiled (as the service does before it is ready);
@@ -13,7 +14,8 @@ suite (benchmarks/bench_plan.py, misalignment below each arm's static capacity).
 * baselines: best constant speed and the paper's synthesis made safe, together;
 * the chamfer stage T of the fresh plan and its status (quality: T within 0.5 % or better).
 
-Times are wall-clock seconds on this machine, compare the two columns, not absolutes.
+Times are wall-clock seconds on this machine, compare the columns, not absolutes. The ratio
+column is the first revision's p50 over this tree's.
 """
 
 from __future__ import annotations
@@ -101,32 +103,38 @@ def _p(values: list[float], q: float) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--rev", default=BEFORE, help="the older revision to compare with")
+    ap.add_argument("--rev", action="append", help="an older revision to compare with "
+                    f"(repeatable; default {BEFORE})")
     ap.add_argument("--cases", type=int, default=5, help="robustness cases besides the default")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         _worker(args.cases)
         return
+    revs = args.rev or [BEFORE]
+    results: dict[str, tuple[float, list[dict[str, object]]]] = {}
     with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmp:
-        old_tree = Path(tmp) / "before"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old_tree),
-                        args.rev], check=True, capture_output=True)
+        trees = [(rev, Path(tmp) / f"rev{i}") for i, rev in enumerate(revs)]
         try:
-            results = {}
-            for label, tree in ((args.rev, old_tree), ("this tree", ROOT)):
+            for rev, tree in trees:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach",
+                                str(tree), rev], check=True, capture_output=True)
+            for label, tree in [*trees, ("this tree", ROOT)]:
                 t0 = time.perf_counter()
                 results[label] = _run(tree, args.cases)
                 print(f"{label}: measured in {time.perf_counter() - t0:.0f} s", flush=True)
         finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
-                            str(old_tree)], check=False, capture_output=True)
+            for _, tree in trees:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
+                                str(tree)], check=False, capture_output=True)
     labels = list(results)
-    print(f"\n{len(results[labels[0]][1])} problems: the default and {args.cases} robustness "
+    first, last = labels[0], labels[-1]
+    print(f"\n{len(results[first][1])} problems: the default and {args.cases} robustness "
           "cases. p50 / p95 in seconds.\n")
-    print(f"| figure | {labels[0]} | {labels[1]} | ratio (p50) |\n|---|---|---|---|")
-    print(f"| solver build at start-up | {results[labels[0]][0]:.2f} | "
-          f"{results[labels[1]][0]:.2f} | {results[labels[0]][0] / results[labels[1]][0]:.2f}x |")
+    print(f"| figure | {' | '.join(labels)} | ratio (p50) |\n|{'---|' * (len(labels) + 2)}")
+    builds = " | ".join(f"{results[label][0]:.2f}" for label in labels)
+    print(f"| solver build at start-up | {builds} | "
+          f"{results[first][0] / results[last][0]:.2f}x |")
     for key, name in (("fresh", "fresh plan (NLP + planning loop + its verifications)"),
                       ("warm", "warm plan (a neighbour in memory)"),
                       ("verify", "verification alone"), ("baselines", "both baselines"),
@@ -137,10 +145,10 @@ def main() -> None:
             vals = [float(r[key]) for r in results[label][1] if key in r]  # type: ignore[arg-type]
             cells.append(f"{_p(vals, 50)} / {_p(vals, 95)}")
             medians.append(statistics.median(vals) if vals else math.nan)
-        print(f"| {name} | {cells[0]} | {cells[1]} | {medians[0] / medians[1]:.2f}x |")
-    print(f"\n| case | status ({labels[0]} / {labels[1]}) | T [ms] | T [ms] | ΔT | "
+        print(f"| {name} | {' | '.join(cells)} | {medians[0] / medians[-1]:.2f}x |")
+    print(f"\n| case | status ({first} / {last}) | T [ms] | T [ms] | ΔT | "
           "best constant speed T [ms] |\n|---|---|---|---|---|---|")
-    for old, new in zip(results[labels[0]][1], results[labels[1]][1], strict=True):
+    for old, new in zip(results[first][1], results[last][1], strict=True):
         if "T" not in old or "T" not in new:
             print(f"| {old['case']} | {old['status']} / {new['status']} | | | | |")
             continue

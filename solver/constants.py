@@ -97,6 +97,19 @@ VERIFY_BATCH = 24  # directions per integrator call: the only batch size ever bu
 VERIFY_RTOL = 1e-8
 VERIFY_ATOL = 1e-10  # mrad and mrad/ms
 VERIFY_MAX_STEPS = 500_000
+# cvodes' method, chosen per request by how stiff the arm in contact is. Adams with fixed-point
+# iteration needs no Jacobian and no linear solve per step; where no mode decays much faster
+# than the motion is resolved it takes long steps. At rtol 1e-8 it was less accurate than BDF
+# (peaks 4e-5 from a 1e-11 reference where BDF's were 1e-5), so it runs 10x tighter, which
+# costs it little: measured on the default arm (the default plan and constant speeds, 1e6-1e8
+# N/m, up to 1e3 N·s/m, 72 directions) BDF at 1e-8 within 1.4e-5 (peaks) and 3.3e-5 (bore
+# bounds) of the reference, Adams at 1e-9 within 3.0e-5 and 3.5e-5, and 1.0-1.6x faster. With
+# a stiff contact (1e5 N·s/m: fastest mode 1.6e4 1/s) Adams was 1.2x slower, at 1e6 N·s/m
+# (1.6e5 1/s) 4x: BDF takes over above VERIFY_NONSTIFF_RATE.
+VERIFY_NONSTIFF_RATE = 8e3  # 1/s: the fastest mode (Linearization.fastest_rate) for Adams
+VERIFY_NONSTIFF_OPTIONS: dict[str, Any] = {"linear_multistep_method": "adams",
+                                           "nonlinear_solver_iteration": "functional",
+                                           "reltol": VERIFY_RTOL / 10, "abstol": VERIFY_ATOL / 10}
 VERIFY_THREADS = 2  # parallel directions (CasADi thread map; the CI machine has 2 cores)
 
 # --- Optimal control NLP ------------------------------------------------------------------------

@@ -253,6 +253,22 @@ class Linearization:
         w2 = np.linalg.eigvalsh(Linv @ self.K @ Linv.T)
         return np.sqrt(np.maximum(w2, 0.0)) / (2 * np.pi)
 
+    def fastest_rate(self, contact_stiffness: float = 0.0, contact_damping: float = 0.0
+                     ) -> float:
+        """Largest |λ| of the arm's state matrix about θ0 (1/s), with a spring of
+        ``contact_stiffness`` (N/m) and a damper of ``contact_damping`` (N·s/m) on each lateral
+        hand axis: how fast the fastest mode of the arm in contact moves or decays.
+
+        Without contact or damping it is the highest natural frequency, 2π·f_max.
+        """
+        J = self.lateral_jacobian
+        K = self.K + contact_stiffness * J.T @ J
+        D = self.D + contact_damping * J.T @ J
+        n = self.M.shape[0]
+        A = np.block([[np.zeros((n, n)), np.eye(n)],
+                      [-np.linalg.solve(self.M, K), -np.linalg.solve(self.M, D)]])
+        return float(np.max(np.abs(np.linalg.eigvals(A))))
+
     def principal_stiffnesses(self) -> tuple[np.ndarray, np.ndarray]:
         """Principal lateral stiffnesses (N/m, descending); axes in {H0}, rad in (−π/2, π/2]."""
         k, vecs = np.linalg.eigh(np.linalg.inv(self.compliance))

@@ -9,9 +9,11 @@ V(θ, θ̇), exact kinematics) is driven by the non-smooth compliant contact of 
     N = max(0, k_c p + c_c ṗ)  if p > 0, else 0  (normal force; the bound applies to it)
     F = N (sin α − μ cos α) n  on the cone,  N n  on the wall (its friction acts along z)
 
-with an adaptive integrator (CasADi cvodes, BDF, error-controlled; kinks are handled by step
-rejection). The profile is the cell's: the quintic (cubic, linear) Hermite through its samples,
-held at its last sample afterwards (the axis stops).
+with an adaptive integrator (CasADi cvodes, error-controlled; kinks are handled by step
+rejection): Adams where the arm in contact is not stiff, BDF where it is (the same
+tolerances; the choice changes the cost only). The profile is the cell's: the quintic
+(cubic, linear) Hermite through its samples, held at its last sample afterwards (the axis
+stops).
 
 The motion is simulated in two windows:
 
@@ -70,6 +72,8 @@ from solver.constants import (
     VERIFY_MAX_PIECE,
     VERIFY_MAX_PIECES,
     VERIFY_MAX_STEPS,
+    VERIFY_NONSTIFF_OPTIONS,
+    VERIFY_NONSTIFF_RATE,
     VERIFY_PEAK_CANDIDATE_SHARE,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_FIRST_SPACING,
@@ -173,12 +177,31 @@ def _profile_at(t: ca.SX, knots: ca.SX, coef: ca.SX) -> tuple[ca.SX, ca.SX]:
     return z, z_rate
 
 
-@functools.cache
-def _integrator(window: str) -> ca.Function:
-    """cvodes over VERIFY_CHUNK_PIECES pieces of the profile (``"chunk"``) or over the bore
-    window (``"bore"``), mapped over VERIFY_BATCH directions on VERIFY_THREADS threads.
+INTEGRATION_METHODS = ("adams", "bdf")  # cvodes' linear multistep methods (see _method)
 
-    These two are the only integrators the verifier ever builds, whatever the profile or the
+
+def _method(lin: Linearization, chamfer: Chamfer) -> str:
+    """cvodes' method for this arm and contact: Adams where it is not stiff (its fastest
+    mode in contact at most VERIFY_NONSTIFF_RATE), BDF otherwise. Both integrate to the same
+    tolerances: the choice changes the cost, not the verdict."""
+    rate = lin.fastest_rate(chamfer.contact_stiffness, chamfer.contact_damping)
+    return "adams" if rate <= VERIFY_NONSTIFF_RATE else "bdf"
+
+
+def prepare() -> None:
+    """Build (and JIT-compile) every integrator the verifier can use, e.g. at start-up, so
+    that no request compiles one."""
+    for window, method in itertools.product(("chunk", "bore"), INTEGRATION_METHODS):
+        _integrator(window, method)
+
+
+@functools.cache
+def _integrator(window: str, method: str) -> ca.Function:
+    """cvodes over VERIFY_CHUNK_PIECES pieces of the profile (``"chunk"``) or over the bore
+    window (``"bore"``), mapped over VERIFY_BATCH directions on VERIFY_THREADS threads, with
+    ``method`` "adams" (VERIFY_NONSTIFF_OPTIONS) or "bdf" (cvodes' default, with Newton).
+
+    These four are the only integrators the verifier ever builds, whatever the profile or the
     direction count: a request cannot make it compile anything. A profile is integrated a
     chunk at a time (the pieces are selected inside the right-hand side; they join with
     continuous z and ż, and cvodes restarts between chunks). Parameters: robot (23), contact
@@ -212,7 +235,8 @@ def _integrator(window: str) -> ca.Function:
     integ = ca.integrator(
         f"verify_{window}", "cvodes", {"x": x, "t": s, "p": par, "ode": ode}, 0.0, grid,
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
-         "show_eval_warnings": False, **jit_options()},
+         "show_eval_warnings": False,
+         **(VERIFY_NONSTIFF_OPTIONS if method == "adams" else {}), **jit_options()},
     )
     return integ.map(VERIFY_BATCH, "thread", VERIFY_THREADS)
 
@@ -465,6 +489,8 @@ class Verification:
         here, ``bore_bound`` from here on.
     sample_spacing : s
         The largest time between the force samples up to the bore's entry.
+    integration : str
+        cvodes' method, "adams" (the arm in contact is not stiff) or "bdf".
     geometry : str
         The contact law simulated.
     passed : bool
@@ -493,6 +519,7 @@ class Verification:
     bore_worst_psi: float
     bore_entry: float
     sample_spacing: float
+    integration: str
     geometry: str
     passed: bool
     reason: str
@@ -524,6 +551,7 @@ class _Windows:
     knots: np.ndarray  # (k, VERIFY_CHUNK_PIECES): piece starts from the chunk's, TIME_SCALE
     coef: np.ndarray  # (k, POLY_ORDER, VERIFY_CHUNK_PIECES): local time in TIME_SCALE units
     deepest: float  # m: the largest z of the interpolated profile
+    method: str  # cvodes' method for this arm and contact (see _method)
 
     def horizon(self, window: bool) -> float:
         """End of the simulated motion (s): the bore's entry, or its window's end if the
@@ -599,7 +627,8 @@ def _chunks(lengths: np.ndarray) -> list[list[int]]:
     return groups
 
 
-def _windows(profile: Profile, corner: float, settle: float, limit: float) -> _Windows:
+def _windows(profile: Profile, corner: float, settle: float, limit: float, method: str
+             ) -> _Windows:
     coef_si = profile.coefficients()
     n = profile.t.size - 1
     dense = np.concatenate([np.linspace(profile.t[k], profile.t[k + 1], _DENSE_PER_PIECE,
@@ -640,7 +669,7 @@ def _windows(profile: Profile, corner: float, settle: float, limit: float) -> _W
             knots[i, slot] = (starts[j] - chunk_start[i]) / TIME_SCALE
             coefs[i, :, slot] = coef[j]
     return _Windows(bore_start, settle, limit, bool(in_bore), chunk_start,
-                    chunk_end - chunk_start, knots, coefs, float(np.max(z_dense)))
+                    chunk_end - chunk_start, knots, coefs, float(np.max(z_dense)), method)
 
 
 def _simulate(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
@@ -703,7 +732,7 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
     n1 = t1.size
     x_end = np.zeros((6, m))
     states = []
-    chunk = _integrator("chunk")
+    chunk = _integrator("chunk", win.method)
     for k in range(win.starts.size):  # cvodes restarts between chunks
         par = np.vstack([*common, np.full((1, m), win.lengths[k] / TIME_SCALE),
                          np.repeat(win.knots[k][:, None], m, axis=1),
@@ -746,7 +775,7 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
     if simulated:
         n2 = VERIFY_BORE_POINTS - 1
         par2 = np.vstack([*common, np.full((1, m), win.settle / TIME_SCALE)])
-        x2 = _run(_integrator("bore"), x_end, par2).reshape(6, m, n2)
+        x2 = _run(_integrator("bore", win.method), x_end, par2).reshape(6, m, n2)
         f2 = _forces(True, x2.reshape(6, -1), p, ch, np.repeat(psis, n2), 0.0,
                      0.0).reshape(m, n2)
         energy = np.array(_bore_energy()(x2[:, :, -1], p, ch, psis)).ravel()
@@ -811,7 +840,8 @@ def _setup(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     lin = linearize(robot)
     settle = VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
     limit = limits.max_contact_force * (1 + tolerance)
-    return lin, _windows(profile, chamfer.checked_corner(limit), settle, limit)
+    return lin, _windows(profile, chamfer.checked_corner(limit), settle, limit,
+                         _method(lin, chamfer))
 
 
 def _screen(priority: np.ndarray, count: int) -> np.ndarray:
@@ -997,7 +1027,7 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
         chamfer_time=float(t_end if t_end is not None else profile.duration),
         bore_bound=bore_bound, grid_bore_bound=bores, bore_worst_psi=float(all_psi[bore_worst]),
         bore_entry=win.bore_start if win.in_bore else math.inf,
-        sample_spacing=win.sample_spacing, geometry=chamfer.geometry,
+        sample_spacing=win.sample_spacing, integration=win.method, geometry=chamfer.geometry,
         passed=passed, reason=reason, refined_psi=refined_psi, refined_peak=refined_peak,
     )
 
@@ -1068,5 +1098,6 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
             any_window)
 
 
-__all__ = ["MAX_FORCE_TOLERANCE", "History", "Verification", "chamfer_vector",
-           "contact_force_expr", "force_histories", "peak_forces", "refine", "verify"]
+__all__ = ["INTEGRATION_METHODS", "MAX_FORCE_TOLERANCE", "History", "Verification",
+           "chamfer_vector", "contact_force_expr", "force_histories", "peak_forces", "prepare",
+           "refine", "verify"]

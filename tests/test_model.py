@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -108,6 +109,25 @@ def test_one_link_reduction_matches_spring_mass() -> None:
     res = force_response(one, t, np.tile([F * math.cos(psi), F * math.sin(psi)], (t.size, 1)))
     expected = tau1 / k1 * (1 - np.cos(omega * t))
     np.testing.assert_allclose(res.dq[:, 0], expected, atol=2e-3 * np.max(expected))
+
+
+def test_fastest_rate_is_the_highest_mode_with_and_without_contact(robot: RobotParams) -> None:
+    """Undamped, the fastest |λ| is 2π times the highest natural frequency; a contact spring
+    k on both lateral hand axes adds J_lᵀ k J_l to the joint stiffness; a large damper c
+    alone gives an overdamped mode decaying near c over the hand's effective mass."""
+    lin = linearize(robot.replace(joint_damping=(0.0, 0.0, 0.0)))
+    assert lin.fastest_rate() == pytest.approx(2 * math.pi * lin.natural_frequencies()[-1],
+                                               rel=1e-9)
+    k = 1e7
+    J = lin.lateral_jacobian
+    stiff = replace(lin, K=lin.K + k * J.T @ J)
+    assert lin.fastest_rate(contact_stiffness=k) == pytest.approx(
+        2 * math.pi * stiff.natural_frequencies()[-1], rel=1e-9)
+    # the fast mode of a damper c on the hand's xy decays at c times the largest eigenvalue
+    # of J_l M⁻¹ J_lᵀ (the hand's inverse lateral mass); the springs are negligible beside it
+    c = 1e6
+    expected = c * np.max(np.linalg.eigvalsh(J @ np.linalg.solve(lin.M, J.T)))
+    assert lin.fastest_rate(contact_damping=c) == pytest.approx(expected, rel=1e-3)
 
 
 def test_natural_frequencies_and_stiffness_of_default_robot(robot: RobotParams) -> None:

@@ -22,10 +22,15 @@ def test_verifier_integrators_do_not_depend_on_the_profile_or_the_direction_coun
     t = np.linspace(0.0, short.duration, 3001)
     z, v, a = short.evaluate(t)
     fine = Profile(t, z, v, a)
-    first = verify.verify(robot, chamfer, lim, short, psi_count=36)
+    verify.prepare()  # as the service does at start-up: both windows, both methods
     built = verify._integrator.cache_info().currsize
+    assert built == 2 * len(verify.INTEGRATION_METHODS)
+    first = verify.verify(robot, chamfer, lim, short, psi_count=36)
     second = verify.verify(robot, chamfer, lim, fine, psi_count=41)
-    assert verify._integrator.cache_info().currsize == built <= 2
+    stiff = Chamfer(contact_damping=1e6)  # BDF where the default contact is Adams
+    third = verify.verify(robot, stiff, lim, short, psi_count=24, grid_only=True)
+    assert (first.integration, third.integration) == ("adams", "bdf")
+    assert verify._integrator.cache_info().currsize == built
     # and the fine resampling of the same motion is verified alike
     assert abs(second.peak - first.peak) < 0.05
 

@@ -290,6 +290,37 @@ def test_the_peak_does_not_depend_on_the_sampling(robot: RobotParams,
     assert usual.peak == pytest.approx(dense.peak, rel=1e-4)
 
 
+@pytest.mark.parametrize(("stiffness", "damping", "method"),
+                         [(1e7, 0.0, "adams"), (1e8, 1e3, "adams"), (1e6, 1e5, "bdf")])
+def test_both_integration_methods_agree_with_a_tight_reference(
+        robot: RobotParams, monkeypatch: pytest.MonkeyPatch, stiffness: float, damping: float,
+        method: str) -> None:
+    """cvodes' Adams (chosen where the arm in contact is not stiff) and BDF each give the
+    peaks and bore bounds of BDF at a 1000x tighter tolerance, and the choice is the one the
+    fastest mode calls for. (To 5e-5 relative, within what the peak search between samples
+    claims, 6e-5; measured up to 3.5e-5 on 1e6-1e8 N/m.)"""
+    lim, part = Limits(), Chamfer(contact_stiffness=stiffness, contact_damping=damping)
+    profile = constant_speed_profile(0.8e-3, part, lim)
+    chosen = verify(robot, part, lim, profile, psi_count=24, grid_only=True)
+    assert chosen.integration == method
+    other = "bdf" if method == "adams" else "adams"
+    monkeypatch.setattr(verify_module, "_method", lambda lin, chamfer: other)
+    forced = verify(robot, part, lim, profile, psi_count=24, grid_only=True)
+    assert forced.integration == other
+    try:
+        monkeypatch.setattr(verify_module, "_method", lambda lin, chamfer: "bdf")
+        monkeypatch.setattr(verify_module, "VERIFY_RTOL", verify_module.VERIFY_RTOL / 1000)
+        monkeypatch.setattr(verify_module, "VERIFY_ATOL", verify_module.VERIFY_ATOL / 1000)
+        verify_module._integrator.cache_clear()
+        ref = verify(robot, part, lim, profile, psi_count=24, grid_only=True)
+    finally:
+        monkeypatch.undo()
+        verify_module._integrator.cache_clear()
+    for ver in (chosen, forced):
+        np.testing.assert_allclose(ver.peak_contact_force, ref.peak_contact_force, rtol=5e-5)
+        np.testing.assert_allclose(ver.grid_bore_bound, ref.grid_bore_bound, rtol=5e-5)
+
+
 def test_worst_direction_between_grid_points_is_refined(robot: RobotParams) -> None:
     """The reported worst ψ is within 0.1° of a 0.01° scan around it; the grid is 10° apart."""
     lim = Limits()
