@@ -34,8 +34,8 @@ from solver.verify import verify
 _PLANNER = Planner()
 
 def warm_up() -> None:
-    """Build the default shape's solvers, seed the warm-start memory and compile the default
-    request's integrators (plan and verification, step response), at start-up."""
+    """Build the default shape's solvers and every verifier integrator (both windows, both
+    methods), seed the warm-start memory and compile the step response's, at start-up."""
     _PLANNER.prepare(Shape(8, 40))
     prepare_verifier()
     plan_job(PlanRequest().model_dump(mode="json") | {"options": {"baselines": False}})

@@ -41,6 +41,7 @@ def _worker(cases: int) -> None:
     import numpy as np
     from bench_plan import random_case
 
+    import solver.verify as verify_module
     from solver.baselines import baselines, constant_speed_profile
     from solver.errors import InfeasibleProblem
     from solver.nlp import Shape, get_nlp
@@ -51,7 +52,9 @@ def _worker(cases: int) -> None:
     t0 = time.perf_counter()
     get_nlp(Shape(8, 40))
     build = time.perf_counter() - t0
-    # the verifier's integrators compiled, as the service does at start-up (not timed)
+    # the verifier's integrators compiled, as the service does at start-up (not timed; a
+    # revision with verify.prepare has more than the default request's)
+    getattr(verify_module, "prepare", lambda: None)()
     verify(ibm7545(), Chamfer(), Limits(), constant_speed_profile(1e-3, Chamfer(), Limits()))
     print(json.dumps({"build": build}), flush=True)
     rng = np.random.default_rng(4)

@@ -108,8 +108,8 @@ VERIFY_MAX_STEPS = 500_000
 # (1.6e5 1/s) 4x: BDF takes over above VERIFY_NONSTIFF_RATE.
 VERIFY_NONSTIFF_RATE = 8e3  # 1/s: the fastest mode (Linearization.fastest_rate) for Adams
 VERIFY_NONSTIFF_OPTIONS: dict[str, Any] = {"linear_multistep_method": "adams",
-                                           "nonlinear_solver_iteration": "functional",
-                                           "reltol": VERIFY_RTOL / 10, "abstol": VERIFY_ATOL / 10}
+                                           "nonlinear_solver_iteration": "functional"}
+VERIFY_NONSTIFF_TOL_FACTOR = 0.1  # Adams' rtol and atol, relative to VERIFY_RTOL and _ATOL
 VERIFY_THREADS = 2  # parallel directions (CasADi thread map; the CI machine has 2 cores)
 
 # --- Optimal control NLP ------------------------------------------------------------------------

@@ -10,8 +10,8 @@ V(θ, θ̇), exact kinematics) is driven by the non-smooth compliant contact of 
     F = N (sin α − μ cos α) n  on the cone,  N n  on the wall (its friction acts along z)
 
 with an adaptive integrator (CasADi cvodes, error-controlled; kinks are handled by step
-rejection): Adams where the arm in contact is not stiff, BDF where it is (the same
-tolerances; the choice changes the cost only). The profile is the cell's: the quintic
+rejection): Adams where the arm in contact is not stiff (at a tighter tolerance, for
+comparable accuracy), BDF where it is, or where Adams fails. The profile is the cell's: the quintic
 (cubic, linear) Hermite through its samples, held at its last sample afterwards (the axis
 stops).
 
@@ -55,6 +55,7 @@ import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import TypeVar
 
 import casadi as ca
 import numpy as np
@@ -74,6 +75,7 @@ from solver.constants import (
     VERIFY_MAX_STEPS,
     VERIFY_NONSTIFF_OPTIONS,
     VERIFY_NONSTIFF_RATE,
+    VERIFY_NONSTIFF_TOL_FACTOR,
     VERIFY_PEAK_CANDIDATE_SHARE,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_FIRST_SPACING,
@@ -96,6 +98,7 @@ _CHAMFER_PARAMS = 8  # α, μ, R, k_c, c_c, e, c, edge (1) or paper (0)
 _DENSE_PER_PIECE = 32  # samples per profile piece to find where z stays past the corner
 _NO_KNOT = 1e12  # start time (TIME_SCALE units) of padding pieces: never reached
 MAX_FORCE_TOLERANCE = 0.05  # largest accepted options.force_tolerance
+_T = TypeVar("_T")
 
 
 def chamfer_vector(chamfer: Chamfer) -> np.ndarray:
@@ -182,8 +185,10 @@ INTEGRATION_METHODS = ("adams", "bdf")  # cvodes' linear multistep methods (see 
 
 def _method(lin: Linearization, chamfer: Chamfer) -> str:
     """cvodes' method for this arm and contact: Adams where it is not stiff (its fastest
-    mode in contact at most VERIFY_NONSTIFF_RATE), BDF otherwise. Both integrate to the same
-    tolerances: the choice changes the cost, not the verdict."""
+    mode in contact at most VERIFY_NONSTIFF_RATE), BDF otherwise (also for a rate that is not
+    a number). Adams runs VERIFY_NONSTIFF_TOL_FACTOR tighter, for comparable accuracy; the
+    choice is for the cost. |λ| errs towards BDF: the contact acts along one normal only, and
+    the cone's gain k_c sin α (sin α − μ cos α) is below k_c."""
     rate = lin.fastest_rate(chamfer.contact_stiffness, chamfer.contact_damping)
     return "adams" if rate <= VERIFY_NONSTIFF_RATE else "bdf"
 
@@ -232,11 +237,13 @@ def _integrator(window: str, method: str) -> ca.Function:
         par = ca.vertcat(p, ch, psi, length)
     ode = length * model.ode_scaled(x, lateral, p)
     grid = np.linspace(0.0, 1.0, points)[1:]
+    adams = {**VERIFY_NONSTIFF_OPTIONS, "reltol": VERIFY_RTOL * VERIFY_NONSTIFF_TOL_FACTOR,
+             "abstol": VERIFY_ATOL * VERIFY_NONSTIFF_TOL_FACTOR}
     integ = ca.integrator(
         f"verify_{window}", "cvodes", {"x": x, "t": s, "p": par, "ode": ode}, 0.0, grid,
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
          "show_eval_warnings": False,
-         **(VERIFY_NONSTIFF_OPTIONS if method == "adams" else {}), **jit_options()},
+         **(adams if method == "adams" else {}), **jit_options()},
     )
     return integ.map(VERIFY_BATCH, "thread", VERIFY_THREADS)
 
@@ -819,8 +826,13 @@ def force_histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profil
     """
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
     lin, win = _setup(robot, chamfer, limits, profile, tolerance)
-    out: list[History] = []
-    _simulate(robot, chamfer, lin, profile, win, psi, out)
+
+    def run(w: _Windows) -> list[History]:
+        out: list[History] = []
+        _simulate(robot, chamfer, lin, profile, w, psi, out)
+        return out
+
+    out = _adams_or_bdf(win, run)
     n = psi.size
     return History(out[0].t, np.concatenate([h.normal for h in out])[:n],
                    np.concatenate([h.deflection for h in out])[:n])
@@ -831,7 +843,7 @@ def peak_forces(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: P
     """The verifier's peak normal force (N) for each direction ψ (rad), no refinement."""
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
     lin, win = _setup(robot, chamfer, limits, profile, tolerance)
-    return _simulate(robot, chamfer, lin, profile, win, psi)[0]
+    return _adams_or_bdf(win, lambda w: _simulate(robot, chamfer, lin, profile, w, psi)[0])
 
 
 def _setup(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
@@ -842,6 +854,17 @@ def _setup(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     limit = limits.max_contact_force * (1 + tolerance)
     return lin, _windows(profile, chamfer.checked_corner(limit), settle, limit,
                          _method(lin, chamfer))
+
+
+def _adams_or_bdf(win: _Windows, run: Callable[[_Windows], _T]) -> _T:
+    """``run(win)`` with its method; where Adams fails (a stiffness the linearised arm did
+    not show), all of it again with BDF: a verdict is never lost to the choice of method."""
+    if win.method == "adams":
+        try:
+            return run(win)
+        except NotConverged:
+            win = replace(win, method="bdf")
+    return run(win)
 
 
 def _screen(priority: np.ndarray, count: int) -> np.ndarray:
@@ -925,31 +948,35 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     _ = chamfer.lateral_factor  # raises on a self-locking chamfer
     lin, win = _setup(robot, chamfer, limits, profile, tolerance)
     psis = np.linspace(0.0, 2 * math.pi, psi_count, endpoint=False)
-    if grid_only and priority is not None and psi_count > VERIFY_BATCH:
-        first = _screen(priority, VERIFY_BATCH)
-        screened = _simulate(robot, chamfer, lin, profile, win, psis[first])
-        part = _verdict(chamfer, limits, profile, win, tolerance, psis[first], screened[0],
-                        screened[1], screened[2],
-                        win.horizon(screened[3]), np.zeros(0), np.zeros(0), np.zeros(0))
-        if not part.passed:
-            return part  # final: the other directions could only raise what fails
-        rest = np.setdiff1d(np.arange(psi_count), first)
-        others = _simulate(robot, chamfer, lin, profile, win, psis[rest])
-        peaks, times, bores = (np.empty(psi_count) for _ in range(3))
-        for out, i in ((screened, first), (others, rest)):
-            peaks[i], times[i], bores[i] = out[0], out[1], out[2]
-        window = screened[3] or others[3]
-    else:
-        peaks, times, bores, window = _simulate(robot, chamfer, lin, profile, win, psis)
-    grid = _verdict(chamfer, limits, profile, win, tolerance, psis, peaks, times, bores,
-                    win.horizon(window), np.zeros(0), np.zeros(0), np.zeros(0))
-    if not grid_only:
-        return _refined(robot, chamfer, limits, profile, lin, win, grid)
-    if not grid.passed:
-        return grid  # final: the refinement could only raise what already fails
-    return replace(grid, passed=False, final=False, reason=(
-        f"passes on the grid of {psi_count} directions (peak {grid.peak:.2f} N); its maxima "
-        "over ψ are not refined yet"))
+
+    def run(win: _Windows) -> Verification:
+        if grid_only and priority is not None and psi_count > VERIFY_BATCH:
+            first = _screen(priority, VERIFY_BATCH)
+            screened = _simulate(robot, chamfer, lin, profile, win, psis[first])
+            part = _verdict(chamfer, limits, profile, win, tolerance, psis[first], screened[0],
+                            screened[1], screened[2],
+                            win.horizon(screened[3]), np.zeros(0), np.zeros(0), np.zeros(0))
+            if not part.passed:
+                return part  # final: the other directions could only raise what fails
+            rest = np.setdiff1d(np.arange(psi_count), first)
+            others = _simulate(robot, chamfer, lin, profile, win, psis[rest])
+            peaks, times, bores = (np.empty(psi_count) for _ in range(3))
+            for out, i in ((screened, first), (others, rest)):
+                peaks[i], times[i], bores[i] = out[0], out[1], out[2]
+            window = screened[3] or others[3]
+        else:
+            peaks, times, bores, window = _simulate(robot, chamfer, lin, profile, win, psis)
+        grid = _verdict(chamfer, limits, profile, win, tolerance, psis, peaks, times, bores,
+                        win.horizon(window), np.zeros(0), np.zeros(0), np.zeros(0))
+        if not grid_only:
+            return _refined(robot, chamfer, limits, profile, lin, win, grid)
+        if not grid.passed:
+            return grid  # final: the refinement could only raise what already fails
+        return replace(grid, passed=False, final=False, reason=(
+            f"passes on the grid of {psi_count} directions (peak {grid.peak:.2f} N); its maxima "
+            "over ψ are not refined yet"))
+
+    return _adams_or_bdf(win, run)
 
 
 def refine(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
@@ -964,8 +991,9 @@ def refine(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     if grid.final:
         return grid
     lin, win = _setup(robot, chamfer, limits, profile, grid.tolerance)
-    return _refined(robot, chamfer, limits, profile, lin, win, grid,
-                    grid.limit if stop_at_failure else math.inf)
+    # the grid's method: Adams, or BDF where Adams failed on the grid
+    return _adams_or_bdf(replace(win, method=grid.integration), lambda w: _refined(
+        robot, chamfer, limits, profile, lin, w, grid, grid.limit if stop_at_failure else math.inf))
 
 
 def _refined(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,

@@ -13,7 +13,7 @@ from app.figures import plan_before_edge_law
 from solver.baselines import _closest, constant_speed_profile
 from solver.certificate import _min_on_curve, bore_energy, force_after
 from solver.constants import CERTIFICATE_NONLINEAR_MARGIN, VERIFY_BATCH, VERIFY_SETTLE_PERIODS
-from solver.errors import InvalidParameter
+from solver.errors import InvalidParameter, NotConverged
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams
 from solver.profile import Profile
@@ -296,9 +296,9 @@ def test_both_integration_methods_agree_with_a_tight_reference(
         robot: RobotParams, monkeypatch: pytest.MonkeyPatch, stiffness: float, damping: float,
         method: str) -> None:
     """cvodes' Adams (chosen where the arm in contact is not stiff) and BDF each give the
-    peaks and bore bounds of BDF at a 1000x tighter tolerance, and the choice is the one the
-    fastest mode calls for. (To 5e-5 relative, within what the peak search between samples
-    claims, 6e-5; measured up to 3.5e-5 on 1e6-1e8 N/m.)"""
+    peaks and bore bounds of a BDF reference at rtol 1e-11 (BDF runs at 1e-8, Adams at 1e-9),
+    and the choice is the one the fastest mode calls for. (To 5e-5 relative, within what the
+    peak search between samples claims, 6e-5; measured up to 3.5e-5 on 1e6-1e8 N/m.)"""
     lim, part = Limits(), Chamfer(contact_stiffness=stiffness, contact_damping=damping)
     profile = constant_speed_profile(0.8e-3, part, lim)
     chosen = verify(robot, part, lim, profile, psi_count=24, grid_only=True)
@@ -319,6 +319,36 @@ def test_both_integration_methods_agree_with_a_tight_reference(
     for ver in (chosen, forced):
         np.testing.assert_allclose(ver.peak_contact_force, ref.peak_contact_force, rtol=5e-5)
         np.testing.assert_allclose(ver.grid_bore_bound, ref.grid_bore_bound, rtol=5e-5)
+
+
+def test_an_adams_integration_that_fails_is_redone_with_bdf(
+        robot: RobotParams, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A failed Adams integration (here: too few steps allowed) never becomes an error or a
+    lost verdict: the whole verification is redone with BDF, and says so; so is a refinement
+    of its grid, and the plots' histories."""
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(0.4e-3, part, lim)
+    usual = verify(robot, part, lim, profile, psi_count=24)
+    assert usual.integration == "adams"
+    try:
+        monkeypatch.setattr(verify_module, "VERIFY_NONSTIFF_OPTIONS", {
+            **verify_module.VERIFY_NONSTIFF_OPTIONS, "max_num_steps": 3})
+        verify_module._integrator.cache_clear()
+        with pytest.raises(NotConverged):  # Adams alone cannot do it now
+            verify_module._simulate(robot, part, linearize(robot), profile,
+                                    verify_module._setup(robot, part, lim, profile, 0.0)[1],
+                                    np.zeros(1))
+        redone = verify(robot, part, lim, profile, psi_count=24)
+        grid = verify(robot, part, lim, profile, psi_count=24, grid_only=True)
+        history = force_histories(robot, part, lim, profile, np.zeros(1))
+    finally:
+        monkeypatch.undo()
+        verify_module._integrator.cache_clear()
+    assert redone.integration == grid.integration == "bdf"
+    assert redone.passed == usual.passed
+    assert redone.peak == pytest.approx(usual.peak, rel=5e-5)
+    assert refine(robot, part, lim, profile, grid).peak == pytest.approx(redone.peak, rel=1e-9)
+    assert np.all(np.isfinite(history.normal))
 
 
 def test_worst_direction_between_grid_points_is_refined(robot: RobotParams) -> None:
