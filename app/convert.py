@@ -86,11 +86,11 @@ def verification_fields(v: Verification) -> dict[str, Any]:
             "bore_force_bound": _finite(v.bore_bound),
             "bore_worst_psi": v.bore_worst_psi if math.isfinite(v.bore_bound) else None,
             "bore_entry_time": _finite(v.bore_entry), "geometry": v.geometry,
-            "passed": v.passed, "reason": v.reason}
+            "integration": v.integration, "passed": v.passed, "reason": v.reason}
 
 
 _INTEGRATION = {"adams": "adaptive Adams (cvodes; the arm in contact is not stiff)",
-                "bdf": "adaptive BDF (cvodes; the arm in contact is stiff)"}
+                "bdf": "adaptive BDF (cvodes; the arm in contact is stiff, or Adams failed)"}
 
 
 def verification_method(v: Verification) -> str:

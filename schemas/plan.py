@@ -225,6 +225,9 @@ class VerificationSummary(BaseModel):
                                           "motion up to here, bore_force_bound from here on; "
                                           "null if the peg never gets into the bore.")
     geometry: Literal["edge", "paper"] = Field(description="Contact law simulated.")
+    integration: Literal["adams", "bdf"] = Field(
+        description="cvodes' method: adams (rtol 1e-9) where the arm in contact is not stiff, "
+        "bdf (rtol 1e-8) where it is or where Adams failed.")
     passed: bool = Field(description="Seated depth reached, every number finite, peak and "
                          "bore bound within force_limit.")
     reason: str = Field(description="A sentence on the verdict.")

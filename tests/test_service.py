@@ -59,6 +59,7 @@ def test_default_plan_contract(full_plan: dict[str, Any]) -> None:
     assert {"name", "iterations", "solve_time", "build_time"} <= set(full_plan["solver"])
     v = full_plan["verification"]
     assert v["passed"] and v["psi_count"] == 72 and v["geometry"] == "edge"
+    assert v["integration"] == "adams"  # the default contact is not stiff
     assert v["peak_contact_force"] <= v["force_bound"] == v["force_limit"]
     assert v["bore_force_bound"] <= v["force_bound"]
     tr = full_plan["trajectory"]
