@@ -11,9 +11,9 @@ V(θ, θ̇), exact kinematics) is driven by the non-smooth compliant contact of 
 
 with an adaptive integrator (CasADi cvodes, error-controlled; kinks are handled by step
 rejection): Adams where the arm in contact is not stiff (at a tighter tolerance, for
-comparable accuracy), BDF where it is, or where Adams fails. The profile is the cell's: the quintic
-(cubic, linear) Hermite through its samples, held at its last sample afterwards (the axis
-stops).
+comparable accuracy), BDF where it is, or where Adams fails. The profile is the cell's: the
+quintic (cubic, linear) Hermite through its samples, held at its last sample afterwards (the
+axis stops).
 
 The motion is simulated in two windows:
 
@@ -497,7 +497,8 @@ class Verification:
     sample_spacing : s
         The largest time between the force samples up to the bore's entry.
     integration : str
-        cvodes' method, "adams" (the arm in contact is not stiff) or "bdf".
+        cvodes' method, "adams" (the arm in contact is not stiff) or "bdf" (it is, or Adams
+        failed).
     geometry : str
         The contact law simulated.
     passed : bool
