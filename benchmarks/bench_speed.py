@@ -2,10 +2,13 @@
 
 Run: ``.venv/bin/python benchmarks/bench_speed.py [--rev REV ...] [--cases N]``. Each older
 revision (default: the commit before the speed work; ``--rev`` may be given several times) is
-checked out into a temporary git worktree and the same measurement runs there and here, one after
-the other, each in its own process (so none inherits another's compiled functions), on the
-default robot and N cases of the robustness suite (benchmarks/bench_plan.py, misalignment below
-each arm's static capacity). Per case:
+checked out into a temporary git worktree; each tree gets its own worker process (so none
+inherits another's compiled functions), built one after the other, and then every case is
+measured in every tree in turn, the order rotating from case to case: on this machine trees
+measured one after the other, minutes apart, differed by up to 1.7x on identical code, which
+interleaving spreads over all of them. The cases are the default robot and N cases of the
+robustness suite (benchmarks/bench_plan.py, misalignment below each arm's static capacity).
+Per case:
 
 * fresh plan: a new Planner (no warm-start memory), the solver already built and the
   verifier's integrators compiled (as the service does before it is ready);
@@ -35,7 +38,8 @@ BEFORE = "ca20947"  # the tree this work started from
 
 
 def _worker(cases: int) -> None:
-    """Measure in this process's tree; one JSON object per line on stdout."""
+    """Measure in this process's tree: the build first, then one case per index read from
+    stdin; one JSON object per line on stdout."""
     sys.path.insert(0, str(Path.cwd()))
     sys.path.insert(0, str(Path.cwd() / "benchmarks"))
     import numpy as np
@@ -61,7 +65,8 @@ def _worker(cases: int) -> None:
     todo = [("default", ibm7545(), Chamfer(), Limits())]
     for i in range(cases):
         todo.append((f"case {i}", *random_case(rng, feasible=True)))
-    for name, robot, part, limits in todo:
+    for line in sys.stdin:
+        name, robot, part, limits = todo[int(line)]
         row: dict[str, object] = {"case": name}
         planner = Planner()
         t0 = time.perf_counter()
@@ -88,12 +93,46 @@ def _worker(cases: int) -> None:
         print(json.dumps(row), flush=True)
 
 
-def _run(tree: Path, cases: int) -> tuple[float, list[dict[str, object]]]:
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_speed.py"), "--worker",
-                          "--cases", str(cases)], cwd=tree, capture_output=True, text=True,
-                         check=True)
-    rows = [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
-    return float(rows[0]["build"]), rows[1:]
+def _start(tree: Path, cases: int) -> tuple[subprocess.Popen[str], float]:
+    """A worker in ``tree``, once it has built its solver, and its build time (s)."""
+    proc = subprocess.Popen([sys.executable, str(ROOT / "benchmarks" / "bench_speed.py"),
+                             "--worker", "--cases", str(cases)], cwd=tree, text=True,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    return proc, float(_reply(proc)["build"])  # type: ignore[arg-type]
+
+
+def _reply(proc: subprocess.Popen[str]) -> dict[str, object]:
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if line.startswith("{"):
+            return dict(json.loads(line))
+    raise RuntimeError(f"a worker ended (exit {proc.wait()}) without its answer")
+
+
+def _measure(trees: list[tuple[str, Path]], cases: int
+             ) -> dict[str, tuple[float, list[dict[str, object]]]]:
+    """Every case in every tree, interleaved: case k starts with tree k mod (number of trees)."""
+    workers: dict[str, tuple[subprocess.Popen[str], float]] = {}
+    rows: dict[str, list[dict[str, object]]] = {label: [] for label, _ in trees}
+    try:
+        for label, tree in trees:  # built one after the other: build times do not overlap
+            workers[label] = _start(tree, cases)
+        labels = [label for label, _ in trees]
+        for k in range(cases + 1):
+            for label in labels[k % len(labels):] + labels[:k % len(labels)]:
+                proc = workers[label][0]
+                assert proc.stdin is not None
+                proc.stdin.write(f"{k}\n")
+                proc.stdin.flush()
+                t0 = time.perf_counter()
+                rows[label].append(_reply(proc))
+                print(f"{label}: case {k} in {time.perf_counter() - t0:.0f} s", flush=True)
+    finally:
+        for proc, _ in workers.values():
+            if proc.stdin is not None:
+                proc.stdin.close()
+            proc.wait()
+    return {label: (workers[label][1], rows[label]) for label, _ in trees}
 
 
 def _p(values: list[float], q: float) -> str:
@@ -115,17 +154,13 @@ def main() -> None:
         _worker(args.cases)
         return
     revs = args.rev or [BEFORE]
-    results: dict[str, tuple[float, list[dict[str, object]]]] = {}
     with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmp:
         trees = [(rev, Path(tmp) / f"rev{i}") for i, rev in enumerate(revs)]
         try:
             for rev, tree in trees:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach",
                                 str(tree), rev], check=True, capture_output=True)
-            for label, tree in [*trees, ("this tree", ROOT)]:
-                t0 = time.perf_counter()
-                results[label] = _run(tree, args.cases)
-                print(f"{label}: measured in {time.perf_counter() - t0:.0f} s", flush=True)
+            results = _measure([*trees, ("this tree", ROOT)], args.cases)
         finally:
             for _, tree in trees:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
