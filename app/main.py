@@ -483,9 +483,10 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             "the peak contact force it predicts and how it was verified: an independent "
             "simulation of the full nonlinear arm with the non-smooth contact of a sharp-edged "
             "peg on the chamfer, its corner and the bore wall (part.geometry = edge; the "
-            "paper's simpler law is selectable), over all contact directions (72 and every "
-            "maximum refined to 0.1°), with the ringing in the bore bounded by the arm's "
-            "energy. A plan that fails that check is never reported as passed."),
+            "paper's simpler law is selectable), over all contact directions (72, more for a "
+            "stiff contact, and every maximum refined to 0.1°), with the ringing in the bore "
+            "bounded by the arm's energy. A plan that fails that check is never reported as "
+            "passed."),
         lifespan=lifespan,
         docs_url=None,
         redoc_url=None,
@@ -637,9 +638,10 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                     "limits": {"max_contact_force": 30.0}, "options": {"baselines": False}}},
             })]) -> Response:
         """Minimum-time insertion profile for a robot, part and limits, verified on
-        ``options.verify_psi_count`` contact directions. The status is ``optimal`` only if it
-        passed; ``unverified`` plans carry the reason. Identical requests are answered from
-        a cache (header ``X-Cache: hit``); ``{}`` is the default robot, planned at start-up."""
+        ``options.verify_psi_count`` contact directions (more for a stiff contact). The status
+        is ``optimal`` only if it passed; ``unverified`` plans carry the reason. Identical
+        requests are answered from a cache (header ``X-Cache: hit``); ``{}`` is the default
+        robot, planned at start-up."""
         edge_check(precheck.plan, body)
         raw, hit = await run(request, "plan", body)
         result = {**json.loads(raw), "request_id": request.state.request_id}

@@ -159,7 +159,8 @@ class OptionsIn(Strict):
                                 "up to whole periods.")
     verify_psi_count: VerifyPsiCount = Field(
         72, description="Directions over [0, 2π) on which the plan is simulated "
-        "independently; every local maximum is then refined to 0.1°. One of a fixed set.")
+        "independently (a stiff contact gets proportionally more: verification.psi_count); "
+        "every local maximum is then refined to 0.1°. One of a fixed set.")
     force_tolerance: Real = Field(0.0, ge=0.0, le=0.05, description="Relative excess over "
                                   "max_contact_force that still passes verification (0: the "
                                   "bound is a bound).")
@@ -199,7 +200,8 @@ class VerificationSummary(BaseModel):
     """What every verification reports (plans and caller-supplied profiles alike)."""
 
     psi_count: int = Field(description="Uniform directions simulated over [0, 2π) before the "
-                           "local maxima are refined to 0.1°.")
+                           "local maxima are refined to 0.1°: options.verify_psi_count, or "
+                           "more for a stiff contact (finer structure over ψ).")
     peak_contact_force: float | None = Field(description="Largest simulated normal force "
                                              "(chamfer face, corner and any wall contact on "
                                              "the way) up to the bore's entry, over all of ψ, "

@@ -137,8 +137,8 @@ class VerificationRequest(Strict):
     part: PartIn = Field(default_factory=PartIn)
     limits: LimitsIn = Field(default_factory=LimitsIn)
     profile: ProfileIn
-    verify_psi_count: VerifyPsiCount = Field(72, description="Directions over [0, 2π); one of "
-                                             "a fixed set.")
+    verify_psi_count: VerifyPsiCount = Field(72, description="Directions over [0, 2π), more "
+                                             "for a stiff contact; one of a fixed set.")
     force_tolerance: Real = Field(0.0, ge=0.0, le=0.05, description="Relative excess over "
                                   "max_contact_force that still passes.")
 

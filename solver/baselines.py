@@ -40,7 +40,7 @@ from solver.errors import NotConverged
 from solver.params import Chamfer, Limits
 from solver.profile import Profile
 from solver.response import paper_synthesis, step_responses
-from solver.verify import Verification, refine, verify
+from solver.verify import Verification, grid_count, refine, verify
 
 
 @dataclass(frozen=True)
@@ -341,13 +341,14 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
     # where the trials so far came closest to the limit, per grid direction: the next trial
     # simulates those first and stops there if they fail (see ``priority`` in verify)
     closest: np.ndarray | None = None
+    count = grid_count(robot, chamfer, psi_count)  # type: ignore[arg-type]
 
     def check(v: float) -> Verification:
         nonlocal closest
         ver = verify(robot, chamfer, limits, profile(v),  # type: ignore[arg-type]
                      psi_count=psi_count, tolerance=tolerance, grid_only=True,
                      priority=closest)
-        closest = _closest(closest, ver, psi_count)
+        closest = _closest(closest, ver, count)
         return ver
 
     def confirm(v: float, grid: Verification) -> Verification:

@@ -85,6 +85,15 @@ DEFAULT_FORCE_BOUND = 25.0 * math.sqrt(2.0)  # N: the paper's F = |(25, 25)| N
 
 # --- Independent verification -----------------------------------------------------------------
 VERIFY_PSI_COUNT = 72  # directions over [0, 2π), 5° apart; never the planning grid
+# A stiff contact gives the maxima over ψ structure finer than 5°: at 2e7-1e8 N/m the bore bound
+# is a sawtooth (1e8: teeth 6° apart, 0.5° wide at 90 %), and 72 directions left the verified
+# maximum up to 0.6 % (2e7), 0.5 % (3e7), 2.2 % (5e7) and 1.4 % (1e8) under the largest of a
+# 0.25° scan (the grid rotated through 20 offsets, on the default arm, constant speed 0.6 mm/s),
+# 0.0 % at 1e7. Above this fastest mode in contact (Linearization.fastest_rate; the default arm
+# at 1e7 N/m: 1281 1/s; undamped) the grid is made proportionally denser, in whole batches: then
+# 0.01-0.06 %.
+VERIFY_PSI_RATE = 1300.0  # 1/s
+VERIFY_PSI_MAX_FACTOR = 4  # ... up to this many times the directions asked for (1e8 N/m: 3.3)
 VERIFY_FORCE_TOLERANCE = 0.01  # a plan passes if its peak force <= N_max (1 + this)
 VERIFY_CHUNK_PIECES = 8  # profile pieces per integrator call (selected in its right-hand side)
 VERIFY_CHUNK_POINTS = 129  # force samples per chunk, both ends (8 pieces of 1 ms: 62.5 µs)
@@ -279,6 +288,13 @@ VERIFY_REFINE_RESOLUTION = math.radians(0.1)  # continuous-ψ maximum located to
 VERIFY_REFINE_FIRST_SPACING = math.radians(1.0)  # first refinement round's spacing
 VERIFY_REFINE_POINTS = 6  # new directions per local maximum per later refinement round
 VERIFY_REFINE_SHARE = 0.9  # grid maxima at least this share of the largest are refined
+# A maximum is located when its samples either side, at the last round's spacing, are within
+# this of it: at 1e8 N/m a tooth's top was 0.3 % above the best sample 0.1° from it
+VERIFY_REFINE_VALUE_RTOL = 2e-4
+VERIFY_REFINE_FLOOR = VERIFY_REFINE_RESOLUTION / 100  # no bracket narrower (about 4 more rounds)
+# Besides each bracket's best sample, at most this many other local maxima among the samples
+# are followed into the next round, the most promising first (noise on a flat top is no maximum)
+VERIFY_REFINE_EXTRA_TRACKS = 12
 # After each refinement round, a maximum further below the largest of its kind (peak force or
 # bore bound) than this share scaled by the new bracket over the grid's is dropped: an optimal
 # plan's peaks and bounds are nearly equal at every planning direction, so up to 32 maxima pass

@@ -78,10 +78,15 @@ from solver.constants import (
     VERIFY_NONSTIFF_TOL_FACTOR,
     VERIFY_PEAK_CANDIDATE_SHARE,
     VERIFY_PSI_COUNT,
+    VERIFY_PSI_MAX_FACTOR,
+    VERIFY_PSI_RATE,
+    VERIFY_REFINE_EXTRA_TRACKS,
     VERIFY_REFINE_FIRST_SPACING,
+    VERIFY_REFINE_FLOOR,
     VERIFY_REFINE_POINTS,
     VERIFY_REFINE_RESOLUTION,
     VERIFY_REFINE_SHARE,
+    VERIFY_REFINE_VALUE_RTOL,
     VERIFY_RTOL,
     VERIFY_SEATED_OVERSHOOT,
     VERIFY_SETTLE_PERIODS,
@@ -191,6 +196,30 @@ def _method(lin: Linearization, chamfer: Chamfer) -> str:
     the cone's gain k_c sin α (sin α − μ cos α) is below k_c."""
     rate = lin.fastest_rate(chamfer.contact_stiffness, chamfer.contact_damping)
     return "adams" if rate <= VERIFY_NONSTIFF_RATE else "bdf"
+
+
+def _grid_count(lin: Linearization, chamfer: Chamfer, psi_count: int) -> int:
+    """Directions of the uniform grid: ``psi_count``, or where the arm in contact has a mode
+    faster than VERIFY_PSI_RATE (a stiff contact), proportionally more, in whole batches, at
+    most VERIFY_PSI_MAX_FACTOR times as many: its maxima over ψ then have structure finer than
+    a 72-direction grid resolves (see VERIFY_PSI_RATE). The undamped contact's rate: damping
+    adds fast modes that decay (a stiff ODE) but no ringing, so no structure over ψ (1e6
+    N·s/m would have asked for 8952 directions). A rate that is not a number takes the
+    largest grid."""
+    rate = lin.fastest_rate(chamfer.contact_stiffness, 0.0)
+    most = VERIFY_PSI_MAX_FACTOR * psi_count
+    if not math.isfinite(rate):
+        return most
+    if not rate > VERIFY_PSI_RATE:
+        return psi_count
+    return min(most, max(psi_count, VERIFY_BATCH * math.ceil(
+        psi_count * rate / VERIFY_PSI_RATE / VERIFY_BATCH)))
+
+
+def grid_count(robot: RobotParams, chamfer: Chamfer, psi_count: int = VERIFY_PSI_COUNT) -> int:
+    """How many uniform directions :func:`verify` simulates when asked for ``psi_count``: more
+    for a stiff contact (see :func:`_grid_count`)."""
+    return _grid_count(linearize(robot), chamfer, psi_count)
 
 
 def prepare() -> None:
@@ -905,7 +934,8 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     profile : Profile
         z(t) from first contact, as the cell runs it.
     psi_count : int
-        Uniform directions over [0, 2π) before the maxima are refined.
+        Uniform directions over [0, 2π) before the maxima are refined; a stiff contact gets
+        proportionally more (:func:`grid_count`).
     tolerance : float
         Relative excess over N_max that still passes, in [0, MAX_FORCE_TOLERANCE].
     grid_only : bool
@@ -915,7 +945,7 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
         raise the peak and the bore bound; the reported peak is the grid's (a lower bound). A
         grid that passes gives a provisional result (``final`` and ``passed`` False) that
         :func:`refine` completes.
-    priority : (psi_count,) array, optional
+    priority : (grid_count(robot, chamfer, psi_count),) array, optional
         With ``grid_only``: a score per grid direction (e.g. a similar profile's peak force or
         bore bound there). VERIFY_BATCH directions around its local maxima (each maximum, then
         their neighbours, the higher first) are simulated first, and if they already fail,
@@ -941,13 +971,14 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     if not (math.isfinite(tolerance) and 0.0 <= tolerance <= MAX_FORCE_TOLERANCE):
         raise InvalidParameter(f"force_tolerance must be in [0, {MAX_FORCE_TOLERANCE}]",
                                field="force_tolerance")
+    _ = chamfer.lateral_factor  # raises on a self-locking chamfer
+    lin, win = _setup(robot, chamfer, limits, profile, tolerance)
+    psi_count = _grid_count(lin, chamfer, psi_count)
     if priority is not None:
         priority = np.asarray(priority, dtype=float)
         if priority.shape != (psi_count,) or not np.all(np.isfinite(priority)):
             raise InvalidParameter(f"priority must hold {psi_count} finite numbers, one per "
-                                   "grid direction", field="priority")
-    _ = chamfer.lateral_factor  # raises on a self-locking chamfer
-    lin, win = _setup(robot, chamfer, limits, profile, tolerance)
+                                   "grid direction (grid_count)", field="priority")
     psis = np.linspace(0.0, 2 * math.pi, psi_count, endpoint=False)
 
     def run(win: _Windows) -> Verification:
@@ -1065,15 +1096,22 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
             win: _Windows, psis: np.ndarray, peaks: np.ndarray, bores: np.ndarray,
             stop_above: float = math.inf
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-    """Locate each significant grid maximum over ψ of the peak force and of the bore bound
-    to the resolution: every local maximum of either within VERIFY_REFINE_SHARE of its own
-    largest (both are reported).
+    """Locate each significant maximum over ψ of the peak force and of the bore bound: every
+    local maximum of either within VERIFY_REFINE_SHARE of its own largest, to the resolution
+    in ψ and to VERIFY_REFINE_VALUE_RTOL in value.
 
-    Each round simulates VERIFY_REFINE_POINTS directions spread over the bracket around every
-    maximum's best direction so far, then shrinks the bracket to the spacing of those points
-    and drops the maxima that can no longer overtake the largest of their kind. Returns the
-    directions, their peak forces and bore bounds, and whether a bore window was
-    simulated. A round that finds a value over ``stop_above`` (N) is the last.
+    A round simulates directions spread over the bracket around every tracked maximum (one
+    grid spacing a side at first). Every local maximum among a bracket's samples becomes a
+    tracked maximum of the next round, whose bracket is the new spacing a side: at a stiff
+    contact the bore bound over ψ is a sawtooth whose teeth are narrower than the grid (1e8
+    N/m: 0.5° wide at 90 %, 6° apart), and following only the best sample of each bracket
+    settled on the wrong tooth, up to 1.4 % under the maximum. Maxima that can no longer
+    overtake the largest of their kind are dropped. A maximum is located when its bracket is
+    within the resolution and its samples either side are within VERIFY_REFINE_VALUE_RTOL of
+    it: a steep tooth's top lies between samples 0.1° apart and up to 0.3 % above the
+    better one (measured at 1e8 N/m). Returns the directions, their peak forces and bore
+    bounds, and whether a bore window was simulated. A round that finds a value over
+    ``stop_above`` (N) is the last.
     """
     out_psi: list[np.ndarray] = []
     out_peak: list[np.ndarray] = []
@@ -1091,13 +1129,21 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     best_psi = psis[[k for _, k in tracks]].astype(float)
     best_val = np.where(kinds == 0, peaks[[k for _, k in tracks]],
                         bores[[k for _, k in tracks]]).astype(float)
+    spread = np.full(kinds.size, np.inf)  # how far a track's best may be under its maximum
+    edge = np.zeros(kinds.size, dtype=bool)  # its best sample at its bracket's edge
+    tops = np.array([np.max(v) if np.all(np.isfinite(v)) else 0.0 for v in (peaks, bores)])
     half = grid_half = 2 * math.pi / psis.size  # bracket half-width: one grid spacing a side
     # first round: VERIFY_REFINE_FIRST_SPACING across the whole bracket (the peak over ψ can
-    # have several humps between grid points); then VERIFY_REFINE_POINTS per round
+    # have several humps between grid points); then VERIFY_REFINE_POINTS per round. Both even:
+    # the bracket's centre (its best so far) is not simulated again.
     count = max(VERIFY_REFINE_POINTS, math.ceil(2 * half / VERIFY_REFINE_FIRST_SPACING))
+    count += count % 2
     any_window = False
-    while half > VERIFY_REFINE_RESOLUTION:
-        rows = np.arange(kinds.size)
+    # a jump over ψ (a contact that is lost from one direction to the next) keeps its spread
+    # at any spacing: below VERIFY_REFINE_FLOOR the best sample is what is reported
+    while kinds.size and half > VERIFY_REFINE_FLOOR and (
+            half > VERIFY_REFINE_RESOLUTION or np.any(edge) or
+            np.any(spread > VERIFY_REFINE_VALUE_RTOL * best_val)):
         offsets = np.linspace(-half, half, count + 2)[1:-1]
         wanted = np.mod(best_psi[:, None] + offsets[None, :], 2 * math.pi)
         # a peak's and a bore bound's maximum often share a direction: simulate it once
@@ -1109,24 +1155,64 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
         out_bore.append(bd)
         where = where.reshape(wanted.shape)
         value = np.where(kinds[:, None] == 0, pk[where], bd[where])
-        j = np.argmax(value, axis=1)
-        better = value[rows, j] > best_val
-        best_psi = np.where(better, wanted[rows, j], best_psi)
-        best_val = np.maximum(best_val, value[rows, j])
-        if not np.all(best_val <= stop_above):
+        if not np.all(value <= stop_above):
             break
+        # each bracket's samples in order, its best so far at the centre (offset 0)
+        centre = np.searchsorted(offsets, 0.0)
+        vals = np.insert(value, centre, best_val, axis=1)
+        at = np.insert(wanted, centre, best_psi, axis=1)
+        lower = np.full((kinds.size, 1), -np.inf)
+        left = np.concatenate([lower, vals[:, :-1]], axis=1)
+        right = np.concatenate([vals[:, 1:], lower], axis=1)
+        row, col = np.nonzero((vals >= left) & (vals > right))  # a plateau's last sample
+        best = vals[row, col] == vals.max(axis=1)[row]  # the bracket's best (ties included)
+        # A maximum's samples either side bound how much higher it may be between them. At a
+        # bracket's edge the far side is unsampled this round: the inner one estimates it,
+        # and a maximum there is never located.
+        edge = (col == 0) | (col == vals.shape[1] - 1)
+        lft, rgt = left[row, col], right[row, col]
+        side = np.where(col == 0, rgt, np.where(col == vals.shape[1] - 1, lft,
+                                                 np.minimum(lft, rgt)))
         half = offsets[1] - offsets[0]
         count = VERIFY_REFINE_POINTS
+        kinds, best_psi, best_val = kinds[row], at[row, col], vals[row, col]
+        spread = best_val - side
+        for kind in (0, 1):
+            if np.any(kinds == kind):
+                tops[kind] = max(tops[kind], float(best_val[kinds == kind].max()))
+        # The same maximum found from two brackets is tracked once: its highest sample, a
+        # bracket's best if either was (bins of the new spacing, around the circle).
+        bins = np.round(best_psi / half).astype(int) % max(1, round(2 * math.pi / half))
+        order = np.lexsort((-best_val, bins, kinds))
+        kinds, best_psi, best_val, spread, best, edge, bins = (
+            a[order] for a in (kinds, best_psi, best_val, spread, best, edge, bins))
+        _, first, group = np.unique(np.stack([kinds, bins]), axis=1, return_index=True,
+                                    return_inverse=True)
+        any_best = np.zeros(first.size, dtype=bool)
+        np.logical_or.at(any_best, group.ravel(), best)
+        kinds, best_psi, best_val, spread, edge = (
+            a[first] for a in (kinds, best_psi, best_val, spread, edge))
+        best = any_best
         # A maximum cannot overtake the largest of its kind from further below than the share
         # rule allows a grid cell to hide, scaled down linearly (a cusp, not a parabola) to
-        # the new bracket: 10 % over 5° is 1.8 % over the first round's 0.9°.
-        top = np.array([best_val[kinds == k].max() for k in kinds])
-        keep = best_val >= (1 - (1 - VERIFY_REFINE_SHARE) * half / grid_half) * top
-        kinds, best_psi, best_val = kinds[keep], best_psi[keep], best_val[keep]
+        # the new bracket: 10 % over one grid cell is 1.8 % over 0.18 of it.
+        top = tops[kinds]
+        keep = best_val + spread >= (1 - (1 - VERIFY_REFINE_SHARE) * half / grid_half) * top
+        # and one located already is done
+        keep &= (half > VERIFY_REFINE_RESOLUTION) | edge | \
+            (spread > VERIFY_REFINE_VALUE_RTOL * best_val)
+        # each bracket's best goes on (as a single track would), and the
+        # VERIFY_REFINE_EXTRA_TRACKS most promising other maxima
+        extra = np.flatnonzero(keep & ~best)
+        extra = extra[np.argsort(-(best_val + spread)[extra] / top[extra],
+                                 kind="stable")][:VERIFY_REFINE_EXTRA_TRACKS]
+        keep = np.union1d(np.flatnonzero(keep & best), extra)
+        kinds, best_psi, best_val, spread, edge = (
+            a[keep] for a in (kinds, best_psi, best_val, spread, edge))
     return (np.concatenate(out_psi), np.concatenate(out_peak), np.concatenate(out_bore),
             any_window)
 
 
 __all__ = ["INTEGRATION_METHODS", "MAX_FORCE_TOLERANCE", "History", "Verification",
-           "chamfer_vector", "contact_force_expr", "force_histories", "peak_forces", "prepare",
-           "refine", "verify"]
+           "chamfer_vector", "contact_force_expr", "force_histories", "grid_count", "peak_forces",
+           "prepare", "refine", "verify"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -12,12 +13,21 @@ import solver.verify as verify_module
 from app.figures import plan_before_edge_law
 from solver.baselines import _closest, constant_speed_profile
 from solver.certificate import _min_on_curve, bore_energy, force_after
-from solver.constants import CERTIFICATE_NONLINEAR_MARGIN, VERIFY_BATCH, VERIFY_SETTLE_PERIODS
+from solver.constants import (
+    CERTIFICATE_NONLINEAR_MARGIN,
+    VERIFY_BATCH,
+    VERIFY_PSI_MAX_FACTOR,
+    VERIFY_PSI_RATE,
+    VERIFY_REFINE_FLOOR,
+    VERIFY_REFINE_RESOLUTION,
+    VERIFY_REFINE_VALUE_RTOL,
+    VERIFY_SETTLE_PERIODS,
+)
 from solver.errors import InvalidParameter, NotConverged
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams
 from solver.profile import Profile
-from solver.verify import force_histories, peak_forces, refine, verify
+from solver.verify import force_histories, grid_count, peak_forces, refine, verify
 
 
 def test_the_plan_verified_under_the_paper_law_fails_under_the_edge_law(
@@ -298,7 +308,11 @@ def test_both_integration_methods_agree_with_a_tight_reference(
     """cvodes' Adams (chosen where the arm in contact is not stiff) and BDF each give the
     peaks and bore bounds of a BDF reference at rtol 1e-11 (BDF runs at 1e-8, Adams at 1e-9),
     and the choice is the one the fastest mode calls for. (To 5e-5 relative, within what the
-    peak search between samples claims, 6e-5; measured up to 3.5e-5 on 1e6-1e8 N/m.)"""
+    peak search between samples claims, 6e-5; measured up to 3.5e-5 on 1e6-1e8 N/m.) On the
+    24 directions this was measured on: the denser grid of a stiff contact adds directions on
+    the bore bound's steep flanks over ψ, where at 1e8 N/m Adams' bore bounds were up to
+    1.05e-4 off (4 of 96 over 5e-5; docs/contact.md)."""
+    monkeypatch.setattr(verify_module, "_grid_count", lambda lin, chamfer, count: count)
     lim, part = Limits(), Chamfer(contact_stiffness=stiffness, contact_damping=damping)
     profile = constant_speed_profile(0.8e-3, part, lim)
     chosen = verify(robot, part, lim, profile, psi_count=24, grid_only=True)
@@ -586,3 +600,106 @@ def test_every_chunk_samples_each_of_its_pieces_16_times() -> None:
         spacing = lengths[g].sum() / (verify_module.VERIFY_CHUNK_POINTS - 1)
         assert len(g) <= verify_module.VERIFY_CHUNK_PIECES
         assert spacing <= lengths[g].min() / 16 * (1 + 1e-9)
+
+
+def _refined_max(monkeypatch: pytest.MonkeyPatch, score: Callable[[np.ndarray], np.ndarray]
+                 ) -> float:
+    """The verifier's refinement of a score over ψ (degrees in, both kinds the same) from the
+    72-direction grid, with the simulation replaced by ``score``: the largest value it finds."""
+
+    def simulate(*args: object) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        psis = np.asarray(args[5])
+        value = score(np.degrees(psis) % 360.0)
+        return value, np.zeros(psis.size), value, False
+
+    monkeypatch.setattr(verify_module, "_simulate", simulate)
+    grid = np.linspace(0.0, 2 * math.pi, 72, endpoint=False)
+    value = score(np.degrees(grid))
+    _, peaks, bores, _ = verify_module._refine(None, None, None, None, None,  # type: ignore
+                                               grid, value, value)
+    return float(np.concatenate([value, peaks, bores]).max())
+
+
+def test_a_narrow_tooth_beside_a_broad_hump_is_found(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A stiff contact's maximum over ψ can be a tooth narrower than the grid beside a broader,
+    lower hump that the grid sees (at 1e8 N/m the bore bound's teeth are 0.5° wide at 90 %).
+    Following only the best sample of each bracket settles on the hump (0.99 here, 1 % under);
+    every local maximum among the samples is followed, so the tooth's top is found."""
+
+    def score(deg: np.ndarray) -> np.ndarray:
+        hump = 0.99 - 0.02 * (deg - 20.0) ** 2
+        tooth = 1.0 - 0.1 * np.abs(deg - 22.3)
+        return np.maximum(np.maximum(hump, tooth), 0.5)
+
+    grid = score(np.arange(0.0, 360.0, 5.0))
+    assert grid.max() == 0.99 and int(np.argmax(grid)) == 4  # the grid sees the hump (20°)
+    assert _refined_max(monkeypatch, score) >= 1.0 - VERIFY_REFINE_VALUE_RTOL
+
+
+@pytest.mark.parametrize("apex", [12.34, 12.5, 57.05])
+def test_a_steep_maximum_is_located_in_value_not_only_in_psi(
+        monkeypatch: pytest.MonkeyPatch, apex: float) -> None:
+    """A cusp falling 0.3 % per 0.1° (a tooth's top at 1e8 N/m): located to 0.1° in ψ alone it
+    can be 0.15 % under; the refinement goes on until the samples either side are within
+    VERIFY_REFINE_VALUE_RTOL, which bounds what a cusp can hide between them by half that."""
+
+    def score(deg: np.ndarray) -> np.ndarray:
+        return np.maximum(1.0 - 0.03 * np.abs(deg - apex), 0.2)
+
+    assert _refined_max(monkeypatch, score) >= 1.0 - VERIFY_REFINE_VALUE_RTOL / 2
+
+
+def test_the_grid_grows_with_the_contacts_fastest_mode(robot: RobotParams) -> None:
+    """72 directions resolve ψ up to VERIFY_PSI_RATE (the default 1e7 N/m contact); a stiffer
+    one gets proportionally more, in whole batches, and so does a smaller request."""
+    lin = linearize(robot)
+    stiff = (2e7, 5e7, 1e8)
+    assert [grid_count(robot, Chamfer(contact_stiffness=k)) for k in (1e6, 1e7)] == [72, 72]
+    # damping makes fast modes that decay, not ringing over ψ: the undamped rate counts
+    assert grid_count(robot, Chamfer(contact_stiffness=1e7, contact_damping=1e6)) == 72
+    counts = [grid_count(robot, Chamfer(contact_stiffness=k)) for k in stiff]
+    assert counts == sorted(counts) and counts[0] > 72
+    for k, n in zip(stiff, counts, strict=True):
+        wanted = 72 * lin.fastest_rate(k, 0.0) / VERIFY_PSI_RATE
+        assert n % VERIFY_BATCH == 0 and wanted <= n < wanted + VERIFY_BATCH
+    assert counts[-1] > grid_count(robot, Chamfer(contact_stiffness=1e8), 36) > 36 * 3
+    # never more than VERIFY_PSI_MAX_FACTOR times the request (an arm 10x lighter, at 1e8 N/m)
+    light = robot.replace(link_masses=tuple(0.1 * m for m in robot.link_masses),
+                          link_inertias=tuple(0.1 * i for i in robot.link_inertias))
+    assert 72 * linearize(light).fastest_rate(1e8, 0.0) / VERIFY_PSI_RATE > 300
+    assert grid_count(light, Chamfer(contact_stiffness=1e8)) == VERIFY_PSI_MAX_FACTOR * 72
+
+
+def test_a_stiff_contacts_maxima_over_psi_are_found(robot: RobotParams) -> None:
+    """At 3e7 N/m the maxima over ψ have structure finer than the 5° grid (the bore bound is a
+    sawtooth): on 72 directions, refined, the verifier reported a peak of 38.394 N and a bore
+    bound of 46.644 N, both 0.41 % under a 0.25° scan's (38.551 N at 34°, 46.835 N at 33.25°).
+    Now it simulates more directions and locates every maximum in value: the reported peak and
+    bound are at least a 0.05° scan's about those maxima."""
+    lim, part = Limits(), Chamfer(contact_stiffness=3e7)
+    profile = constant_speed_profile(0.6e-3, part, lim)
+    v = verify(robot, part, lim, profile)
+    assert v.psi_count == grid_count(robot, part) > 72
+    lin, win = verify_module._setup(robot, part, lim, profile, 0.0)
+    psis = np.radians(np.arange(32.5, 34.5, 0.05))  # 40 directions about both maxima
+    peaks, _, bores, _ = verify_module._simulate(robot, part, lin, profile,
+                                                 replace(win, method=v.integration), psis)
+    assert v.peak >= peaks.max() * (1 - VERIFY_REFINE_VALUE_RTOL)
+    assert v.bore_bound >= bores.max() * (1 - VERIFY_REFINE_VALUE_RTOL)
+
+
+def test_a_jump_over_psi_ends_the_refinement(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A step over ψ keeps its samples either side apart at any spacing: the refinement goes
+    on past the resolution, approaching the jump, and stops at VERIFY_REFINE_FLOOR with the
+    best sample, just below the upper side's supremum (1)."""
+    sampled: list[np.ndarray] = []
+
+    def score(deg: np.ndarray) -> np.ndarray:
+        sampled.append(deg)
+        return np.where((deg > 7.0) & (deg <= 12.345), 1.0 - 0.1 * (12.345 - deg), 0.2)
+
+    top = _refined_max(monkeypatch, score)
+    assert 1.0 - 0.1 * math.degrees(VERIFY_REFINE_FLOOR) <= top < 1.0
+    assert len(sampled) < 20  # rounds
+    last = np.sort(sampled[-1])
+    assert np.min(np.diff(last)) < math.degrees(VERIFY_REFINE_RESOLUTION) / 10
