@@ -1129,8 +1129,6 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     best_psi = psis[[k for _, k in tracks]].astype(float)
     best_val = np.where(kinds == 0, peaks[[k for _, k in tracks]],
                         bores[[k for _, k in tracks]]).astype(float)
-    spread = np.full(kinds.size, np.inf)  # how far a track's best may be under its maximum
-    edge = np.zeros(kinds.size, dtype=bool)  # its best sample at its bracket's edge
     tops = np.array([np.max(v) if np.all(np.isfinite(v)) else 0.0 for v in (peaks, bores)])
     half = grid_half = 2 * math.pi / psis.size  # bracket half-width: one grid spacing a side
     # first round: VERIFY_REFINE_FIRST_SPACING across the whole bracket (the peak over ψ can
@@ -1139,11 +1137,10 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     count = max(VERIFY_REFINE_POINTS, math.ceil(2 * half / VERIFY_REFINE_FIRST_SPACING))
     count += count % 2
     any_window = False
-    # a jump over ψ (a contact that is lost from one direction to the next) keeps its spread
-    # at any spacing: below VERIFY_REFINE_FLOOR the best sample is what is reported
-    while kinds.size and half > VERIFY_REFINE_FLOOR and (
-            half > VERIFY_REFINE_RESOLUTION or np.any(edge) or
-            np.any(spread > VERIFY_REFINE_VALUE_RTOL * best_val)):
+    # Every track left is not located yet (located ones are dropped below). A jump over ψ (a
+    # contact that is lost from one direction to the next) keeps its spread at any spacing:
+    # below VERIFY_REFINE_FLOOR the best sample is what is reported.
+    while kinds.size and half > VERIFY_REFINE_FLOOR:
         offsets = np.linspace(-half, half, count + 2)[1:-1]
         wanted = np.mod(best_psi[:, None] + offsets[None, :], 2 * math.pi)
         # a peak's and a bore bound's maximum often share a direction: simulate it once
@@ -1170,16 +1167,13 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
         # bracket's edge the far side is unsampled this round: the inner one estimates it,
         # and a maximum there is never located.
         edge = (col == 0) | (col == vals.shape[1] - 1)
-        lft, rgt = left[row, col], right[row, col]
-        side = np.where(col == 0, rgt, np.where(col == vals.shape[1] - 1, lft,
-                                                 np.minimum(lft, rgt)))
+        lft, rgt = left[row, col], right[row, col]  # at an edge, one of them is -inf
+        side = np.where(edge, np.maximum(lft, rgt), np.minimum(lft, rgt))
         half = offsets[1] - offsets[0]
         count = VERIFY_REFINE_POINTS
         kinds, best_psi, best_val = kinds[row], at[row, col], vals[row, col]
-        spread = best_val - side
-        for kind in (0, 1):
-            if np.any(kinds == kind):
-                tops[kind] = max(tops[kind], float(best_val[kinds == kind].max()))
+        spread = best_val - side  # how far a track's best may be under its maximum
+        np.maximum.at(tops, kinds, best_val)
         # The same maximum found from two brackets is tracked once: its highest sample, a
         # bracket's best if either was (bins of the new spacing, around the circle).
         bins = np.round(best_psi / half).astype(int) % max(1, round(2 * math.pi / half))
