@@ -27,6 +27,10 @@ Formulation (all in nondimensional variables; every physical number is a paramet
 * Time: one duration h_k per interval with equality links h_k = h_{k+1} (a free final time
   multiplying every equation would put a dense column in the KKT matrix). Minimise Σ h_k plus a
   jerk regularisation that keeps the profile smooth at the servo scale.
+* Derivatives: every collocation and touch row depends on one (interval, direction) pair's
+  variables only, so IPOPT's Jacobian and Lagrangian Hessian are one interval's derivatives,
+  JIT-compiled once per process and mapped over the pairs, then scattered into place
+  (:func:`_structured_derivatives`); CasADi's AD differentiates only the few other rows.
 """
 
 from __future__ import annotations
@@ -58,6 +62,7 @@ from solver.constants import (
     NLP_SMOOTHING,
 )
 from solver.errors import InvalidParameter
+from solver.model import jit_options
 
 # Parameter layout (nondimensional), see ProblemData.vector()
 _P_MATRICES = 45  # Ã, B̃, C̃, M̃_E, K̃_E (3x3 each, column-major)
@@ -333,6 +338,98 @@ def _interval_function(tau: np.ndarray, Cmat: np.ndarray) -> ca.Function:
                        [ca.vertcat(*res), ca.vertcat(*wedges)])
 
 
+@functools.cache
+def _local_derivatives(d: int) -> tuple[ca.Function, ca.Function]:
+    """One interval and direction's constraint Jacobian and Lagrangian Hessian, with respect to
+    its own 5 + 6(d + 1) + d variables v = (h, z-state, jerk, vec X, N).
+
+    The NLP is separable by (interval, direction): every collocation and touch row depends on
+    one such v only. Differentiating one copy and mapping it costs milliseconds, where CasADi's
+    AD of the whole expanded graph took ~6 s of the 8x40 build (and a 1.9M-node Hessian).
+    """
+    interval = _interval_function(*_radau(d))
+    nv = 5 + 6 * (d + 1) + d
+    v = ca.SX.sym("v", nv)
+    psi = ca.SX.sym("psi")
+    p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
+    res, wedge = interval(v[0], v[1:4], v[4], ca.reshape(v[5:5 + 6 * (d + 1)], 6, d + 1),
+                          v[5 + 6 * (d + 1):], psi, p)
+    rows = ca.vertcat(res, wedge)
+    lam = ca.SX.sym("lam", rows.numel())
+    hess, _ = ca.hessian(ca.dot(lam, rows), v)
+    return (ca.Function("interval_jac", [v, psi, p], [ca.jacobian(rows, v)],
+                        jit_options()),
+            ca.Function("interval_hess", [v, psi, p, lam], [hess], jit_options()))
+
+
+def _assemble(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray,
+              values: ca.MX, upper: bool) -> ca.MX:
+    """The sparse matrix with entries ``values`` (MX, one per triplet) at (rows, cols), summed
+    where triplets coincide; with ``upper`` only the triplets on or above the diagonal."""
+    keep = np.flatnonzero(rows <= cols) if upper else np.arange(rows.size)
+    nrow, ncol = shape
+    sp, mapping = ca.Sparsity.triplet(nrow, ncol, rows[keep].tolist(), cols[keep].tolist(),
+                                      True)
+    scatter = ca.DM(ca.Sparsity.triplet(sp.nnz(), rows.size, list(mapping), keep.tolist()),
+                    1.0)
+    return ca.MX(sp, ca.mtimes(scatter, values))
+
+
+def _structured_derivatives(d: int, w: ca.SX, pars: ca.SX, f: ca.SX,
+                            g: ca.SX, local_vars: np.ndarray, local_rows: np.ndarray,
+                            local_psi: np.ndarray, psi_offset: int
+                            ) -> tuple[ca.Function, ca.Function]:
+    """IPOPT's constraint Jacobian and (upper) Lagrangian Hessian, assembled from mapped
+    :func:`_local_derivatives` for the rows of the (interval, direction) calls and from CasADi's
+    AD on the few remaining rows (the z axis's cubic, the mesh links, the energy rows).
+
+    ``local_vars`` (nv, calls) and ``local_rows`` (rows per call, calls) index w and g;
+    ``local_psi`` (calls,) is each call's direction index, at ``psi_offset`` in the parameters.
+    """
+    jac_local, hess_local = _local_derivatives(d)
+    calls = local_vars.shape[1]
+    ng, nx = g.numel(), w.numel()
+    rest = np.setdiff1d(np.arange(ng), local_rows.ravel())
+    x = ca.MX.sym("x", nx)
+    p = ca.MX.sym("p", pars.numel())
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
+    V = ca.reshape(x[local_vars.ravel(order="F").tolist()], local_vars.shape[0], calls)
+    psi = ca.reshape(p[(psi_offset + local_psi).tolist()], 1, calls)
+    common = p[:_P_MATRICES + _P_SCALARS]
+    L = ca.reshape(lam_g[local_rows.ravel(order="F").tolist()], local_rows.shape[0], calls)
+
+    def triplets(pattern: ca.Sparsity, row_of: np.ndarray, col_of: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Global (row, col) of every call's nonzeros, in the mapped output's order."""
+        r, c = (np.asarray(a) for a in pattern.get_triplet())
+        return (row_of[r].ravel(order="F"), col_of[c].ravel(order="F"))
+
+    # Jacobian: the calls' blocks, then the remaining rows (CasADi's AD: small expressions)
+    jl = jac_local.map(calls)(V, psi, common)
+    jr, jc = triplets(jac_local.sparsity_out(0), local_rows, local_vars)
+    g_rest = g[rest.tolist()]
+    j_rest = ca.Function("rest_jac", [w, pars], [ca.jacobian(g_rest, w)])
+    rr, rc = (np.asarray(a) for a in j_rest.sparsity_out(0).get_triplet())
+    jac = _assemble((ng, nx), np.concatenate([jr, rest[rr]]), np.concatenate([jc, rc]),
+                    ca.vertcat(jl.nz[:], j_rest(x, p).nz[:]), upper=False)
+    g_fun = ca.Function("g", [w, pars], [g])
+    jac_g = ca.Function("nlp_jac_g", [x, p], [g_fun(x, p), jac], ["x", "p"],
+                        ["g", "jac_g_x"])
+    # Hessian: lam_f f and the remaining rows by AD, the calls' blocks mapped
+    hl = hess_local.map(calls)(V, psi, common, L)
+    hr, hc = triplets(hess_local.sparsity_out(0), local_vars, local_vars)
+    sym_f, sym_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", rest.size)
+    h_rest_expr, _ = ca.hessian(sym_f * f + ca.dot(sym_g, g_rest), w)
+    h_rest = ca.Function("rest_hess", [w, pars, sym_f, sym_g], [h_rest_expr])
+    qr, qc = (np.asarray(a) for a in h_rest.sparsity_out(0).get_triplet())
+    hess = _assemble((nx, nx), np.concatenate([hr, qr]), np.concatenate([hc, qc]),
+                     ca.vertcat(hl.nz[:], h_rest(x, p, lam_f, lam_g[rest.tolist()]).nz[:]),
+                     upper=True)
+    hess_lag = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [hess],
+                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+    return jac_g, hess_lag
+
+
 def build(shape: Shape) -> BuiltNLP:
     """Formulate and construct the IPOPT solver for ``shape`` (seconds; do it once)."""
     t0 = time.perf_counter()
@@ -351,9 +448,12 @@ def build(shape: Shape) -> BuiltNLP:
 
     g: list[ca.SX] = []
     touch: list[ca.SX] = []  # penetration in force units, kept above -NLP_CONTACT_SLACK
+    rows = [0]  # rows of g so far
+    local_vars, res_rows, local_psi = [], [], []  # per (interval, direction) call
 
     def eq(expr: ca.SX) -> None:
         g.append(expr)
+        rows[0] += int(expr.numel())
 
     law = _Law.of(p)
     interval = _interval_function(tau, Cmat)
@@ -375,10 +475,17 @@ def build(shape: Shape) -> BuiltNLP:
             X = ca.horzcat(w[lay.x_knot[j, k]], *(w[lay.x_col[j, k, m]] for m in range(d)))
             nf = ca.vertcat(*(w[lay.force[j, k, m]] for m in range(d)))
             res, wedge = interval(h, ca.vertcat(z0, v0, a0), jk, X, nf, psi_par[j], p)
+            local_vars.append(np.concatenate([
+                [lay.h[k]], lay.z[k], [lay.jerk[k]], lay.x_knot[j, k],
+                lay.x_col[j, k].ravel(), lay.force[j, k]]))
+            res_rows.append(rows[0] + np.arange(int(res.numel())))
+            local_psi.append(j)
             eq(res)
             touch.append(wedge)
     touch_start = sum(int(e.numel()) for e in g)
     g.extend(touch)
+    local_rows = np.hstack([np.array(res_rows),
+                            touch_start + np.arange(len(touch) * d).reshape(-1, d)]).T
     energy_start = sum(int(e.numel()) for e in g)
     for j in range(n):  # lateral energy at the horizon's end, bounded by the planner's cap
         c, s = ca.cos(psi_par[j]), ca.sin(psi_par[j])
@@ -394,9 +501,12 @@ def build(shape: Shape) -> BuiltNLP:
         penalty * ca.sum1(w[lay.slack])
     nlp = {"x": w, "p": ca.vertcat(p, psi_par, mesh, penalty), "f": objective,
            "g": ca.vertcat(*g)}
-    solver = ca.nlpsol(f"insertion_{n}x{N}", "ipopt", nlp, NLP_IPOPT_OPTIONS)
-    # the warm instance reuses the cold one's derivative functions (generating them again
-    # was half of the build time)
+    jac_g, hess_lag = _structured_derivatives(
+        d, w, nlp["p"], objective, nlp["g"], np.array(local_vars).T, local_rows,
+        np.array(local_psi), _P_MATRICES + _P_SCALARS)
+    solver = ca.nlpsol(f"insertion_{n}x{N}", "ipopt", nlp,
+                       {**NLP_IPOPT_OPTIONS, "jac_g": jac_g, "hess_lag": hess_lag})
+    # the warm instance reuses the cold one's derivative functions
     shared = {key: solver.get_function(name) for key, name in (
         ("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"), ("grad_f", "nlp_grad_f"))}
     warm = ca.nlpsol(f"insertion_{n}x{N}_warm", "ipopt", nlp,

@@ -73,6 +73,45 @@ def test_one_dof_minimum_time_matches_analytic() -> None:
     assert duration(nlp, sol, data) == pytest.approx(t_exact, rel=0.01)
 
 
+@pytest.mark.parametrize("edge", [True, False])
+def test_structured_derivatives_are_casadis_own(monkeypatch: pytest.MonkeyPatch,
+                                                edge: bool) -> None:
+    """The Jacobian and Lagrangian Hessian IPOPT is given, assembled from one interval's
+    mapped derivatives, equal CasADi's AD of the whole NLP (values and pattern) at random
+    points, under both contact laws."""
+    given: dict[str, object] = {}
+    real = ca.nlpsol
+
+    def capture(name: str, plugin: str, problem: dict, opts: dict) -> ca.Function:
+        given.setdefault("nlp", problem)
+        given.setdefault("opts", opts)
+        return real(name, plugin, problem, opts)
+
+    monkeypatch.setattr(nlp_module.ca, "nlpsol", capture)
+    nlp_module.build(Shape(2, 5))
+    problem, opts = given["nlp"], given["opts"]
+    assert isinstance(problem, dict) and isinstance(opts, dict)
+    x, p, f, g = problem["x"], problem["p"], problem["f"], problem["g"]
+    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.numel())
+    hess, _ = ca.hessian(lam_f * f + ca.dot(lam_g, g), x)
+    jac_ref = ca.Function("jac_ref", [x, p], [ca.jacobian(g, x)])
+    hess_ref = ca.Function("hess_ref", [x, p, lam_f, lam_g], [ca.triu(hess)])
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        xv, pv = rng.normal(size=x.numel()), rng.normal(size=p.numel())
+        pv[nlp_module._P_MATRICES + 8] = float(edge)  # the law's switch
+        lv, fv = rng.normal(size=g.numel()), float(rng.normal())
+        values, jac = opts["jac_g"](xv, pv)
+        assert np.array_equal(values.full(), ca.Function("g", [x, p], [g])(xv, pv).full())
+        expected = jac_ref(xv, pv)
+        assert jac.sparsity() == expected.sparsity()
+        np.testing.assert_allclose(jac.full(), expected.full(), rtol=0, atol=1e-13)
+        got, want = opts["hess_lag"](xv, pv, fv, lv), hess_ref(xv, pv, fv, lv)
+        assert got.sparsity() == want.sparsity()
+        scale = float(np.abs(want.full()).max())
+        np.testing.assert_allclose(got.full(), want.full(), rtol=0, atol=1e-13 * scale)
+
+
 def test_impulse_response_bound_integrates_to_step_response(robot: RobotParams) -> None:
     """∫h along u (bound machinery, eigen-decomposition) equals a simulated small step / F."""
     psi = math.radians(30.0)

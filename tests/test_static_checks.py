@@ -53,10 +53,12 @@ def test_solver_imports_point_inward() -> None:
 
 
 def test_jit_leaves_the_working_directory_clean(tmp_path: Path) -> None:
-    """CasADi's JIT writes C files; they must go to a private folder, not the cwd."""
+    """CasADi's JIT writes C files (the verifier's integrators, the NLP's interval
+    derivatives); they must go to a private folder, not the cwd."""
     code = ("import numpy as np; from solver.params import *; from solver.profile import Profile;"
             "from solver.verify import verify; t = np.linspace(0, 0.05, 5);"
-            "verify(ibm7545(), Chamfer(), Limits(), Profile(t, 1e-3 * t))")
+            "verify(ibm7545(), Chamfer(), Limits(), Profile(t, 1e-3 * t));"
+            "from solver.nlp import Shape, get_nlp; get_nlp(Shape(1, 4))")
     res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
                          text=True, timeout=300, check=False,
                          env={**os.environ, "PYTHONPATH": str(ROOT)})
