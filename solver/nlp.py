@@ -482,11 +482,12 @@ def build(shape: Shape) -> BuiltNLP:
             local_psi.append(j)
             eq(res)
             touch.append(wedge)
-    touch_start = sum(int(e.numel()) for e in g)
-    g.extend(touch)
+    touch_start = rows[0]
+    for wedge in touch:
+        eq(wedge)
     local_rows = np.hstack([np.array(res_rows),
                             touch_start + np.arange(len(touch) * d).reshape(-1, d)]).T
-    energy_start = sum(int(e.numel()) for e in g)
+    energy_start = rows[0]
     for j in range(n):  # lateral energy at the horizon's end, bounded by the planner's cap
         c, s = ca.cos(psi_par[j]), ca.sin(psi_par[j])
         xe = w[lay.x_knot[j, N]]
