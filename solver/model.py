@@ -24,8 +24,10 @@ import glob
 import os
 import shutil
 import tempfile
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import casadi as ca
 import numpy as np
@@ -209,6 +211,31 @@ def jit_options() -> dict[str, Any]:
     return {"jit": True, "compiler": "shell", "jit_name": name,
             "jit_options": {"compiler": compiler, "flags": list(JIT_FLAGS), "verbose": False,
                             "directory": folder}}
+
+
+_T = TypeVar("_T")
+_JIT_FAILURES: list[str] = []  # the compiler's first error, once it has failed in this process
+
+
+def compiled(make: Callable[[dict[str, Any]], _T]) -> _T:
+    """``make(jit_options())``, or ``make({})`` (interpreted) where there is no compiler or the
+    compiler fails: one that is on the PATH but cannot build or load a library (no libc6-dev,
+    a temporary directory mounted noexec) would otherwise stop every solver from being built.
+    The interpreted functions give the same results, slower; after a first failure nothing
+    else is compiled, with one RuntimeWarning naming the error."""
+    options = {} if _JIT_FAILURES else jit_options()
+    if not options:
+        return make({})
+    try:
+        return make(options)
+    except RuntimeError as exc:
+        made = make({})  # an error that is not the compiler's is raised here, as it is
+        if not _JIT_FAILURES:
+            warnings.warn("JIT compilation failed; CasADi functions run interpreted "
+                          f"(set {JIT_COMPILER_ENV}=none to skip it): {str(exc)[-300:]}",
+                          RuntimeWarning, stacklevel=2)
+        _JIT_FAILURES.append(str(exc))
+        return made
 
 
 @functools.cache

@@ -62,7 +62,7 @@ from solver.constants import (
     NLP_SMOOTHING,
 )
 from solver.errors import InvalidParameter
-from solver.model import jit_options
+from solver.model import compiled
 
 # Parameter layout (nondimensional), see ProblemData.vector()
 _P_MATRICES = 45  # Ã, B̃, C̃, M̃_E, K̃_E (3x3 each, column-major)
@@ -357,9 +357,9 @@ def _local_derivatives(d: int) -> tuple[ca.Function, ca.Function]:
     rows = ca.vertcat(res, wedge)
     lam = ca.SX.sym("lam", rows.numel())
     hess, _ = ca.hessian(ca.dot(lam, rows), v)
-    return (ca.Function("interval_jac", [v, psi, p], [ca.jacobian(rows, v)],
-                        jit_options()),
-            ca.Function("interval_hess", [v, psi, p, lam], [hess], jit_options()))
+    jac = ca.jacobian(rows, v)
+    return (compiled(lambda o: ca.Function("interval_jac", [v, psi, p], [jac], o)),
+            compiled(lambda o: ca.Function("interval_hess", [v, psi, p, lam], [hess], o)))
 
 
 def _assemble(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray,

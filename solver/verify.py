@@ -94,7 +94,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter, NotConverged
 from solver.geometry import offset, penetration
-from solver.model import Linearization, get_model, jit_options, linearize
+from solver.model import Linearization, compiled, get_model, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, Limits, RobotParams
 from solver.profile import POLY_ORDER, Profile
 from solver.vectorize import Vectorized
@@ -268,12 +268,11 @@ def _integrator(window: str, method: str) -> ca.Function:
     grid = np.linspace(0.0, 1.0, points)[1:]
     adams = {**VERIFY_NONSTIFF_OPTIONS, "reltol": VERIFY_RTOL * VERIFY_NONSTIFF_TOL_FACTOR,
              "abstol": VERIFY_ATOL * VERIFY_NONSTIFF_TOL_FACTOR}
-    integ = ca.integrator(
+    integ = compiled(lambda jit: ca.integrator(
         f"verify_{window}", "cvodes", {"x": x, "t": s, "p": par, "ode": ode}, 0.0, grid,
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
-         "show_eval_warnings": False,
-         **(adams if method == "adams" else {}), **jit_options()},
-    )
+         "show_eval_warnings": False, **(adams if method == "adams" else {}), **jit},
+    ))
     return integ.map(VERIFY_BATCH, "thread", VERIFY_THREADS)
 
 

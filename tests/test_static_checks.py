@@ -67,17 +67,20 @@ def test_jit_leaves_the_working_directory_clean(tmp_path: Path) -> None:
 
 
 def test_jit_and_interpreted_verifier_agree(tmp_path: Path) -> None:
-    """The compiled right-hand side is the interpreted one: same peak force."""
+    """The compiled right-hand side is the interpreted one: same peak force. A compiler that
+    is there but fails leaves the verifier interpreted, with a warning, not broken."""
     code = ("import numpy as np; from solver.params import *; from solver.profile import Profile;"
             "from solver.verify import verify; t = np.linspace(0, 0.03, 7);"
             "print(repr(verify(ibm7545(), Chamfer(), Limits(), Profile(t, 2e-3 * t),"
-            " psi_count=36).peak))")
+            " psi_count=36).peak)); from solver.nlp import Shape, get_nlp; get_nlp(Shape(1, 4))")
     peaks = []
-    for compiler in ("gcc", "none"):
+    for compiler in ("gcc", "none", "false"):  # false: a compiler that fails (a warning)
         env = {**os.environ, "PYTHONPATH": str(ROOT),
                "SCARA_INSERT_JIT_COMPILER": compiler}
         res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
                              text=True, timeout=300, check=False, env=env)
         assert res.returncode == 0, res.stderr
+        assert ("JIT compilation failed" in res.stderr) == (compiler == "false"), res.stderr
         peaks.append(float(res.stdout.strip().splitlines()[-1]))
     assert peaks[0] == pytest.approx(peaks[1], rel=1e-6)
+    assert peaks[2] == peaks[1]  # both interpreted
