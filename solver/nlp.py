@@ -305,14 +305,17 @@ def _layout(shape: Shape, d: int) -> Layout:
     return Layout(h, z, jerk, x_knot, x_col, force, slack, next(counter))
 
 
-def _interval_function(tau: np.ndarray, Cmat: np.ndarray) -> ca.Function:
-    """Collocation residuals and penetrations of one interval and one direction.
+@functools.cache
+def _interval_function(d: int) -> ca.Function:
+    """Collocation residuals and penetrations of one interval and one direction (Radau IIA of
+    degree ``d``).
 
     (h, z-state[3] at the interval's start, jerk, X[6 x (d+1)] at the start and collocation
     points, N[d], ψ, p) -> (residuals[7d], wedge[d]). Built once and called per interval and
-    direction, so the NLP's expression graph is assembled in C++ rather than traced in Python.
+    direction, so the NLP's expression graph is assembled in C++ rather than traced in Python;
+    the same function is what :func:`_local_derivatives` differentiates.
     """
-    d = tau.size
+    tau, Cmat = _radau(d)
     h, jk, psi = ca.SX.sym("h"), ca.SX.sym("jerk"), ca.SX.sym("psi")
     zs = ca.SX.sym("z", 3)
     X = ca.SX.sym("X", 6, d + 1)
@@ -347,7 +350,7 @@ def _local_derivatives(d: int) -> tuple[ca.Function, ca.Function]:
     one such v only. Differentiating one copy and mapping it costs milliseconds, where CasADi's
     AD of the whole expanded graph took ~6 s of the 8x40 build (and a 1.9M-node Hessian).
     """
-    interval = _interval_function(*_radau(d))
+    interval = _interval_function(d)
     nv = 5 + 6 * (d + 1) + d
     v = ca.SX.sym("v", nv)
     psi = ca.SX.sym("psi")
@@ -435,7 +438,7 @@ def build(shape: Shape) -> BuiltNLP:
     t0 = time.perf_counter()
     d = NLP_COLLOCATION_DEGREE
     n, N = shape.psi_count, shape.intervals
-    tau, Cmat = _radau(d)
+    tau, _ = _radau(d)
     lay = _layout(shape, d)
     w = ca.SX.sym("w", lay.size)
     p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
@@ -448,15 +451,16 @@ def build(shape: Shape) -> BuiltNLP:
 
     g: list[ca.SX] = []
     touch: list[ca.SX] = []  # penetration in force units, kept above -NLP_CONTACT_SLACK
-    rows = [0]  # rows of g so far
+    row_count = 0  # rows of g so far
     local_vars, res_rows, local_psi = [], [], []  # per (interval, direction) call
 
     def eq(expr: ca.SX) -> None:
+        nonlocal row_count
         g.append(expr)
-        rows[0] += int(expr.numel())
+        row_count += int(expr.numel())
 
     law = _Law.of(p)
-    interval = _interval_function(tau, Cmat)
+    interval = _interval_function(d)
 
     for k in range(N):
         h = w[lay.h[k]]
@@ -478,16 +482,16 @@ def build(shape: Shape) -> BuiltNLP:
             local_vars.append(np.concatenate([
                 [lay.h[k]], lay.z[k], [lay.jerk[k]], lay.x_knot[j, k],
                 lay.x_col[j, k].ravel(), lay.force[j, k]]))
-            res_rows.append(rows[0] + np.arange(int(res.numel())))
+            res_rows.append(row_count + np.arange(int(res.numel())))
             local_psi.append(j)
             eq(res)
             touch.append(wedge)
-    touch_start = rows[0]
+    touch_start = row_count
     for wedge in touch:
         eq(wedge)
     local_rows = np.hstack([np.array(res_rows),
                             touch_start + np.arange(len(touch) * d).reshape(-1, d)]).T
-    energy_start = rows[0]
+    energy_start = row_count
     for j in range(n):  # lateral energy at the horizon's end, bounded by the planner's cap
         c, s = ca.cos(psi_par[j]), ca.sin(psi_par[j])
         xe = w[lay.x_knot[j, N]]
