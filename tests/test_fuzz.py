@@ -10,6 +10,7 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import not_a_server_error, positive_data_acceptance
+from schemathesis.config import SchemathesisConfig
 
 from app.main import create_app
 from app.settings import Settings
@@ -22,7 +23,17 @@ schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
 # one before the next request: the bounded run fuzzes every other route (real verification
 # included), and POST /v1/plans only in the slow run. Real plans' responses are checked against
 # their schema in tests/test_service.py.
-BOUNDED = schema.exclude(path="/v1/plans")
+# The coverage phase sends every boundary value the schema defines: ~550 bodies to POST
+# /v1/verifications, ~110 of them valid, each a real verification (1.5 s, or the 4 s time limit:
+# ~190 s of the bounded run, measured). Bounded, that route gets only its invalid boundary
+# bodies there (all of them); its valid ones come from the examples and fuzzing phases, and the
+# slow run sends every one of them.
+_INVALID_BOUNDARIES = SchemathesisConfig.from_dict({"operations": [{
+    "include-path": "/v1/verifications",
+    "phases": {"coverage": {"generation": {"mode": "negative"}},
+               "fuzzing": {"generation": {"mode": "positive", "max-examples": 12}}}}]})
+BOUNDED = schemathesis.openapi.from_asgi("/openapi.json", APP, config=_INVALID_BOUNDARIES
+                                         ).exclude(path="/v1/plans")
 
 ALLOWED_5XX = {503, 504}
 
