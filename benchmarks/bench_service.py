@@ -1,7 +1,9 @@
 """Load test and latency benchmark of the real service on loopback. Prints tables.
 
 Run: ``.venv/bin/python benchmarks/bench_service.py [--duration 60] [--workers 2]
-[--clients 32] [--kills 2] [--sections LA]``.
+[--clients 32] [--kills 2] [--sections LA] [--rev REV ...]``. With ``--rev`` (repeatable) each
+older revision is checked out into a temporary git worktree and served from there beside this
+tree, in the same run (see each section for how).
 
 * Load: a uvicorn server with a pool of worker processes on 127.0.0.1 (port 8611 or
   ``--port``); clients (default 4x the worker count) ramp up over the first quarter of the run,
@@ -9,10 +11,14 @@ Run: ``.venv/bin/python benchmarks/bench_service.py [--duration 60] [--workers 2
   (small random changes). ``--kills N`` SIGKILLs a busy worker N times, evenly spread over the
   run. Reports throughput, every status, latency percentiles of cached and fresh 200s, any 5xx
   outside 503/504, any malformed response, any plan reported as passed that is not, and the RSS
-  of the server and its workers before and after (workers killed or replaced included).
-* Latency: end-to-end HTTP p50/p95 for the default plan, cached, uncached, and uncached with
-  both baselines, beside the solver-only time measured in the same run, so the web layer's
-  overhead is a difference.
+  of the server and its workers before and after (workers killed or replaced included). Trees
+  are loaded one after the other (a load saturates the machine), the same seed for each.
+* Latency: end-to-end HTTP p50/p95 for the default plan, cached, uncached (a neighbour of the
+  default, which each worker's warm-start memory holds) and uncached with both baselines, beside
+  this tree's solver-only time measured in the same run, so the web layer's overhead is a
+  difference. With older trees, one single-worker server per tree runs throughout, and every
+  request goes to each of them in turn (the order rotating), so that the machine's drift over
+  the run is spread over all of them.
 
 Traffic goes to 127.0.0.1 only; every loop is bounded in count and time and stops by itself.
 """
@@ -32,11 +38,11 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from trees import ROOT, worktrees
 
-ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from schemas.plan import PlanResponse  # noqa: E402
+from schemas.plan import PlanResponse
 
 
 def free_port() -> int:
@@ -67,7 +73,8 @@ def rss_mb(pid: int) -> float:
 
 
 def start_server(workers: int, queue: int, port: int | None = None,
-                 max_wait: float | None = None) -> tuple[subprocess.Popen[bytes], str]:
+                 max_wait: float | None = None, tree: Path = ROOT
+                 ) -> tuple[subprocess.Popen[bytes], str]:
     port = port or free_port()
     env = {**os.environ, "SCARA_INSERT_WORKERS": str(workers),
            "SCARA_INSERT_QUEUE_SIZE": str(queue), "SCARA_INSERT_LOG_LEVEL": "warning",
@@ -77,7 +84,7 @@ def start_server(workers: int, queue: int, port: int | None = None,
     proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory",
                              "app.main:app_factory", "--host", "127.0.0.1", "--port", str(port),
                              "--log-level", "warning", "--timeout-graceful-shutdown", "10"],
-                            cwd=ROOT, env=env,
+                            cwd=tree, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 600
@@ -118,7 +125,8 @@ async def kill_workers(server: int, kills: int, duration: float, log: list[str])
 
 
 async def load(url: str, workers: int, duration: float, max_requests: int,
-               clients: int | None = None, kills: int = 0, server: int = 0) -> dict:
+               clients: int | None = None, kills: int = 0, server: int = 0,
+               schema: bool = True) -> dict:
     clients = clients or 4 * workers
     killed: list[str] = []
     rng = random.Random(5)
@@ -147,14 +155,18 @@ async def load(url: str, workers: int, duration: float, max_requests: int,
                 if r.status_code >= 500 and r.status_code not in (503, 504):
                     bad["undocumented_5xx"] += 1
                 if r.status_code == 200:
-                    try:
-                        p = PlanResponse.model_validate(r.json())
+                    try:  # an older tree's answers are read, not checked against this schema
+                        raw = r.json()
+                        if schema:
+                            PlanResponse.model_validate(raw)
+                        v = raw["verification"]
+                        passed, peak, bound = (v["passed"], v["peak_contact_force"],
+                                               v["force_bound"])
                     except Exception:
                         bad["malformed"] += 1
                         continue
-                    v = p.verification
-                    if (v.passed and v.peak_contact_force > v.force_bound * 1.01) or \
-                            (p.status == "optimal" and not v.passed):
+                    if (passed and peak > bound * 1.01) or \
+                            (raw["status"] == "optimal" and not passed):
                         bad["false_pass"] += 1
                 elif r.status_code == 503:
                     await asyncio.sleep(min(1.0, float(r.headers.get("retry-after", 1)) / 5))
@@ -169,49 +181,74 @@ def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q)) if xs else float("nan")
 
 
-def section_load(workers: int, duration: float, clients: int | None = None, kills: int = 0,
-                 port: int | None = None, max_wait: float | None = None) -> None:
+def section_load(trees: list[tuple[str, Path]], workers: int, duration: float,
+                 clients: int | None = None, kills: int = 0, port: int | None = None,
+                 max_wait: float | None = None) -> None:
     n_clients = clients or 4 * workers
     wait = "the service's default" if max_wait is None else f"{max_wait:g} s"
     print(f"\n## Load: {n_clients} clients, {workers} workers, {duration:.0f} s, "
           f"50 % cached / 50 % fresh, {kills} worker kill(s), queue {2 * workers}, "
-          f"max_wait {wait}\n")
-    proc, url = start_server(workers, queue=2 * workers, port=port, max_wait=max_wait)
-    try:
-        httpx.post(f"{url}/v1/plans", json=CACHED, timeout=300)  # seed the cache
-        before, n_before = total_rss(proc.pid)
-        t0 = time.perf_counter()
-        res = asyncio.run(load(url, workers, duration, max_requests=20_000, clients=clients,
-                               kills=kills, server=proc.pid))
-        wall = time.perf_counter() - t0
-        time.sleep(2.0)
-        after, n_after = total_rss(proc.pid)
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=60)
-    s, bad = res["stats"], res["bad"]
-    st = np.array(s["status"])
-    lat = np.array(s["lat"])
-    kinds = np.array(s["kind"])
-    for line in res["killed"]:
-        print(f"- {line}")
-    codes = ", ".join(f"{c}: {int(np.sum(st == c))}" for c in sorted(set(st.tolist())))
-    print("\n| requests | throughput | statuses | other 5xx | malformed | false pass |\n"
-          "|---|---|---|---|---|---|")
-    print(f"| {len(st)} | {len(st) / wall:.1f}/s | {codes} | {bad['undocumented_5xx']} | "
-          f"{bad['malformed']} | {bad['false_pass']} |")
-    print("\n| 200s | count | p50 | p95 |\n|---|---|---|---|")
-    for kind in ("cached", "fresh"):
-        ok = (kinds == kind) & (st == 200)
-        print(f"| {kind} | {int(ok.sum())} | {pct(list(lat[ok]), 50) * 1e3:.1f} ms | "
-              f"{pct(list(lat[ok]), 95) * 1e3:.1f} ms |")
-    print("\n| RSS, server + workers | before | after | change |\n|---|---|---|---|")
-    print(f"| {n_before} -> {n_after} workers | {before:.0f} MB | {after:.0f} MB | "
-          f"{(after / before - 1) * 100:+.1f} % |")
+          f"max_wait {wait}; trees one after the other\n")
+    results = []
+    for label, tree in trees:
+        proc, url = start_server(workers, queue=2 * workers, port=port, max_wait=max_wait,
+                                 tree=tree)
+        try:
+            httpx.post(f"{url}/v1/plans", json=CACHED, timeout=300)  # seed the cache
+            before, n_before = total_rss(proc.pid)
+            t0 = time.perf_counter()
+            res = asyncio.run(load(url, workers, duration, max_requests=20_000,
+                                   clients=clients, kills=kills, server=proc.pid,
+                                   schema=tree == ROOT))
+            wall = time.perf_counter() - t0
+            time.sleep(2.0)
+            after, n_after = total_rss(proc.pid)
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=60)
+        results.append((label, res, wall, before, n_before, after, n_after))
+        for line in res["killed"]:
+            print(f"- {label}: {line}")
+    print("\n| tree | requests | throughput | statuses | other 5xx | malformed | false pass |"
+          "\n|---|---|---|---|---|---|---|")
+    for label, res, wall, *_ in results:
+        st, bad = np.array(res["stats"]["status"]), res["bad"]
+        codes = ", ".join(f"{c}: {int(np.sum(st == c))}" for c in sorted(set(st.tolist())))
+        print(f"| {label} | {len(st)} | {len(st) / wall:.1f}/s | {codes} | "
+              f"{bad['undocumented_5xx']} | {bad['malformed']} | {bad['false_pass']} |")
+    print("\n| tree | 200s | count | p50 | p95 |\n|---|---|---|---|---|")
+    for label, res, *_ in results:
+        st, lat = np.array(res["stats"]["status"]), np.array(res["stats"]["lat"])
+        kinds = np.array(res["stats"]["kind"])
+        for kind in ("cached", "fresh"):
+            ok = (kinds == kind) & (st == 200)
+            print(f"| {label} | {kind} | {int(ok.sum())} | {pct(list(lat[ok]), 50) * 1e3:.1f} ms "
+                  f"| {pct(list(lat[ok]), 95) * 1e3:.1f} ms |")
+    print("\n| tree | RSS, server + workers | before | after | change |\n|---|---|---|---|---|")
+    for label, _, _, before, n_before, after, n_after in results:
+        print(f"| {label} | {n_before} -> {n_after} workers | {before:.0f} MB | {after:.0f} MB | "
+              f"{(after / before - 1) * 100:+.1f} % |")
 
 
-def section_latency(n: int, baseline_requests: int) -> None:
-    print(f"\n## Latency: default plan, {n} requests each, 1 worker, measured in one run\n")
+def _interleaved(clients: list[httpx.Client], urls: list[str], count: int,
+                 body: object) -> list[list[float]]:
+    """``count`` rounds of one POST /v1/plans per server, the order rotating per round;
+    seconds per server. ``body`` is a dict, or a callable giving one per round (the same
+    body for every server in a round)."""
+    times: list[list[float]] = [[] for _ in urls]
+    for k in range(count):
+        payload = body() if callable(body) else body
+        for i in [*range(k % len(urls), len(urls)), *range(k % len(urls))]:
+            t0 = time.perf_counter()
+            r = clients[i].post(f"{urls[i]}/v1/plans", json=payload)
+            times[i].append(time.perf_counter() - t0)
+            assert r.status_code == 200, r.text
+    return times
+
+
+def section_latency(trees: list[tuple[str, Path]], n: int, baseline_requests: int) -> None:
+    print(f"\n## Latency: default plan, {n} requests each, 1 worker per tree, measured in one "
+          "run\n")
     from solver.params import Chamfer, Limits, ibm7545
     from solver.plan import Planner
 
@@ -224,43 +261,42 @@ def section_latency(n: int, baseline_requests: int) -> None:
         t0 = time.perf_counter()
         planner.plan(ibm7545(), Chamfer(misalignment=e), Limits())
         solver_only.append(time.perf_counter() - t0)
-    proc, url = start_server(1, queue=4)
+    servers = []
     try:
-        with httpx.Client(timeout=120) as c:
-            c.post(f"{url}/v1/plans", json=CACHED)
-            cached = []
-            for _ in range(n):
-                t0 = time.perf_counter()
-                c.post(f"{url}/v1/plans", json=CACHED)
-                cached.append(time.perf_counter() - t0)
-            uncached = []
-            for _ in range(n):
-                body = {"part": {"misalignment": rng.uniform(4.9e-5, 5.1e-5)},
-                        "options": {"baselines": False}}
-                t0 = time.perf_counter()
-                r = c.post(f"{url}/v1/plans", json=body)
-                uncached.append(time.perf_counter() - t0)
-                assert r.status_code == 200, r.text
-            with_baselines = []
-            for _ in range(baseline_requests):
-                body = {"part": {"misalignment": rng.uniform(4.9e-5, 5.1e-5)}}
-                t0 = time.perf_counter()
-                r = c.post(f"{url}/v1/plans", json=body)
-                with_baselines.append(time.perf_counter() - t0)
-                assert r.status_code == 200, r.text
+        for _, tree in trees:  # started one after the other: start-ups do not overlap
+            servers.append(start_server(1, queue=4, tree=tree))
+        urls = [url for _, url in servers]
+        clients = [httpx.Client(timeout=600) for _ in urls]
+        try:
+            _interleaved(clients, urls, 1, CACHED)  # the default, cached from here on
+            cached = _interleaved(clients, urls, n, CACHED)
+            uncached = _interleaved(clients, urls, n, lambda: {
+                "part": {"misalignment": rng.uniform(4.9e-5, 5.1e-5)},
+                "options": {"baselines": False}})
+            with_baselines = _interleaved(clients, urls, baseline_requests, lambda: {
+                "part": {"misalignment": rng.uniform(4.9e-5, 5.1e-5)}})
+        finally:
+            for c in clients:
+                c.close()
     finally:
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=30)
-    print("| path | p50 | p95 |\n|---|---|---|")
-    print(f"| solver only (plan + verification, in process) | {pct(solver_only, 50) * 1e3:.0f} ms "
-          f"| {pct(solver_only, 95) * 1e3:.0f} ms |")
-    print(f"| HTTP uncached | {pct(uncached, 50) * 1e3:.0f} ms | {pct(uncached, 95) * 1e3:.0f} "
-          "ms |")
-    print(f"| HTTP cached | {pct(cached, 50) * 1e3:.1f} ms | {pct(cached, 95) * 1e3:.1f} ms |")
-    print(f"| HTTP uncached with both baselines ({baseline_requests} requests) | "
-          f"{pct(with_baselines, 50) * 1e3:.0f} ms | {pct(with_baselines, 95) * 1e3:.0f} ms |")
-    print(f"\nweb-layer overhead (HTTP p50 − solver p50): "
-          f"{(pct(uncached, 50) - pct(solver_only, 50)) * 1e3:+.0f} ms")
+        for proc, _ in servers:
+            proc.send_signal(signal.SIGINT)
+        for proc, _ in servers:
+            proc.wait(timeout=30)
+    labels = [label for label, _ in trees]
+    print(f"| path | {' | '.join(labels)} |\n|{'---|' * (len(labels) + 1)}")
+
+    def row(name: str, runs: list[list[float]], digits: int = 0) -> None:
+        cells = [f"{pct(r, 50) * 1e3:.{digits}f} / {pct(r, 95) * 1e3:.{digits}f} ms" for r in runs]
+        print(f"| {name} | {' | '.join(cells)} |")
+
+    row("HTTP uncached, p50 / p95", uncached)
+    row("HTTP cached", cached, 1)
+    row(f"HTTP uncached with both baselines ({baseline_requests} requests)", with_baselines)
+    print(f"\nthis tree's solver only (plan + verification, in process): "
+          f"p50 {pct(solver_only, 50) * 1e3:.0f} ms, p95 {pct(solver_only, 95) * 1e3:.0f} ms; "
+          f"web-layer overhead (HTTP p50 − solver p50): "
+          f"{(pct(uncached[-1], 50) - pct(solver_only, 50)) * 1e3:+.0f} ms")
 
 
 def main() -> None:
@@ -276,12 +312,15 @@ def main() -> None:
     ap.add_argument("--port", type=int, default=8611)
     ap.add_argument("--max-wait", type=float, default=None,
                     help="SCARA_INSERT_MAX_WAIT for the load section (0: no limit)")
+    ap.add_argument("--rev", action="append", default=[],
+                    help="an older revision to serve beside this tree (repeatable)")
     args = ap.parse_args()
-    if "A" in args.sections:
-        section_latency(args.latency_requests, args.baseline_requests)
-    if "L" in args.sections:
-        section_load(args.workers, args.duration, args.clients, args.kills, args.port,
-                     args.max_wait)
+    with worktrees(args.rev, "bench_service_") as trees:
+        if "A" in args.sections:
+            section_latency(trees, args.latency_requests, args.baseline_requests)
+        if "L" in args.sections:
+            section_load(trees, args.workers, args.duration, args.clients, args.kills,
+                         args.port, args.max_wait)
 
 
 if __name__ == "__main__":

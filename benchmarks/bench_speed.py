@@ -29,12 +29,10 @@ import math
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-BEFORE = "ca20947"  # the tree this work started from
+from trees import BEFORE, ROOT, worktrees
 
 
 def _worker(cases: int) -> None:
@@ -153,18 +151,8 @@ def main() -> None:
     if args.worker:
         _worker(args.cases)
         return
-    revs = args.rev or [BEFORE]
-    with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmp:
-        trees = [(rev, Path(tmp) / f"rev{i}") for i, rev in enumerate(revs)]
-        try:
-            for rev, tree in trees:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach",
-                                str(tree), rev], check=True, capture_output=True)
-            results = _measure([*trees, ("this tree", ROOT)], args.cases)
-        finally:
-            for _, tree in trees:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
-                                str(tree)], check=False, capture_output=True)
+    with worktrees(args.rev or [BEFORE], "bench_speed_") as trees:
+        results = _measure(trees, args.cases)
     labels = list(results)
     first, last = labels[0], labels[-1]
     print(f"\n{len(results[first][1])} problems: the default and {args.cases} robustness "
