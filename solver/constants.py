@@ -102,7 +102,9 @@ VERIFY_MAX_PIECES = 4096  # ... unless the window would then hold more pieces th
 # m: a profile may pass the seated depth by this much between samples (the default plan's
 # quintic samples do by 17 nm); deeper is the hole's bottom, which the verifier does not model
 VERIFY_SEATED_OVERSHOOT = 1e-6
-VERIFY_BATCH = 24  # directions per integrator call: the only batch size ever built
+VERIFY_BATCH = 24  # directions per integrator call, and the grid's unit (see grid_count)
+VERIFY_BATCH_SIZES = (VERIFY_BATCH, 12, 6, 2)  # the calls' sizes, descending, each a thread
+# multiple: the rest of a direction count after whole batches of 24 is simulated in smaller ones
 VERIFY_RTOL = 1e-8
 VERIFY_ATOL = 1e-10  # mrad and mrad/ms
 VERIFY_MAX_STEPS = 500_000

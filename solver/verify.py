@@ -67,6 +67,7 @@ from solver.constants import (
     TIME_SCALE,
     VERIFY_ATOL,
     VERIFY_BATCH,
+    VERIFY_BATCH_SIZES,
     VERIFY_BORE_POINTS,
     VERIFY_CHUNK_PIECES,
     VERIFY_CHUNK_POINTS,
@@ -230,10 +231,11 @@ def prepare() -> None:
 
 
 @functools.cache
-def _integrator(window: str, method: str) -> ca.Function:
+def _integrator(window: str, method: str) -> dict[int, ca.Function]:
     """cvodes over VERIFY_CHUNK_PIECES pieces of the profile (``"chunk"``) or over the bore
-    window (``"bore"``), mapped over VERIFY_BATCH directions on VERIFY_THREADS threads, with
-    ``method`` "adams" (VERIFY_NONSTIFF_OPTIONS) or "bdf" (cvodes' default, with Newton).
+    window (``"bore"``), with ``method`` "adams" (VERIFY_NONSTIFF_OPTIONS) or "bdf" (cvodes'
+    default, with Newton); mapped over each of VERIFY_BATCH_SIZES directions on VERIFY_THREADS
+    threads (the maps call the one integrator: they compile nothing).
 
     These four are the only integrators the verifier ever builds, whatever the profile or the
     direction count: a request cannot make it compile anything. A profile is integrated a
@@ -273,7 +275,7 @@ def _integrator(window: str, method: str) -> ca.Function:
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
          "show_eval_warnings": False, **(adams if method == "adams" else {}), **jit},
     ))
-    return integ.map(VERIFY_BATCH, "thread", VERIFY_THREADS)
+    return {size: integ.map(size, "thread", VERIFY_THREADS) for size in VERIFY_BATCH_SIZES}
 
 
 @functools.cache
@@ -415,8 +417,9 @@ def _deflection() -> Vectorized:
 
 
 @functools.cache
-def _bore_energy() -> ca.Function:
-    """Lateral energy (J) of ``n_points`` bore states: the arm's plus the wall's spring."""
+def _bore_energy() -> Vectorized:
+    """Lateral energy (J) of bore states (numpy over all points): the arm's plus the wall's
+    spring."""
     model = get_model()
     x = ca.SX.sym("x", 6)
     p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
@@ -428,7 +431,7 @@ def _bore_energy() -> ca.Function:
         ch, wall_only=True)
     energy = model.energy(dq, dqd, ca.SX.zeros(2), p) + \
         0.5 * ch[3] * ca.fmax(p_wall, 0) ** 2
-    return ca.Function("verify_energy", [x, p, ch, psi], [energy]).map(VERIFY_BATCH)
+    return Vectorized(ca.Function("verify_energy", [x, p, ch, psi], [energy]))
 
 
 def _continuous_peak(force: np.ndarray, t: np.ndarray,
@@ -711,16 +714,17 @@ def _windows(profile: Profile, corner: float, settle: float, limit: float, metho
 def _simulate(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
               win: _Windows, psis: np.ndarray, histories: list[History] | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-    """Peak force, its time and the bore bound for each ψ (VERIFY_BATCH at a time), and
-    whether any bore window was simulated (always with ``histories``)."""
+    """Peak force, its time and the bore bound for each ψ (in batches, see :func:`_batches`),
+    and whether any bore window was simulated (always with ``histories``)."""
     n = psis.size
-    padded = np.concatenate([psis, np.full((-n) % VERIFY_BATCH, psis[0] if n else 0.0)])
+    sizes = _batches(n)
+    padded = np.concatenate([psis, np.full(sum(sizes) - n, psis[0] if n else 0.0)])
     peaks, times, bounds = [], [], []
     ch = chamfer_vector(chamfer)
     p = robot.vector()
     any_window = False
-    for i in range(0, padded.size, VERIFY_BATCH):
-        chunk = padded[i:i + VERIFY_BATCH]
+    for i, size in zip(np.cumsum([0, *sizes])[:-1], sizes, strict=True):
+        chunk = padded[i:i + size]
         pk, tk, bk, window = _simulate_batch(p, ch, chamfer, lin, profile, win, chunk,
                                              histories)
         peaks.append(pk)
@@ -729,6 +733,21 @@ def _simulate(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile:
         any_window |= window
     return (np.concatenate(peaks)[:n], np.concatenate(times)[:n], np.concatenate(bounds)[:n],
             any_window)
+
+
+def _batches(n: int) -> list[int]:
+    """Integrator calls for ``n`` directions: sizes from VERIFY_BATCH_SIZES, largest first,
+    at most one padded direction. (Padded to whole VERIFY_BATCH, the plot's 9 histories
+    simulated 24 and a refinement round of 80 directions 96.)"""
+    sizes: list[int] = []
+    left = n
+    for size in VERIFY_BATCH_SIZES:
+        while left >= size:
+            sizes.append(size)
+            left -= size
+    if left > 0:
+        sizes.append(VERIFY_BATCH_SIZES[-1])
+    return sizes
 
 
 def _run(integ: ca.Function, x0: np.ndarray, par: np.ndarray) -> np.ndarray:
@@ -768,7 +787,7 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
     n1 = t1.size
     x_end = np.zeros((6, m))
     states = []
-    chunk = _integrator("chunk", win.method)
+    chunk = _integrator("chunk", win.method)[m]
     for k in range(win.starts.size):  # cvodes restarts between chunks
         par = np.vstack([*common, np.full((1, m), win.lengths[k] / TIME_SCALE),
                          np.repeat(win.knots[k][:, None], m, axis=1),
@@ -805,16 +824,16 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
         # energy out) is the bore window simulated: its simulated force, then the
         # certificate at its end, bound the bore instead, where that is lower.
         bound = force_after(lin, chamfer, psis,
-                            np.array(_bore_energy()(x_end, p, ch, psis)).ravel())
+                            _bore_energy()(x_end, p, ch, psis)[0].ravel())
         need = ~(bound <= win.limit)
         simulated = histories is not None or bool(np.any(need))
     if simulated:
         n2 = VERIFY_BORE_POINTS - 1
         par2 = np.vstack([*common, np.full((1, m), win.settle / TIME_SCALE)])
-        x2 = _run(_integrator("bore", win.method), x_end, par2).reshape(6, m, n2)
+        x2 = _run(_integrator("bore", win.method)[m], x_end, par2).reshape(6, m, n2)
         f2 = _forces(True, x2.reshape(6, -1), p, ch, np.repeat(psis, n2), 0.0,
                      0.0).reshape(m, n2)
-        energy = np.array(_bore_energy()(x2[:, :, -1], p, ch, psis)).ravel()
+        energy = _bore_energy()(x2[:, :, -1], p, ch, psis)[0].ravel()
         t2 = win.bore_start + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]
         # the entry state is the window's first sample: the interval up to the next one is
         # searched too (the chamfer window ends there)

@@ -703,3 +703,23 @@ def test_a_jump_over_psi_ends_the_refinement(monkeypatch: pytest.MonkeyPatch) ->
     assert len(sampled) < 20  # rounds
     last = np.sort(sampled[-1])
     assert np.min(np.diff(last)) < math.degrees(VERIFY_REFINE_RESOLUTION) / 10
+
+
+def test_directions_are_simulated_alike_in_batches_of_any_size(robot: RobotParams) -> None:
+    """Whole batches of VERIFY_BATCH, then smaller ones with at most one padded direction; a
+    direction's peak and its history do not depend on which batch simulated it."""
+    sizes = verify_module.VERIFY_BATCH_SIZES
+    for n in range(1, 3 * VERIFY_BATCH + 2):
+        calls = verify_module._batches(n)
+        assert set(calls) <= set(sizes) and calls == sorted(calls, reverse=True)
+        assert 0 <= sum(calls) - n <= 1
+        assert calls.count(VERIFY_BATCH) == n // VERIFY_BATCH
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(0.6e-3, part, lim)
+    psis = np.radians(np.arange(0.0, 360.0, 15.0))  # 24: one whole batch
+    whole = peak_forces(robot, part, lim, profile, psis)
+    split = peak_forces(robot, part, lim, profile, psis[:9])  # 6 + 2 + 2, one padded
+    assert np.array_equal(split, whole[:9])
+    one = force_histories(robot, part, lim, profile, psis[3:4])  # 2, one padded
+    assert np.array_equal(one.normal[0], force_histories(robot, part, lim, profile,
+                                                          psis[:9]).normal[3])
