@@ -171,11 +171,12 @@ NLP_IPOPT_OPTIONS: dict[str, Any] = {
     "ipopt.mumps_scaling": 0,
     "ipopt.mumps_permuting_scaling": 0,
 }
-# Warm start from a neighbouring solution's primal and dual point: 13-27 iterations instead of
-# 40-60 for stiffness changed by 5-20 % (measured on the default 8x40 shape).
+# Warm start from a neighbouring solution's primal and dual point. μ starts at 1e-5: measured on
+# joint stiffness x1.05 and x0.95 of the default and robustness cases 0-3 (10 warm plans, same T
+# but one at +0.08 %), 234 IPOPT iterations in all against 315 from 1e-6 and 307 from 3e-5.
 NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
     "ipopt.warm_start_init_point": "yes",
-    "ipopt.mu_init": 1e-6,
+    "ipopt.mu_init": 1e-5,
     "ipopt.warm_start_bound_push": 1e-9,
     "ipopt.warm_start_mult_bound_push": 1e-9,
     "ipopt.warm_start_slack_bound_push": 1e-9,

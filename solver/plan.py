@@ -432,7 +432,7 @@ class Planner:
                         penalty *= PLAN_PENALTY_GROWTH
                     else:
                         margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
-                    # the old point breaks the lower cap: a warm start from it (μ = 1e-6)
+                    # the old point breaks the lower cap: a warm start from it (then at μ = 1e-6)
                     # ran 1000 iterations, 52 s; the cold instance starts from its primal point
                     primal_only = True
                 else:
