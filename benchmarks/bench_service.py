@@ -33,6 +33,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -75,28 +76,44 @@ def rss_mb(pid: int) -> float:
 def start_server(workers: int, queue: int, port: int | None = None,
                  max_wait: float | None = None, tree: Path = ROOT
                  ) -> tuple[subprocess.Popen[bytes], str]:
+    """A server from ``tree``, once ready; one that exits or is not ready within 600 s ends
+    the benchmark with the tail of its stderr."""
     port = port or free_port()
     env = {**os.environ, "SCARA_INSERT_WORKERS": str(workers),
            "SCARA_INSERT_QUEUE_SIZE": str(queue), "SCARA_INSERT_LOG_LEVEL": "warning",
            "SCARA_INSERT_WORKER_MODE": "process"}
     if max_wait is not None:
         env["SCARA_INSERT_MAX_WAIT"] = str(max_wait)
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory",
-                             "app.main:app_factory", "--host", "127.0.0.1", "--port", str(port),
-                             "--log-level", "warning", "--timeout-graceful-shutdown", "10"],
-                            cwd=tree, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 600
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.5)
-    proc.kill()
-    raise SystemExit("server not ready")
+    with tempfile.TemporaryFile() as log:  # the child keeps writing to its own descriptor
+        proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory",
+                                 "app.main:app_factory", "--host", "127.0.0.1", "--port",
+                                 str(port), "--log-level", "warning",
+                                 "--timeout-graceful-shutdown", "10"],
+                                cwd=tree, env=env, stdout=subprocess.DEVNULL, stderr=log)
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 600
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                    return proc, url
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.5)
+        stop_server(proc, signal.SIGTERM)
+        log.seek(0)
+        tail = log.read().decode(errors="replace")[-2000:]
+    raise SystemExit(f"the server from {tree} did not become ready (exit {proc.poll()}):\n{tail}")
+
+
+def stop_server(proc: subprocess.Popen[bytes], sig: int, timeout: float = 60.0) -> None:
+    """Signal a server and wait for it (it stops its workers); killed if it does not stop."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
 
 
 def fresh_body(rng: random.Random) -> dict:
@@ -204,8 +221,7 @@ def section_load(trees: list[tuple[str, Path]], workers: int, duration: float,
             time.sleep(2.0)
             after, n_after = total_rss(proc.pid)
         finally:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(timeout=60)
+            stop_server(proc, signal.SIGTERM)
         results.append((label, res, wall, before, n_before, after, n_after))
         for line in res["killed"]:
             print(f"- {label}: {line}")
@@ -280,9 +296,10 @@ def section_latency(trees: list[tuple[str, Path]], n: int, baseline_requests: in
                 c.close()
     finally:
         for proc, _ in servers:
-            proc.send_signal(signal.SIGINT)
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
         for proc, _ in servers:
-            proc.wait(timeout=30)
+            stop_server(proc, signal.SIGINT, timeout=30)
     labels = [label for label, _ in trees]
     print(f"| path | {' | '.join(labels)} |\n|{'---|' * (len(labels) + 1)}")
 
@@ -293,7 +310,8 @@ def section_latency(trees: list[tuple[str, Path]], n: int, baseline_requests: in
     row("HTTP uncached, p50 / p95", uncached)
     row("HTTP cached", cached, 1)
     row(f"HTTP uncached with both baselines ({baseline_requests} requests)", with_baselines)
-    print(f"\nthis tree's solver only (plan + verification, in process): "
+    print(f"\nthis tree's solver only (plan + verification, in process, measured before the "
+          f"servers started, not interleaved): "
           f"p50 {pct(solver_only, 50) * 1e3:.0f} ms, p95 {pct(solver_only, 95) * 1e3:.0f} ms; "
           f"web-layer overhead (HTTP p50 − solver p50): "
           f"{(pct(uncached[-1], 50) - pct(solver_only, 50)) * 1e3:+.0f} ms")

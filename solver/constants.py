@@ -193,10 +193,11 @@ NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour war
 # A request warm-starts from the nearest remembered solution only within this distance (the
 # planner's relative distance of their NLP parameters), and then also takes what that plan's
 # loop learned: the working force bound, the energy margin and the caps' penalty. Measured
-# (IPOPT iterations, warm / cold): joint stiffness x1.05 is 0.10 away (default 42 / 111, case 1
-# 18 / 57, case 0 76 / 186 with 1 solve instead of 3); x1.2 and N_max x1.2 0.36-0.41 (79 / 49,
-# 121 / 97, 153 / 189, 120 / 93: no gain); x0.7, e x1.3, x1.5 0.6-0.8 (150 / 94, 1424 / 1020,
-# 233 / 166); other robustness cases 1.2-3.8 away (case 5 1401 / 401, case 3 594 / 47).
+# (IPOPT iterations, warm / cold; the warm start's μ then from 1e-6): joint stiffness x1.05 is
+# 0.10 away (default 42 / 111, case 1 18 / 57, case 0 76 / 186 with 1 solve instead of 3); x1.2
+# and N_max x1.2 0.36-0.41 (79 / 49, 121 / 97, 153 / 189, 120 / 93: no gain); x0.7, e x1.3,
+# x1.5 0.6-0.8 (150 / 94, 1424 / 1020, 233 / 166); other robustness cases 1.2-3.8 away (case 5
+# 1401 / 401, case 3 594 / 47).
 PLAN_WARM_DISTANCE = 0.25
 NLP_SHAPE_CACHE = 4  # NLP shapes (psi_count x intervals) kept built per process, LRU
 

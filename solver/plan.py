@@ -408,7 +408,7 @@ class Planner:
                     # but not an energy margin that failed certificates raised (here or in
                     # the neighbour it was learned from): on robustness case 5 (3 calms)
                     # easing it failed the bore again, a solve of 173 iterations for nothing;
-                    # kept, the relaxed solve took 16
+                    # kept, the relaxed solve took 16 (warm μ from 1e-6 then)
                     if margin <= PLAN_ENERGY_MARGIN:
                         margin *= PLAN_RELAX_ENERGY
                     ratio = min(v.limit / max(v.peak, 1e-12), 1 + PLAN_RELAX_FORCE)

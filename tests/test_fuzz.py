@@ -30,8 +30,7 @@ schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
 # slow run sends every one of them.
 _INVALID_BOUNDARIES = SchemathesisConfig.from_dict({"operations": [{
     "include-path": "/v1/verifications",
-    "phases": {"coverage": {"generation": {"mode": "negative"}},
-               "fuzzing": {"generation": {"mode": "positive", "max-examples": 12}}}}]})
+    "phases": {"coverage": {"generation": {"mode": "negative"}}}}]})
 BOUNDED = schemathesis.openapi.from_asgi("/openapi.json", APP, config=_INVALID_BOUNDARIES
                                          ).exclude(path="/v1/plans")
 

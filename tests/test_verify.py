@@ -705,7 +705,8 @@ def test_a_jump_over_psi_ends_the_refinement(monkeypatch: pytest.MonkeyPatch) ->
     assert np.min(np.diff(last)) < math.degrees(VERIFY_REFINE_RESOLUTION) / 10
 
 
-def test_directions_are_simulated_alike_in_batches_of_any_size(robot: RobotParams) -> None:
+def test_directions_are_simulated_alike_in_batches_of_any_size(
+        robot: RobotParams, monkeypatch: pytest.MonkeyPatch) -> None:
     """Whole batches of VERIFY_BATCH, then smaller ones with at most one padded direction; a
     direction's peak and its history do not depend on which batch simulated it."""
     sizes = verify_module.VERIFY_BATCH_SIZES
@@ -714,8 +715,25 @@ def test_directions_are_simulated_alike_in_batches_of_any_size(robot: RobotParam
         assert set(calls) <= set(sizes) and calls == sorted(calls, reverse=True)
         assert 0 <= sum(calls) - n <= 1
         assert calls.count(VERIFY_BATCH) == n // VERIFY_BATCH
+    # every direction comes back where it was asked for (a batch that echoes its directions)
+    seen: list[int] = []
+
+    def echo(*args: object) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        chunk = np.asarray(args[6])
+        seen.append(chunk.size)
+        return chunk.copy(), chunk + 1.0, chunk + 2.0, False
+
     lim, part = Limits(), Chamfer()
     profile = constant_speed_profile(0.6e-3, part, lim)
+    lin, win = verify_module._setup(robot, part, lim, profile, 0.0)
+    with monkeypatch.context() as m:
+        m.setattr(verify_module, "_simulate_batch", echo)
+        for n in range(1, 3 * VERIFY_BATCH + 2):
+            psis = np.linspace(0.1, 6.0, n)
+            seen.clear()
+            peak, when, bound, _ = verify_module._simulate(robot, part, lin, profile, win, psis)
+            assert np.array_equal(peak, psis) and np.array_equal(when, psis + 1.0)
+            assert np.array_equal(bound, psis + 2.0) and seen == verify_module._batches(n)
     psis = np.radians(np.arange(0.0, 360.0, 15.0))  # 24: one whole batch
     whole = peak_forces(robot, part, lim, profile, psis)
     split = peak_forces(robot, part, lim, profile, psis[:9])  # 6 + 2 + 2, one padded
