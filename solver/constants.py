@@ -197,7 +197,9 @@ NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour war
 # 0.10 away (default 42 / 111, case 1 18 / 57, case 0 76 / 186 with 1 solve instead of 3); x1.2
 # and N_max x1.2 0.36-0.41 (79 / 49, 121 / 97, 153 / 189, 120 / 93: no gain); x0.7, e x1.3,
 # x1.5 0.6-0.8 (150 / 94, 1424 / 1020, 233 / 166); other robustness cases 1.2-3.8 away (case 5
-# 1401 / 401, case 3 594 / 47).
+# 1401 / 401, case 3 594 / 47). Re-measured with μ from 1e-5, x1.2 of the default and cases 0-2
+# took 313 iterations warm against 501 cold, but two warm plans were slower (T +0.56 %, +1.6 %):
+# a start that far off ends in a worse local optimum, so it stays cold.
 PLAN_WARM_DISTANCE = 0.25
 NLP_SHAPE_CACHE = 4  # NLP shapes (psi_count x intervals) kept built per process, LRU
 
