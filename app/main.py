@@ -199,6 +199,16 @@ class _ResponseCache:
             self.bytes -= len(old)
 
 
+def _with_request_id(raw: bytes, request_id: str) -> bytes:
+    """A cached plan's JSON object (stored without a request id) with this request's id as
+    its last member: spliced into the bytes, since parsing and re-encoding the ~200 kB body
+    made a cache hit cost ~20 ms instead of ~5."""
+    if not (raw.startswith(b"{") and raw.endswith(b"}")):
+        raise ValueError("a plan's cached body must be one JSON object")
+    member = b'"request_id": ' + json.dumps(request_id).encode()
+    return raw[:-1] + (b", " if raw != b"{}" else b"") + member + b"}"
+
+
 def _error_body(exc: ServiceError, request_id: str | None,
                 detail: list[dict[str, Any]] | None = None) -> bytes:
     body = ErrorOut(error=exc.error, message=exc.message, loc=exc.loc, detail=detail,
@@ -571,6 +581,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                                result["message"], result.get("loc", []))
         if kind == "plan" and "solver" in result:
             metrics.solve.observe(result["solver"]["solve_time"])
+            # each answer carries its own request's id (spliced in by the route): not cached
+            result = {k: v for k, v in result.items() if k != "request_id"}
         body = json.dumps(_json_safe(result), allow_nan=False).encode()
         metrics.cache_misses.inc()
         cache.put(key, body)
@@ -644,13 +656,13 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         robot, planned at start-up."""
         edge_check(precheck.plan, body)
         raw, hit = await run(request, "plan", body)
-        result = {**json.loads(raw), "request_id": request.state.request_id}
         headers = {"X-Cache": "hit" if hit else "miss"}
         if "text/csv" in request.headers.get("accept", ""):
-            tr = result["trajectory"]
+            tr = json.loads(raw)["trajectory"]
             csv = trajectory_csv(tr["t"], tr["z"], tr["z_velocity"], tr["z_acceleration"])
             return PlainTextResponse(csv, media_type="text/csv", headers=headers)
-        return JSONResponse(result, headers=headers)
+        return Response(_with_request_id(raw, request.state.request_id),
+                        media_type="application/json", headers=headers)
 
     @v1.post("/responses", response_model=ResponsesOut,
              summary="Lateral step response (paper Sect. IV-V)")

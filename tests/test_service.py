@@ -11,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 from openapi_spec_validator import validate
 
-from app.main import create_app
+from app.main import _with_request_id, create_app
 from app.pool import JobTimeout, PoolBusy, PoolNotReady, WorkerCrashed
 from app.settings import Settings
 from schemas.plan import PlanResponse
@@ -80,6 +80,23 @@ def test_csv_and_cache(client: TestClient) -> None:
     assert first.headers["x-cache"] == "miss" and second.headers["x-cache"] == "hit"
     assert first.json()["trajectory"] == second.json()["trajectory"]
     assert first.json()["request_id"] != second.json()["request_id"]
+    # the hit is the cached bytes with this request's id spliced in: one id, valid JSON, and
+    # otherwise the miss's answer
+    members: list[list[str]] = []
+
+    def pairs(kv: list[tuple[str, object]]) -> dict[str, object]:
+        members.append([k for k, _ in kv])
+        return dict(kv)
+
+    tagged = client.post("/v1/plans", json=body, headers={"X-Request-ID": "cell-7.run:42"})
+    answer = json.loads(tagged.content, object_pairs_hook=pairs)
+    assert all(len(keys) == len(set(keys)) for keys in members)
+    assert answer["request_id"] == tagged.headers["x-request-id"] == "cell-7.run:42"
+    assert {k: v for k, v in answer.items() if k != "request_id"} == \
+        {k: v for k, v in first.json().items() if k != "request_id"}
+    assert _with_request_id(b"{}", "a") == b'{"request_id": "a"}'
+    with pytest.raises(ValueError, match="one JSON object"):
+        _with_request_id(b"[1]", "a")
     csv = client.post("/v1/plans", json=body, headers={"Accept": "text/csv"})
     assert csv.status_code == 200 and csv.headers["content-type"].startswith("text/csv")
     lines = csv.text.strip().splitlines()
