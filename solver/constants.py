@@ -171,12 +171,14 @@ NLP_IPOPT_OPTIONS: dict[str, Any] = {
     "ipopt.mumps_scaling": 0,
     "ipopt.mumps_permuting_scaling": 0,
 }
-# Warm start from a neighbouring solution's primal and dual point. μ starts at 1e-5: measured on
-# joint stiffness x1.05 and x0.95 of the default and robustness cases 0-3 (10 warm plans, same T
-# but one at +0.08 %), 234 IPOPT iterations in all against 315 from 1e-6 and 307 from 3e-5.
+# Warm start from a neighbouring solution's primal and dual point: 13-27 iterations instead of
+# 40-60 for stiffness changed by 5-20 % (measured on the default 8x40 shape). μ from 1e-5 took
+# 26 % fewer iterations on ten neighbours of the default and robustness cases 0-3 (x1.05, x0.95),
+# but the exchange and tightening re-solves of a stiff random case (the bounded property test's
+# second) 2141 instead of 877, ending not_converged after 124 s instead of unverified after 70 s.
 NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
     "ipopt.warm_start_init_point": "yes",
-    "ipopt.mu_init": 1e-5,
+    "ipopt.mu_init": 1e-6,
     "ipopt.warm_start_bound_push": 1e-9,
     "ipopt.warm_start_mult_bound_push": 1e-9,
     "ipopt.warm_start_slack_bound_push": 1e-9,
@@ -193,13 +195,10 @@ NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour war
 # A request warm-starts from the nearest remembered solution only within this distance (the
 # planner's relative distance of their NLP parameters), and then also takes what that plan's
 # loop learned: the working force bound, the energy margin and the caps' penalty. Measured
-# (IPOPT iterations, warm / cold; the warm start's μ then from 1e-6): joint stiffness x1.05 is
-# 0.10 away (default 42 / 111, case 1 18 / 57, case 0 76 / 186 with 1 solve instead of 3); x1.2
-# and N_max x1.2 0.36-0.41 (79 / 49, 121 / 97, 153 / 189, 120 / 93: no gain); x0.7, e x1.3,
-# x1.5 0.6-0.8 (150 / 94, 1424 / 1020, 233 / 166); other robustness cases 1.2-3.8 away (case 5
-# 1401 / 401, case 3 594 / 47). Re-measured with μ from 1e-5, x1.2 of the default and cases 0-2
-# took 313 iterations warm against 501 cold, but two warm plans were slower (T +0.56 %, +1.6 %):
-# a start that far off ends in a worse local optimum, so it stays cold.
+# (IPOPT iterations, warm / cold): joint stiffness x1.05 is 0.10 away (default 42 / 111, case 1
+# 18 / 57, case 0 76 / 186 with 1 solve instead of 3); x1.2 and N_max x1.2 0.36-0.41 (79 / 49,
+# 121 / 97, 153 / 189, 120 / 93: no gain); x0.7, e x1.3, x1.5 0.6-0.8 (150 / 94, 1424 / 1020,
+# 233 / 166); other robustness cases 1.2-3.8 away (case 5 1401 / 401, case 3 594 / 47).
 PLAN_WARM_DISTANCE = 0.25
 NLP_SHAPE_CACHE = 4  # NLP shapes (psi_count x intervals) kept built per process, LRU
 

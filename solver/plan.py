@@ -408,7 +408,7 @@ class Planner:
                     # but not an energy margin that failed certificates raised (here or in
                     # the neighbour it was learned from): on robustness case 5 (3 calms)
                     # easing it failed the bore again, a solve of 173 iterations for nothing;
-                    # kept, the relaxed solve took 16 (warm μ from 1e-6 then)
+                    # kept, the relaxed solve took 16
                     if margin <= PLAN_ENERGY_MARGIN:
                         margin *= PLAN_RELAX_ENERGY
                     ratio = min(v.limit / max(v.peak, 1e-12), 1 + PLAN_RELAX_FORCE)
@@ -432,7 +432,7 @@ class Planner:
                         penalty *= PLAN_PENALTY_GROWTH
                     else:
                         margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
-                    # the old point breaks the lower cap: a warm start from it (then at μ = 1e-6)
+                    # the old point breaks the lower cap: a warm start from it (μ = 1e-6)
                     # ran 1000 iterations, 52 s; the cold instance starts from its primal point
                     primal_only = True
                 else:

@@ -457,7 +457,7 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     loop learned: working bound, energy margin, penalty. (Without it robustness case 0 at
     joint stiffness x1.05 calmed and tightened again, 3 solves; case 4 took 4.) A request
     farther away starts cold, as a new planner would (from a far solution IPOPT took up to
-    12x more iterations, warm μ from 1e-6)."""
+    12x more iterations)."""
     planner = Planner()
     limits = Limits()
     n_max = limits.max_contact_force
