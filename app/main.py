@@ -579,8 +579,9 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         if "error" in result:
             raise ServiceError(_STATUS.get(result["error"], 500), result["error"],
                                result["message"], result.get("loc", []))
-        if kind == "plan" and "solver" in result:
-            metrics.solve.observe(result["solver"]["solve_time"])
+        if kind == "plan":
+            if "solver" in result:
+                metrics.solve.observe(result["solver"]["solve_time"])
             # each answer carries its own request's id (spliced in by the route): not cached
             result = {k: v for k, v in result.items() if k != "request_id"}
         body = json.dumps(_json_safe(result), allow_nan=False).encode()
