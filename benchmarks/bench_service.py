@@ -296,9 +296,6 @@ def section_latency(trees: list[tuple[str, Path]], n: int, baseline_requests: in
                 c.close()
     finally:
         for proc, _ in servers:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        for proc, _ in servers:
             stop_server(proc, signal.SIGINT, timeout=30)
     labels = [label for label, _ in trees]
     print(f"| path | {' | '.join(labels)} |\n|{'---|' * (len(labels) + 1)}")
