@@ -29,6 +29,7 @@ from solver.constants import (
     PLAN_CAP_EXCESS,
     PLAN_ENERGY_MARGIN,
     PLAN_WARM_DISTANCE,
+    VERIFY_PSI_COUNT,
 )
 from solver.errors import MisalignmentTooLarge, SelfLockingChamfer
 from solver.model import linearize
@@ -36,7 +37,7 @@ from solver.nlp import ProblemData, Shape, duration, energy_excess, get_nlp, gra
 from solver.params import Chamfer, Limits, RobotParams
 from solver.plan import Plan, Planner, energy_cap, problem_data
 from solver.response import force_response
-from solver.verify import verify
+from solver.verify import Verification, verify
 
 
 @pytest.fixture(scope="module")
@@ -530,3 +531,63 @@ def test_the_console_summary_states_the_verdict_and_what_the_peak_covers(
     line = next(x for x in plan_table(default_plan, None).splitlines()
                 if x.startswith("verified peak"))
     assert "up to the bore's entry at" in line and line.endswith(": PASS"), line
+
+
+@pytest.mark.parametrize("bound, kind", [(35.36, "pass"), (23.0, "peak"), (24.0, "hidden"),
+                                         (26.0, "bore")])
+def test_the_loops_quick_check_is_whole_unless_it_fails_in_the_bore(
+        robot: RobotParams, bound: float, kind: str) -> None:
+    """The planning loop's check, at 0.6 mm/s: its grid's peak is 23.39 N, refined 24.46 N, and
+    the bore bound 27.91 N. Under a bound both pass, and under one the grid's peak already
+    breaks, the quick check is the whole verification (the loop's next step needs where and by
+    how much). Under one only the bore breaks on the grid, it stops at that verdict: the same
+    verdict on fewer directions, with a peak that is a lower bound of the whole one, also
+    where the refined peak would break the bound too (24 N: the loop calms the bore first,
+    and its next check finds the peak)."""
+    part = Chamfer()
+    lim = Limits(max_contact_force=bound)
+    profile = constant_speed_profile(0.6e-3, part, Limits())
+    options = plan_module._Options(1e-3, VERIFY_PSI_COUNT, 0.0)
+    whole = verify(robot, part, lim, profile)
+    quick = plan_module._check(robot, part, lim, profile, options, True, None)
+    assert quick.passed == whole.passed == (kind == "pass")
+    if kind in ("bore", "hidden"):
+        assert lim.max_contact_force < whole.bore_bound
+        assert (whole.peak > lim.max_contact_force) == (kind == "hidden")
+        assert "ring against the wall" in quick.reason
+        assert quick.refined_psi.size < whole.refined_psi.size
+        assert quick.peak < lim.max_contact_force < quick.bore_bound
+        assert quick.peak < whole.peak and quick.bore_bound <= whole.bore_bound
+        return
+    for name in ("peak", "worst_psi", "bore_bound", "reason"):
+        assert getattr(quick, name) == getattr(whole, name), name
+    np.testing.assert_array_equal(quick.refined_psi, whole.refined_psi)
+    np.testing.assert_array_equal(quick.refined_peak, whole.refined_peak)
+
+
+def test_a_plan_the_loop_gives_up_on_is_verified_whole(
+        robot: RobotParams, chamfer: Chamfer, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An energy cap 4x of the way to the certificate's safe level (margin -3) lets the first
+    solve ring in the bore (bound ~66 N against 35.36 N). With one attempt allowed the loop
+    gives up on it: its check stopped at the grid's verdict, and the plan reports the whole
+    verification of its profile instead, refinement included."""
+    checks: list[tuple[bool, Verification]] = []
+    real = plan_module._check
+
+    def spy(*args: object) -> Verification:
+        ver = real(*args)  # type: ignore[arg-type]
+        checks.append((bool(args[5]), ver))
+        return ver
+
+    monkeypatch.setattr(plan_module, "_check", spy)
+    monkeypatch.setattr(plan_module, "PLAN_MAX_ATTEMPTS", 1)
+    monkeypatch.setattr(plan_module, "PLAN_ENERGY_MARGIN", -3.0)
+    p = Planner().plan(robot, chamfer, Limits(), warm_start=False)
+    assert [a.action for a in p.attempts] == ["give up"] and p.status == "unverified"
+    assert [quick for quick, _ in checks] == [True, False]
+    assert checks[0][1].refined_psi.size == 0 and checks[1][1] is p.verification
+    whole = verify(robot, chamfer, Limits(), p.profile)
+    assert p.verification.bore_bound == whole.bore_bound > Limits().max_contact_force
+    assert p.verification.peak == whole.peak
+    assert p.verification.refined_psi.size > 0
+    np.testing.assert_array_equal(p.verification.refined_psi, whole.refined_psi)
