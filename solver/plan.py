@@ -62,7 +62,7 @@ from solver.nlp import (
 )
 from solver.params import Chamfer, Limits, RobotParams
 from solver.profile import Profile, servo_samples
-from solver.verify import MAX_FORCE_TOLERANCE, Verification, grid_count, refine, verify
+from solver.verify import MAX_FORCE_TOLERANCE, Verification, refine, verify
 
 
 def problem_data(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
@@ -328,11 +328,10 @@ class Planner:
         history: list[Attempt] = []
         best: tuple[Plan, _Memory] | None = None  # a verified plan before a relaxed re-solve
         primal_only = False  # the next solve starts the cold instance from ``start``
-        # The loop's checks only decide its next step (_check: one failing in the bore stops at
-        # its verdict, its grid ordered by the last whole grid's scores); a failed plan the loop
-        # returns is verified whole again.
-        grid = grid_count(robot, chamfer, options.verify_psi_count)
-        priority: np.ndarray | None = None
+        # The loop's checks only decide its next step: one that fails in the bore stops at its
+        # verdict (_check), so its peak is a lower bound and the loop calms the bore before
+        # it tightens for a peak the refinement would have found (its next check finds it).
+        # A failed plan the loop returns is verified whole again.
         with self._lock:
             data = problem_data(robot, chamfer, working, sample_period=sample_period,
                                 time_scale=scale, horizon_depth=corner)
@@ -374,11 +373,8 @@ class Planner:
                                                 limits.max_z_velocity)
                 motion = self._seat(horizon, chamfer, limits, sample_period)
                 result = self._assemble(motion, (nlp, data, sol.x, psi, slower), rec, robot,
-                                        chamfer, limits, options, bound, quick=True,
-                                        priority=priority)
+                                        chamfer, limits, options, bound, quick=True)
                 v = result.verification
-                if v.psi.size == grid:  # the whole grid: where the next check looks first
-                    priority = np.maximum(v.peak_contact_force, v.grid_bore_bound)
                 if best is not None:  # the relaxed re-solve: keep whichever verified is faster
                     if result.status == "optimal" and result.duration < best[0].duration:
                         best = (result, memory(sol))
@@ -404,7 +400,7 @@ class Planner:
                                        working.max_contact_force, result.duration, v.peak,
                                        v.worst_psi, action))
                 if action in ("accept", "give up"):
-                    if not v.passed:  # report the whole verification, not the verdict's part
+                    if not v.passed and not v.peak > v.limit:  # a check that stopped early
                         result = self._assemble(motion, (nlp, data, sol.x, psi, slower), rec,
                                                 robot, chamfer, limits, options, bound)
                     if rec.success:
@@ -466,14 +462,13 @@ class Planner:
                   nlp_point: tuple[BuiltNLP, ProblemData, np.ndarray, np.ndarray, float]
                   | None,
                   rec: SolverRecord, robot: RobotParams, chamfer: Chamfer, limits: Limits,
-                  options: _Options, bound: LowerBound, *, quick: bool = False,
-                  priority: np.ndarray | None = None) -> Plan:
-        """The plan of ``motion``, verified (``quick`` and ``priority``: see :func:`_check`)."""
+                  options: _Options, bound: LowerBound, *, quick: bool = False) -> Plan:
+        """The plan of ``motion``, verified (``quick``: see :func:`_check`)."""
         total = motion.duration
         check_motion_time(chamfer, limits, total)  # a Profile would refuse it, naming its t
         t = servo_samples(total, options.sample_period)
         z, v, a = motion.evaluate(t)
-        ver = _check(robot, chamfer, limits, Profile(t, z, v, a), options, quick, priority)
+        ver = _check(robot, chamfer, limits, Profile(t, z, v, a), options, quick)
         # the cubic pieces are exact in the Hermite form at the knots: Profile's own bisection
         crossing = motion.profile().crossing_time(chamfer.end_depth) if chamfer.touches else 0.0
         T = float(crossing) if crossing is not None else motion.duration
@@ -509,15 +504,17 @@ class _Options:
 
 
 def _check(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
-           options: _Options, quick: bool, priority: np.ndarray | None) -> Verification:
+           options: _Options, quick: bool) -> Verification:
     """The verification of ``profile``; ``quick``: enough of it for the planning loop.
 
-    A quick check that passes is the whole verification. One that fails in the bore (or does
-    not reach the seated depth) stops at its verdict: its uniform grid at the first batch that
-    fails, the batches ordered by ``priority`` (a score per grid direction, see
-    :func:`solver.verify.verify`), and its refinement at the first round that fails. Its peak
-    is then a lower bound. A peak over the bound is located whole: the loop moves a planning
-    direction to its ψ or tightens by its excess.
+    A quick check is the uniform grid, then its refinement stopped at the first round that
+    fails (:func:`solver.verify.refine`). One that passes is the whole verification, the same
+    directions in the same batches. One that fails in the bore, or does not reach the seated
+    depth or goes past it, stops at that verdict, which the whole verification shares (it
+    only adds directions and rounds); its peak is then a lower bound. A peak over the bound
+    is refined whole: the loop moves a planning direction to its ψ or tightens by its excess.
+    Where the refinement fell back to BDF, all of it is verified again as :func:`verify`
+    does.
     """
     def whole() -> Verification:
         return verify(robot, chamfer, limits, profile, psi_count=options.verify_psi_count,
@@ -526,11 +523,13 @@ def _check(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     if not quick:
         return whole()
     grid = verify(robot, chamfer, limits, profile, psi_count=options.verify_psi_count,
-                  tolerance=options.force_tolerance, grid_only=True, priority=priority)
+                  tolerance=options.force_tolerance, grid_only=True)
     ver = refine(robot, chamfer, limits, profile, grid, stop_at_failure=True)
-    if not ver.peak > ver.limit:
-        return ver
-    return whole() if grid.final else refine(robot, chamfer, limits, profile, grid)
+    if ver.peak > ver.limit and not grid.final:
+        ver = refine(robot, chamfer, limits, profile, grid)
+    if ver.integration != grid.integration or (ver.peak > ver.limit and grid.final):
+        return whole()  # (a grid that fails is not refined: its peak's ψ is needed)
+    return ver
 
 
 def _horizon_motion(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, chamfer: Chamfer

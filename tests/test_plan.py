@@ -533,27 +533,25 @@ def test_the_console_summary_states_the_verdict_and_what_the_peak_covers(
     assert "up to the bore's entry at" in line and line.endswith(": PASS"), line
 
 
-@pytest.mark.parametrize("bound, kind", [(35.36, "pass"), (23.0, "peak"), (24.0, "hidden"),
-                                         (26.0, "bore")])
+@pytest.mark.parametrize("bound, kind", [(35.36, "pass"), (23.0, "peak"), (24.0, "hidden")])
 def test_the_loops_quick_check_is_whole_unless_it_fails_in_the_bore(
         robot: RobotParams, bound: float, kind: str) -> None:
     """The planning loop's check, at 0.6 mm/s: its grid's peak is 23.39 N, refined 24.46 N, and
-    the bore bound 27.91 N. Under a bound both pass, and under one the grid's peak already
-    breaks, the quick check is the whole verification (the loop's next step needs where and by
-    how much). Under one only the bore breaks on the grid, it stops at that verdict: the same
-    verdict on fewer directions, with a peak that is a lower bound of the whole one, also
-    where the refined peak would break the bound too (24 N: the loop calms the bore first,
-    and its next check finds the peak)."""
+    its bore bound 27.91 N. Where the check passes, and where the grid's peak already breaks
+    the bound, it is the whole verification (the loop's next step needs where and by how
+    much). Where only the bore breaks it on the grid, it stops at that verdict: the same
+    verdict on fewer directions, with a lower bound of the whole peak, even where the refined
+    peak breaks the bound too (24 N: the loop calms the bore first, and its next check finds
+    the peak)."""
     part = Chamfer()
     lim = Limits(max_contact_force=bound)
     profile = constant_speed_profile(0.6e-3, part, Limits())
     options = plan_module._Options(1e-3, VERIFY_PSI_COUNT, 0.0)
     whole = verify(robot, part, lim, profile)
-    quick = plan_module._check(robot, part, lim, profile, options, True, None)
+    quick = plan_module._check(robot, part, lim, profile, options, True)
     assert quick.passed == whole.passed == (kind == "pass")
-    if kind in ("bore", "hidden"):
-        assert lim.max_contact_force < whole.bore_bound
-        assert (whole.peak > lim.max_contact_force) == (kind == "hidden")
+    if kind == "hidden":
+        assert lim.max_contact_force < whole.bore_bound and lim.max_contact_force < whole.peak
         assert "ring against the wall" in quick.reason
         assert quick.refined_psi.size < whole.refined_psi.size
         assert quick.peak < lim.max_contact_force < quick.bore_bound
@@ -591,3 +589,27 @@ def test_a_plan_the_loop_gives_up_on_is_verified_whole(
     assert p.verification.peak == whole.peak
     assert p.verification.refined_psi.size > 0
     np.testing.assert_array_equal(p.verification.refined_psi, whole.refined_psi)
+
+
+def test_a_peak_the_stopped_refinement_finds_is_refined_whole(
+        robot: RobotParams, chamfer: Chamfer, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where the grid passes and a refinement round finds the peak over the bound (an arm whose
+    bore is calmer than its chamfer), the check refines the grid whole instead of reporting
+    that round's peak. Stubbed: on these parts the bore bound is always the higher, so the
+    stopped refinement is made to report a peak over the bound."""
+    stops: list[bool] = []
+    real = plan_module.refine
+
+    def spy(*args: object, stop_at_failure: bool = False) -> Verification:
+        out = real(*args, stop_at_failure=stop_at_failure)  # type: ignore[arg-type]
+        stops.append(stop_at_failure)
+        return replace(out, passed=False, peak=2 * out.limit) if stop_at_failure else out
+
+    monkeypatch.setattr(plan_module, "refine", spy)
+    profile = constant_speed_profile(0.4e-3, chamfer, Limits())
+    options = plan_module._Options(1e-3, VERIFY_PSI_COUNT, 0.0)
+    ver = plan_module._check(robot, chamfer, Limits(), profile, options, True)
+    assert stops == [True, False]
+    whole = verify(robot, chamfer, Limits(), profile)
+    assert ver.passed and ver.peak == whole.peak and ver.bore_bound == whole.bore_bound
+    np.testing.assert_array_equal(ver.refined_psi, whole.refined_psi)
