@@ -129,9 +129,13 @@ class Attempt:
     psi: tuple[float, ...]  # planning directions, rad
     force_bound: float  # bound the NLP enforced, N
     duration: float  # s
-    verified_peak: float  # N; a lower bound where the check stopped at a bore failure (_check)
-    worst_psi: float  # rad
-    action: str  # "accept", "exchange", "tighten", "give up"
+    # N and rad, of the attempt's check: where it stopped at a bore verdict (_check), the
+    # peak is a lower bound and its ψ is located to the grid or that refinement round
+    verified_peak: float
+    worst_psi: float
+    # "accept", "relax", "exchange", "tighten", "calm", "give up"; after a relaxed re-solve
+    # "accept" or "keep the first"
+    action: str
 
 
 @dataclass(frozen=True)
