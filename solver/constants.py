@@ -170,15 +170,11 @@ NLP_IPOPT_OPTIONS: dict[str, Any] = {
     # made each factorisation ~8x slower here (measured: 15 iterations 6.8 s -> 0.63 s).
     "ipopt.mumps_scaling": 0,
     "ipopt.mumps_permuting_scaling": 0,
-    # A cold start pushed 0.1 (not 0.01) inside its bounds: the first barrier problem's steps
-    # are cut short by the fraction-to-boundary rule for ~40 iterations from the simulated
-    # guess. Measured over whole plans (IPOPT iterations, same T and statuses everywhere): the
-    # default and 6 robustness cases 1247 -> 1119 (default 110 -> 72), 8 further random cases
-    # 1445 -> 1246 (a ninth ends not_converged either way). Not monotone in the push: on the
-    # first set 0.03 gave 1167, 0.05 1378 (one case 264 -> 496) and 0.3 5859 (one case 501 ->
-    # 3379), so this is a measured point, not a trend. Warm starts keep their pushes (1e-9).
-    "ipopt.bound_push": 0.1,
-    "ipopt.bound_frac": 0.1,
+    # IPOPT's default bound_push / bound_frac (0.01) stay. 0.1 took fewer iterations over
+    # whole plans (default and 6 robustness cases 1247 -> 1119, 8 further random cases 1445 ->
+    # 1246, same T), but the bounded property test's stiff random case 2389 instead of 877,
+    # ending not_converged after 153 s instead of unverified after 89 s; 0.05 and 0.3 were
+    # worse on the robustness cases too (1378, 5859).
 }
 # Warm start from a neighbouring solution's primal and dual point: 13-27 iterations instead of
 # 40-60 for stiffness changed by 5-20 % (measured on the default 8x40 shape). μ from 1e-5 took
