@@ -529,11 +529,9 @@ def _check(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     grid = verify(robot, chamfer, limits, profile, psi_count=options.verify_psi_count,
                   tolerance=options.force_tolerance, grid_only=True)
     ver = refine(robot, chamfer, limits, profile, grid, stop_at_failure=True)
-    if ver.peak > ver.limit and not grid.final:
-        ver = refine(robot, chamfer, limits, profile, grid)
-    if ver.integration != grid.integration or (ver.peak > ver.limit and grid.final):
-        return whole()  # (a grid that fails is not refined: its peak's ψ is needed)
-    return ver
+    if ver.peak > ver.limit:
+        ver = refine(robot, chamfer, limits, profile, grid, failed_grid=grid.final)
+    return whole() if ver.integration != grid.integration else ver
 
 
 def _horizon_motion(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, chamfer: Chamfer

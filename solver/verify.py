@@ -1030,15 +1030,20 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
 
 
 def refine(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
-           grid: Verification, *, stop_at_failure: bool = False) -> Verification:
+           grid: Verification, *, stop_at_failure: bool = False,
+           failed_grid: bool = False) -> Verification:
     """Complete a provisional ``verify(..., grid_only=True)`` of the same ``profile``: refine
     its maxima over ψ and give the verdict. (A final verification is returned as it is.)
 
     ``stop_at_failure``: stop refining after the first round that finds a peak or a bore
     bound over the limit (the verdict, for a search that needs only that; the reported peak
     is then a lower bound of the refined one, and its direction located to that round's
-    spacing)."""
-    if grid.final:
+    spacing).
+
+    ``failed_grid``: ``grid`` is a grid-only verification that failed (final, not refined):
+    refine it too, to locate its maxima as :func:`verify` would, without simulating the grid
+    again. (Not for a whole verification: its maxima are refined already.)"""
+    if grid.final and not failed_grid:
         return grid
     lin, win = _setup(robot, chamfer, limits, profile, grid.tolerance)
     # the grid's method: Adams, or BDF where Adams failed on the grid

@@ -600,8 +600,8 @@ def test_a_peak_the_stopped_refinement_finds_is_refined_whole(
     stops: list[bool] = []
     real = plan_module.refine
 
-    def spy(*args: object, stop_at_failure: bool = False) -> Verification:
-        out = real(*args, stop_at_failure=stop_at_failure)  # type: ignore[arg-type]
+    def spy(*args: object, stop_at_failure: bool = False, **kw: bool) -> Verification:
+        out = real(*args, stop_at_failure=stop_at_failure, **kw)  # type: ignore[arg-type]
         stops.append(stop_at_failure)
         return replace(out, passed=False, peak=2 * out.limit) if stop_at_failure else out
 

@@ -408,6 +408,12 @@ def test_a_grid_only_verification_is_final_when_it_fails_and_refined_to_the_full
         assert quick.final and not quick.passed
         assert refine(robot, part, lim, profile, quick) is quick
         assert max(quick.peak, quick.bore_bound) > lim.max_contact_force
+        # asked to, it refines the failed grid into the full verification, grid not re-run
+        located = refine(robot, part, lim, profile, quick, failed_grid=True)
+        for name in ("peak", "worst_psi", "bore_bound", "reason", "horizon"):
+            assert getattr(located, name) == getattr(full, name), name
+        np.testing.assert_array_equal(located.refined_psi, full.refined_psi)
+        np.testing.assert_array_equal(located.refined_peak, full.refined_peak)
         assert f"{lim.max_contact_force:.2f} N" in quick.reason
 
 
