@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import traceback
 import uuid
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -23,6 +24,7 @@ from schemas.tools import (
     VerificationResult,
 )
 from solver.baselines import baselines
+from solver.budget import time_limit
 from solver.errors import SolverError
 from solver.nlp import Shape
 from solver.plan import Planner
@@ -46,15 +48,21 @@ def _error(exc: SolverError) -> dict[str, Any]:
     return {"error": exc.code, "message": exc.message, "loc": error_location(exc.field)}
 
 
-def run(kind: str, payload: dict[str, Any]) -> dict[str, Any]:
-    """Dispatch one job; every failure is returned as data."""
+def run(kind: str, payload: dict[str, Any], seconds: float | None = None,
+        stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+    """Dispatch one job; every failure is returned as data.
+
+    The job stops by itself (``{"error": "timeout"}`` or ``"cancelled"``) within one solver
+    step once it has run ``seconds`` or ``stop()`` is true (:mod:`solver.budget`).
+    """
     try:
-        if kind == "plan":
-            return plan_job(payload)
-        if kind == "responses":
-            return responses_job(payload)
-        if kind == "verifications":
-            return verification_job(payload)
+        with time_limit(seconds, stop):
+            if kind == "plan":
+                return plan_job(payload)
+            if kind == "responses":
+                return responses_job(payload)
+            if kind == "verifications":
+                return verification_job(payload)
         return {"error": "unknown_job", "message": f"unknown job {kind!r}", "loc": []}
     except SolverError as exc:
         return _error(exc)

@@ -60,6 +60,9 @@ _STATUS = {
     "invalid_parameter": 422, "singular_configuration": 422, "infeasible_problem": 422,
     "self_locking_chamfer": 422, "misalignment_too_large": 422, "not_converged": 422,
     "insertion_too_slow": 422,
+    # a job that stopped itself (solver.budget); the pools raise JobTimeout for "timeout", and
+    # nobody awaits a "cancelled" answer, but neither is ever a 500
+    "timeout": 504, "cancelled": 503,
     "unknown_job": 500, "internal_error": 500,
 }
 
@@ -139,8 +142,10 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
                     _example("not_ready", "the solvers are still being built"),
                     _example("worker_crashed", "the solver worker died while solving this "
                              "request")),
-    504: _error_doc("The solve exceeded the time limit (its worker was replaced).",
-                    _example("timeout", "the solve exceeded the time limit of 300 s")),
+    504: _error_doc("The solve exceeded the time limit and was stopped (its worker stays, "
+                    "or is replaced if it did not stop).",
+                    _example("timeout", "the solve exceeded the time limit of 300 s "
+                             "(the job stopped itself)")),
 }
 
 

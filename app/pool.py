@@ -41,7 +41,7 @@ class PoolBusy(PoolError):
 
 
 class JobTimeout(PoolError):
-    """The job exceeded the solve time limit; its worker was replaced."""
+    """The job exceeded the solve time limit (it stopped itself, or its worker was replaced)."""
 
 
 class WorkerCrashed(PoolError):
@@ -62,6 +62,16 @@ ORPHAN_POLL = 1.0  # s: how often a worker checks that its server is still alive
 WAIT_SMOOTHING = 0.3  # weight of the newest job in the running mean of job times
 SCRATCH_PREFIX = "scara_insert_worker_"
 KILL_JOIN_TIMEOUT = 5.0  # s: wait for a killed worker to be reaped
+# s: how long a job past its time limit, or asked to stop, has to answer before its worker is
+# killed. It stops by itself within one IPOPT iteration or one verifier chunk (milliseconds
+# to a fraction of a second, see solver.budget); a killed worker is rebuilt, which takes
+# tens of seconds of its capacity.
+STOP_GRACE = 10.0
+
+
+def _timed_out(result: dict[str, Any]) -> bool:
+    """A job's answer that it stopped itself at its time limit (solver.budget)."""
+    return result.get("error") == "timeout"
 
 
 class WaitEstimate:
@@ -94,12 +104,33 @@ class WaitEstimate:
                            f"longer than the limit of {self.limit:g} s")
 
 
-def _worker_process(conn: Connection, scratch: str, server: int,
-                    main: Callable[[Connection], None]) -> None:
+class StopFlag:
+    """"Stop the running job", shared by the pool and one worker process.
+
+    Plain shared memory: a multiprocessing Event's semaphores were reported leaked by the
+    resource tracker when the server exited with its workers killed.
+    """
+
+    def __init__(self, ctx: Any) -> None:
+        self._value = ctx.RawValue("b", 0)
+
+    def set(self) -> None:
+        self._value.value = 1
+
+    def clear(self) -> None:
+        self._value.value = 0
+
+    def is_set(self) -> bool:
+        return bool(self._value.value)
+
+
+def _worker_process(conn: Connection, stop: StopFlag, scratch: str, server: int,
+                    main: Callable[[Connection, StopFlag], None]) -> None:
     """Entry point of a worker process: own process group, own scratch folder, then ``main``.
 
     ``main`` (normally :func:`_worker_main`) is passed in by the pool, so that tests can stand
-    in a job loop that does not build solvers.
+    in a job loop that does not build solvers. ``stop`` is the pool's flag for "stop the
+    running job".
     """
     os.setpgrp()  # the worker and everything it starts (JIT compilers) die together
     # A worker may be killed at any moment: run it in its own scratch folder, with its
@@ -110,7 +141,7 @@ def _worker_process(conn: Connection, scratch: str, server: int,
     tempfile.tempdir = None  # forget the cached temp dir: use TMPDIR from now on
     threading.Thread(target=_die_with_server, args=(server, scratch), daemon=True,
                      name="orphan-watch").start()
-    main(conn)
+    main(conn, stop)
 
 
 def _die_with_server(server: int, scratch: str) -> None:
@@ -122,8 +153,11 @@ def _die_with_server(server: int, scratch: str) -> None:
     os.killpg(os.getpgrp(), signal.SIGKILL)
 
 
-def _worker_main(conn: Connection) -> None:
-    """Worker job loop: build the solvers, then answer jobs until the pipe closes."""
+def _worker_main(conn: Connection, stop: StopFlag) -> None:
+    """Worker job loop: build the solvers, then answer jobs until the pipe closes.
+
+    A job is ``(kind, payload, seconds)``: it stops by itself after ``seconds`` or once the
+    pool sets ``stop`` (which the pool clears before it sends the next job)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from app import jobs  # imported here: the parent never loads CasADi state for workers
 
@@ -131,18 +165,20 @@ def _worker_main(conn: Connection) -> None:
     conn.send(("ready", os.getpid()))
     while True:
         try:
-            kind, payload = conn.recv()
+            kind, payload, seconds = conn.recv()
         except (EOFError, OSError):
             return
-        conn.send(("result", jobs.run(kind, payload)))
+        conn.send(("result", jobs.run(kind, payload, seconds, stop.is_set)))
 
 
 class _Worker:
     def __init__(self, ctx: Any) -> None:
         self.conn, child = ctx.Pipe()
+        self.stop = StopFlag(ctx)  # set: the running job should stop (cleared before each job)
         self.scratch = tempfile.mkdtemp(prefix=SCRATCH_PREFIX)
         self.process = ctx.Process(target=_worker_process, daemon=True,
-                                   args=(child, self.scratch, os.getpid(), _worker_main))
+                                   args=(child, self.stop, self.scratch, os.getpid(),
+                                         _worker_main))
         self.process.start()
         child.close()
 
@@ -161,11 +197,17 @@ class _Worker:
 
 
 class ProcessPool:
-    """N worker processes, a bounded wait queue, a per-job time limit."""
+    """N worker processes, a bounded wait queue, a per-job time limit.
+
+    A job past its limit, or one nobody awaits any more, is asked to stop and keeps its
+    worker if it answers within ``stop_grace`` s; otherwise the worker is killed and replaced.
+    """
 
     def __init__(self, workers: int, queue_size: int, timeout: float,
-                 ready_timeout: float = 600.0, max_wait: float | None = None) -> None:
+                 ready_timeout: float = 600.0, max_wait: float | None = None,
+                 stop_grace: float = STOP_GRACE) -> None:
         self._n = workers
+        self._grace = stop_grace
         self._queue_size = queue_size
         self._wait = WaitEstimate(max_wait)
         self._timeout = timeout
@@ -179,6 +221,7 @@ class ProcessPool:
                                            thread_name_prefix="pool")
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopped = False
+        self._reclaims: set[asyncio.Task[None]] = set()
         self.ready = False
 
     async def start(self) -> None:
@@ -225,10 +268,12 @@ class ProcessPool:
 
     def _roundtrip(self, worker: _Worker, kind: str, payload: dict[str, Any]
                    ) -> tuple[str, dict[str, Any] | None]:
-        """Runs on a thread: send a job and wait for its answer (or the time limit)."""
+        """Runs on a thread: send a job and wait for its answer (or the time limit and the
+        grace it has to stop by itself)."""
         try:
-            worker.conn.send((kind, payload))
-            if not worker.conn.poll(self._timeout):
+            worker.stop.clear()
+            worker.conn.send((kind, payload, self._timeout))
+            if not worker.conn.poll(self._timeout + self._grace):
                 return "timeout", None
             tag, result = worker.conn.recv()
             return tag, result
@@ -250,29 +295,51 @@ class ProcessPool:
             self._waiting -= 1
         self._running += 1
         t0 = time.perf_counter()
+        answer = self._loop.run_in_executor(self._threads, self._roundtrip, worker, kind,
+                                            payload)
         try:
-            tag, result = await self._loop.run_in_executor(
-                self._threads, self._roundtrip, worker, kind, payload)
+            tag, result = await asyncio.shield(answer)
             self._wait.record(time.perf_counter() - t0)
         except asyncio.CancelledError:
-            # nobody waits for this answer any more (client gone, shutdown): free the worker
-            # now instead of letting it solve for minutes
-            worker.kill()
-            self._replace(worker)
+            # nobody waits for this answer any more (client gone, shutdown): stop the job now
+            # instead of letting it solve for minutes
+            worker.stop.set()
+            task = self._loop.create_task(self._reclaim(worker, answer))
+            self._reclaims.add(task)
+            task.add_done_callback(self._reclaims.discard)
             raise
         finally:
             self._running -= 1
         if tag == "result" and result is not None:
             self._idle.put_nowait(worker)
+            if _timed_out(result):
+                raise JobTimeout(f"{result['message']} (the job stopped itself)")
             return result
         worker.kill()
         self._replace(worker)
         if tag == "timeout":
-            raise JobTimeout(f"the solve exceeded the time limit of {self._timeout:g} s")
+            raise JobTimeout(f"the solve exceeded the time limit of {self._timeout:g} s "
+                             "(its worker did not stop and was replaced)")
         raise WorkerCrashed("the solver worker died while solving this request")
+
+    async def _reclaim(self, worker: _Worker, answer: asyncio.Future[Any]) -> None:
+        """A cancelled job's worker: idle again once the job has stopped, killed and
+        replaced if it does not answer within the grace."""
+        try:
+            tag, _ = await asyncio.wait_for(answer, self._grace)
+        except (TimeoutError, asyncio.CancelledError):
+            tag = "timeout"
+        if tag == "result" and not self._stopped:
+            assert self._idle is not None
+            self._idle.put_nowait(worker)
+            return
+        worker.kill()
+        self._replace(worker)
 
     async def stop(self) -> None:
         self._stopped = True
+        for task in list(self._reclaims):
+            task.cancel()
         for w in list(self._all):
             w.kill()
         self._all.clear()
@@ -280,16 +347,23 @@ class ProcessPool:
 
 
 class InlinePool:
-    """One solver thread in this process; the same contract as :class:`ProcessPool`."""
+    """One solver thread in this process; the same contract as :class:`ProcessPool`.
+
+    Nothing can kill the thread: a job past its time limit, or unwanted, stops by itself
+    (:mod:`solver.budget`). A job counts as pending until its thread has finished it, so the
+    queue and the wait estimate never mistake a stopping job for a free solver.
+    """
 
     def __init__(self, queue_size: int, timeout: float, warm: bool = True,
-                 max_wait: float | None = None) -> None:
+                 max_wait: float | None = None, stop_grace: float = STOP_GRACE) -> None:
         self._queue_size = queue_size
         self._wait = WaitEstimate(max_wait)
         self._timeout = timeout
+        self._grace = stop_grace
         self._warm = warm
         self._threads = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solver")
         self._pending = 0
+        self._stops: set[threading.Event] = set()  # one per job not yet finished
         self.ready = False
 
     async def start(self) -> None:
@@ -318,19 +392,35 @@ class InlinePool:
         from app import jobs
 
         loop = asyncio.get_running_loop()
+        stop = threading.Event()
+        answer = loop.run_in_executor(self._threads, jobs.run, kind, payload, self._timeout,
+                                      stop.is_set)
         self._pending += 1
+        self._stops.add(stop)
+
+        def finished(_: object) -> None:
+            self._pending -= 1
+            self._stops.discard(stop)
+
+        answer.add_done_callback(finished)
         t0 = time.perf_counter()
         try:
-            result = await asyncio.wait_for(
-                loop.run_in_executor(self._threads, jobs.run, kind, payload), self._timeout)
-            self._wait.record(time.perf_counter() - t0)
-            return result
-        except TimeoutError:
+            result = await asyncio.wait_for(asyncio.shield(answer),
+                                            self._timeout + self._grace)
+        except TimeoutError:  # it did not stop by itself: it runs on, told to stop
+            stop.set()
             raise JobTimeout(f"the solve exceeded the time limit of {self._timeout:g} s "
                              f"({time.perf_counter() - t0:.0f} s)") from None
-        finally:
-            self._pending -= 1
+        except asyncio.CancelledError:
+            stop.set()
+            raise
+        self._wait.record(time.perf_counter() - t0)
+        if _timed_out(result):
+            raise JobTimeout(f"{result['message']} (the job stopped itself)")
+        return result
 
     async def stop(self) -> None:
         self.ready = False
+        for stop in list(self._stops):
+            stop.set()  # a running job ends within one solver step, so shutdown does not wait
         self._threads.shutdown(wait=False, cancel_futures=True)

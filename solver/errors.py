@@ -70,3 +70,15 @@ class NotConverged(SolverError, RuntimeError):
     def __init__(self, message: str, *, status: str = "failed", field: str | None = None) -> None:
         super().__init__(message, field=field)
         self.status = status
+
+
+class TimeLimitExceeded(SolverError, TimeoutError):
+    """The job ran past its time limit (:func:`solver.budget.time_limit`) and stopped."""
+
+    code = "timeout"
+
+
+class Cancelled(SolverError):
+    """The job was asked to stop (:func:`solver.budget.time_limit`): nobody awaits its answer."""
+
+    code = "cancelled"

@@ -38,11 +38,13 @@ from __future__ import annotations
 import functools
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
+from solver import budget
 from solver.constants import (
     NLP_COLLOCATION_DEGREE,
     NLP_CONTACT_SLACK,
@@ -186,6 +188,38 @@ class BuiltNLP:
     energy_rows: np.ndarray  # rows of g holding E_j(T), one per ψ (upper bound set per solve)
     tau: np.ndarray  # collocation points in (0, 1]
     build_time: float
+    stop: IpoptStop  # both solvers' iteration callback: CasADi holds no reference to it
+
+
+class IpoptStop(ca.Callback):
+    """IPOPT's iteration callback: ask IPOPT to stop (``User_Requested_Stop``) once the job
+    is exhausted; :func:`solver.nlp.solve` then raises its reason.
+
+    One instance serves every solve of an NLP; it must live as long as the solver does.
+    """
+
+    def __init__(self, name: str, nx: int, ng: int, np_: int) -> None:
+        ca.Callback.__init__(self)
+        self._sizes = {"x": nx, "lam_x": nx, "g": ng, "lam_g": ng, "lam_p": np_, "f": 1}
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return int(ca.nlpsol_n_out())
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return str(ca.nlpsol_out(i))
+
+    def get_name_out(self, i: int) -> str:
+        return "stop"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self._sizes.get(str(ca.nlpsol_out(i)), 0), 1)
+
+    def eval(self, arg: Sequence[ca.DM]) -> list[float]:
+        return [1.0 if budget.exhausted() else 0.0]
 
 
 @functools.cache
@@ -509,13 +543,18 @@ def build(shape: Shape) -> BuiltNLP:
     jac_g, hess_lag = _structured_derivatives(
         d, w, nlp["p"], objective, nlp["g"], np.array(local_vars).T, local_rows,
         np.array(local_psi), _P_MATRICES + _P_SCALARS)
+    # asks IPOPT to stop once the job is out of time or unwanted (solver.budget)
+    stop = IpoptStop(f"insertion_{n}x{N}_stop", lay.size, int(nlp["g"].numel()),
+                     int(nlp["p"].numel()))
     solver = ca.nlpsol(f"insertion_{n}x{N}", "ipopt", nlp,
-                       {**NLP_IPOPT_OPTIONS, "jac_g": jac_g, "hess_lag": hess_lag})
+                       {**NLP_IPOPT_OPTIONS, "jac_g": jac_g, "hess_lag": hess_lag,
+                        "iteration_callback": stop})
     # the warm instance reuses the cold one's derivative functions
     shared = {key: solver.get_function(name) for key, name in (
         ("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"), ("grad_f", "nlp_grad_f"))}
     warm = ca.nlpsol(f"insertion_{n}x{N}_warm", "ipopt", nlp,
-                     {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS, **shared})
+                     {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS, **shared,
+                      "iteration_callback": stop})
     lbg = np.zeros(nlp["g"].numel())
     ubg = np.zeros(nlp["g"].numel())
     energy_rows = energy_start + np.arange(n)
@@ -525,7 +564,7 @@ def build(shape: Shape) -> BuiltNLP:
     lbg[energy_rows] = -np.inf
     ubg[energy_rows] = np.inf
     return BuiltNLP(shape, solver, warm, lay, lbg, ubg, energy_rows, tau,
-                    time.perf_counter() - t0)
+                    time.perf_counter() - t0, stop)
 
 
 @functools.lru_cache(maxsize=NLP_SHAPE_CACHE)
@@ -649,6 +688,7 @@ def _simulated_guess(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, mesh: np
     steps = _guess_steps(n)
     states, forces = [np.zeros((3 + 6 * n, 1))], []
     while states[-1][1, -1] < data.z_final and states[-1][0, -1] < t_max:
+        budget.check()
         s, f = steps(states[-1][:, -1], psi, p, dt, NLP_GUESS_SPEED, NLP_GUESS_RISE, margin,
                      data.z_final)
         states.append(np.array(s))
@@ -759,6 +799,8 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     elapsed = time.perf_counter() - t0
     stats = solver.stats()
     status = str(stats.get("return_status", "unknown"))
+    if status == "User_Requested_Stop":
+        budget.check()  # raises why IpoptStop stopped it
     success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
     # IPOPT relaxes every bound by its bound_relax_factor (1e-8): clip back, so that e.g. the
     # final ż >= 0 holds exactly (−1.4e-10 m/s once made the bore run refuse the plan)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from solver import budget
 from solver.axis import Motion, at_rest, effective_jerk, run_to_rest
 from solver.bounds import (
     LowerBound,
@@ -361,6 +362,7 @@ class Planner:
             # Intervals estimated at ~1.3x the lower bound; none shorter than a servo period.
             mesh = graded_mesh(intervals, floor=sample_period * intervals / (1.3 * scale))
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
+                budget.check()
                 cap = energy_cap(robot, chamfer, limit, psi, margin, working.max_contact_force)
                 sol, rec = solve(nlp, data, psi, start, mesh, cap, use_duals=not primal_only,
                                  energy_penalty=penalty)

@@ -60,6 +60,7 @@ from typing import TypeVar
 import casadi as ca
 import numpy as np
 
+from solver import budget
 from solver.certificate import force_after
 from solver.constants import (
     ANGLE_SCALE,
@@ -789,6 +790,7 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
     states = []
     chunk = _integrator("chunk", win.method)[m]
     for k in range(win.starts.size):  # cvodes restarts between chunks
+        budget.check()  # a job past its limit stops here (a chunk takes milliseconds)
         par = np.vstack([*common, np.full((1, m), win.lengths[k] / TIME_SCALE),
                          np.repeat(win.knots[k][:, None], m, axis=1),
                          np.repeat(win.coef[k].reshape(-1, order="F")[:, None], m, axis=1)])

@@ -10,17 +10,22 @@ import os
 import subprocess
 import time
 from multiprocessing.connection import Connection
+from typing import Any
+
+from solver import budget
+from solver.errors import SolverError
 
 
-def sleepy_worker(conn: Connection) -> None:
-    """Ready at once. Jobs: ``spawn`` starts a long-lived child (like CasADi's gcc) and reports
+def sleepy_worker(conn: Connection, stop: Any = None) -> None:
+    """Ready at once; deaf to its time limit and to ``stop``, like a job stuck in one step.
+    Jobs: ``spawn`` starts a long-lived child (like CasADi's gcc) and reports
     its pid and the worker's cwd; anything else sleeps ``payload["seconds"]``, or 60 s for a
     plan that sets ``part.misalignment`` (a live server's slow request), else 0 s."""
     conn.send(("ready", os.getpid()))
     children = []
     while True:
         try:
-            kind, payload = conn.recv()
+            kind, payload, *_ = conn.recv()
         except (EOFError, OSError):
             return
         if kind == "spawn":
@@ -32,3 +37,25 @@ def sleepy_worker(conn: Connection) -> None:
         seconds = float(payload.get("seconds", 60 if part.get("misalignment") else 0))
         time.sleep(seconds)
         conn.send(("result", {"slept": seconds}))
+
+
+def polite_worker(conn: Connection, stop: Any) -> None:
+    """Ready at once. Jobs sleep ``payload["seconds"]`` in 10 ms steps as a solver job does its
+    steps: under :func:`solver.budget.time_limit` (the job's limit and the pool's ``stop``),
+    answering a stop as :func:`app.jobs.run` does (``{"error": code, ...}``)."""
+    conn.send(("ready", os.getpid()))
+    while True:
+        try:
+            _, payload, seconds = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            with budget.time_limit(seconds, stop.is_set):
+                end = time.monotonic() + float(payload.get("seconds", 0))
+                while time.monotonic() < end:
+                    budget.check()
+                    time.sleep(0.01)
+            answer: dict[str, Any] = {"slept": payload.get("seconds", 0), "pid": os.getpid()}
+        except SolverError as exc:
+            answer = {"error": exc.code, "message": exc.message, "loc": []}
+        conn.send(("result", answer))

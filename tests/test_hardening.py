@@ -123,7 +123,7 @@ def fake_workers(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_timeout_kills_the_workers_children_and_scratch(fake_workers: None) -> None:
     async def scenario() -> tuple[dict[str, Any], list[int]]:
-        pool = ProcessPool(workers=1, queue_size=1, timeout=1.0)
+        pool = ProcessPool(workers=1, queue_size=1, timeout=1.0, stop_grace=0.5)
         await pool.start()
         try:
             while not pool.ready:
@@ -227,8 +227,9 @@ def test_a_request_that_would_wait_too_long_is_turned_away_at_once(fake_workers:
 
 
 def test_cancelled_job_frees_its_worker(fake_workers: None) -> None:
+    """A worker deaf to the stop request (stuck in one step) is killed after the grace."""
     async def scenario() -> tuple[list[int], list[int], dict[str, Any], float]:
-        pool = ProcessPool(workers=1, queue_size=1, timeout=60.0)
+        pool = ProcessPool(workers=1, queue_size=1, timeout=60.0, stop_grace=0.5)
         await pool.start()
         try:
             while not pool.ready:
@@ -252,6 +253,112 @@ def test_cancelled_job_frees_its_worker(fake_workers: None) -> None:
     assert _wait_dead(before[0], 5), "the cancelled job's worker was left solving"
     assert after != before and ok == {"slept": 0.0}
     assert waited < 20
+
+
+@pytest.fixture
+def polite_workers(monkeypatch: pytest.MonkeyPatch) -> None:
+    import app.pool
+
+    monkeypatch.setattr(app.pool, "_worker_main", fake_worker.polite_worker)
+
+
+def test_a_job_past_its_limit_stops_itself_and_keeps_its_worker(polite_workers: None) -> None:
+    """The worker's job stops at its limit (solver.budget) well within the grace: JobTimeout,
+    and the same worker serves the next job."""
+    async def scenario() -> tuple[list[int], str, dict[str, Any], list[int]]:
+        pool = ProcessPool(workers=1, queue_size=1, timeout=0.5, stop_grace=20.0)
+        await pool.start()
+        try:
+            while not pool.ready:
+                await asyncio.sleep(0.05)
+            before = pool.worker_pids()
+            with pytest.raises(JobTimeout) as info:
+                await pool.submit("sleep", {"seconds": 30})
+            ok = await pool.submit("sleep", {"seconds": 0})
+            return before, str(info.value), ok, pool.worker_pids()
+        finally:
+            await pool.stop()
+
+    before, message, ok, after = asyncio.run(scenario())
+    assert "time limit of 0.5 s" in message and "stopped itself" in message, message
+    assert after == before and ok["pid"] == before[0]
+
+
+def test_a_cancelled_job_stops_and_its_worker_serves_again(polite_workers: None) -> None:
+    """Nobody awaits the answer (client gone): the pool asks the job to stop, and the
+    worker, which answers within the grace, is idle again instead of killed and rebuilt."""
+    async def scenario() -> tuple[list[int], dict[str, Any], list[int]]:
+        pool = ProcessPool(workers=1, queue_size=1, timeout=60.0, stop_grace=20.0)
+        await pool.start()
+        try:
+            while not pool.ready:
+                await asyncio.sleep(0.05)
+            before = pool.worker_pids()
+            job = asyncio.create_task(pool.submit("sleep", {"seconds": 30}))
+            await asyncio.sleep(0.5)
+            job.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await job
+            ok = await asyncio.wait_for(pool.submit("sleep", {"seconds": 0}), 15)
+            return before, ok, pool.worker_pids()
+        finally:
+            await pool.stop()
+
+    before, ok, after = asyncio.run(scenario())
+    assert after == before and ok["pid"] == before[0]
+
+
+def test_the_inline_pool_counts_a_job_until_its_thread_has_stopped(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """In one process nothing can kill the solving thread: a job past its limit or cancelled
+    stops itself (solver.budget), and counts as pending until it has, so the queue never
+    mistakes a stopping job for a free solver and shutdown never waits for a solve."""
+    import app.jobs
+    from app.pool import InlinePool
+    from solver import budget
+
+    seen: list[str] = []
+
+    def plan_job(payload: dict[str, Any]) -> dict[str, Any]:  # a solve of many small steps
+        try:
+            end = time.monotonic() + float(payload["seconds"])
+            while time.monotonic() < end:
+                budget.check()
+                time.sleep(0.01)
+        except Exception as exc:
+            seen.append(type(exc).__name__)
+            raise
+        return {"slept": payload["seconds"]}
+
+    monkeypatch.setattr(app.jobs, "plan_job", plan_job)
+
+    async def scenario() -> tuple[str, int, dict[str, Any]]:
+        pool = InlinePool(queue_size=2, timeout=0.5, warm=False, stop_grace=20.0)
+        await pool.start()
+        try:
+            with pytest.raises(JobTimeout) as info:
+                await pool.submit("plan", {"seconds": 30})
+            job = asyncio.create_task(pool.submit("plan", {"seconds": 30}))
+            await asyncio.sleep(0.2)
+            job.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await job
+            pending = pool.depth()  # the cancelled job's thread may still be stopping
+            ok = await pool.submit("plan", {"seconds": 0})
+            running = asyncio.create_task(pool.submit("plan", {"seconds": 30}))
+            await asyncio.sleep(0.2)
+            threads = pool._threads
+            await pool.stop()  # with a job running
+            running.cancel()
+            threads.shutdown(wait=True)  # returns once that job has stopped
+            return str(info.value), pending, ok
+        finally:
+            await pool.stop()
+
+    message, pending, ok = asyncio.run(scenario())
+    assert "stopped itself" in message, message
+    assert pending in (0, 1) and ok == {"slept": 0}
+    assert seen == ["TimeLimitExceeded", "Cancelled", "Cancelled"]
 
 
 def test_client_disconnect_cancels_its_job() -> None:

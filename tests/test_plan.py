@@ -21,6 +21,7 @@ from solver.baselines import (
     paper_step_synthesis_made_safe,
 )
 from solver.bounds import impulse_response, lower_bound
+from solver.budget import time_limit
 from solver.constants import (
     MIN_SAMPLE_SPACING,
     NLP_CONTACT_SLACK,
@@ -31,7 +32,7 @@ from solver.constants import (
     PLAN_WARM_DISTANCE,
     VERIFY_PSI_COUNT,
 )
-from solver.errors import MisalignmentTooLarge, SelfLockingChamfer
+from solver.errors import Cancelled, MisalignmentTooLarge, SelfLockingChamfer, TimeLimitExceeded
 from solver.model import linearize
 from solver.nlp import ProblemData, Shape, duration, energy_excess, get_nlp, graded_mesh, solve
 from solver.params import Chamfer, Limits, RobotParams
@@ -313,6 +314,43 @@ def test_the_energy_penalty_is_what_makes_the_cap_hold(robot: RobotParams,
     assert energy_excess(nlp, held, cap) <= PLAN_CAP_EXCESS
     assert energy_excess(nlp, paid, cap) > 10 * PLAN_CAP_EXCESS
     assert duration(nlp, paid, data) < duration(nlp, held, data)
+
+
+def test_a_stop_request_ends_a_solve_at_its_next_iteration_and_leaves_no_trace(
+        robot: RobotParams, chamfer: Chamfer) -> None:
+    """solver.budget: IPOPT asks at every iteration (its callback), the simulated guess at
+    every step. Stopped at IPOPT's fifth iteration, the solve raises Cancelled after exactly
+    one more check (the solve's own, naming the reason), and the same solve afterwards is the
+    one before: same iterations, same point. A verification past its limit raises at once."""
+    lim = Limits()
+    shape = Shape(8, 40)
+    nlp = get_nlp(shape)
+    bound = lower_bound(robot, chamfer, lim, shape.psi)
+    data = problem_data(robot, chamfer, lim, sample_period=1e-3,
+                        time_scale=max(bound.time, 1e-4),
+                        horizon_depth=chamfer.checked_corner(lim.max_contact_force))
+    calls = 0
+
+    def asked(limit: float) -> bool:
+        nonlocal calls
+        calls += 1
+        return calls >= limit
+
+    with time_limit(stop=lambda: asked(math.inf)):
+        nlp_module._simulated_guess(nlp, data, shape.psi, graded_mesh(shape.intervals))
+    guess = calls
+    with time_limit(stop=lambda: asked(math.inf)):
+        calls = 0
+        before, rec = solve(nlp, data, shape.psi)
+    assert rec.success and calls == guess + rec.iterations + 1  # iterations 0..n
+    calls = 0
+    with pytest.raises(Cancelled), time_limit(stop=lambda: asked(guess + 5)):
+        solve(nlp, data, shape.psi)
+    assert calls == guess + 6
+    after, again = solve(nlp, data, shape.psi)
+    assert again.iterations == rec.iterations and np.array_equal(after.x, before.x)
+    with pytest.raises(TimeLimitExceeded, match="time limit of 1e-09 s"), time_limit(1e-9):
+        verify(robot, chamfer, lim, constant_speed_profile(1e-3, chamfer, lim))
 
 
 def test_the_cold_start_rides_the_contact_from_rest_to_the_horizons_end(

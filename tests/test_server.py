@@ -116,29 +116,29 @@ def test_killed_worker_is_replaced(server: tuple[str, subprocess.Popen[bytes]]) 
     assert len(new) == 1 and new != workers
 
 
-def test_time_limit_kills_and_replaces_the_worker() -> None:
-    """A job over the limit is answered JobTimeout at once; its worker is replaced."""
+def test_a_job_over_the_time_limit_stops_itself_and_its_worker_stays() -> None:
+    """A real plan over the limit stops within one solver step (solver.budget) and is
+    answered JobTimeout; its worker, solvers built, serves the next job. (Before, the worker
+    was killed and rebuilt: tens of seconds without it.)"""
     import asyncio
 
     from app.pool import JobTimeout, ProcessPool
 
-    async def scenario() -> tuple[float, dict, list[int], list[int]]:
+    async def scenario() -> tuple[str, dict, list[int], list[int]]:
         pool = ProcessPool(workers=1, queue_size=2, timeout=1.0)
         await pool.start()
         try:
             while not pool.ready:
                 await asyncio.sleep(0.2)
             first = pool.worker_pids()
-            t0 = time.monotonic()
-            with pytest.raises(JobTimeout):  # plan + baselines takes far longer than 1 s
+            with pytest.raises(JobTimeout) as info:  # plan + baselines take far longer
                 await pool.submit("plan", {"part": {"misalignment": 5.5e-5}})
-            waited = time.monotonic() - t0
             ok = await pool.submit("responses", {})  # compiled at warm-up: well within 1 s
-            return waited, ok, first, pool.worker_pids()
+            return str(info.value), ok, first, pool.worker_pids()
         finally:
             await pool.stop()
 
-    waited, ok, before, after = asyncio.run(scenario())
-    assert waited < 10.0
-    assert len(ok.get("t", [])) == 201, ok  # the replacement worker serves
-    assert before != after
+    message, ok, before, after = asyncio.run(scenario())
+    assert "time limit of 1 s" in message and "stopped itself" in message, message
+    assert len(ok.get("t", [])) == 201, ok  # the same worker serves
+    assert before == after

@@ -1,0 +1,70 @@
+"""A job's time limit and stop request, honoured by the solver where it can stop cleanly.
+
+A worker runs each job inside :func:`time_limit`. The solver calls :func:`check` between its
+steps (every IPOPT iteration, through :class:`solver.nlp.IpoptStop`; every verifier chunk;
+every attempt of the planning loop; every step of the NLP's initial simulation), so a job past
+its limit, or one whose client has gone, ends within one such step with
+:class:`~solver.errors.TimeLimitExceeded` or :class:`~solver.errors.Cancelled`. The worker
+keeps its built solvers. Killing it instead (the pool's fallback) costs a rebuild of tens of
+seconds, and in a single-process server nothing can kill the solving thread.
+
+The limit lives in a context variable, so each thread sees only its own job's. Outside
+:func:`time_limit` nothing is ever stopped.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
+from dataclasses import dataclass
+
+from solver.errors import Cancelled, InvalidParameter, TimeLimitExceeded
+
+
+@dataclass(frozen=True)
+class _Budget:
+    deadline: float | None  # time.monotonic() at which the job is out of time
+    seconds: float | None  # the limit as given, for the message
+    stop: Callable[[], bool] | None  # True once the job's answer is no longer wanted
+
+
+_BUDGET: ContextVar[_Budget | None] = ContextVar("solver_budget", default=None)
+
+
+@contextmanager
+def time_limit(seconds: float | None = None,
+               stop: Callable[[], bool] | None = None) -> Iterator[None]:
+    """Run the enclosed solver calls under a time limit (s, None for none) and a stop request.
+
+    ``stop`` is polled at every check, so it must be cheap (e.g. ``Event.is_set``).
+    """
+    if seconds is not None and not seconds > 0:
+        raise InvalidParameter("the time limit must be positive", field="seconds")
+    deadline = None if seconds is None else time.monotonic() + seconds
+    token = _BUDGET.set(_Budget(deadline, seconds, stop))
+    try:
+        yield
+    finally:
+        _BUDGET.reset(token)
+
+
+def check() -> None:
+    """Raise if the current job was asked to stop or is past its time limit."""
+    budget = _BUDGET.get()
+    if budget is None:
+        return
+    if budget.stop is not None and budget.stop():
+        raise Cancelled("the solve was stopped: its answer is no longer wanted")
+    if budget.deadline is not None and time.monotonic() > budget.deadline:
+        raise TimeLimitExceeded(f"the solve exceeded the time limit of {budget.seconds:g} s")
+
+
+def exhausted() -> bool:
+    """Whether :func:`check` would raise (without raising)."""
+    try:
+        check()
+    except (Cancelled, TimeLimitExceeded):
+        return True
+    return False
