@@ -25,7 +25,7 @@ from schemas.tools import (
 )
 from solver.baselines import baselines
 from solver.budget import time_limit
-from solver.errors import SolverError
+from solver.errors import SolverError, Stopped
 from solver.nlp import Shape
 from solver.plan import Planner
 from solver.profile import Profile
@@ -44,7 +44,7 @@ def warm_up() -> None:
     responses_job({})
 
 
-def _error(exc: SolverError) -> dict[str, Any]:
+def _error(exc: SolverError | Stopped) -> dict[str, Any]:
     return {"error": exc.code, "message": exc.message, "loc": error_location(exc.field)}
 
 
@@ -64,7 +64,7 @@ def run(kind: str, payload: dict[str, Any], seconds: float | None = None,
             if kind == "verifications":
                 return verification_job(payload)
         return {"error": "unknown_job", "message": f"unknown job {kind!r}", "loc": []}
-    except SolverError as exc:
+    except (SolverError, Stopped) as exc:
         return _error(exc)
     except Exception as exc:  # a bug, not a bad request: report it, keep the worker alive
         return {"error": "internal_error", "message": f"{type(exc).__name__}: {exc}",

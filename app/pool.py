@@ -69,9 +69,15 @@ KILL_JOIN_TIMEOUT = 5.0  # s: wait for a killed worker to be reaped
 STOP_GRACE = 10.0
 
 
-def _timed_out(result: dict[str, Any]) -> bool:
-    """A job's answer that it stopped itself at its time limit (solver.budget)."""
-    return result.get("error") == "timeout"
+def _answer(result: dict[str, Any]) -> dict[str, Any]:
+    """A job's answer, or the pool's error if the job stopped itself (solver.budget): at its
+    time limit, or told to because the pool is stopping."""
+    error = result.get("error")
+    if error == "timeout":
+        raise JobTimeout(f"{result['message']} (the job stopped itself)")
+    if error == "cancelled":
+        raise PoolNotReady("the solver stopped this job: the server is shutting down")
+    return result
 
 
 class WaitEstimate:
@@ -271,7 +277,6 @@ class ProcessPool:
         """Runs on a thread: send a job and wait for its answer (or the time limit and the
         grace it has to stop by itself)."""
         try:
-            worker.stop.clear()
             worker.conn.send((kind, payload, self._timeout))
             if not worker.conn.poll(self._timeout + self._grace):
                 return "timeout", None
@@ -295,6 +300,7 @@ class ProcessPool:
             self._waiting -= 1
         self._running += 1
         t0 = time.perf_counter()
+        worker.stop.clear()  # here, on the loop's thread, so that a cancel is never lost
         answer = self._loop.run_in_executor(self._threads, self._roundtrip, worker, kind,
                                             payload)
         try:
@@ -302,19 +308,19 @@ class ProcessPool:
             self._wait.record(time.perf_counter() - t0)
         except asyncio.CancelledError:
             # nobody waits for this answer any more (client gone, shutdown): stop the job now
-            # instead of letting it solve for minutes
+            # instead of letting it solve for minutes; it counts as running until it has
             worker.stop.set()
             task = self._loop.create_task(self._reclaim(worker, answer))
             self._reclaims.add(task)
             task.add_done_callback(self._reclaims.discard)
             raise
-        finally:
+        except BaseException:
             self._running -= 1
+            raise
+        self._running -= 1
         if tag == "result" and result is not None:
             self._idle.put_nowait(worker)
-            if _timed_out(result):
-                raise JobTimeout(f"{result['message']} (the job stopped itself)")
-            return result
+            return _answer(result)
         worker.kill()
         self._replace(worker)
         if tag == "timeout":
@@ -329,6 +335,8 @@ class ProcessPool:
             tag, _ = await asyncio.wait_for(answer, self._grace)
         except (TimeoutError, asyncio.CancelledError):
             tag = "timeout"
+        finally:
+            self._running -= 1
         if tag == "result" and not self._stopped:
             assert self._idle is not None
             self._idle.put_nowait(worker)
@@ -415,9 +423,7 @@ class InlinePool:
             stop.set()
             raise
         self._wait.record(time.perf_counter() - t0)
-        if _timed_out(result):
-            raise JobTimeout(f"{result['message']} (the job stopped itself)")
-        return result
+        return _answer(result)
 
     async def stop(self) -> None:
         self.ready = False

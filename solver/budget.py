@@ -1,9 +1,10 @@
 """A job's time limit and stop request, honoured by the solver where it can stop cleanly.
 
 A worker runs each job inside :func:`time_limit`. The solver calls :func:`check` between its
-steps (every IPOPT iteration, through :class:`solver.nlp.IpoptStop`; every verifier chunk;
-every attempt of the planning loop; every step of the NLP's initial simulation), so a job past
-its limit, or one whose client has gone, ends within one such step with
+steps (every IPOPT iteration, through :class:`solver.nlp.IpoptStop`; every integrator call of
+the verifier and the step responses; every attempt of the planning loop; every step of the
+NLP's initial simulation), so a job past its limit, or one whose client has gone, ends within
+one such step (or the fraction of a second of its answer after the last one) with
 :class:`~solver.errors.TimeLimitExceeded` or :class:`~solver.errors.Cancelled`. The worker
 keeps its built solvers. Killing it instead (the pool's fallback) costs a rebuild of tens of
 seconds, and in a single-process server nothing can kill the solving thread.

@@ -72,13 +72,29 @@ class NotConverged(SolverError, RuntimeError):
         self.status = status
 
 
-class TimeLimitExceeded(SolverError, TimeoutError):
-    """The job ran past its time limit (:func:`solver.budget.time_limit`) and stopped."""
+class Stopped(Exception):
+    """Base of the two ways a job is stopped from outside (:func:`solver.budget.time_limit`).
+
+    Deliberately not a :class:`SolverError`: code that handles a solver failure (an
+    integrator that failed, a plot left out) must never swallow a stop; only the job's runner
+    catches it. Same ``code`` and ``message`` attributes.
+    """
+
+    code = "stopped"
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+        self.field: str | None = None
+
+
+class TimeLimitExceeded(Stopped):
+    """The job ran past its time limit and stopped."""
 
     code = "timeout"
 
 
-class Cancelled(SolverError):
-    """The job was asked to stop (:func:`solver.budget.time_limit`): nobody awaits its answer."""
+class Cancelled(Stopped):
+    """The job was asked to stop: nobody awaits its answer."""
 
     code = "cancelled"

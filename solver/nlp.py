@@ -801,6 +801,9 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     status = str(stats.get("return_status", "unknown"))
     if status == "User_Requested_Stop":
         budget.check()  # raises why IpoptStop stopped it
+        # IpoptStop failed (CasADi turns an exception in a callback into a warning and a
+        # stop): never let that pass for the problem's own answer
+        raise RuntimeError("IPOPT stopped at its iteration callback without a reason")
     success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
     # IPOPT relaxes every bound by its bound_relax_factor (1e-8): clip back, so that e.g. the
     # final ż >= 0 holds exactly (−1.4e-10 m/s once made the bore run refuse the plan)

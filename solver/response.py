@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from solver import budget
 from solver.constants import (
     ANGLE_SCALE,
     RESPONSE_ATOL,
@@ -108,6 +109,7 @@ def _integrate_steps(robot: RobotParams, t: np.ndarray, force: np.ndarray) -> np
                          np.full((1, b), q * step / TIME_SCALE)])
         x = np.zeros((6, b))
         for c in range(chunks):
+            budget.check()
             xf = _run(integ, x, par, c * q * step).reshape(6, b, q)  # scenario-major
             out[i:i + m, 1 + c * q:1 + (c + 1) * q, :] = np.moveaxis(xf[:, :m, :], 0, -1)
             x = xf[:, :, -1]
@@ -121,6 +123,7 @@ def _integrate_series(robot: RobotParams, t: np.ndarray, force: np.ndarray) -> n
     x = np.zeros(6)
     out = np.zeros((t.size, 6))
     for k in range(t.size - 1):
+        budget.check()
         par = np.concatenate([p, force[k], force[k + 1], [(t[k + 1] - t[k]) / TIME_SCALE]])
         x = _run(integ, x, par, float(t[k])).ravel()
         out[k + 1] = x

@@ -13,7 +13,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from solver import budget
-from solver.errors import SolverError
+from solver.errors import Stopped
 
 
 def sleepy_worker(conn: Connection, stop: Any = None) -> None:
@@ -56,6 +56,6 @@ def polite_worker(conn: Connection, stop: Any) -> None:
                     budget.check()
                     time.sleep(0.01)
             answer: dict[str, Any] = {"slept": payload.get("seconds", 0), "pid": os.getpid()}
-        except SolverError as exc:
+        except Stopped as exc:
             answer = {"error": exc.code, "message": exc.message, "loc": []}
         conn.send(("result", answer))

@@ -12,6 +12,7 @@ import pytest
 import solver.nlp as nlp_module
 import solver.plan as plan_module
 from app.cli import plan_table
+from app.convert import to_response
 from solver.axis import Motion, run_to_rest
 from solver.baselines import (
     ConstantSpeedBaseline,
@@ -351,6 +352,27 @@ def test_a_stop_request_ends_a_solve_at_its_next_iteration_and_leaves_no_trace(
     assert again.iterations == rec.iterations and np.array_equal(after.x, before.x)
     with pytest.raises(TimeLimitExceeded, match="time limit of 1e-09 s"), time_limit(1e-9):
         verify(robot, chamfer, lim, constant_speed_profile(1e-3, chamfer, lim))
+
+
+def test_a_stop_is_never_taken_for_a_solver_failure(default_plan: Plan, robot: RobotParams,
+                                                   chamfer: Chamfer,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """Code that copes with a failed simulation (the response's plots) lets a stop through,
+    or a timed-out job would answer (and the cache keep) a plan without its plots. An IPOPT
+    stop that the budget did not ask for (a failing callback, which CasADi only logs) is an
+    error, never the problem's own not_converged answer."""
+    with pytest.raises(TimeLimitExceeded), time_limit(1e-9):
+        to_response(default_plan, None, "id", domain=(robot, chamfer, Limits()))
+    shape = Shape(8, 40)
+
+    def broken() -> bool:
+        raise ValueError("a bug in the callback")
+
+    monkeypatch.setattr(nlp_module.budget, "exhausted", broken)
+    data = problem_data(robot, chamfer, Limits(), sample_period=1e-3, time_scale=1e-2,
+                        horizon_depth=chamfer.checked_corner(Limits().max_contact_force))
+    with pytest.raises(RuntimeError, match="without a reason"):
+        solve(get_nlp(shape), data, shape.psi)
 
 
 def test_the_cold_start_rides_the_contact_from_rest_to_the_horizons_end(
