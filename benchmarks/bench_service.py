@@ -20,6 +20,14 @@ tree, in the same run (see each section for how).
   request goes to each of them in turn (the order rotating), so that the machine's drift over
   the run is spread over all of them.
 
+* Stops (``D``): what a solve that is not wanted any more costs its worker. Per tree, a
+  one-worker server with a ``--stop-limit`` s time limit (long enough for the default plan that
+  makes it ready) gets, ``--stop-rounds`` times each, (1) a fresh plan on the largest NLP shape
+  (16 ψ x 160 intervals) with both baselines, which runs past the limit (504), and (2) a fresh
+  plan from a client that hangs up after 1 s. Right after each, a fresh step-response request
+  (a job of ~0.1 s) measures how long until the worker serves again, and the worker's pid says
+  whether it was replaced. Trees one after the other.
+
 Traffic goes to 127.0.0.1 only; every loop is bounded in count and time and stops by itself.
 """
 
@@ -74,12 +82,14 @@ def rss_mb(pid: int) -> float:
 
 
 def start_server(workers: int, queue: int, port: int | None = None,
-                 max_wait: float | None = None, tree: Path = ROOT
-                 ) -> tuple[subprocess.Popen[bytes], str]:
+                 max_wait: float | None = None, tree: Path = ROOT,
+                 solve_timeout: float | None = None) -> tuple[subprocess.Popen[bytes], str]:
     """A server from ``tree``, once ready; one that exits or is not ready within 600 s ends
     the benchmark with the tail of its stderr."""
     port = port or free_port()
     env = {**os.environ, "SCARA_INSERT_WORKERS": str(workers),
+           **({} if solve_timeout is None else
+              {"SCARA_INSERT_SOLVE_TIMEOUT": str(solve_timeout)}),
            "SCARA_INSERT_QUEUE_SIZE": str(queue), "SCARA_INSERT_LOG_LEVEL": "warning",
            "SCARA_INSERT_WORKER_MODE": "process"}
     if max_wait is not None:
@@ -314,6 +324,55 @@ def section_latency(trees: list[tuple[str, Path]], n: int, baseline_requests: in
           f"{(pct(uncached[-1], 50) - pct(solver_only, 50)) * 1e3:+.0f} ms")
 
 
+def section_stops(trees: list[tuple[str, Path]], limit: float, rounds: int) -> None:
+    print(f"\n## Stops: 1 worker, time limit {limit:g} s, {rounds} round(s) of a timed-out plan "
+          "and of a plan whose client hangs up after 1 s; trees one after the other\n")
+    rng = random.Random(11)
+    rows = []
+    for label, tree in trees:
+        proc, url = start_server(1, queue=4, tree=tree, solve_timeout=limit)
+        out: dict[str, list] = {"timeout": [], "drop": []}
+        try:
+            with httpx.Client(timeout=600) as c:
+                for _ in range(rounds):
+                    for case in ("timeout", "drop"):
+                        before = worker_pids(proc.pid)
+                        body = fresh_body(rng) | ({"options": {
+                            "baselines": True, "psi_count": 16, "intervals": 160}}
+                            if case == "timeout" else {})
+                        t0 = time.perf_counter()
+                        try:
+                            r = c.post(f"{url}/v1/plans", json=body,
+                                       timeout=None if case == "timeout" else 1.0)
+                            answer = f"{r.status_code}"
+                        except httpx.TimeoutException:
+                            answer = "hung up"
+                        t1 = time.perf_counter()
+                        served = None
+                        deadline = t1 + 300
+                        while time.perf_counter() < deadline:  # 503 while a worker rebuilds
+                            r = c.post(f"{url}/v1/responses",
+                                       json={"psi": [rng.uniform(0.0, 6.28)]})
+                            if r.status_code == 200:
+                                served = time.perf_counter() - t1
+                                break
+                            time.sleep(0.1)
+                        time.sleep(1.0)  # let a replaced worker's pid settle
+                        out[case].append((answer, t1 - t0, served,
+                                          worker_pids(proc.pid) != before))
+        finally:
+            stop_server(proc, signal.SIGTERM)
+        rows.append((label, out))
+    print("| tree | case | answer, after | next job served after | worker replaced |"
+          "\n|---|---|---|---|---|")
+    for label, out in rows:
+        for case, runs in out.items():
+            answers = ", ".join(f"{a} {t:.1f} s" for a, t, _, _ in runs)
+            served = ", ".join("never" if s is None else f"{s:.2f} s" for _, _, s, _ in runs)
+            replaced = ", ".join("yes" if x else "no" for *_, x in runs)
+            print(f"| {label} | {case} | {answers} | {served} | {replaced} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
@@ -327,12 +386,17 @@ def main() -> None:
     ap.add_argument("--port", type=int, default=8611)
     ap.add_argument("--max-wait", type=float, default=None,
                     help="SCARA_INSERT_MAX_WAIT for the load section (0: no limit)")
+    ap.add_argument("--stop-limit", type=float, default=30.0,
+                    help="SCARA_INSERT_SOLVE_TIMEOUT of the stops section, s")
+    ap.add_argument("--stop-rounds", type=int, default=3)
     ap.add_argument("--rev", action="append", default=[],
                     help="an older revision to serve beside this tree (repeatable)")
     args = ap.parse_args()
     with worktrees(args.rev, "bench_service_") as trees:
         if "A" in args.sections:
             section_latency(trees, args.latency_requests, args.baseline_requests)
+        if "D" in args.sections:
+            section_stops(trees, args.stop_limit, args.stop_rounds)
         if "L" in args.sections:
             section_load(trees, args.workers, args.duration, args.clients, args.kills,
                          args.port, args.max_wait)
