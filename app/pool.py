@@ -62,11 +62,12 @@ ORPHAN_POLL = 1.0  # s: how often a worker checks that its server is still alive
 WAIT_SMOOTHING = 0.3  # weight of the newest job in the running mean of job times
 SCRATCH_PREFIX = "scara_insert_worker_"
 KILL_JOIN_TIMEOUT = 5.0  # s: wait for a killed worker to be reaped
-# s: how long a job past its time limit, or asked to stop, has to answer before its worker is
-# killed. It stops by itself within one IPOPT iteration or one verifier chunk (milliseconds
-# to a fraction of a second, see solver.budget); a killed worker is rebuilt, which takes
-# tens of seconds of its capacity.
+# s: how long a process worker's job past its time limit, or asked to stop, has to answer
+# before the worker is killed. It stops by itself within one IPOPT iteration or one verifier
+# chunk (milliseconds to a fraction of a second, see solver.budget), but not while it builds
+# a new NLP shape; a killed worker is rebuilt, which takes tens of seconds of its capacity.
 STOP_GRACE = 10.0
+MIN_JOB_TIME = 1e-3  # s: the time limit of an inline job that starts at its deadline
 
 
 def _answer(result: dict[str, Any]) -> dict[str, Any]:
@@ -274,11 +275,18 @@ class ProcessPool:
 
     def _roundtrip(self, worker: _Worker, kind: str, payload: dict[str, Any]
                    ) -> tuple[str, dict[str, Any] | None]:
-        """Runs on a thread: send a job and wait for its answer (or the time limit and the
-        grace it has to stop by itself)."""
+        """Runs on a thread: send a job and wait for its answer (or the time limit)."""
         try:
             worker.conn.send((kind, payload, self._timeout))
-            if not worker.conn.poll(self._timeout + self._grace):
+        except (EOFError, OSError, BrokenPipeError):
+            return "crashed", None
+        return self._collect(worker, self._timeout)
+
+    @staticmethod
+    def _collect(worker: _Worker, seconds: float) -> tuple[str, dict[str, Any] | None]:
+        """Runs on a thread: the worker's answer, if it comes within ``seconds``."""
+        try:
+            if not worker.conn.poll(seconds):
                 return "timeout", None
             tag, result = worker.conn.recv()
             return tag, result
@@ -308,28 +316,35 @@ class ProcessPool:
             self._wait.record(time.perf_counter() - t0)
         except asyncio.CancelledError:
             # nobody waits for this answer any more (client gone, shutdown): stop the job now
-            # instead of letting it solve for minutes; it counts as running until it has
-            worker.stop.set()
-            task = self._loop.create_task(self._reclaim(worker, answer))
-            self._reclaims.add(task)
-            task.add_done_callback(self._reclaims.discard)
+            # instead of letting it solve for minutes
+            self._stop_job(worker, answer)
             raise
         except BaseException:
             self._running -= 1
             raise
+        if tag == "timeout":  # answered now; the job is stopping (by itself, at its limit)
+            self._stop_job(worker, self._loop.run_in_executor(
+                self._threads, self._collect, worker, self._grace))
+            raise JobTimeout(f"the solve exceeded the time limit of {self._timeout:g} s")
         self._running -= 1
         if tag == "result" and result is not None:
             self._idle.put_nowait(worker)
             return _answer(result)
         worker.kill()
         self._replace(worker)
-        if tag == "timeout":
-            raise JobTimeout(f"the solve exceeded the time limit of {self._timeout:g} s "
-                             "(its worker did not stop and was replaced)")
         raise WorkerCrashed("the solver worker died while solving this request")
 
+    def _stop_job(self, worker: _Worker, answer: asyncio.Future[Any]) -> None:
+        """Ask the worker's job to stop; the worker counts as running until
+        :meth:`_reclaim` has its ``answer`` (or has killed it)."""
+        assert self._loop is not None
+        worker.stop.set()
+        task = self._loop.create_task(self._reclaim(worker, answer))
+        self._reclaims.add(task)
+        task.add_done_callback(self._reclaims.discard)
+
     async def _reclaim(self, worker: _Worker, answer: asyncio.Future[Any]) -> None:
-        """A cancelled job's worker: idle again once the job has stopped, killed and
+        """A stopped job's worker: idle again once the job has answered, killed and
         replaced if it does not answer within the grace."""
         try:
             tag, _ = await asyncio.wait_for(answer, self._grace)
@@ -357,17 +372,16 @@ class ProcessPool:
 class InlinePool:
     """One solver thread in this process; the same contract as :class:`ProcessPool`.
 
-    Nothing can kill the thread: a job past its time limit, or unwanted, stops by itself
-    (:mod:`solver.budget`). A job counts as pending until its thread has finished it, so the
-    queue and the wait estimate never mistake a stopping job for a free solver.
+    Nothing can kill the thread: a job past its time limit, or unwanted, is answered at once
+    and told to stop, and stops by itself (:mod:`solver.budget`). It counts as pending until
+    its thread has finished it, so the queue never mistakes a stopping job for a free solver.
     """
 
     def __init__(self, queue_size: int, timeout: float, warm: bool = True,
-                 max_wait: float | None = None, stop_grace: float = STOP_GRACE) -> None:
+                 max_wait: float | None = None) -> None:
         self._queue_size = queue_size
         self._wait = WaitEstimate(max_wait)
         self._timeout = timeout
-        self._grace = stop_grace
         self._warm = warm
         self._threads = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solver")
         self._pending = 0
@@ -401,8 +415,16 @@ class InlinePool:
 
         loop = asyncio.get_running_loop()
         stop = threading.Event()
-        answer = loop.run_in_executor(self._threads, jobs.run, kind, payload, self._timeout,
-                                      stop.is_set)
+        deadline = time.monotonic() + self._timeout
+
+        def job() -> dict[str, Any]:  # on the solver thread, once the jobs before it are done
+            if stop.is_set():  # answered (timeout) or abandoned while it waited: never run
+                return {"error": "cancelled", "message": "stopped before it started", "loc": []}
+            # the pool's own deadline, so the job's verdict is the pool's (timeout)
+            return jobs.run(kind, payload, max(deadline - time.monotonic(), MIN_JOB_TIME),
+                            stop.is_set)
+
+        answer = loop.run_in_executor(self._threads, job)
         self._pending += 1
         self._stops.add(stop)
 
@@ -413,9 +435,8 @@ class InlinePool:
         answer.add_done_callback(finished)
         t0 = time.perf_counter()
         try:
-            result = await asyncio.wait_for(asyncio.shield(answer),
-                                            self._timeout + self._grace)
-        except TimeoutError:  # it did not stop by itself: it runs on, told to stop
+            result = await asyncio.wait_for(asyncio.shield(answer), self._timeout)
+        except TimeoutError:  # answered now; the job stops at its next step
             stop.set()
             raise JobTimeout(f"the solve exceeded the time limit of {self._timeout:g} s "
                              f"({time.perf_counter() - t0:.0f} s)") from None

@@ -52,14 +52,15 @@ def time_limit(seconds: float | None = None,
 
 
 def check() -> None:
-    """Raise if the current job was asked to stop or is past its time limit."""
+    """Raise if the current job is past its time limit (first: a pool that answered the
+    timeout also asks the job to stop) or was asked to stop."""
     budget = _BUDGET.get()
     if budget is None:
         return
-    if budget.stop is not None and budget.stop():
-        raise Cancelled("the solve was stopped: its answer is no longer wanted")
     if budget.deadline is not None and time.monotonic() > budget.deadline:
         raise TimeLimitExceeded(f"the solve exceeded the time limit of {budget.seconds:g} s")
+    if budget.stop is not None and budget.stop():
+        raise Cancelled("the solve was stopped: its answer is no longer wanted")
 
 
 def exhausted() -> bool:

@@ -122,7 +122,9 @@ def fake_workers(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_timeout_kills_the_workers_children_and_scratch(fake_workers: None) -> None:
-    async def scenario() -> tuple[dict[str, Any], list[int]]:
+    """A job deaf to the stop request (stuck in one step): answered 504 at the limit, its
+    worker killed (with its children and scratch) once the grace has passed."""
+    async def scenario() -> tuple[dict[str, Any], list[int], list[int]]:
         pool = ProcessPool(workers=1, queue_size=1, timeout=1.0, stop_grace=0.5)
         await pool.start()
         try:
@@ -131,11 +133,14 @@ def test_timeout_kills_the_workers_children_and_scratch(fake_workers: None) -> N
             info = await pool.submit("spawn", {})
             with pytest.raises(JobTimeout):
                 await pool.submit("sleep", {"seconds": 30})
-            return info, pool.worker_pids()
+            answered = pool.worker_pids()
+            await asyncio.sleep(1.5)  # the grace, and the kill
+            return info, answered, pool.worker_pids()
         finally:
             await pool.stop()
 
-    info, after = asyncio.run(scenario())
+    info, answered, after = asyncio.run(scenario())
+    assert info["pid"] in answered  # the 504 does not wait for the grace
     assert info["pid"] not in after
     assert _wait_dead(info["pid"], 5)
     assert _wait_dead(info["child"], 5), "the worker's child (a JIT compiler) outlived it"
@@ -263,8 +268,8 @@ def polite_workers(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_a_job_past_its_limit_stops_itself_and_keeps_its_worker(polite_workers: None) -> None:
-    """The worker's job stops at its limit (solver.budget) well within the grace: JobTimeout,
-    and the same worker serves the next job."""
+    """Answered JobTimeout at the limit; the worker's job stops by itself (solver.budget),
+    well within the grace, and the same worker serves the next job."""
     async def scenario() -> tuple[list[int], str, dict[str, Any], list[int]]:
         pool = ProcessPool(workers=1, queue_size=1, timeout=0.5, stop_grace=20.0)
         await pool.start()
@@ -280,7 +285,7 @@ def test_a_job_past_its_limit_stops_itself_and_keeps_its_worker(polite_workers: 
             await pool.stop()
 
     before, message, ok, after = asyncio.run(scenario())
-    assert "time limit of 0.5 s" in message and "stopped itself" in message, message
+    assert "time limit of 0.5 s" in message, message
     assert after == before and ok["pid"] == before[0]
 
 
@@ -310,9 +315,10 @@ def test_a_cancelled_job_stops_and_its_worker_serves_again(polite_workers: None)
 
 def test_the_inline_pool_counts_a_job_until_its_thread_has_stopped(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    """In one process nothing can kill the solving thread: a job past its limit or cancelled
-    stops itself (solver.budget), and counts as pending until it has, so the queue never
-    mistakes a stopping job for a free solver and shutdown never waits for a solve."""
+    """In one process nothing can kill the solving thread: a job past its limit (answered
+    504 at once, its own limit the pool's) or cancelled stops itself (solver.budget), and
+    counts as pending until it has, so the queue never mistakes a stopping job for a free
+    solver and shutdown never waits for a solve."""
     import app.jobs
     from app.pool import InlinePool
     from solver import budget
@@ -333,7 +339,7 @@ def test_the_inline_pool_counts_a_job_until_its_thread_has_stopped(
     monkeypatch.setattr(app.jobs, "plan_job", plan_job)
 
     async def scenario() -> tuple[str, int, dict[str, Any]]:
-        pool = InlinePool(queue_size=2, timeout=0.5, warm=False, stop_grace=20.0)
+        pool = InlinePool(queue_size=2, timeout=0.5, warm=False)
         await pool.start()
         try:
             with pytest.raises(JobTimeout) as info:
@@ -356,9 +362,46 @@ def test_the_inline_pool_counts_a_job_until_its_thread_has_stopped(
             await pool.stop()
 
     message, pending, ok = asyncio.run(scenario())
-    assert "stopped itself" in message, message
+    assert "time limit of 0.5 s" in message, message
     assert pending in (0, 1) and ok == {"slept": 0}
     assert seen == ["TimeLimitExceeded", "Cancelled", "Cancelled"]
+
+
+def test_the_inline_pool_answers_at_the_limit_whatever_the_job_does(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A step that cannot stop (building a new NLP shape takes seconds): the request is
+    answered 504 at its limit, while the thread finishes that step (the long fuzz's read
+    timeout when the pool waited for the job instead). A job whose limit passed while it
+    waited behind it never runs."""
+    import app.jobs
+    from app.pool import InlinePool
+
+    ran: list[float] = []
+
+    def plan_job(payload: dict[str, Any]) -> dict[str, Any]:
+        time.sleep(float(payload["seconds"]))  # one long step, no check
+        ran.append(payload["seconds"])
+        return {"slept": payload["seconds"]}
+
+    monkeypatch.setattr(app.jobs, "plan_job", plan_job)
+
+    async def scenario() -> list[float]:
+        pool = InlinePool(queue_size=2, timeout=0.3, warm=False)
+        await pool.start()
+        try:
+            results = await asyncio.gather(pool.submit("plan", {"seconds": 1.0}),
+                                           pool.submit("plan", {"seconds": 0.0}),
+                                           return_exceptions=True)
+            assert all(isinstance(r, JobTimeout) for r in results), results
+            done_when_answered = list(ran)
+            while pool.depth():
+                await asyncio.sleep(0.05)
+            return done_when_answered
+        finally:
+            await pool.stop()
+
+    assert asyncio.run(scenario()) == []  # both answered before the long step ended
+    assert ran == [1.0]  # and the one queued behind it, past its limit, never ran
 
 
 def test_client_disconnect_cancels_its_job() -> None:
