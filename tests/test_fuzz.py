@@ -19,10 +19,11 @@ from app.settings import Settings
 APP = create_app(Settings(worker_mode="inline", log_level="error", solve_timeout=4.0,
                           queue_size=2, cache_size=16, warm_up=False))
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
-# A fresh plan takes tens of seconds today, and the inline solver thread finishes every timed-out
-# one before the next request: the bounded run fuzzes every other route (real verification
-# included), and POST /v1/plans only in the slow run. Real plans' responses are checked against
-# their schema in tests/test_service.py.
+# A fresh plan takes seconds to tens of seconds today: most end in the 4 s limit's 504, and the
+# inline solver thread stops each at its next step (solver.budget), but not inside a new NLP
+# shape's build (~10 s for 8 x 160). So the bounded run fuzzes every other route (real
+# verification included), and POST /v1/plans only in the slow run. Real plans' responses are
+# checked against their schema in tests/test_service.py.
 # The coverage phase sends every boundary value the schema defines: ~550 bodies to POST
 # /v1/verifications, ~110 of them valid, each a real verification (1.5 s, or the 4 s time limit:
 # ~190 s of the bounded run, measured). Bounded, that route gets only its invalid boundary
