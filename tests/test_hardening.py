@@ -231,21 +231,28 @@ def test_a_request_that_would_wait_too_long_is_turned_away_at_once(fake_workers:
     assert refused_after < 0.5  # at once, not after waiting
 
 
+async def _cancel_a_long_job(pool: ProcessPool) -> tuple[list[int], float]:
+    """Start ``pool``, submit a 30 s job and cancel it after 0.5 s (its client gone): the
+    worker pids before, and when the cancel was delivered (time.monotonic)."""
+    await pool.start()
+    while not pool.ready:
+        await asyncio.sleep(0.05)
+    before = pool.worker_pids()
+    job = asyncio.create_task(pool.submit("sleep", {"seconds": 30}))
+    await asyncio.sleep(0.5)
+    job.cancel()
+    t0 = time.monotonic()
+    with pytest.raises(asyncio.CancelledError):
+        await job
+    return before, t0
+
+
 def test_cancelled_job_frees_its_worker(fake_workers: None) -> None:
     """A worker deaf to the stop request (stuck in one step) is killed after the grace."""
     async def scenario() -> tuple[list[int], list[int], dict[str, Any], float]:
         pool = ProcessPool(workers=1, queue_size=1, timeout=60.0, stop_grace=0.5)
-        await pool.start()
         try:
-            while not pool.ready:
-                await asyncio.sleep(0.05)
-            before = pool.worker_pids()
-            job = asyncio.create_task(pool.submit("sleep", {"seconds": 30}))
-            await asyncio.sleep(0.5)
-            job.cancel()
-            t0 = time.monotonic()
-            with pytest.raises(asyncio.CancelledError):
-                await job
+            before, t0 = await _cancel_a_long_job(pool)
             while not pool.ready or not pool.worker_pids() or \
                     pool.worker_pids() == before:
                 await asyncio.sleep(0.05)
@@ -294,16 +301,8 @@ def test_a_cancelled_job_stops_and_its_worker_serves_again(polite_workers: None)
     worker, which answers within the grace, is idle again instead of killed and rebuilt."""
     async def scenario() -> tuple[list[int], dict[str, Any], list[int]]:
         pool = ProcessPool(workers=1, queue_size=1, timeout=60.0, stop_grace=20.0)
-        await pool.start()
         try:
-            while not pool.ready:
-                await asyncio.sleep(0.05)
-            before = pool.worker_pids()
-            job = asyncio.create_task(pool.submit("sleep", {"seconds": 30}))
-            await asyncio.sleep(0.5)
-            job.cancel()
-            with pytest.raises(asyncio.CancelledError):
-                await job
+            before, _ = await _cancel_a_long_job(pool)
             ok = await asyncio.wait_for(pool.submit("sleep", {"seconds": 0}), 15)
             return before, ok, pool.worker_pids()
         finally:

@@ -35,7 +35,16 @@ from solver.constants import (
 )
 from solver.errors import Cancelled, MisalignmentTooLarge, SelfLockingChamfer, TimeLimitExceeded
 from solver.model import linearize
-from solver.nlp import ProblemData, Shape, duration, energy_excess, get_nlp, graded_mesh, solve
+from solver.nlp import (
+    BuiltNLP,
+    ProblemData,
+    Shape,
+    duration,
+    energy_excess,
+    get_nlp,
+    graded_mesh,
+    solve,
+)
 from solver.params import Chamfer, Limits, RobotParams
 from solver.plan import Plan, Planner, energy_cap, problem_data
 from solver.response import force_response
@@ -317,19 +326,27 @@ def test_the_energy_penalty_is_what_makes_the_cap_hold(robot: RobotParams,
     assert duration(nlp, paid, data) < duration(nlp, held, data)
 
 
+def _default_problem(robot: RobotParams, chamfer: Chamfer) -> tuple[Shape, BuiltNLP,
+                                                                   ProblemData]:
+    """The default shape's NLP and the default request's data, as the planner's first solve
+    sees them (the lower bound's time scale)."""
+    lim = Limits()
+    shape = Shape(8, 40)
+    bound = lower_bound(robot, chamfer, lim, shape.psi)
+    data = problem_data(robot, chamfer, lim, sample_period=1e-3,
+                        time_scale=max(bound.time, 1e-4),
+                        horizon_depth=chamfer.checked_corner(lim.max_contact_force))
+    return shape, get_nlp(shape), data
+
+
 def test_a_stop_request_ends_a_solve_at_its_next_iteration_and_leaves_no_trace(
         robot: RobotParams, chamfer: Chamfer) -> None:
     """solver.budget: IPOPT asks at every iteration (its callback), the simulated guess at
     every step. Stopped at IPOPT's fifth iteration, the solve raises Cancelled after exactly
     one more check (the solve's own, naming the reason), and the same solve afterwards is the
     one before: same iterations, same point. A verification past its limit raises at once."""
+    shape, nlp, data = _default_problem(robot, chamfer)
     lim = Limits()
-    shape = Shape(8, 40)
-    nlp = get_nlp(shape)
-    bound = lower_bound(robot, chamfer, lim, shape.psi)
-    data = problem_data(robot, chamfer, lim, sample_period=1e-3,
-                        time_scale=max(bound.time, 1e-4),
-                        horizon_depth=chamfer.checked_corner(lim.max_contact_force))
     calls = 0
 
     def asked(limit: float) -> bool:
@@ -384,13 +401,7 @@ def test_the_cold_start_rides_the_contact_from_rest_to_the_horizons_end(
     except around the corner where z is the cubic through the knots rather than the simulated
     z (measured on the default: 940 of 960 rows hold, all but one failure in the last two
     intervals)."""
-    lim = Limits()
-    shape = Shape(8, 40)
-    nlp = get_nlp(shape)
-    bound = lower_bound(robot, chamfer, lim, shape.psi)
-    data = problem_data(robot, chamfer, lim, sample_period=1e-3,
-                        time_scale=max(bound.time, 1e-4),
-                        horizon_depth=chamfer.checked_corner(lim.max_contact_force))
+    shape, nlp, data = _default_problem(robot, chamfer)
     p = data.vector()
     # the reference loop
     zs, zrs, ps = ca.SX.sym("z"), ca.SX.sym("zr"), ca.SX.sym("psi")
