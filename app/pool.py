@@ -49,7 +49,8 @@ class WorkerCrashed(PoolError):
 
 
 class Pool(Protocol):
-    ready: bool
+    @property
+    def ready(self) -> bool: ...
 
     async def start(self) -> None: ...
     async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]: ...
@@ -65,8 +66,11 @@ KILL_JOIN_TIMEOUT = 5.0  # s: wait for a killed worker to be reaped
 # s: how long a process worker's job past its time limit, or asked to stop, has to answer
 # before the worker is killed. It stops by itself within one IPOPT iteration or one verifier
 # chunk (milliseconds to a fraction of a second, see solver.budget), but not while it builds
-# a new NLP shape; a killed worker is rebuilt, which takes tens of seconds of its capacity.
-STOP_GRACE = 10.0
+# a new NLP shape: measured alone 10 s for 16 x 80, 15 s for 8 x 160, 28 s for 16 x 160, about
+# twice that with both workers building. Killing pays only for a step longer than the ~16 s
+# the replacement takes to rebuild the default shape (and it loses the shape built so far):
+# with 10 s here, a client hanging up during a build had both workers killed (attack test).
+STOP_GRACE = 60.0
 MIN_JOB_TIME = 1e-3  # s: the time limit of an inline job that starts at its deadline
 
 
@@ -229,7 +233,7 @@ class ProcessPool:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopped = False
         self._reclaims: set[asyncio.Task[None]] = set()
-        self.ready = False
+        self._live: set[_Worker] = set()  # built and not killed since
 
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
@@ -256,13 +260,20 @@ class ProcessPool:
             worker.kill()
             self._loop.call_soon_threadsafe(self._replace, worker)
 
+    @property
+    def ready(self) -> bool:
+        """Some worker has its solvers built: False again while every worker is being
+        replaced, so that /readyz and new requests (503 not_ready) show the outage."""
+        return bool(self._live) and not self._stopped
+
     def _became_ready(self, worker: _Worker) -> None:
-        self.ready = True
         assert self._idle is not None
+        self._live.add(worker)
         self._idle.put_nowait(worker)
 
     def _replace(self, worker: _Worker) -> None:
         self._all.discard(worker)
+        self._live.discard(worker)
         if not self._stopped:
             self._spawn()
 
@@ -366,6 +377,7 @@ class ProcessPool:
         for w in list(self._all):
             w.kill()
         self._all.clear()
+        self._live.clear()
         self._threads.shutdown(wait=False, cancel_futures=True)
 
 

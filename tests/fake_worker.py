@@ -59,3 +59,9 @@ def polite_worker(conn: Connection, stop: Any) -> None:
         except Stopped as exc:
             answer = {"error": exc.code, "message": exc.message, "loc": []}
         conn.send(("result", answer))
+
+
+def slow_start_worker(conn: Connection, stop: Any = None) -> None:
+    """:func:`sleepy_worker`, ready only after 1 s (a worker building its solvers)."""
+    time.sleep(1.0)
+    sleepy_worker(conn, stop)

@@ -27,7 +27,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from app.pool import JobTimeout, PoolBusy, ProcessPool, WaitEstimate
+from app.pool import JobTimeout, PoolBusy, PoolNotReady, ProcessPool, WaitEstimate
 from app.settings import Settings
 from schemas.plan import PlanRequest
 from tests import fake_worker
@@ -401,6 +401,37 @@ def test_the_inline_pool_answers_at_the_limit_whatever_the_job_does(
 
     assert asyncio.run(scenario()) == []  # both answered before the long step ended
     assert ran == [1.0]  # and the one queued behind it, past its limit, never ran
+
+
+def test_the_pool_is_not_ready_while_its_only_worker_is_replaced(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A killed worker takes its rebuild to come back: until then /readyz and new requests
+    say not ready (503 not_ready), instead of ready and busy (the attack test's outage)."""
+    import app.pool
+
+    monkeypatch.setattr(app.pool, "_worker_main", fake_worker.slow_start_worker)
+
+    async def scenario() -> tuple[bool, bool, bool, dict[str, Any]]:
+        pool = ProcessPool(workers=1, queue_size=1, timeout=0.3, stop_grace=0.2)
+        await pool.start()
+        try:
+            while not pool.ready:
+                await asyncio.sleep(0.05)
+            was_ready = pool.ready
+            with pytest.raises(JobTimeout):  # the deaf worker is killed after the grace
+                await pool.submit("sleep", {"seconds": 30})
+            await asyncio.sleep(0.5)
+            replacing = pool.ready
+            with pytest.raises(PoolNotReady):
+                await pool.submit("sleep", {"seconds": 0})
+            while not pool.ready:
+                await asyncio.sleep(0.05)
+            return was_ready, replacing, pool.ready, await pool.submit("sleep", {"seconds": 0})
+        finally:
+            await pool.stop()
+
+    was_ready, replacing, back, ok = asyncio.run(scenario())
+    assert was_ready and not replacing and back and ok == {"slept": 0.0}
 
 
 def test_client_disconnect_cancels_its_job() -> None:
