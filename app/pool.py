@@ -2,11 +2,13 @@
 
 ``ProcessPool`` keeps N worker processes, each holding its own built solvers (CasADi solver
 instances are not thread-safe, and a process can be killed). A job that exceeds its time limit
-or whose worker dies is answered with an error, and only that worker is replaced.
+is answered with an error at the limit, and a job nobody awaits any more is dropped; either is
+told to stop and stops itself at its next step (:mod:`solver.budget`), keeping its worker.
+Only a worker that has not answered :data:`STOP_GRACE` later, or that died, is replaced.
 ``InlinePool`` runs jobs on one thread of the server process (tests, tiny deployments).
 
 Each worker leads its own process group, with its temporary files in its own scratch folder:
-killing it (time limit, cancelled job, shutdown) kills the group, so the C compilers CasADi's JIT
+killing it (a job that did not stop, shutdown) kills the group, so the C compilers CasADi's JIT
 starts die with it, and the pool removes the folder. A worker whose server has died (even by
 SIGKILL) notices within :data:`ORPHAN_POLL` seconds and kills its group itself.
 """
