@@ -136,12 +136,15 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
                  "0.00e+00 < 0.001", ["robot", "joint_angles", 1])),
     500: _error_doc("A bug: reported, never a traceback.",
                     _example("internal_error", "ZeroDivisionError: float division by zero")),
-    503: _error_doc("Solvers still being built, all workers busy with the queue full, or a "
-                    "worker crashed: retry after Retry-After seconds.",
+    503: _error_doc("Solvers still being built, all workers busy with the queue full, a "
+                    "worker crashed, or the server shut down before the answer was ready: "
+                    "retry after Retry-After seconds.",
                     _example("busy", "all workers are busy and the queue is full"),
                     _example("not_ready", "the solvers are still being built"),
                     _example("worker_crashed", "the solver worker died while solving this "
-                             "request")),
+                             "request"),
+                    _example("shutting_down", "the server shut down before this answer was "
+                             "ready")),
     504: _error_doc("The solve exceeded the time limit and was stopped (its worker stays, "
                     "or is replaced if it did not stop).",
                     _example("timeout", "the solve exceeded the time limit of 300 s "
@@ -626,7 +629,14 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             done, _ = await asyncio.wait({job, gone}, return_when=asyncio.FIRST_COMPLETED)
         except asyncio.CancelledError:  # this request was cancelled (shutdown grace over)
             job.cancel()
-            raise
+            # uvicorn then sends a plain-text 500 for an exception, a cancel included; the
+            # documented 503 instead (uvicorn does not await the task, it only lets it answer)
+            task = asyncio.current_task()
+            if task is not None:
+                task.uncancel()
+            raise ServiceError(503, "shutting_down", "the server shut down before this "
+                               "answer was ready", headers={"Retry-After": str(cfg.retry_after)}
+                               ) from None
         finally:
             gone.cancel()
         if job not in done:  # the client left: stop waiting (the last waiter cancels the job)

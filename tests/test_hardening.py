@@ -686,6 +686,11 @@ def test_sigterm_cancels_in_flight_work_within_the_grace_period() -> None:
             proc.wait()
     _, err = proc.communicate()
     assert took < 5.0
+    # the request still in flight gets the documented JSON 503, not uvicorn's plain-text 500
+    r = slow["r"]
+    assert isinstance(r, httpx.Response), r
+    assert r.status_code == 503 and r.json()["error"] == "shutting_down", r.text
+    assert r.headers["retry-after"]
     lines = [line for line in err.decode().splitlines() if line.strip()]
     assert lines, "the server logged nothing"
     plain = []
