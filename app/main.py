@@ -147,8 +147,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
                              "ready")),
     504: _error_doc("The solve exceeded the time limit and was stopped (its worker stays, "
                     "or is replaced if it did not stop).",
-                    _example("timeout", "the solve exceeded the time limit of 300 s "
-                             "(the job stopped itself)")),
+                    _example("timeout", "the solve exceeded the time limit of 300 s")),
 }
 
 

@@ -43,7 +43,7 @@ class PoolBusy(PoolError):
 
 
 class JobTimeout(PoolError):
-    """The job exceeded the solve time limit (it stopped itself, or its worker was replaced)."""
+    """The job exceeded the solve time limit: answered at the limit, then told to stop."""
 
 
 class WorkerCrashed(PoolError):
@@ -398,8 +398,7 @@ class InlinePool:
         self._timeout = timeout
         self._warm = warm
         self._threads = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solver")
-        self._pending = 0
-        self._stops: set[threading.Event] = set()  # one per job not yet finished
+        self._stops: set[threading.Event] = set()  # one per job its thread has not finished
         self.ready = False
 
     async def start(self) -> None:
@@ -413,7 +412,7 @@ class InlinePool:
         self.ready = True
 
     def depth(self) -> int:
-        return self._pending
+        return len(self._stops)
 
     def worker_pids(self) -> list[int]:
         return [os.getpid()]
@@ -421,10 +420,11 @@ class InlinePool:
     async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
         if not self.ready:
             raise PoolNotReady("the solvers are still being built")
-        if self._pending > self._queue_size:
+        pending = len(self._stops)
+        if pending > self._queue_size:
             raise PoolBusy("the solver is busy and the queue is full")
-        if self._pending:
-            self._wait.admit(self._pending - 1, 1)
+        if pending:
+            self._wait.admit(pending - 1, 1)
         from app import jobs
 
         loop = asyncio.get_running_loop()
@@ -439,14 +439,8 @@ class InlinePool:
                             stop.is_set)
 
         answer = loop.run_in_executor(self._threads, job)
-        self._pending += 1
         self._stops.add(stop)
-
-        def finished(_: object) -> None:
-            self._pending -= 1
-            self._stops.discard(stop)
-
-        answer.add_done_callback(finished)
+        answer.add_done_callback(lambda _: self._stops.discard(stop))
         t0 = time.perf_counter()
         try:
             result = await asyncio.wait_for(asyncio.shield(answer), self._timeout)
