@@ -452,7 +452,10 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     async def prime(retry: bool) -> None:
         """Plan the default request (``{}``) into the cache; /readyz turns 200 after it.
 
-        With ``retry``, a crashed or timed-out attempt (503, 504) is tried again."""
+        With ``retry``, an attempt whose worker crashed or was not ready (503) is tried
+        again. A timeout (504) is not: the default plan then takes longer than
+        ``solve_timeout`` and would time out again, so the service turns ready without it
+        cached (requests as long get 504, as the limit says), and logs why."""
         while not (state["pool"] and state["pool"].ready):
             await asyncio.sleep(PRIME_RETRY / 4)
         req = PlanRequest()
@@ -461,13 +464,16 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                 body = await shared("plan", _canonical("plan", req), req)
                 break
             except ServiceError as exc:
-                if retry and exc.status in (503, 504):  # a worker crashed or timed out
-                    log.warning("default plan failed, retrying", extra={"fields": {
-                        "error": exc.error, "reason": exc.message}})
+                fields = {"error": exc.error, "reason": exc.message}
+                if retry and exc.status == 503:
+                    log.warning("default plan failed, retrying", extra={"fields": fields})
                     await asyncio.sleep(PRIME_RETRY)
                     continue
-                log.error("default plan failed", extra={"fields": {
-                    "error": exc.error, "reason": exc.message}})
+                if exc.status == 504:
+                    log.warning("default plan exceeds solve_timeout: ready without it cached",
+                                extra={"fields": fields | {"solve_timeout": cfg.solve_timeout}})
+                else:
+                    log.error("default plan failed", extra={"fields": fields})
                 state["primed"] = True
                 return
         state["primed"] = True

@@ -26,8 +26,15 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from app.main import create_app
-from app.pool import JobTimeout, PoolBusy, PoolNotReady, ProcessPool, WaitEstimate
+from app.main import PRIME_RETRY, create_app
+from app.pool import (
+    JobTimeout,
+    PoolBusy,
+    PoolNotReady,
+    ProcessPool,
+    WaitEstimate,
+    WorkerCrashed,
+)
 from app.settings import Settings
 from schemas.plan import PlanRequest
 from tests import fake_worker
@@ -772,6 +779,32 @@ def test_readyz_waits_for_the_default_plan() -> None:
         r = c.post("/v1/plans", json={})
     assert r.status_code == 200 and r.headers["x-cache"] == "hit"
     assert pool.jobs == [("plan", PlanRequest().model_dump(mode="json"))]
+
+
+def test_a_default_plan_over_the_time_limit_is_not_retried_and_the_service_turns_ready(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """Worker processes retry a crashed priming job (503), but a timeout (504) would only time
+    out again: with a solve_timeout shorter than the default plan the server used to retry it
+    forever and never turn ready."""
+
+    class Flaky(FakePool):
+        """Crashes on the first job, then times out."""
+
+        async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+            self.exc = WorkerCrashed("gone") if not self.jobs else JobTimeout("over 3 s")
+            return await super().submit(kind, payload)
+
+    pool = Flaky()
+    with TestClient(_app(pool, worker_mode="process")) as c:
+        deadline = time.monotonic() + 10
+        while c.get("/readyz").status_code != 200 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert c.get("/readyz").status_code == 200
+        time.sleep(2 * PRIME_RETRY)  # no further attempt comes
+        r = c.post("/v1/plans", json={})
+    assert len(pool.jobs) == 3  # the crash, the timeout, then this request (not cached)
+    assert r.status_code == 504 and r.json()["error"] == "timeout"
+    assert "default plan exceeds solve_timeout: ready without it cached" in capsys.readouterr().err
 
 
 # --- 14. Request ids are capped ------------------------------------------------------------
