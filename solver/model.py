@@ -178,6 +178,42 @@ def _build() -> RobotModel:
     )
 
 
+_JIT_FOLDER = "scara_insert_jit_"  # + pid + "_" + random: a process's objects and libraries
+_JIT_SOURCE = "scara_jit_"  # + pid + "_" + random + ".c": its generated sources
+_MKDTEMP_CHARS = 8  # the random part of a tempfile.mkdtemp name
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, not ours to signal
+        return True
+    return True
+
+
+def _sweep(cwd: str, tmp: str) -> None:
+    """Remove the JIT files of processes that no longer run: sources ``scara_jit_<pid>_*.c``
+    in ``cwd`` and folders ``scara_insert_jit_<pid>_*`` in ``tmp`` (a process killed before
+    its exit handlers left them; every process's folder outlived its exit handlers). Folders
+    named without a pid (older versions: the prefix and mkdtemp's 8 characters) are removed
+    only where empty. Best effort: what cannot be removed stays."""
+    for path in glob.glob(os.path.join(cwd, f"{_JIT_SOURCE}*_*.c")):
+        head = os.path.basename(path)[len(_JIT_SOURCE):].split("_", 1)[0]
+        if head.isdigit() and not _alive(int(head)):
+            with contextlib.suppress(OSError):
+                os.remove(path)
+    for path in glob.glob(os.path.join(tmp, f"{_JIT_FOLDER}*")):
+        rest = os.path.basename(path)[len(_JIT_FOLDER):]
+        head = rest.split("_", 1)[0]
+        with contextlib.suppress(OSError):
+            if len(rest) == _MKDTEMP_CHARS:
+                os.rmdir(path)  # only if empty
+            elif head.isdigit() and not _alive(int(head)):
+                shutil.rmtree(path)
+
+
 @functools.cache
 def jit_options() -> dict[str, Any]:
     """CasADi options that compile generated functions with the system C compiler.
@@ -188,7 +224,9 @@ def jit_options() -> dict[str, Any]:
 
     CasADi writes the generated C source of an integrator's functions to the working directory
     (it ignores ``directory`` there); objects and libraries go to a private temporary folder.
-    The sources carry this process's id and are removed when it exits.
+    The sources and the folder carry this process's id. The sources are removed when it
+    exits; what a process that was killed left (and the folder, which CasADi empties only
+    after exit handlers ran) is removed by the next process that compiles (:func:`_sweep`).
     """
     compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
     if compiler == "none" or shutil.which(compiler) is None:
@@ -196,11 +234,12 @@ def jit_options() -> dict[str, Any]:
     cwd = os.getcwd()
     if not os.access(cwd, os.W_OK):
         return {}
+    _sweep(cwd, tempfile.gettempdir())
     try:
-        folder = tempfile.mkdtemp(prefix="scara_insert_jit_")
+        folder = tempfile.mkdtemp(prefix=f"{_JIT_FOLDER}{os.getpid()}_")
     except OSError:
         return {}
-    name = f"scara_jit_{os.getpid()}_"
+    name = f"{_JIT_SOURCE}{os.getpid()}_"
 
     def cleanup() -> None:  # the folder itself CasADi empties when its functions are freed
         for leftover in glob.glob(os.path.join(cwd, glob.escape(name) + "*")):

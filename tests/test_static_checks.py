@@ -84,3 +84,31 @@ def test_jit_and_interpreted_verifier_agree(tmp_path: Path) -> None:
         peaks.append(float(res.stdout.strip().splitlines()[-1]))
     assert peaks[0] == pytest.approx(peaks[1], rel=1e-6)
     assert peaks[2] == peaks[1]  # both interpreted
+
+
+def test_jit_files_of_processes_that_are_gone_are_swept(tmp_path: Path) -> None:
+    """A process killed before its exit handlers leaves its generated sources in its cwd, and
+    every process leaves its (emptied) object folder in the temporary directory: the next
+    process that compiles removes those of processes that no longer run, and only those."""
+    from solver.model import _sweep
+
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    cwd, tmp = tmp_path / "cwd", tmp_path / "tmp"
+    cwd.mkdir()
+    tmp.mkdir()
+    me = os.getpid()
+    for name in (f"scara_jit_{gone.pid}_aB3x.c", f"scara_jit_{me}_Qw9z.c", "scara_jit_notes.c",
+                 "mine.c"):
+        (cwd / name).write_text("int f;")
+    for name in (f"scara_insert_jit_{gone.pid}_k2m8qz0a", f"scara_insert_jit_{me}_j7w1x_pe",
+                 "scara_insert_jit_2_4_8i3g", "scara_insert_jit_def_old1"):
+        (tmp / name).mkdir()  # mkdtemp's names: the prefix, then 8 random characters
+    (tmp / f"scara_insert_jit_{gone.pid}_k2m8qz0a" / "lib.so").write_text("")
+    (tmp / f"scara_insert_jit_{me}_j7w1x_pe" / "lib.so").write_text("")
+    (tmp / "scara_insert_jit_def_old1" / "lib.so").write_text("")  # older name, not empty
+    _sweep(str(cwd), str(tmp))
+    assert sorted(p.name for p in cwd.iterdir()) == sorted(
+        [f"scara_jit_{me}_Qw9z.c", "scara_jit_notes.c", "mine.c"])
+    assert sorted(p.name for p in tmp.iterdir()) == sorted(
+        [f"scara_insert_jit_{me}_j7w1x_pe", "scara_insert_jit_def_old1"])
