@@ -188,6 +188,14 @@ NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
     "ipopt.warm_start_mult_bound_push": 1e-9,
     "ipopt.warm_start_slack_bound_push": 1e-9,
 }
+# glibc's malloc serves blocks up to this size from the heap and keeps this much freed memory
+# before it trims (solver.nlp.keep_freed_memory): by default MUMPS's working space (tens of MB
+# for the default shape, IPOPT's 1000 % over MUMPS's estimate) is a fresh mmap per
+# factorisation, faulted in page by page, then unmapped. Measured: system time 1.2 -> 0.5 s of
+# the default cold solve, 4.3 -> 3.6 s wall; 16 x 160: 171 -> 155 s, peak RSS +4 %; the same
+# iterates. (A smaller mumps_mem_percent, 100, did as well on the default shape but took the
+# 16 x 160 solve from 171 to 216 s.)
+MALLOC_KEEP_BYTES = 1 << 30
 NLP_GUESS_HORIZON = 4.0  # nominal duration for the interval bounds, in time-scale units
 # Cold start: the planning model simulated with z ramping (over NLP_GUESS_RISE time units) to
 # NLP_GUESS_SPEED (depth units e·tan α per time unit, i.e. reaching Δz_end in ~6.7 lower bounds

@@ -35,6 +35,7 @@ Formulation (all in nondimensional variables; every physical number is a paramet
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import math
 import time
@@ -46,6 +47,7 @@ import numpy as np
 
 from solver import budget
 from solver.constants import (
+    MALLOC_KEEP_BYTES,
     NLP_COLLOCATION_DEGREE,
     NLP_CONTACT_SLACK,
     NLP_CORNER_SMOOTHING,
@@ -467,9 +469,32 @@ def _structured_derivatives(d: int, w: ca.SX, pars: ca.SX, f: ca.SX,
     return jac_g, hess_lag
 
 
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
+
+
+@functools.cache
+def keep_freed_memory() -> bool:
+    """Have the C allocator keep freed blocks up to MALLOC_KEEP_BYTES for reuse instead of
+    returning them to the system (glibc's mallopt; elsewhere nothing is changed).
+
+    IPOPT's MUMPS allocates its working space for every factorisation: by default each such
+    block is mapped afresh and faulted in page by page (see MALLOC_KEEP_BYTES for what that
+    cost). Process-wide, once; :func:`build` calls it. Returns whether glibc took both
+    settings.
+    """
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # no C library to ask, or not glibc
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    return bool(mallopt(_M_MMAP_THRESHOLD, MALLOC_KEEP_BYTES)) and \
+        bool(mallopt(_M_TRIM_THRESHOLD, MALLOC_KEEP_BYTES))
+
+
 def build(shape: Shape) -> BuiltNLP:
     """Formulate and construct the IPOPT solver for ``shape`` (seconds; do it once)."""
     t0 = time.perf_counter()
+    keep_freed_memory()
     d = NLP_COLLOCATION_DEGREE
     n, N = shape.psi_count, shape.intervals
     tau, _ = _radau(d)

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -49,6 +53,8 @@ from solver.params import Chamfer, Limits, RobotParams
 from solver.plan import Plan, Planner, energy_cap, problem_data
 from solver.response import force_response
 from solver.verify import Verification, verify
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -684,3 +690,36 @@ def test_a_peak_the_stopped_refinement_finds_is_refined_whole(
     whole = verify(robot, chamfer, Limits(), profile)
     assert ver.passed and ver.peak == whole.peak and ver.bore_bound == whole.bore_bound
     np.testing.assert_array_equal(ver.refined_psi, whole.refined_psi)
+
+
+def test_freed_solver_memory_is_reused_not_faulted_in_again() -> None:
+    """MUMPS allocates its working space for every factorisation: with glibc's defaults a
+    block that large is mapped afresh each time and every page faults in again (a third of
+    the default cold solve's CPU was system time). After ``keep_freed_memory`` a freed block
+    is reused: allocating the same size again faults in almost nothing."""
+    code = (
+        "import ctypes, resource, sys\n"
+        "from solver.nlp import keep_freed_memory\n"
+        "libc = ctypes.CDLL(None)\n"
+        "libc.malloc.restype = ctypes.c_void_p\n"
+        "libc.free.argtypes = [ctypes.c_void_p]\n"
+        "size = 48 << 20\n"
+        "def faults():\n"
+        "    block = libc.malloc(size)\n"
+        "    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "    ctypes.memset(block, 1, size)\n"
+        "    after = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "    libc.free(block)\n"
+        "    return after - before\n"
+        "faults(); plain = faults()\n"
+        "kept = keep_freed_memory()\n"
+        "faults(); reused = faults()\n"
+        "print(kept, plain, reused)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=False, cwd=ROOT)
+    assert res.returncode == 0, res.stderr
+    kept, plain, reused = res.stdout.split()
+    pages = (48 << 20) // os.sysconf("SC_PAGE_SIZE")
+    assert kept == "True"
+    assert int(plain) >= pages // 2  # the default: mapped afresh, every page faults
+    assert int(reused) < pages // 100
