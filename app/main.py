@@ -430,7 +430,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         if state["pool"] is None:
             state["pool"] = (ProcessPool(cfg.workers, cfg.queue_size, cfg.solve_timeout,
-                                         max_wait=cfg.max_wait or None)
+                                         max_wait=cfg.max_wait or None,
+                                         fast_clock=cfg.fast_clock)
                              if cfg.worker_mode == "process"
                              else InlinePool(cfg.queue_size, cfg.solve_timeout, cfg.warm_up,
                                              max_wait=cfg.max_wait or None))

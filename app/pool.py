@@ -24,10 +24,12 @@ import signal
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from multiprocessing.connection import Connection
 from typing import Any, Protocol
+
+from app import fastclock
 
 
 class PoolError(Exception):
@@ -151,6 +153,7 @@ def _worker_process(conn: Connection, stop: StopFlag, scratch: str, server: int,
     # is left behind; the pool removes the folder.
     os.chdir(scratch)
     os.environ["TMPDIR"] = scratch
+    fastclock.drop(scratch)  # preloaded here (see app.fastclock); not into the compilers
     tempfile.tempdir = None  # forget the cached temp dir: use TMPDIR from now on
     threading.Thread(target=_die_with_server, args=(server, scratch), daemon=True,
                      name="orphan-watch").start()
@@ -184,15 +187,34 @@ def _worker_main(conn: Connection, stop: StopFlag) -> None:
         conn.send(("result", jobs.run(kind, payload, seconds, stop.is_set)))
 
 
+@contextlib.contextmanager
+def _preloading(library: str | None) -> Iterator[None]:
+    """``LD_PRELOAD`` with ``library`` added, for the processes started meanwhile."""
+    if library is None:
+        yield
+        return
+    before = os.environ.get("LD_PRELOAD")
+    os.environ["LD_PRELOAD"] = fastclock.preload(library)
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("LD_PRELOAD", None)
+        else:
+            os.environ["LD_PRELOAD"] = before
+
+
 class _Worker:
-    def __init__(self, ctx: Any) -> None:
+    def __init__(self, ctx: Any, clock: bytes | None = None) -> None:
         self.conn, child = ctx.Pipe()
         self.stop = StopFlag(ctx)  # set: the running job should stop (cleared before each job)
         self.scratch = tempfile.mkdtemp(prefix=SCRATCH_PREFIX)
         self.process = ctx.Process(target=_worker_process, daemon=True,
                                    args=(child, self.stop, self.scratch, os.getpid(),
                                          _worker_main))
-        self.process.start()
+        library = None if clock is None else fastclock.install(clock, self.scratch)
+        with _preloading(library):  # the spawned interpreter inherits the environment
+            self.process.start()
         child.close()
 
     def kill(self) -> None:
@@ -218,8 +240,10 @@ class ProcessPool:
 
     def __init__(self, workers: int, queue_size: int, timeout: float,
                  ready_timeout: float = 600.0, max_wait: float | None = None,
-                 stop_grace: float = STOP_GRACE) -> None:
+                 stop_grace: float = STOP_GRACE, fast_clock: bool = True) -> None:
         self._n = workers
+        self._fast_clock = fast_clock
+        self._clock: bytes | None = None  # app.fastclock's library, compiled at start
         self._grace = stop_grace
         self._queue_size = queue_size
         self._wait = WaitEstimate(max_wait)
@@ -240,11 +264,13 @@ class ProcessPool:
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._idle = asyncio.Queue()
+        if self._fast_clock:
+            self._clock = await self._loop.run_in_executor(self._threads, fastclock.compiled)
         for _ in range(self._n):
             self._spawn()
 
     def _spawn(self) -> None:
-        worker = _Worker(self._ctx)
+        worker = _Worker(self._ctx, self._clock)
         self._all.add(worker)
         threading.Thread(target=self._await_ready, args=(worker,), daemon=True).start()
 

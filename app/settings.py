@@ -47,6 +47,9 @@ class Settings(BaseSettings):
                                   "accepting, let in-flight requests finish for this long, s, "
                                   "then cancel them (their workers are killed) and exit.")
     retry_after: int = Field(5, ge=1, description="Retry-After (s) sent with 503.")
+    fast_clock: bool = Field(True, description="Start worker processes with a coarse "
+                             "clock() preloaded (app.fastclock): CasADi's per-call timing "
+                             "was a third of a verification's time.")
     warm_up: bool = Field(True, description="Inline mode: build the default shape's solvers "
                           "and plan the default robot before /readyz turns 200 (worker "
                           "processes always do).")

@@ -26,6 +26,7 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
+from app import fastclock
 from app.main import PRIME_RETRY, create_app
 from app.pool import (
     JobTimeout,
@@ -170,6 +171,35 @@ def test_stop_kills_every_child(fake_workers: None) -> None:
     assert _wait_dead(info["pid"], 5)
     assert _wait_dead(info["child"], 5)
     assert not Path(info["cwd"]).exists()
+
+
+def test_workers_run_with_the_fast_clock_and_their_children_without(fake_workers: None
+                                                                   ) -> None:
+    """The pool starts its workers with app.fastclock's library preloaded (CasADi's per-call
+    timing, see there); the worker drops it from its environment, so the processes it starts
+    (JIT compilers) do not get it, and the server's own environment is as it was."""
+    before = os.environ.get("LD_PRELOAD")
+
+    async def scenario(fast: bool) -> tuple[dict[str, Any], str, str]:
+        pool = ProcessPool(workers=1, queue_size=1, timeout=30.0, fast_clock=fast)
+        await pool.start()
+        try:
+            while not pool.ready:
+                await asyncio.sleep(0.05)
+            info = await pool.submit("spawn", {})
+            maps = Path(f"/proc/{info['pid']}/maps").read_text()
+            child_env = Path(f"/proc/{info['child']}/environ").read_bytes().decode()
+            return info, maps, child_env
+        finally:
+            await pool.stop()
+
+    info, maps, child_env = asyncio.run(scenario(True))
+    library = str(Path(info["cwd"]) / fastclock.LIBRARY)
+    assert library in maps  # loaded into the worker
+    assert "fastclock" not in child_env  # not preloaded into what it starts
+    assert os.environ.get("LD_PRELOAD") == before
+    info, maps, _ = asyncio.run(scenario(False))
+    assert "fastclock" not in maps
 
 
 # --- 3. Bounded builds: fixed shapes at the edge; a cancelled job frees its worker --------

@@ -1,0 +1,102 @@
+"""A coarse ``clock()`` preloaded into the solver worker processes.
+
+CasADi times every call an integrator makes of its right-hand side with ``std::clock()``
+(``FStats``, unconditionally: no option turns it off). On Linux that is
+``clock_gettime(CLOCK_PROCESS_CPUTIME_ID)``, a real system call (no vDSO), twice per call: the
+verifier makes ~2,400 of them per direction, and on this machine they were a third of a
+verification's time (the same 200 directions: 1.16-1.32 s, with this clock 0.77-0.87 s).
+
+The pool therefore starts its workers with ``LD_PRELOAD`` naming a ``clock()`` that re-reads
+the process's CPU time only every :data:`READ_EVERY` calls per thread and otherwise returns the
+value it read last: still the process's CPU time and monotonic per thread, only coarser. Only
+``clock()`` changes: IPOPT times itself with ``getrusage``, Python with ``clock_gettime``,
+and neither is touched. The worker drops the variable at once, so the compilers CasADi's JIT
+starts run with the system's ``clock()``.
+
+The library is compiled from :data:`SOURCE` with the C compiler the JIT uses, once per pool,
+and copied into each worker's scratch folder (gone with it). Without a compiler, or where it
+fails, workers start as they are; ``SCARA_INSERT_FAST_CLOCK=false`` turns it off.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+
+from solver.constants import JIT_COMPILER_ENV
+
+log = logging.getLogger("scara_insert")
+
+READ_EVERY = 1024  # clock() calls per thread between two reads of the process's CPU time
+LIBRARY = "fastclock.so"
+COMPILE_TIMEOUT = 60.0  # s
+SOURCE = f"""\
+#include <time.h>
+
+/* clock(), re-reading the process's CPU time once every {READ_EVERY} calls per thread */
+clock_t clock(void) {{
+    static __thread unsigned long calls = 0;
+    static __thread clock_t last = (clock_t)-1;
+    if (calls++ % {READ_EVERY}UL == 0 || last == (clock_t)-1) {{
+        struct timespec ts;
+        if (clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &ts) != 0)
+            return (clock_t)-1;
+        last = (clock_t)(ts.tv_sec * (long)CLOCKS_PER_SEC
+                         + ts.tv_nsec / (1000000000L / (long)CLOCKS_PER_SEC));
+    }}
+    return last;
+}}
+"""
+
+
+def compiled() -> bytes | None:
+    """The library, compiled (once per pool: workers get a copy in their scratch folders);
+    None without a compiler or where it fails (logged: workers then use the system clock)."""
+    compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
+    if compiler == "none" or shutil.which(compiler) is None:
+        return None
+    with tempfile.TemporaryDirectory(prefix="scara_insert_clock_") as folder:
+        source = os.path.join(folder, "fastclock.c")
+        target = os.path.join(folder, LIBRARY)
+        with open(source, "w", encoding="ascii") as f:
+            f.write(SOURCE)
+        try:
+            subprocess.run([compiler, "-O2", "-shared", "-fPIC", "-o", target, source],
+                           check=True, capture_output=True, timeout=COMPILE_TIMEOUT)
+            with open(target, "rb") as f:
+                return f.read()
+        except (OSError, subprocess.SubprocessError) as exc:
+            log.warning("fast clock not built; workers use the system clock()",
+                        extra={"fields": {"reason": str(exc)[-300:]}})
+            return None
+
+
+def install(library: bytes, folder: str) -> str:
+    """Write the compiled ``library`` into ``folder``; its path."""
+    path = os.path.join(folder, LIBRARY)
+    with open(path, "wb") as f:
+        f.write(library)
+    return path
+
+
+def preload(library: str) -> str:
+    """The ``LD_PRELOAD`` value that adds ``library`` to the current one."""
+    current = os.environ.get("LD_PRELOAD", "")
+    return f"{library}:{current}" if current else library
+
+
+def drop(folder: str) -> None:
+    """In a worker: remove this module's library (in ``folder``) from ``LD_PRELOAD``, so
+    that the processes it starts do not preload it. (This process has it loaded already.)"""
+    current = os.environ.get("LD_PRELOAD")
+    if current is None:
+        return
+    kept = [p for p in current.replace(" ", ":").split(":")
+            if p and os.path.dirname(p) != folder]
+    if kept:
+        os.environ["LD_PRELOAD"] = ":".join(kept)
+    else:
+        del os.environ["LD_PRELOAD"]
