@@ -17,6 +17,9 @@ Per case:
 * baselines: best constant speed and the paper's synthesis made safe, together;
 * the chamfer stage T of the fresh plan and its status (quality: T within 0.5 % or better).
 
+Each worker runs with the environment its tree's service gives its solver workers (the coarse
+clock() of app.fastclock, where the tree has it).
+
 Times are wall-clock seconds on this machine, compare the columns, not absolutes. The ratio
 column is the first revision's p50 over this tree's.
 """
@@ -26,9 +29,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -91,11 +96,29 @@ def _worker(cases: int) -> None:
         print(json.dumps(row), flush=True)
 
 
-def _start(tree: Path, cases: int) -> tuple[subprocess.Popen[str], float]:
+def _worker_env(tree: Path, folder: str) -> dict[str, str]:
+    """The environment ``tree``'s service starts its solver workers with: app.fastclock's
+    clock() preloaded where the tree has it (compiled by the tree's own module into
+    ``folder``), the inherited one otherwise."""
+    env = dict(os.environ)
+    if not (tree / "app" / "fastclock.py").exists():
+        return env
+    code = ("import sys; from app import fastclock; lib = fastclock.compiled(); "
+            "print(fastclock.install(lib, sys.argv[1]) if lib else '')")
+    library = subprocess.run([sys.executable, "-c", code, folder], cwd=tree, text=True,
+                             capture_output=True, check=True).stdout.strip()
+    if library:
+        env["LD_PRELOAD"] = f"{library}:{env['LD_PRELOAD']}" if env.get("LD_PRELOAD") \
+            else library
+    return env
+
+
+def _start(tree: Path, cases: int, folder: str) -> tuple[subprocess.Popen[str], float]:
     """A worker in ``tree``, once it has built its solver, and its build time (s)."""
     proc = subprocess.Popen([sys.executable, str(ROOT / "benchmarks" / "bench_speed.py"),
                              "--worker", "--cases", str(cases)], cwd=tree, text=True,
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            env=_worker_env(tree, folder))
     return proc, float(_reply(proc)["build"])  # type: ignore[arg-type]
 
 
@@ -112,9 +135,12 @@ def _measure(trees: list[tuple[str, Path]], cases: int
     """Every case in every tree, interleaved: case k starts with tree k mod (number of trees)."""
     workers: dict[str, tuple[subprocess.Popen[str], float]] = {}
     rows: dict[str, list[dict[str, object]]] = {label: [] for label, _ in trees}
+    scratch = tempfile.TemporaryDirectory(prefix="bench_speed_")
     try:
-        for label, tree in trees:  # built one after the other: build times do not overlap
-            workers[label] = _start(tree, cases)
+        for i, (label, tree) in enumerate(trees):  # one after the other: builds do not overlap
+            folder = os.path.join(scratch.name, str(i))
+            os.mkdir(folder)
+            workers[label] = _start(tree, cases, folder)
         labels = [label for label, _ in trees]
         for k in range(cases + 1):
             for label in labels[k % len(labels):] + labels[:k % len(labels)]:
@@ -130,6 +156,7 @@ def _measure(trees: list[tuple[str, Path]], cases: int
             if proc.stdin is not None:
                 proc.stdin.close()
             proc.wait()
+        scratch.cleanup()
     return {label: (workers[label][1], rows[label]) for label, _ in trees}
 
 
