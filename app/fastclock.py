@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import shutil
 import subprocess
+import sys
 import tempfile
 
 from solver.constants import JIT_COMPILER_ENV
@@ -32,7 +34,8 @@ log = logging.getLogger("scara_insert")
 
 READ_EVERY = 1024  # clock() calls per thread between two reads of the process's CPU time
 LIBRARY = "fastclock.so"
-COMPILE_TIMEOUT = 60.0  # s
+COMPILE_TIMEOUT = 60.0  # s, to build it and to load it once
+_LOAD_CHECK = "import ctypes; ctypes.CDLL(None).clock()"
 SOURCE = f"""\
 #include <time.h>
 
@@ -53,30 +56,43 @@ clock_t clock(void) {{
 
 
 def compiled() -> bytes | None:
-    """The library, compiled (once per pool: workers get a copy in their scratch folders);
-    None without a compiler or where it fails (logged: workers then use the system clock)."""
+    """The library, compiled and checked to load (once per pool: workers get a copy in their
+    scratch folders); None without a compiler, or where building or loading it fails (logged:
+    workers then use the system clock)."""
     compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
     if compiler == "none" or shutil.which(compiler) is None:
         return None
-    with tempfile.TemporaryDirectory(prefix="scara_insert_clock_") as folder:
-        source = os.path.join(folder, "fastclock.c")
-        target = os.path.join(folder, LIBRARY)
-        with open(source, "w", encoding="ascii") as f:
-            f.write(SOURCE)
-        try:
+    try:
+        with tempfile.TemporaryDirectory(prefix="scara_insert_clock_") as folder:
+            source = os.path.join(folder, "fastclock.c")
+            target = os.path.join(folder, LIBRARY)
+            with open(source, "w", encoding="ascii") as f:
+                f.write(SOURCE)
             subprocess.run([compiler, "-O2", "-shared", "-fPIC", "-o", target, source],
                            check=True, capture_output=True, timeout=COMPILE_TIMEOUT)
+            # loads where it will be used (a temporary folder mounted noexec would not)
+            probe = subprocess.run([sys.executable, "-c", _LOAD_CHECK],
+                                   env={**os.environ, "LD_PRELOAD": target},
+                                   capture_output=True, text=True, timeout=COMPILE_TIMEOUT,
+                                   check=True)
+            if probe.stderr.strip():
+                raise OSError(probe.stderr.strip())
             with open(target, "rb") as f:
                 return f.read()
-        except (OSError, subprocess.SubprocessError) as exc:
-            log.warning("fast clock not built; workers use the system clock()",
-                        extra={"fields": {"reason": str(exc)[-300:]}})
-            return None
+    except (OSError, subprocess.SubprocessError) as exc:
+        log.warning("fast clock not built; workers use the system clock()",
+                    extra={"fields": {"reason": str(exc)[-300:]}})
+        return None
 
 
-def install(library: bytes, folder: str) -> str:
-    """Write the compiled ``library`` into ``folder``; its path."""
+def install(library: bytes, folder: str) -> str | None:
+    """Write the compiled ``library`` into ``folder``: its path, or None where LD_PRELOAD
+    could not name it (it splits at colons and white space: nothing is preloaded then)."""
     path = os.path.join(folder, LIBRARY)
+    if re.search(r"[:\s]", path):
+        log.warning("fast clock not used: LD_PRELOAD cannot name its folder",
+                    extra={"fields": {"folder": folder}})
+        return None
     with open(path, "wb") as f:
         f.write(library)
     return path
@@ -88,14 +104,13 @@ def preload(library: str) -> str:
     return f"{library}:{current}" if current else library
 
 
-def drop(folder: str) -> None:
-    """In a worker: remove this module's library (in ``folder``) from ``LD_PRELOAD``, so
-    that the processes it starts do not preload it. (This process has it loaded already.)"""
+def drop(library: str) -> None:
+    """In a worker: remove ``library`` from ``LD_PRELOAD``, so that the processes it starts
+    do not preload it. (This process has it loaded already.)"""
     current = os.environ.get("LD_PRELOAD")
     if current is None:
         return
-    kept = [p for p in current.replace(" ", ":").split(":")
-            if p and os.path.dirname(p) != folder]
+    kept = [p for p in re.split(r"[:\s]+", current) if p and p != library]
     if kept:
         os.environ["LD_PRELOAD"] = ":".join(kept)
     else:

@@ -26,7 +26,7 @@ from schemas.tools import (
 from solver.baselines import baselines
 from solver.budget import time_limit
 from solver.errors import SolverError, Stopped
-from solver.nlp import Shape
+from solver.nlp import Shape, release_freed_memory
 from solver.plan import Planner
 from solver.profile import Profile
 from solver.response import step_responses
@@ -42,6 +42,12 @@ def warm_up() -> None:
     prepare_verifier()
     plan_job(PlanRequest().model_dump(mode="json") | {"options": {"baselines": False}})
     responses_job({})
+
+
+def tidy() -> None:
+    """After a job (worker processes): hand the memory the allocator kept back to the system
+    (:func:`solver.nlp.release_freed_memory`)."""
+    release_freed_memory()
 
 
 def _error(exc: SolverError | Stopped) -> dict[str, Any]:

@@ -454,19 +454,22 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         """Plan the default request (``{}``) into the cache; /readyz turns 200 after it.
 
         With ``retry``, an attempt whose worker crashed or was not ready (503) is tried
-        again. A timeout (504) is not: the default plan then takes longer than
-        ``solve_timeout`` and would time out again, so the service turns ready without it
-        cached (requests as long get 504, as the limit says), and logs why."""
+        again, and a timeout (504) once (the first may have shared the machine with other
+        workers' builds). A second timeout is not: the default plan then takes longer than
+        ``solve_timeout``, so the service turns ready without it cached (requests as long
+        get 504, as the limit says), and logs why."""
         while not (state["pool"] and state["pool"].ready):
             await asyncio.sleep(PRIME_RETRY / 4)
         req = PlanRequest()
+        timeouts = 0
         while True:
             try:
                 body = await shared("plan", _canonical("plan", req), req)
                 break
             except ServiceError as exc:
                 fields = {"error": exc.error, "reason": exc.message}
-                if retry and exc.status == 503:
+                timeouts += exc.status == 504
+                if retry and (exc.status == 503 or (exc.status == 504 and timeouts == 1)):
                     log.warning("default plan failed, retrying", extra={"fields": fields})
                     await asyncio.sleep(PRIME_RETRY)
                     continue
@@ -736,7 +739,9 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     @app.get("/readyz", summary="Default plan cached", responses={503: _ERRORS[503]})
     async def readyz() -> JSONResponse:
         """200 once a worker has built its solvers and the default plan (``{}``) is cached,
-        so that ``POST /v1/plans {}`` is answered at once; 503 with Retry-After before."""
+        so that ``POST /v1/plans {}`` is answered at once; 503 with Retry-After before. (A
+        default plan that takes longer than the solve timeout twice is not cached: the
+        service turns ready without it and logs why.)"""
         ok = ready()
         return JSONResponse({"ready": ok}, status_code=200 if ok else 503,
                             headers=None if ok else {"Retry-After": str(cfg.retry_after)})

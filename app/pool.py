@@ -153,7 +153,7 @@ def _worker_process(conn: Connection, stop: StopFlag, scratch: str, server: int,
     # is left behind; the pool removes the folder.
     os.chdir(scratch)
     os.environ["TMPDIR"] = scratch
-    fastclock.drop(scratch)  # preloaded here (see app.fastclock); not into the compilers
+    fastclock.drop(os.path.join(scratch, fastclock.LIBRARY))  # not into the JIT's compilers
     tempfile.tempdir = None  # forget the cached temp dir: use TMPDIR from now on
     threading.Thread(target=_die_with_server, args=(server, scratch), daemon=True,
                      name="orphan-watch").start()
@@ -185,23 +185,30 @@ def _worker_main(conn: Connection, stop: StopFlag) -> None:
         except (EOFError, OSError):
             return
         conn.send(("result", jobs.run(kind, payload, seconds, stop.is_set)))
+        jobs.tidy()  # after the answer: the next job waits for it, the client does not
+
+
+_ENVIRONMENT = threading.Lock()  # held while the server's environment names a worker's library
 
 
 @contextlib.contextmanager
 def _preloading(library: str | None) -> Iterator[None]:
-    """``LD_PRELOAD`` with ``library`` added, for the processes started meanwhile."""
+    """``LD_PRELOAD`` with ``library`` added, for the process started meanwhile (spawn: the
+    new interpreter inherits the environment), then as it was. Workers are started on the
+    event loop's thread only; the lock makes two starts never overlap all the same."""
     if library is None:
         yield
         return
-    before = os.environ.get("LD_PRELOAD")
-    os.environ["LD_PRELOAD"] = fastclock.preload(library)
-    try:
-        yield
-    finally:
-        if before is None:
-            os.environ.pop("LD_PRELOAD", None)
-        else:
-            os.environ["LD_PRELOAD"] = before
+    with _ENVIRONMENT:
+        before = os.environ.get("LD_PRELOAD")
+        os.environ["LD_PRELOAD"] = fastclock.preload(library)
+        try:
+            yield
+        finally:
+            if before is None:
+                os.environ.pop("LD_PRELOAD", None)
+            else:
+                os.environ["LD_PRELOAD"] = before
 
 
 class _Worker:

@@ -45,6 +45,10 @@ def _worker(cases: int) -> None:
     stdin; one JSON object per line on stdout."""
     sys.path.insert(0, str(Path.cwd()))
     sys.path.insert(0, str(Path.cwd() / "benchmarks"))
+    library = os.environ.pop(_PRELOADED, None)
+    if library:  # loaded into this process; not into the JIT's compilers it starts
+        kept = [p for p in os.environ.get("LD_PRELOAD", "").split(":") if p and p != library]
+        os.environ["LD_PRELOAD"] = ":".join(kept)
     import numpy as np
     from bench_plan import random_case
 
@@ -96,6 +100,9 @@ def _worker(cases: int) -> None:
         print(json.dumps(row), flush=True)
 
 
+_PRELOADED = "BENCH_SPEED_PRELOADED"  # the library _worker_env added to LD_PRELOAD
+
+
 def _worker_env(tree: Path, folder: str) -> dict[str, str]:
     """The environment ``tree``'s service starts its solver workers with: app.fastclock's
     clock() preloaded where the tree has it (compiled by the tree's own module into
@@ -110,6 +117,7 @@ def _worker_env(tree: Path, folder: str) -> dict[str, str]:
     if library:
         env["LD_PRELOAD"] = f"{library}:{env['LD_PRELOAD']}" if env.get("LD_PRELOAD") \
             else library
+        env[_PRELOADED] = library  # the worker drops it, as the service's do (see _worker)
     return env
 
 

@@ -16,6 +16,9 @@ LENGTH_SCALE = 1e-3  # m: lateral deflections and insertion depths are ~1-500 µ
 # --- Code generation ---------------------------------------------------------------------------
 JIT_COMPILER_ENV = "SCARA_INSERT_JIT_COMPILER"  # C compiler for CasADi JIT; "none" disables it
 JIT_FLAGS = ("-O2",)
+# s: JIT files of a process that no longer runs are removed once untouched this long (a pid
+# another namespace reuses, sharing the folder, may look dead while it runs)
+JIT_SWEEP_AGE = 3600.0
 
 # --- Parameter validation ---------------------------------------------------------------------
 # |sin θ2| below this is a singular (stretched or folded) arm: J_H loses rank and the lateral
@@ -194,8 +197,10 @@ NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
 # factorisation, faulted in page by page, then unmapped. Measured: system time 1.2 -> 0.5 s of
 # the default cold solve, 4.3 -> 3.6 s wall; 16 x 160: 171 -> 155 s, peak RSS +4 %; the same
 # iterates. (A smaller mumps_mem_percent, 100, did as well on the default shape but took the
-# 16 x 160 solve from 171 to 216 s.)
+# 16 x 160 solve from 171 to 216 s.) A worker hands what it keeps back after each job
+# (solver.nlp.release_freed_memory), so it idles at its live memory, not its largest solve's.
 MALLOC_KEEP_BYTES = 1 << 30
+MALLOC_MMAP_FALLBACK = 32 << 20  # the largest mmap threshold glibc < 2.35 accepts
 NLP_GUESS_HORIZON = 4.0  # nominal duration for the interval bounds, in time-scale units
 # Cold start: the planning model simulated with z ramping (over NLP_GUESS_RISE time units) to
 # NLP_GUESS_SPEED (depth units e·tan α per time unit, i.e. reaching Δz_end in ~6.7 lower bounds

@@ -24,6 +24,7 @@ import glob
 import os
 import shutil
 import tempfile
+import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ from solver.constants import (
     ANGLE_SCALE,
     JIT_COMPILER_ENV,
     JIT_FLAGS,
+    JIT_SWEEP_AGE,
     MASS_MATRIX_REL_TOL,
     MIN_NATURAL_FREQUENCY,
     SINGULARITY_SIN_TOL,
@@ -188,26 +190,36 @@ def _alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except OSError:  # exists, not ours to signal
+    except (OSError, OverflowError, ValueError):  # not ours to signal, or no pid at all
         return True
     return True
+
+
+def _stale(path: str) -> bool:
+    """Owned by this user and untouched for JIT_SWEEP_AGE: what another user's process, or one
+    in another pid namespace sharing the folder, is using is left alone."""
+    st = os.stat(path)
+    return st.st_uid == os.getuid() and time.time() - st.st_mtime > JIT_SWEEP_AGE
 
 
 def _sweep(cwd: str, tmp: str) -> None:
     """Remove the JIT files of processes that no longer run: sources ``scara_jit_<pid>_*.c``
     in ``cwd`` and folders ``scara_insert_jit_<pid>_*`` in ``tmp`` (a process killed before
-    its exit handlers left them; every process's folder outlived its exit handlers). Folders
-    named without a pid (older versions: the prefix and mkdtemp's 8 characters) are removed
-    only where empty. Best effort: what cannot be removed stays."""
+    its exit handlers left them; every process's folder outlived its exit handlers), if they
+    are this user's and older than JIT_SWEEP_AGE. Folders named without a pid (older versions:
+    the prefix and mkdtemp's 8 characters) are removed only where empty. Best effort: what
+    cannot be removed stays."""
     for path in glob.glob(os.path.join(cwd, f"{_JIT_SOURCE}*_*.c")):
         head = os.path.basename(path)[len(_JIT_SOURCE):].split("_", 1)[0]
-        if head.isdigit() and not _alive(int(head)):
-            with contextlib.suppress(OSError):
+        with contextlib.suppress(OSError):
+            if head.isdigit() and not _alive(int(head)) and _stale(path):
                 os.remove(path)
     for path in glob.glob(os.path.join(tmp, f"{_JIT_FOLDER}*")):
         rest = os.path.basename(path)[len(_JIT_FOLDER):]
         head = rest.split("_", 1)[0]
         with contextlib.suppress(OSError):
+            if not _stale(path):
+                continue
             if len(rest) == _MKDTEMP_CHARS:
                 os.rmdir(path)  # only if empty
             elif head.isdigit() and not _alive(int(head)):
@@ -234,7 +246,8 @@ def jit_options() -> dict[str, Any]:
     cwd = os.getcwd()
     if not os.access(cwd, os.W_OK):
         return {}
-    _sweep(cwd, tempfile.gettempdir())
+    with contextlib.suppress(Exception):  # housekeeping never stops a build
+        _sweep(cwd, tempfile.gettempdir())
     try:
         folder = tempfile.mkdtemp(prefix=f"{_JIT_FOLDER}{os.getpid()}_")
     except OSError:

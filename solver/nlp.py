@@ -41,6 +41,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -48,6 +49,7 @@ import numpy as np
 from solver import budget
 from solver.constants import (
     MALLOC_KEEP_BYTES,
+    MALLOC_MMAP_FALLBACK,
     NLP_COLLOCATION_DEGREE,
     NLP_CONTACT_SLACK,
     NLP_CORNER_SMOOTHING,
@@ -472,23 +474,46 @@ def _structured_derivatives(d: int, w: ca.SX, pars: ca.SX, f: ca.SX,
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
 
 
+def _libc_function(name: str) -> Any | None:
+    """A function of the process's C library (None where there is none of that name)."""
+    try:
+        return getattr(ctypes.CDLL(None), name)
+    except (OSError, AttributeError):
+        return None
+
+
 @functools.cache
-def keep_freed_memory() -> bool:
+def keep_freed_memory() -> int:
     """Have the C allocator keep freed blocks up to MALLOC_KEEP_BYTES for reuse instead of
     returning them to the system (glibc's mallopt; elsewhere nothing is changed).
 
     IPOPT's MUMPS allocates its working space for every factorisation: by default each such
     block is mapped afresh and faulted in page by page (see MALLOC_KEEP_BYTES for what that
-    cost). Process-wide, once; :func:`build` calls it. Returns whether glibc took both
-    settings.
+    cost). Process-wide, once; :func:`build` calls it. Returns the mmap threshold set, bytes:
+    MALLOC_KEEP_BYTES, MALLOC_MMAP_FALLBACK where glibc refuses more (before 2.35), or 0
+    where nothing was set. Blocks a thread's own arena cannot hold (~64 MiB) are mapped
+    whatever the threshold: the worker processes solve on their main thread.
     """
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):  # no C library to ask, or not glibc
-        return False
+    mallopt = _libc_function("mallopt")
+    if mallopt is None:
+        return 0
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-    return bool(mallopt(_M_MMAP_THRESHOLD, MALLOC_KEEP_BYTES)) and \
-        bool(mallopt(_M_TRIM_THRESHOLD, MALLOC_KEEP_BYTES))
+    for size in (MALLOC_KEEP_BYTES, MALLOC_MMAP_FALLBACK):
+        if mallopt(_M_MMAP_THRESHOLD, size):
+            mallopt(_M_TRIM_THRESHOLD, max(size, MALLOC_KEEP_BYTES))
+            return size
+    return 0
+
+
+def release_freed_memory() -> None:
+    """Hand the free memory the allocator kept back to the system (glibc's malloc_trim;
+    elsewhere nothing): after a job, so that a worker idles at its live memory rather than at
+    its largest solve's. The next solve faults its working space in once, not once per
+    factorisation."""
+    trim = _libc_function("malloc_trim")
+    if trim is not None:
+        trim.argtypes = [ctypes.c_size_t]
+        trim(0)
 
 
 def build(shape: Shape) -> BuiltNLP:

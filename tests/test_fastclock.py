@@ -64,13 +64,32 @@ def test_the_coarse_clock_is_the_process_cpu_time_read_once_per_block(library: s
 def test_only_this_library_is_dropped_from_the_preload_list(monkeypatch: pytest.MonkeyPatch,
                                                               tmp_path: Path) -> None:
     ours = str(tmp_path / fastclock.LIBRARY)
+    other = str(tmp_path / "jemalloc.so")  # another library in the same folder stays
+    monkeypatch.delenv("LD_PRELOAD", raising=False)
+    assert fastclock.preload(ours) == ours
+    monkeypatch.setenv("LD_PRELOAD", f"{other} /opt/x.so")
     monkeypatch.setenv("LD_PRELOAD", fastclock.preload(ours))
-    assert os.environ["LD_PRELOAD"] == ours
-    monkeypatch.setenv("LD_PRELOAD", "/opt/jemalloc.so")
-    monkeypatch.setenv("LD_PRELOAD", fastclock.preload(ours))
-    assert os.environ["LD_PRELOAD"] == f"{ours}:/opt/jemalloc.so"
-    fastclock.drop(str(tmp_path))
-    assert os.environ["LD_PRELOAD"] == "/opt/jemalloc.so"
+    assert os.environ["LD_PRELOAD"] == f"{ours}:{other} /opt/x.so"
+    fastclock.drop(ours)
+    assert os.environ["LD_PRELOAD"] == f"{other}:/opt/x.so"
     monkeypatch.setenv("LD_PRELOAD", ours)
-    fastclock.drop(str(tmp_path))
+    fastclock.drop(ours)
     assert "LD_PRELOAD" not in os.environ
+
+
+def test_a_folder_ld_preload_cannot_name_gets_no_library(tmp_path: Path) -> None:
+    """LD_PRELOAD splits at colons and white space: such a path would load nothing and make
+    every process the worker starts complain."""
+    for name in ("with space", "with:colon"):
+        folder = tmp_path / name
+        folder.mkdir()
+        assert fastclock.install(b"\x7fELF", str(folder)) is None
+        assert not (folder / fastclock.LIBRARY).exists()
+    assert fastclock.install(b"\x7fELF", str(tmp_path)) == str(tmp_path / fastclock.LIBRARY)
+
+
+def test_no_compiler_no_library(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SCARA_INSERT_JIT_COMPILER", "none")
+    assert fastclock.compiled() is None
+    monkeypatch.setenv("SCARA_INSERT_JIT_COMPILER", "false")  # on the PATH, always fails
+    assert fastclock.compiled() is None

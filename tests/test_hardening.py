@@ -178,6 +178,8 @@ def test_workers_run_with_the_fast_clock_and_their_children_without(fake_workers
     """The pool starts its workers with app.fastclock's library preloaded (CasADi's per-call
     timing, see there); the worker drops it from its environment, so the processes it starts
     (JIT compilers) do not get it, and the server's own environment is as it was."""
+    if fastclock.compiled() is None:
+        pytest.skip("no C compiler for app.fastclock")
     before = os.environ.get("LD_PRELOAD")
 
     async def scenario(fast: bool) -> tuple[dict[str, Any], str, str]:
@@ -813,9 +815,9 @@ def test_readyz_waits_for_the_default_plan() -> None:
 
 def test_a_default_plan_over_the_time_limit_is_not_retried_and_the_service_turns_ready(
         capsys: pytest.CaptureFixture[str]) -> None:
-    """Worker processes retry a crashed priming job (503), but a timeout (504) would only time
-    out again: with a solve_timeout shorter than the default plan the server used to retry it
-    forever and never turn ready."""
+    """Worker processes retry a crashed priming job (503), and a timed-out one (504) once; a
+    second timeout would only time out again: with a solve_timeout shorter than the default
+    plan the server used to retry it forever and never turn ready."""
 
     class Flaky(FakePool):
         """Crashes on the first job, then times out."""
@@ -832,7 +834,7 @@ def test_a_default_plan_over_the_time_limit_is_not_retried_and_the_service_turns
         assert c.get("/readyz").status_code == 200
         time.sleep(2 * PRIME_RETRY)  # no further attempt comes
         r = c.post("/v1/plans", json={})
-    assert len(pool.jobs) == 3  # the crash, the timeout, then this request (not cached)
+    assert len(pool.jobs) == 4  # the crash, two timeouts, then this request (not cached)
     assert r.status_code == 504 and r.json()["error"] == "timeout"
     assert "default plan exceeds solve_timeout: ready without it cached" in capsys.readouterr().err
 

@@ -696,10 +696,11 @@ def test_freed_solver_memory_is_reused_not_faulted_in_again() -> None:
     """MUMPS allocates its working space for every factorisation: with glibc's defaults a
     block that large is mapped afresh each time and every page faults in again (a third of
     the default cold solve's CPU was system time). After ``keep_freed_memory`` a freed block
-    is reused: allocating the same size again faults in almost nothing."""
+    is reused: allocating the same size again faults in almost nothing; after
+    ``release_freed_memory`` (a worker, between jobs) it is the system's again."""
     code = (
         "import ctypes, resource, sys\n"
-        "from solver.nlp import keep_freed_memory\n"
+        "from solver.nlp import keep_freed_memory, release_freed_memory\n"
         "libc = ctypes.CDLL(None)\n"
         "libc.malloc.restype = ctypes.c_void_p\n"
         "libc.free.argtypes = [ctypes.c_void_p]\n"
@@ -712,14 +713,17 @@ def test_freed_solver_memory_is_reused_not_faulted_in_again() -> None:
         "    libc.free(block)\n"
         "    return after - before\n"
         "faults(); plain = faults()\n"
-        "kept = keep_freed_memory()\n"
+        "kept = keep_freed_memory() >= size\n"
         "faults(); reused = faults()\n"
-        "print(kept, plain, reused)\n")
+        "release_freed_memory(); released = faults()\n"
+        "print(kept, plain, reused, released)\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, check=False, cwd=ROOT)
     assert res.returncode == 0, res.stderr
-    kept, plain, reused = res.stdout.split()
+    kept, plain, reused, released = res.stdout.split()
     pages = (48 << 20) // os.sysconf("SC_PAGE_SIZE")
-    assert kept == "True"
+    if kept != "True":
+        pytest.skip("this C library keeps no block this large (glibc < 2.35: 32 MiB at most)")
     assert int(plain) >= pages // 2  # the default: mapped afresh, every page faults
     assert int(reused) < pages // 100
+    assert int(released) >= pages // 2  # handed back after a job: faults in once more

@@ -7,6 +7,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -86,29 +87,68 @@ def test_jit_and_interpreted_verifier_agree(tmp_path: Path) -> None:
     assert peaks[2] == peaks[1]  # both interpreted
 
 
+def _dead_pid() -> int:
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    return gone.pid
+
+
 def test_jit_files_of_processes_that_are_gone_are_swept(tmp_path: Path) -> None:
     """A process killed before its exit handlers leaves its generated sources in its cwd, and
     every process leaves its (emptied) object folder in the temporary directory: the next
-    process that compiles removes those of processes that no longer run, and only those."""
+    process that compiles removes those of processes that no longer run, if this user's and
+    older than JIT_SWEEP_AGE, and only those."""
+    from solver.constants import JIT_SWEEP_AGE
     from solver.model import _sweep
 
-    gone = subprocess.Popen(["true"])
-    gone.wait()
+    dead, me = _dead_pid(), os.getpid()
     cwd, tmp = tmp_path / "cwd", tmp_path / "tmp"
     cwd.mkdir()
     tmp.mkdir()
-    me = os.getpid()
-    for name in (f"scara_jit_{gone.pid}_aB3x.c", f"scara_jit_{me}_Qw9z.c", "scara_jit_notes.c",
-                 "mine.c"):
+    for name in (f"scara_jit_{dead}_aB3x.c", f"scara_jit_{dead}_new1.c",
+                 f"scara_jit_{me}_Qw9z.c", "scara_jit_notes.c", "mine.c",
+                 "scara_jit_99999999999999999999_x.c"):
         (cwd / name).write_text("int f;")
-    for name in (f"scara_insert_jit_{gone.pid}_k2m8qz0a", f"scara_insert_jit_{me}_j7w1x_pe",
-                 "scara_insert_jit_2_4_8i3g", "scara_insert_jit_def_old1"):
-        (tmp / name).mkdir()  # mkdtemp's names: the prefix, then 8 random characters
-    (tmp / f"scara_insert_jit_{gone.pid}_k2m8qz0a" / "lib.so").write_text("")
-    (tmp / f"scara_insert_jit_{me}_j7w1x_pe" / "lib.so").write_text("")
-    (tmp / "scara_insert_jit_def_old1" / "lib.so").write_text("")  # older name, not empty
+    # mkdtemp's names: the prefix, then 8 random characters
+    for name in (f"scara_insert_jit_{dead}_k2m8qz0a", f"scara_insert_jit_{dead}_fresh_ab",
+                 f"scara_insert_jit_{me}_j7w1x_pe", "scara_insert_jit_2_4_8i3g",
+                 "scara_insert_jit_def_old1", "scara_insert_jit_99999999999999999999_abcdefgh"):
+        (tmp / name).mkdir()
+        (tmp / name / "lib.so").write_text("")
+    (tmp / "scara_insert_jit_2_4_8i3g" / "lib.so").unlink()  # an older name, empty
+    old = time.time() - 2 * JIT_SWEEP_AGE
+    for path in [*cwd.iterdir(), *tmp.iterdir()]:
+        if "new1" not in path.name and "fresh" not in path.name:  # those are recent
+            os.utime(path, (old, old))
     _sweep(str(cwd), str(tmp))
     assert sorted(p.name for p in cwd.iterdir()) == sorted(
-        [f"scara_jit_{me}_Qw9z.c", "scara_jit_notes.c", "mine.c"])
+        [f"scara_jit_{dead}_new1.c", f"scara_jit_{me}_Qw9z.c", "scara_jit_notes.c", "mine.c",
+         "scara_jit_99999999999999999999_x.c"])
     assert sorted(p.name for p in tmp.iterdir()) == sorted(
-        [f"scara_insert_jit_{me}_j7w1x_pe", "scara_insert_jit_def_old1"])
+        [f"scara_insert_jit_{dead}_fresh_ab", f"scara_insert_jit_{me}_j7w1x_pe",
+         "scara_insert_jit_def_old1", "scara_insert_jit_99999999999999999999_abcdefgh"])
+
+
+def test_a_process_that_compiles_sweeps_and_names_its_folder(tmp_path: Path) -> None:
+    """The sweep runs where the JIT is set up, and a process's folder carries its pid (what
+    the next one's sweep goes by)."""
+    from solver.constants import JIT_SWEEP_AGE
+
+    tmp, cwd = tmp_path / "tmp", tmp_path / "cwd"
+    tmp.mkdir()
+    cwd.mkdir()
+    left = tmp / f"scara_insert_jit_{_dead_pid()}_k2m8qz0a"
+    left.mkdir()
+    old = time.time() - 2 * JIT_SWEEP_AGE
+    os.utime(left, (old, old))
+    code = ("import os; from solver.model import jit_options; o = jit_options(); "
+            "print(os.path.basename(o['jit_options']['directory']) if o else '-', os.getpid())")
+    res = subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True,
+                         text=True, timeout=120, check=False,
+                         env={**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp)})
+    assert res.returncode == 0, res.stderr
+    folder, pid = res.stdout.split()
+    if folder == "-":
+        pytest.skip("no C compiler: nothing is compiled, nothing swept")
+    assert folder.startswith(f"scara_insert_jit_{pid}_")
+    assert not left.exists()
