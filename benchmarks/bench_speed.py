@@ -47,8 +47,9 @@ def _worker(cases: int) -> None:
     sys.path.insert(0, str(Path.cwd() / "benchmarks"))
     library = os.environ.pop(_PRELOADED, None)
     if library:  # loaded into this process; not into the JIT's compilers it starts
-        kept = [p for p in os.environ.get("LD_PRELOAD", "").split(":") if p and p != library]
-        os.environ["LD_PRELOAD"] = ":".join(kept)
+        from app import fastclock  # this tree's: _worker_env set it only where there is one
+
+        fastclock.drop(library)
     import numpy as np
     from bench_plan import random_case
 
@@ -111,13 +112,12 @@ def _worker_env(tree: Path, folder: str) -> dict[str, str]:
     if not (tree / "app" / "fastclock.py").exists():
         return env
     code = ("import sys; from app import fastclock; lib = fastclock.compiled(); "
-            "print(fastclock.install(lib, sys.argv[1]) if lib else '')")
-    library = subprocess.run([sys.executable, "-c", code, folder], cwd=tree, text=True,
-                             capture_output=True, check=True).stdout.strip()
-    if library:
-        env["LD_PRELOAD"] = f"{library}:{env['LD_PRELOAD']}" if env.get("LD_PRELOAD") \
-            else library
-        env[_PRELOADED] = library  # the worker drops it, as the service's do (see _worker)
+            "path = lib and fastclock.install(lib, sys.argv[1]); "
+            "print(path, fastclock.preload(path), sep='\\n') if path else None")
+    out = subprocess.run([sys.executable, "-c", code, folder], cwd=tree, text=True,
+                         capture_output=True, check=True).stdout.splitlines()
+    if out:  # the library, and LD_PRELOAD with it added
+        env[_PRELOADED], env["LD_PRELOAD"] = out
     return env
 
 
