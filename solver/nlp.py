@@ -370,7 +370,8 @@ def _interval_function(d: int) -> ca.Function:
         zz = zs[0] + zs[1] * tm + zs[2] * tm**2 / 2 + jk * tm**3 / 6
         zr = zs[1] + zs[2] * tm + jk * tm**2 / 2
         y, yr = X[0:3, m + 1], X[3:6, m + 1]
-        dX = sum(Cmat[r, m + 1] * X[:, r] for r in range(d + 1))
+        # A typed start (the r = 0 term) rather than sum()'s int 0: same terms, same order.
+        dX = sum((Cmat[r, m + 1] * X[:, r] for r in range(1, d + 1)), Cmat[0, m + 1] * X[:, 0])
         force, factor, nx, ny, wedge = law.contact(zz, zr, y, yr, c, s)
         load = ca.vertcat(nf[m] * factor * nx, nf[m] * factor * ny, 0)
         res += [dX[0:3] - h * yr, A @ dX[3:6] - h * (load - B @ yr - Cm @ y), nf[m] - force]
