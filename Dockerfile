@@ -14,13 +14,13 @@ ARG BASE=python:3.11-slim
 # --- build stage: pip, setuptools and the wheel build live only here ------------------------------
 FROM ${BASE} AS build
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY solver ./solver
 COPY schemas ./schemas
 COPY app ./app
 COPY container/trim_venv.py ./
 # a regular (not editable) install: the run-time stage gets the venv alone, without /src
-RUN python3 -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir .
+RUN python3 -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir -c constraints.txt .
 RUN /opt/venv/bin/python -c "import casadi, app.main; print('casadi', casadi.__version__)" \
     && /opt/venv/bin/pip uninstall -y -q pip setuptools wheel \
     && python3 trim_venv.py /opt/venv
