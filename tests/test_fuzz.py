@@ -54,6 +54,9 @@ def _check(case: schemathesis.Case) -> None:
                                                       positive_data_acceptance])
 
 
+# slow since the default run passed 10 minutes on a clean 2-core clone (issue: CI red); the
+# long fuzz below covers the same operations with more examples
+@pytest.mark.slow
 @BOUNDED.parametrize()
 @settings(max_examples=5, deadline=None, derandomize=True,
           suppress_health_check=list(HealthCheck))

@@ -66,6 +66,9 @@ def _check(robot, chamfer, limits) -> None:  # type: ignore[no-untyped-def]
     assert p.z[-1] == pytest.approx(chamfer.insertion_depth) and abs(p.z_velocity[-1]) < 1e-12
 
 
+# slow since the default run passed 10 minutes on a clean 2-core clone (85 s here); the
+# derandomised cases stay, beside the long run's random ones
+@pytest.mark.slow
 @given(cases())
 @settings(max_examples=3, deadline=None, derandomize=True,
           suppress_health_check=list(HealthCheck))
