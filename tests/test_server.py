@@ -116,6 +116,9 @@ def test_killed_worker_is_replaced(server: tuple[str, subprocess.Popen[bytes]]) 
     assert len(new) == 1 and new != workers
 
 
+# slow: the default run must fit 10 minutes on a clean 2-core machine (CI); the
+# in-process stop tests of test_hardening.py stay; runs with -m slow
+@pytest.mark.slow
 def test_a_job_over_the_time_limit_stops_itself_and_its_worker_stays() -> None:
     """A real plan over the limit is answered JobTimeout and stops within one solver step
     (solver.budget); its worker, solvers built, serves the next job. (Before, the worker

@@ -67,6 +67,8 @@ def test_jit_leaves_the_working_directory_clean(tmp_path: Path) -> None:
     assert list(tmp_path.iterdir()) == []
 
 
+# slow: the default run must fit 10 minutes on a clean 2-core machine (CI); runs with -m slow
+@pytest.mark.slow
 def test_jit_and_interpreted_verifier_agree(tmp_path: Path) -> None:
     """The compiled right-hand side is the interpreted one: same peak force. A compiler that
     is there but fails leaves the verifier interpreted, with a warning, not broken."""

@@ -300,8 +300,11 @@ def test_the_peak_does_not_depend_on_the_sampling(robot: RobotParams,
     assert usual.peak == pytest.approx(dense.peak, rel=1e-4)
 
 
-@pytest.mark.parametrize(("stiffness", "damping", "method"),
-                         [(1e7, 0.0, "adams"), (1e8, 1e3, "adams"), (1e6, 1e5, "bdf")])
+@pytest.mark.parametrize(("stiffness", "damping", "method"), [
+    (1e7, 0.0, "adams"),
+    # slow: the default run must fit 10 minutes on a clean 2-core machine (CI); 14 s each
+    pytest.param(1e8, 1e3, "adams", marks=pytest.mark.slow),
+    pytest.param(1e6, 1e5, "bdf", marks=pytest.mark.slow)])
 def test_both_integration_methods_agree_with_a_tight_reference(
         robot: RobotParams, monkeypatch: pytest.MonkeyPatch, stiffness: float, damping: float,
         method: str) -> None:
@@ -335,6 +338,8 @@ def test_both_integration_methods_agree_with_a_tight_reference(
         np.testing.assert_allclose(ver.grid_bore_bound, ref.grid_bore_bound, rtol=5e-5)
 
 
+# slow: the default run must fit 10 minutes on a clean 2-core machine (CI); runs with -m slow
+@pytest.mark.slow
 def test_an_adams_integration_that_fails_is_redone_with_bdf(
         robot: RobotParams, monkeypatch: pytest.MonkeyPatch) -> None:
     """A failed Adams integration (here: too few steps allowed) never becomes an error or a
