@@ -281,6 +281,8 @@ def test_splitting_a_long_window_is_bounded() -> None:
     assert np.allclose(np.array(e[:-1]), np.array(s[1:]))
 
 
+# slow: the default run must fit 10 minutes on a clean 2-core machine (CI); runs with -m slow
+@pytest.mark.slow
 def test_the_peak_does_not_depend_on_the_sampling(robot: RobotParams,
                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     """A constant speed has a few long pieces: sampled per chunk of pieces, its force was
