@@ -220,6 +220,14 @@ NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour war
 PLAN_WARM_DISTANCE = 0.25
 NLP_SHAPE_CACHE = 4  # NLP shapes (psi_count x intervals) kept built per process, LRU
 
+# --- Planning model (solver.planning_model) -----------------------------------------------------
+# A sub-step advances the arm's fastest mode in contact by at most this phase (rad): the force
+# is a first-order-hold input corrected once per sub-step, whose error grows like its cube.
+PLANNING_SUBSTEP_PHASE = 0.25
+PLANNING_MAX_SUBSTEPS = 64  # per servo period; a longer period is refused for that contact
+PLANNING_HORIZON_CACHE = 16  # horizon functions (q, law, periods, directions) kept built
+PLANNING_EXPM_TERMS = 20  # Taylor terms of exp(A) once scaled to norm <= 1/2 (exact to 1e-25)
+
 # --- Bounds and diagnosis -----------------------------------------------------------------------
 STATIC_CHECK_PSI_COUNT = 720  # 0.5° over [0, 2π) for the static feasibility check
 BOUND_TIME_STEPS = 20_001  # samples of the impulse response over 4 slowest periods

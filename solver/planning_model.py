@@ -1,0 +1,395 @@
+"""The planning model: the arm linearised about θ0, discretised exactly, the exact contact law.
+
+One model for the users that need many cheap predictions of the contact force along a z(t),
+where the verifier (:mod:`solver.verify`) is the judge and stays independent of it:
+
+* per planning direction ψ the lateral arm in hand coordinates y = J_H(θ0) Δθ,
+  M_H ÿ + D_H ẏ + K_H y = (F_x, F_y, 0) (:func:`solver.bounds.hand_space`), is discretised
+  exactly over a sub-step h (the matrix exponential of the state matrix, with the contact
+  force as a first-order-hold input: x⁺ = Φ x + Γ₀ F(t) + Γ₁ F(t + h));
+* the force is the verifier's own non-smooth law (:func:`solver.verify.contact_force_expr`:
+  the cone-and-bore wedge, max(0, ·), the edge law's |o|) at the sub-step nodes. Its value at
+  the end of a sub-step depends on the state there, so each sub-step is predicted with the
+  force held and corrected once with the force at the predicted end (Heun's scheme on the
+  input only; the arm's own modes are exact). The sub-step resolves the contact's fastest mode
+  (PLANNING_SUBSTEP_PHASE rad of it per sub-step), so an integer number Q of them spans one
+  servo period;
+* z(t) is a motion from rest with constant jerk per servo period: what a servo-sampled plan
+  executes exactly (the quintic Hermite through its samples is the cubic itself), so the
+  model's z(t) is the verifier's.
+
+:meth:`PlanningModel.simulate` returns the normal force at every node, the wall overlap and
+the lateral energy at the end (what the bore's certificate needs, :mod:`solver.certificate`),
+and on request their forward sensitivities with respect to the jerk of every period.
+
+What it leaves out, and the verifier does not: the arm's second-order kinematics (M(θ),
+V(θ, θ̇), the exact deflection). On the default arm the linear model's peak differs from the
+nonlinear verifier's by a few per cent (tests/test_planning_model.py): plan against the
+verifier's verdict, not the model's.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from solver.bounds import hand_space
+from solver.constants import (
+    PLANNING_EXPM_TERMS,
+    PLANNING_HORIZON_CACHE,
+    PLANNING_MAX_SUBSTEPS,
+    PLANNING_SUBSTEP_PHASE,
+)
+from solver.errors import InvalidParameter
+from solver.model import Linearization, compiled, linearize
+from solver.params import Chamfer, RobotParams
+from solver.verify import chamfer_vector, contact_force_expr
+
+_STATE = 6  # (y, ẏ): hand deflection (m, m, rad) and its rate, {H0}
+_ARM_PARAMS = 36 + 12 + 12 + 9 + 9 + 1  # Φ, Γ₀, Γ₁ (column-major), M_H, K_H, h
+_CHAMFER_PARAMS = 8
+
+
+def expm(a: np.ndarray) -> np.ndarray:
+    """Matrix exponential of a square matrix by scaling and squaring of its Taylor series.
+
+    The planning model's matrices are small (10 x 10) and their norm after scaling is at most
+    1/2, where PLANNING_EXPM_TERMS terms of the series are exact to double precision.
+    """
+    a = np.asarray(a, dtype=float)
+    if a.ndim != 2 or a.shape[0] != a.shape[1] or not np.all(np.isfinite(a)):
+        raise InvalidParameter("expm needs a finite square matrix", field="a")
+    norm = float(np.linalg.norm(a, 1))
+    squarings = max(0, math.ceil(math.log2(norm)) + 1) if norm > 0.5 else 0
+    b = a / 2.0**squarings
+    out = np.eye(a.shape[0])
+    term = np.eye(a.shape[0])
+    for k in range(1, PLANNING_EXPM_TERMS + 1):
+        term = term @ b / k
+        out = out + term
+    for _ in range(squarings):
+        out = out @ out
+    return out
+
+
+@dataclass(frozen=True)
+class Discretisation:
+    """The linear arm over one sub-step h with a first-order-hold force input (SI units).
+
+    x⁺ = Φ x + Γ₀ F₀ + Γ₁ F₁, x = (y, ẏ) (m, m, rad, m/s, m/s, rad/s), F linear in time from
+    F₀ (N, {H0}) at the start of the sub-step to F₁ at its end.
+
+    Attributes
+    ----------
+    phi : (6, 6)
+    gamma0, gamma1 : (6, 2) s²/kg
+    h : s
+    mass, stiffness : (3, 3) kg (kg·m² on the rotation), N/m (N·m/rad)
+        M_H and K_H, for the lateral energy ½ ẏᵀ M_H ẏ + ½ yᵀ K_H y.
+    """
+
+    phi: np.ndarray
+    gamma0: np.ndarray
+    gamma1: np.ndarray
+    h: float
+    mass: np.ndarray
+    stiffness: np.ndarray
+
+    def vector(self) -> np.ndarray:
+        """The arm part of the model's parameter vector, shape (79,)."""
+        return np.concatenate([self.phi.ravel(order="F"), self.gamma0.ravel(order="F"),
+                               self.gamma1.ravel(order="F"), self.mass.ravel(order="F"),
+                               self.stiffness.ravel(order="F"), [self.h]])
+
+
+def discretise(lin: Linearization, h: float) -> Discretisation:
+    """Exact first-order-hold discretisation of the linearised arm over ``h`` (s).
+
+    With A the arm's state matrix and B the force input (the first two hand coordinates),
+    exp([[A h, B h, 0], [0, 0, I], [0, 0, 0]]) = [[Φ, Γa, Γb], [0, I, I], [0, 0, I]], where
+    Γa = ∫₀ʰ e^{A(h−s)} B ds and Γb = ∫₀ʰ e^{A(h−s)} B s/h ds; so Γ₀ = Γa − Γb, Γ₁ = Γb.
+    """
+    if not (math.isfinite(h) and h > 0):
+        raise InvalidParameter(f"sub-step must be positive and finite, got {h!r}", field="h")
+    M, D, K = hand_space(lin)
+    Minv = np.linalg.inv(M)
+    A = np.block([[np.zeros((3, 3)), np.eye(3)], [-Minv @ K, -Minv @ D]])
+    B = np.vstack([np.zeros((3, 2)), Minv[:, :2]])
+    big = np.zeros((10, 10))
+    big[:6, :6] = A * h
+    big[:6, 6:8] = B * h
+    big[6:8, 8:10] = np.eye(2)
+    E = expm(big)
+    ga, gb = E[:6, 6:8], E[:6, 8:10]
+    return Discretisation(E[:6, :6], ga - gb, gb, h, M, K)
+
+
+def substeps(lin: Linearization, chamfer: Chamfer, sample_period: float) -> int:
+    """Sub-steps per servo period: enough that one advances the arm's fastest mode in
+    contact (a spring of the contact stiffness on each lateral hand axis) by at most
+    PLANNING_SUBSTEP_PHASE rad."""
+    rate = lin.fastest_rate(chamfer.contact_stiffness, chamfer.contact_damping)
+    q = math.ceil(rate * sample_period / PLANNING_SUBSTEP_PHASE)
+    if q > PLANNING_MAX_SUBSTEPS:
+        raise InvalidParameter(
+            f"the planning model would need {q} sub-steps per servo period (at most "
+            f"{PLANNING_MAX_SUBSTEPS}): the servo period is too long for this contact",
+            field="sample_period")
+    return max(1, q)
+
+
+@functools.cache
+def _law(edge: bool) -> ca.Function:
+    """The verifier's contact law with its geometry fixed (the other law's branch folds away)."""
+    d, dr = ca.SX.sym("d", 2), ca.SX.sym("d_rate", 2)
+    z, zr, psi = ca.SX.sym("z"), ca.SX.sym("z_rate"), ca.SX.sym("psi")
+    ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
+    fixed = ca.vertcat(ch[0:_CHAMFER_PARAMS - 1], 1.0 if edge else 0.0)
+    normal, lateral, p_wall = contact_force_expr(d, dr, z, zr, psi, fixed)
+    return ca.Function("planning_law", [d, dr, z, zr, psi, ch], [normal, lateral, p_wall],
+                       {"cse": True})
+
+
+@functools.cache
+def _period(q: int, edge: bool) -> ca.Function:
+    """One servo period of Q = ``q`` sub-steps for one direction, with its Jacobians.
+
+    (x (6), s (3), j, ψ, arm (78), chamfer (8)) ->
+    (x⁺ (6), N (q), p_wall (q), ∂x⁺/∂x (6x6), ∂x⁺/∂(s, j) (6x4), ∂N/∂x (qx6), ∂N/∂(s, j) (qx4)),
+    with s = (z, ż, z̈) at the period's start and j its constant jerk: z(t) inside the period
+    is the cubic they define, so four numbers carry the period's whole dependence on the
+    motion. N and p_wall are at nodes 1..q (node 0 is the previous period's last). Where the
+    law has a kink (contact starts, the corner) the Jacobian is that of the side CasADi's
+    if_else takes.
+    """
+    law = _law(edge)
+    x = ca.SX.sym("x", _STATE)
+    s = ca.SX.sym("s", 3)
+    jk = ca.SX.sym("j")
+    psi = ca.SX.sym("psi")
+    arm = ca.SX.sym("arm", _ARM_PARAMS)
+    ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
+    phi = ca.reshape(arm[0:36], 6, 6)
+    g0 = ca.reshape(arm[36:48], 6, 2)
+    g1 = ca.reshape(arm[48:60], 6, 2)
+    h = arm[78]
+    _, f0, _ = law(x[0:2], x[3:5], s[0], s[1], psi, ch)
+    xi = x
+    normals, walls = [], []
+    for i in range(1, q + 1):
+        t = i * h
+        zi = s[0] + s[1] * t + s[2] * t**2 / 2 + jk * t**3 / 6
+        vi = s[1] + s[2] * t + jk * t**2 / 2
+        free = phi @ xi + g0 @ f0
+        held = free + g1 @ f0  # predicted with the force held over the sub-step
+        _, f_pred, _ = law(held[0:2], held[3:5], zi, vi, psi, ch)
+        xi = free + g1 @ f_pred
+        n1, f0, pw = law(xi[0:2], xi[3:5], zi, vi, psi, ch)
+        normals.append(n1)
+        walls.append(pw)
+    normal, wall = ca.vertcat(*normals), ca.vertcat(*walls)
+    motion = ca.vertcat(s, jk)
+    outs = [xi, normal, wall, ca.jacobian(xi, x), ca.jacobian(xi, motion),
+            ca.jacobian(normal, x), ca.jacobian(normal, motion)]
+    return compiled(lambda opts: ca.Function(
+        f"planning_period_{q}_{'edge' if edge else 'paper'}",
+        [x, s, jk, psi, arm, ch], outs, {**opts, "cse": True}))
+
+
+@functools.lru_cache(maxsize=PLANNING_HORIZON_CACHE)
+def _horizon(q: int, edge: bool, n: int, m: int, sensitivities: bool) -> ca.Function:
+    """n periods for m directions in one call, with forward sensitivities to the n jerks.
+
+    (s (3 x n), j (1 x n), ∂(s, j)/∂jerk (4 x n·n), ψ (1 x m), arm, chamfer) ->
+    (x_end (6 x m), N (q·n x m), p_wall (q·n x m), ∂x_end/∂jerk (6·n x m), ∂N/∂jerk
+    (q·n·n x m)); without ``sensitivities`` the last two are absent. The compiled period
+    (:func:`_period`) does the work; mapaccum and map keep the loops out of Python, whose
+    call overhead was most of a simulation's time.
+    """
+    period = _period(q, edge)
+    x, S = ca.MX.sym("x", _STATE), ca.MX.sym("S", _STATE, n)
+    s, j, dm = ca.MX.sym("s", 3), ca.MX.sym("j"), ca.MX.sym("dm", 4, n)
+    psi = ca.MX.sym("psi")
+    arm, ch = ca.MX.sym("arm", _ARM_PARAMS), ca.MX.sym("chamfer", _CHAMFER_PARAMS)
+    out = period(x, s, j, psi, arm, ch)
+    if sensitivities:
+        step = ca.Function("planning_step", [ca.vertcat(x, ca.vec(S)), s, j, dm, psi, arm, ch],
+                           [ca.vertcat(out[0], ca.vec(out[3] @ S + out[4] @ dm)), out[1],
+                            out[2], ca.vec(out[5] @ S + out[6] @ dm)])
+    else:
+        step = ca.Function("planning_step", [x, s, j, psi, arm, ch], [out[0], out[1], out[2]])
+    run = step.mapaccum("planning_periods", n)
+    sx, jx, dmx = ca.MX.sym("s", 3, n), ca.MX.sym("j", 1, n), ca.MX.sym("dm", 4, n * n)
+    px = ca.MX.sym("psi")
+    if sensitivities:
+        acc, normal, wall, dn = run(ca.DM.zeros(_STATE * (n + 1)), sx, jx, dmx, px, arm, ch)
+        last = acc[:, -1]
+        one = ca.Function("planning_direction", [sx, jx, dmx, px, arm, ch],
+                          [last[0:_STATE], ca.vec(normal), ca.vec(wall), last[_STATE:],
+                           ca.vec(dn)])
+    else:
+        acc, normal, wall = run(ca.DM.zeros(_STATE), sx, jx, px, arm, ch)
+        one = ca.Function("planning_direction", [sx, jx, px, arm, ch],
+                          [acc[:, -1], ca.vec(normal), ca.vec(wall)])
+    return one.map(m) if m > 1 else one
+
+
+@functools.cache
+def _energy(edge: bool) -> ca.Function:
+    """(x (6), ψ, arm, chamfer) -> (E, ∂E/∂x): ½ ẏᵀ M_H ẏ + ½ yᵀ K_H y + ½ k_c max(0, s)², J."""
+    x = ca.SX.sym("x", _STATE)
+    psi = ca.SX.sym("psi")
+    arm = ca.SX.sym("arm", _ARM_PARAMS)
+    ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
+    M = ca.reshape(arm[60:69], 3, 3)
+    K = ca.reshape(arm[69:78], 3, 3)
+    _, _, p_wall = _law(edge)(x[0:2], x[3:5], 0, 0, psi, ch)
+    y, yd = x[0:3], x[3:6]
+    e = 0.5 * yd.T @ M @ yd + 0.5 * y.T @ K @ y + 0.5 * ch[3] * ca.fmax(p_wall, 0) ** 2
+    return ca.Function("planning_energy", [x, psi, arm, ch], [e, ca.gradient(e, x)])
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """What the planning model predicts along one z(t) for directions ψ (SI units).
+
+    Attributes
+    ----------
+    t : (n,) s
+        Node times from first contact, h apart.
+    normal : (m, n) N
+        Normal contact force per direction and node (node 0 is at rest, out of contact).
+    wall : (m, n) m
+        Wall overlap |o| − c (negative: clear of the wall).
+    state : (m, 6)
+        (y, ẏ) at the last node.
+    energy : (m,) J
+        Lateral energy at the last node, with the wall's share (solver.certificate's E).
+    d_normal : (m, n, k) or None
+        ∂normal/∂jerk, per unit jerk (m/s³) of each of the k periods.
+    d_energy : (m, k) or None
+    """
+
+    t: np.ndarray
+    normal: np.ndarray
+    wall: np.ndarray
+    state: np.ndarray
+    energy: np.ndarray
+    d_normal: np.ndarray | None = None
+    d_energy: np.ndarray | None = None
+
+    def peak(self) -> np.ndarray:
+        """Largest normal force per direction (m,), N."""
+        return np.asarray(self.normal.max(axis=1))
+
+
+class PlanningModel:
+    """The linear arm and the exact contact law of one request, on a sub-step grid.
+
+    Parameters
+    ----------
+    robot, chamfer
+        The request's arm and part.
+    sample_period : s
+        The cell's servo period; the sub-step is sample_period / Q.
+    substep_count : int, optional
+        Q; default :func:`substeps`.
+    """
+
+    def __init__(self, robot: RobotParams, chamfer: Chamfer, sample_period: float, *,
+                 substep_count: int | None = None) -> None:
+        if not (math.isfinite(sample_period) and sample_period > 0):
+            raise InvalidParameter("sample_period must be positive", field="sample_period")
+        lin = linearize(robot)
+        q = substeps(lin, chamfer, sample_period) if substep_count is None else substep_count
+        if not (isinstance(q, int) and 1 <= q <= PLANNING_MAX_SUBSTEPS):
+            raise InvalidParameter(f"substep_count must be an integer in [1, "
+                                   f"{PLANNING_MAX_SUBSTEPS}]", field="substep_count")
+        self.chamfer = chamfer
+        self.sample_period = float(sample_period)
+        self.q = q
+        self.h = self.sample_period / q
+        self.arm = discretise(lin, self.h)
+        self._arm = self.arm.vector()
+        self._chamfer = chamfer_vector(chamfer)
+
+    def simulate(self, jerk: np.ndarray, psi: np.ndarray, *, sensitivities: bool = False
+                 ) -> Prediction:
+        """Simulate every direction along a motion from rest with constant jerk per period.
+
+        Parameters
+        ----------
+        jerk : (n,) m/s³
+            Jerk of each servo period: the motion the cell executes exactly from the samples
+            (the quintic Hermite through them is the cubic itself).
+        psi : (m,) rad
+        sensitivities : bool
+            Also return ∂normal/∂jerk and ∂energy/∂jerk (forward mode, one pass for all
+            directions).
+        """
+        jerk = np.asarray(jerk, dtype=float)
+        psi = np.atleast_1d(np.asarray(psi, dtype=float))
+        if jerk.ndim != 1 or jerk.size < 1 or not np.all(np.isfinite(jerk)):
+            raise InvalidParameter("jerk must be a finite vector, shape (n,), n >= 1",
+                                   field="jerk")
+        if psi.ndim != 1 or psi.size < 1 or not np.all(np.isfinite(psi)):
+            raise InvalidParameter("psi must be a finite vector, shape (m,)", field="psi")
+        n, m, q = jerk.size, psi.size, self.q
+        maps = sample_maps(n, self.sample_period)  # (n + 1, 3, n): (z, ż, z̈) per unit jerk
+        states = maps @ jerk  # (n + 1, 3)
+        edge = self.chamfer.geometry == "edge"
+        run = _horizon(q, edge, n, m, sensitivities)
+        row = psi[None, :]
+        # the period's motion inputs: its start state and jerk, and their derivatives
+        motion = np.concatenate([maps[:-1], np.eye(n)[:, None, :]], axis=1)  # (n, 4, n)
+        if sensitivities:
+            out = run(states[:-1].T, jerk[None, :], np.hstack(list(motion)), row,
+                      self._arm, self._chamfer)
+        else:
+            out = run(states[:-1].T, jerk[None, :], row, self._arm, self._chamfer)
+        x = np.array(out[0])  # (6, m)
+        normal = np.zeros((m, n * q + 1))
+        wall = np.zeros((m, n * q + 1))
+        wall[:, 0] = -self.chamfer.clearance
+        normal[:, 1:] = np.array(out[1]).T
+        wall[:, 1:] = np.array(out[2]).T
+        if sensitivities:
+            S = np.array(out[3]).T.reshape(m, n, _STATE).transpose(0, 2, 1)  # (m, 6, n)
+            d_normal = np.zeros((m, n * q + 1, n))
+            # per period a (q x n) block, column-major: (n periods, n jerks, q nodes)
+            d_normal[:, 1:] = np.array(out[4]).T.reshape(m, n, n, q).transpose(
+                0, 1, 3, 2).reshape(m, n * q, n)
+        arm = self._arm[:, None]
+        ch = self._chamfer[:, None]
+        e_fun = _energy(edge).map(m) if m > 1 else _energy(edge)
+        e_out = e_fun(x, row, arm, ch)
+        energy = np.array(e_out[0]).ravel()
+        d_energy = None
+        if sensitivities:
+            d_energy = np.einsum("mi,mik->mk", np.array(e_out[1]).T, S)
+        return Prediction(np.arange(n * q + 1) * self.h, normal, wall, x.T.copy(), energy,
+                          d_normal if sensitivities else None, d_energy)
+
+
+def _blocks(value: ca.DM, m: int, cols: int) -> np.ndarray:
+    """A mapped function's (rows, m·cols) output as (m, rows, cols)."""
+    a = np.array(value)
+    return a.reshape(a.shape[0], m, cols).transpose(1, 0, 2)
+
+
+@functools.cache
+def sample_maps(n: int, period: float) -> np.ndarray:
+    """(z, ż, z̈) at the n + 1 samples of n periods of constant jerk from rest, per unit jerk
+    of each period: shape (n + 1, 3, n), read-only (the state is linear in the jerks)."""
+    out = np.zeros((n + 1, 3, n))
+    step = np.array([[1.0, period, period**2 / 2], [0.0, 1.0, period], [0.0, 0.0, 1.0]])
+    kick = np.array([period**3 / 6, period**2 / 2, period])
+    for p in range(n):
+        out[p + 1] = step @ out[p]
+        out[p + 1, :, p] += kick
+    out.setflags(write=False)
+    return out
