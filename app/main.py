@@ -73,7 +73,8 @@ CLIENT_CLOSED = 499  # logged (never sent) when the client left before its answe
 PRIME_RETRY = 1.0  # s between attempts to plan the default request at start-up
 DOCS_STATIC = "/docs-static"  # Swagger UI and ReDoc assets, served by this app
 _DATA = Path(__file__).parent / "data"
-LOGGERS = ("scara_insert", "uvicorn", "uvicorn.error", "uvicorn.access")
+ACCESS_LOGGER = "uvicorn.access"  # silenced: the app logs every request itself
+LOGGERS = ("scara_insert", "uvicorn", "uvicorn.error", ACCESS_LOGGER)
 
 
 class ErrorOut(BaseModel):
@@ -358,12 +359,19 @@ class _JsonFormatter(logging.Formatter):
 
 
 def configure_logging(level: str) -> None:
-    """JSON lines on stderr for our logger and uvicorn's (server, errors, access)."""
+    """JSON lines on stderr for our logger and uvicorn's server and errors.
+
+    uvicorn's access logger gets no handler: each request is logged once, by the app, as one
+    JSON line without the query string (which may carry a token) or the client's address.
+    uvicorn writes access lines whenever that logger has a handler, whatever ``access_log``
+    says (it decides per connection by ``hasHandlers()``), and this runs after uvicorn has
+    applied ``access_log=False``.
+    """
     handler = logging.StreamHandler()
     handler.setFormatter(_JsonFormatter())
     for name in LOGGERS:
         logger = logging.getLogger(name)
-        logger.handlers[:] = [handler]
+        logger.handlers[:] = [] if name == ACCESS_LOGGER else [handler]
         logger.setLevel(level.upper())
         logger.propagate = False
 
@@ -769,7 +777,9 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             swagger_js_url=f"{DOCS_STATIC}/swagger-ui-bundle.js",
             swagger_css_url=f"{DOCS_STATIC}/swagger-ui.css",
             swagger_favicon_url=f"{DOCS_STATIC}/favicon.png",
-            swagger_ui_parameters={"validatorUrl": None, "persistAuthorization": True})
+            # the token stays in the page's memory: persistAuthorization kept it in plain text
+            # in localStorage, across browser restarts (the planner page uses sessionStorage)
+            swagger_ui_parameters={"validatorUrl": None, "persistAuthorization": False})
 
     @app.get("/redoc", include_in_schema=False)
     async def redoc() -> HTMLResponse:

@@ -1,0 +1,81 @@
+"""Valid but hostile use (issue: fair and bounded under hostile requests): regression tests."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+from tests.helpers import FakePool, free_port
+
+PORTS = range(8640, 8650)  # this file's ports for live servers
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# The app on a real uvicorn in its own process, configured as ``scara-insert serve`` runs it
+# (app.cli._serve), with a fake pool: what reaches its stderr is what an operator's log gets.
+_SERVE = """
+import sys, uvicorn
+from app.main import configure_logging, create_app
+from app.settings import Settings
+from tests.helpers import FakePool
+def factory():  # built by uvicorn after its own logging set-up, as app.main:app_factory is
+    return create_app(Settings(worker_mode="inline", log_level="info", warm_up=False),
+                      pool=FakePool())
+configure_logging("info")
+uvicorn.run(factory, factory=True, host="127.0.0.1", port=int(sys.argv[1]), log_level="info",
+            access_log=False, log_config=None)
+"""
+
+
+def test_a_request_is_logged_once_without_its_query_string() -> None:
+    """Row 8: uvicorn's access lines (client ip:port, full query string) came on top of the
+    app's own line, though ``serve`` passes ``access_log=False``."""
+    port = free_port(PORTS)
+    if port is None:
+        pytest.skip("no free port")
+    proc = subprocess.Popen([sys.executable, "-c", _SERVE, str(port)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                httpx.get(f"{url}/readyz", timeout=1)
+                break
+            except httpx.HTTPError:
+                assert time.monotonic() < deadline and proc.poll() is None
+                time.sleep(0.1)
+        r = httpx.get(f"{url}/healthz?token=s3cret-token", timeout=5)
+        assert r.status_code == 200
+        time.sleep(0.3)  # the app logs after the response is sent
+    finally:
+        proc.send_signal(signal.SIGINT)
+        err = proc.communicate(timeout=20)[1].decode()
+    assert "s3cret-token" not in err and "token=" not in err
+    lines = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
+    requests = [e for e in lines if e.get("message") == "request"
+                and e.get("path") == "/healthz"]
+    assert len(requests) == 1, err[-2000:]
+    assert not [e for e in lines if e.get("logger") == "uvicorn.access"], err[-2000:]
+    assert not [line for line in err.splitlines() if not line.startswith("{")], err[-2000:]
+
+
+def test_the_docs_page_does_not_keep_the_token() -> None:
+    """Row 6: Swagger UI's persistAuthorization wrote the bearer token to localStorage, in
+    plain text, for good. The docs page must keep it in memory only."""
+    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=False,
+                              token="x" * 16), pool=FakePool())
+    with TestClient(app) as client:
+        html = client.get("/docs").text
+    assert '"persistAuthorization": false' in html
+    assert '"persistAuthorization": true' not in html
