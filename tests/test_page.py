@@ -259,6 +259,28 @@ def test_page_plans_the_default_and_shows_field_errors(live: dict[str, Any], bro
     assert other.input_value("#f-part-chamfer_angle") == "2"
     other.close()
 
+    # a preset the select does not list (a shared link): sent as given, the API's 422 shown
+    # at the select; it was dropped, the address rewritten to {} and the default plan shown
+    page.goto(f"{url}/#request=" + urllib.parse.quote('{"robot":{"preset":"nosuch"}}'))
+    page.reload()
+    page.wait_for_selector("body[data-ready='1']", timeout=30_000)
+    assert json.loads(page.text_content("#request-preview").split(" ", 2)[2]) == \
+        {"robot": {"preset": "nosuch"}}
+    page.click("#plan-button")
+    page.wait_for_selector("#preset-error:not([hidden])", timeout=60_000)
+    api = httpx.post(f"{url}/v1/plans", json={"robot": {"preset": "nosuch"}},
+                     headers={"Authorization": f"Bearer {TOKEN}"}, timeout=60)
+    assert api.status_code == 422
+    detail = api.json()["detail"][0]
+    assert detail["loc"] == ["robot", "preset"]
+    assert page.text_content("#preset-error") == detail["msg"]
+    assert "invalid" in page.get_attribute("#preset", "class")
+    assert "robot.preset" in page.text_content("#error")
+    assert "nosuch" in urllib.parse.unquote(page.url)
+    # choosing a preset replaces it
+    page.select_option("#preset", "ibm7545")
+    assert page.text_content("#request-preview") == "POST /v1/plans {}"
+
     assert not outside, outside
     assert not errors, errors
     page.close()

@@ -249,8 +249,15 @@ function schemaDefaultPreset() {
 function fillForm(req) {
   const extra = JSON.parse(JSON.stringify(req || {}));
   if (extra.robot && extra.robot.preset !== undefined) {
-    $("preset").value = extra.robot.preset;
-    delete extra.robot.preset;
+    const known = [...$("preset").options].some((o) => o.value === extra.robot.preset);
+    if (known) {
+      $("preset").value = extra.robot.preset;
+      delete extra.robot.preset;
+    } else {
+      // not one of the select's: kept in the request as given, so the API's 422 names it
+      // (setting it on the select would have left no option chosen, and the default sent)
+      $("preset").value = schemaDefaultPreset();
+    }
   }
   for (const f of state.fields) {
     const sec = extra[f.section];
@@ -303,6 +310,9 @@ function download(name, text, type) {
 function clearErrors() {
   $("error").hidden = true;
   $("error").replaceChildren();
+  $("preset").classList.remove("invalid");
+  $("preset-error").hidden = true;
+  $("preset-error").textContent = "";
   for (const f of state.fields) {
     f.inputs.forEach((i) => i.classList.remove("invalid"));
     const e = f.container.querySelector(".field-error");
@@ -313,6 +323,13 @@ function clearErrors() {
 
 function markField(loc, msg) {
   const path = loc.join(".");
+  if (path === "robot.preset") { // the select above the fields
+    $("preset").classList.add("invalid");
+    const e = $("preset-error");
+    e.textContent = e.textContent ? `${e.textContent}; ${msg}` : msg;
+    e.hidden = false;
+    return true;
+  }
   const input = document.querySelector(`#fields [data-loc="${CSS.escape(path)}"]:is(input,select)`);
   const field = state.fields.find((f) => path === `${f.section}.${f.name}` ||
     path.startsWith(`${f.section}.${f.name}.`));
@@ -673,7 +690,14 @@ async function start() {
   const presetSpec = fieldSpec(deref(schemaNamed("PlanRequest").properties.robot).properties.preset);
   $("preset").replaceChildren(...presetSpec.options.map((o) => el("option", { value: o, text: o })));
   $("preset").value = presetSpec.default;
-  $("preset").addEventListener("change", () => { updatePlaceholders(); onFormChange(); });
+  $("preset").addEventListener("change", () => {
+    if (state.extra.robot) { // the select's choice replaces a preset the link gave
+      delete state.extra.robot.preset;
+      if (!Object.keys(state.extra.robot).length) delete state.extra.robot;
+    }
+    updatePlaceholders();
+    onFormChange();
+  });
   buildForm();
   await loadPresets();
   fillForm(requestFromHash() || {});
