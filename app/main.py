@@ -181,11 +181,16 @@ class _Metrics:
 
 
 class _ResponseCache:
-    """LRU of response bodies (JSON bytes), bounded by entry count and by total bytes."""
+    """LRU of response bodies (JSON bytes), bounded by entry count, total bytes and bytes per
+    entry. Pinned entries (the default plan, while the service says ready) are never evicted:
+    a run of large valid answers evicted ``{}``, and the next default request was a fresh
+    10 s plan behind a 200 /readyz. They count against the budget; the rest is LRU."""
 
-    def __init__(self, max_entries: int, max_bytes: int) -> None:
+    def __init__(self, max_entries: int, max_bytes: int, max_entry_bytes: int) -> None:
         self.max_entries, self.max_bytes = max_entries, max_bytes
+        self.max_entry_bytes = max_entry_bytes
         self._items: OrderedDict[str, bytes] = OrderedDict()
+        self._pinned: set[str] = set()
         self.bytes = 0
 
     def __len__(self) -> int:
@@ -198,13 +203,29 @@ class _ResponseCache:
         return body
 
     def put(self, key: str, body: bytes) -> None:
-        if key in self._items or len(body) > self.max_bytes or self.max_entries == 0:
-            return  # an answer larger than the whole budget is never cached
+        if key in self._items or len(body) > min(self.max_bytes, self.max_entry_bytes) or \
+                self.max_entries == 0:
+            return  # an answer larger than an entry may be is computed again when asked
         self._items[key] = body
         self.bytes += len(body)
-        while len(self._items) > self.max_entries or self.bytes > self.max_bytes:
-            _, old = self._items.popitem(last=False)
-            self.bytes -= len(old)
+        self._evict()
+
+    def pin(self, key: str, body: bytes) -> None:
+        """Keep ``key`` (with ``body`` if it was not cached or was evicted) for good."""
+        if key not in self._items:
+            self._items[key] = body
+            self.bytes += len(body)
+        self._pinned.add(key)
+        self._evict()
+
+    def _evict(self) -> None:
+        """Drop least recently used unpinned entries until the bounds hold (or only pinned
+        entries are left)."""
+        over = len(self._items) > self.max_entries or self.bytes > self.max_bytes
+        for key in [k for k in self._items if k not in self._pinned] if over else []:
+            if not (len(self._items) > self.max_entries or self.bytes > self.max_bytes):
+                break
+            self.bytes -= len(self._items.pop(key))
 
 
 def _with_request_id(raw: bytes, request_id: str) -> bytes:
@@ -416,7 +437,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     cfg = settings or get_settings()
     configure_logging(cfg.log_level)
     state: dict[str, Any] = {"pool": pool, "primed": False}
-    cache = _ResponseCache(cfg.cache_size, cfg.cache_bytes)
+    cache = _ResponseCache(cfg.cache_size, cfg.cache_bytes, cfg.cache_entry_bytes)
     inflight: dict[str, asyncio.Task[bytes]] = {}
     waiters: dict[str, int] = {}
     prime_default = cfg.worker_mode == "process" or cfg.warm_up
@@ -488,6 +509,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                     log.error("default plan failed", extra={"fields": fields})
                 state["primed"] = True
                 return
+        cache.pin(_canonical("plan", req), body)  # never evicted while we say ready
         state["primed"] = True
         log.info("ready: default plan cached")
         if cfg.announce:

@@ -34,6 +34,11 @@ class Settings(BaseSettings):
     cache_bytes: int = Field(64_000_000, ge=0, le=64_000_000_000,
                              description="Total bytes of cached response bodies; an answer "
                              "larger than this is not cached.")
+    cache_entry_bytes: int = Field(
+        2_000_000, ge=0, le=64_000_000_000,
+        description="Largest response body cached, bytes: a larger answer (a 401-sample step "
+        "response is ~4 MB) is computed again when asked, so a few of them cannot take the "
+        "cache. The default plan is kept whatever its size.")
     token: str | None = Field(None, description="Bearer token required on /v1 routes if set.")
     protect_metrics: bool = Field(False, description="Require the bearer token on /metrics "
                                   "too (if a token is set).")

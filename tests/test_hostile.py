@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -79,3 +80,53 @@ def test_the_docs_page_does_not_keep_the_token() -> None:
         html = client.get("/docs").text
     assert '"persistAuthorization": false' in html
     assert '"persistAuthorization": true' not in html
+
+
+def test_large_valid_answers_never_evict_the_default_plan() -> None:
+    """Row 3: 14 valid 4 MB step responses evicted ``{}`` from a 64 MB cache while /readyz
+    stayed 200; the next ``POST {}`` was a fresh plan. The default is pinned, and no single
+    answer may take more than cache_entry_bytes."""
+    big = [0.5] * 60_000  # ~0.3 MB of JSON per answer
+
+    def answer(kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+        if kind == "plan":
+            return {"status": "optimal", "duration": 0.025}
+        return {"force": payload["force"], "t": big, "responses": []}
+
+    pool = FakePool(result=answer)
+    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=True,
+                              cache_bytes=1_000_000, cache_entry_bytes=400_000), pool=pool)
+    with TestClient(app) as c:
+        deadline = time.monotonic() + 10
+        while c.get("/readyz").status_code != 200:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        for i in range(12):  # 12 x 0.3 MB through a 1 MB cache
+            r = c.post("/v1/responses", json={"force": 1.0 + i})
+            assert r.status_code == 200
+        assert c.get("/readyz").status_code == 200
+        default = c.post("/v1/plans", json={})
+        assert default.status_code == 200 and default.headers["x-cache"] == "hit"
+        recent = c.post("/v1/responses", json={"force": 12.0})
+        assert recent.headers["x-cache"] == "hit"  # the LRU still works around the pin
+        held = next(float(line.split()[-1]) for line in c.get("/metrics").text.splitlines()
+                    if line.startswith("scara_cache_bytes "))
+        assert 0 < held <= 1_000_000
+    plans = [job for job in pool.jobs if job[0] == "plan"]
+    assert len(plans) == 1  # the default was planned once, at start-up
+
+
+def test_an_answer_over_the_entry_cap_is_not_cached() -> None:
+    big = [0.5] * 200_000  # ~1 MB
+
+    def answer(kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+        return {"force": payload["force"], "t": big, "responses": []}
+
+    pool = FakePool(result=answer)
+    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=False,
+                              cache_bytes=64_000_000, cache_entry_bytes=500_000), pool=pool)
+    with TestClient(app) as c:
+        first = c.post("/v1/responses", json={"force": 3.0})
+        again = c.post("/v1/responses", json={"force": 3.0})
+    assert first.status_code == again.status_code == 200
+    assert again.headers["x-cache"] == "miss" and len(pool.jobs) == 2
