@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import http.client
 import json
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -38,15 +41,16 @@ uvicorn.run(factory, factory=True, host="127.0.0.1", port=int(sys.argv[1]), log_
 """
 
 
-def test_a_request_is_logged_once_without_its_query_string() -> None:
-    """Row 8: uvicorn's access lines (client ip:port, full query string) came on top of the
-    app's own line, though ``serve`` passes ``access_log=False``."""
+@contextlib.contextmanager
+def _serve() -> Iterator[tuple[str, list[str]]]:
+    """The _SERVE server on a free port: its URL, and its stderr once it has stopped."""
     port = free_port(PORTS)
     if port is None:
         pytest.skip("no free port")
     proc = subprocess.Popen([sys.executable, "-c", _SERVE, str(port)], cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     url = f"http://127.0.0.1:{port}"
+    err: list[str] = []
     try:
         deadline = time.monotonic() + 30
         while True:
@@ -56,12 +60,20 @@ def test_a_request_is_logged_once_without_its_query_string() -> None:
             except httpx.HTTPError:
                 assert time.monotonic() < deadline and proc.poll() is None
                 time.sleep(0.1)
+        yield url, err
+    finally:
+        proc.send_signal(signal.SIGINT)
+        err.append(proc.communicate(timeout=20)[1].decode())
+
+
+def test_a_request_is_logged_once_without_its_query_string() -> None:
+    """Row 8: uvicorn's access lines (client ip:port, full query string) came on top of the
+    app's own line, though ``serve`` passes ``access_log=False``."""
+    with _serve() as (url, stderr):
         r = httpx.get(f"{url}/healthz?token=s3cret-token", timeout=5)
         assert r.status_code == 200
         time.sleep(0.3)  # the app logs after the response is sent
-    finally:
-        proc.send_signal(signal.SIGINT)
-        err = proc.communicate(timeout=20)[1].decode()
+    err = stderr[0]
     assert "s3cret-token" not in err and "token=" not in err
     lines = [json.loads(line) for line in err.splitlines() if line.startswith("{")]
     requests = [e for e in lines if e.get("message") == "request"
@@ -69,6 +81,28 @@ def test_a_request_is_logged_once_without_its_query_string() -> None:
     assert len(requests) == 1, err[-2000:]
     assert not [e for e in lines if e.get("logger") == "uvicorn.access"], err[-2000:]
     assert not [line for line in err.splitlines() if not line.startswith("{")], err[-2000:]
+
+
+def test_a_body_too_large_gets_a_readable_413() -> None:
+    """Row 9: a chunked 5 MB body (Python's http.client) had its connection reset before the
+    413 could be read. The server now reads and drops the rest of the body (up to
+    MAX_DRAIN_BYTES) before it answers and closes; declared or streamed, every try reads it."""
+    with _serve() as (url, _):
+        host, port = url.removeprefix("http://").split(":")
+        chunk = b"x" * 65_536
+        for attempt in range(12):
+            conn = http.client.HTTPConnection(host, int(port), timeout=20)
+            if attempt % 2:  # chunked: the limit is found while streaming
+                conn.request("POST", "/v1/plans", body=iter([chunk] * 80),
+                             headers={"Content-Type": "application/json"},
+                             encode_chunked=True)
+            else:  # declared: refused from the header, the body still on its way
+                conn.request("POST", "/v1/plans", body=chunk * 80,
+                             headers={"Content-Type": "application/json"})
+            r = conn.getresponse()
+            assert r.status == 413
+            assert json.loads(r.read())["error"] == "body_too_large"
+            conn.close()
 
 
 def test_the_docs_page_does_not_keep_the_token() -> None:
