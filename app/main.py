@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import hashlib
 import json
 import logging
@@ -19,7 +20,7 @@ import secrets
 import time
 import uuid
 from collections import OrderedDict
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Coroutine
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any
@@ -227,6 +228,55 @@ class _ResponseCache:
             if not (len(self._items) > self.max_entries or self.bytes > self.max_bytes):
                 break
             self.bytes -= len(self._items.pop(key))
+
+
+class SharedJobs:
+    """One job per key, shared by every request that waits for it; the last waiter to leave
+    cancels it. A request that joins a job its last waiter has just cancelled (the cancel
+    requested, or done, as it joins) gets a new job, not the CancelledError, which uvicorn
+    would have answered with a plain-text 500 (2 in ~2,030 in-process trials)."""
+
+    def __init__(self, on_cancel: Callable[[], object] = lambda: None) -> None:
+        self._jobs: dict[str, asyncio.Task[bytes]] = {}
+        self._waiters: dict[asyncio.Task[bytes], int] = {}
+        self._on_cancel = on_cancel
+
+    def __len__(self) -> int:
+        return len(self._jobs)
+
+    async def join(self, key: str, start: Callable[[], Coroutine[Any, Any, bytes]]) -> bytes:
+        """The answer of the job for ``key``, started with ``start()`` if there is none."""
+        while True:
+            task = self._jobs.get(key)
+            if task is None or task.cancelled() or (
+                    self._waiters.get(task, 0) == 0 and task.cancelling()):
+                task = asyncio.create_task(start())
+                self._jobs[key] = task
+                task.add_done_callback(functools.partial(self._forget, key))
+            self._waiters[task] = self._waiters.get(task, 0) + 1
+            try:
+                return await asyncio.shield(task)
+            except asyncio.CancelledError:
+                me = asyncio.current_task()
+                if task.cancelled() and not (me is not None and me.cancelling()):
+                    continue  # its last waiter cancelled it as this request joined
+                raise
+            finally:
+                left = self._waiters.get(task, 1) - 1
+                if task in self._waiters:
+                    self._waiters[task] = left
+                if left == 0 and not task.done():
+                    task.cancel()
+                    self._on_cancel()
+
+    def _forget(self, key: str, task: asyncio.Task[bytes]) -> None:
+        if self._jobs.get(key) is task:
+            del self._jobs[key]
+        self._waiters.pop(task, None)
+
+    def cancel_all(self) -> None:
+        for task in list(self._jobs.values()):
+            task.cancel()
 
 
 def _with_request_id(raw: bytes, request_id: str) -> bytes:
@@ -462,8 +512,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     configure_logging(cfg.log_level)
     state: dict[str, Any] = {"pool": pool, "primed": False}
     cache = _ResponseCache(cfg.cache_size, cfg.cache_bytes, cfg.cache_entry_bytes)
-    inflight: dict[str, asyncio.Task[bytes]] = {}
-    waiters: dict[str, int] = {}
+    jobs = SharedJobs(lambda: metrics.cancelled.inc())
     prime_default = cfg.worker_mode == "process" or cfg.warm_up
 
     def the_pool() -> Pool:
@@ -499,8 +548,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
-        for t in list(inflight.values()):
-            t.cancel()
+        jobs.cancel_all()
         await state["pool"].stop()
 
     async def prime(retry: bool) -> None:
@@ -663,21 +711,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     async def shared(kind: str, key: str, model: BaseModel) -> bytes:
         """The answer of the one job for ``key``, shared by all requests waiting for it; the
         job is cancelled (its worker freed) when the last of them stops waiting."""
-        task = inflight.get(key)
-        if task is None:
-            task = asyncio.create_task(solve(kind, key, model.model_dump(mode="json")))
-            inflight[key] = task
-            waiters[key] = 0
-            task.add_done_callback(lambda _: (inflight.pop(key, None), waiters.pop(key, None)))
-        waiters[key] += 1
-        try:
-            return await asyncio.shield(task)
-        finally:
-            if key in waiters:
-                waiters[key] -= 1
-                if waiters[key] == 0 and not task.done():
-                    task.cancel()
-                    metrics.cancelled.inc()
+        return await jobs.join(key, lambda: solve(kind, key, model.model_dump(mode="json")))
 
     async def run(request: Request, kind: str, model: BaseModel) -> tuple[bytes, bool]:
         """The cached answer, or the shared job's, unless the client leaves first."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import http.client
 import json
@@ -17,7 +18,7 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from app.main import create_app
+from app.main import SharedJobs, create_app
 from app.settings import Settings
 from tests.helpers import FakePool, free_port
 
@@ -164,3 +165,32 @@ def test_an_answer_over_the_entry_cap_is_not_cached() -> None:
         again = c.post("/v1/responses", json={"force": 3.0})
     assert first.status_code == again.status_code == 200
     assert again.headers["x-cache"] == "miss" and len(pool.jobs) == 2
+
+
+@pytest.mark.parametrize("steps", [0, 1, 2, 3])
+def test_joining_a_job_its_last_waiter_just_cancelled_gets_an_answer(steps: int) -> None:
+    """Row 7: a request joining a shared job just as its last waiter cancelled it got the
+    CancelledError (uvicorn's plain-text 500). Whichever step of the cancel it joins at,
+    it now gets the answer of a new job."""
+    started: list[int] = []
+
+    async def scenario() -> bytes:
+        jobs = SharedJobs()
+
+        async def job() -> bytes:
+            started.append(1)
+            await asyncio.sleep(0.05)
+            return b"answer"
+
+        first = asyncio.create_task(jobs.join("k", job))
+        await asyncio.sleep(0.01)  # the job runs
+        first.cancel()  # its only waiter leaves: it cancels the job
+        for _ in range(steps):
+            await asyncio.sleep(0)
+        second = asyncio.create_task(jobs.join("k", job))
+        with pytest.raises(asyncio.CancelledError):
+            await first
+        return await second
+
+    assert asyncio.run(scenario()) == b"answer"
+    assert len(started) == 2  # the cancelled job, and a new one for the joiner
