@@ -6,7 +6,9 @@ dies of a bad request; only a crash or a kill ends it.
 
 from __future__ import annotations
 
+import logging
 import math
+import time
 import traceback
 import uuid
 from collections.abc import Callable
@@ -30,8 +32,10 @@ from solver.nlp import Shape, release_freed_memory
 from solver.plan import Planner
 from solver.profile import Profile
 from solver.response import step_responses
+from solver.verify import check_cost, verify
 from solver.verify import prepare as prepare_verifier
-from solver.verify import verify
+
+log = logging.getLogger("scara_insert")
 
 _PLANNER = Planner()
 
@@ -117,8 +121,13 @@ def verification_job(payload: dict[str, Any]) -> dict[str, Any]:
     profile = Profile(np.array(prof.t), np.array(prof.z),
                       None if prof.z_velocity is None else np.array(prof.z_velocity),
                       None if prof.z_acceleration is None else np.array(prof.z_acceleration))
+    estimate = check_cost(robot, chamfer, limits, profile, req.verify_psi_count)
+    cpu = time.process_time()
     v = verify(robot, chamfer, limits, profile, psi_count=req.verify_psi_count,
                tolerance=req.force_tolerance)
+    # the cost model against what the job took (solver.verify.estimated_cost)
+    log.info("verification cost", extra={"fields": {
+        "estimated_cpu_s": round(estimate, 3), "cpu_s": round(time.process_time() - cpu, 3)}})
     return VerificationResult(
         **verification_fields(v), reached_end=v.reached_end, reached_depth=v.reached_depth,
         horizon=v.horizon, psi=v.psi.tolist(),

@@ -19,6 +19,7 @@ from schemas.tools import ResponseRequest, VerificationRequest
 from solver.bounds import check_static_feasibility
 from solver.model import linearize
 from solver.profile import Profile
+from solver.verify import check_cost
 
 
 def plan(req: PlanRequest) -> None:
@@ -33,9 +34,11 @@ def verification(req: VerificationRequest) -> None:
     robot, _, _ = to_domain(req.as_plan_request())
     linearize(robot)
     p = req.profile
-    Profile(np.array(p.t), np.array(p.z),
-            None if p.z_velocity is None else np.array(p.z_velocity),
-            None if p.z_acceleration is None else np.array(p.z_acceleration))
+    profile = Profile(np.array(p.t), np.array(p.z),
+                      None if p.z_velocity is None else np.array(p.z_velocity),
+                      None if p.z_acceleration is None else np.array(p.z_acceleration))
+    robot, chamfer, limits = to_domain(req.as_plan_request())
+    check_cost(robot, chamfer, limits, profile, req.verify_psi_count)  # before it is queued
 
 
 def responses(req: ResponseRequest) -> None:

@@ -124,6 +124,16 @@ VERIFY_NONSTIFF_RATE = 8e3  # 1/s: the fastest mode (Linearization.fastest_rate)
 VERIFY_NONSTIFF_OPTIONS: dict[str, Any] = {"linear_multistep_method": "adams",
                                            "nonlinear_solver_iteration": "functional"}
 VERIFY_NONSTIFF_TOL_FACTOR = 0.1  # Adams' rtol and atol, relative to VERIFY_RTOL and _ATOL
+# Cost model of a verification, CPU-seconds on this project's reference machine (2 cores, the
+# CI's): a fixed part, and a share per direction and per second of the chamfer window (first
+# contact until z is past the corner for good), measured on constant-speed profiles of the
+# default arm with 72 directions: 0.46-0.63 s per direction-second at windows of 0.2-2 s
+# (refinement included), 1.0 at 0.05 s. A request whose estimate is over the budget is
+# refused before it is queued (a 9.9 s dwell in the chamfer at 144 directions held a worker
+# for 288 CPU-s and was answered 504 after 300 s).
+VERIFY_COST_OVERHEAD = 1.0
+VERIFY_COST_PER_DIRECTION_SECOND = 0.65
+VERIFY_COST_BUDGET = 60.0
 VERIFY_THREADS = 2  # parallel directions (CasADi thread map; the CI machine has 2 cores)
 
 # --- Optimal control NLP ------------------------------------------------------------------------

@@ -38,6 +38,13 @@ class SingularConfiguration(InvalidParameter):
     code = "singular_configuration"
 
 
+class TooExpensive(InvalidParameter):
+    """Valid, but its estimated cost is over the per-request budget (the fields that drive it
+    are named in the message)."""
+
+    code = "too_expensive"
+
+
 class InfeasibleProblem(SolverError, ValueError):
     """The request is valid but physically impossible: no insertion plan exists."""
 

@@ -72,6 +72,9 @@ from solver.constants import (
     VERIFY_BORE_POINTS,
     VERIFY_CHUNK_PIECES,
     VERIFY_CHUNK_POINTS,
+    VERIFY_COST_BUDGET,
+    VERIFY_COST_OVERHEAD,
+    VERIFY_COST_PER_DIRECTION_SECOND,
     VERIFY_MAX_PIECE,
     VERIFY_MAX_PIECES,
     VERIFY_MAX_STEPS,
@@ -94,7 +97,7 @@ from solver.constants import (
     VERIFY_SETTLE_PERIODS,
     VERIFY_THREADS,
 )
-from solver.errors import InvalidParameter, NotConverged
+from solver.errors import InvalidParameter, NotConverged, TooExpensive
 from solver.geometry import offset, penetration
 from solver.model import Linearization, compiled, get_model, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, Limits, RobotParams
@@ -222,6 +225,50 @@ def grid_count(robot: RobotParams, chamfer: Chamfer, psi_count: int = VERIFY_PSI
     """How many uniform directions :func:`verify` simulates when asked for ``psi_count``: more
     for a stiff contact (see :func:`_grid_count`)."""
     return _grid_count(linearize(robot), chamfer, psi_count)
+
+
+def estimated_cost(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
+                   psi_count: int = VERIFY_PSI_COUNT) -> tuple[float, float, int]:
+    """Estimated CPU time of :func:`verify` (s on the reference machine), from what drives it.
+
+    Returns
+    -------
+    cost : s
+        VERIFY_COST_OVERHEAD + VERIFY_COST_PER_DIRECTION_SECOND · window · directions.
+    window : s
+        First contact until z is past the corner for good (from the samples: the sample after
+        the last one above the corner), the part that is simulated finely.
+    directions : int
+        :func:`grid_count` for ``psi_count``.
+    """
+    corner = chamfer.corner_depth(limits.max_contact_force)
+    above = np.flatnonzero(profile.z < corner)
+    last = int(above[-1]) + 1 if above.size else 0
+    window = float(profile.t[min(last, profile.t.size - 1)] - profile.t[0])
+    directions = grid_count(robot, chamfer, psi_count)
+    return (VERIFY_COST_OVERHEAD + VERIFY_COST_PER_DIRECTION_SECOND * window * directions,
+            window, directions)
+
+
+def check_cost(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
+               psi_count: int = VERIFY_PSI_COUNT) -> float:
+    """:func:`estimated_cost`, or :class:`~solver.errors.TooExpensive` over VERIFY_COST_BUDGET.
+
+    Raises
+    ------
+    TooExpensive
+        Naming the profile (field ``t``: how long it stays above the corner) and
+        ``verify_psi_count``, which drive the cost.
+    """
+    cost, window, directions = estimated_cost(robot, chamfer, limits, profile, psi_count)
+    if cost > VERIFY_COST_BUDGET:
+        raise TooExpensive(
+            f"verifying this profile would take about {cost:.0f} CPU-s, over the budget of "
+            f"{VERIFY_COST_BUDGET:g}: it stays above the chamfer's corner for {window:.3g} s "
+            f"(profile.t, profile.z) and is simulated on {directions} directions "
+            f"(verify_psi_count); shorten its stay in the chamfer or use fewer directions",
+            field="t")
+    return cost
 
 
 def prepare() -> None:

@@ -15,11 +15,17 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
 from app.main import SharedJobs, create_app
 from app.settings import Settings
+from solver.baselines import constant_speed_profile
+from solver.constants import VERIFY_COST_BUDGET
+from solver.errors import TooExpensive
+from solver.params import Chamfer, Limits, ibm7545
+from solver.verify import check_cost, estimated_cost
 from tests.helpers import FakePool, free_port
 
 PORTS = range(8640, 8650)  # this file's ports for live servers
@@ -194,3 +200,42 @@ def test_joining_a_job_its_last_waiter_just_cancelled_gets_an_answer(steps: int)
 
     assert asyncio.run(scenario()) == b"answer"
     assert len(started) == 2  # the cancelled job, and a new one for the joiner
+
+
+def _dwell_request(seconds: float, psi_count: int) -> dict[str, Any]:
+    """Row 1's shape: 2048 samples that dwell at z = 20 µm (inside the chamfer), then seat."""
+    dwell = np.linspace(0.0, seconds, 2040)
+    seat = seconds + np.linspace(0.01, 0.09, 8)
+    t = np.concatenate([dwell, seat])
+    z = np.concatenate([np.minimum(dwell / 0.01, 1.0) * 20e-6, np.full(8, 0.01)])
+    z[-8:] = np.linspace(20e-6, 0.01, 9)[1:]
+    return {"profile": {"t": t.tolist(), "z": z.tolist()}, "verify_psi_count": psi_count}
+
+
+def test_a_verification_over_its_cost_budget_is_refused_at_once() -> None:
+    """Row 1: 2048 samples dwelling in the chamfer for 9.9 s at 144 directions held a worker
+    for 288 CPU-s and were answered 504 after 300 s. The estimate (solver.verify) refuses it
+    before it is queued, naming what drives the cost; an ordinary profile is admitted."""
+    pool = FakePool(result={"passed": True})
+    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=False),
+                     pool=pool)
+    with TestClient(app) as c:
+        t0 = time.perf_counter()
+        r = c.post("/v1/verifications", json=_dwell_request(9.9, 144))
+        took = time.perf_counter() - t0
+        assert r.status_code == 422, r.text
+        body = r.json()
+        assert body["error"] == "too_expensive" and body["loc"] == ["profile", "t"]
+        assert "verify_psi_count" in body["message"] and "144 directions" in body["message"]
+        assert not pool.jobs  # never queued
+        assert took < 5  # answered from the server process (a verification takes seconds)
+    robot, chamfer, limits = ibm7545(), Chamfer(), Limits()
+    slow = constant_speed_profile(0.2e-3, chamfer, limits)  # 0.2 mm/s: 0.21 s in the chamfer
+    cost, window, directions = estimated_cost(robot, chamfer, limits, slow, 72)
+    assert window == pytest.approx(chamfer.corner_depth(limits.max_contact_force) / 0.2e-3,
+                                   rel=0.05)
+    assert directions == 72 and cost < VERIFY_COST_BUDGET
+    assert check_cost(robot, chamfer, limits, slow, 72) == cost
+    with pytest.raises(TooExpensive):  # the same dwell, shorter, at the stiffest grid
+        check_cost(robot, chamfer.replace(contact_stiffness=1e8), limits,
+                   constant_speed_profile(0.02e-3, chamfer, limits), 144)
