@@ -28,7 +28,7 @@ from schemas.plan import PlanRequest
 from solver.baselines import Baselines, baselines
 from solver.errors import SolverError
 from solver.params import ibm7545, paper_chamfer
-from solver.plan import Plan, plan
+from solver.plan import Plan, floor, plan
 
 
 def _speedup(duration: float, other: float | None) -> str:
@@ -100,6 +100,8 @@ def _plan(args: argparse.Namespace) -> int:
         base = baselines(robot, chamfer, limits, plan_duration=p.duration,
                          psi_count=o.verify_psi_count, tolerance=o.force_tolerance,
                          sample_period=o.sample_period)
+        p = floor(p, base.constant_speed, robot, chamfer, limits, sample_period=o.sample_period,
+                  verify_psi_count=o.verify_psi_count, force_tolerance=o.force_tolerance)
     if args.csv:
         Path(args.csv).write_text(
             trajectory_csv(p.t, p.z, p.z_velocity, p.z_acceleration), encoding="utf-8")
@@ -110,7 +112,7 @@ def _plan(args: argparse.Namespace) -> int:
         print(plan_table(p, base))
         if args.csv:
             print(f"wrote {args.csv}")
-    return 0 if p.status == "optimal" else 1
+    return 0 if p.status in ("optimal", "constant_speed") else 1  # verified
 
 
 def _reproduce(args: argparse.Namespace) -> int:

@@ -91,6 +91,10 @@ def plan_job(payload: dict[str, Any]) -> dict[str, Any]:
     base = baselines(robot, chamfer, limits, plan_duration=p.duration,
                      psi_count=o.verify_psi_count, tolerance=o.force_tolerance,
                      sample_period=o.sample_period) if o.baselines else None
+    if base is not None:  # never slower than a verified constant speed we have computed
+        p = _PLANNER.floor(p, base.constant_speed, robot, chamfer, limits,
+                           sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
+                           force_tolerance=o.force_tolerance)
     return to_response(p, base, payload.get("request_id", str(uuid.uuid4())),
                        domain=(robot, chamfer, limits), tolerance=o.force_tolerance).model_dump(
         mode="json")

@@ -280,6 +280,12 @@ def _closest(scores: np.ndarray | None, ver: Verification, psi_count: int) -> np
 
 def constant_speed_profile(velocity: float, chamfer: Chamfer, limits: Limits, *,
                            sample_period: float = DEFAULT_SAMPLE_PERIOD) -> Profile:
+    """:func:`constant_speed_motion`'s exact profile (its samples at the phase changes)."""
+    return constant_speed_motion(velocity, chamfer, limits, sample_period=sample_period).profile()
+
+
+def constant_speed_motion(velocity: float, chamfer: Chamfer, limits: Limits, *,
+                          sample_period: float = DEFAULT_SAMPLE_PERIOD) -> Motion:
     """Up to ``velocity`` at the axis limits, held until the peg is in the bore, then seated.
 
     The speed is reached by a jerk-limited S-curve (the jerk limit, or a_max per servo period
@@ -295,8 +301,7 @@ def constant_speed_profile(velocity: float, chamfer: Chamfer, limits: Limits, *,
     z_ramp = float(motion.states[-1, 0])
     if z_ramp < corner:
         motion = motion.then([((corner - z_ramp) / velocity, 0.0)])
-    return run_to_rest(motion, chamfer.insertion_depth, limits.max_z_velocity, a_max,
-                       j_max).profile()
+    return run_to_rest(motion, chamfer.insertion_depth, limits.max_z_velocity, a_max, j_max)
 
 
 @dataclass(frozen=True)

@@ -274,6 +274,10 @@ PLAN_RELAX_SLACK = 0.05
 PLAN_RELAX_FORCE = 0.15
 PLAN_RELAX_ENERGY = 0.4
 
+# Speeds tried for the constant-speed floor (Planner.floor), each one baseline bracket below
+# the last: the baseline's exact profile passes, its servo samples may not.
+PLAN_FLOOR_TRIALS = 4
+
 # --- Baselines ----------------------------------------------------------------------------------
 BASELINE_HORIZON_FACTOR = 3.0  # synthesis step simulation, in durations of the optimal plan
 BASELINE_SPEED_RTOL = 0.01  # the search stops when the safe/unsafe speeds are 1 % apart

@@ -16,6 +16,7 @@ import numpy as np
 
 from solver import budget
 from solver.axis import Motion, at_rest, effective_jerk, run_to_rest
+from solver.baselines import ConstantSpeedBaseline, constant_speed_motion
 from solver.bounds import (
     LowerBound,
     check_motion_time,
@@ -25,6 +26,7 @@ from solver.bounds import (
 )
 from solver.certificate import bore_energy
 from solver.constants import (
+    BASELINE_SPEED_RTOL,
     DEFAULT_SAMPLE_PERIOD,
     MAX_STAGE_DURATION,
     NLP_DEFAULT_INTERVALS,
@@ -36,6 +38,7 @@ from solver.constants import (
     PLAN_ENERGY_MARGIN,
     PLAN_ENERGY_SHRINK,
     PLAN_EXCHANGE_MIN_GAP,
+    PLAN_FLOOR_TRIALS,
     PLAN_MAX_ATTEMPTS,
     PLAN_MAX_EXCHANGES,
     PLAN_PENALTY_GROWTH,
@@ -148,7 +151,9 @@ class Plan:
     status : str
         ``"optimal"`` (solved and verified), ``"unverified"`` (solved, failed verification),
         ``"not_converged"`` (the NLP did not converge; the returned profile is its last iterate,
-        and it is verified all the same so that nothing unsafe is hidden).
+        and it is verified all the same so that nothing unsafe is hidden), ``"constant_speed"``
+        (the best verified constant speed, returned by :meth:`Planner.floor` because it beat
+        the optimised plan or that plan was not verified; verified).
     message : str
         A sentence on the status.
     duration : s
@@ -457,6 +462,53 @@ class Planner:
                                         time_scale=scale, horizon_depth=corner)
         raise AssertionError("unreachable")  # pragma: no cover
 
+    def floor(self, plan: Plan, baseline: ConstantSpeedBaseline, robot: RobotParams,
+              chamfer: Chamfer, limits: Limits, *, sample_period: float = DEFAULT_SAMPLE_PERIOD,
+              verify_psi_count: int = VERIFY_PSI_COUNT, force_tolerance: float = 0.0) -> Plan:
+        """``plan``, or the best verified constant speed where that is the better plan.
+
+        A planner whose job is the fastest plan must not return one slower than a verified
+        constant speed it has computed (:func:`solver.baselines.best_constant_speed`), nor an
+        unverified one when that speed is verified. The constant speed's motion is sampled at
+        the servo period and verified as the cell runs it (its phase changes fall between
+        samples, so the samples are not the baseline's exact profile); only if that passes and
+        is faster (or ``plan`` is not ``optimal``) is it returned, with status
+        ``"constant_speed"`` and the reason in ``message``. The NLP's record and attempts stay.
+        """
+        if baseline.verification is None or not baseline.verification.passed or \
+                baseline.velocity <= 0 or not chamfer.touches:
+            return plan
+        if plan.status == "optimal" and baseline.duration >= plan.duration:
+            return plan
+        rec = replace(plan.solver, success=True)  # the floor does not depend on the NLP's
+        options = _Options(sample_period, verify_psi_count, force_tolerance)
+        # the baseline is verified as its exact profile, whose phase changes fall between
+        # servo samples; sampled, it can fail by a hair (default arm: bore bound 35.18 ->
+        # 35.39 N): step down by the search's bracket until the samples verify
+        velocity = baseline.velocity
+        for _ in range(PLAN_FLOOR_TRIALS):
+            budget.check()
+            motion = constant_speed_motion(velocity, chamfer, limits,
+                                           sample_period=sample_period)
+            with self._lock:
+                at_speed = self._assemble(motion, None, rec, robot, chamfer, limits, options,
+                                          plan.lower_bound)
+            if at_speed.status == "optimal" or not at_speed.verification.reached_depth:
+                break
+            velocity *= 1 - BASELINE_SPEED_RTOL
+        if at_speed.status != "optimal" or (plan.status == "optimal" and
+                                            at_speed.duration >= plan.duration):
+            return plan
+        why = (f"faster than the optimised plan ({plan.duration * 1e3:.4g} ms)"
+               if plan.status == "optimal" else
+               f"verified where the optimised plan is {plan.status} ({plan.message})")
+        return replace(
+            at_speed, status="constant_speed", solver=plan.solver, attempts=plan.attempts,
+            message=(f"the best verified constant speed ({baseline.velocity * 1e3:.4g} mm/s; "
+                     f"{velocity * 1e3:.4g} mm/s as servo samples) is {why}: its servo "
+                     f"samples are returned, verified the same way "
+                     f"({at_speed.message.split(': ', 1)[-1]})"))
+
     @staticmethod
     def _seat(motion: Motion, chamfer: Chamfer, limits: Limits, sample_period: float
               ) -> Motion:
@@ -593,3 +645,10 @@ _DEFAULT_PLANNER = Planner()
 def plan(robot: RobotParams, chamfer: Chamfer, limits: Limits, **options: object) -> Plan:
     """Plan with the process-wide :class:`Planner`; see :meth:`Planner.plan` for options."""
     return _DEFAULT_PLANNER.plan(robot, chamfer, limits, **options)  # type: ignore[arg-type]
+
+
+def floor(plan: Plan, baseline: ConstantSpeedBaseline, robot: RobotParams, chamfer: Chamfer,
+          limits: Limits, **options: object) -> Plan:
+    """:meth:`Planner.floor` with the process-wide :class:`Planner`."""
+    return _DEFAULT_PLANNER.floor(plan, baseline, robot, chamfer, limits,
+                                  **options)  # type: ignore[arg-type]

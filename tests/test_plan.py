@@ -21,6 +21,7 @@ from solver.axis import Motion, run_to_rest
 from solver.baselines import (
     ConstantSpeedBaseline,
     best_constant_speed,
+    constant_speed_motion,
     constant_speed_profile,
     paper_step_synthesis,
     paper_step_synthesis_made_safe,
@@ -43,6 +44,7 @@ from solver.nlp import (
     BuiltNLP,
     ProblemData,
     Shape,
+    SolverRecord,
     duration,
     energy_excess,
     get_nlp,
@@ -50,7 +52,7 @@ from solver.nlp import (
     solve,
 )
 from solver.params import Chamfer, Limits, RobotParams
-from solver.plan import Plan, Planner, energy_cap, problem_data
+from solver.plan import Plan, Planner, _Options, energy_cap, problem_data
 from solver.response import force_response
 from solver.verify import Verification, verify
 
@@ -727,3 +729,36 @@ def test_freed_solver_memory_is_reused_not_faulted_in_again() -> None:
     assert int(plain) >= pages // 2  # the default: mapped afresh, every page faults
     assert int(reused) < pages // 100
     assert int(released) >= pages // 2  # handed back after a job: faults in once more
+
+
+def test_the_plan_is_never_slower_than_a_verified_constant_speed(
+        robot: RobotParams, chamfer: Chamfer, planner: Planner) -> None:
+    """Floor (performance issue, item 4): a plan slower than the best verified constant speed,
+    or one that did not verify, gives way to that speed's servo samples, verified as the cell
+    runs them; a faster verified plan is kept as it is."""
+    limits = Limits()
+    base = best_constant_speed(robot, chamfer, limits)
+    assert base.verification is not None and base.verification.passed
+    # a verified but slow "plan": half that speed, through the planner's own assembly
+    slow_motion = constant_speed_motion(0.5 * base.velocity, chamfer, limits)
+    rec = SolverRecord("test", "slow", True, 0, 0.0, 0.0, "a deliberately slow plan")
+    slow = planner._assemble(slow_motion, None, rec, robot, chamfer, limits,
+                             _Options(1e-3, 72, 0.0), lower_bound(robot, chamfer, limits,
+                                                                  np.zeros(1)))
+    assert slow.status == "optimal" and slow.duration > base.duration
+    out = planner.floor(slow, base, robot, chamfer, limits)
+    assert out.status == "constant_speed" and "faster than the optimised plan" in out.message
+    assert out.duration < slow.duration
+    assert out.duration == pytest.approx(base.duration, rel=0.04)  # at most 3 brackets below
+    assert np.allclose(np.diff(out.t), 1e-3)  # servo samples
+    again = verify(robot, chamfer, limits, out.profile)
+    assert again.passed and again.peak == pytest.approx(out.verification.peak, rel=1e-9)
+    assert out.solver == slow.solver
+    # an unverified plan gives way too, whatever its duration
+    bad = replace(slow, status="unverified", message="verification failed: test",
+                  duration=0.001)
+    out = planner.floor(bad, base, robot, chamfer, limits)
+    assert out.status == "constant_speed" and "unverified" in out.message
+    # a faster verified plan is kept
+    fast = replace(slow, duration=0.5 * base.duration)
+    assert planner.floor(fast, base, robot, chamfer, limits) is fast
