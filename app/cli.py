@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pydantic
 
-from app.convert import to_domain, to_response, trajectory_csv
+from app.convert import hole_out, to_domain, to_response, trajectory_csv
 from schemas.plan import PlanRequest
 from solver.baselines import Baselines, baselines
 from solver.errors import SolverError
@@ -107,7 +107,8 @@ def _plan(args: argparse.Namespace) -> int:
             trajectory_csv(p.t, p.z, p.z_velocity, p.z_acceleration), encoding="utf-8")
     if args.json:
         print(json.dumps(to_response(p, base, str(uuid.uuid4()), domain=(robot, chamfer, limits),
-                                     tolerance=o.force_tolerance).model_dump(), indent=2))
+                                     tolerance=o.force_tolerance, hole=hole_out(req)
+                                     ).model_dump(), indent=2))
     else:
         print(plan_table(p, base))
         if args.csv:

@@ -15,6 +15,8 @@ from schemas.plan import (
     ContactHistories,
     ContactHistory,
     Curve,
+    HoleIn,
+    HoleOut,
     HoleOutline,
     PlanRequest,
     PlanResponse,
@@ -32,6 +34,7 @@ from solver.baselines import Baselines, constant_speed_profile
 from solver.constants import VERIFY_REFINE_RESOLUTION, VERIFY_REFINE_SHARE
 from solver.errors import SolverError
 from solver.geometry import tangential_rise
+from solver.kinematics import elbow_of, forward_kinematics, inverse_kinematics
 from solver.params import PRESETS, Chamfer, Limits, RobotParams
 from solver.plan import Plan
 from solver.profile import Profile
@@ -57,6 +60,8 @@ def error_location(field: str | None) -> list[str | int]:
     """Request path of a solver argument name, e.g. ``joint_angles[1]`` -> robot.joint_angles.1."""
     if not field:
         return []
+    if field == "hole":  # the request's own top-level field
+        return ["hole"]
     name, _, index = field.partition("[")
     loc: list[str | int] = [_SECTION.get(name, "body"), name]
     if index:
@@ -65,14 +70,39 @@ def error_location(field: str | None) -> list[str | int]:
 
 
 def to_domain(req: PlanRequest) -> tuple[RobotParams, Chamfer, Limits]:
-    """Fill the preset's values into every field the request leaves out."""
+    """Fill the preset's values into every field the request leaves out; a ``hole`` gives the
+    joint angles by inverse kinematics (:func:`hole_joint_angles`)."""
     robot = PRESETS[req.robot.preset]()
     changes = req.robot.model_dump(exclude={"preset"}, exclude_none=True)
     if changes:
         robot = robot.replace(**changes)
+    if req.hole is not None:
+        robot = robot.replace(joint_angles=hole_joint_angles(req.hole, robot)[1])
     chamfer = Chamfer().replace(**req.part.model_dump(exclude_none=True))
     limits = Limits().replace(**req.limits.model_dump(exclude_none=True))
     return robot, chamfer, limits
+
+
+def hole_joint_angles(hole: HoleIn, robot: RobotParams
+                      ) -> tuple[HoleOut, tuple[float, float, float]]:
+    """θ0 for a hole in the base frame (elbow and tool angle default to ``robot``'s θ0),
+    and the echo of the hole with them. Raises UnreachableHole (solver.kinematics)."""
+    elbow = hole.elbow or elbow_of(robot.joint_angles)
+    tool = hole.tool_angle if hole.tool_angle is not None else \
+        forward_kinematics(robot.link_lengths, robot.joint_angles)[2]
+    angles = inverse_kinematics(robot.link_lengths, hole.x, hole.y, elbow=elbow,
+                                tool_angle=tool)
+    return HoleOut(x=hole.x, y=hole.y, elbow=elbow, tool_angle=tool,
+                   joint_angles=angles), angles
+
+
+def hole_out(req: PlanRequest) -> HoleOut | None:
+    """The response's echo of the request's hole (None without one)."""
+    if req.hole is None:
+        return None
+    robot = PRESETS[req.robot.preset]()
+    changes = req.robot.model_dump(exclude={"preset"}, exclude_none=True)
+    return hole_joint_angles(req.hole, robot.replace(**changes) if changes else robot)[0]
 
 
 def _finite(x: float) -> float | None:
@@ -110,7 +140,7 @@ def verification_method(v: Verification) -> str:
 
 def to_response(plan: Plan, base: Baselines | None, request_id: str, *,
                 domain: tuple[RobotParams, Chamfer, Limits] | None = None,
-                tolerance: float = 0.0) -> PlanResponse:
+                tolerance: float = 0.0, hole: HoleOut | None = None) -> PlanResponse:
     """The response body for a plan and (optionally) its baselines.
 
     With ``domain`` (the robot, part and limits planned for) and the request's force
@@ -151,6 +181,7 @@ def to_response(plan: Plan, base: Baselines | None, request_id: str, *,
         solver=SolverOut(name=plan.solver.name, status=plan.solver.status,
                          iterations=plan.solver.iterations, solve_time=plan.solver.solve_time,
                          build_time=plan.solver.build_time, attempts=plan.solver.attempts),
+        hole=hole,
         request_id=request_id,
         plots=None if domain is None else plot_data(plan, base, *domain, tolerance=tolerance),
     )

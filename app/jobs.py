@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from app.convert import error_location, to_domain, to_response, verification_fields
+from app.convert import error_location, hole_out, to_domain, to_response, verification_fields
 from schemas.plan import PlanRequest
 from schemas.tools import (
     ResponseRequest,
@@ -96,7 +96,8 @@ def plan_job(payload: dict[str, Any]) -> dict[str, Any]:
                            sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
                            force_tolerance=o.force_tolerance)
     return to_response(p, base, payload.get("request_id", str(uuid.uuid4())),
-                       domain=(robot, chamfer, limits), tolerance=o.force_tolerance).model_dump(
+                       domain=(robot, chamfer, limits), tolerance=o.force_tolerance,
+                       hole=hole_out(req)).model_dump(
         mode="json")
 
 

@@ -60,7 +60,7 @@ log = logging.getLogger("scara_insert")
 _STATUS = {
     "invalid_parameter": 422, "singular_configuration": 422, "infeasible_problem": 422,
     "self_locking_chamfer": 422, "misalignment_too_large": 422, "not_converged": 422,
-    "insertion_too_slow": 422, "too_expensive": 422,
+    "insertion_too_slow": 422, "too_expensive": 422, "unreachable_hole": 422,
     # a job that stopped itself (solver.budget); the pools raise JobTimeout for "timeout", and
     # nobody awaits a "cancelled" answer, but neither is ever a 500
     "timeout": 504, "cancelled": 503,

@@ -9,7 +9,16 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal, get_args
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictFloat
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictFloat,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
 
 from solver.constants import MAX_CONTACT_STIFFNESS, MIN_MISALIGNMENT
 
@@ -169,6 +178,22 @@ class OptionsIn(Strict):
                                   "(seconds more).")
 
 
+Position = Annotated[Real, Field(ge=-5.0, le=5.0)]
+
+
+class HoleIn(Strict):
+    """Where the hole is, in the robot's base frame: inverse kinematics gives θ0."""
+
+    x: Position = Field(description="Hole axis in the robot's base frame, m.", examples=[0.4])
+    y: Position = Field(description="m", examples=[0.25])
+    elbow: Literal["left", "right"] | None = Field(
+        None, description="left: the arm bends counter-clockwise at the elbow seen from above "
+        "(θ2 > 0, as the default robot); right: clockwise (θ2 < 0). Default: the preset's.")
+    tool_angle: Angle | None = Field(
+        None, description="The hand's absolute orientation θ1 + θ2 + θ3, rad. Default: the "
+        "preset's.", examples=[0.8536405])
+
+
 class PlanRequest(Strict):
     """Body of ``POST /v1/plans``; every field is optional."""
 
@@ -176,6 +201,26 @@ class PlanRequest(Strict):
     part: PartIn = Field(default_factory=PartIn)
     limits: LimitsIn = Field(default_factory=LimitsIn)
     options: OptionsIn = Field(default_factory=OptionsIn)
+    hole: HoleIn | None = Field(
+        None, description="The hole's position instead of robot.joint_angles (not both): "
+        "θ0 is solved for it (422 unreachable_hole outside the workspace or near its "
+        "boundary), and echoed in the response's hole.joint_angles.")
+
+    @model_validator(mode="after")
+    def _hole_or_joint_angles(self) -> PlanRequest:
+        if self.hole is not None and self.robot.joint_angles is not None:
+            raise PydanticCustomError(
+                "hole_and_joint_angles", "give hole or robot.joint_angles, not both: the "
+                "hole's position determines the joint angles")
+        return self
+
+
+class HoleOut(BaseModel):
+    x: float = Field(description="m")
+    y: float = Field(description="m")
+    elbow: Literal["left", "right"]
+    tool_angle: float = Field(description="θ1 + θ2 + θ3, rad.")
+    joint_angles: tuple[float, float, float] = Field(description="θ0 used for the plan, rad.")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -284,9 +329,12 @@ class Stage(BaseModel):
 
 
 class PlanResponse(BaseModel):
-    status: Literal["optimal", "unverified", "not_converged"] = Field(
-        description="optimal: solved and verified; unverified: solved, but the independent "
-        "verification failed (never safe to run); not_converged: the NLP did not converge.")
+    status: Literal["optimal", "constant_speed", "unverified", "not_converged"] = Field(
+        description="optimal: solved and verified; constant_speed: verified, the best "
+        "verified constant speed, returned because it beat the optimised plan or that plan "
+        "did not verify (only when baselines are computed; the message says which); "
+        "unverified: solved, but the independent verification failed (never safe to run); "
+        "not_converged: the NLP did not converge.")
     message: str = Field(description="A sentence on the status.")
     duration: float = Field(description="The chamfer stage: time to reach Δz_end = "
                             "(e − c)·tan α, where the contact leaves the chamfer face, s (not "
@@ -301,6 +349,8 @@ class PlanResponse(BaseModel):
     baselines: BaselinesOut | None = Field(description="Both baselines, verified the same "
                                            "way (null when options.baselines is false).")
     solver: SolverOut
+    hole: HoleOut | None = Field(None, description="The request's hole with the joint angles "
+                                 "solved for it (null when the request gave none).")
     request_id: str = Field(description="Echoes X-Request-ID, or a new UUID.")
     plots: PlotData | None = Field(None, description="What the planner page (GET /) plots: "
                                    "baseline profiles, verified peak per ψ, the worst ψ's "

@@ -24,6 +24,9 @@ JIT_SWEEP_AGE = 3600.0
 # |sin θ2| below this is a singular (stretched or folded) arm: J_H loses rank and the lateral
 # compliance matrix blows up.
 SINGULARITY_SIN_TOL = 1e-3
+# A hole given by position (solver.kinematics) needs |sin θ2| at least this: within ~3° of a
+# stretched or folded arm the lateral stiffness along one axis is ~1/400 of the default's.
+HOLE_SIN_MARGIN = 0.05
 # Smallest eigenvalue of M(θ0), relative to the largest, for the mass matrix to count as
 # positive definite: below this the ODE is not an ODE.
 MASS_MATRIX_REL_TOL = 1e-12

@@ -51,6 +51,12 @@ class InfeasibleProblem(SolverError, ValueError):
     code = "infeasible_problem"
 
 
+class UnreachableHole(InfeasibleProblem):
+    """The hole is outside the arm's workspace, or so near its boundary that the arm is singular."""
+
+    code = "unreachable_hole"
+
+
 class SelfLockingChamfer(InfeasibleProblem):
     """tan α ≤ μ: friction cancels the lateral push of the chamfer (Eq. 1), the peg jams."""
 
