@@ -126,7 +126,8 @@ def verification_job(payload: dict[str, Any]) -> dict[str, Any]:
     profile = Profile(np.array(prof.t), np.array(prof.z),
                       None if prof.z_velocity is None else np.array(prof.z_velocity),
                       None if prof.z_acceleration is None else np.array(prof.z_acceleration))
-    estimate = check_cost(robot, chamfer, limits, profile, req.verify_psi_count)
+    estimate = check_cost(robot, chamfer, limits, profile, req.verify_psi_count,
+                          req.force_tolerance)
     cpu = time.process_time()
     v = verify(robot, chamfer, limits, profile, psi_count=req.verify_psi_count,
                tolerance=req.force_tolerance)

@@ -213,7 +213,10 @@ class _ResponseCache:
         self._evict()
 
     def pin(self, key: str, body: bytes) -> None:
-        """Keep ``key`` (with ``body`` if it was not cached or was evicted) for good."""
+        """Keep ``key`` (with ``body`` if it was not cached or was evicted) for good; nothing
+        with the cache turned off (``max_entries`` 0)."""
+        if self.max_entries == 0:
+            return
         if key not in self._items:
             self._items[key] = body
             self.bytes += len(body)
@@ -402,14 +405,19 @@ class _Edge:
     async def _read_body(self, scope: Scope, receive: Receive) -> Receive | None:
         """The whole body, checked; a receive that replays it (None: the client left)."""
         limit = self.cfg.max_body_bytes
-        declared = dict(scope.get("headers", [])).get(b"content-length")
+        headers = dict(scope.get("headers", []))
+        declared = headers.get(b"content-length")
+        # a client that waits for 100 Continue has sent nothing yet: asking for the body (and
+        # so making the server send 100 Continue) only to drop it would invite the upload
+        waiting = headers.get(b"expect", b"").lower() == b"100-continue"
         chunks: list[bytes] = []
         size = 0
         deadline = time.monotonic() + self.cfg.body_timeout
         if declared is not None and declared.isdigit() and int(declared) > limit:
             # a declared body within the bound is read whole; a larger one not at all
             size = int(declared)
-            await self._drain(receive, size if size <= MAX_DRAIN_BYTES else 0, deadline)
+            if not waiting:
+                await self._drain(receive, size if size <= MAX_DRAIN_BYTES else 0, deadline)
             raise ServiceError(413, "body_too_large", f"request body exceeds {limit} bytes")
         while True:
             try:

@@ -38,7 +38,8 @@ def verification(req: VerificationRequest) -> None:
                       None if p.z_velocity is None else np.array(p.z_velocity),
                       None if p.z_acceleration is None else np.array(p.z_acceleration))
     robot, chamfer, limits = to_domain(req.as_plan_request())
-    check_cost(robot, chamfer, limits, profile, req.verify_psi_count)  # before it is queued
+    check_cost(robot, chamfer, limits, profile, req.verify_psi_count,  # before it is queued
+               req.force_tolerance)
 
 
 def responses(req: ResponseRequest) -> None:

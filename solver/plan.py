@@ -51,7 +51,7 @@ from solver.constants import (
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_RESOLUTION,
 )
-from solver.errors import InsertionTooSlow, InvalidParameter
+from solver.errors import InfeasibleProblem, InsertionTooSlow, InvalidParameter
 from solver.model import linearize
 from solver.nlp import (
     BuiltNLP,
@@ -488,11 +488,14 @@ class Planner:
         velocity = baseline.velocity
         for _ in range(PLAN_FLOOR_TRIALS):
             budget.check()
-            motion = constant_speed_motion(velocity, chamfer, limits,
-                                           sample_period=sample_period)
-            with self._lock:
-                at_speed = self._assemble(motion, None, rec, robot, chamfer, limits, options,
-                                          plan.lower_bound)
+            try:
+                motion = constant_speed_motion(velocity, chamfer, limits,
+                                               sample_period=sample_period)
+                with self._lock:
+                    at_speed = self._assemble(motion, None, rec, robot, chamfer, limits,
+                                              options, plan.lower_bound)
+            except InfeasibleProblem:  # a motion over the time limit: keep the plan
+                return plan
             if at_speed.status == "optimal" or not at_speed.verification.reached_depth:
                 break
             velocity *= 1 - BASELINE_SPEED_RTOL

@@ -158,7 +158,7 @@ def _law(edge: bool) -> ca.Function:
 def _period(q: int, edge: bool) -> ca.Function:
     """One servo period of Q = ``q`` sub-steps for one direction, with its Jacobians.
 
-    (x (6), s (3), j, ψ, arm (78), chamfer (8)) ->
+    (x (6), s (3), j, ψ, arm (79), chamfer (8)) ->
     (x⁺ (6), N (q), p_wall (q), ∂x⁺/∂x (6x6), ∂x⁺/∂(s, j) (6x4), ∂N/∂x (qx6), ∂N/∂(s, j) (qx4)),
     with s = (z, ż, z̈) at the period's start and j its constant jerk: z(t) inside the period
     is the cubic they define, so four numbers carry the period's whole dependence on the
@@ -373,12 +373,6 @@ class PlanningModel:
             d_energy = np.einsum("mi,mik->mk", np.array(e_out[1]).T, S)
         return Prediction(np.arange(n * q + 1) * self.h, normal, wall, x.T.copy(), energy,
                           d_normal if sensitivities else None, d_energy)
-
-
-def _blocks(value: ca.DM, m: int, cols: int) -> np.ndarray:
-    """A mapped function's (rows, m·cols) output as (m, rows, cols)."""
-    a = np.array(value)
-    return a.reshape(a.shape[0], m, cols).transpose(1, 0, 2)
 
 
 @functools.cache

@@ -228,7 +228,8 @@ def grid_count(robot: RobotParams, chamfer: Chamfer, psi_count: int = VERIFY_PSI
 
 
 def estimated_cost(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
-                   psi_count: int = VERIFY_PSI_COUNT) -> tuple[float, float, int]:
+                   psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0
+                   ) -> tuple[float, float, int]:
     """Estimated CPU time of :func:`verify` (s on the reference machine), from what drives it.
 
     Returns
@@ -236,22 +237,24 @@ def estimated_cost(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile
     cost : s
         VERIFY_COST_OVERHEAD + VERIFY_COST_PER_DIRECTION_SECOND · window · directions.
     window : s
-        First contact until z is past the corner for good (from the samples: the sample after
-        the last one above the corner), the part that is simulated finely.
+        First contact until z is past the corner for good, on the interpolated profile (the
+        verifier's own window, settling included where it never gets there): the part that
+        is simulated finely. Samples past the corner with the curve between them back in
+        the chamfer count as the verifier counts them.
     directions : int
         :func:`grid_count` for ``psi_count``.
     """
-    corner = chamfer.corner_depth(limits.max_contact_force)
-    above = np.flatnonzero(profile.z < corner)
-    last = int(above[-1]) + 1 if above.size else 0
-    window = float(profile.t[min(last, profile.t.size - 1)] - profile.t[0])
-    directions = grid_count(robot, chamfer, psi_count)
+    lin = linearize(robot)
+    settle = VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
+    limit = limits.max_contact_force * (1 + tolerance)
+    window = window_end(profile, chamfer.checked_corner(limit), settle)
+    directions = _grid_count(lin, chamfer, psi_count)
     return (VERIFY_COST_OVERHEAD + VERIFY_COST_PER_DIRECTION_SECOND * window * directions,
             window, directions)
 
 
 def check_cost(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
-               psi_count: int = VERIFY_PSI_COUNT) -> float:
+               psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0) -> float:
     """:func:`estimated_cost`, or :class:`~solver.errors.TooExpensive` over VERIFY_COST_BUDGET.
 
     Raises
@@ -260,7 +263,8 @@ def check_cost(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Pr
         Naming the profile (field ``t``: how long it stays above the corner) and
         ``verify_psi_count``, which drive the cost.
     """
-    cost, window, directions = estimated_cost(robot, chamfer, limits, profile, psi_count)
+    cost, window, directions = estimated_cost(robot, chamfer, limits, profile, psi_count,
+                                              tolerance)
     if cost > VERIFY_COST_BUDGET:
         raise TooExpensive(
             f"verifying this profile would take about {cost:.0f} CPU-s, over the budget of "
@@ -714,13 +718,34 @@ def _chunks(lengths: np.ndarray) -> list[list[int]]:
     return groups
 
 
+def _dense_depth(profile: Profile) -> tuple[np.ndarray, np.ndarray]:
+    """_DENSE_PER_PIECE points per piece (np.linspace's values, without its per-piece call)
+    and the last sample, and z there."""
+    t = profile.t
+    step = (t[1:] - t[:-1]) / _DENSE_PER_PIECE
+    dense = np.concatenate([(np.arange(_DENSE_PER_PIECE)[None, :] * step[:, None]
+                             + t[:-1, None]).ravel(), t[-1:]])
+    return dense, profile.evaluate(dense)[0]
+
+
+def window_end(profile: Profile, corner: float, settle: float) -> float:
+    """Where the verifier's first window ends, to within one of its dense steps (s): z past
+    ``corner`` for good, or the end of the profile plus ``settle`` where it never gets there
+    (:func:`_windows` locates the crossing exactly)."""
+    dense, z_dense = _dense_depth(profile)
+    short = np.flatnonzero(z_dense < corner)
+    if short.size == 0:
+        return 0.0
+    if short[-1] == dense.size - 1:
+        return profile.duration + settle
+    return float(dense[short[-1] + 1])
+
+
 def _windows(profile: Profile, corner: float, settle: float, limit: float, method: str
              ) -> _Windows:
     coef_si = profile.coefficients()
     n = profile.t.size - 1
-    dense = np.concatenate([np.linspace(profile.t[k], profile.t[k + 1], _DENSE_PER_PIECE,
-                                        endpoint=False) for k in range(n)] + [profile.t[-1:]])
-    z_dense = profile.evaluate(dense)[0]
+    dense, z_dense = _dense_depth(profile)
     short = np.flatnonzero(z_dense < corner)
     in_bore = short.size == 0 or short[-1] < dense.size - 1
     if short.size == 0:

@@ -7,6 +7,7 @@ import contextlib
 import http.client
 import json
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -25,6 +26,7 @@ from solver.baselines import constant_speed_profile
 from solver.constants import VERIFY_COST_BUDGET
 from solver.errors import TooExpensive
 from solver.params import Chamfer, Limits, ibm7545
+from solver.profile import Profile
 from solver.verify import check_cost, estimated_cost
 from tests.helpers import FakePool, free_port
 
@@ -239,3 +241,30 @@ def test_a_verification_over_its_cost_budget_is_refused_at_once() -> None:
     with pytest.raises(TooExpensive):  # the same dwell, shorter, at the stiffest grid
         check_cost(robot, chamfer.replace(contact_stiffness=1e8), limits,
                    constant_speed_profile(0.02e-3, chamfer, limits), 144)
+
+
+def test_samples_past_the_corner_do_not_hide_a_dwell_in_the_chamfer() -> None:
+    """Review finding: the window is the interpolated profile's, as the verifier simulates
+    it. Three samples, all past the corner but the last two 10 s apart, with rates that
+    take the quintic back into the chamfer in between, were estimated at 1.5 CPU-s."""
+    robot, chamfer, limits = ibm7545(), Chamfer(), Limits()
+    corner = chamfer.corner_depth(limits.max_contact_force)
+    profile = Profile(np.array([0.0, 0.01, 9.9, 9.95]),
+                      np.array([0.0, 1.05 * corner, 1.05 * corner, 0.01]),
+                      np.array([0.0, -0.02, 0.02, 0.0]))
+    cost, window, _ = estimated_cost(robot, chamfer, limits, profile, 144)
+    assert window > 9.0 and cost > VERIFY_COST_BUDGET
+    with pytest.raises(TooExpensive):
+        check_cost(robot, chamfer, limits, profile, 144)
+
+
+def test_a_client_waiting_for_100_continue_is_refused_without_uploading() -> None:
+    """Review finding: draining a too-large declared body made uvicorn send 100 Continue and
+    invited the whole upload only to drop it; the 413 now comes first."""
+    with _serve() as (url, _):
+        host, port = url.removeprefix("http://").split(":")
+        with socket.create_connection((host, int(port)), timeout=10) as s:
+            s.sendall(b"POST /v1/plans HTTP/1.1\r\nHost: x\r\nContent-Type: application/json"
+                      b"\r\nContent-Length: 5000000\r\nExpect: 100-continue\r\n\r\n")
+            head = s.recv(4096)
+    assert head.startswith(b"HTTP/1.1 413"), head[:200]
