@@ -737,8 +737,11 @@ def test_the_plan_is_never_slower_than_a_verified_constant_speed(
     or one that did not verify, gives way to that speed's servo samples, verified as the cell
     runs them; a faster verified plan is kept as it is."""
     limits = Limits()
-    base = best_constant_speed(robot, chamfer, limits)
-    assert base.verification is not None and base.verification.passed
+    # a verified constant speed (the search's answer is 0.796 mm/s; 0.7 passes with room, so
+    # its servo samples pass at once), as best_constant_speed reports one
+    ver = verify(robot, chamfer, limits, constant_speed_profile(0.7e-3, chamfer, limits))
+    assert ver.passed
+    base = ConstantSpeedBaseline(0.7e-3, ver.chamfer_time, ver, None, 1)
     # a verified but slow "plan": half that speed, through the planner's own assembly
     slow_motion = constant_speed_motion(0.5 * base.velocity, chamfer, limits)
     rec = SolverRecord("test", "slow", True, 0, 0.0, 0.0, "a deliberately slow plan")
@@ -749,7 +752,8 @@ def test_the_plan_is_never_slower_than_a_verified_constant_speed(
     out = planner.floor(slow, base, robot, chamfer, limits)
     assert out.status == "constant_speed" and "faster than the optimised plan" in out.message
     assert out.duration < slow.duration
-    assert out.duration == pytest.approx(base.duration, rel=0.04)  # at most 3 brackets below
+    assert out.duration == pytest.approx(base.duration, rel=0.01)  # the first speed passed
+    assert f"{0.7:.4g} mm/s as servo samples" in out.message
     assert np.allclose(np.diff(out.t), 1e-3)  # servo samples
     again = verify(robot, chamfer, limits, out.profile)
     assert again.passed and again.peak == pytest.approx(out.verification.peak, rel=1e-9)

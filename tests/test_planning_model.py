@@ -131,6 +131,7 @@ def test_sensitivities_equal_finite_differences() -> None:
                                    atol=1e-6 * np.abs(fd_e).max())
 
 
+@pytest.mark.slow  # compiles a second period function (Q = 12), ~18 s
 def test_halving_the_substep_moves_the_peak_by_little() -> None:
     robot, chamfer = ibm7545(), Chamfer()
     psi = np.linspace(0, math.pi, 8, endpoint=False)
