@@ -7,9 +7,12 @@ autonomous and its energy
 
     E = ½ θ̇ᵀ M(θ) θ̇ + ½ Δθᵀ K Δθ + ½ k_c max(0, s)²,   s = ρ − c,
 
-never grows (joint and contact damping only take energy out). The arm's springs hold the peg
-against the wall (its rest position, d = 0, is the misaligned one), so the contact never ends,
-and an undamped arm rings for ever. A bound on the force for all later time follows from E:
+never grows (joint and contact damping only take energy out). The arm's springs pull the peg
+toward the wall (its rest position, d = 0, is the misaligned one), but the peg bounces on it:
+the contact opens and closes (on the default arm at ~115 Hz, open 36-64 % of the time at the
+worst directions; measured outside), and an undamped arm rings for ever. The bound needs no
+lasting contact, since it holds for every state of energy E. A bound on the force for all
+later time follows from E:
 the spring energy of a lateral deflection d is at least ½ dᵀ C⁻¹ d (C = J_H K⁻¹ J_Hᵀ, the
 static compliance; a hand rotation can only add energy), so every reachable state has
 
