@@ -76,8 +76,10 @@ Angle = Annotated[Real, Field(ge=-TWO_PI, le=TWO_PI)]
 class RobotIn(Strict):
     """The arm: a planar 3R SCARA with torsional-spring joints (paper Eq. 8-11)."""
 
-    preset: Literal["ibm7545"] = Field(
-        "ibm7545", description="Preset whose values fill every field not given.")
+    preset: Literal["ibm7545", "ibm7545-damped"] = Field(
+        "ibm7545", description="Preset whose values fill every field not given: ibm7545, "
+        "undamped; ibm7545-damped, the same arm with joint damping estimated at 2 % of "
+        "critical in each free-arm mode.")
     link_lengths: tuple[Length, Length, Length] | None = Field(
         None, description="l1, l2, l3, m (l3 = 0: peg on the roll axis); l1, l2 > 0.",
         examples=[[0.40, 0.25, 0.0]])

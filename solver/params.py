@@ -335,6 +335,17 @@ def ibm7545() -> RobotParams:
     )
 
 
+def ibm7545_damped() -> RobotParams:
+    """:func:`ibm7545` with joint damping, an estimate: 2 % of critical in each of its three
+    free-arm modes (13.1, 26.6 and 29.4 Hz about θ0), d = (10.153, 1.549, 0.0419) N·m·s/rad.
+
+    No data sheet gives a SCARA's joint damping; 2 % modal is a common estimate for geared,
+    position-held joints. It shows what damping changes in a plan (the bore window, the
+    constant speed) against the undamped default; measure your arm's before relying on it.
+    """
+    return ibm7545().replace(joint_damping=(10.153, 1.549, 0.0419))
+
+
 def paper_chamfer() -> Chamfer:
     """The paper's own part: Eq. 4 with R(t) = R (``geometry="paper"``) and no clearance.
 
@@ -345,7 +356,7 @@ def paper_chamfer() -> Chamfer:
     return Chamfer(geometry="paper", clearance=0.0)
 
 
-PRESETS = {"ibm7545": ibm7545}
+PRESETS = {"ibm7545": ibm7545, "ibm7545-damped": ibm7545_damped}
 
 __all__ = ["PRESETS", "ROBOT_PARAM_COUNT", "Chamfer", "Limits", "RobotParams", "ibm7545",
-           "paper_chamfer"]
+           "ibm7545_damped", "paper_chamfer"]

@@ -145,3 +145,24 @@ def test_step_response_sampled_force_agrees_with_step(robot: RobotParams, psi_de
     a = step_response(robot, 20.0, psi, duration=0.03, samples=61)
     b = force_response(robot, a.t, a.force)
     np.testing.assert_allclose(b.dq, a.dq, rtol=1e-6, atol=1e-6 * np.abs(a.dq).max())
+
+
+def test_the_damped_preset_is_two_percent_in_each_free_mode() -> None:
+    """ibm7545-damped: the default arm with joint damping of 2 % of critical in each of its
+    three free-arm modes, from the eigenvalues of the linearised state matrix (its damping is
+    not proportional, so no modal formula gives it), and nothing else changed."""
+    from solver.params import PRESETS, ibm7545, ibm7545_damped
+
+    damped, plain = ibm7545_damped(), ibm7545()
+    assert PRESETS["ibm7545-damped"] is ibm7545_damped
+    assert damped.replace(joint_damping=(0.0, 0.0, 0.0)) == plain
+    lin = linearize(damped)
+    n = 3
+    A = np.block([[np.zeros((n, n)), np.eye(n)],
+                  [-np.linalg.solve(lin.M, lin.K), -np.linalg.solve(lin.M, lin.D)]])
+    lam = np.linalg.eigvals(A)
+    lam = lam[lam.imag > 0]
+    lam = lam[np.argsort(np.abs(lam))]
+    np.testing.assert_allclose(-lam.real / np.abs(lam), 0.02, rtol=1e-3)
+    np.testing.assert_allclose(np.abs(lam) / (2 * np.pi), linearize(plain).natural_frequencies(),
+                               rtol=1e-3)
