@@ -59,14 +59,15 @@ def _error(exc: SolverError | Stopped) -> dict[str, Any]:
 
 
 def run(kind: str, payload: dict[str, Any], seconds: float | None = None,
-        stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+        stop: Callable[[], bool] | None = None, stated: float | None = None) -> dict[str, Any]:
     """Dispatch one job; every failure is returned as data.
 
     The job stops by itself (``{"error": "timeout"}`` or ``"cancelled"``) within one solver
-    step once it has run ``seconds`` or ``stop()`` is true (:mod:`solver.budget`).
+    step once it has run ``seconds`` or ``stop()`` is true (:mod:`solver.budget`); its
+    message names ``stated`` (the request's limit) where that is given.
     """
     try:
-        with time_limit(seconds, stop):
+        with time_limit(seconds, stop, stated=stated):
             if kind == "plan":
                 return plan_job(payload)
             if kind == "responses":

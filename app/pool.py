@@ -468,8 +468,10 @@ class InlinePool:
             if stop.is_set():  # answered (timeout) or abandoned while it waited: never run
                 return {"error": "cancelled", "message": "stopped before it started", "loc": []}
             # the pool's own deadline, so the job's verdict is the pool's (timeout)
+            # the message names the request's limit, not what the queue left of it (the
+            # job stopping a hair before the pool answered said "0.49971 s")
             return jobs.run(kind, payload, max(deadline - time.monotonic(), MIN_JOB_TIME),
-                            stop.is_set)
+                            stop.is_set, stated=self._timeout)
 
         answer = loop.run_in_executor(self._threads, job)
         self._stops.add(stop)

@@ -36,15 +36,18 @@ _BUDGET: ContextVar[_Budget | None] = ContextVar("solver_budget", default=None)
 
 @contextmanager
 def time_limit(seconds: float | None = None,
-               stop: Callable[[], bool] | None = None) -> Iterator[None]:
+               stop: Callable[[], bool] | None = None, *,
+               stated: float | None = None) -> Iterator[None]:
     """Run the enclosed solver calls under a time limit (s, None for none) and a stop request.
 
     ``stop`` is polled at every check, so it must be cheap (e.g. ``Event.is_set``).
+    ``stated`` (s) is the limit the message names, where ``seconds`` is what is left of it
+    (a job that waited in a queue); default ``seconds``.
     """
     if seconds is not None and not seconds > 0:
         raise InvalidParameter("the time limit must be positive", field="seconds")
     deadline = None if seconds is None else time.monotonic() + seconds
-    token = _BUDGET.set(_Budget(deadline, seconds, stop))
+    token = _BUDGET.set(_Budget(deadline, seconds if stated is None else stated, stop))
     try:
         yield
     finally:
