@@ -244,10 +244,8 @@ def estimated_cost(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile
     directions : int
         :func:`grid_count` for ``psi_count``.
     """
-    lin = linearize(robot)
-    settle = VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
-    limit = limits.max_contact_force * (1 + tolerance)
-    window = window_end(profile, chamfer.checked_corner(limit), settle)
+    lin, corner, settle, _ = _window_bounds(robot, chamfer, limits, tolerance)
+    window = _first_window(profile, corner, settle, exact=False)[0]
     directions = _grid_count(lin, chamfer, psi_count)
     return (VERIFY_COST_OVERHEAD + VERIFY_COST_PER_DIRECTION_SECOND * window * directions,
             window, directions)
@@ -718,48 +716,40 @@ def _chunks(lengths: np.ndarray) -> list[list[int]]:
     return groups
 
 
-def _dense_depth(profile: Profile) -> tuple[np.ndarray, np.ndarray]:
-    """_DENSE_PER_PIECE points per piece (np.linspace's values, without its per-piece call)
-    and the last sample, and z there."""
+def _first_window(profile: Profile, corner: float, settle: float, *, exact: bool = True
+                  ) -> tuple[float, bool, float]:
+    """Where the first window ends (s), whether z gets past ``corner`` for good, and the
+    largest z (m) of the dense points (_DENSE_PER_PIECE per piece, np.linspace's values,
+    and the last sample).
+
+    The window ends where z stays past the corner: at 0 if it always is, at the end of the
+    profile plus ``settle`` where it never gets there (stuck). Between the last dense point
+    short of it and the next, the crossing is bisected on the interpolant; without ``exact``
+    (a cost estimate) the next dense point is taken.
+    """
     t = profile.t
     step = (t[1:] - t[:-1]) / _DENSE_PER_PIECE
     dense = np.concatenate([(np.arange(_DENSE_PER_PIECE)[None, :] * step[:, None]
                              + t[:-1, None]).ravel(), t[-1:]])
-    return dense, profile.evaluate(dense)[0]
-
-
-def window_end(profile: Profile, corner: float, settle: float) -> float:
-    """Where the verifier's first window ends, to within one of its dense steps (s): z past
-    ``corner`` for good, or the end of the profile plus ``settle`` where it never gets there
-    (:func:`_windows` locates the crossing exactly)."""
-    dense, z_dense = _dense_depth(profile)
+    z_dense = profile.evaluate(dense)[0]
+    z_max = float(np.max(z_dense))
     short = np.flatnonzero(z_dense < corner)
     if short.size == 0:
-        return 0.0
+        return 0.0, True, z_max
     if short[-1] == dense.size - 1:
-        return profile.duration + settle
-    return float(dense[short[-1] + 1])
+        return profile.duration + settle, False, z_max
+    lo, hi = float(dense[short[-1]]), float(dense[short[-1] + 1])
+    for _ in range(50 if exact else 0):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if profile.evaluate(np.array([mid]))[0][0] < corner else (lo, mid)
+    return hi, True, z_max
 
 
 def _windows(profile: Profile, corner: float, settle: float, limit: float, method: str
              ) -> _Windows:
     coef_si = profile.coefficients()
     n = profile.t.size - 1
-    dense, z_dense = _dense_depth(profile)
-    short = np.flatnonzero(z_dense < corner)
-    in_bore = short.size == 0 or short[-1] < dense.size - 1
-    if short.size == 0:
-        bore_start = 0.0
-    elif in_bore:
-        # z stays past the corner from the sample after the last one short of it: find the
-        # crossing in between by bisection on the interpolant
-        lo, hi = float(dense[short[-1]]), float(dense[short[-1] + 1])
-        for _ in range(50):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if profile.evaluate(np.array([mid]))[0][0] < corner else (lo, mid)
-        bore_start = hi
-    else:
-        bore_start = profile.duration + settle  # stuck: the first window runs to the end
+    bore_start, in_bore, z_max = _first_window(profile, corner, settle)
     used = min(n, int(np.searchsorted(profile.t, bore_start, side="left")))
     starts = list(profile.t[:used])
     ends = list(np.minimum(profile.t[1:used + 1], bore_start))
@@ -780,8 +770,8 @@ def _windows(profile: Profile, corner: float, settle: float, limit: float, metho
         for slot, j in enumerate(g):
             knots[i, slot] = (starts[j] - chunk_start[i]) / TIME_SCALE
             coefs[i, :, slot] = coef[j]
-    return _Windows(bore_start, settle, limit, bool(in_bore), chunk_start,
-                    chunk_end - chunk_start, knots, coefs, float(np.max(z_dense)), method)
+    return _Windows(bore_start, settle, limit, in_bore, chunk_start,
+                    chunk_end - chunk_start, knots, coefs, z_max, method)
 
 
 def _simulate(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
@@ -971,11 +961,18 @@ def peak_forces(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: P
 def _setup(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
            tolerance: float) -> tuple[Linearization, _Windows]:
     """The linearisation (which validates the arm) and the simulated windows of a profile."""
+    lin, corner, settle, limit = _window_bounds(robot, chamfer, limits, tolerance)
+    return lin, _windows(profile, corner, settle, limit, _method(lin, chamfer))
+
+
+def _window_bounds(robot: RobotParams, chamfer: Chamfer, limits: Limits, tolerance: float
+                   ) -> tuple[Linearization, float, float, float]:
+    """The linearisation, the corner (m) past which z leaves the first window, the settling
+    time (s) of a profile that never gets there, and the force limit (N)."""
     lin = linearize(robot)
     settle = VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
     limit = limits.max_contact_force * (1 + tolerance)
-    return lin, _windows(profile, chamfer.checked_corner(limit), settle, limit,
-                         _method(lin, chamfer))
+    return lin, chamfer.checked_corner(limit), settle, limit
 
 
 def _adams_or_bdf(win: _Windows, run: Callable[[_Windows], _T]) -> _T:
