@@ -31,13 +31,12 @@ def plan(req: PlanRequest) -> None:
 
 def verification(req: VerificationRequest) -> None:
     """The robot and part, and the profile as the verifier reads it."""
-    robot, _, _ = to_domain(req.as_plan_request())
+    robot, chamfer, limits = to_domain(req.as_plan_request())
     linearize(robot)
     p = req.profile
     profile = Profile(np.array(p.t), np.array(p.z),
                       None if p.z_velocity is None else np.array(p.z_velocity),
                       None if p.z_acceleration is None else np.array(p.z_acceleration))
-    robot, chamfer, limits = to_domain(req.as_plan_request())
     check_cost(robot, chamfer, limits, profile, req.verify_psi_count,  # before it is queued
                req.force_tolerance)
 
