@@ -34,7 +34,7 @@ from solver.baselines import Baselines, constant_speed_profile
 from solver.constants import VERIFY_REFINE_RESOLUTION, VERIFY_REFINE_SHARE
 from solver.errors import SolverError
 from solver.geometry import tangential_rise
-from solver.kinematics import elbow_of, forward_kinematics, inverse_kinematics
+from solver.kinematics import elbow_of, inverse_kinematics
 from solver.params import PRESETS, Chamfer, Limits, RobotParams
 from solver.plan import Plan
 from solver.profile import Profile
@@ -72,10 +72,7 @@ def error_location(field: str | None) -> list[str | int]:
 def to_domain(req: PlanRequest) -> tuple[RobotParams, Chamfer, Limits]:
     """Fill the preset's values into every field the request leaves out; a ``hole`` gives the
     joint angles by inverse kinematics (:func:`hole_joint_angles`)."""
-    robot = PRESETS[req.robot.preset]()
-    changes = req.robot.model_dump(exclude={"preset"}, exclude_none=True)
-    if changes:
-        robot = robot.replace(**changes)
+    robot = _requested_robot(req)
     if req.hole is not None:
         robot = robot.replace(joint_angles=hole_joint_angles(req.hole, robot)[1])
     chamfer = Chamfer().replace(**req.part.model_dump(exclude_none=True))
@@ -83,13 +80,19 @@ def to_domain(req: PlanRequest) -> tuple[RobotParams, Chamfer, Limits]:
     return robot, chamfer, limits
 
 
+def _requested_robot(req: PlanRequest) -> RobotParams:
+    """The preset with the request's robot fields (before a hole's joint angles)."""
+    robot = PRESETS[req.robot.preset]()
+    changes = req.robot.model_dump(exclude={"preset"}, exclude_none=True)
+    return robot.replace(**changes) if changes else robot
+
+
 def hole_joint_angles(hole: HoleIn, robot: RobotParams
                       ) -> tuple[HoleOut, tuple[float, float, float]]:
     """θ0 for a hole in the base frame (elbow and tool angle default to ``robot``'s θ0),
     and the echo of the hole with them. Raises UnreachableHole (solver.kinematics)."""
     elbow = hole.elbow or elbow_of(robot.joint_angles)
-    tool = hole.tool_angle if hole.tool_angle is not None else \
-        forward_kinematics(robot.link_lengths, robot.joint_angles)[2]
+    tool = hole.tool_angle if hole.tool_angle is not None else sum(robot.joint_angles)
     angles = inverse_kinematics(robot.link_lengths, hole.x, hole.y, elbow=elbow,
                                 tool_angle=tool)
     return HoleOut(x=hole.x, y=hole.y, elbow=elbow, tool_angle=tool,
@@ -100,9 +103,7 @@ def hole_out(req: PlanRequest) -> HoleOut | None:
     """The response's echo of the request's hole (None without one)."""
     if req.hole is None:
         return None
-    robot = PRESETS[req.robot.preset]()
-    changes = req.robot.model_dump(exclude={"preset"}, exclude_none=True)
-    return hole_joint_angles(req.hole, robot.replace(**changes) if changes else robot)[0]
+    return hole_joint_angles(req.hole, _requested_robot(req))[0]
 
 
 def _finite(x: float) -> float | None:

@@ -12,7 +12,8 @@ above (θ2 > 0, the default robot's θ0 = (0°, 90°, −41.09°)), ``"right"`` 
 Near the annulus' inner and outer circles sin θ2 → 0: the arm is stretched or folded, its
 lateral compliance unbounded along one axis, and the plan meaningless. A hole whose
 |sin θ2| would be below HOLE_SIN_MARGIN is refused (:class:`UnreachableHole`) with the
-annulus that is reachable.
+annulus that is reachable. The forward kinematics is the model's own
+(:attr:`solver.model.RobotModel.peg_position`); the hand's orientation is θ1 + θ2 + θ3.
 """
 
 from __future__ import annotations
@@ -25,17 +26,6 @@ from solver.constants import HOLE_SIN_MARGIN
 from solver.errors import UnreachableHole
 
 ELBOWS = ("left", "right")
-
-
-def forward_kinematics(link_lengths: tuple[float, float, float],
-                       joint_angles: tuple[float, float, float]) -> tuple[float, float, float]:
-    """Peg point (x, y) in the base frame (m) and the hand's orientation θ1 + θ2 + θ3 (rad)."""
-    l1, l2, l3 = link_lengths
-    a1, a2, a3 = joint_angles
-    q12, q123 = a1 + a2, a1 + a2 + a3
-    x = l1 * math.cos(a1) + l2 * math.cos(q12) + l3 * math.cos(q123)
-    y = l1 * math.sin(a1) + l2 * math.sin(q12) + l3 * math.sin(q123)
-    return x, y, q123
 
 
 def reachable_annulus(link_lengths: tuple[float, float, float]) -> tuple[float, float]:

@@ -13,11 +13,7 @@ from app.main import create_app
 from app.settings import Settings
 from schemas.plan import PlanRequest
 from solver.errors import UnreachableHole
-from solver.kinematics import (
-    forward_kinematics,
-    inverse_kinematics,
-    reachable_annulus,
-)
+from solver.kinematics import inverse_kinematics, reachable_annulus
 from solver.model import get_model
 from solver.params import ibm7545
 from tests.helpers import FakePool
@@ -45,15 +41,14 @@ def test_forward_kinematics_of_the_answer_returns_the_hole(
         y = r * math.sin(a) + lengths[2] * math.sin(tool)
         angles = inverse_kinematics(lengths, x, y, elbow=elbow, tool_angle=tool)
         np.testing.assert_allclose(_peg(lengths, angles), [x, y], rtol=0, atol=1e-9)
-        fx, fy, phi = forward_kinematics(lengths, angles)
-        assert math.hypot(fx - x, fy - y) < 1e-9
-        assert math.remainder(phi - tool, 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+        assert math.remainder(sum(angles) - tool, 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
         assert (angles[1] > 0) == (elbow == "left")
 
 
 def test_the_default_robots_own_hole_gives_its_own_angles() -> None:
     robot = ibm7545()
-    x, y, phi = forward_kinematics(robot.link_lengths, robot.joint_angles)
+    x, y = _peg(robot.link_lengths, robot.joint_angles)
+    phi = sum(robot.joint_angles)
     req = PlanRequest.model_validate({"hole": {"x": x, "y": y}})
     planned, _, _ = to_domain(req)
     np.testing.assert_allclose(planned.joint_angles, robot.joint_angles, atol=1e-12)
