@@ -226,10 +226,11 @@ class _ResponseCache:
     def _evict(self) -> None:
         """Drop least recently used unpinned entries until the bounds hold (or only pinned
         entries are left)."""
-        over = len(self._items) > self.max_entries or self.bytes > self.max_bytes
-        for key in [k for k in self._items if k not in self._pinned] if over else []:
-            if not (len(self._items) > self.max_entries or self.bytes > self.max_bytes):
-                break
+        unpinned = (k for k in list(self._items) if k not in self._pinned)  # oldest first
+        while len(self._items) > self.max_entries or self.bytes > self.max_bytes:
+            key = next(unpinned, None)
+            if key is None:
+                return
             self.bytes -= len(self._items.pop(key))
 
 
