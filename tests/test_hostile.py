@@ -28,7 +28,7 @@ from solver.errors import TooExpensive
 from solver.params import Chamfer, Limits, ibm7545
 from solver.profile import Profile
 from solver.verify import check_cost, estimated_cost
-from tests.helpers import FakePool, free_port
+from tests.helpers import FakePool, free_port, wait_ready
 
 PORTS = range(8640, 8650)  # this file's ports for live servers
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,14 +61,7 @@ def _serve() -> Iterator[tuple[str, list[str]]]:
     url = f"http://127.0.0.1:{port}"
     err: list[str] = []
     try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                httpx.get(f"{url}/readyz", timeout=1)
-                break
-            except httpx.HTTPError:
-                assert time.monotonic() < deadline and proc.poll() is None
-                time.sleep(0.1)
+        wait_ready(url, proc, 30, poll=0.1)
         yield url, err
     finally:
         proc.send_signal(signal.SIGINT)
