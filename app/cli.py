@@ -8,6 +8,9 @@ Sub-commands:
 * ``reproduce [--out DIR]``: the paper's Sect. IV-V for the default robot: PNG figures that
   correspond to Figs. 5-10 and a facts table.
 * ``serve [--host H] [--port P]``: the HTTP service (uvicorn; settings from SCARA_INSERT_*).
+* ``batch FILE.json [--scheduler ADDR] [--out FILE.csv]``: the body of ``POST /v1/batches``
+  planned without the service, hole by hole in this process or as tasks on a Dask cluster,
+  with a progress bar; writes the summary table (CSV).
 """
 
 from __future__ import annotations
@@ -127,6 +130,56 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _batch(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from app import jobs
+    from app.batches import SolverPlugin, dask_task, expand, summary_row
+    from app.convert import batch_csv
+    from schemas.batch import BatchRequest, BatchRow
+
+    try:
+        req = BatchRequest.model_validate_json(Path(args.file).read_text(encoding="utf-8"))
+    except pydantic.ValidationError as exc:
+        for err in exc.errors():
+            loc = ".".join(str(x) for x in err["loc"])
+            print(f"error [invalid_request] {loc}: {err['msg']}", file=sys.stderr)
+        return 2
+    holes = expand(req)
+    rows: dict[int, BatchRow] = {}
+    bar = tqdm(total=len(holes), unit="hole", file=sys.stderr)
+
+    def record(k: int, result: dict[str, object]) -> None:
+        x, y, _ = holes[k]
+        rows[k] = BatchRow(**summary_row(k, x, y, result)[1])
+        bar.update()
+
+    if args.scheduler:
+        from distributed import Client, as_completed
+
+        with Client(args.scheduler) as client:
+            client.register_plugin(SolverPlugin())
+            futures = {client.submit(dask_task, payload, args.timeout, pure=False): k
+                       for k, (_, _, payload) in enumerate(holes)}
+            for future in as_completed(futures):
+                record(futures[future], future.result())
+    else:
+        for k, (_, _, payload) in enumerate(holes):
+            result = jobs.run("batch_plan", payload, args.timeout)
+            if "pid" in result:
+                result["worker"] = f"local:{result['host']}:{result['pid']}"
+            record(k, result)
+    bar.close()
+    table = batch_csv(rows[k] for k in sorted(rows))
+    if args.out:
+        Path(args.out).write_text(table, encoding="utf-8")
+        print(f"wrote {args.out}: {len(rows)} holes, "
+              f"{sum(r.state == 'error' for r in rows.values())} with an error")
+    else:
+        print(table, end="")
+    return 0 if all(r.state == "done" for r in rows.values()) else 1
+
+
 def _serve(args: argparse.Namespace) -> int:
     import logging
 
@@ -179,6 +232,16 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--host", help="bind address (default: SCARA_INSERT_HOST or 127.0.0.1)")
     srv.add_argument("--port", type=int, help="port (default: SCARA_INSERT_PORT or 8000)")
     srv.set_defaults(func=_serve)
+    bat = sub.add_parser("batch", help="plan a batch of holes (POST /v1/batches body) "
+                         "without the service")
+    bat.add_argument("file", metavar="FILE.json", help="the batch request")
+    bat.add_argument("--scheduler", metavar="ADDR", help="tcp://host:port of a Dask scheduler "
+                     "(default: plan here, one hole after another)")
+    bat.add_argument("--out", metavar="FILE.csv", help="write the summary table here "
+                     "(default: print it)")
+    bat.add_argument("--timeout", type=float, default=300.0, help="time limit per hole, s "
+                     "(default: %(default)s)")
+    bat.set_defaults(func=_batch)
     return parser
 
 

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas.batch import BatchRow
 from schemas.plan import (
     BaselinesOut,
     BaselineTrajectories,
@@ -188,6 +189,17 @@ def to_response(plan: Plan, base: Baselines | None, request_id: str, *,
     )
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON has no NaN/Infinity)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def trajectory_csv(t: Iterable[float], z: Iterable[float], z_velocity: Iterable[float],
                    z_acceleration: Iterable[float]) -> str:
     """The trajectory table as CSV with header ``t,z,z_velocity,z_acceleration``."""
@@ -195,6 +207,31 @@ def trajectory_csv(t: Iterable[float], z: Iterable[float], z_velocity: Iterable[
     rows += [f"{ti:.9g},{zi:.9g},{vi:.9g},{ai:.9g}" for ti, zi, vi, ai in
              zip(t, z, z_velocity, z_acceleration, strict=True)]
     return "\n".join(rows) + "\n"
+
+
+_BATCH_COLUMNS = ("k", "x", "y", "state", "theta1", "theta2", "theta3", "status", "duration",
+                  "total_duration", "peak_contact_force", "bore_force_bound", "force_bound",
+                  "speedup", "error", "worker", "seconds")
+
+
+def batch_csv(rows: Iterable[BatchRow]) -> str:
+    """A batch's summary table as CSV (header _BATCH_COLUMNS; empty cells where there is no
+    value, the error's code in ``error``)."""
+    def cell(value: object) -> str:
+        if value is None:
+            return ""
+        if isinstance(value, float):
+            return f"{value:.9g}"
+        return str(value).replace(",", ";")
+
+    out = [",".join(_BATCH_COLUMNS)]
+    for r in rows:
+        angles = r.joint_angles or (None, None, None)
+        out.append(",".join(cell(v) for v in (
+            r.k, r.x, r.y, r.state, *angles, r.status, r.duration, r.total_duration,
+            r.peak_contact_force, r.bore_force_bound, r.force_bound, r.speedup,
+            r.error.error if r.error else None, r.worker, r.seconds)))
+    return "\n".join(out) + "\n"
 
 
 # --- what the planner page plots (schemas.plan.PlotData) -------------------------------------

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import socket
 import time
 import traceback
 import uuid
@@ -38,6 +40,13 @@ from solver.verify import prepare as prepare_verifier
 log = logging.getLogger("scara_insert")
 
 _PLANNER = Planner()
+
+def prepare() -> None:
+    """Build the default shape's solvers and the verifier's integrators (what a batch worker
+    needs before its first hole; a Dask worker's plugin, app.batches.SolverPlugin)."""
+    _PLANNER.prepare(Shape(8, 40))
+    prepare_verifier()
+
 
 def warm_up() -> None:
     """Build the default shape's solvers and every verifier integrator (both windows, both
@@ -74,6 +83,8 @@ def run(kind: str, payload: dict[str, Any], seconds: float | None = None,
                 return responses_job(payload)
             if kind == "verifications":
                 return verification_job(payload)
+            if kind == "batch_plan":
+                return batch_plan_job(payload)
         return {"error": "unknown_job", "message": f"unknown job {kind!r}", "loc": []}
     except (SolverError, Stopped) as exc:
         return _error(exc)
@@ -82,13 +93,13 @@ def run(kind: str, payload: dict[str, Any], seconds: float | None = None,
                 "loc": [], "trace": traceback.format_exc(limit=5)}
 
 
-def plan_job(payload: dict[str, Any]) -> dict[str, Any]:
+def plan_job(payload: dict[str, Any], *, warm_start: bool = True) -> dict[str, Any]:
     req = PlanRequest.model_validate(payload)
     robot, chamfer, limits = to_domain(req)
     o = req.options
     p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                       sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
-                      force_tolerance=o.force_tolerance)
+                      force_tolerance=o.force_tolerance, warm_start=warm_start)
     base = baselines(robot, chamfer, limits, plan_duration=p.duration,
                      psi_count=o.verify_psi_count, tolerance=o.force_tolerance,
                      sample_period=o.sample_period) if o.baselines else None
@@ -100,6 +111,23 @@ def plan_job(payload: dict[str, Any]) -> dict[str, Any]:
                        domain=(robot, chamfer, limits), tolerance=o.force_tolerance,
                        hole=hole_out(req)).model_dump(
         mode="json")
+
+
+def batch_plan_job(payload: dict[str, Any]) -> dict[str, Any]:
+    """One hole of a batch: ``{"plan": the plan response, "host", "pid", "seconds"}``.
+
+    A solver error (an unreachable hole, an infeasible part) is the row's ``error``.
+    Planned cold (no warm start from this worker's earlier plans), so that a hole's plan does
+    not depend on which worker, pool or cluster, planned it or in which order: the same batch
+    gives the same results everywhere (tests/test_batches.py).
+    """
+    t0 = time.perf_counter()
+    try:
+        out = {"plan": plan_job(payload, warm_start=False)}
+    except SolverError as exc:  # a per-row error (unreachable, infeasible), from this worker
+        out = _error(exc)
+    return out | {"host": socket.gethostname(), "pid": os.getpid(),
+                  "seconds": time.perf_counter() - t0}
 
 
 def responses_job(payload: dict[str, Any]) -> dict[str, Any]:

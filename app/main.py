@@ -14,7 +14,6 @@ import functools
 import hashlib
 import json
 import logging
-import math
 import re
 import secrets
 import time
@@ -37,7 +36,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import precheck
-from app.convert import error_location, trajectory_csv
+from app.batches import BatchRunner, DaskExecutor, Executor, PoolExecutor, QueueFull
+from app.convert import batch_csv, error_location, json_safe, trajectory_csv
 from app.page import install as install_page
 from app.pool import (
     InlinePool,
@@ -49,6 +49,8 @@ from app.pool import (
     WorkerCrashed,
 )
 from app.settings import Settings, get_settings, open_address
+from app.store import BatchStore
+from schemas.batch import BatchOut, BatchRequest, BatchRow
 from schemas.plan import PlanRequest, PlanResponse
 from schemas.tools import ResponseRequest, ResponsesOut, VerificationRequest, VerificationResult
 from solver.errors import SolverError
@@ -73,6 +75,7 @@ _BODY_METHODS = {"POST", "PUT", "PATCH"}
 MAX_DRAIN_BYTES = 16_000_000  # of a too-large body read (and dropped) before its 413
 CLIENT_CLOSED = 499  # logged (never sent) when the client left before its answer
 PRIME_RETRY = 1.0  # s between attempts to plan the default request at start-up
+BATCH_DASK_CONCURRENCY = 16  # batch holes in flight on a Dask cluster (default)
 DOCS_STATIC = "/docs-static"  # Swagger UI and ReDoc assets, served by this app
 _DATA = Path(__file__).parent / "data"
 ACCESS_LOGGER = "uvicorn.access"  # silenced: the app logs every request itself
@@ -493,17 +496,6 @@ def _parse_bearer(header: bytes) -> bytes | None:
     return token
 
 
-def _json_safe(value: Any) -> Any:
-    """``value`` with every non-finite float replaced by None (JSON has no NaN/Infinity)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    return value
-
-
 async def _until_disconnect(receive: Receive) -> None:
     while (await receive())["type"] != "http.disconnect":
         pass
@@ -547,6 +539,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                              else InlinePool(cfg.queue_size, cfg.solve_timeout, cfg.warm_up,
                                              max_wait=cfg.max_wait or None))
         await state["pool"].start()
+        state["runner"] = batch_runner()
+        await state["runner"].start()
         log.info("started", extra={"fields": {"workers": cfg.workers, "mode": cfg.worker_mode}})
         inline = cfg.worker_mode == "inline"
         task = asyncio.create_task(prime(retry=not inline)) if prime_default else None
@@ -558,7 +552,30 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         jobs.cancel_all()
+        await state["runner"].stop()
+        state["runner"].store.close()
         await state["pool"].stop()
+
+    def batch_runner() -> BatchRunner:
+        """The batch runner on the pool or the Dask cluster, over the data directory's
+        database; it resumes the batches a previous run left unfinished."""
+        executor: Executor
+        if cfg.dask_scheduler:
+            executor = DaskExecutor(cfg.dask_scheduler, cfg.solve_timeout)
+            concurrency = cfg.batch_concurrency or BATCH_DASK_CONCURRENCY
+        else:
+            executor = PoolExecutor(the_pool)
+            workers = cfg.workers if cfg.worker_mode == "process" else 1
+            concurrency = cfg.batch_concurrency or max(1, workers - 1)
+        return BatchRunner(BatchStore(cfg.data_dir), executor, concurrency,
+                           cfg.batch_max_pending)
+
+    def the_runner() -> BatchRunner:
+        runner = state.get("runner")
+        if runner is None:
+            raise ServiceError(503, "not_ready", "the service is starting",
+                               headers={"Retry-After": str(cfg.retry_after)})
+        return runner
 
     async def prime(retry: bool) -> None:
         """Plan the default request (``{}``) into the cache; /readyz turns 200 after it.
@@ -712,7 +729,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                 metrics.solve.observe(result["solver"]["solve_time"])
             # each answer carries its own request's id (spliced in by the route): not cached
             result = {k: v for k, v in result.items() if k != "request_id"}
-        body = json.dumps(_json_safe(result), allow_nan=False).encode()
+        body = json.dumps(json_safe(result), allow_nan=False).encode()
         metrics.cache_misses.inc()
         cache.put(key, body)
         return body
@@ -815,6 +832,83 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         raw, hit = await run(request, "verifications", body)
         return Response(raw, media_type="application/json",
                         headers={"X-Cache": "hit" if hit else "miss"})
+
+    @v1.post("/batches", status_code=202, summary="Plan a batch of holes",
+             responses={202: {"content": {"application/json": {"example": {
+                 "id": "3f2c…", "state": "running", "total": 2}}},
+                 "description": "Accepted: poll GET /v1/batches/{id}."}})
+    async def create_batch(body: Annotated[BatchRequest, Body(openapi_examples={
+            "holes": {"summary": "Two holes of the default robot", "value": {
+                "holes": [{"x": 0.4, "y": 0.25}, {"x": 0.5, "y": 0.1}]}},
+            "grid": {"summary": "A 5 x 5 grid over the workspace", "value": {
+                "grid": {"x": [0.1, 0.7, 5], "y": [-0.3, 0.7, 5]},
+                "options": {"baselines": False}}}})]) -> JSONResponse:
+        """Store a batch (a plan request and its holes, as a list or a grid) and plan its
+        holes in the background, each as ``POST /v1/plans`` with that ``hole`` would (cold,
+        so that its result does not depend on where or in which order it was planned). A
+        hole that cannot be planned (unreachable, infeasible) gets an error in its row; the
+        batch goes on. Batches and results are kept in the data directory and survive a
+        restart."""
+        runner = the_runner()
+        try:
+            batch = runner.submit(body)
+        except QueueFull as exc:
+            raise ServiceError(503, "busy", str(exc),
+                               headers={"Retry-After": str(cfg.retry_after)}) from exc
+        info = runner.store.info(batch)
+        assert info is not None
+        return JSONResponse({"id": batch, "state": info.state, "total": info.total},
+                            status_code=202, headers={"Location": f"/v1/batches/{batch}"})
+
+    def batch_out(batch: str, results: bool) -> BatchOut:
+        runner = the_runner()
+        info = runner.store.info(batch)
+        if info is None:
+            raise ServiceError(404, "not_found", f"no batch {batch!r}", ["path", "batch_id"])
+        rows = None
+        if results:
+            rows = [BatchRow(**row) if row else BatchRow(k=k, x=x, y=y, state=state)
+                    for k, x, y, state, row in runner.store.rows(batch)]
+        return BatchOut(id=info.id, state=info.state, total=info.total, done=info.done,
+                        failed=info.failed, eta=runner.eta(batch, info.pending, info.created)
+                        if info.state == "running" else None, created=info.created,
+                        executor=info.executor, results=rows)
+
+    @v1.get("/batches/{batch_id}", response_model=BatchOut, summary="A batch's progress and "
+            "results", responses={200: {"content": {"text/csv": {
+                "example": "k,x,y,state,theta1,theta2,theta3,status,duration\n"}},
+                "description": "The batch (JSON) or, with Accept: text/csv, its summary "
+                               "table."}})
+    async def get_batch(request: Request, batch_id: str, results: bool = True) -> Response:
+        """State, holes done of total, an ETA, and a summary row per hole."""
+        out = batch_out(batch_id, results or "text/csv" in request.headers.get("accept", ""))
+        if "text/csv" in request.headers.get("accept", ""):
+            return PlainTextResponse(batch_csv(out.results or []), media_type="text/csv")
+        return Response(out.model_dump_json(), media_type="application/json")
+
+    @v1.get("/batches/{batch_id}/plans/{k}", response_model=PlanResponse,
+            summary="One hole's full plan")
+    async def get_batch_plan(batch_id: str, k: int) -> Response:
+        """The plan of hole ``k`` as ``POST /v1/plans`` answers it (404 before it is done,
+        or for a hole with an error: its row says why)."""
+        found = the_runner().store.plan(batch_id, k)
+        if found is None:
+            raise ServiceError(404, "not_found", f"no hole {k} in batch {batch_id!r}",
+                               ["path", "k"])
+        state, plan = found
+        if plan is None:
+            raise ServiceError(404, "not_found", f"hole {k} has no plan: it is {state}",
+                               ["path", "k"])
+        return Response(plan, media_type="application/json")
+
+    @v1.delete("/batches/{batch_id}", response_model=BatchOut, summary="Cancel a batch")
+    async def cancel_batch(batch_id: str) -> Response:
+        """Cancel the holes not yet planned (those in flight are stopped); finished ones stay
+        and can be read as before."""
+        if not the_runner().cancel(batch_id):
+            raise ServiceError(404, "not_found", f"no batch {batch_id!r}", ["path", "batch_id"])
+        return Response(batch_out(batch_id, False).model_dump_json(),
+                        media_type="application/json")
 
     @v1.get("/presets", summary="Built-in robots")
     async def presets() -> dict[str, dict[str, Any]]:

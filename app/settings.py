@@ -58,6 +58,18 @@ class Settings(BaseSettings):
     warm_up: bool = Field(True, description="Inline mode: build the default shape's solvers "
                           "and plan the default robot before /readyz turns 200 (worker "
                           "processes always do).")
+    data_dir: str = Field("scara-insert-data", description="Directory of the batch database "
+                          "(SQLite, batches.sqlite3): batches survive restarts in it.")
+    dask_scheduler: str | None = Field(
+        None, description="tcp://host:port of a Dask scheduler: batch holes run as tasks on "
+        "its workers. Unset: on this service's own workers.")
+    batch_concurrency: int | None = Field(
+        None, ge=1, le=10_000, description="Batch holes in flight at once. Default: on the "
+        "pool, one worker fewer than it has (at least 1), so that interactive requests keep a "
+        "worker; on Dask, 16 (tasks wait on the scheduler for a free worker).")
+    batch_max_pending: int = Field(20_000, ge=1, le=1_000_000,
+                                   description="Holes allowed pending over all batches; a "
+                                   "batch that would exceed it gets 503.")
     announce: bool = Field(False, description="Once ready, plan the default robot and print "
                            "its summary (set by `scara-insert serve`).")
 

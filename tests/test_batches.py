@@ -1,0 +1,321 @@
+"""Batches (/v1/batches, scara-insert batch): the SQLite store, the runner on the service's pool,
+a server killed mid-batch, and a real Dask cluster (a scheduler and two workers on 127.0.0.1).
+
+Most holes here are of a part with clearance >= misalignment: nothing touches, so a hole is
+planned (inverse kinematics, the z motion to the seated depth, its verification) in ~0.1 s and
+the batch machinery can be exercised on many of them. Holes with contact, planned by the NLP,
+are in the slow tests.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+from pydantic import ValidationError
+
+from app.main import create_app
+from app.settings import Settings
+from app.store import BatchStore
+from schemas.batch import BatchRequest, GridIn
+from tests.helpers import free_port, wait_ready
+
+ROOT = Path(__file__).resolve().parents[1]
+FREE_PART = {"misalignment": 1e-4, "clearance": 2e-4}  # c >= e: no contact, no NLP
+FAST = {"part": FREE_PART, "options": {"baselines": False}}
+UNREACHABLE = {"x": 3.0, "y": 3.0}
+
+
+def _same(row: dict[str, Any]) -> dict[str, Any]:
+    """A summary row without what differs between runs (where, how long)."""
+    return {k: v for k, v in row.items() if k not in ("worker", "seconds")}
+
+
+def _wait_done(get: Any, batch: str, seconds: float) -> dict[str, Any]:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        out = get(f"/v1/batches/{batch}").json()
+        if out["state"] != "running":
+            return dict(out)
+        time.sleep(0.2)
+    pytest.fail(f"batch {batch} not done within {seconds} s: {out['done']}/{out['total']}")
+
+
+# --- the contract ---------------------------------------------------------------------------
+
+
+def test_grid_expands_x_fastest_with_both_ends() -> None:
+    holes = GridIn(x=(0.2, 0.4, 3), y=(0.1, 0.1, 1)).holes()
+    assert [(h.x, h.y) for h in holes] == [(0.2, 0.1), (pytest.approx(0.3), 0.1), (0.4, 0.1)]
+    assert len(GridIn(x=(0.0, 1.0, 4), y=(0.0, 1.0, 5)).holes()) == 20
+
+
+@pytest.mark.parametrize(("body", "where"), [
+    ({}, "holes or grid"),
+    ({"holes": [{"x": 0.4, "y": 0.2}], "grid": {"x": [0, 1, 2], "y": [0, 1, 2]}},
+     "holes or grid"),
+    ({"grid": {"x": [0.5, 0.1, 3], "y": [0, 1, 2]}}, "max (0.1) is below min (0.5)"),
+    ({"grid": {"x": [0, 1, 100], "y": [0, 1, 101]}}, "less than or equal to 100"),
+    ({"holes": [{"x": 0.4, "y": 0.2}], "robot": {"joint_angles": [0, 1, 0]}},
+     "robot.joint_angles must not be given"),
+    ({"holes": [{"x": 0.4, "y": 0.2, "z": 0.1}]}, "Extra inputs"),
+    ({"holes": [{"x": 0.4, "y": 0.2, "hole": {}}]}, "Extra inputs"),
+])
+def test_bad_batches_are_refused_naming_the_reason(body: dict[str, Any], where: str) -> None:
+    with pytest.raises(ValidationError, match=re.escape(where)):
+        BatchRequest.model_validate(body)
+
+
+# --- the store ------------------------------------------------------------------------------
+
+
+def test_store_keeps_finished_holes_across_reopening(tmp_path: Path) -> None:
+    store = BatchStore(str(tmp_path))
+    batch = store.create({"holes": []}, [(0.1 * k, 0.0, {"hole": {"x": 0.1 * k, "y": 0.0}})
+                                         for k in range(4)], "pool")
+    store.finish(batch, 1, "done", {"k": 1}, b'{"plan": 1}')
+    store.finish(batch, 2, "error", {"k": 2, "error": {"error": "x", "message": "y"}}, None)
+    store.close()  # as a killed server leaves it: no shutdown step of any kind
+    again = BatchStore(str(tmp_path))
+    info = again.info(batch)
+    assert info is not None and (info.total, info.done, info.failed, info.pending) == (4, 2, 1, 2)
+    assert [h.k for h in again.next_pending(batch, set(), 10)] == [0, 3]
+    assert [h.k for h in again.next_pending(batch, {0}, 10)] == [3]
+    assert again.plan(batch, 1) == ("done", b'{"plan": 1}')
+    assert again.plan(batch, 2) == ("error", None)
+    assert again.running() == [batch]
+    # a hole is stored once: a second result for it (a duplicate in flight) changes nothing
+    again.finish(batch, 1, "done", {"k": 1, "other": True}, b"{}")
+    assert again.plan(batch, 1) == ("done", b'{"plan": 1}')
+    again.finish(batch, 0, "done", {"k": 0}, b"{}")
+    assert again.cancel(batch)
+    info = again.info(batch)
+    assert info is not None and info.state == "cancelled" and info.done == 3
+    assert [r[3] for r in again.rows(batch)] == ["done", "done", "error", "cancelled"]
+    assert not again.cancel("no-such-batch") and again.info("no-such-batch") is None
+
+
+# --- the service, on its own (inline) worker -------------------------------------------------
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Iterator[TestClient]:
+    app = create_app(Settings(worker_mode="inline", warm_up=False, log_level="warning",
+                              data_dir=str(tmp_path), batch_max_pending=50))
+    with TestClient(app) as c:
+        yield c
+
+
+def test_a_batch_is_planned_hole_by_hole_with_errors_per_row(client: TestClient) -> None:
+    holes = [{"x": 0.4, "y": 0.25}, UNREACHABLE, {"x": 0.5, "y": 0.1, "elbow": "right"}]
+    r = client.post("/v1/batches", json=FAST | {"holes": holes})
+    assert r.status_code == 202, r.text
+    batch = r.json()["id"]
+    assert r.headers["location"] == f"/v1/batches/{batch}" and r.json()["total"] == 3
+    out = _wait_done(client.get, batch, 120)
+    assert (out["state"], out["done"], out["failed"], out["eta"]) == ("done", 3, 1, None)
+    rows = out["results"]
+    assert [r["state"] for r in rows] == ["done", "error", "done"]
+    assert rows[1]["error"]["error"] == "unreachable_hole"
+    assert "annulus" in rows[1]["error"]["message"]
+    for row in (rows[0], rows[2]):
+        assert row["status"] == "optimal" and row["worker"].startswith("pool:")
+        assert row["peak_contact_force"] == 0.0  # nothing touches
+    # a hole's plan is the plan POST /v1/plans gives for that hole
+    plan = client.get(f"/v1/batches/{batch}/plans/2").json()
+    assert plan["hole"]["elbow"] == "right" and plan["hole"]["joint_angles"] == \
+        rows[2]["joint_angles"]
+    direct = client.post("/v1/plans", json=FAST | {"hole": holes[2]}).json()
+    assert {k: v for k, v in direct.items() if k != "request_id"} == plan
+    assert client.get(f"/v1/batches/{batch}/plans/1").status_code == 404
+    assert client.get(f"/v1/batches/{batch}/plans/7").status_code == 404
+    table = list(csv.DictReader(io.StringIO(client.get(
+        f"/v1/batches/{batch}", headers={"accept": "text/csv"}).text)))
+    assert [t["state"] for t in table] == ["done", "error", "done"]
+    assert table[1]["error"] == "unreachable_hole" and float(table[2]["theta1"]) == \
+        pytest.approx(rows[2]["joint_angles"][0])
+    assert client.get("/v1/batches/nope").status_code == 404
+
+
+def test_the_pending_cap_and_cancel(client: TestClient) -> None:
+    big = client.post("/v1/batches", json=FAST | {"grid": {"x": [0.3, 0.5, 8], "y": [0.1, 0.3, 5]}})
+    assert big.status_code == 202
+    over = client.post("/v1/batches", json=FAST | {"grid": {"x": [0.3, 0.5, 4], "y": [0, 1, 4]}})
+    assert over.status_code == 503 and over.json()["error"] == "busy"
+    assert "limit of 50" in over.json()["message"] and "retry-after" in over.headers
+    batch = big.json()["id"]
+    deadline = time.monotonic() + 60
+    while client.get(f"/v1/batches/{batch}?results=false").json()["done"] < 2:
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    gone = client.delete(f"/v1/batches/{batch}").json()
+    assert gone["state"] == "cancelled" and gone["done"] >= 2
+    time.sleep(0.5)
+    after = client.get(f"/v1/batches/{batch}").json()
+    states = [r["state"] for r in after["results"]]
+    assert after["done"] == states.count("done") + states.count("error") >= gone["done"]
+    assert states.count("cancelled") == 40 - after["done"]  # what was done stays, nothing else
+    assert client.delete("/v1/batches/nope").status_code == 404
+
+
+def test_batches_take_turns(client: TestClient, tmp_path: Path) -> None:
+    """Two batches share the worker hole by hole: the second does not wait for the first."""
+    ids = [client.post("/v1/batches", json=FAST | {
+        "holes": [{"x": 0.35 + 0.02 * k, "y": 0.2} for k in range(6)]}).json()["id"]
+        for _ in range(2)]
+    for b in ids:
+        _wait_done(client.get, b, 120)
+    store = BatchStore(str(tmp_path))  # the client's data directory
+    order = sorted((t, b) for b in ids for t in store.finished_times(b, 100))
+    first_of_second = [b for _, b in order].index(ids[1])
+    assert first_of_second <= 2, [b[:4] for _, b in order]
+
+
+# --- a server killed mid-batch ----------------------------------------------------------------
+
+
+def _serve(port: int, data: Path) -> subprocess.Popen[bytes]:
+    env = os.environ | {"SCARA_INSERT_WORKER_MODE": "inline", "SCARA_INSERT_WARM_UP": "false",
+                        "SCARA_INSERT_DATA_DIR": str(data), "SCARA_INSERT_PORT": str(port),
+                        "SCARA_INSERT_LOG_LEVEL": "warning"}
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve"], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    wait_ready(f"http://127.0.0.1:{port}", proc, 120)
+    return proc
+
+
+def test_a_killed_server_resumes_and_loses_nothing(tmp_path: Path) -> None:
+    port = free_port(range(8790, 8890))
+    if port is None:
+        pytest.skip("no free port")
+    url = f"http://127.0.0.1:{port}"
+    proc = _serve(port, tmp_path)
+    try:
+        body = FAST | {"grid": {"x": [0.3, 0.5, 10], "y": [0.1, 0.3, 4]}}
+        batch = httpx.post(f"{url}/v1/batches", json=body).json()["id"]
+        deadline = time.monotonic() + 120
+        while (before := httpx.get(f"{url}/v1/batches/{batch}").json())["done"] < 5:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)  # no shutdown, no flush: as a power cut of the process
+        proc.wait(10)
+    finally:
+        proc.kill()
+        proc.communicate()
+    assert before["state"] == "running" and before["done"] < 40, "killed too late to test"
+    proc = _serve(port, tmp_path)
+    try:
+        after = _wait_done(lambda path: httpx.get(url + path), batch, 180)
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=30)
+    assert (after["state"], after["done"], after["failed"]) == ("done", 40, 0)
+    kept = {r["k"]: r for r in before["results"] if r["state"] == "done"}
+    for row in after["results"]:
+        assert row["status"] == "optimal"
+        if row["k"] in kept:  # finished before the kill: stored then, not planned again
+            assert row == kept[row["k"]]
+
+
+# --- a real Dask cluster --------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cluster() -> Iterator[str]:
+    """A Dask scheduler and two single-threaded worker processes on 127.0.0.1."""
+    port = free_port(range(8890, 8990))
+    if port is None:
+        pytest.skip("no free port")
+    address = f"tcp://127.0.0.1:{port}"
+    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host",
+                               "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                              cwd=ROOT, stderr=subprocess.DEVNULL)]
+    procs += [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address,
+                                "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard",
+                                "--name", f"w{i}"], cwd=ROOT, stderr=subprocess.DEVNULL)
+              for i in range(2)]
+    try:
+        from distributed import Client
+
+        with Client(address, timeout=60) as c:
+            c.wait_for_workers(2, timeout=120)
+        yield address
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_a_dask_cluster_gives_the_local_pools_results(tmp_path: Path, cluster: str) -> None:
+    body = FAST | {"holes": [{"x": 0.3 + 0.03 * k, "y": 0.2} for k in range(8)] + [UNREACHABLE]}
+    results = {}
+    for name, extra in (("pool", {}), ("dask", {"dask_scheduler": cluster})):
+        app = create_app(Settings(worker_mode="inline", warm_up=False, log_level="warning",
+                                  data_dir=str(tmp_path / name), **extra))
+        with TestClient(app) as c:
+            batch = c.post("/v1/batches", json=body).json()["id"]
+            out = _wait_done(c.get, batch, 240)
+            results[name] = out
+            plans = [c.get(f"/v1/batches/{batch}/plans/{k}").json() for k in range(8)]
+            results[name + "_plans"] = plans
+    assert results["dask"]["executor"] == f"dask:{cluster}"
+    assert [_same(r) for r in results["dask"]["results"]] == \
+        [_same(r) for r in results["pool"]["results"]]
+    assert results["dask_plans"] == results["pool_plans"]
+    workers = {r["worker"] for r in results["dask"]["results"]}
+    assert all(w.startswith("dask:tcp://127.0.0.1:") for w in workers), workers
+    assert len(workers) == 2, workers  # both workers took holes
+
+
+def test_the_cli_runs_a_batch_on_the_cluster_or_here(tmp_path: Path, cluster: str) -> None:
+    request = tmp_path / "batch.json"
+    request.write_text(BatchRequest.model_validate(
+        FAST | {"holes": [{"x": 0.4, "y": 0.25}, UNREACHABLE]}).model_dump_json())
+    tables = {}
+    for name, extra in (("here", []), ("dask", ["--scheduler", cluster])):
+        out = tmp_path / f"{name}.csv"
+        run = subprocess.run([sys.executable, "-m", "app.cli", "batch", str(request), "--out",
+                              str(out), *extra], cwd=ROOT, capture_output=True, text=True,
+                             timeout=300)
+        assert run.returncode == 1, run.stderr  # one hole is unreachable
+        assert "2/2" in run.stderr  # the progress bar finished
+        tables[name] = list(csv.DictReader(out.open()))
+    strip = [{k: v for k, v in r.items() if k not in ("worker", "seconds")}
+             for r in tables["here"]]
+    assert strip == [{k: v for k, v in r.items() if k not in ("worker", "seconds")}
+                     for r in tables["dask"]]
+    assert tables["here"][1]["error"] == "unreachable_hole"
+    assert tables["here"][0]["worker"].startswith("local:")
+    assert tables["dask"][0]["worker"].startswith("dask:tcp://127.0.0.1:")
+
+
+@pytest.mark.slow  # two cold NLP plans on each of the pool and the cluster, ~1 min
+def test_planned_holes_with_contact_are_the_same_on_dask(tmp_path: Path, cluster: str) -> None:
+    body = {"options": {"baselines": False},
+            "holes": [{"x": 0.4, "y": 0.25}, {"x": 0.45, "y": 0.1}]}
+    rows = {}
+    for name, extra in (("pool", {}), ("dask", {"dask_scheduler": cluster})):
+        app = create_app(Settings(worker_mode="inline", warm_up=False, log_level="warning",
+                                  data_dir=str(tmp_path / name), **extra))
+        with TestClient(app) as c:
+            batch = c.post("/v1/batches", json=body).json()["id"]
+            rows[name] = _wait_done(c.get, batch, 600)["results"]
+    assert [r["status"] for r in rows["pool"]] == ["optimal", "optimal"]
+    assert rows["pool"][0]["peak_contact_force"] > 10  # a real contact
+    assert [_same(r) for r in rows["dask"]] == [_same(r) for r in rows["pool"]]
