@@ -252,14 +252,10 @@ def cluster() -> Iterator[str]:
         with Client(address, timeout=60) as c:
             c.wait_for_workers(2, timeout=120)
         yield address
-    finally:
-        for p in procs[::-1]:
-            p.terminate()
+    finally:  # killed: a graceful Dask shutdown takes seconds and tests nothing here
         for p in procs:
-            try:
-                p.wait(20)
-            except subprocess.TimeoutExpired:
-                p.kill()
+            p.kill()
+            p.wait(20)
 
 
 def test_a_dask_cluster_gives_the_local_pools_results(tmp_path: Path, cluster: str) -> None:
