@@ -80,7 +80,7 @@ def dask_task(payload: dict[str, Any], seconds: float) -> dict[str, Any]:
     return result | {"worker": f"dask:{get_worker().address}"}
 
 
-class SolverPlugin(WorkerPlugin):  # type: ignore[misc]
+class SolverPlugin(WorkerPlugin):
     """Dask worker plugin: build the solvers once per worker process, before its first task.
 
     Run the workers with one thread each (``dask worker ADDR --nthreads 1``): a process's

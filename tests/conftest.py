@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -9,6 +14,17 @@ from solver.constants import DEFAULT_FORCE_BOUND
 from solver.params import Chamfer, RobotParams, ibm7545, paper_chamfer
 from solver.plan import Planner
 from solver.response import LateralResponse, step_responses
+
+# The service opens its batch database at start-up (app.store), by default in the working
+# directory: every app and server a test starts gets a directory of its own instead (servers of
+# module fixtures share this session one), so no test resumes another's batches.
+os.environ["SCARA_INSERT_DATA_DIR"] = tempfile.mkdtemp(prefix="scara_insert_test_data_")
+
+
+@pytest.fixture(autouse=True)
+def _batch_data_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    monkeypatch.setenv("SCARA_INSERT_DATA_DIR", str(tmp_path / "data"))
+    yield
 
 
 @pytest.fixture(scope="session")

@@ -18,7 +18,10 @@ from app.settings import Settings
 # Real solving, with a short time limit: a slow generated plan must end in the documented 504.
 APP = create_app(Settings(worker_mode="inline", log_level="error", solve_timeout=4.0,
                           queue_size=2, cache_size=16, warm_up=False))
-schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
+# POST /v1/batches is not fuzzed: every valid body would start real plans in the background,
+# on the solver thread the other routes' cases need (its contract: tests/test_batches.py)
+schema = schemathesis.openapi.from_asgi("/openapi.json", APP).exclude(path="/v1/batches",
+                                                                       method="POST")
 # A fresh plan takes seconds to tens of seconds today: most end in the 4 s limit's 504, and the
 # inline solver thread stops each at its next step (solver.budget), but not inside a new NLP
 # shape's build (~10 s for 8 x 160). So the bounded run fuzzes every other route (real
@@ -33,7 +36,8 @@ _INVALID_BOUNDARIES = SchemathesisConfig.from_dict({"operations": [{
     "include-path": "/v1/verifications",
     "phases": {"coverage": {"generation": {"mode": "negative"}}}}]})
 BOUNDED = schemathesis.openapi.from_asgi("/openapi.json", APP, config=_INVALID_BOUNDARIES
-                                         ).exclude(path="/v1/plans")
+                                         ).exclude(path="/v1/plans").exclude(
+    path="/v1/batches", method="POST")
 
 ALLOWED_5XX = {503, 504}
 
