@@ -114,20 +114,21 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True) -> dict[str, A
 
 
 def batch_plan_job(payload: dict[str, Any]) -> dict[str, Any]:
-    """One hole of a batch: ``{"plan": the plan response, "host", "pid", "seconds"}``.
+    """One hole of a batch: ``{"plan": the plan response, "host", "pid", "seconds",
+    "cpu_seconds"}`` (its wall and CPU time, s).
 
     A solver error (an unreachable hole, an infeasible part) is the row's ``error``.
     Planned cold (no warm start from this worker's earlier plans), so that a hole's plan does
     not depend on which worker, pool or cluster, planned it or in which order: the same batch
     gives the same results everywhere (tests/test_batches.py).
     """
-    t0 = time.perf_counter()
+    t0, cpu = time.perf_counter(), time.process_time()
     try:
         out = {"plan": plan_job(payload, warm_start=False)}
     except SolverError as exc:  # a per-row error (unreachable, infeasible), from this worker
         out = _error(exc)
     return out | {"host": socket.gethostname(), "pid": os.getpid(),
-                  "seconds": time.perf_counter() - t0}
+                  "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - cpu}
 
 
 def responses_job(payload: dict[str, Any]) -> dict[str, Any]:

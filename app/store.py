@@ -1,9 +1,9 @@
 """Batches and their results in an embedded SQLite database (one file under the data directory).
 
 Every finished hole is committed on its own, so a server killed at any moment (SIGKILL
-included) loses at most the holes that were being solved; at the next start they are pending
-again and are solved again (:meth:`BatchStore.recover`). WAL journaling: readers (GET) do not
-block the writer, and a process crash loses no committed transaction.
+included) loses at most the holes that were being solved: a hole in flight is still
+``pending`` in the database, so the next start plans it again. WAL journaling: readers (GET)
+do not block the writer, and a process crash loses no committed transaction.
 """
 
 from __future__ import annotations
