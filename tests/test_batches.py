@@ -258,23 +258,30 @@ def cluster() -> Iterator[str]:
             p.wait(20)
 
 
-def test_a_dask_cluster_gives_the_local_pools_results(tmp_path: Path, cluster: str) -> None:
-    body = FAST | {"holes": [{"x": 0.3 + 0.03 * k, "y": 0.2} for k in range(8)] + [UNREACHABLE]}
-    results = {}
+def _on_pool_and_dask(data: Path, cluster: str, body: dict[str, Any], seconds: float,
+                      plans: int = 0) -> dict[str, tuple[dict[str, Any], list[Any]]]:
+    """The batch ``body`` run by a service on its own worker and by one on ``cluster``: per
+    executor, the finished batch and its first ``plans`` holes' plans."""
+    out = {}
     for name, extra in (("pool", {}), ("dask", {"dask_scheduler": cluster})):
         app = create_app(Settings(worker_mode="inline", warm_up=False, log_level="warning",
-                                  data_dir=str(tmp_path / name), **extra))
+                                  data_dir=str(data / name), **extra))
         with TestClient(app) as c:
             batch = c.post("/v1/batches", json=body).json()["id"]
-            out = _wait_done(c.get, batch, 240)
-            results[name] = out
-            plans = [c.get(f"/v1/batches/{batch}/plans/{k}").json() for k in range(8)]
-            results[name + "_plans"] = plans
-    assert results["dask"]["executor"] == f"dask:{cluster}"
-    assert [_same(r) for r in results["dask"]["results"]] == \
-        [_same(r) for r in results["pool"]["results"]]
-    assert results["dask_plans"] == results["pool_plans"]
-    workers = {r["worker"] for r in results["dask"]["results"]}
+            done = _wait_done(c.get, batch, seconds)
+            out[name] = (done, [c.get(f"/v1/batches/{batch}/plans/{k}").json()
+                                for k in range(plans)])
+    return out
+
+
+def test_a_dask_cluster_gives_the_local_pools_results(tmp_path: Path, cluster: str) -> None:
+    body = FAST | {"holes": [{"x": 0.3 + 0.03 * k, "y": 0.2} for k in range(8)] + [UNREACHABLE]}
+    (pool, pool_plans), (dask, dask_plans) = _on_pool_and_dask(
+        tmp_path, cluster, body, 240, plans=8).values()
+    assert dask["executor"] == f"dask:{cluster}"
+    assert [_same(r) for r in dask["results"]] == [_same(r) for r in pool["results"]]
+    assert dask_plans == pool_plans
+    workers = {r["worker"] for r in dask["results"]}
     assert all(w.startswith("dask:tcp://127.0.0.1:") for w in workers), workers
     assert len(workers) == 2, workers  # both workers took holes
 
@@ -305,13 +312,8 @@ def test_the_cli_runs_a_batch_on_the_cluster_or_here(tmp_path: Path, cluster: st
 def test_planned_holes_with_contact_are_the_same_on_dask(tmp_path: Path, cluster: str) -> None:
     body = {"options": {"baselines": False},
             "holes": [{"x": 0.4, "y": 0.25}, {"x": 0.45, "y": 0.1}]}
-    rows = {}
-    for name, extra in (("pool", {}), ("dask", {"dask_scheduler": cluster})):
-        app = create_app(Settings(worker_mode="inline", warm_up=False, log_level="warning",
-                                  data_dir=str(tmp_path / name), **extra))
-        with TestClient(app) as c:
-            batch = c.post("/v1/batches", json=body).json()["id"]
-            rows[name] = _wait_done(c.get, batch, 600)["results"]
+    rows = {name: done["results"] for name, (done, _) in
+            _on_pool_and_dask(tmp_path, cluster, body, 600).items()}
     assert [r["status"] for r in rows["pool"]] == ["optimal", "optimal"]
     assert rows["pool"][0]["peak_contact_force"] > 10  # a real contact
     assert [_same(r) for r in rows["dask"]] == [_same(r) for r in rows["pool"]]

@@ -93,6 +93,9 @@ def test_page_and_its_files_need_nothing_from_elsewhere() -> None:
         if ref.startswith("/planner/"):
             assert (STATIC / ref.removeprefix("/planner/")).is_file(), ref
     assert (STATIC / "vendor" / "LICENSE-plotly.js.txt").read_text().startswith("MIT License")
+    # the Plan button is live only once the script has wired the form (a click in the first
+    # moments after load sent nothing, seen in a real browser); the browser test sees it enabled
+    assert re.search(r'<button[^>]*id="plan-button"[^>]*\bdisabled\b', html)
 
 
 def test_plot_fields_of_the_default_plan(live: dict[str, Any]) -> None:
@@ -193,6 +196,7 @@ def test_page_plans_the_default_and_shows_field_errors(live: dict[str, Any], bro
                            "=== '0.4'")
     assert page.is_hidden("#error")
 
+    assert page.is_enabled("#plan-button")  # wired by now (it starts disabled)
     page.click("#plan-button")
     page.wait_for_selector("body[data-planned]", timeout=SOLVE_SECONDS * 1000)
     for plot in ("plot-z", "plot-force", "plot-polar", "plot-path"):

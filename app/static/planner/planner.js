@@ -702,6 +702,9 @@ async function start() {
   await loadPresets();
   fillForm(requestFromHash() || {});
   $("plan-form").addEventListener("submit", submitPlan);
+  // disabled in the HTML: a click before this line would submit the form to nobody
+  $("plan-button").disabled = false;
+  $("plan-button").removeAttribute("title");
   $("reset").addEventListener("click", () => { clearErrors(); fillForm({}); });
   $("fill-preset").addEventListener("click", () => {
     const p = state.presets[$("preset").value];
