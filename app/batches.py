@@ -21,8 +21,10 @@ from distributed.diagnostics.plugin import WorkerPlugin
 
 from app.convert import json_safe
 from app.pool import JobTimeout, Pool, PoolBusy, PoolNotReady, WorkerCrashed
+from app.precheck import plan_cost
 from app.store import BatchStore, Hole
 from schemas.batch import BatchRequest, finite_or_none
+from schemas.plan import OptionsIn
 
 log = logging.getLogger("scara_insert")
 
@@ -54,8 +56,9 @@ class PoolExecutor:
         return None
 
     async def plan(self, payload: dict[str, Any]) -> dict[str, Any]:
+        estimate = plan_cost(OptionsIn.model_validate(payload.get("options", {})))
         try:
-            result = await self._pool().submit("batch_plan", payload)
+            result = await self._pool().submit("batch_plan", payload, estimate)
         except (PoolBusy, PoolNotReady) as exc:
             raise Retry(str(exc)) from exc
         except JobTimeout as exc:

@@ -11,6 +11,8 @@ Sub-commands:
 * ``batch FILE.json [--scheduler ADDR] [--out FILE.csv]``: the body of ``POST /v1/batches``
   planned without the service, hole by hole in this process or as tasks on a Dask cluster,
   with a progress bar; writes the summary table (CSV).
+* ``map FILE.json [--out PNG] [--scheduler ADDR] [--csv F | --from-csv F]``: a grid batch
+  drawn as heat maps of chamfer T, speed-up and force margin (app.maps).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import sys
 import uuid
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import pydantic
 
@@ -32,6 +35,9 @@ from solver.baselines import Baselines, baselines
 from solver.errors import SolverError
 from solver.params import ibm7545, paper_chamfer
 from solver.plan import Plan, floor, plan
+
+if TYPE_CHECKING:
+    from schemas.batch import BatchRequest, BatchRow
 
 
 def _speedup(duration: float, other: float | None) -> str:
@@ -130,54 +136,97 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def _batch(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from app import jobs
-    from app.batches import SolverPlugin, dask_task, expand, summary_row
-    from app.convert import batch_csv
-    from schemas.batch import BatchRequest, BatchRow
+def _batch_request(path: str) -> BatchRequest | None:
+    """The batch request in ``path``, or None after printing why it is invalid."""
+    from schemas.batch import BatchRequest
 
     try:
-        req = BatchRequest.model_validate_json(Path(args.file).read_text(encoding="utf-8"))
+        return BatchRequest.model_validate_json(Path(path).read_text(encoding="utf-8"))
     except pydantic.ValidationError as exc:
         for err in exc.errors():
             loc = ".".join(str(x) for x in err["loc"])
             print(f"error [invalid_request] {loc}: {err['msg']}", file=sys.stderr)
-        return 2
+        return None
+
+
+def _run_batch(req: BatchRequest, scheduler: str | None, timeout: float) -> list[BatchRow]:
+    """Every hole of ``req`` planned here (one after another) or on the Dask cluster at
+    ``scheduler``, with a progress bar on stderr; the summary rows in order."""
+    from tqdm import tqdm
+
+    from app import jobs
+    from app.batches import SolverPlugin, dask_task, expand, summary_row
+    from schemas.batch import BatchRow
+
     holes = expand(req)
     rows: dict[int, BatchRow] = {}
     bar = tqdm(total=len(holes), unit="hole", file=sys.stderr)
 
-    def record(k: int, result: dict[str, object]) -> None:
+    def record(k: int, result: dict[str, Any]) -> None:
         x, y, _ = holes[k]
         rows[k] = BatchRow(**summary_row(k, x, y, result)[1])
         bar.update()
 
-    if args.scheduler:
+    if scheduler:
         from distributed import Client, as_completed
 
-        with Client(args.scheduler) as client:
+        with Client(scheduler) as client:
             client.register_plugin(SolverPlugin())
-            futures = {client.submit(dask_task, payload, args.timeout, pure=False): k
+            futures = {client.submit(dask_task, payload, timeout, pure=False): k
                        for k, (_, _, payload) in enumerate(holes)}
             for future in as_completed(futures):
                 record(futures[future], future.result())
     else:
         for k, (_, _, payload) in enumerate(holes):
-            result = jobs.run("batch_plan", payload, args.timeout)
+            result = jobs.run("batch_plan", payload, timeout)
             if "pid" in result:
                 result["worker"] = f"local:{result['host']}:{result['pid']}"
             record(k, result)
     bar.close()
-    table = batch_csv(rows[k] for k in sorted(rows))
+    return [rows[k] for k in sorted(rows)]
+
+
+def _batch(args: argparse.Namespace) -> int:
+    from app.convert import batch_csv
+
+    req = _batch_request(args.file)
+    if req is None:
+        return 2
+    rows = _run_batch(req, args.scheduler, args.timeout)
+    table = batch_csv(rows)
     if args.out:
         Path(args.out).write_text(table, encoding="utf-8")
         print(f"wrote {args.out}: {len(rows)} holes, "
-              f"{sum(r.state == 'error' for r in rows.values())} with an error")
+              f"{sum(r.state == 'error' for r in rows)} with an error")
     else:
         print(table, end="")
-    return 0 if all(r.state == "done" for r in rows.values()) else 1
+    return 0 if all(r.state == "done" for r in rows) else 1
+
+
+def _map(args: argparse.Namespace) -> int:
+    from app.convert import _requested_robot, batch_csv, batch_rows
+    from app.maps import workspace_map
+    from solver.kinematics import reachable_annulus
+
+    req = _batch_request(args.file)
+    if req is None:
+        return 2
+    if req.grid is None:
+        print("error [invalid_request] grid: a map needs a grid batch", file=sys.stderr)
+        return 2
+    if args.from_csv:
+        rows = batch_rows(Path(args.from_csv).read_text(encoding="utf-8"))
+    else:
+        rows = _run_batch(req, args.scheduler, args.timeout)
+        if args.csv:
+            Path(args.csv).write_text(batch_csv(rows), encoding="utf-8")
+    robot = _requested_robot(req.plan_request(req.hole_list()[0]))
+    annulus = reachable_annulus(robot.link_lengths)
+    path = workspace_map(rows, req.grid, annulus, Path(args.out),
+                         f"{req.robot.preset}: {req.grid.x[2]} x {req.grid.y[2]} holes, "
+                         f"{sum(r.state == 'done' for r in rows)} planned")
+    print(f"wrote {path}")
+    return 0
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -242,6 +291,15 @@ def build_parser() -> argparse.ArgumentParser:
     bat.add_argument("--timeout", type=float, default=300.0, help="time limit per hole, s "
                      "(default: %(default)s)")
     bat.set_defaults(func=_batch)
+    mp = sub.add_parser("map", help="plan a grid batch and draw the workspace map (PNG)")
+    mp.add_argument("file", metavar="FILE.json", help="a batch request with a grid")
+    mp.add_argument("--out", default="workspace-map.png", help="the PNG (default: %(default)s)")
+    mp.add_argument("--scheduler", metavar="ADDR", help="as for batch")
+    mp.add_argument("--csv", metavar="FILE.csv", help="also write the summary table")
+    mp.add_argument("--from-csv", metavar="FILE.csv", help="draw this summary table (of the "
+                    "same request, from batch or GET /v1/batches/{id}) instead of planning")
+    mp.add_argument("--timeout", type=float, default=300.0, help="time limit per hole, s")
+    mp.set_defaults(func=_map)
     return parser
 
 

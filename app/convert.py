@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import math
 from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
 
-from schemas.batch import BatchRow
+from schemas.batch import BatchError, BatchRow
 from schemas.plan import (
     BaselinesOut,
     BaselineTrajectories,
@@ -232,6 +234,26 @@ def batch_csv(rows: Iterable[BatchRow]) -> str:
             r.peak_contact_force, r.bore_force_bound, r.force_bound, r.speedup,
             r.error.error if r.error else None, r.worker, r.seconds)))
     return "\n".join(out) + "\n"
+
+
+def batch_rows(table: str) -> list[BatchRow]:
+    """The rows of a :func:`batch_csv` table (an error's message is not in it)."""
+    def num(text: str) -> float | None:
+        return float(text) if text else None
+
+    rows = []
+    for r in csv.DictReader(io.StringIO(table)):
+        angles = [num(r[f"theta{i}"]) for i in (1, 2, 3)]
+        rows.append(BatchRow(
+            k=int(r["k"]), x=float(r["x"]), y=float(r["y"]), state=r["state"],
+            joint_angles=tuple(angles) if None not in angles else None,
+            status=r["status"] or None, duration=num(r["duration"]),
+            total_duration=num(r["total_duration"]),
+            peak_contact_force=num(r["peak_contact_force"]),
+            bore_force_bound=num(r["bore_force_bound"]), force_bound=num(r["force_bound"]),
+            speedup=num(r["speedup"]), worker=r["worker"] or None, seconds=num(r["seconds"]),
+            error=BatchError(error=r["error"], message="") if r["error"] else None))
+    return rows
 
 
 # --- what the planner page plots (schemas.plan.PlotData) -------------------------------------

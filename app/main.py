@@ -14,6 +14,7 @@ import functools
 import hashlib
 import json
 import logging
+import math
 import re
 import secrets
 import time
@@ -175,6 +176,9 @@ class _Metrics:
                                     registry=r)
         self.cancelled = Counter("scara_cancelled_total", "Jobs cancelled because no client "
                                  "waited for them any more", registry=r)
+        self.cost_ratio = Histogram(
+            "scara_job_cost_ratio", "A job's wall time in its worker over its estimate",
+            ["kind"], buckets=(.25, .5, .75, 1, 1.5, 2, 3, 5, 10), registry=r)
         depth = Gauge("scara_queue_depth", "Requests waiting or being solved", registry=r)
         depth.set_function(lambda: float(pool_depth()))
         up = Gauge("scara_ready", "1 when the default plan is cached", registry=r)
@@ -529,15 +533,23 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
 
     metrics = _Metrics(lambda: the_pool().depth() if state["pool"] else 0, ready, cache)
 
+    def observe_cost(kind: str, estimate: float, seconds: float) -> None:
+        """A job's estimated wall time against what it took (app.precheck's cost model)."""
+        if estimate > 0:
+            metrics.cost_ratio.labels(kind).observe(seconds / estimate)
+        log.info("job cost", extra={"fields": {"kind": kind, "estimated_s": round(estimate, 3),
+                                               "seconds": round(seconds, 3)}})
+
     @contextlib.asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         if state["pool"] is None:
             state["pool"] = (ProcessPool(cfg.workers, cfg.queue_size, cfg.solve_timeout,
                                          max_wait=cfg.max_wait or None,
-                                         fast_clock=cfg.fast_clock)
+                                         fast_clock=cfg.fast_clock, on_cost=observe_cost)
                              if cfg.worker_mode == "process"
                              else InlinePool(cfg.queue_size, cfg.solve_timeout, cfg.warm_up,
-                                             max_wait=cfg.max_wait or None))
+                                             max_wait=cfg.max_wait or None,
+                                             on_cost=observe_cost))
         await state["pool"].start()
         state["runner"] = batch_runner()
         await state["runner"].start()
@@ -702,23 +714,25 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         if s.protect_metrics:
             check_token(request, s)
 
-    def edge_check(check: Callable[[Any], None], model: BaseModel) -> None:
-        """The worker's cheap physical checks, here: refused at once, never queued."""
+    def edge_check(check: Callable[[Any], float | None], model: BaseModel) -> float | None:
+        """The worker's cheap physical checks, here: refused at once, never queued; the job's
+        estimated wall time, s (app.precheck)."""
         try:
-            check(model)
+            return check(model)
         except SolverError as exc:
             raise ServiceError(_STATUS.get(exc.code, 422), exc.code, exc.message,
                                error_location(exc.field)) from exc
 
-    async def solve(kind: str, key: str, payload: dict[str, Any]) -> bytes:
+    async def solve(kind: str, key: str, payload: dict[str, Any],
+                    estimate: float | None) -> bytes:
         """One job on the pool; its answer as JSON bytes (cached if it is a result)."""
         try:
-            result = await the_pool().submit(kind, payload)
+            result = await the_pool().submit(kind, payload, estimate)
         except (PoolNotReady, PoolBusy, WorkerCrashed) as exc:
             code = {PoolNotReady: "not_ready", PoolBusy: "busy",
                     WorkerCrashed: "worker_crashed"}[type(exc)]
             raise ServiceError(503, code, str(exc),
-                               headers={"Retry-After": str(cfg.retry_after)}) from exc
+                               headers={"Retry-After": retry_after(exc)}) from exc
         except JobTimeout as exc:
             raise ServiceError(504, "timeout", str(exc)) from exc
         if "error" in result:
@@ -734,19 +748,27 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         cache.put(key, body)
         return body
 
-    async def shared(kind: str, key: str, model: BaseModel) -> bytes:
+    def retry_after(exc: Exception) -> str:
+        """Retry-After (whole s): when a worker is expected to be free, if the pool knows."""
+        wait = getattr(exc, "retry_after", None)
+        return str(max(cfg.retry_after, math.ceil(wait) if wait is not None else 0))
+
+    async def shared(kind: str, key: str, model: BaseModel,
+                     estimate: float | None = None) -> bytes:
         """The answer of the one job for ``key``, shared by all requests waiting for it; the
         job is cancelled (its worker freed) when the last of them stops waiting."""
-        return await jobs.join(key, lambda: solve(kind, key, model.model_dump(mode="json")))
+        return await jobs.join(key, lambda: solve(kind, key, model.model_dump(mode="json"),
+                                                  estimate))
 
-    async def run(request: Request, kind: str, model: BaseModel) -> tuple[bytes, bool]:
+    async def run(request: Request, kind: str, model: BaseModel,
+                  estimate: float | None = None) -> tuple[bytes, bool]:
         """The cached answer, or the shared job's, unless the client leaves first."""
         key = _canonical(kind, model)
         body = cache.get(key)
         if body is not None:
             metrics.cache_hits.inc()
             return body, True
-        job = asyncio.ensure_future(shared(kind, key, model))
+        job = asyncio.ensure_future(shared(kind, key, model, estimate))
         gone = asyncio.ensure_future(_until_disconnect(request.receive))
         try:
             done, _ = await asyncio.wait({job, gone}, return_when=asyncio.FIRST_COMPLETED)
@@ -793,8 +815,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         is ``optimal`` only if it passed; ``unverified`` plans carry the reason. Identical
         requests are answered from a cache (header ``X-Cache: hit``); ``{}`` is the default
         robot, planned at start-up."""
-        edge_check(precheck.plan, body)
-        raw, hit = await run(request, "plan", body)
+        estimate = edge_check(precheck.plan, body)
+        raw, hit = await run(request, "plan", body, estimate)
         headers = {"X-Cache": "hit" if hit else "miss"}
         if "text/csv" in request.headers.get("accept", ""):
             tr = json.loads(raw)["trajectory"]
@@ -813,8 +835,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                                ) -> Response:
         """The arm's response to a held lateral force along each ψ: Δx, Δy, Δr, φ, Δz_compat
         and joint torques over time."""
-        edge_check(precheck.responses, body)
-        raw, hit = await run(request, "responses", body)
+        estimate = edge_check(precheck.responses, body)
+        raw, hit = await run(request, "responses", body, estimate)
         return Response(raw, media_type="application/json",
                         headers={"X-Cache": "hit" if hit else "miss"})
 
@@ -828,8 +850,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                                       "z_velocity": [0.005, 0.005, 0.0]}}}})]) -> Response:
         """Simulate a caller's profile (e.g. the motion the cell runs today) with the same
         verifier as every plan and report its peak contact force per direction."""
-        edge_check(precheck.verification, body)
-        raw, hit = await run(request, "verifications", body)
+        estimate = edge_check(precheck.verification, body)
+        raw, hit = await run(request, "verifications", body, estimate)
         return Response(raw, media_type="application/json",
                         headers={"X-Cache": "hit" if hit else "miss"})
 
@@ -854,7 +876,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             batch = runner.submit(body)
         except QueueFull as exc:
             raise ServiceError(503, "busy", str(exc),
-                               headers={"Retry-After": str(cfg.retry_after)}) from exc
+                               headers={"Retry-After": retry_after(exc)}) from exc
         info = runner.store.info(batch)
         assert info is not None
         return JSONResponse({"id": batch, "state": info.state, "total": info.total},

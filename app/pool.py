@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import heapq
+import logging
 import multiprocessing as mp
 import os
 import shutil
@@ -26,10 +28,13 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any, Protocol
 
 from app import fastclock
+
+log = logging.getLogger("scara_insert")
 
 
 class PoolError(Exception):
@@ -41,7 +46,12 @@ class PoolNotReady(PoolError):
 
 
 class PoolBusy(PoolError):
-    """The queue of requests waiting for a worker is full, or its expected wait too long."""
+    """The queue of requests waiting for a worker is full, or its expected wait too long;
+    ``retry_after`` (s), where known, is when a worker is expected to be free."""
+
+    def __init__(self, message: str, retry_after: float | None = None) -> None:
+        super().__init__(message)
+        self.retry_after = retry_after
 
 
 class JobTimeout(PoolError):
@@ -57,7 +67,8 @@ class Pool(Protocol):
     def ready(self) -> bool: ...
 
     async def start(self) -> None: ...
-    async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]: ...
+    async def submit(self, kind: str, payload: dict[str, Any],
+                     estimate: float | None = None) -> dict[str, Any]: ...
     async def stop(self) -> None: ...
     def depth(self) -> int: ...
     def worker_pids(self) -> list[int]: ...
@@ -89,34 +100,81 @@ def _answer(result: dict[str, Any]) -> dict[str, Any]:
     return result
 
 
-class WaitEstimate:
-    """How long a new request would wait for a worker, from a running mean of job times.
+# Jobs that may take every worker but one (with two or more): an interactive POST /v1/plans
+# always finds a worker free of them, or waits behind plans only
+BACKGROUND_KINDS = frozenset({"verifications", "responses", "batch_plan"})
+MIN_REMAINING = 0.5  # s: what a running job past its estimate is still expected to take
 
-    A request that finds every worker busy waits for the ``ahead`` requests queued before it
-    and then for one of the running jobs: about mean · (ahead + 1) / workers. Above ``limit``
-    (s) it is turned away at once (503 with Retry-After) instead of waiting in the queue: under
-    load a client learns in milliseconds that it should come back, rather than after minutes
-    that its answer was late. Before the first job has finished nothing is estimated.
+
+@dataclass
+class _Job:
+    kind: str
+    estimate: float  # s of wall time in a worker; 0 where nothing is known
+    started: float | None = None  # time.monotonic() when it got a worker
+
+
+class Workload:
+    """The jobs a pool has queued and running, each with its own estimated cost, and how long
+    a new request would wait for a worker.
+
+    A job's estimate is the request's own (its cost model, :mod:`app.precheck`); without one,
+    the running mean of that kind of job. The wait is the time until the first worker is free
+    once the queued jobs ahead have been handed out in order (each to the worker free first),
+    counting each running job's remaining estimate (at least MIN_REMAINING if it overruns).
+    Above ``limit`` (s) a request is turned away at once (503 with that wait as Retry-After)
+    instead of waiting in the queue: cheap requests cannot talk a long job's wait down, as a
+    mean over recent jobs could. Before anything is known, nothing is refused.
     """
 
-    def __init__(self, limit: float | None) -> None:
+    def __init__(self, workers: int, limit: float | None) -> None:
+        self.workers = workers
         self.limit = limit
-        self.mean: float | None = None
+        self._jobs: list[_Job] = []  # in arrival order
+        self._means: dict[str, float] = {}
 
-    def record(self, seconds: float) -> None:
-        """A job took ``seconds`` of wall time in its worker."""
-        self.mean = seconds if self.mean is None else (
-            WAIT_SMOOTHING * seconds + (1 - WAIT_SMOOTHING) * self.mean)
+    def mean(self, kind: str) -> float | None:
+        """Running mean wall time of ``kind``'s jobs, s (None before the first)."""
+        return self._means.get(kind)
 
-    def admit(self, ahead: int, workers: int) -> None:
-        """Raise PoolBusy if a request with ``ahead`` others queued before it would wait
-        longer than the limit for one of ``workers`` busy workers."""
-        if self.limit is None or self.mean is None:
-            return
-        expected = self.mean * (ahead + 1) / max(workers, 1)
-        if expected > self.limit:
-            raise PoolBusy(f"every worker is busy: the expected wait (~{expected:.0f} s) is "
-                           f"longer than the limit of {self.limit:g} s")
+    def expected_wait(self) -> float:
+        """s until a worker is expected to be free for a new job."""
+        now = time.monotonic()
+        free = [max(j.estimate - (now - j.started), MIN_REMAINING if j.estimate else 0.0)
+                for j in self._jobs if j.started is not None]
+        free += [0.0] * max(self.workers - len(free), 0)
+        heapq.heapify(free)
+        for job in self._jobs:
+            if job.started is None:
+                heapq.heappush(free, heapq.heappop(free) + job.estimate)
+        return free[0]
+
+    def admit(self, kind: str, estimate: float | None) -> _Job:
+        """Queue a job of ``kind`` (``estimate`` s, or the kind's mean); PoolBusy if a worker
+        is not expected to be free within the limit."""
+        wait = self.expected_wait()
+        if self.limit is not None and wait > self.limit:
+            raise PoolBusy(f"every worker is busy: the expected wait (~{wait:.0f} s, from the "
+                           "estimates of the jobs running and queued) is longer than the "
+                           f"limit of {self.limit:g} s", retry_after=wait)
+        job = _Job(kind, estimate if estimate is not None else self._means.get(kind, 0.0))
+        self._jobs.append(job)
+        return job
+
+    def start(self, job: _Job) -> None:
+        job.started = time.monotonic()
+
+    def finish(self, job: _Job, seconds: float | None) -> None:
+        """The job is done (``seconds`` of wall time in its worker, None if it did not run
+        to an answer)."""
+        with contextlib.suppress(ValueError):
+            self._jobs.remove(job)
+        if seconds is not None:
+            old = self._means.get(job.kind)
+            self._means[job.kind] = seconds if old is None else (
+                WAIT_SMOOTHING * seconds + (1 - WAIT_SMOOTHING) * old)
+
+
+CostObserver = Callable[[str, float, float], None]  # (kind, estimate s, wall s)
 
 
 class StopFlag:
@@ -247,13 +305,16 @@ class ProcessPool:
 
     def __init__(self, workers: int, queue_size: int, timeout: float,
                  ready_timeout: float = 600.0, max_wait: float | None = None,
-                 stop_grace: float = STOP_GRACE, fast_clock: bool = True) -> None:
+                 stop_grace: float = STOP_GRACE, fast_clock: bool = True,
+                 on_cost: CostObserver | None = None) -> None:
         self._n = workers
         self._fast_clock = fast_clock
         self._clock: bytes | None = None  # app.fastclock's library, compiled at start
         self._grace = stop_grace
         self._queue_size = queue_size
-        self._wait = WaitEstimate(max_wait)
+        self.workload = Workload(workers, max_wait)
+        self._on_cost = on_cost
+        self._background: asyncio.Semaphore | None = None
         self._timeout = timeout
         self._ready_timeout = ready_timeout
         self._ctx = mp.get_context("spawn")
@@ -271,6 +332,7 @@ class ProcessPool:
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._idle = asyncio.Queue()
+        self._background = asyncio.Semaphore(max(1, self._n - 1))
         if self._fast_clock:
             self._clock = await self._loop.run_in_executor(self._threads, fastclock.compiled)
         for _ in range(self._n):
@@ -339,27 +401,47 @@ class ProcessPool:
         except (EOFError, OSError, BrokenPipeError):
             return "crashed", None
 
-    async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+    async def submit(self, kind: str, payload: dict[str, Any],
+                     estimate: float | None = None) -> dict[str, Any]:
+        """Run one job: ``estimate`` (s) is its expected wall time in a worker, for the wait
+        estimate of the requests after it (:class:`Workload`)."""
         if not self.ready:
             raise PoolNotReady("the solvers are still being built")
         if self._waiting >= self._queue_size + max(0, self._n - self._running):
             raise PoolBusy("all workers are busy and the queue is full")
         assert self._idle is not None and self._loop is not None
-        if self._waiting or self._idle.empty():
-            self._wait.admit(self._waiting, self._n)
+        assert self._background is not None
+        job = self.workload.admit(kind, estimate)
+        seconds = None
+        try:
+            if kind in BACKGROUND_KINDS:
+                async with self._background:
+                    result, seconds = await self._run(job, kind, payload)
+            else:
+                result, seconds = await self._run(job, kind, payload)
+        finally:
+            self.workload.finish(job, seconds)
+        if self._on_cost is not None:
+            self._on_cost(kind, job.estimate, seconds)
+        return result
+
+    async def _run(self, job: _Job, kind: str, payload: dict[str, Any]
+                   ) -> tuple[dict[str, Any], float]:
+        """Wait for a worker, run the job on it; the answer and the job's wall time."""
+        assert self._idle is not None and self._loop is not None
         self._waiting += 1
         try:
             worker = await self._idle.get()
         finally:
             self._waiting -= 1
         self._running += 1
+        self.workload.start(job)
         t0 = time.perf_counter()
         worker.stop.clear()  # here, on the loop's thread, so that a cancel is never lost
         answer = self._loop.run_in_executor(self._threads, self._roundtrip, worker, kind,
                                             payload)
         try:
             tag, result = await asyncio.shield(answer)
-            self._wait.record(time.perf_counter() - t0)
         except asyncio.CancelledError:
             # nobody waits for this answer any more (client gone, shutdown): stop the job now
             # instead of letting it solve for minutes
@@ -368,6 +450,7 @@ class ProcessPool:
         except BaseException:
             self._running -= 1
             raise
+        seconds = time.perf_counter() - t0
         if tag == "timeout":  # answered now; the job is stopping (by itself, at its limit)
             self._stop_job(worker, self._loop.run_in_executor(
                 self._threads, self._collect, worker, self._grace))
@@ -375,7 +458,7 @@ class ProcessPool:
         self._running -= 1
         if tag == "result" and result is not None:
             self._idle.put_nowait(worker)
-            return _answer(result)
+            return _answer(result), seconds
         worker.kill()
         self._replace(worker)
         raise WorkerCrashed("the solver worker died while solving this request")
@@ -425,9 +508,10 @@ class InlinePool:
     """
 
     def __init__(self, queue_size: int, timeout: float, warm: bool = True,
-                 max_wait: float | None = None) -> None:
+                 max_wait: float | None = None, on_cost: CostObserver | None = None) -> None:
         self._queue_size = queue_size
-        self._wait = WaitEstimate(max_wait)
+        self.workload = Workload(1, max_wait)
+        self._on_cost = on_cost
         self._timeout = timeout
         self._warm = warm
         self._threads = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solver")
@@ -450,14 +534,25 @@ class InlinePool:
     def worker_pids(self) -> list[int]:
         return [os.getpid()]
 
-    async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+    async def submit(self, kind: str, payload: dict[str, Any],
+                     estimate: float | None = None) -> dict[str, Any]:
         if not self.ready:
             raise PoolNotReady("the solvers are still being built")
         pending = len(self._stops)
         if pending > self._queue_size:
             raise PoolBusy("the solver is busy and the queue is full")
-        if pending:
-            self._wait.admit(pending - 1, 1)
+        work = self.workload.admit(kind, estimate)
+        seconds = None
+        try:
+            result, seconds = await self._run(work, kind, payload)
+        finally:
+            self.workload.finish(work, seconds)
+        if self._on_cost is not None and seconds is not None:
+            self._on_cost(kind, work.estimate, seconds)
+        return result
+
+    async def _run(self, work: _Job, kind: str, payload: dict[str, Any]
+                   ) -> tuple[dict[str, Any], float | None]:
         from app import jobs
 
         loop = asyncio.get_running_loop()
@@ -467,6 +562,7 @@ class InlinePool:
         def job() -> dict[str, Any]:  # on the solver thread, once the jobs before it are done
             if stop.is_set():  # answered (timeout) or abandoned while it waited: never run
                 return {"error": "cancelled", "message": "stopped before it started", "loc": []}
+            self.workload.start(work)  # one attribute: safe from this thread
             # the pool's own deadline, so the job's verdict is the pool's (timeout)
             # the message names the request's limit, not what the queue left of it (the
             # job stopping a hair before the pool answered said "0.49971 s")
@@ -486,8 +582,8 @@ class InlinePool:
         except asyncio.CancelledError:
             stop.set()
             raise
-        self._wait.record(time.perf_counter() - t0)
-        return _answer(result)
+        started = work.started  # set by the solver thread when the job began
+        return _answer(result), time.monotonic() - started if started is not None else None
 
     async def stop(self) -> None:
         self.ready = False

@@ -6,7 +6,9 @@ then the scheduler's overhead per task (no-op tasks) and the projection for N wo
 
     .venv/bin/python benchmarks/bench_batches.py [--holes 6] [--baselines]
 
-The holes are a row across the default robot's workspace (every one reachable, with contact).
+The holes are a row through the default robot's hole (0.4, 0.25) m, x from 0.37 to 0.43 m:
+all reachable and feasible, with contact (farther out the arm is too stiff for the default
+part: misalignment_too_large).
 Each is planned cold (app.jobs.batch_plan_job), as a batch hole always is.
 """
 
@@ -35,7 +37,7 @@ def main() -> None:
     args = ap.parse_args()
     req = BatchRequest.model_validate({
         "options": {"baselines": args.baselines},
-        "holes": [{"x": 0.30 + 0.25 * k / max(args.holes - 1, 1), "y": 0.2}
+        "holes": [{"x": 0.37 + 0.06 * k / max(args.holes - 1, 1), "y": 0.25}
                   for k in range(args.holes)]})
     payloads = [p for _, _, p in expand(req)]
     rows = []

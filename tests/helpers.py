@@ -58,7 +58,8 @@ class FakePool:
     async def start(self) -> None:
         await asyncio.sleep(0)
 
-    async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+    async def submit(self, kind: str, payload: dict[str, Any],
+                     estimate: float | None = None) -> dict[str, Any]:
         self.jobs.append((kind, payload))
         if self.exc is not None:
             raise self.exc

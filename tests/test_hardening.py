@@ -33,8 +33,8 @@ from app.pool import (
     PoolBusy,
     PoolNotReady,
     ProcessPool,
-    WaitEstimate,
     WorkerCrashed,
+    Workload,
 )
 from app.settings import Settings
 from schemas.plan import PlanRequest
@@ -232,16 +232,27 @@ def test_request_shapes_come_from_a_fixed_set(route: str, body: dict[str, Any],
     assert not pool.jobs
 
 
-def test_wait_estimate_turns_away_what_would_wait_too_long() -> None:
-    est = WaitEstimate(limit=3.0)
-    est.admit(ahead=100, workers=1)  # nothing measured yet: nothing refused
-    est.record(2.0)
-    est.record(4.0)  # running mean: 0.3·4 + 0.7·2
-    assert est.mean == pytest.approx(2.6)
-    est.admit(ahead=1, workers=2)  # 2.6 s · 2 / 2 workers
-    with pytest.raises(PoolBusy, match="expected wait"):
-        est.admit(ahead=2, workers=2)  # 3.9 s
-    WaitEstimate(limit=None).admit(ahead=10_000, workers=1)  # no limit set
+def test_the_wait_is_the_work_ahead_by_each_jobs_own_estimate() -> None:
+    w = Workload(workers=1, limit=3.0)
+    first = w.admit("sleep", None)  # nothing known yet: counts as nothing, refused never
+    assert w.expected_wait() == 0.0
+    w.start(first)
+    w.finish(first, 2.0)
+    assert w.mean("sleep") == 2.0
+    running = w.admit("verifications", 40.0)  # its own estimate, not the mean of others
+    w.start(running)
+    with pytest.raises(PoolBusy, match="expected wait") as refused:
+        w.admit("plan", 5.0)
+    assert refused.value.retry_after == pytest.approx(40.0, abs=0.5)
+    w.finish(running, None)
+    # two workers: the queued job goes to the one free first
+    two = Workload(workers=2, limit=10.0)
+    for estimate in (10.0, 4.0):
+        two.start(two.admit("plan", estimate))
+    assert two.expected_wait() == pytest.approx(4.0, abs=0.1)
+    two.admit("plan", 3.0)  # queued: starts in ~4 s, on the worker that is then free
+    assert two.expected_wait() == pytest.approx(7.0, abs=0.1)
+    Workload(workers=1, limit=None).admit("plan", 1e6)  # no limit set
 
 
 def test_a_request_that_would_wait_too_long_is_turned_away_at_once(fake_workers: None) -> None:
@@ -822,9 +833,10 @@ def test_a_default_plan_over_the_time_limit_is_not_retried_and_the_service_turns
     class Flaky(FakePool):
         """Crashes on the first job, then times out."""
 
-        async def submit(self, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+        async def submit(self, kind: str, payload: dict[str, Any],
+                         estimate: float | None = None) -> dict[str, Any]:
             self.exc = WorkerCrashed("gone") if not self.jobs else JobTimeout("over 3 s")
-            return await super().submit(kind, payload)
+            return await super().submit(kind, payload, estimate)
 
     pool = Flaky()
     with TestClient(_app(pool, worker_mode="process")) as c:

@@ -261,3 +261,93 @@ def test_a_client_waiting_for_100_continue_is_refused_without_uploading() -> Non
                       b"\r\nContent-Length: 5000000\r\nExpect: 100-continue\r\n\r\n")
             head = s.recv(4096)
     assert head.startswith(b"HTTP/1.1 413"), head[:200]
+
+
+# --- row 2: admission on the work queued and running, by each job's own estimate ------------
+
+
+@pytest.fixture
+def fake_workers(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Worker processes whose jobs sleep ``payload["seconds"]`` (tests/fake_worker.py)."""
+    import app.pool
+    from tests import fake_worker
+
+    monkeypatch.setattr(app.pool, "_worker_main", fake_worker.sleepy_worker)
+
+
+async def _ready(pool: Any) -> None:
+    await pool.start()
+    while not pool.ready:
+        await asyncio.sleep(0.05)
+
+
+def test_a_long_job_turns_a_fresh_plan_away_at_once_with_its_remaining_time(
+        fake_workers: None) -> None:
+    """One worker runs a job estimated at 40 s (row 1's verification): a fresh plan gets 503
+    in milliseconds with Retry-After from that estimate, although every job before was cheap
+    (the old running mean, ~0 s, let it queue for the whole long job)."""
+    from app.pool import PoolBusy, ProcessPool
+
+    async def scenario() -> tuple[PoolBusy, float, dict[str, Any]]:
+        pool = ProcessPool(workers=1, queue_size=8, timeout=60.0, max_wait=5.0)
+        await _ready(pool)
+        try:
+            for _ in range(5):  # a cheap history
+                await pool.submit("plan", {"seconds": 0.0}, 0.1)
+            long = asyncio.create_task(pool.submit("verifications", {"seconds": 2.0}, 40.0))
+            await asyncio.sleep(0.3)
+            t0 = time.monotonic()
+            try:
+                await pool.submit("plan", {"seconds": 0.0}, 5.0)
+            except PoolBusy as exc:
+                refused, after = exc, time.monotonic() - t0
+            else:
+                pytest.fail("the plan was queued behind a 40 s job")
+            await long
+            return refused, after, await pool.submit("plan", {"seconds": 0.0}, 5.0)
+        finally:
+            await pool.stop()
+
+    refused, after, later = asyncio.run(scenario())
+    assert after < 0.5
+    assert refused.retry_after == pytest.approx(39.7, abs=1.0)
+    assert "expected wait (~40 s" in str(refused)
+    assert later == {"slept": 0.0}  # the worker serves again once it is free
+
+
+def test_background_jobs_leave_one_worker_to_plans(fake_workers: None) -> None:
+    """Two workers, two verifications of 1.5 s queued first: a plan starts at once on the
+    worker they may not both take, and the verifications run one after the other."""
+    from app.pool import ProcessPool
+
+    async def scenario() -> tuple[float, float]:
+        pool = ProcessPool(workers=2, queue_size=8, timeout=60.0, max_wait=None)
+        await _ready(pool)
+        try:
+            t0 = time.monotonic()
+            background = [asyncio.create_task(pool.submit("verifications", {"seconds": 1.5},
+                                                          1.5)) for _ in range(2)]
+            await asyncio.sleep(0.2)
+            t1 = time.monotonic()
+            assert await pool.submit("plan", {"seconds": 0.0}, 0.1) == {"slept": 0.0}
+            plan_wait = time.monotonic() - t1
+            await asyncio.gather(*background)
+            return plan_wait, time.monotonic() - t0
+        finally:
+            await pool.stop()
+
+    plan_wait, both = asyncio.run(scenario())
+    assert plan_wait < 0.5  # not behind a verification
+    assert both >= 3.0  # one worker for both: they did not take the plans' worker
+
+
+def test_a_busy_answer_says_when_to_come_back() -> None:
+    from app.pool import PoolBusy
+
+    pool = FakePool(exc=PoolBusy("every worker is busy", retry_after=41.2))
+    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=False),
+                     pool=pool)
+    with TestClient(app) as c:
+        r = c.post("/v1/plans", json={"part": {"friction": 0.16}})
+    assert r.status_code == 503 and r.json()["error"] == "busy"
+    assert r.headers["retry-after"] == "42"

@@ -322,3 +322,41 @@ def test_hole_outline_is_where_the_law_puts_the_chamfer_and_the_bore(geometry: s
     axis, _, _ = offset(o.hole_axis[0], o.hole_axis[1], psi, part.misalignment, part.radius,
                         geometry)
     assert abs(float(axis)) < 1e-10
+
+
+def test_page_maps_the_workspace_and_opens_a_cell(live: dict[str, Any], browser: Any) -> None:
+    """The batch view: a 3 x 3 grid of a part that does not touch (each hole in ~0.1 s), drawn
+    as heat maps with the unreachable cells marked; a real click on a cell opens its plan."""
+    page = browser.new_page(viewport={"width": 1500, "height": 1100})
+    page.goto(f"{live['url']}/")
+    page.fill("#token", TOKEN)
+    page.dispatch_event("#token", "change")
+    page.wait_for_function("document.getElementById('f-robot-link_lengths-0').placeholder "
+                           "=== '0.4'")
+    assert page.is_enabled("#map-button")
+    page.fill("#f-part-misalignment", "0.0001")
+    page.fill("#f-part-clearance", "0.0002")
+    page.uncheck("#f-options-baselines")
+    for axis in "xy":
+        page.fill(f"#map-{axis}0", "-0.6")
+        page.fill(f"#map-{axis}1", "0.6")
+        page.fill(f"#map-n{axis}", "3")
+    page.click("#map-button")
+    page.wait_for_selector("body[data-mapped]", timeout=180_000)
+    assert page.text_content("#map-progress-text") == "done: 9/9 holes, 5 with an error"
+    # corners (r = 0.85 m) and the base axis are outside the annulus (150.8-649.8 mm)
+    z = page.evaluate("() => document.getElementById('map-T').data[0].z")
+    planned = [(j, i) for j, line in enumerate(z) for i, v in enumerate(line) if v is not None]
+    assert planned == [(0, 1), (1, 0), (1, 2), (2, 1)]
+    assert page.evaluate("() => document.getElementById('map-T').data[1].x.length") == 5
+    page.screenshot(path=str(_shots() / "workspace-map.png"), full_page=True)
+    # a real mouse click on the cell at (0.6, 0) m, hole k = 1 * 3 + 2
+    x, y = page.evaluate("""() => { const L = document.getElementById('map-T')._fullLayout;
+        return [L.xaxis.l2p(0.6) + L.xaxis._offset, L.yaxis.l2p(0.0) + L.yaxis._offset]; }""")
+    box = page.locator("#map-T").bounding_box()
+    page.mouse.click(box["x"] + x, box["y"] + y)
+    page.wait_for_function("(document.body.dataset.planned || '').endsWith('/5')",
+                           timeout=30_000)
+    assert page.text_content("#status") == "optimal"
+    assert page.text_content("#hole") == "(0.6, 0) m"
+    page.close()

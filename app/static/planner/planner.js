@@ -475,6 +475,11 @@ function renderSummary(r, cache, elapsed) {
       (ps.peak_contact_force ? ` (${(ps.peak_contact_force / v.force_bound).toFixed(2)}× the bound)` : "") +
       (ps.safe_duration !== null ? `; made safe ${ms(ps.safe_duration).toFixed(2)} ms, peak ${num(ps.safe_peak_contact_force)} N${up(ps.safe_duration)}` : ""));
   }
+  if (r.hole) {
+    const h = r.hole;
+    row("hole", el("span", { id: "hole", text: `(${h.x}, ${h.y}) m` }),
+      `, elbow ${h.elbow}, tool angle ${h.tool_angle.toFixed(4)} rad: θ0 = (${h.joint_angles.map((a) => a.toFixed(4)).join(", ")}) rad`);
+  }
   const s = r.solver;
   row("solver", `${s.name}: ${s.status}, ${s.iterations} iterations in ${s.attempts} solve(s), ${s.solve_time.toFixed(2)} s`);
   row("answer", el("span", { id: "cache", text: cache || "?" }),
@@ -636,6 +641,148 @@ function plotPath(r) {
 // ---------------------------------------------------------------------------------------------
 // Start-up
 
+// ---------------------------------------------------------------------------------------------
+// Workspace map: the form's request at every hole of a grid (POST /v1/batches), as heat maps
+
+const UNREACHABLE = ["unreachable_hole", "singular_configuration"];
+const INFEASIBLE = ["misalignment_too_large", "self_locking_chamfer", "infeasible_problem",
+  "insertion_too_slow"];
+const mapState = { id: null, grid: null, request: null, rows: [], timer: null, wired: false };
+
+/** The grid of the map form, or null (the invalid inputs marked). */
+function readGrid() {
+  const v = {};
+  let ok = true;
+  for (const k of ["x0", "x1", "nx", "y0", "y1", "ny"]) {
+    const inp = $(`map-${k}`);
+    const text = inp.value.trim();
+    const x = Number(text);
+    const bad = text === "" || !Number.isFinite(x) ||
+      (k.startsWith("n") && (!Number.isInteger(x) || x < 1 || x > 100));
+    inp.classList.toggle("invalid", bad);
+    ok = ok && !bad;
+    v[k] = x;
+  }
+  return ok ? { x: [v.x0, v.x1, v.nx], y: [v.y0, v.y1, v.ny] } : null;
+}
+
+function gridAxis([lo, hi, n]) {
+  return n === 1 ? [(lo + hi) / 2] : Array.from({ length: n }, (_, i) => lo + ((hi - lo) * i) / (n - 1));
+}
+
+function mapDone(text) {
+  clearTimeout(mapState.timer);
+  mapState.timer = null;
+  $("map-button").textContent = "Map workspace";
+  $("map-progress-text").textContent = text;
+}
+
+async function submitMap(ev) {
+  ev.preventDefault();
+  if (mapState.timer) { // running: cancel it (what is done stays)
+    await api("DELETE", `/v1/batches/${mapState.id}`);
+    mapDone("cancelled");
+    return;
+  }
+  clearErrors();
+  const grid = readGrid();
+  if (!grid) {
+    showError(null, { error: "invalid_request", message: "the map's grid needs numbers, and 1 to 100 whole points per axis" });
+    return;
+  }
+  const req = buildRequest();
+  delete req.hole;
+  const { res, json, text } = await api("POST", "/v1/batches", { ...req, grid });
+  if (res.status !== 202 || !json) { showError(res.status, json, text); return; }
+  Object.assign(mapState, { id: json.id, grid, request: req, rows: [] });
+  delete document.body.dataset.mapped;
+  $("map-button").textContent = "Cancel map";
+  $("map-progress").hidden = false;
+  $("map-progress").querySelector(".bar div").style.width = "0";
+  $("map-progress-text").textContent = `0/${json.total} holes`;
+  mapState.timer = setTimeout(pollMap, 300);
+}
+
+async function pollMap() {
+  const { res, json, text } = await api("GET", `/v1/batches/${mapState.id}`);
+  if (!res.ok || !json) { showError(res.status, json, text); mapDone("stopped: see the error"); return; }
+  mapState.rows = json.results;
+  drawMap(json);
+  $("map-progress").querySelector(".bar div").style.width = `${json.total ? (100 * json.done) / json.total : 100}%`;
+  if (json.state === "running") {
+    const eta = json.eta === null ? "" : `, about ${Math.ceil(json.eta)} s left`;
+    $("map-progress-text").textContent = `${json.done}/${json.total} holes${eta}`;
+    mapState.timer = setTimeout(pollMap, 1000);
+    return;
+  }
+  mapDone(`${json.state}: ${json.done}/${json.total} holes, ${json.failed} with an error`);
+  document.body.dataset.mapped = mapState.id;
+}
+
+function drawMap(batch) {
+  const xs = gridAxis(mapState.grid.x);
+  const ys = gridAxis(mapState.grid.y);
+  const nx = xs.length;
+  const empty = () => ys.map(() => xs.map(() => null));
+  const layers = { T: empty(), speedup: empty(), margin: empty() };
+  const marks = { unreachable: [[], []], infeasible: [[], []], other: [[], []] };
+  for (const r of mapState.rows) {
+    const i = r.k % nx;
+    const j = Math.floor(r.k / nx);
+    if (r.state === "pending" || r.state === "cancelled") continue;
+    const kind = r.error ? (UNREACHABLE.includes(r.error.error) ? "unreachable" :
+      INFEASIBLE.includes(r.error.error) ? "infeasible" : "other") :
+      ["optimal", "constant_speed"].includes(r.status) ? null : "other";
+    if (kind) { marks[kind][0].push(xs[i]); marks[kind][1].push(ys[j]); continue; }
+    layers.T[j][i] = r.duration * 1e3;
+    layers.speedup[j][i] = r.speedup;
+    const peak = Math.max(r.peak_contact_force || 0, r.bore_force_bound || 0);
+    layers.margin[j][i] = r.force_bound ? (1 - peak / r.force_bound) * 100 : null;
+  }
+  const markers = [
+    ["unreachable", { symbol: "square", color: "rgba(120,120,120,.45)", size: 14 }],
+    ["infeasible", { symbol: "x", color: "#b42318", size: 10 }],
+    ["other", { symbol: "circle-open", color: "#d9730d", size: 10 }]].map(([name, marker]) => ({
+    type: "scatter", mode: "markers", x: marks[name][0], y: marks[name][1], name, marker,
+    hoverinfo: "x+y+name", showlegend: false }));
+  const panels = [["map-T", "T", "chamfer T [ms]", "Viridis", true],
+    ["map-speedup", "speedup", "speed-up vs constant speed", "Magma", false],
+    ["map-margin", "margin", "force margin [%]", "Cividis", false]];
+  for (const [div, key, title, colorscale, reverse] of panels) {
+    const heat = { type: "heatmap", x: xs, y: ys, z: layers[key], colorscale, reversescale: reverse,
+      hoverongaps: false, colorbar: { thickness: 10 }, name: title };
+    const layout = { title: { text: title, font: { size: 13 } }, margin: { l: 45, r: 10, t: 30, b: 35 },
+      xaxis: { title: { text: "x [m]" } }, yaxis: { title: { text: "y [m]" }, scaleanchor: "x" } };
+    Plotly.react($(div), [heat, ...markers], layout, PLOT_CONFIG);
+    if (!mapState.wired) $(div).on("plotly_click", (ev) => openCell(ev.points[0]));
+  }
+  mapState.wired = true;
+  $("map").hidden = false;
+  $("map-caption").textContent = `${batch.done}/${batch.total} holes, batch ${batch.id.slice(0, 8)}`;
+}
+
+/** A clicked map cell: its hole's plan, shown as a plan of the form is. */
+async function openCell(point) {
+  const xs = gridAxis(mapState.grid.x);
+  const ys = gridAxis(mapState.grid.y);
+  const near = (axis, v) => axis.reduce((b, a, i) => (Math.abs(a - v) < Math.abs(axis[b] - v) ? i : b), 0);
+  const k = near(ys, point.y) * xs.length + near(xs, point.x);
+  const row = mapState.rows.find((r) => r.k === k);
+  if (!row || row.state !== "done") {
+    showError(null, { error: row && row.error ? row.error.error : "not_planned",
+      message: row && row.error ? `hole (${row.x}, ${row.y}) m: ${row.error.message}` :
+        `hole ${k} has no plan yet` });
+    return;
+  }
+  const { res, json, text } = await api("GET", `/v1/batches/${mapState.id}/plans/${k}`);
+  if (!res.ok || !json) { showError(res.status, json, text); return; }
+  clearErrors();
+  state.lastRequest = { ...mapState.request, hole: { x: row.x, y: row.y } };
+  state.lastText = text;
+  state.lastResponse = json;
+  render({ ...json, request_id: `${mapState.id}/${k}` }, "batch", 0);
+}
+
 async function checkReady() {
   const badge = $("ready");
   try {
@@ -702,9 +849,9 @@ async function start() {
   await loadPresets();
   fillForm(requestFromHash() || {});
   $("plan-form").addEventListener("submit", submitPlan);
-  // disabled in the HTML: a click before this line would submit the form to nobody
-  $("plan-button").disabled = false;
-  $("plan-button").removeAttribute("title");
+  $("map-form").addEventListener("submit", submitMap);
+  // disabled in the HTML: a click before these lines would submit the forms to nobody
+  for (const b of ["plan-button", "map-button"]) { $(b).disabled = false; $(b).removeAttribute("title"); }
   $("reset").addEventListener("click", () => { clearErrors(); fillForm({}); });
   $("fill-preset").addEventListener("click", () => {
     const p = state.presets[$("preset").value];
