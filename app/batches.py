@@ -13,6 +13,9 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
+import shutil
+import tempfile
 import time
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -95,7 +98,15 @@ class SolverPlugin(WorkerPlugin):
     def setup(self, worker: Any) -> None:
         from app import jobs
 
+        # CasADi's JIT writes its C sources to the working directory (solver.model): a worker
+        # killed before its exit handlers would leave them wherever it was started, so it
+        # works in a scratch folder of its own, as the pool's workers do
+        self._scratch = tempfile.mkdtemp(prefix="scara_insert_dask_")
+        os.chdir(self._scratch)
         jobs.prepare()
+
+    def teardown(self, worker: Any) -> None:
+        shutil.rmtree(getattr(self, "_scratch", ""), ignore_errors=True)
 
 
 class DaskExecutor:

@@ -67,7 +67,7 @@ def workspace_map(rows: list[BatchRow], grid: GridIn, annulus: tuple[float, floa
     layers = map_layers(rows, grid)
     xs, ys = _axis(*grid.x), _axis(*grid.y)
     ex, ey = _edges(xs, grid.x[0], grid.x[1]), _edges(ys, grid.y[0], grid.y[1])
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.8), sharey=True)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.4), sharey=True)
     panels = (("T", "chamfer stage T [ms]", "viridis_r"),
               ("speedup", "speed-up over the best constant speed", "magma"),
               ("margin", "force margin 1 − peak/bound [%]", "cividis"))
@@ -97,9 +97,10 @@ def workspace_map(rows: list[BatchRow], grid: GridIn, annulus: tuple[float, floa
     handles, labels = axes[0].get_legend_handles_labels()
     handles.append(plt.Rectangle((0, 0), 1, 1, color="grey", alpha=0.35))
     labels.append("unreachable")
-    fig.legend(handles, labels, loc="lower center", ncol=3, frameon=False)
     fig.suptitle(title)
-    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.tight_layout(rect=(0, 0.1, 1, 0.95))
+    fig.legend(handles, labels, loc="lower center", ncol=3, frameon=False,
+               bbox_to_anchor=(0.5, 0.0))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
