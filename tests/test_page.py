@@ -331,8 +331,8 @@ def test_page_maps_the_workspace_and_opens_a_cell(live: dict[str, Any], browser:
     page.goto(f"{live['url']}/")
     page.fill("#token", TOKEN)
     page.dispatch_event("#token", "change")
-    page.wait_for_function("document.getElementById('f-robot-link_lengths-0').placeholder "
-                           "=== '0.4'")
+    page.wait_for_function("(document.getElementById('f-robot-link_lengths-0') || {})"
+                           ".placeholder === '0.4'")
     assert page.is_enabled("#map-button")
     page.fill("#f-part-misalignment", "0.0001")
     page.fill("#f-part-clearance", "0.0002")
@@ -353,7 +353,8 @@ def test_page_maps_the_workspace_and_opens_a_cell(live: dict[str, Any], browser:
     # a real mouse click on the cell at (0.6, 0) m, hole k = 1 * 3 + 2
     x, y = page.evaluate("""() => { const L = document.getElementById('map-T')._fullLayout;
         return [L.xaxis.l2p(0.6) + L.xaxis._offset, L.yaxis.l2p(0.0) + L.yaxis._offset]; }""")
-    box = page.locator("#map-T").bounding_box()
+    page.locator("#map-T").scroll_into_view_if_needed()
+    box = page.locator("#map-T").bounding_box()  # in the viewport, as the mouse is
     page.mouse.click(box["x"] + x, box["y"] + y)
     page.wait_for_function("(document.body.dataset.planned || '').endsWith('/5')",
                            timeout=30_000)
