@@ -6,6 +6,7 @@ dies of a bad request; only a crash or a kill ends it.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from app.convert import error_location, hole_out, to_domain, to_response, verification_fields
+from app.settings import get_settings
 from schemas.plan import PlanRequest
 from schemas.tools import (
     ResponseRequest,
@@ -30,7 +32,7 @@ from schemas.tools import (
 from solver.baselines import baselines
 from solver.budget import time_limit
 from solver.errors import SolverError, Stopped
-from solver.nlp import Shape, release_freed_memory
+from solver.nlp import Shape, drop_shapes, release_freed_memory
 from solver.plan import Planner
 from solver.profile import Profile
 from solver.response import step_responses
@@ -40,18 +42,19 @@ from solver.verify import prepare as prepare_verifier
 log = logging.getLogger("scara_insert")
 
 _PLANNER = Planner()
+DEFAULT_SHAPE = Shape(8, 40)  # the schema's default psi_count x intervals, built at start-up
 
 def prepare() -> None:
     """Build the default shape's solvers and the verifier's integrators (what a batch worker
     needs before its first hole; a Dask worker's plugin, app.batches.SolverPlugin)."""
-    _PLANNER.prepare(Shape(8, 40))
+    _PLANNER.prepare(DEFAULT_SHAPE)
     prepare_verifier()
 
 
 def warm_up() -> None:
     """Build the default shape's solvers and every verifier integrator (both windows, both
     methods), seed the warm-start memory and compile the step response's, at start-up."""
-    _PLANNER.prepare(Shape(8, 40))
+    _PLANNER.prepare(DEFAULT_SHAPE)
     prepare_verifier()
     plan_job(PlanRequest().model_dump(mode="json") | {"options": {"baselines": False}})
     responses_job({})
@@ -60,6 +63,19 @@ def warm_up() -> None:
 def tidy() -> None:
     """After a job (worker processes): hand the memory the allocator kept back to the system
     (:func:`solver.nlp.release_freed_memory`)."""
+    release_freed_memory()
+
+
+def idle() -> None:
+    """A worker with nothing to do for a while (app.pool.WORKER_IDLE_RELEASE): forget the
+    solvers of every NLP shape but the default one, unless ``keep_shapes`` is set, and trim.
+    So an idle worker holds the default shape's memory, whatever its last requests built
+    (16 x 160: ~1.5 GB), while a run of requests of one shape (a batch) builds it once."""
+    if not get_settings().keep_shapes:
+        dropped = drop_shapes({DEFAULT_SHAPE})
+        if dropped:
+            _PLANNER.forget(set(dropped))
+            gc.collect()  # the solvers' CasADi objects, before the allocator is trimmed
     release_freed_memory()
 
 

@@ -86,6 +86,10 @@ KILL_JOIN_TIMEOUT = 5.0  # s: wait for a killed worker to be reaped
 # the replacement takes to rebuild the default shape (and it loses the shape built so far):
 # with 10 s here, a client hanging up during a build had both workers killed (attack test).
 STOP_GRACE = 60.0
+# s a worker waits for its next job before it drops the solvers of shapes other than the
+# default (app.jobs.idle): a run of requests of one shape builds it once, an idle worker
+# holds the default shape's memory only
+WORKER_IDLE_RELEASE = 30.0
 MIN_JOB_TIME = 1e-3  # s: the time limit of an inline job that starts at its deadline
 
 
@@ -237,9 +241,14 @@ def _worker_main(conn: Connection, stop: StopFlag) -> None:
 
     jobs.warm_up()
     conn.send(("ready", os.getpid()))
+    idle = False  # released what the last jobs built since the last job
     while True:
         try:
+            if not idle and not conn.poll(WORKER_IDLE_RELEASE):
+                jobs.idle()  # nothing to do for a while: back to the default shape's memory
+                idle = True
             kind, payload, seconds = conn.recv()
+            idle = False
         except (EOFError, OSError):
             return
         conn.send(("result", jobs.run(kind, payload, seconds, stop.is_set)))

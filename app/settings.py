@@ -70,6 +70,11 @@ class Settings(BaseSettings):
     batch_max_pending: int = Field(20_000, ge=1, le=1_000_000,
                                    description="Holes allowed pending over all batches; a "
                                    "batch that would exceed it gets 503.")
+    keep_shapes: bool = Field(
+        False, description="Keep the solvers of NLP shapes other than the default built in an "
+        "idle worker (up to 4, LRU): faster repeats of such requests, at their memory (up to "
+        "~1.5 GB each for 16 x 160). Default: a worker idle for 30 s drops them and holds the "
+        "default shape only.")
     announce: bool = Field(False, description="Once ready, plan the default robot and print "
                            "its summary (set by `scara-insert serve`).")
 

@@ -28,6 +28,12 @@ tree, in the same run (see each section for how).
   (a job of ~0.1 s) measures how long until the worker serves again, and the worker's pid says
   whether it was replaced. Trees one after the other.
 
+* Hostile (``H``): rows 1-3 of the hostile-requests issue replayed against a one-worker
+  server per tree: (1) a verification of 2048 samples dwelling in the chamfer for 9.9 s at 144
+  directions; (2) while an admitted long verification runs (a 0.5 s dwell at 72 directions),
+  ``--hostile-plans`` fresh ``POST /v1/plans``, each timed with its status and Retry-After;
+  (3) 14 step responses of 401 samples at 59-72 directions, then ``POST {}`` (cached or not).
+
 Traffic goes to 127.0.0.1 only; every loop is bounded in count and time and stops by itself.
 """
 
@@ -42,6 +48,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -373,6 +380,59 @@ def section_stops(trees: list[tuple[str, Path]], limit: float, rounds: int) -> N
             print(f"| {label} | {case} | {answers} | {served} | {replaced} |")
 
 
+def dwell(seconds: float, psi_count: int) -> dict:
+    """A verification body: 2048 samples dwelling at z = 20 µm (in the chamfer), then seated."""
+    held = np.linspace(0.0, seconds, 2040)
+    t = np.concatenate([held, seconds + np.linspace(0.01, 0.09, 8)])
+    z = np.concatenate([np.minimum(held / 0.01, 1.0) * 20e-6, np.linspace(20e-6, 0.01, 9)[1:]])
+    return {"profile": {"t": t.tolist(), "z": z.tolist()}, "verify_psi_count": psi_count}
+
+
+def _hold(url: str, out: dict[str, str]) -> None:
+    """Row 2's long job: an admitted verification (a 0.5 s dwell at 72 directions)."""
+    t = time.perf_counter()
+    r = httpx.post(f"{url}/v1/verifications", json=dwell(0.5, 72), timeout=400)
+    out["answer"] = f"{r.status_code} after {time.perf_counter() - t:.1f} s"
+
+
+def section_hostile(trees: list[tuple[str, Path]], plans: int) -> None:
+    print("\n## Hostile rows 1-3: one worker per tree (max_wait 5 s), trees one after the "
+          "other\n")
+    rows = []
+    for label, tree in trees:
+        proc, url = start_server(1, queue=8, tree=tree, max_wait=5.0, solve_timeout=300)
+        try:
+            with httpx.Client(timeout=400) as c:
+                t0 = time.perf_counter()
+                r = c.post(f"{url}/v1/verifications", json=dwell(9.9, 144))
+                row1 = (f"{r.status_code} {r.json().get('error', '')} after "
+                        f"{time.perf_counter() - t0:.2f} s")
+                long: dict[str, str] = {}
+                holder = threading.Thread(target=_hold, args=(url, long))
+                holder.start()
+                time.sleep(1.0)
+                answers = []
+                for i in range(plans):
+                    t = time.perf_counter()
+                    r = c.post(f"{url}/v1/plans", json={"part": {"friction": 0.16 + 0.001 * i},
+                                                        "options": {"baselines": False}})
+                    answers.append(f"{r.status_code} in {time.perf_counter() - t:.2f} s"
+                                   f" (Retry-After {r.headers.get('retry-after', '-')})")
+                    time.sleep(0.5)
+                holder.join()
+                for k in range(14):
+                    c.post(f"{url}/v1/responses", json={"samples": 401, "psi_count": 59 + k})
+                r = c.post(f"{url}/v1/plans", json={})
+                row3 = f"{r.status_code}, X-Cache {r.headers.get('x-cache')}"
+        finally:
+            stop_server(proc, signal.SIGTERM)
+        rows.append((label, row1, long.get("answer", "?"), answers, row3))
+    print("| tree | row 1: 9.9 s dwell x 144 | row 2: long verification | row 2: fresh plans "
+          "meanwhile | row 3: POST {} after 14 large responses |\n|---|---|---|---|---|")
+    for label, row1, held, answers, row3 in rows:
+        print(f"| {label} | {row1} | {held} | {'; '.join(answers)} | {row3} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
@@ -389,6 +449,8 @@ def main() -> None:
     ap.add_argument("--stop-limit", type=float, default=30.0,
                     help="SCARA_INSERT_SOLVE_TIMEOUT of the stops section, s")
     ap.add_argument("--stop-rounds", type=int, default=3)
+    ap.add_argument("--hostile-plans", type=int, default=5,
+                    help="fresh plans sent during row 2 of the hostile section")
     ap.add_argument("--rev", action="append", default=[],
                     help="an older revision to serve beside this tree (repeatable)")
     args = ap.parse_args()
@@ -397,6 +459,8 @@ def main() -> None:
             section_latency(trees, args.latency_requests, args.baseline_requests)
         if "D" in args.sections:
             section_stops(trees, args.stop_limit, args.stop_rounds)
+        if "H" in args.sections:
+            section_hostile(trees, args.hostile_plans)
         if "L" in args.sections:
             section_load(trees, args.workers, args.duration, args.clients, args.kills,
                          args.port, args.max_wait)

@@ -38,7 +38,9 @@ from __future__ import annotations
 import ctypes
 import functools
 import math
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -618,11 +620,38 @@ def build(shape: Shape) -> BuiltNLP:
                     time.perf_counter() - t0, stop)
 
 
-@functools.lru_cache(maxsize=NLP_SHAPE_CACHE)
+_BUILT: OrderedDict[Shape, BuiltNLP] = OrderedDict()  # most recently used last
+_BUILT_LOCK = threading.Lock()
+
+
 def get_nlp(shape: Shape) -> BuiltNLP:
     """The process-wide solver for ``shape``, built on first use (the NLP_SHAPE_CACHE most
     recently used are kept: each holds two IPOPT instances and their derivative graphs)."""
-    return build(shape)
+    with _BUILT_LOCK:
+        nlp = _BUILT.pop(shape, None)
+        if nlp is None:
+            nlp = build(shape)
+        _BUILT[shape] = nlp
+        while len(_BUILT) > NLP_SHAPE_CACHE:
+            _BUILT.popitem(last=False)
+        return nlp
+
+
+def built_shapes() -> list[Shape]:
+    """The shapes built in this process, least recently used first."""
+    with _BUILT_LOCK:
+        return list(_BUILT)
+
+
+def drop_shapes(keep: set[Shape]) -> list[Shape]:
+    """Forget the built solvers of every shape not in ``keep`` (their memory is freed once
+    nothing else holds them); the shapes dropped. A worker calls it after a job, so that one
+    request of a large shape (16 x 160: ~1.5 GB) does not stay resident in an idle worker."""
+    with _BUILT_LOCK:
+        gone = [s for s in _BUILT if s not in keep]
+        for s in gone:
+            del _BUILT[s]
+    return gone
 
 
 @dataclass(frozen=True)

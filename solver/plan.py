@@ -252,6 +252,12 @@ class Planner:
         self._lock = threading.Lock()
         self._memory: dict[Shape, list[_Memory]] = {}
 
+    def forget(self, shapes: set[Shape]) -> None:
+        """Drop the warm-start memory of ``shapes`` (their solvers were dropped)."""
+        with self._lock:
+            for shape in shapes:
+                self._memory.pop(shape, None)
+
     def prepare(self, shape: Shape) -> BuiltNLP:
         """Build (or fetch) the solvers for ``shape``."""
         return get_nlp(shape)

@@ -308,12 +308,19 @@ def test_the_cli_runs_a_batch_on_the_cluster_or_here(tmp_path: Path, cluster: st
     assert tables["dask"][0]["worker"].startswith("dask:tcp://127.0.0.1:")
 
 
-@pytest.mark.slow  # two cold NLP plans on each of the pool and the cluster, ~1 min
-def test_planned_holes_with_contact_are_the_same_on_dask(tmp_path: Path, cluster: str) -> None:
+@pytest.mark.slow  # four cold NLP plans on each of the pool and the cluster, ~3 min
+def test_a_grid_of_the_default_robot_is_the_same_on_dask(tmp_path: Path, cluster: str) -> None:
+    """The default robot and part over a 3 x 3 grid of its workspace: four holes planned with
+    contact, four too stiff for the misalignment (at the rim), one unreachable (the base)."""
     body = {"options": {"baselines": False},
-            "holes": [{"x": 0.4, "y": 0.25}, {"x": 0.45, "y": 0.1}]}
+            "grid": {"x": [-0.45, 0.45, 3], "y": [-0.45, 0.45, 3]}}
     rows = {name: done["results"] for name, (done, _) in
-            _on_pool_and_dask(tmp_path, cluster, body, 600).items()}
-    assert [r["status"] for r in rows["pool"]] == ["optimal", "optimal"]
-    assert rows["pool"][0]["peak_contact_force"] > 10  # a real contact
-    assert [_same(r) for r in rows["dask"]] == [_same(r) for r in rows["pool"]]
+            _on_pool_and_dask(tmp_path, cluster, body, 900).items()}
+    pool = rows["pool"]
+    assert [r["state"] for r in pool] == ["error", "done", "error", "done", "error", "done",
+                                          "error", "done", "error"]
+    assert {pool[k]["error"]["error"] for k in (0, 2, 6, 8)} == {"misalignment_too_large"}
+    assert pool[4]["error"]["error"] == "unreachable_hole"
+    assert all(pool[k]["status"] == "optimal" and pool[k]["peak_contact_force"] > 10
+               for k in (1, 3, 5, 7))
+    assert [_same(r) for r in rows["dask"]] == [_same(r) for r in pool]

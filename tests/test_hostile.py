@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import http.client
 import json
+import os
 import signal
 import socket
 import subprocess
@@ -351,3 +352,31 @@ def test_a_busy_answer_says_when_to_come_back() -> None:
         r = c.post("/v1/plans", json={"part": {"friction": 0.16}})
     assert r.status_code == 503 and r.json()["error"] == "busy"
     assert r.headers["retry-after"] == "42"
+
+
+# --- row 4: an idle worker gives back what its last jobs built ---------------------------------
+
+_IDLE = """
+import json
+from app import jobs
+from solver.nlp import Shape, built_shapes, get_nlp
+get_nlp(jobs.DEFAULT_SHAPE)
+get_nlp(Shape(1, 4))  # what a request of another shape built
+jobs._PLANNER._memory[Shape(1, 4)] = []  # and remembered
+jobs.idle()
+print(json.dumps({"built": [[s.psi_count, s.intervals] for s in built_shapes()],
+                  "remembered": [[s.psi_count, s.intervals] for s in jobs._PLANNER._memory]}))
+"""
+
+
+@pytest.mark.parametrize("keep", [False, True])
+def test_an_idle_worker_drops_every_shape_but_the_default(keep: bool) -> None:
+    env = {**os.environ, "SCARA_INSERT_KEEP_SHAPES": str(keep).lower()}
+    run = subprocess.run([sys.executable, "-c", _IDLE], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    if keep:
+        assert out["built"] == [[8, 40], [1, 4]] and out["remembered"] == [[1, 4]]
+    else:
+        assert out["built"] == [[8, 40]] and out["remembered"] == []
