@@ -67,8 +67,8 @@ class Pool(Protocol):
     def ready(self) -> bool: ...
 
     async def start(self) -> None: ...
-    async def submit(self, kind: str, payload: dict[str, Any],
-                     estimate: float | None = None) -> dict[str, Any]: ...
+    async def submit(self, kind: str, payload: dict[str, Any], estimate: float | None = None,
+                     limit: float | None = None) -> dict[str, Any]: ...
     async def stop(self) -> None: ...
     def depth(self) -> int: ...
     def worker_pids(self) -> list[int]: ...
@@ -115,6 +115,7 @@ class _Job:
     kind: str
     estimate: float  # s of wall time in a worker; 0 where nothing is known
     started: float | None = None  # time.monotonic() when it got a worker
+    limit: float | None = None  # its own time limit, s (the pool's when None)
 
 
 class Workload:
@@ -390,14 +391,14 @@ class ProcessPool:
     def worker_pids(self) -> list[int]:
         return [w.process.pid for w in self._all if w.process.pid is not None]
 
-    def _roundtrip(self, worker: _Worker, kind: str, payload: dict[str, Any]
+    def _roundtrip(self, worker: _Worker, kind: str, payload: dict[str, Any], seconds: float
                    ) -> tuple[str, dict[str, Any] | None]:
-        """Runs on a thread: send a job and wait for its answer (or the time limit)."""
+        """Runs on a thread: send a job and wait for its answer (or its time limit)."""
         try:
-            worker.conn.send((kind, payload, self._timeout))
+            worker.conn.send((kind, payload, seconds))
         except (EOFError, OSError, BrokenPipeError):
             return "crashed", None
-        return self._collect(worker, self._timeout)
+        return self._collect(worker, seconds)
 
     @staticmethod
     def _collect(worker: _Worker, seconds: float) -> tuple[str, dict[str, Any] | None]:
@@ -410,10 +411,11 @@ class ProcessPool:
         except (EOFError, OSError, BrokenPipeError):
             return "crashed", None
 
-    async def submit(self, kind: str, payload: dict[str, Any],
-                     estimate: float | None = None) -> dict[str, Any]:
+    async def submit(self, kind: str, payload: dict[str, Any], estimate: float | None = None,
+                     limit: float | None = None) -> dict[str, Any]:
         """Run one job: ``estimate`` (s) is its expected wall time in a worker, for the wait
-        estimate of the requests after it (:class:`Workload`)."""
+        estimate of the requests after it (:class:`Workload`); ``limit`` (s) its own time
+        limit, if shorter than the pool's."""
         if not self.ready:
             raise PoolNotReady("the solvers are still being built")
         if self._waiting >= self._queue_size + max(0, self._n - self._running):
@@ -421,6 +423,7 @@ class ProcessPool:
         assert self._idle is not None and self._loop is not None
         assert self._background is not None
         job = self.workload.admit(kind, estimate)
+        job.limit = min(limit, self._timeout) if limit is not None else None
         seconds = None
         try:
             if kind in BACKGROUND_KINDS:
@@ -447,8 +450,9 @@ class ProcessPool:
         self.workload.start(job)
         t0 = time.perf_counter()
         worker.stop.clear()  # here, on the loop's thread, so that a cancel is never lost
+        seconds_allowed = job.limit if job.limit is not None else self._timeout
         answer = self._loop.run_in_executor(self._threads, self._roundtrip, worker, kind,
-                                            payload)
+                                            payload, seconds_allowed)
         try:
             tag, result = await asyncio.shield(answer)
         except asyncio.CancelledError:
@@ -463,7 +467,7 @@ class ProcessPool:
         if tag == "timeout":  # answered now; the job is stopping (by itself, at its limit)
             self._stop_job(worker, self._loop.run_in_executor(
                 self._threads, self._collect, worker, self._grace))
-            raise JobTimeout(f"the solve exceeded the time limit of {self._timeout:g} s")
+            raise JobTimeout(f"the solve exceeded the time limit of {seconds_allowed:g} s")
         self._running -= 1
         if tag == "result" and result is not None:
             self._idle.put_nowait(worker)
@@ -543,14 +547,15 @@ class InlinePool:
     def worker_pids(self) -> list[int]:
         return [os.getpid()]
 
-    async def submit(self, kind: str, payload: dict[str, Any],
-                     estimate: float | None = None) -> dict[str, Any]:
+    async def submit(self, kind: str, payload: dict[str, Any], estimate: float | None = None,
+                     limit: float | None = None) -> dict[str, Any]:
         if not self.ready:
             raise PoolNotReady("the solvers are still being built")
         pending = len(self._stops)
         if pending > self._queue_size:
             raise PoolBusy("the solver is busy and the queue is full")
         work = self.workload.admit(kind, estimate)
+        work.limit = min(limit, self._timeout) if limit is not None else None
         seconds = None
         try:
             result, seconds = await self._run(work, kind, payload)
@@ -566,7 +571,8 @@ class InlinePool:
 
         loop = asyncio.get_running_loop()
         stop = threading.Event()
-        deadline = time.monotonic() + self._timeout
+        allowed = work.limit if work.limit is not None else self._timeout
+        deadline = time.monotonic() + allowed
 
         def job() -> dict[str, Any]:  # on the solver thread, once the jobs before it are done
             if stop.is_set():  # answered (timeout) or abandoned while it waited: never run
@@ -576,17 +582,17 @@ class InlinePool:
             # the message names the request's limit, not what the queue left of it (the
             # job stopping a hair before the pool answered said "0.49971 s")
             return jobs.run(kind, payload, max(deadline - time.monotonic(), MIN_JOB_TIME),
-                            stop.is_set, stated=self._timeout)
+                            stop.is_set, stated=allowed)
 
         answer = loop.run_in_executor(self._threads, job)
         self._stops.add(stop)
         answer.add_done_callback(lambda _: self._stops.discard(stop))
         t0 = time.perf_counter()
         try:
-            result = await asyncio.wait_for(asyncio.shield(answer), self._timeout)
+            result = await asyncio.wait_for(asyncio.shield(answer), allowed)
         except TimeoutError:  # answered now; the job stops at its next step
             stop.set()
-            raise JobTimeout(f"the solve exceeded the time limit of {self._timeout:g} s "
+            raise JobTimeout(f"the solve exceeded the time limit of {allowed:g} s "
                              f"({time.perf_counter() - t0:.0f} s)") from None
         except asyncio.CancelledError:
             stop.set()

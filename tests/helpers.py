@@ -53,14 +53,16 @@ class FakePool:
                  ready: bool = True) -> None:
         self.result, self.exc, self.delay, self.ready = result, exc, delay, ready
         self.jobs: list[tuple[str, dict[str, Any]]] = []
+        self.costs: list[tuple[float | None, float | None]] = []  # (estimate, limit) per job
         self.cancelled = 0
 
     async def start(self) -> None:
         await asyncio.sleep(0)
 
-    async def submit(self, kind: str, payload: dict[str, Any],
-                     estimate: float | None = None) -> dict[str, Any]:
+    async def submit(self, kind: str, payload: dict[str, Any], estimate: float | None = None,
+                     limit: float | None = None) -> dict[str, Any]:
         self.jobs.append((kind, payload))
+        self.costs.append((estimate, limit))
         if self.exc is not None:
             raise self.exc
         try:

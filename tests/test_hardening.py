@@ -834,9 +834,10 @@ def test_a_default_plan_over_the_time_limit_is_not_retried_and_the_service_turns
         """Crashes on the first job, then times out."""
 
         async def submit(self, kind: str, payload: dict[str, Any],
-                         estimate: float | None = None) -> dict[str, Any]:
+                         estimate: float | None = None, limit: float | None = None
+                         ) -> dict[str, Any]:
             self.exc = WorkerCrashed("gone") if not self.jobs else JobTimeout("over 3 s")
-            return await super().submit(kind, payload, estimate)
+            return await super().submit(kind, payload, estimate, limit)
 
     pool = Flaky()
     with TestClient(_app(pool, worker_mode="process")) as c:

@@ -380,3 +380,26 @@ def test_an_idle_worker_drops_every_shape_but_the_default(keep: bool) -> None:
         assert out["built"] == [[8, 40], [1, 4]] and out["remembered"] == [[1, 4]]
     else:
         assert out["built"] == [[8, 40]] and out["remembered"] == []
+
+
+def test_a_verification_is_held_to_its_estimate_and_a_plan_is_not() -> None:
+    """Target: no verification or step response holds a worker longer than twice its
+    admitted estimate plus 5 s (their cost models are sound). Plans keep the solve timeout:
+    their cost varies tenfold with the arm and part (issue: plans in about a second)."""
+    robot, chamfer, limits = ibm7545(), Chamfer(), Limits()
+    slow = constant_speed_profile(0.2e-3, chamfer, limits)
+    assert slow.v is not None and slow.a is not None
+    body = {"profile": {"t": slow.t.tolist(), "z": slow.z.tolist(), "z_velocity": slow.v.tolist(),
+                        "z_acceleration": slow.a.tolist()}}
+    pool = FakePool(result={"passed": True})
+    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=False),
+                     pool=pool)
+    with TestClient(app) as c:
+        c.post("/v1/verifications", json=body)
+        c.post("/v1/responses", json={"samples": 401, "psi_count": 72})
+        c.post("/v1/plans", json={"part": {"friction": 0.16}})
+    (v_est, v_limit), (r_est, r_limit), (p_est, p_limit) = pool.costs
+    assert v_est == pytest.approx(check_cost(robot, chamfer, limits, slow, 72))
+    assert v_limit == pytest.approx(2 * v_est + 5)
+    assert r_est == pytest.approx(0.05 + 2.5e-5 * 72 * 401) and r_limit == 2 * r_est + 5
+    assert p_est is not None and p_est > 4 and p_limit is None

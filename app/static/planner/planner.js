@@ -477,7 +477,8 @@ function renderSummary(r, cache, elapsed) {
   }
   if (r.hole) {
     const h = r.hole;
-    row("hole", el("span", { id: "hole", text: `(${h.x}, ${h.y}) m` }),
+    const m = (x) => String(+x.toPrecision(6)); // a grid's float noise, not a digit of it
+    row("hole", el("span", { id: "hole", text: `(${m(h.x)}, ${m(h.y)}) m` }),
       `, elbow ${h.elbow}, tool angle ${h.tool_angle.toFixed(4)} rad: θ0 = (${h.joint_angles.map((a) => a.toFixed(4)).join(", ")}) rad`);
   }
   const s = r.solver;
@@ -746,7 +747,7 @@ function drawMap(batch) {
     type: "scatter", mode: "markers", x: marks[name][0], y: marks[name][1], name, marker,
     hoverinfo: "x+y+name", showlegend: false }));
   const panels = [["map-T", "T", "chamfer T [ms]", "Viridis", true],
-    ["map-speedup", "speedup", "speed-up vs constant speed", "Magma", false],
+    ["map-speedup", "speedup", "speed-up vs constant speed", "Reds", false],
     ["map-margin", "margin", "force margin [%]", "Cividis", false]];
   for (const [div, key, title, colorscale, reverse] of panels) {
     const heat = { type: "heatmap", x: xs, y: ys, z: layers[key], colorscale, reversescale: reverse,
