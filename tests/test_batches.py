@@ -196,17 +196,19 @@ def _serve(port: int, data: Path) -> subprocess.Popen[bytes]:
     return proc
 
 
-def test_a_killed_server_resumes_and_loses_nothing(tmp_path: Path) -> None:
+def _killed_mid_batch(data: Path, body: dict[str, Any], far_enough: Any, seconds: float
+                      ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Post ``body`` to a real server, SIGKILL it once ``far_enough(batch)`` holds, start it
+    again on the same data directory: the batch just before the kill, and once done."""
     port = free_port(range(8790, 8890))
     if port is None:
         pytest.skip("no free port")
     url = f"http://127.0.0.1:{port}"
-    proc = _serve(port, tmp_path)
+    proc = _serve(port, data)
     try:
-        body = FAST | {"grid": {"x": [0.3, 0.5, 10], "y": [0.1, 0.3, 4]}}
         batch = httpx.post(f"{url}/v1/batches", json=body).json()["id"]
-        deadline = time.monotonic() + 120
-        while (before := httpx.get(f"{url}/v1/batches/{batch}").json())["done"] < 5:
+        deadline = time.monotonic() + seconds
+        while not far_enough(before := httpx.get(f"{url}/v1/batches/{batch}").json()):
             assert time.monotonic() < deadline
             time.sleep(0.05)
         os.kill(proc.pid, signal.SIGKILL)  # no shutdown, no flush: as a power cut of the process
@@ -214,19 +216,37 @@ def test_a_killed_server_resumes_and_loses_nothing(tmp_path: Path) -> None:
     finally:
         proc.kill()
         proc.communicate()
-    assert before["state"] == "running" and before["done"] < 40, "killed too late to test"
-    proc = _serve(port, tmp_path)
+    assert before["state"] == "running", "killed too late to test"
+    proc = _serve(port, data)
     try:
-        after = _wait_done(lambda path: httpx.get(url + path), batch, 180)
+        after = _wait_done(lambda path: httpx.get(url + path), batch, seconds)
     finally:
         proc.terminate()
         proc.communicate(timeout=30)
-    assert (after["state"], after["done"], after["failed"]) == ("done", 40, 0)
-    kept = {r["k"]: r for r in before["results"] if r["state"] == "done"}
+    kept = {r["k"]: r for r in before["results"] if r["state"] != "pending"}
     for row in after["results"]:
-        assert row["status"] == "optimal"
         if row["k"] in kept:  # finished before the kill: stored then, not planned again
             assert row == kept[row["k"]]
+    return before, after
+
+
+def test_a_killed_server_resumes_and_loses_nothing(tmp_path: Path) -> None:
+    body = FAST | {"grid": {"x": [0.3, 0.5, 10], "y": [0.1, 0.3, 4]}}
+    before, after = _killed_mid_batch(tmp_path, body, lambda b: b["done"] >= 5, 180)
+    assert before["done"] < 40
+    assert (after["state"], after["done"], after["failed"]) == ("done", 40, 0)
+    assert all(row["status"] == "optimal" for row in after["results"])
+
+
+@pytest.mark.slow  # a 3 x 3 grid of the default robot, killed after its first plan: minutes
+def test_a_killed_server_resumes_a_grid_of_the_default_robot(tmp_path: Path) -> None:
+    body = {"options": {"baselines": False},
+            "grid": {"x": [-0.45, 0.45, 3], "y": [-0.45, 0.45, 3]}}
+    before, after = _killed_mid_batch(
+        tmp_path, body, lambda b: any(r.get("status") for r in b["results"]), 900)
+    assert sum(r["state"] == "done" for r in before["results"]) < 4
+    assert (after["state"], after["done"], after["failed"]) == ("done", 9, 5)
+    assert [r["status"] for r in after["results"] if r["state"] == "done"] == ["optimal"] * 4
 
 
 # --- a real Dask cluster --------------------------------------------------------------------
