@@ -76,7 +76,7 @@ _BODY_METHODS = {"POST", "PUT", "PATCH"}
 MAX_DRAIN_BYTES = 16_000_000  # of a too-large body read (and dropped) before its 413
 CLIENT_CLOSED = 499  # logged (never sent) when the client left before its answer
 PRIME_RETRY = 1.0  # s between attempts to plan the default request at start-up
-HELD_TO_ESTIMATE = frozenset({"verifications", "responses"})
+HELD_TO_ESTIMATE = frozenset({"responses"})
 JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN = 2.0, 5.0  # a job's limit: factor x its estimate + margin, s
 BATCH_DASK_CONCURRENCY = 16  # batch holes in flight on a Dask cluster (default)
 DOCS_STATIC = "/docs-static"  # Swagger UI and ReDoc assets, served by this app
@@ -728,8 +728,10 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     async def solve(kind: str, key: str, payload: dict[str, Any],
                     estimate: float | None) -> bytes:
         """One job on the pool; its answer as JSON bytes (cached if it is a result)."""
-        # a job whose cost model is sound is held to it: twice its estimate and 5 s at most
-        # (plans are not: their cost varies tenfold with the arm and part)
+        # a job whose cost model is sound is held to it: twice its estimate and 5 s at most.
+        # Not plans (their cost varies tenfold with the arm and part) nor verifications: a
+        # profile dwelling 0.5 s in the chamfer at 72 directions, estimated at 24.9 s, took
+        # 79.8 s (bench_service --sections H), and was cut at 54.8 s
         limit = (JOB_LIMIT_FACTOR * estimate + JOB_LIMIT_MARGIN
                  if estimate is not None and kind in HELD_TO_ESTIMATE else None)
         try:
