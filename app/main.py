@@ -605,7 +605,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         timeouts = 0
         while True:
             try:
-                body = await shared("plan", _canonical("plan", req), req)
+                body = await shared("plan", _canonical("plan", req), req,
+                                    precheck.plan_cost(req.options))
                 break
             except ServiceError as exc:
                 fields = {"error": exc.error, "reason": exc.message}
