@@ -59,7 +59,7 @@ class PoolExecutor:
         return None
 
     async def plan(self, payload: dict[str, Any]) -> dict[str, Any]:
-        estimate = plan_cost(OptionsIn.model_validate(payload.get("options", {})))
+        estimate = plan_cost(OptionsIn.model_validate(payload.get("options", {})), cold=True)
         try:
             result = await self._pool().submit("batch_plan", payload, estimate)
         except (PoolBusy, PoolNotReady) as exc:

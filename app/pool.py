@@ -107,7 +107,9 @@ def _answer(result: dict[str, Any]) -> dict[str, Any]:
 # Jobs that may take every worker but one (with two or more): an interactive POST /v1/plans
 # always finds a worker free of them, or waits behind plans only
 BACKGROUND_KINDS = frozenset({"verifications", "responses", "batch_plan"})
-MIN_REMAINING = 0.5  # s: what a running job past its estimate is still expected to take
+MIN_REMAINING = 0.5  # s: the least a running job past its estimate is still expected to take
+OVERRUN_SHARE = 0.5  # ... and this share of the time it has run (a job past its estimate is
+# likely a long one: a cold batch hole estimated at 10.7 s was seen to run 45 s)
 
 
 @dataclass
@@ -123,17 +125,22 @@ class Workload:
     a new request would wait for a worker.
 
     A job's estimate is the request's own (its cost model, :mod:`app.precheck`); without one,
-    the running mean of that kind of job. The wait is the time until the first worker is free
-    once the queued jobs ahead have been handed out in order (each to the worker free first),
-    counting each running job's remaining estimate (at least MIN_REMAINING if it overruns).
-    Above ``limit`` (s) a request is turned away at once (503 with that wait as Retry-After)
+    the running mean of that kind of job. The wait is found by handing the queued jobs out in
+    order, each to the worker free first, as the pool does: a running job frees its worker
+    after its remaining estimate (one past its estimate after OVERRUN_SHARE of the time it
+    has run, at least MIN_REMAINING), and ``background`` kinds take at most all workers but
+    one (the pool's lane for interactive plans), so a plan does not count the background jobs
+    queued for that lane as ahead of it, and a background job waits for a lane slot. Above
+    ``limit`` (s) a request is turned away at once (503 with that wait as Retry-After)
     instead of waiting in the queue: cheap requests cannot talk a long job's wait down, as a
     mean over recent jobs could. Before anything is known, nothing is refused.
     """
 
-    def __init__(self, workers: int, limit: float | None) -> None:
+    def __init__(self, workers: int, limit: float | None,
+                 background: frozenset[str] = frozenset()) -> None:
         self.workers = workers
         self.limit = limit
+        self.background = background
         self._jobs: list[_Job] = []  # in arrival order
         self._means: dict[str, float] = {}
 
@@ -141,22 +148,44 @@ class Workload:
         """Running mean wall time of ``kind``'s jobs, s (None before the first)."""
         return self._means.get(kind)
 
-    def expected_wait(self) -> float:
-        """s until a worker is expected to be free for a new job."""
+    def _remaining(self, job: _Job, now: float) -> float:
+        if not job.estimate or job.started is None:
+            return 0.0
+        ran = now - job.started
+        left = job.estimate - ran
+        return left if left > 0 else max(OVERRUN_SHARE * ran, MIN_REMAINING)
+
+    def expected_wait(self, kind: str = "") -> float:
+        """s until a worker is expected to be free for a new job of ``kind``."""
         now = time.monotonic()
-        free = [max(j.estimate - (now - j.started), MIN_REMAINING if j.estimate else 0.0)
-                for j in self._jobs if j.started is not None]
+        lane = self.workers - 1 if self.workers > 1 else self.workers  # background slots
+        running = [j for j in self._jobs if j.started is not None]
+        free = [self._remaining(j, now) for j in running]
         free += [0.0] * max(self.workers - len(free), 0)
         heapq.heapify(free)
-        for job in self._jobs:
-            if job.started is None:
-                heapq.heappush(free, heapq.heappop(free) + job.estimate)
-        return free[0]
+        lane_busy = [self._remaining(j, now) for j in running if j.kind in self.background]
+        queue = [(j.kind, j.estimate) for j in self._jobs if j.started is None]
+        queue.append((kind, -1.0))  # the new job: its wait is what is asked
+        t = 0.0
+        while True:
+            t = max(t, free[0])
+            in_lane = sum(1 for x in lane_busy if x > t)
+            pick = next((i for i, (k, _) in enumerate(queue)
+                         if k not in self.background or in_lane < lane), None)
+            if pick is None:  # only background jobs wait, and the lane is full
+                t = min(x for x in lane_busy if x > t)
+                continue
+            job_kind, estimate = queue.pop(pick)
+            if estimate < 0:
+                return t
+            heapq.heapreplace(free, t + estimate)
+            if job_kind in self.background:
+                lane_busy.append(t + estimate)
 
     def admit(self, kind: str, estimate: float | None) -> _Job:
         """Queue a job of ``kind`` (``estimate`` s, or the kind's mean); PoolBusy if a worker
         is not expected to be free within the limit."""
-        wait = self.expected_wait()
+        wait = self.expected_wait(kind)
         if self.limit is not None and wait > self.limit:
             raise PoolBusy(f"every worker is busy: the expected wait (~{wait:.0f} s, from the "
                            "estimates of the jobs running and queued) is longer than the "
@@ -322,7 +351,7 @@ class ProcessPool:
         self._clock: bytes | None = None  # app.fastclock's library, compiled at start
         self._grace = stop_grace
         self._queue_size = queue_size
-        self.workload = Workload(workers, max_wait)
+        self.workload = Workload(workers, max_wait, BACKGROUND_KINDS)
         self._on_cost = on_cost
         self._background: asyncio.Semaphore | None = None
         self._timeout = timeout

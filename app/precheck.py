@@ -30,6 +30,7 @@ from solver.verify import check_cost
 # KKT system, psi_count x intervals, to a power (the sparse factorisations grow faster than
 # the size); the verification with its direction count.
 PLAN_COST_DEFAULT = 4.8
+PLAN_COST_COLD = 10.7  # a cold plan, as every batch hole is (bench_batches, p50)
 PLAN_COST_BASELINES = 3.8
 PLAN_COST_SIZE_POWER = 1.3
 PLAN_DEFAULT_SIZE = 8 * 40
@@ -39,11 +40,13 @@ RESPONSE_COST_OVERHEAD = 0.05
 RESPONSE_COST_PER_SAMPLE = 2.5e-5
 
 
-def plan_cost(options: OptionsIn) -> float:
-    """Estimated wall time of a fresh plan with these options, s."""
+def plan_cost(options: OptionsIn, *, cold: bool = False) -> float:
+    """Estimated wall time of a fresh plan with these options, s (``cold``: without a warm
+    start from a neighbour, as batch holes are planned)."""
     size = options.psi_count * options.intervals / PLAN_DEFAULT_SIZE
     verify = options.verify_psi_count / VERIFY_DEFAULT_DIRECTIONS
-    cost = PLAN_COST_DEFAULT * size**PLAN_COST_SIZE_POWER * max(verify, 1.0) ** 0.5
+    base = PLAN_COST_COLD if cold else PLAN_COST_DEFAULT
+    cost = base * size**PLAN_COST_SIZE_POWER * max(verify, 1.0) ** 0.5
     return cost + (PLAN_COST_BASELINES * verify if options.baselines else 0.0)
 
 

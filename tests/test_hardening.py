@@ -255,6 +255,27 @@ def test_the_wait_is_the_work_ahead_by_each_jobs_own_estimate() -> None:
     Workload(workers=1, limit=None).admit("plan", 1e6)  # no limit set
 
 
+def test_background_jobs_queued_for_their_lane_do_not_hold_back_a_plan() -> None:
+    """Review finding: with 2 workers, a batch hole running and two verifications queued
+    behind it (they may take one worker only), fresh plans were refused while the other
+    worker sat idle, and the verifications were admitted to wait 35 s."""
+    w = Workload(workers=2, limit=None, background=frozenset({"verifications", "batch_plan"}))
+    w.start(w.admit("batch_plan", 10.7))
+    for _ in range(2):  # queued before the limit was set, as under a longer max_wait
+        w.admit("verifications", 10.4)
+    w.limit = 5.0
+    assert w.expected_wait("plan") == 0.0  # the free worker is the plans' lane
+    with pytest.raises(PoolBusy) as refused:  # behind the hole and both: ~31.5 s
+        w.admit("verifications", 10.4)
+    assert refused.value.retry_after == pytest.approx(31.5, abs=0.3)
+    # a job past its estimate still counts: half the time it has run
+    late = Workload(workers=1, limit=None)
+    job = late.admit("plan", 4.8)
+    late.start(job)
+    job.started = time.monotonic() - 45.0  # it has run 45 s
+    assert late.expected_wait("plan") == pytest.approx(22.5, abs=0.1)
+
+
 def test_a_request_that_would_wait_too_long_is_turned_away_at_once(fake_workers: None) -> None:
     async def scenario() -> tuple[dict[str, Any], float, dict[str, Any]]:
         pool = ProcessPool(workers=1, queue_size=8, timeout=30.0, max_wait=1.5)
