@@ -23,7 +23,7 @@ from typing import Any, Protocol
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from app.convert import json_safe
-from app.pool import JobTimeout, Pool, PoolBusy, PoolNotReady, WorkerCrashed
+from app.pool import WAIT_SMOOTHING, JobTimeout, Pool, PoolBusy, PoolNotReady, WorkerCrashed
 from app.precheck import plan_cost
 from app.store import BatchStore, Hole
 from schemas.batch import BatchRequest, finite_or_none
@@ -32,6 +32,8 @@ from schemas.plan import OptionsIn
 log = logging.getLogger("scara_insert")
 
 BATCH_RETRY = 1.0  # s: wait before a hole the pool turned away (busy, not ready) is tried again
+BATCH_RETENTION = 7 * 86400.0  # s a finished or cancelled batch is kept (default)
+BATCH_SWEEP_INTERVAL = 3600.0  # s between deletions of expired batches
 ETA_WINDOW = 32  # most recent finished holes the rate (and ETA) is measured over
 
 
@@ -168,18 +170,26 @@ def expand(request: BatchRequest) -> list[tuple[float, float, dict[str, Any]]]:
 
 
 class QueueFull(Exception):
-    """More holes would be pending than the service takes."""
+    """More holes would be pending than the service takes; ``retry_after`` (s) is when that
+    many will have been planned, at the recent rate."""
+
+    def __init__(self, message: str, retry_after: float) -> None:
+        super().__init__(message)
+        self.retry_after = retry_after
 
 
 class BatchRunner:
     """Plans the stored batches' pending holes on ``executor``, ``concurrency`` at a time."""
 
     def __init__(self, store: BatchStore, executor: Executor, concurrency: int,
-                 max_pending: int) -> None:
+                 max_pending: int, retention: float = BATCH_RETENTION) -> None:
         self.store = store
         self.executor = executor
         self.concurrency = max(1, concurrency)
         self.max_pending = max_pending
+        self.retention = retention
+        # a hole's wall time, running mean (starts at a cold plan's estimate)
+        self.hole_seconds = plan_cost(OptionsIn(), cold=True)
         self._flight: dict[tuple[str, int], asyncio.Task[None]] = {}
         self._wake = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
@@ -189,29 +199,52 @@ class BatchRunner:
     async def start(self) -> None:
         await self.executor.start()
         self._task = asyncio.create_task(self._loop())
+        self._sweeper = asyncio.create_task(self._sweep())
+
+    async def _sweep(self) -> None:
+        """Delete the batches that ended more than ``retention`` s ago, now and hourly."""
+        while True:
+            gone = await asyncio.to_thread(self.store.purge, time.time() - self.retention)
+            if gone:
+                log.info("old batches deleted", extra={"fields": {"batches": gone}})
+            await asyncio.sleep(BATCH_SWEEP_INTERVAL)
 
     async def stop(self) -> None:
         """Stop dispatching and cancel the holes in flight (they stay pending: the next start
         plans them)."""
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+        for task in (self._task, getattr(self, "_sweeper", None)):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
         for task in list(self._flight.values()):
             task.cancel()
         await asyncio.gather(*self._flight.values(), return_exceptions=True)
         await self.executor.stop()
 
-    def submit(self, request: BatchRequest) -> str:
-        """Store a new batch and start it; its id. Raises QueueFull over ``max_pending``."""
-        holes = expand(request)
-        pending = self.store.pending_count()
-        if pending + len(holes) > self.max_pending:
-            raise QueueFull(f"{pending} holes are pending; {len(holes)} more would exceed the "
-                            f"limit of {self.max_pending}")
-        batch = self.store.create(request.model_dump(mode="json"), holes, self.executor.name)
+    async def submit(self, request: BatchRequest) -> str:
+        """Store a new batch and start it; its id. Raises QueueFull over ``max_pending``, with
+        the time the holes ahead take to drain below it as ``retry_after``. The count is
+        checked before anything is expanded; expanding and storing run on a thread."""
+        count = len(request.holes) if request.holes is not None else \
+            request.grid.x[2] * request.grid.y[2]  # type: ignore[union-attr]
+        pending = await asyncio.to_thread(self.store.pending_count)
+        excess = pending + count - self.max_pending
+        if excess > 0:
+            raise QueueFull(f"{pending} holes are pending; {count} more would exceed the "
+                            f"limit of {self.max_pending}",
+                            retry_after=excess * self.hole_seconds / self.concurrency)
+        batch = await asyncio.to_thread(self._store, request)
         self._wake.set()
         return batch
+
+    def _store(self, request: BatchRequest) -> str:
+        return self.store.create(request.model_dump(mode="json"), expand(request),
+                                 self.executor.name)
+
+    def in_flight(self, batch: str) -> set[int]:
+        """Indices of ``batch``'s holes being planned now."""
+        return {k for (b, k) in list(self._flight) if b == batch}
 
     def cancel(self, batch: str) -> bool:
         """Cancel ``batch``'s pending holes and stop those in flight; finished ones stay."""
@@ -283,6 +316,8 @@ class BatchRunner:
             self._wake.set()
         hole_in = hole.payload["hole"]
         state, row = summary_row(hole.k, hole_in["x"], hole_in["y"], result)
+        if isinstance(result.get("seconds"), float):
+            self.hole_seconds += WAIT_SMOOTHING * (result["seconds"] - self.hole_seconds)
         plan = None
         if state == "done":
             body = {k: v for k, v in result["plan"].items() if k != "request_id"}

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Depends, FastAPI, Request
+from fastapi import Path as FastApiPath
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
@@ -51,7 +52,7 @@ from app.pool import (
 )
 from app.settings import Settings, get_settings, open_address
 from app.store import BatchStore
-from schemas.batch import BatchOut, BatchRequest, BatchRow
+from schemas.batch import MAX_BATCH_HOLES, BatchOut, BatchRequest, BatchRow
 from schemas.plan import PlanRequest, PlanResponse
 from schemas.tools import ResponseRequest, ResponsesOut, VerificationRequest, VerificationResult
 from solver.errors import SolverError
@@ -79,6 +80,9 @@ PRIME_RETRY = 1.0  # s between attempts to plan the default request at start-up
 HELD_TO_ESTIMATE = frozenset({"responses"})
 JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN = 2.0, 5.0  # a job's limit: factor x its estimate + margin, s
 BATCH_DASK_CONCURRENCY = 16  # batch holes in flight on a Dask cluster (default)
+BatchId = Annotated[str, FastApiPath(pattern="^[0-9a-f]{32}$", description="The batch's id.")]
+HoleIndex = Annotated[int, FastApiPath(ge=0, lt=MAX_BATCH_HOLES, description="The hole's "
+                                       "index k in the batch.")]
 DOCS_STATIC = "/docs-static"  # Swagger UI and ReDoc assets, served by this app
 _DATA = Path(__file__).parent / "data"
 ACCESS_LOGGER = "uvicorn.access"  # silenced: the app logs every request itself
@@ -582,7 +586,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             workers = cfg.workers if cfg.worker_mode == "process" else 1
             concurrency = cfg.batch_concurrency or max(1, workers - 1)
         return BatchRunner(BatchStore(cfg.data_dir), executor, concurrency,
-                           cfg.batch_max_pending)
+                           cfg.batch_max_pending, retention=cfg.batch_retention * 86400)
 
     def the_runner() -> BatchRunner:
         runner = state.get("runner")
@@ -882,7 +886,9 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         restart."""
         runner = the_runner()
         try:
-            batch = runner.submit(body)
+            # expanding and storing up to 10,000 holes takes a second: not on the event loop
+            # (the pending cap is checked first, from the count alone)
+            batch = await runner.submit(body)
         except QueueFull as exc:
             raise ServiceError(503, "busy", str(exc),
                                headers={"Retry-After": retry_after(exc)}) from exc
@@ -892,14 +898,18 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                             status_code=202, headers={"Location": f"/v1/batches/{batch}"})
 
     def batch_out(batch: str, results: bool) -> BatchOut:
+        """A batch's summary and rows (runs on a thread: 10,000 rows take a fraction of a
+        second to read and check)."""
         runner = the_runner()
         info = runner.store.info(batch)
         if info is None:
             raise ServiceError(404, "not_found", f"no batch {batch!r}", ["path", "batch_id"])
         rows = None
         if results:
-            rows = [BatchRow(**row) if row else BatchRow(k=k, x=x, y=y, state=state)
-                    for k, x, y, state, row in runner.store.rows(batch)]
+            flying = runner.in_flight(batch)
+            rows = [BatchRow(**row) if row else BatchRow(
+                k=k, x=x, y=y, state="running" if k in flying else state)
+                for k, x, y, state, row in runner.store.rows(batch)]
         return BatchOut(id=info.id, state=info.state, total=info.total, done=info.done,
                         failed=info.failed, eta=runner.eta(batch, info.pending, info.created)
                         if info.state == "running" else None, created=info.created,
@@ -910,16 +920,22 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                 "example": "k,x,y,state,theta1,theta2,theta3,status,duration\n"}},
                 "description": "The batch (JSON) or, with Accept: text/csv, its summary "
                                "table."}})
-    async def get_batch(request: Request, batch_id: str, results: bool = True) -> Response:
-        """State, holes done of total, an ETA, and a summary row per hole."""
-        out = batch_out(batch_id, results or "text/csv" in request.headers.get("accept", ""))
-        if "text/csv" in request.headers.get("accept", ""):
-            return PlainTextResponse(batch_csv(out.results or []), media_type="text/csv")
-        return Response(out.model_dump_json(), media_type="application/json")
+    async def get_batch(request: Request, batch_id: BatchId, results: bool = True) -> Response:
+        """State, holes done of total, an ETA, and a summary row per hole (``running`` while
+        it is being planned)."""
+        csv = "text/csv" in request.headers.get("accept", "")
+
+        def answer() -> tuple[str, str]:
+            out = batch_out(batch_id, results or csv)
+            return (batch_csv(out.results or []), "text/csv") if csv else \
+                (out.model_dump_json(), "application/json")
+
+        text, media = await asyncio.to_thread(answer)
+        return Response(text, media_type=media)
 
     @v1.get("/batches/{batch_id}/plans/{k}", response_model=PlanResponse,
             summary="One hole's full plan")
-    async def get_batch_plan(batch_id: str, k: int) -> Response:
+    async def get_batch_plan(batch_id: BatchId, k: HoleIndex) -> Response:
         """The plan of hole ``k`` as ``POST /v1/plans`` answers it (404 before it is done,
         or for a hole with an error: its row says why)."""
         found = the_runner().store.plan(batch_id, k)
@@ -933,7 +949,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         return Response(plan, media_type="application/json")
 
     @v1.delete("/batches/{batch_id}", response_model=BatchOut, summary="Cancel a batch")
-    async def cancel_batch(batch_id: str) -> Response:
+    async def cancel_batch(batch_id: BatchId) -> Response:
         """Cancel the holes not yet planned (those in flight are stopped); finished ones stay
         and can be read as before."""
         if not the_runner().cancel(batch_id):

@@ -67,6 +67,9 @@ class Settings(BaseSettings):
         None, ge=1, le=10_000, description="Batch holes in flight at once. Default: on the "
         "pool, one worker fewer than it has (at least 1), so that interactive requests keep a "
         "worker; on Dask, 16 (tasks wait on the scheduler for a free worker).")
+    batch_retention: float = Field(7.0, gt=0, le=3650, description="Days a finished or "
+                                   "cancelled batch is kept in the database, then deleted "
+                                   "(~6.4 kB per planned hole).")
     batch_max_pending: int = Field(20_000, ge=1, le=1_000_000,
                                    description="Holes allowed pending over all batches; a "
                                    "batch that would exceed it gets 503.")

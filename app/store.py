@@ -186,6 +186,19 @@ class BatchStore:
             return None
         return row[0], zlib.decompress(row[1]) if row[1] is not None else None
 
+    def purge(self, before: float) -> int:
+        """Delete the batches that are not running and whose last hole finished (or that
+        were created, if none did) before ``before`` (Unix time), with their holes; how many."""
+        with self._tx() as db:
+            old = [r[0] for r in db.execute(
+                "SELECT b.id FROM batches b WHERE b.state != 'running' AND "
+                "COALESCE((SELECT MAX(finished) FROM holes h WHERE h.batch = b.id), b.created)"
+                " < ?", (before,))]
+            for batch in old:
+                db.execute("DELETE FROM holes WHERE batch = ?", (batch,))
+                db.execute("DELETE FROM batches WHERE id = ?", (batch,))
+        return len(old)
+
     def finished_times(self, batch: str, last: int) -> list[float]:
         """Finish times of the batch's ``last`` most recent holes (for its rate)."""
         with self._lock:

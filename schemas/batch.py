@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, Field, StrictInt, model_validator
+from pydantic import BaseModel, Field, StrictInt, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
 from schemas.plan import (
@@ -39,12 +39,16 @@ class GridIn(Strict):
     tool_angle: Angle | None = Field(None, description="As a hole's tool_angle, rad; default: "
                                      "the preset's.")
 
+    @field_validator("x", "y")
+    @classmethod
+    def _ordered(cls, axis: tuple[float, float, int]) -> tuple[float, float, int]:
+        if axis[1] < axis[0]:
+            raise PydanticCustomError("grid_order", "max ({hi}) is below min ({lo})",
+                                      {"hi": axis[1], "lo": axis[0]})
+        return axis
+
     @model_validator(mode="after")
-    def _ordered(self) -> GridIn:
-        for name, (lo, hi, _) in (("x", self.x), ("y", self.y)):
-            if hi < lo:
-                raise PydanticCustomError("grid_order", "grid.{axis}: max ({hi}) is below "
-                                          "min ({lo})", {"axis": name, "hi": hi, "lo": lo})
+    def _not_too_many(self) -> GridIn:
         count = self.x[2] * self.y[2]
         if count > MAX_BATCH_HOLES:
             raise PydanticCustomError("too_many_holes", "the grid has {count} points, more "
@@ -71,14 +75,19 @@ class BatchRequest(Strict):
     holes: list[HoleIn] | None = Field(None, min_length=1, max_length=MAX_BATCH_HOLES)
     grid: GridIn | None = None
 
+    @field_validator("robot")
+    @classmethod
+    def _no_joint_angles(cls, robot: RobotIn) -> RobotIn:
+        if robot.joint_angles is not None:
+            raise PydanticCustomError(
+                "hole_and_joint_angles", "a batch's holes determine the joint angles: "
+                "robot.joint_angles must not be given")
+        return robot
+
     @model_validator(mode="after")
     def _holes_or_grid(self) -> BatchRequest:
         if (self.holes is None) == (self.grid is None):
             raise PydanticCustomError("holes_or_grid", "give holes or grid (one of the two)")
-        if self.robot.joint_angles is not None:
-            raise PydanticCustomError(
-                "hole_and_joint_angles", "a batch's holes determine the joint angles: "
-                "robot.joint_angles must not be given")
         return self
 
     def hole_list(self) -> list[HoleIn]:
@@ -105,7 +114,7 @@ class BatchRow(BaseModel):
     k: int = Field(description="Index of the hole in the batch (GET .../plans/{k}).")
     x: float = Field(description="m")
     y: float = Field(description="m")
-    state: Literal["pending", "done", "error", "cancelled"]
+    state: Literal["pending", "running", "done", "error", "cancelled"]
     joint_angles: tuple[float, float, float] | None = Field(
         None, description="θ0 from the inverse kinematics, rad (None until done, or if "
         "unreachable).")

@@ -66,10 +66,10 @@ def test_grid_expands_x_fastest_with_both_ends() -> None:
     ({}, "holes or grid"),
     ({"holes": [{"x": 0.4, "y": 0.2}], "grid": {"x": [0, 1, 2], "y": [0, 1, 2]}},
      "holes or grid"),
-    ({"grid": {"x": [0.5, 0.1, 3], "y": [0, 1, 2]}}, "max (0.1) is below min (0.5)"),
+    ({"grid": {"x": [0.5, 0.1, 3], "y": [0, 1, 2]}}, "grid.x\n  max (0.1) is below min (0.5)"),
     ({"grid": {"x": [0, 1, 100], "y": [0, 1, 101]}}, "less than or equal to 100"),
     ({"holes": [{"x": 0.4, "y": 0.2}], "robot": {"joint_angles": [0, 1, 0]}},
-     "robot.joint_angles must not be given"),
+     "robot\n  a batch's holes determine the joint angles: robot.joint_angles must not be"),
     ({"holes": [{"x": 0.4, "y": 0.2, "z": 0.1}]}, "Extra inputs"),
     ({"holes": [{"x": 0.4, "y": 0.2, "hole": {}}]}, "Extra inputs"),
 ])
@@ -105,6 +105,12 @@ def test_store_keeps_finished_holes_across_reopening(tmp_path: Path) -> None:
     assert info is not None and info.state == "cancelled" and info.done == 3
     assert [r[3] for r in again.rows(batch)] == ["done", "done", "error", "cancelled"]
     assert not again.cancel("no-such-batch") and again.info("no-such-batch") is None
+    # retention: a batch that ended before the cutoff goes, with its holes; a running one stays
+    running = again.create({"holes": []}, [(0.0, 0.0, {"hole": {"x": 0.0, "y": 0.0}})], "pool")
+    assert again.purge(time.time() - 3600) == 0  # ended just now
+    assert again.purge(time.time() + 1) == 1
+    assert again.info(batch) is None and again.rows(batch) == [] and again.plan(batch, 1) is None
+    assert again.info(running) is not None
 
 
 # --- the service, on its own (inline) worker -------------------------------------------------
@@ -141,12 +147,18 @@ def test_a_batch_is_planned_hole_by_hole_with_errors_per_row(client: TestClient)
     assert {k: v for k, v in direct.items() if k != "request_id"} == plan
     assert client.get(f"/v1/batches/{batch}/plans/1").status_code == 404
     assert client.get(f"/v1/batches/{batch}/plans/7").status_code == 404
+    for k in ("99999999999999999999", "-1", "10000", "1.5"):  # review: 2**64 was a 500
+        r = client.get(f"/v1/batches/{batch}/plans/{k}")
+        assert r.status_code == 422 and r.json()["loc"] == ["path", "k"], (k, r.text)
+    r = client.get("/v1/batches/" + "z" * 5000)  # review: echoed back in full in a 404
+    assert r.status_code == 422 and r.json()["loc"] == ["path", "batch_id"]
+    assert len(r.text) < 1000
     table = list(csv.DictReader(io.StringIO(client.get(
         f"/v1/batches/{batch}", headers={"accept": "text/csv"}).text)))
     assert [t["state"] for t in table] == ["done", "error", "done"]
     assert table[1]["error"] == "unreachable_hole" and float(table[2]["theta1"]) == \
         pytest.approx(rows[2]["joint_angles"][0])
-    assert client.get("/v1/batches/nope").status_code == 404
+    assert client.get(f"/v1/batches/{'0' * 32}").status_code == 404
 
 
 def test_the_pending_cap_and_cancel(client: TestClient) -> None:
@@ -154,7 +166,9 @@ def test_the_pending_cap_and_cancel(client: TestClient) -> None:
     assert big.status_code == 202
     over = client.post("/v1/batches", json=FAST | {"grid": {"x": [0.3, 0.5, 4], "y": [0, 1, 4]}})
     assert over.status_code == 503 and over.json()["error"] == "busy"
-    assert "limit of 50" in over.json()["message"] and "retry-after" in over.headers
+    assert "limit of 50" in over.json()["message"]
+    # when the 16 holes over the limit are planned: at a cold plan's 10.7 s each, one a time
+    assert int(over.headers["retry-after"]) == pytest.approx(16 * 10.7, rel=0.5)
     batch = big.json()["id"]
     deadline = time.monotonic() + 60
     while client.get(f"/v1/batches/{batch}?results=false").json()["done"] < 2:
@@ -167,7 +181,7 @@ def test_the_pending_cap_and_cancel(client: TestClient) -> None:
     states = [r["state"] for r in after["results"]]
     assert after["done"] == states.count("done") + states.count("error") >= gone["done"]
     assert states.count("cancelled") == 40 - after["done"]  # what was done stays, nothing else
-    assert client.delete("/v1/batches/nope").status_code == 404
+    assert client.delete(f"/v1/batches/{'f' * 32}").status_code == 404
 
 
 def test_batches_take_turns(client: TestClient, tmp_path: Path) -> None:
@@ -223,7 +237,7 @@ def _killed_mid_batch(data: Path, body: dict[str, Any], far_enough: Any, seconds
     finally:
         proc.terminate()
         proc.communicate(timeout=30)
-    kept = {r["k"]: r for r in before["results"] if r["state"] != "pending"}
+    kept = {r["k"]: r for r in before["results"] if r["state"] in ("done", "error")}
     for row in after["results"]:
         if row["k"] in kept:  # finished before the kill: stored then, not planned again
             assert row == kept[row["k"]]

@@ -730,7 +730,7 @@ function drawMap(batch) {
   for (const r of mapState.rows) {
     const i = r.k % nx;
     const j = Math.floor(r.k / nx);
-    if (r.state === "pending" || r.state === "cancelled") continue;
+    if (["pending", "running", "cancelled"].includes(r.state)) continue;
     const kind = r.error ? (UNREACHABLE.includes(r.error.error) ? "unreachable" :
       INFEASIBLE.includes(r.error.error) ? "infeasible" : "other") :
       ["optimal", "constant_speed"].includes(r.status) ? null : "other";
