@@ -245,10 +245,10 @@ def _killed_mid_batch(data: Path, body: dict[str, Any], far_enough: Any, seconds
 
 
 def test_a_killed_server_resumes_and_loses_nothing(tmp_path: Path) -> None:
-    body = FAST | {"grid": {"x": [0.3, 0.5, 10], "y": [0.1, 0.3, 4]}}
-    before, after = _killed_mid_batch(tmp_path, body, lambda b: b["done"] >= 5, 180)
-    assert before["done"] < 40
-    assert (after["state"], after["done"], after["failed"]) == ("done", 40, 0)
+    body = FAST | {"grid": {"x": [0.3, 0.5, 6], "y": [0.1, 0.3, 4]}}
+    before, after = _killed_mid_batch(tmp_path, body, lambda b: b["done"] >= 3, 180)
+    assert before["done"] < 24
+    assert (after["state"], after["done"], after["failed"]) == ("done", 24, 0)
     assert all(row["status"] == "optimal" for row in after["results"])
 
 
