@@ -41,6 +41,7 @@ from solver.constants import (
     CERTIFICATE_NONLINEAR_MARGIN,
     CERTIFICATE_SEARCH_STEPS,
 )
+from solver.errors import InvalidParameter
 from solver.geometry import tangential_rise
 from solver.model import Linearization
 from solver.params import Chamfer
@@ -205,3 +206,37 @@ def force_after(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, energy: n
         speed = np.sqrt(2 * np.maximum(e_safe, 0.0) * float(np.max(np.linalg.eigvalsh(mobility))))
         force = force + chamfer.contact_damping * speed
     return np.where(finite & ~beyond, force, np.inf)
+
+
+def restitution(stiffness: float, damping: float, mass: float) -> float:
+    """Coefficient of restitution of one impact under the contact law, e = |v_out| / v_in.
+
+    The law pushes with max(0, k_c p + c_c ṗ) while the penetration p > 0
+    (:func:`solver.verify.contact_force_expr`): on a mass m it is a damped oscillator
+    m p̈ + c ṗ + k p = 0 from p = 0, ṗ = v_in, until the force reaches zero (it cannot pull),
+    after which m flies off at the speed it has then. With ω₀ = √(k/m), ζ = c / (2√(k m)) and
+    ω_d = ω₀√(1 − ζ²) (ζ < 1), the force is zero first at tan(ω_d t*) = −2ζ√(1 − ζ²) / (1 − 2ζ²),
+    and e = e^{−ζω₀t*} |cos ω_d t* − ζ/√(1 − ζ²) sin ω_d t*|. Without damping e = 1 (the
+    force ends at p = 0 with ṗ = −v_in). ζ ≥ 1 (overdamped) is refused: no real part is.
+
+    Parameters
+    ----------
+    stiffness : N/m
+    damping : N·s/m
+    mass : kg
+        The effective mass the contact meets, e.g. 1 / (uᵀ M_H⁻¹ u) of the hand along the
+        contact normal u, for an impact short against the arm's own periods.
+    """
+    if not (stiffness > 0 and mass > 0 and damping >= 0 and
+            all(map(math.isfinite, (stiffness, damping, mass)))):
+        raise InvalidParameter("restitution needs stiffness > 0, mass > 0, damping >= 0",
+                               field="damping")
+    zeta = damping / (2 * math.sqrt(stiffness * mass))
+    if zeta >= 1:
+        raise InvalidParameter(f"the contact is overdamped (ζ = {zeta:.3g} >= 1)",
+                               field="damping")
+    w0 = math.sqrt(stiffness / mass)
+    root = math.sqrt(1 - zeta * zeta)
+    phase = math.atan2(2 * zeta * root, 2 * zeta * zeta - 1)  # ω_d t* in (0, π]
+    return math.exp(-zeta * w0 * phase / (w0 * root)) * abs(
+        math.cos(phase) - zeta / root * math.sin(phase))
