@@ -204,7 +204,9 @@ def _serve(port: int, data: Path) -> subprocess.Popen[bytes]:
     env = os.environ | {"SCARA_INSERT_WORKER_MODE": "inline", "SCARA_INSERT_WARM_UP": "false",
                         "SCARA_INSERT_DATA_DIR": str(data), "SCARA_INSERT_PORT": str(port),
                         "SCARA_INSERT_LOG_LEVEL": "warning"}
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve"], cwd=ROOT, env=env,
+    # in the data directory: CasADi's JIT writes its sources to the working directory, and a
+    # server killed by SIGKILL cannot remove them (the next compiling process sweeps them)
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve"], cwd=data, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     wait_ready(f"http://127.0.0.1:{port}", proc, 120)
     return proc
