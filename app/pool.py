@@ -118,6 +118,7 @@ class _Job:
     estimate: float  # s of wall time in a worker; 0 where nothing is known
     started: float | None = None  # time.monotonic() when it got a worker
     limit: float | None = None  # its own time limit, s (the pool's when None)
+    seconds: float | None = None  # its wall time in the worker, once it has answered
 
 
 class Workload:
@@ -206,6 +207,21 @@ class Workload:
             old = self._means.get(job.kind)
             self._means[job.kind] = seconds if old is None else (
                 WAIT_SMOOTHING * seconds + (1 - WAIT_SMOOTHING) * old)
+
+    @contextlib.contextmanager
+    def accounted(self, kind: str, estimate: float | None, limit: float | None,
+                  timeout: float, on_cost: CostObserver | None) -> Iterator[_Job]:
+        """One job from admission to its answer: admitted (PoolBusy as :meth:`admit`), with
+        its own time limit if shorter than ``timeout``; finished however it ends, its wall
+        time (``job.seconds``, set by the pool when it answers) observed if it answered."""
+        job = self.admit(kind, estimate)
+        job.limit = min(limit, timeout) if limit is not None else None
+        try:
+            yield job
+        finally:
+            self.finish(job, job.seconds)
+        if on_cost is not None and job.seconds is not None:
+            on_cost(kind, job.estimate, job.seconds)
 
 
 CostObserver = Callable[[str, float, float], None]  # (kind, estimate s, wall s)
@@ -451,24 +467,15 @@ class ProcessPool:
             raise PoolBusy("all workers are busy and the queue is full")
         assert self._idle is not None and self._loop is not None
         assert self._background is not None
-        job = self.workload.admit(kind, estimate)
-        job.limit = min(limit, self._timeout) if limit is not None else None
-        seconds = None
-        try:
+        with self.workload.accounted(kind, estimate, limit, self._timeout,
+                                     self._on_cost) as job:
             if kind in BACKGROUND_KINDS:
                 async with self._background:
-                    result, seconds = await self._run(job, kind, payload)
-            else:
-                result, seconds = await self._run(job, kind, payload)
-        finally:
-            self.workload.finish(job, seconds)
-        if self._on_cost is not None:
-            self._on_cost(kind, job.estimate, seconds)
-        return result
+                    return await self._run(job, kind, payload)
+            return await self._run(job, kind, payload)
 
-    async def _run(self, job: _Job, kind: str, payload: dict[str, Any]
-                   ) -> tuple[dict[str, Any], float]:
-        """Wait for a worker, run the job on it; the answer and the job's wall time."""
+    async def _run(self, job: _Job, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
+        """Wait for a worker, run the job on it; the answer (its wall time in job.seconds)."""
         assert self._idle is not None and self._loop is not None
         self._waiting += 1
         try:
@@ -500,7 +507,9 @@ class ProcessPool:
         self._running -= 1
         if tag == "result" and result is not None:
             self._idle.put_nowait(worker)
-            return _answer(result), seconds
+            reply = _answer(result)  # raises for a job that stopped itself: not timed
+            job.seconds = seconds
+            return reply
         worker.kill()
         self._replace(worker)
         raise WorkerCrashed("the solver worker died while solving this request")
@@ -583,19 +592,11 @@ class InlinePool:
         pending = len(self._stops)
         if pending > self._queue_size:
             raise PoolBusy("the solver is busy and the queue is full")
-        work = self.workload.admit(kind, estimate)
-        work.limit = min(limit, self._timeout) if limit is not None else None
-        seconds = None
-        try:
-            result, seconds = await self._run(work, kind, payload)
-        finally:
-            self.workload.finish(work, seconds)
-        if self._on_cost is not None and seconds is not None:
-            self._on_cost(kind, work.estimate, seconds)
-        return result
+        with self.workload.accounted(kind, estimate, limit, self._timeout,
+                                     self._on_cost) as work:
+            return await self._run(work, kind, payload)
 
-    async def _run(self, work: _Job, kind: str, payload: dict[str, Any]
-                   ) -> tuple[dict[str, Any], float | None]:
+    async def _run(self, work: _Job, kind: str, payload: dict[str, Any]) -> dict[str, Any]:
         from app import jobs
 
         loop = asyncio.get_running_loop()
@@ -626,8 +627,10 @@ class InlinePool:
         except asyncio.CancelledError:
             stop.set()
             raise
-        started = work.started  # set by the solver thread when the job began
-        return _answer(result), time.monotonic() - started if started is not None else None
+        reply = _answer(result)  # raises for a job that stopped itself: not timed
+        if work.started is not None:  # set by the solver thread when the job began
+            work.seconds = time.monotonic() - work.started
+        return reply
 
     async def stop(self) -> None:
         self.ready = False
