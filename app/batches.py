@@ -193,6 +193,7 @@ class BatchRunner:
         self._flight: dict[tuple[str, int], asyncio.Task[None]] = {}
         self._wake = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
+        self._sweeper: asyncio.Task[None] | None = None
         self._turn = 0
         self._retry_at = 0.0
 
@@ -212,7 +213,7 @@ class BatchRunner:
     async def stop(self) -> None:
         """Stop dispatching and cancel the holes in flight (they stay pending: the next start
         plans them)."""
-        for task in (self._task, getattr(self, "_sweeper", None)):
+        for task in (self._task, self._sweeper):
             if task is not None:
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
@@ -226,8 +227,7 @@ class BatchRunner:
         """Store a new batch and start it; its id. Raises QueueFull over ``max_pending``, with
         the time the holes ahead take to drain below it as ``retry_after``. The count is
         checked before anything is expanded; expanding and storing run on a thread."""
-        count = len(request.holes) if request.holes is not None else \
-            request.grid.x[2] * request.grid.y[2]  # type: ignore[union-attr]
+        count = request.hole_count()
         pending = await asyncio.to_thread(self.store.pending_count)
         excess = pending + count - self.max_pending
         if excess > 0:
@@ -278,8 +278,7 @@ class BatchRunner:
             self._turn += 1
             if b in exhausted:
                 continue
-            busy = {k for (bb, k) in self._flight if bb == b} | \
-                {h.k for h in chosen if h.batch == b}
+            busy = self.in_flight(b) | {h.k for h in chosen if h.batch == b}
             got = self.store.next_pending(b, busy, 1)
             if got:
                 chosen.extend(got)

@@ -204,7 +204,7 @@ def _batch(args: argparse.Namespace) -> int:
 
 
 def _map(args: argparse.Namespace) -> int:
-    from app.convert import _requested_robot, batch_csv, batch_rows
+    from app.convert import batch_csv, batch_rows, requested_robot
     from app.maps import workspace_map
     from solver.kinematics import reachable_annulus
 
@@ -220,7 +220,7 @@ def _map(args: argparse.Namespace) -> int:
         rows = _run_batch(req, args.scheduler, args.timeout)
         if args.csv:
             Path(args.csv).write_text(batch_csv(rows), encoding="utf-8")
-    robot = _requested_robot(req.plan_request(req.hole_list()[0]))
+    robot = requested_robot(PlanRequest(robot=req.robot))  # its links: the annulus
     annulus = reachable_annulus(robot.link_lengths)
     path = workspace_map(rows, req.grid, annulus, Path(args.out),
                          f"{req.robot.preset}: {req.grid.x[2]} x {req.grid.y[2]} holes, "

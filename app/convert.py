@@ -75,7 +75,7 @@ def error_location(field: str | None) -> list[str | int]:
 def to_domain(req: PlanRequest) -> tuple[RobotParams, Chamfer, Limits]:
     """Fill the preset's values into every field the request leaves out; a ``hole`` gives the
     joint angles by inverse kinematics (:func:`hole_joint_angles`)."""
-    robot = _requested_robot(req)
+    robot = requested_robot(req)
     if req.hole is not None:
         robot = robot.replace(joint_angles=hole_joint_angles(req.hole, robot)[1])
     chamfer = Chamfer().replace(**req.part.model_dump(exclude_none=True))
@@ -83,7 +83,7 @@ def to_domain(req: PlanRequest) -> tuple[RobotParams, Chamfer, Limits]:
     return robot, chamfer, limits
 
 
-def _requested_robot(req: PlanRequest) -> RobotParams:
+def requested_robot(req: PlanRequest) -> RobotParams:
     """The preset with the request's robot fields (before a hole's joint angles)."""
     robot = PRESETS[req.robot.preset]()
     changes = req.robot.model_dump(exclude={"preset"}, exclude_none=True)
@@ -106,7 +106,7 @@ def hole_out(req: PlanRequest) -> HoleOut | None:
     """The response's echo of the request's hole (None without one)."""
     if req.hole is None:
         return None
-    return hole_joint_angles(req.hole, _requested_robot(req))[0]
+    return hole_joint_angles(req.hole, requested_robot(req))[0]
 
 
 def _finite(x: float) -> float | None:

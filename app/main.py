@@ -892,21 +892,18 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         except QueueFull as exc:
             raise ServiceError(503, "busy", str(exc),
                                headers={"Retry-After": retry_after(exc)}) from exc
-        info = runner.store.info(batch)
-        assert info is not None
-        return JSONResponse({"id": batch, "state": info.state, "total": info.total},
+        return JSONResponse({"id": batch, "state": "running", "total": body.hole_count()},
                             status_code=202, headers={"Location": f"/v1/batches/{batch}"})
 
-    def batch_out(batch: str, results: bool) -> BatchOut:
-        """A batch's summary and rows (runs on a thread: 10,000 rows take a fraction of a
-        second to read and check)."""
+    def batch_out(batch: str, results: bool, flying: set[int]) -> BatchOut:
+        """A batch's summary and rows, ``flying`` those being planned (runs on a thread:
+        10,000 rows take a fraction of a second to read and check)."""
         runner = the_runner()
         info = runner.store.info(batch)
         if info is None:
             raise ServiceError(404, "not_found", f"no batch {batch!r}", ["path", "batch_id"])
         rows = None
         if results:
-            flying = runner.in_flight(batch)
             rows = [BatchRow(**row) if row else BatchRow(
                 k=k, x=x, y=y, state="running" if k in flying else state)
                 for k, x, y, state, row in runner.store.rows(batch)]
@@ -925,8 +922,10 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         it is being planned)."""
         csv = "text/csv" in request.headers.get("accept", "")
 
+        flying = the_runner().in_flight(batch_id)  # the runner's state, read on its loop
+
         def answer() -> tuple[str, str]:
-            out = batch_out(batch_id, results or csv)
+            out = batch_out(batch_id, results or csv, flying)
             return (batch_csv(out.results or []), "text/csv") if csv else \
                 (out.model_dump_json(), "application/json")
 
@@ -954,7 +953,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         and can be read as before."""
         if not the_runner().cancel(batch_id):
             raise ServiceError(404, "not_found", f"no batch {batch_id!r}", ["path", "batch_id"])
-        return Response(batch_out(batch_id, False).model_dump_json(),
+        return Response(batch_out(batch_id, False, set()).model_dump_json(),
                         media_type="application/json")
 
     @v1.get("/presets", summary="Built-in robots")

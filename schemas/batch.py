@@ -90,6 +90,11 @@ class BatchRequest(Strict):
             raise PydanticCustomError("holes_or_grid", "give holes or grid (one of the two)")
         return self
 
+    def hole_count(self) -> int:
+        """How many holes the batch has, without expanding a grid."""
+        return len(self.holes) if self.holes is not None else \
+            self.grid.x[2] * self.grid.y[2]  # type: ignore[union-attr]
+
     def hole_list(self) -> list[HoleIn]:
         """Every hole of the batch, in order (a grid's x fastest)."""
         return list(self.holes) if self.holes is not None else self.grid.holes()  # type: ignore[union-attr]
