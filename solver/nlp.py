@@ -645,8 +645,8 @@ def built_shapes() -> list[Shape]:
 
 def drop_shapes(keep: set[Shape]) -> list[Shape]:
     """Forget the built solvers of every shape not in ``keep`` (their memory is freed once
-    nothing else holds them); the shapes dropped. A worker calls it after a job, so that one
-    request of a large shape (16 x 160: ~1.5 GB) does not stay resident in an idle worker."""
+    nothing else holds them); the shapes dropped. An idle worker calls it (app.jobs.idle), so
+    that one request of a large shape (16 x 160: ~1.5 GB) does not stay resident."""
     with _BUILT_LOCK:
         gone = [s for s in _BUILT if s not in keep]
         for s in gone:
