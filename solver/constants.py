@@ -329,6 +329,19 @@ CERTIFICATE_CACHE = 64
 # certificate taken at its end; the contact histories always show this window.
 VERIFY_SETTLE_PERIODS = 0.5
 VERIFY_BORE_POINTS = 1001  # force samples over the bore window
+# Where damping takes energy out, the window is continued, a window of VERIFY_SETTLE_PERIODS at a
+# time, until the certificate at its end is within VERIFY_BORE_CLOSE of the force simulated so
+# far (then the bound is the simulated one, to that margin), or the energy falls by less than
+# VERIFY_BORE_MIN_DECAY over a window (an undamped arm: the certificate cannot come down), or
+# after VERIFY_BORE_MAX_WINDOWS windows (0.5 s on the default arm): each window's bound,
+# max(simulated sup so far, certificate at its end), holds for all time, and the least is kept.
+VERIFY_BORE_CLOSE = 0.03
+VERIFY_BORE_MIN_DECAY = 1e-3
+VERIFY_BORE_MAX_WINDOWS = 13
+# On a damped arm the windows are simulated wherever the entry's certificate is above this share
+# of the limit (not only where it fails), so that the bore bound a plan reports, and the room a
+# planner sees in it, is the simulated force rather than the certificate's
+VERIFY_BORE_SHARE = 0.9
 # sampled local maxima of at least this share of a direction's largest are searched between
 # samples (a corner of N(t) can hide between them: measured 0.25 % at 62.5 µs spacing)
 VERIFY_PEAK_CANDIDATE_SHARE = 0.5

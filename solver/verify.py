@@ -22,12 +22,15 @@ The motion is simulated in two windows:
 2. the bore, where (while the bound holds) only the wall touches and z no longer matters: the
    lateral motion is autonomous and its energy never grows, so the energy certificate of
    :mod:`solver.certificate` at the bore's entry bounds the wall force for all later time.
-   Only for a direction where that bound fails (damping may take enough energy out) is half a
-   slowest lateral period more simulated; its simulated peak, then the certificate at its end,
-   bound the bore there instead if that is lower. (Measured on the default and robustness
-   cases 0-5, all undamped: the simulated rebounds stayed below the entry certificate, which
-   equals the window end's to 1e-5, and the window was half of the integration.) The contact
-   histories always include the window.
+   Where that bound fails (on a damped arm: where it exceeds VERIFY_BORE_SHARE of the limit)
+   the bore is simulated in windows of half a slowest lateral period: after each, its simulated
+   sup so far and the certificate at its end bound the bore for all later time, and the least
+   of those bounds is kept. On a damped arm the windows go on while the certificate keeps
+   coming down towards the simulated force (VERIFY_BORE_CLOSE, VERIFY_BORE_MIN_DECAY, at most
+   VERIFY_BORE_MAX_WINDOWS); an undamped arm's energy does not fall, and it stops after one.
+   (Measured on the default and robustness cases 0-5, all undamped: the simulated rebounds
+   stayed below the entry certificate, which equals the window end's to 1e-5. Damped default:
+   benchmarks/check_bore.py.) The contact histories always include the windows.
 
 Up to the bore's entry the force is sampled at most 62.5 µs apart (VERIFY_MAX_PIECE,
 VERIFY_CHUNK_POINTS; the bore window has VERIFY_BORE_POINTS over its length), and the peak is
@@ -69,7 +72,11 @@ from solver.constants import (
     VERIFY_ATOL,
     VERIFY_BATCH,
     VERIFY_BATCH_SIZES,
+    VERIFY_BORE_CLOSE,
+    VERIFY_BORE_MAX_WINDOWS,
+    VERIFY_BORE_MIN_DECAY,
     VERIFY_BORE_POINTS,
+    VERIFY_BORE_SHARE,
     VERIFY_CHUNK_PIECES,
     VERIFY_CHUNK_POINTS,
     VERIFY_COST_BUDGET,
@@ -240,15 +247,26 @@ def estimated_cost(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile
         First contact until z is past the corner for good, on the interpolated profile (the
         verifier's own window, settling included where it never gets there): the part that
         is simulated finely. Samples past the corner with the curve between them back in
-        the chamfer count as the verifier counts them.
+        the chamfer count as the verifier counts them. On a damped arm, plus the most bore
+        windows the verifier may simulate (VERIFY_BORE_MAX_WINDOWS of them): an upper bound,
+        as the windows stop once the certificate has come down.
     directions : int
         :func:`grid_count` for ``psi_count``.
     """
     lin, corner, settle, _ = _window_bounds(robot, chamfer, limits, tolerance)
     window = _first_window(profile, corner, settle, exact=False)[0]
+    if _damped(robot, chamfer):
+        window += VERIFY_BORE_MAX_WINDOWS * settle
     directions = _grid_count(lin, chamfer, psi_count)
     return (VERIFY_COST_OVERHEAD + VERIFY_COST_PER_DIRECTION_SECOND * window * directions,
             window, directions)
+
+
+def chunk_count(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
+                tolerance: float = 0.0) -> int:
+    """How many integrator chunks (cvodes restarts, VERIFY_CHUNK_POINTS samples each) the
+    first window of ``profile`` is cut into: short profile pieces make many."""
+    return int(_setup(robot, chamfer, limits, profile, tolerance)[1].starts.size)
 
 
 def check_cost(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
@@ -632,7 +650,7 @@ class _Windows:
     """Where the simulated motion is split (s) and the first window's pieces."""
 
     bore_start: float  # z is past the corner for good from here (= chamfer_end if never)
-    settle: float  # length of the bore window
+    settle: float  # length of one bore window
     limit: float  # N: a batch's bore window is simulated only if its certificate exceeds this
     in_bore: bool
     starts: np.ndarray  # (k,) s: start of each chunk of the first window
@@ -641,11 +659,12 @@ class _Windows:
     coef: np.ndarray  # (k, POLY_ORDER, VERIFY_CHUNK_PIECES): local time in TIME_SCALE units
     deepest: float  # m: the largest z of the interpolated profile
     method: str  # cvodes' method for this arm and contact (see _method)
+    damped: bool = False  # joint or contact damping: the bore's energy can fall
 
-    def horizon(self, window: bool) -> float:
-        """End of the simulated motion (s): the bore's entry, or its window's end if the
-        window was simulated."""
-        return self.bore_start + (self.settle if window else 0.0)
+    def horizon(self, windows: int) -> float:
+        """End of the simulated motion (s): the bore's entry, or the end of its last window
+        where ``windows`` were simulated."""
+        return self.bore_start + self.settle * windows
 
     @property
     def sample_spacing(self) -> float:
@@ -745,7 +764,8 @@ def _first_window(profile: Profile, corner: float, settle: float, *, exact: bool
     return hi, True, z_max
 
 
-def _windows(profile: Profile, corner: float, settle: float, limit: float, method: str
+def _windows(profile: Profile, corner: float, settle: float, limit: float, method: str,
+             damped: bool = False
              ) -> _Windows:
     coef_si = profile.coefficients()
     n = profile.t.size - 1
@@ -771,21 +791,21 @@ def _windows(profile: Profile, corner: float, settle: float, limit: float, metho
             knots[i, slot] = (starts[j] - chunk_start[i]) / TIME_SCALE
             coefs[i, :, slot] = coef[j]
     return _Windows(bore_start, settle, limit, in_bore, chunk_start,
-                    chunk_end - chunk_start, knots, coefs, z_max, method)
+                    chunk_end - chunk_start, knots, coefs, z_max, method, damped)
 
 
 def _simulate(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
               win: _Windows, psis: np.ndarray, histories: list[History] | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Peak force, its time and the bore bound for each ψ (in batches, see :func:`_batches`),
-    and whether any bore window was simulated (always with ``histories``)."""
+    and the most bore windows any batch simulated (at least one with ``histories``)."""
     n = psis.size
     sizes = _batches(n)
     padded = np.concatenate([psis, np.full(sum(sizes) - n, psis[0] if n else 0.0)])
     peaks, times, bounds = [], [], []
     ch = chamfer_vector(chamfer)
     p = robot.vector()
-    any_window = False
+    windows = 0
     for i, size in zip(np.cumsum([0, *sizes])[:-1], sizes, strict=True):
         chunk = padded[i:i + size]
         pk, tk, bk, window = _simulate_batch(p, ch, chamfer, lin, profile, win, chunk,
@@ -793,9 +813,9 @@ def _simulate(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile:
         peaks.append(pk)
         times.append(tk)
         bounds.append(bk)
-        any_window |= window
+        windows = max(windows, window)
     return (np.concatenate(peaks)[:n], np.concatenate(times)[:n], np.concatenate(bounds)[:n],
-            any_window)
+            windows)
 
 
 def _batches(n: int) -> list[int]:
@@ -842,7 +862,7 @@ class History:
 def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linearization,
                     profile: Profile, win: _Windows, psis: np.ndarray,
                     histories: list[History] | None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     m = psis.size
     common = [np.repeat(p[:, None], m, axis=1), np.repeat(ch[:, None], m, axis=1), psis[None, :]]
     per_chunk = VERIFY_CHUNK_POINTS - 1
@@ -889,36 +909,18 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
         # certificate at its end, bound the bore instead, where that is lower.
         bound = force_after(lin, chamfer, psis,
                             _bore_energy()(x_end, p, ch, psis)[0].ravel())
-        need = ~(bound <= win.limit)
+        # and where damping may bring a bound near the limit down to what is simulated
+        need = ~(bound <= win.limit * (VERIFY_BORE_SHARE if win.damped else 1.0))
         simulated = histories is not None or bool(np.any(need))
+    windows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     if simulated:
-        n2 = VERIFY_BORE_POINTS - 1
-        par2 = np.vstack([*common, np.full((1, m), win.settle / TIME_SCALE)])
-        x2 = _run(_integrator("bore", win.method)[m], x_end, par2).reshape(6, m, n2)
-        f2 = _forces(True, x2.reshape(6, -1), p, ch, np.repeat(psis, n2), 0.0,
-                     0.0).reshape(m, n2)
-        energy = _bore_energy()(x2[:, :, -1], p, ch, psis)[0].ravel()
-        t2 = win.bore_start + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]
-        # the entry state is the window's first sample: the interval up to the next one is
-        # searched too (the chamfer window ends there)
-        x2e = np.concatenate([x_end[:, :, None], x2], axis=2)
-        t2e = np.concatenate([[win.bore_start], t2])
-        f2e = np.concatenate([_forces(True, x_end, p, ch, psis, 0.0, 0.0)[:, None], f2], axis=1)
-
-        def bore_rates(rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            rate, events = _rate_function(True)(x2e[:, rows, cols], p, ch, psis[rows], 0.0,
-                                                 0.0, 0.0)
-            return rate.ravel(), events.T
-
-        rebound = _continuous_peak(f2e, t2e, bore_rates)[0]
-        after = np.maximum(rebound, force_after(lin, chamfer, psis, energy))
-        # where the entry's bound held, a simulated rebound is still evidence (never above it,
-        # unless the certificate's allowance for the nonlinear arm fell short)
-        bound = np.where(need, np.minimum(bound, after), np.maximum(bound, rebound))
+        after, rebound, windows = _bore_windows(p, ch, lin, chamfer, win, common, psis, x_end)
+        # every window's bound holds, and so does the entry's; a simulated rebound is
+        # evidence (never above the entry's bound, unless the certificate's allowance for the
+        # nonlinear arm fell short)
+        bound = np.maximum(np.minimum(bound, after), rebound)
     if histories is not None:
-        parts = [(x1, t1, f1)] if n1 else []
-        if simulated:
-            parts.append((x2, t2, f2))
+        parts = ([(x1, t1, f1)] if n1 else []) + windows
         x_all = np.concatenate([s for s, _, _ in parts], axis=2)
         dq = x_all[0:3].reshape(3, -1) * ANGLE_SCALE
         defl = _deflection()(dq, p)[0].reshape(2, m, -1)
@@ -927,7 +929,72 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
                                  np.moveaxis(defl, 0, -1)))
     bad = ~np.isfinite(peak)
     peak[bad] = np.inf  # NaN counts as the worst, never as zero
-    return peak, when, np.where(np.isnan(bound), np.inf, bound), simulated
+    return peak, when, np.where(np.isnan(bound), np.inf, bound), len(windows)
+
+
+def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Chamfer,
+                  win: _Windows, common: list[np.ndarray], psis: np.ndarray,
+                  x_entry: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray,
+                             list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """Simulate the bore from its entry, window by window, and bound the wall force after it.
+
+    Each window is ``win.settle`` long (VERIFY_SETTLE_PERIODS of the slowest lateral mode)
+    and sampled VERIFY_BORE_POINTS times; its sup is located between the samples
+    (:func:`_continuous_peak`, the interval from the previous window's last sample included).
+    After window w, max(simulated sup up to w, certificate of the energy at w's end) bounds
+    the wall force for all later time (the lateral motion is autonomous and its energy never
+    grows), so the least of those over the windows is a bound too. The first window is
+    simulated where some direction's entry certificate fails (on a damped arm: exceeds
+    VERIFY_BORE_SHARE of the limit). A damped arm's energy falls from window to window, and
+    the windows go on while a direction still has a certificate above that share and more
+    than VERIFY_BORE_CLOSE above its sup, and an energy that fell by VERIFY_BORE_MIN_DECAY or
+    more over the last window, for VERIFY_BORE_MAX_WINDOWS at most. An undamped arm stops
+    after the first window, as before.
+
+    Returns the bound and the simulated sup per direction (N, (m,) each) and each window's
+    (states (6, m, k), times (k,) s, wall forces (m, k) N).
+    """
+    m = psis.size
+    n2 = VERIFY_BORE_POINTS - 1
+    floor = win.limit * (VERIFY_BORE_SHARE if win.damped else 1.0)  # no need to go lower
+    par = np.vstack([*common, np.full((1, m), win.settle / TIME_SCALE)])
+    integ = _integrator("bore", win.method)[m]
+    x_prev = x_entry
+    f_prev = _forces(True, x_entry, p, ch, psis, 0.0, 0.0)
+    t_prev = win.bore_start
+    energy_prev = _bore_energy()(x_entry, p, ch, psis)[0].ravel()
+    sup = np.zeros(m)
+    best = np.full(m, np.inf)
+    windows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    for _ in range(VERIFY_BORE_MAX_WINDOWS):
+        budget.check()
+        x2 = _run(integ, x_prev, par).reshape(6, m, n2)
+        f2 = _forces(True, x2.reshape(6, -1), p, ch, np.repeat(psis, n2), 0.0,
+                     0.0).reshape(m, n2)
+        t2 = t_prev + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]
+        # the previous window's last sample starts this one: the interval up to the next
+        # sample is searched too (the chamfer window ends at the entry)
+        x2e = np.concatenate([x_prev[:, :, None], x2], axis=2)
+
+        def bore_rates(rows: np.ndarray, cols: np.ndarray, x2e: np.ndarray = x2e
+                       ) -> tuple[np.ndarray, np.ndarray]:
+            rate, events = _rate_function(True)(x2e[:, rows, cols], p, ch, psis[rows], 0.0,
+                                                 0.0, 0.0)
+            return rate.ravel(), events.T
+
+        sup = np.maximum(sup, _continuous_peak(np.concatenate([f_prev[:, None], f2], axis=1),
+                                               np.concatenate([[t_prev], t2]), bore_rates)[0])
+        energy = _bore_energy()(x2[:, :, -1], p, ch, psis)[0].ravel()
+        certificate = force_after(lin, chamfer, psis, energy)
+        best = np.minimum(best, np.maximum(sup, certificate))
+        windows.append((x2, t2, f2))
+        open_ = (certificate > np.maximum(sup * (1 + VERIFY_BORE_CLOSE), floor)) & \
+            (energy < energy_prev * (1 - VERIFY_BORE_MIN_DECAY))
+        if not np.any(open_):
+            break
+        x_prev, f_prev, t_prev, energy_prev = x2[:, :, -1], f2[:, -1], float(t2[-1]), energy
+    return best, sup, windows
 
 
 def force_histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
@@ -962,7 +1029,13 @@ def _setup(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
            tolerance: float) -> tuple[Linearization, _Windows]:
     """The linearisation (which validates the arm) and the simulated windows of a profile."""
     lin, corner, settle, limit = _window_bounds(robot, chamfer, limits, tolerance)
-    return lin, _windows(profile, corner, settle, limit, _method(lin, chamfer))
+    return lin, _windows(profile, corner, settle, limit, _method(lin, chamfer),
+                         _damped(robot, chamfer))
+
+
+def _damped(robot: RobotParams, chamfer: Chamfer) -> bool:
+    """Whether joint or contact damping can take energy out of the bore."""
+    return any(d > 0 for d in robot.joint_damping) or chamfer.contact_damping > 0
 
 
 def _window_bounds(robot: RobotParams, chamfer: Chamfer, limits: Limits, tolerance: float
@@ -1084,7 +1157,7 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
             peaks, times, bores = (np.empty(psi_count) for _ in range(3))
             for out, i in ((screened, first), (others, rest)):
                 peaks[i], times[i], bores[i] = out[0], out[1], out[2]
-            window = screened[3] or others[3]
+            window = max(screened[3], others[3])
         else:
             peaks, times, bores, window = _simulate(robot, chamfer, lin, profile, win, psis)
         grid = _verdict(chamfer, limits, profile, win, tolerance, psis, peaks, times, bores,
@@ -1189,7 +1262,7 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
 def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: Profile,
             win: _Windows, psis: np.ndarray, peaks: np.ndarray, bores: np.ndarray,
             stop_above: float = math.inf
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Locate each significant maximum over ψ of the peak force and of the bore bound: every
     local maximum of either within VERIFY_REFINE_SHARE of its own largest, to the resolution
     in ψ and to VERIFY_REFINE_VALUE_RTOL in value.
@@ -1230,7 +1303,7 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     # the bracket's centre (its best so far) is not simulated again.
     count = max(VERIFY_REFINE_POINTS, math.ceil(2 * half / VERIFY_REFINE_FIRST_SPACING))
     count += count % 2
-    any_window = False
+    windows = 0
     # Every track left is not located yet (located ones are dropped below). A jump over ψ (a
     # contact that is lost from one direction to the next) keeps its spread at any spacing:
     # below VERIFY_REFINE_FLOOR the best sample is what is reported.
@@ -1240,7 +1313,7 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
         # a peak's and a bore bound's maximum often share a direction: simulate it once
         trial, where = np.unique(wanted, return_inverse=True)
         pk, _, bd, window = _simulate(robot, chamfer, lin, profile, win, trial)
-        any_window |= window
+        windows = max(windows, window)
         out_psi.append(trial)
         out_peak.append(pk)
         out_bore.append(bd)
@@ -1298,9 +1371,9 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
         kinds, best_psi, best_val, spread, edge = (
             a[keep] for a in (kinds, best_psi, best_val, spread, edge))
     return (np.concatenate(out_psi), np.concatenate(out_peak), np.concatenate(out_bore),
-            any_window)
+            windows)
 
 
 __all__ = ["INTEGRATION_METHODS", "MAX_FORCE_TOLERANCE", "History", "Verification",
-           "chamfer_vector", "contact_force_expr", "force_histories", "grid_count", "peak_forces",
-           "prepare", "refine", "verify"]
+           "chamfer_vector", "chunk_count", "contact_force_expr", "force_histories",
+           "grid_count", "peak_forces", "prepare", "refine", "verify"]

@@ -25,7 +25,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter, NotConverged
 from solver.model import linearize
-from solver.params import Chamfer, Limits, RobotParams
+from solver.params import Chamfer, Limits, RobotParams, ibm7545_damped
 from solver.profile import Profile
 from solver.verify import force_histories, grid_count, peak_forces, refine, verify
 
@@ -80,25 +80,71 @@ def test_the_bore_entrys_certificate_bounds_the_simulated_bore(robot: RobotParam
 
 
 @pytest.mark.parametrize(("joint_damping", "contact_damping"), [(2.0, 0.0), (0.0, 500.0)])
-def test_a_damped_bores_bound_from_its_window_holds_past_it(
+def test_a_damped_bores_bound_from_its_windows_holds_past_them(
         robot: RobotParams, monkeypatch: pytest.MonkeyPatch, joint_damping: float,
         contact_damping: float) -> None:
-    """With damping the entry's certificate can fail where the bore window, and the lower
-    certificate at its end (damping took energy out), pass: at 1.0 mm/s and c_c = 500 N·s/m
+    """With damping the entry's certificate can fail where the bore windows, and the lower
+    certificate at their end (damping took energy out), pass: at 1.0 mm/s and c_c = 500 N·s/m
     the plan passes only that way. The bound so found must hold for all later time: a bore
-    simulated 8x longer than the verified window stays under it at the worst directions."""
+    simulated 8x as long as the verified windows, every window run, stays under it at the
+    worst directions, and it is below the undamped arm's (the entry certificate's)."""
     arm = replace(robot, joint_damping=(joint_damping,) * 3)
     lim, part = Limits(), Chamfer(contact_damping=contact_damping)
     profile = constant_speed_profile(1.0e-3, part, lim)
     v = verify(arm, part, lim, profile, psi_count=24)
-    assert v.horizon > v.bore_entry  # some entry bound failed: the window was simulated
-    assert v.passed == (contact_damping > 0)
-    monkeypatch.setattr(verify_module, "VERIFY_SETTLE_PERIODS", 8 * VERIFY_SETTLE_PERIODS)
+    assert v.horizon > v.bore_entry  # some entry bound failed: the windows were simulated
+    if contact_damping > 0:
+        assert v.passed
+    undamped = verify(robot, Chamfer(), lim, profile, psi_count=24)
+    assert not undamped.passed and v.bore_bound < undamped.bore_bound
+    settle = VERIFY_SETTLE_PERIODS / float(linearize(arm).natural_frequencies()[0])
+    windows = round((v.horizon - v.bore_entry) / settle)
+    monkeypatch.setattr(verify_module, "VERIFY_BORE_MAX_WINDOWS", 8 * windows)
+    monkeypatch.setattr(verify_module, "VERIFY_BORE_CLOSE", -1.0)  # no stopping rule
+    monkeypatch.setattr(verify_module, "VERIFY_BORE_SHARE", 0.0)
+    monkeypatch.setattr(verify_module, "VERIFY_BORE_MIN_DECAY", -math.inf)
     worst = v.psi[np.argsort(v.grid_bore_bound)[-3:]]
     hist = force_histories(arm, part, lim, profile, worst)
-    assert hist.t[-1] - v.bore_entry > 7 * (v.horizon - v.bore_entry)
+    assert hist.t[-1] - v.bore_entry > 7.9 * (v.horizon - v.bore_entry)
     assert math.isfinite(v.bore_bound)
     assert np.max(hist.normal[:, hist.t > v.bore_entry]) <= v.bore_bound
+
+
+def test_an_undamped_bore_stops_after_one_window(robot: RobotParams) -> None:
+    """Undamped, the bore's energy is conserved: a window cannot bring the certificate
+    down, and the verifier simulates one and stops (today's verdicts and costs stay)."""
+    lim, part = Limits(), Chamfer()
+    v = verify(robot, part, lim, constant_speed_profile(1.0e-3, part, lim), psi_count=24)
+    settle = VERIFY_SETTLE_PERIODS / float(linearize(robot).natural_frequencies()[0])
+    assert v.horizon == pytest.approx(v.bore_entry + settle, rel=1e-9)
+    assert not v.passed
+
+
+def test_a_damped_arms_bore_windows_bring_the_bound_down_to_the_simulated_force(
+        robot: RobotParams, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The damped default (2 % in each free mode) at 1.02 mm/s: the entry's certificate fails
+    (the undamped arm's verdict), the windows go on until the certificate at their end is
+    within VERIFY_BORE_CLOSE of the simulated force or under VERIFY_BORE_SHARE of the limit,
+    and the speed passes. The windows' energy never grows."""
+    arm = ibm7545_damped()
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(1.02e-3, part, lim)
+    assert not verify(robot, part, lim, profile).passed
+    v = verify(arm, part, lim, profile)
+    assert v.passed and v.bore_bound <= lim.max_contact_force
+    settle = VERIFY_SETTLE_PERIODS / float(linearize(arm).natural_frequencies()[0])
+    assert v.horizon > v.bore_entry + 1.5 * settle  # more than one window
+    energy: list[float] = []  # at the entry, then at each window's end
+
+    def recorded(*args: object) -> np.ndarray:
+        energy.append(float(np.asarray(args[3])[0]))
+        return force_after(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(verify_module, "force_after", recorded)
+    hist = force_histories(arm, part, lim, profile, np.array([v.bore_worst_psi]))
+    assert hist.t[-1] > v.bore_entry + 1.5 * settle
+    assert len(energy) > 2 and np.all(np.diff(energy) <= 1e-9 * energy[0])
+    assert energy[-1] < 0.95 * energy[0]  # damping took energy out
 
 
 def test_the_bore_bounds_maximum_over_psi_is_refined(robot: RobotParams) -> None:
