@@ -660,6 +660,7 @@ class _Windows:
     deepest: float  # m: the largest z of the interpolated profile
     method: str  # cvodes' method for this arm and contact (see _method)
     damped: bool = False  # joint or contact damping: the bore's energy can fall
+    min_windows: int = 1  # bore windows simulated at least, where any is (aligned histories)
 
     def horizon(self, windows: int) -> float:
         """End of the simulated motion (s): the bore's entry, or the end of its last window
@@ -991,7 +992,7 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
         windows.append((x2, t2, f2))
         open_ = (certificate > np.maximum(sup * (1 + VERIFY_BORE_CLOSE), floor)) & \
             (energy < energy_prev * (1 - VERIFY_BORE_MIN_DECAY))
-        if not np.any(open_):
+        if not np.any(open_) and len(windows) >= win.min_windows:
             break
         x_prev, f_prev, t_prev, energy_prev = x2[:, :, -1], f2[:, -1], float(t2[-1]), energy
     return best, sup, windows
@@ -1001,7 +1002,9 @@ def force_histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profil
                     psi: np.ndarray, *, tolerance: float = 0.0) -> History:
     """The verifier's simulated normal force and deflection for given directions ψ (rad).
 
-    Same windows and contact law as :func:`verify` (for plots and cross-checks).
+    Same windows and contact law as :func:`verify` (for plots and cross-checks). Where the
+    directions' batches stopped their bore windows at different counts (a damped arm), they
+    are simulated again with as many windows as the longest, so that all share one time grid.
     """
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
     lin, win = _setup(robot, chamfer, limits, profile, tolerance)
@@ -1012,6 +1015,9 @@ def force_histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profil
         return out
 
     out = _adams_or_bdf(win, run)
+    if len({h.t.size for h in out}) > 1:  # batches stopped their bore windows apart: align
+        most = max(int(np.sum(h.t > win.bore_start)) for h in out) // (VERIFY_BORE_POINTS - 1)
+        out = _adams_or_bdf(replace(win, min_windows=most), run)
     n = psi.size
     return History(out[0].t, np.concatenate([h.normal for h in out])[:n],
                    np.concatenate([h.deflection for h in out])[:n])
@@ -1285,13 +1291,13 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     out_bore: list[np.ndarray] = []
     empty = np.zeros(0)
     if psis.size < 3 or not np.all(np.isfinite(peaks)):
-        return empty, empty, empty, False
+        return empty, empty, empty, 0
     # tracks: (kind, grid index); kind 0 follows the peak force, 1 the bore bound
     tracks = [(kind, k) for kind, values in ((0, peaks), (1, bores))
               if np.all(np.isfinite(values)) and np.max(values) > 0
               for k in _local_maxima(values) if values[k] >= VERIFY_REFINE_SHARE * values.max()]
     if not tracks:
-        return empty, empty, empty, False
+        return empty, empty, empty, 0
     kinds = np.array([kind for kind, _ in tracks])
     best_psi = psis[[k for _, k in tracks]].astype(float)
     best_val = np.where(kinds == 0, peaks[[k for _, k in tracks]],

@@ -147,6 +147,23 @@ def test_a_damped_arms_bore_windows_bring_the_bound_down_to_the_simulated_force(
     assert energy[-1] < 0.95 * energy[0]  # damping took energy out
 
 
+def test_damped_histories_share_one_time_grid(robot: RobotParams) -> None:
+    """On a damped arm each batch of directions stops its bore windows when its own
+    certificates have come down: the histories of several batches are simulated to the
+    longest, on one time grid (the page's contact plot failed on the damped preset)."""
+    arm = ibm7545_damped()
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(1.0e-3, part, lim)
+    grid = np.linspace(0.0, 2 * math.pi, 12, endpoint=False)  # 30° needs 3 windows (measured)
+    psi = np.concatenate([grid, grid[[2, 3, 4, 5, 6, 8]]])  # batches of 12 and 6 (_batches)
+    alone = [force_histories(arm, part, lim, profile, psi[12:]).t.size,
+             force_histories(arm, part, lim, profile, psi[:12]).t.size]
+    assert alone[0] < alone[1]  # fewer windows in the second batch (measured: 1 against 3)
+    together = force_histories(arm, part, lim, profile, psi)
+    assert together.normal.shape == (18, alone[1])
+    assert together.deflection.shape == (18, alone[1], 2)
+
+
 def test_the_bore_bounds_maximum_over_psi_is_refined(robot: RobotParams) -> None:
     """The bore bound and the peak of a verification on its 5° grid, refined, are at least
     those of a 1° grid (the same verifier on 360 directions, not refined). The bore bound over
