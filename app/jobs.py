@@ -175,8 +175,10 @@ def verification_job(payload: dict[str, Any]) -> dict[str, Any]:
     estimate = check_cost(robot, chamfer, limits, profile, req.verify_psi_count,
                           req.force_tolerance)
     cpu = time.process_time()
+    # a failing grid is the verdict: its refinement would only locate how far it fails, at
+    # many times the grid's cost (so the job stays within its estimate, which it is held to)
     v = verify(robot, chamfer, limits, profile, psi_count=req.verify_psi_count,
-               tolerance=req.force_tolerance)
+               tolerance=req.force_tolerance, refine_failures=False)
     # the cost model against what the job took (solver.verify.estimated_cost)
     log.info("verification cost", extra={"fields": {
         "estimated_cpu_s": round(estimate, 3), "cpu_s": round(time.process_time() - cpu, 3)}})

@@ -77,7 +77,7 @@ _BODY_METHODS = {"POST", "PUT", "PATCH"}
 MAX_DRAIN_BYTES = 16_000_000  # of a too-large body read (and dropped) before its 413
 CLIENT_CLOSED = 499  # logged (never sent) when the client left before its answer
 PRIME_RETRY = 1.0  # s between attempts to plan the default request at start-up
-HELD_TO_ESTIMATE = frozenset({"responses"})
+HELD_TO_ESTIMATE = frozenset({"responses", "verifications"})
 JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN = 2.0, 5.0  # a job's limit: factor x its estimate + margin, s
 BATCH_DASK_CONCURRENCY = 16  # batch holes in flight on a Dask cluster (default)
 BatchId = Annotated[str, FastApiPath(pattern="^[0-9a-f]{32}$", description="The batch's id.")]
@@ -734,9 +734,10 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                     estimate: float | None) -> bytes:
         """One job on the pool; its answer as JSON bytes (cached if it is a result)."""
         # a job whose cost model is sound is held to it: twice its estimate and 5 s at most.
-        # Not plans (their cost varies tenfold with the arm and part) nor verifications: a
-        # profile dwelling 0.5 s in the chamfer at 72 directions, estimated at 24.9 s, took
-        # 79.8 s (bench_service --sections H), and was cut at 54.8 s
+        # Not plans: their cost varies tenfold with the arm and part. Verifications are: a
+        # failing grid is their verdict unrefined (a profile dwelling 0.5 s in the chamfer at
+        # 72 directions, estimated at 24.4 CPU-s, took 178 refined, 11 as the job runs it;
+        # benchmarks/bench_verify_cost.py)
         limit = (JOB_LIMIT_FACTOR * estimate + JOB_LIMIT_MARGIN
                  if estimate is not None and kind in HELD_TO_ESTIMATE else None)
         try:

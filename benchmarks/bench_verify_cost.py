@@ -4,8 +4,9 @@ Run: ``.venv/bin/python benchmarks/bench_verify_cost.py [--psi N]``. Verifies, o
 other in this process, constant-speed profiles of the default arm (windows from ~20 ms to
 ~0.5 s), and profiles that dwell at z = 20 µm in the chamfer sampled 2040 or 510 times (the
 shape of the service's row 1), and prints for each its window in the chamfer, the integrator
-chunks it is cut into, the CPU time it took (all threads) and the estimate of
-:func:`solver.verify.estimated_cost`, with their ratio. Then a least-squares fit of
+chunks it is cut into, the CPU time it took (all threads) whole and as the service's
+verification job runs it (``refine_failures=False``: a failing grid is not refined), and the
+estimate of :func:`solver.verify.estimated_cost`, with the ratios. Then a least-squares fit of
 CPU − VERIFY_COST_OVERHEAD = directions · (a · window + b · chunks): the two coefficients the
 cost model uses. Run it on an otherwise idle machine.
 """
@@ -56,15 +57,22 @@ def main() -> None:
         c0, w0 = time.process_time(), time.perf_counter()
         verifier.verify(robot, part, limits, profile, psi_count=args.psi)
         cpu, wall = time.process_time() - c0, time.perf_counter() - w0
-        rows.append((name, window, chunks, directions, cpu, wall, estimate))
-        print(f"{name}: {cpu:.1f} CPU-s", flush=True)
-    print("\n| profile | window s | chunks | directions | CPU s | wall s | estimate s "
-          "| CPU / estimate |\n|---|---|---|---|---|---|---|---|")
-    for name, window, chunks, directions, cpu, wall, estimate in rows:
-        print(f"| {name} | {window:.3f} | {chunks} | {directions} | {cpu:.1f} | {wall:.1f} | "
-              f"{estimate:.1f} | {cpu / estimate:.2f} |")
-    a = np.array([[d * w, d * c] for _, w, c, d, _, _, _ in rows])
-    b = np.array([cpu - VERIFY_COST_OVERHEAD for *_, cpu, _, _ in rows])
+        c0 = time.process_time()
+        job = verifier.verify(robot, part, limits, profile, psi_count=args.psi,
+                              refine_failures=False)
+        job_cpu = time.process_time() - c0
+        rows.append((name, window, chunks, directions, cpu, wall, estimate, job_cpu,
+                     job.passed))
+        print(f"{name}: {cpu:.1f} CPU-s, as a job {job_cpu:.1f}", flush=True)
+    print("\n| profile | verdict | window s | chunks | directions | CPU s | wall s | estimate s "
+          "| CPU / estimate | job CPU s | job / estimate |\n|---|---|---|---|---|---|---|---|---|"
+          "---|---|")
+    for name, window, chunks, directions, cpu, wall, estimate, job_cpu, passed in rows:
+        print(f"| {name} | {'pass' if passed else 'fail'} | {window:.3f} | {chunks} | "
+              f"{directions} | {cpu:.1f} | {wall:.1f} | {estimate:.1f} | {cpu / estimate:.2f} | "
+              f"{job_cpu:.1f} | {job_cpu / estimate:.2f} |")
+    a = np.array([[row[3] * row[1], row[3] * row[2]] for row in rows])
+    b = np.array([row[4] - VERIFY_COST_OVERHEAD for row in rows])
     coef, *_ = np.linalg.lstsq(a, b, rcond=None)
     ratio = (a @ coef + VERIFY_COST_OVERHEAD) / (b + VERIFY_COST_OVERHEAD)
     print(f"\nfit: {coef[0]:.3f} CPU-s per direction-second, {coef[1] * 1e3:.2f} CPU-ms per "

@@ -151,8 +151,9 @@ class VerificationResult(VerificationSummary):
     reached_depth: bool = Field(description="Whether it reaches the seated depth "
                                 "(part.insertion_depth) and stays in the bore.")
     horizon: float = Field(description="End of the simulated motion, s: the bore's entry, or "
-                           "half a slowest lateral period later where the entry's energy "
-                           "certificate did not pass.")
+                           "the end of the last bore window simulated where the entry's energy "
+                           "certificate did not pass (on a damped arm: where it was above 90 % "
+                           "of the limit), half a slowest lateral period each.")
     psi: list[float] = Field(description="rad")
     peak_contact_force_per_psi: list[float | None] = Field(description="N; null where the "
                                                            "simulation was not finite.")

@@ -1092,7 +1092,8 @@ def _local_maxima(values: np.ndarray) -> np.ndarray:
 
 def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile, *,
            psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
-           grid_only: bool = False, priority: np.ndarray | None = None) -> Verification:
+           grid_only: bool = False, priority: np.ndarray | None = None,
+           refine_failures: bool = True) -> Verification:
     """Simulate ``profile`` over all ψ ∈ [0, 2π) through the whole motion; check the bound.
 
     Parameters
@@ -1113,6 +1114,13 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
         raise the peak and the bore bound; the reported peak is the grid's (a lower bound). A
         grid that passes gives a provisional result (``final`` and ``passed`` False) that
         :func:`refine` completes.
+    refine_failures : bool
+        False: a grid that fails is the verdict as it is, its maxima not refined (the reason
+        says so; the peak and the bore bound are then lower bounds). The verdict is the same:
+        the refinement can only raise what fails. It bounds the cost of a failing
+        verification by its grid's: a profile dwelling 0.35 s in the chamfer took 5.6 CPU-s
+        on its grid and 74 CPU-s refined, its many maxima over ψ each tracked
+        (benchmarks/bench_verify_cost.py). A grid that passes is refined either way.
     priority : (grid_count(robot, chamfer, psi_count),) array, optional
         With ``grid_only``: a score per grid direction (e.g. a similar profile's peak force or
         bore bound there). VERIFY_BATCH directions around its local maxima (each maximum, then
@@ -1169,7 +1177,12 @@ def verify(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
         grid = _verdict(chamfer, limits, profile, win, tolerance, psis, peaks, times, bores,
                         win.horizon(window), np.zeros(0), np.zeros(0), np.zeros(0))
         if not grid_only:
-            return _refined(robot, chamfer, limits, profile, lin, win, grid)
+            if grid.passed or refine_failures:
+                return _refined(robot, chamfer, limits, profile, lin, win, grid)
+            return replace(grid, reason=(
+                f"{grid.reason} (on the grid of {psi_count} directions: it fails already, so "
+                "its maxima over ψ are not refined, and the peak and bore bound are the "
+                "grid's, lower bounds of the refined ones)"))
         if not grid.passed:
             return grid  # final: the refinement could only raise what already fails
         return replace(grid, passed=False, final=False, reason=(

@@ -382,12 +382,12 @@ def test_an_idle_worker_drops_every_shape_but_the_default(keep: bool) -> None:
         assert out["built"] == [[8, 40]] and out["remembered"] == []
 
 
-def test_a_step_response_is_held_to_its_estimate_and_a_plan_is_not() -> None:
+def test_responses_and_verifications_are_held_to_their_estimates_and_a_plan_is_not() -> None:
     """Target: no job holds a worker longer than twice its admitted estimate plus 5 s. Met
-    for step responses, whose cost model is simple and sound. Plans and verifications keep
-    the solve timeout: a plan's cost varies tenfold with the arm and part (issue: plans in
-    about a second), and the verifier's model underestimated a dwelling profile 3.2x
-    (bench_service --sections H), so a limit at twice it would cut valid work."""
+    for step responses, whose cost model is simple and sound, and for verifications, whose
+    failing grid is their verdict unrefined (a dwelling profile's refinement took 16x its
+    grid; benchmarks/bench_verify_cost.py). Plans keep the solve timeout: a plan's cost
+    varies tenfold with the arm and part (issue: plans in about a second)."""
     robot, chamfer, limits = ibm7545(), Chamfer(), Limits()
     slow = constant_speed_profile(0.2e-3, chamfer, limits)
     assert slow.v is not None and slow.a is not None
@@ -402,6 +402,6 @@ def test_a_step_response_is_held_to_its_estimate_and_a_plan_is_not() -> None:
         c.post("/v1/plans", json={"part": {"friction": 0.16}})
     (v_est, v_limit), (r_est, r_limit), (p_est, p_limit) = pool.costs
     assert v_est == pytest.approx(check_cost(robot, chamfer, limits, slow, 72))
-    assert v_limit is None
+    assert v_limit == 2 * v_est + 5
     assert r_est == pytest.approx(0.05 + 2.5e-5 * 72 * 401) and r_limit == 2 * r_est + 5
     assert p_est is not None and p_est > 4 and p_limit is None

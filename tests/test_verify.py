@@ -164,6 +164,26 @@ def test_damped_histories_share_one_time_grid(robot: RobotParams) -> None:
     assert together.deflection.shape == (18, alone[1], 2)
 
 
+@pytest.mark.parametrize(("speed", "passes"), [(2e-3, False), (0.4e-3, True)])
+def test_a_failing_grid_unrefined_is_the_same_verdict(robot: RobotParams, speed: float,
+                                                       passes: bool) -> None:
+    """refine_failures=False (the service's verification job): a grid that fails is the
+    verdict, unrefined, its peak a lower bound of the refined one and the reason saying so;
+    a grid that passes is refined as always, to the same verification."""
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(speed, part, lim)
+    whole = verify(robot, part, lim, profile, psi_count=24)
+    quick = verify(robot, part, lim, profile, psi_count=24, refine_failures=False)
+    assert whole.passed == quick.passed == passes
+    if passes:
+        assert quick.peak == whole.peak and quick.bore_bound == whole.bore_bound
+        assert np.array_equal(quick.refined_psi, whole.refined_psi)
+    else:
+        assert quick.refined_psi.size == 0 < whole.refined_psi.size
+        assert lim.max_contact_force < quick.peak <= whole.peak
+        assert "not refined" in quick.reason
+
+
 def test_the_bore_bounds_maximum_over_psi_is_refined(robot: RobotParams) -> None:
     """The bore bound and the peak of a verification on its 5° grid, refined, are at least
     those of a 1° grid (the same verifier on 360 directions, not refined). The bore bound over
