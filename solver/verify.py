@@ -651,7 +651,7 @@ class _Windows:
 
     bore_start: float  # z is past the corner for good from here (= chamfer_end if never)
     settle: float  # length of one bore window
-    limit: float  # N: a batch's bore window is simulated only if its certificate exceeds this
+    limit: float  # N: the largest force that passes (see bore_floor)
     in_bore: bool
     starts: np.ndarray  # (k,) s: start of each chunk of the first window
     lengths: np.ndarray  # (k,) s
@@ -661,6 +661,13 @@ class _Windows:
     method: str  # cvodes' method for this arm and contact (see _method)
     damped: bool = False  # joint or contact damping: the bore's energy can fall
     min_windows: int = 1  # bore windows simulated at least, where any is (aligned histories)
+
+    @property
+    def bore_floor(self) -> float:
+        """N: a bore window is simulated only where the entry's certificate exceeds this, and
+        the windows go on only while a certificate does: the limit, or on a damped arm
+        VERIFY_BORE_SHARE of it (so that the bound reported is the simulated force)."""
+        return self.limit * (VERIFY_BORE_SHARE if self.damped else 1.0)
 
     def horizon(self, windows: int) -> float:
         """End of the simulated motion (s): the bore's entry, or the end of its last window
@@ -905,13 +912,13 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
     if win.in_bore:
         # From the bore's entry on, the lateral motion is autonomous and its energy never
         # grows (solver.certificate): the certificate of the entry state bounds the wall
-        # force for all later time. Only where that bound fails (damping may take enough
-        # energy out) is the bore window simulated: its simulated force, then the
-        # certificate at its end, bound the bore instead, where that is lower.
+        # force for all later time. Only where that bound is above _Windows.bore_floor
+        # (damping may take enough energy out) are the bore windows simulated: their
+        # simulated force, then the certificate at their end, bound the bore instead, where
+        # that is lower (_bore_windows).
         bound = force_after(lin, chamfer, psis,
                             _bore_energy()(x_end, p, ch, psis)[0].ravel())
-        # and where damping may bring a bound near the limit down to what is simulated
-        need = ~(bound <= win.limit * (VERIFY_BORE_SHARE if win.damped else 1.0))
+        need = ~(bound <= win.bore_floor)
         simulated = histories is not None or bool(np.any(need))
     windows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     if simulated:
@@ -958,7 +965,6 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
     """
     m = psis.size
     n2 = VERIFY_BORE_POINTS - 1
-    floor = win.limit * (VERIFY_BORE_SHARE if win.damped else 1.0)  # no need to go lower
     par = np.vstack([*common, np.full((1, m), win.settle / TIME_SCALE)])
     integ = _integrator("bore", win.method)[m]
     x_prev = x_entry
@@ -990,7 +996,7 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
         certificate = force_after(lin, chamfer, psis, energy)
         best = np.minimum(best, np.maximum(sup, certificate))
         windows.append((x2, t2, f2))
-        open_ = (certificate > np.maximum(sup * (1 + VERIFY_BORE_CLOSE), floor)) & \
+        open_ = (certificate > np.maximum(sup * (1 + VERIFY_BORE_CLOSE), win.bore_floor)) & \
             (energy < energy_prev * (1 - VERIFY_BORE_MIN_DECAY))
         if not np.any(open_) and len(windows) >= win.min_windows:
             break
@@ -1009,15 +1015,14 @@ def force_histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profil
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
     lin, win = _setup(robot, chamfer, limits, profile, tolerance)
 
-    def run(w: _Windows) -> list[History]:
+    def run(w: _Windows) -> tuple[list[History], int]:
         out: list[History] = []
-        _simulate(robot, chamfer, lin, profile, w, psi, out)
-        return out
+        windows = _simulate(robot, chamfer, lin, profile, w, psi, out)[3]
+        return out, windows
 
-    out = _adams_or_bdf(win, run)
+    out, most = _adams_or_bdf(win, run)
     if len({h.t.size for h in out}) > 1:  # batches stopped their bore windows apart: align
-        most = max(int(np.sum(h.t > win.bore_start)) for h in out) // (VERIFY_BORE_POINTS - 1)
-        out = _adams_or_bdf(replace(win, min_windows=most), run)
+        out = _adams_or_bdf(replace(win, min_windows=most), run)[0]
     n = psi.size
     return History(out[0].t, np.concatenate([h.normal for h in out])[:n],
                    np.concatenate([h.deflection for h in out])[:n])

@@ -79,6 +79,11 @@ def test_the_bore_entrys_certificate_bounds_the_simulated_bore(robot: RobotParam
         assert v.horizon > v.bore_entry and not v.passed
 
 
+def _window_length(arm: RobotParams) -> float:
+    """One bore window, s: VERIFY_SETTLE_PERIODS of the arm's slowest lateral mode."""
+    return VERIFY_SETTLE_PERIODS / float(linearize(arm).natural_frequencies()[0])
+
+
 @pytest.mark.parametrize(("joint_damping", "contact_damping"), [(2.0, 0.0), (0.0, 500.0)])
 def test_a_damped_bores_bound_from_its_windows_holds_past_them(
         robot: RobotParams, monkeypatch: pytest.MonkeyPatch, joint_damping: float,
@@ -97,7 +102,7 @@ def test_a_damped_bores_bound_from_its_windows_holds_past_them(
         assert v.passed
     undamped = verify(robot, Chamfer(), lim, profile, psi_count=24)
     assert not undamped.passed and v.bore_bound < undamped.bore_bound
-    settle = VERIFY_SETTLE_PERIODS / float(linearize(arm).natural_frequencies()[0])
+    settle = _window_length(arm)
     windows = round((v.horizon - v.bore_entry) / settle)
     monkeypatch.setattr(verify_module, "VERIFY_BORE_MAX_WINDOWS", 8 * windows)
     monkeypatch.setattr(verify_module, "VERIFY_BORE_CLOSE", -1.0)  # no stopping rule
@@ -115,7 +120,7 @@ def test_an_undamped_bore_stops_after_one_window(robot: RobotParams) -> None:
     down, and the verifier simulates one and stops (today's verdicts and costs stay)."""
     lim, part = Limits(), Chamfer()
     v = verify(robot, part, lim, constant_speed_profile(1.0e-3, part, lim), psi_count=24)
-    settle = VERIFY_SETTLE_PERIODS / float(linearize(robot).natural_frequencies()[0])
+    settle = _window_length(robot)
     assert v.horizon == pytest.approx(v.bore_entry + settle, rel=1e-9)
     assert not v.passed
 
@@ -132,7 +137,7 @@ def test_a_damped_arms_bore_windows_bring_the_bound_down_to_the_simulated_force(
     assert not verify(robot, part, lim, profile).passed
     v = verify(arm, part, lim, profile)
     assert v.passed and v.bore_bound <= lim.max_contact_force
-    settle = VERIFY_SETTLE_PERIODS / float(linearize(arm).natural_frequencies()[0])
+    settle = _window_length(arm)
     assert v.horizon > v.bore_entry + 1.5 * settle  # more than one window
     energy: list[float] = []  # at the entry, then at each window's end
 
