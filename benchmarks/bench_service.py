@@ -380,9 +380,10 @@ def section_stops(trees: list[tuple[str, Path]], limit: float, rounds: int) -> N
             print(f"| {label} | {case} | {answers} | {served} | {replaced} |")
 
 
-def dwell(seconds: float, psi_count: int) -> dict:
-    """A verification body: 2048 samples dwelling at z = 20 µm (in the chamfer), then seated."""
-    held = np.linspace(0.0, seconds, 2040)
+def dwell(seconds: float, psi_count: int, samples: int = 2040) -> dict:
+    """A verification body: ``samples`` samples dwelling at z = 20 µm (in the chamfer) for
+    ``seconds``, then 8 more to the seat (2048 in all by default: row 1's shape)."""
+    held = np.linspace(0.0, seconds, samples)
     t = np.concatenate([held, seconds + np.linspace(0.01, 0.09, 8)])
     z = np.concatenate([np.minimum(held / 0.01, 1.0) * 20e-6, np.linspace(20e-6, 0.01, 9)[1:]])
     return {"profile": {"t": t.tolist(), "z": z.tolist()}, "verify_psi_count": psi_count}

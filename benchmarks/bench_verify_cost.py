@@ -21,20 +21,22 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_service
 
 import solver.verify as verifier
 from solver.baselines import constant_speed_profile
-from solver.constants import VERIFY_COST_OVERHEAD
+from solver.constants import VERIFY_COST_OVERHEAD, VERIFY_PSI_COUNT
 from solver.params import Chamfer, Limits, ibm7545
 from solver.profile import Profile
 
 
 def dwell(seconds: float, samples: int) -> Profile:
-    """``samples`` samples dwelling at z = 20 µm for ``seconds``, then 8 more to the seat."""
-    t = np.concatenate([np.linspace(0.0, seconds, samples), seconds + np.linspace(0.01, 0.09, 8)])
-    z = np.concatenate([np.minimum(t[:samples] / 0.01, 1.0) * 20e-6,
-                        np.linspace(20e-6, 0.01, 9)[1:]])
-    return Profile(t, z)
+    """bench_service's row-1 profile: ``samples`` samples dwelling at z = 20 µm for
+    ``seconds``, then 8 more to the seat."""
+    body = bench_service.dwell(seconds, VERIFY_PSI_COUNT, samples)["profile"]
+    return Profile(np.array(body["t"]), np.array(body["z"]))
 
 
 def main() -> None:
