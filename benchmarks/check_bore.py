@@ -29,7 +29,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import solver.verify as verifier
-from solver import constants
 from solver.baselines import best_constant_speed, constant_speed_profile
 from solver.params import Chamfer, Limits, ibm7545, ibm7545_damped
 from solver.plan import Planner
@@ -37,11 +36,11 @@ from solver.profile import Profile
 
 
 def _long_sup(robot: object, part: Chamfer, limits: Limits, profile: Profile,
-              psi: np.ndarray, seconds: float) -> tuple[np.ndarray, verifier.History]:
-    """Sup of the wall force per ψ over ``seconds`` after the bore's entry (N), and the
-    simulated history."""
-    lin = verifier.linearize(robot)  # type: ignore[arg-type]
-    settle = constants.VERIFY_SETTLE_PERIODS / float(lin.natural_frequencies()[0])
+              psi: np.ndarray, seconds: float, entry: float
+              ) -> tuple[np.ndarray, verifier.History]:
+    """Sup of the wall force per ψ over ``seconds`` after the bore's entry at ``entry`` (s)
+    (N), and the simulated history."""
+    settle = verifier._window_bounds(robot, part, limits, 0.0)[2]  # type: ignore[arg-type]
     names = ("VERIFY_BORE_MAX_WINDOWS", "VERIFY_BORE_CLOSE", "VERIFY_BORE_SHARE",
              "VERIFY_BORE_MIN_DECAY", "_damped")
     saved = [getattr(verifier, name) for name in names]
@@ -54,7 +53,6 @@ def _long_sup(robot: object, part: Chamfer, limits: Limits, profile: Profile,
     finally:
         for name, value in zip(names, saved, strict=True):
             setattr(verifier, name, value)
-    entry = verifier.verify(robot, part, limits, profile).bore_entry  # type: ignore[arg-type]
     after = history.t >= entry
     return np.asarray(history.normal[:, after].max(axis=1)), history
 
@@ -117,7 +115,7 @@ def main() -> None:
         ver = verifier.verify(robot, part, limits, profile)
         took = time.perf_counter() - t0
         psi = np.unique(np.concatenate([ver.psi, ver.refined_psi, [ver.bore_worst_psi]]))
-        sup, hist = _long_sup(robot, part, limits, profile, psi, args.seconds)
+        sup, hist = _long_sup(robot, part, limits, profile, psi, args.seconds, ver.bore_entry)
         halved = _halved(robot, part, limits, profile)
         k = int(np.argmax(sup))
         span = float(hist.t[-1] - ver.bore_entry)

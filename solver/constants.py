@@ -325,10 +325,10 @@ CERTIFICATE_MAX_STEPS = 30
 # verification's grid, and every search trial and planning attempt on the same arm, repeat it
 CERTIFICATE_CACHE = 64
 # Where the energy certificate at the bore's entry does not pass (solver.verify), the bore is
-# simulated for this many periods of the slowest lateral mode after z passes the corner, and the
-# certificate taken at its end; the contact histories always show this window.
+# simulated after z passes the corner in windows of this many periods of the slowest lateral
+# mode, the certificate taken at each one's end; the contact histories always show the windows.
 VERIFY_SETTLE_PERIODS = 0.5
-VERIFY_BORE_POINTS = 1001  # force samples over the bore window
+VERIFY_BORE_POINTS = 1001  # force samples over each bore window
 # Where damping takes energy out, the window is continued, a window of VERIFY_SETTLE_PERIODS at a
 # time, until the certificate at its end is within VERIFY_BORE_CLOSE of the force simulated so
 # far (then the bound is the simulated one, to that margin), or the energy falls by less than
