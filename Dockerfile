@@ -43,6 +43,12 @@ ENV PATH="/opt/venv/bin:$PATH" \
 USER scara
 # a writable working directory (CasADi's JIT writes its generated sources there)
 WORKDIR /home/scara
+# the NLP's derivative libraries, compiled once into the image's cache
+# (~/.cache/scara-insert/jit, solver.model.cached_compiled): a container starts without the
+# shooting method's ~30 s compile
+RUN if [ "$JIT_COMPILER" != none ]; then \
+        python -c "from solver import nlp; nlp.warm_cache()"; \
+    fi
 EXPOSE 8000
 # alive (GET /healthz); /readyz turns 200 once the solvers are built (about a minute)
 HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \

@@ -53,8 +53,8 @@ _SECTION = {
                            "insertion_depth", "geometry")},
     **{f: "limits" for f in ("max_contact_force", "max_z_velocity", "max_z_acceleration",
                              "max_z_jerk")},
-    **{f: "options" for f in ("psi_count", "intervals", "sample_period", "verify_psi_count",
-                              "force_tolerance")},
+    **{f: "options" for f in ("psi_count", "intervals", "method", "sample_period",
+                              "verify_psi_count", "force_tolerance")},
     **{f: "profile" for f in ("t", "z", "z_velocity", "z_acceleration")},
 }
 

@@ -6,6 +6,7 @@ dies of a bad request; only a crash or a kill ends it.
 
 from __future__ import annotations
 
+import functools
 import gc
 import logging
 import math
@@ -33,7 +34,7 @@ from solver.baselines import baselines
 from solver.budget import time_limit
 from solver.errors import SolverError, Stopped
 from solver.nlp import Shape, drop_shapes, release_freed_memory
-from solver.plan import Planner
+from solver.plan import Planner, plan_shape
 from solver.profile import Profile
 from solver.response import step_responses
 from solver.verify import check_cost, verify
@@ -42,19 +43,29 @@ from solver.verify import prepare as prepare_verifier
 log = logging.getLogger("scara_insert")
 
 _PLANNER = Planner()
-DEFAULT_SHAPE = Shape(8, 40)  # the schema's default psi_count x intervals, built at start-up
+
+
+@functools.cache
+def default_shape() -> Shape:
+    """The NLP shape of the default request (the schema's psi_count, intervals and method, and
+    for shooting the default arm's sub-steps), built at start-up and kept when idle."""
+    req = PlanRequest()
+    o = req.options
+    return plan_shape(*to_domain(req), psi_count=o.psi_count, intervals=o.intervals,
+                      method=o.method, sample_period=o.sample_period,
+                      force_tolerance=o.force_tolerance)
 
 def prepare() -> None:
     """Build the default shape's solvers and the verifier's integrators (what a batch worker
     needs before its first hole; a Dask worker's plugin, app.batches.SolverPlugin)."""
-    _PLANNER.prepare(DEFAULT_SHAPE)
+    _PLANNER.prepare(default_shape())
     prepare_verifier()
 
 
 def warm_up() -> None:
     """Build the default shape's solvers and every verifier integrator (both windows, both
     methods), seed the warm-start memory and compile the step response's, at start-up."""
-    _PLANNER.prepare(DEFAULT_SHAPE)
+    _PLANNER.prepare(default_shape())
     prepare_verifier()
     plan_job(PlanRequest().model_dump(mode="json") | {"options": {"baselines": False}})
     responses_job({})
@@ -72,7 +83,7 @@ def idle() -> None:
     So an idle worker holds the default shape's memory, whatever its last requests built
     (16 x 160: ~1.5 GB), while a run of requests of one shape (a batch) builds it once."""
     if not get_settings().keep_shapes:
-        dropped = drop_shapes({DEFAULT_SHAPE})
+        dropped = drop_shapes({default_shape()})
         if dropped:
             _PLANNER.forget(set(dropped))
             gc.collect()  # the solvers' CasADi objects, before the allocator is trimmed
@@ -115,7 +126,8 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True) -> dict[str, A
     o = req.options
     p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                       sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
-                      force_tolerance=o.force_tolerance, warm_start=warm_start)
+                      force_tolerance=o.force_tolerance, warm_start=warm_start,
+                      method=o.method)
     base = baselines(robot, chamfer, limits, plan_duration=p.duration,
                      psi_count=o.verify_psi_count, tolerance=o.force_tolerance,
                      sample_period=o.sample_period) if o.baselines else None

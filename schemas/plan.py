@@ -7,7 +7,7 @@ real cell and narrow enough to catch unit slips (mm for m, degrees for rad).
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal, get_args
+from typing import Annotated, Literal, cast, get_args
 
 from pydantic import (
     BaseModel,
@@ -20,7 +20,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from solver.constants import MAX_CONTACT_STIFFNESS, MIN_MISALIGNMENT
+from solver.constants import MAX_CONTACT_STIFFNESS, MIN_MISALIGNMENT, NLP_DEFAULT_METHOD
 
 TWO_PI = 2 * math.pi
 
@@ -35,6 +35,7 @@ standard JSON Schema keyword (``minimum``, ``exclusiveMaximum``, ...) in the pub
 # unbounded one. They are the shapes benchmarks/bench_plan.py measures. The verifier runs any
 # direction count on its one compiled shape; the set below keeps the cost of a request bounded.
 _PlanPsiCounts = Literal[4, 8, 16]
+Method = Literal["auto", "collocation", "shooting"]  # solver.constants.PLAN_METHODS
 _PlanIntervals = Literal[20, 40, 80, 160]
 _VerifyPsiCounts = Literal[36, 72, 144]
 PLAN_PSI_COUNTS: tuple[int, ...] = get_args(_PlanPsiCounts)
@@ -164,7 +165,15 @@ class OptionsIn(Strict):
         8, description="Planning contact directions over [0, π) (the linear planning model is "
         "mirror-symmetric); one of a fixed set, each a prebuilt NLP shape.")
     intervals: PlanIntervals = Field(
-        40, description="Collocation intervals; one of a fixed set (NLP shapes).")
+        40, description="NLP intervals of the z profile (a cubic each); one of a fixed set "
+        "(NLP shapes).")
+    method: Method = Field(
+        cast(Method, NLP_DEFAULT_METHOD), description="How the NLP discretises the arm inside "
+        "an interval: Radau collocation, or multiple shooting (classical Runge-Kutta "
+        "sub-steps that resolve the arm's fastest mode in contact, each sub-step's end state a "
+        "variable); auto: shooting where 2 sub-steps resolve the contact (the default arm and "
+        "softer), collocation for stiffer contacts. Every method's plan is verified by the "
+        "same independent simulation; the solver's name says which ran (docs/methods.md).")
     sample_period: Real = Field(0.001, ge=MIN_SAMPLE_PERIOD, le=0.01, description="Servo "
                                 "period of the returned trajectory, s; its duration is rounded "
                                 "up to whole periods.")

@@ -16,6 +16,9 @@ LENGTH_SCALE = 1e-3  # m: lateral deflections and insertion depths are ~1-500 µ
 # --- Code generation ---------------------------------------------------------------------------
 JIT_COMPILER_ENV = "SCARA_INSERT_JIT_COMPILER"  # C compiler for CasADi JIT; "none" disables it
 JIT_FLAGS = ("-O2",)
+# Folder of compiled NLP derivative libraries kept between processes (solver.model.cached_compiled);
+# default: $XDG_CACHE_HOME/scara-insert/jit; "none": compile per process
+JIT_CACHE_ENV = "SCARA_INSERT_JIT_CACHE"
 # s: JIT files of a process that no longer runs are removed once untouched this long (a pid
 # another namespace reuses, sharing the folder, may look dead while it runs)
 JIT_SWEEP_AGE = 3600.0
@@ -163,6 +166,35 @@ NLP_JERK_REGULARISATION = 1e-6  # weight of mean squared scaled jerk (see Proble
 NLP_MESH_GRADING = (0.125, 0.25, 0.5)  # first intervals, relative to the rest (force rise)
 NLP_DEFAULT_PSI_COUNT = 8  # planning directions over [0, π) (mirror-symmetric to [π, 2π))
 NLP_DEFAULT_INTERVALS = 40
+# How the NLP discretises the arm inside an interval (solver.nlp.Shape): Radau collocation, or
+# multiple shooting with one classical Runge-Kutta step per sub-step, each sub-step's end state
+# a variable. Measured on the default 8 x 40 cold solve, same start, same machine, one run:
+# collocation 110 IPOPT iterations, shooting 53 at about a third of the time each
+# (benchmarks/bench_methods.py holds the side-by-side table).
+NLP_METHODS = ("collocation", "shooting")
+# What a plan asks for: one of NLP_METHODS, or "auto" (the default): shooting where
+# PLAN_AUTO_SUBSTEPS sub-steps resolve the contact (the default arm and most softer ones),
+# else collocation, whose three points per interval then cost less than shooting's sub-steps
+# (measured, benchmarks/bench_methods.py: shooting 2.0-2.4x faster at 2 sub-steps, 0.61x at 4).
+PLAN_METHODS = ("auto", *NLP_METHODS)
+NLP_DEFAULT_METHOD = "auto"
+PLAN_AUTO_SUBSTEPS = 2
+# Shooting sub-steps per interval (solver.nlp.shooting_substeps), at the nominal horizon
+# (NLP_GUESS_HORIZON time units): each advances the arm's fastest mode in contact
+# (solver.nlp.fastest_mode) by at most SHOOTING_PHASE rad (the classical RK4 step is stable to
+# 2.83), and all of them together lose at most SHOOTING_AMPLITUDE_LOSS of that mode's
+# amplitude to RK4's numerical damping (1 − φ⁶/144 per step of phase φ). The phase alone is
+# not enough: one step per interval (φ ≈ 1 on a stiff contact) lost ~25 % of the ringing over
+# the horizon, the NLP's terminal energy was that much too low, and the bore failed seven
+# times (robustness 5a case 2, 3e7 N/m, where collocation passes after three calms).
+SHOOTING_PHASE = 1.0
+SHOOTING_AMPLITUDE_LOSS = 0.01
+# The sub-step counts a plan may use, the fewest that meet both rules rounded up to one of
+# them: each count is an NLP shape of its own, built on first use (17.7 s for the default
+# 8 x 40 at 2; measured), so a worker builds at most these few. The default arm needs 2 (its
+# amplitude loss at 1 would be 16 %; bench 5b case 1 needs 1, 5a case 2 needs 4).
+SHOOTING_SUBSTEPS = (2, 4, 8)
+SHOOTING_MAX_SUBSTEPS = SHOOTING_SUBSTEPS[-1]
 NLP_IPOPT_OPTIONS: dict[str, Any] = {
     "expand": True,
     "print_time": False,

@@ -21,8 +21,10 @@ import atexit
 import contextlib
 import functools
 import glob
+import hashlib
 import os
 import shutil
+import subprocess
 import tempfile
 import time
 import warnings
@@ -35,6 +37,7 @@ import numpy as np
 
 from solver.constants import (
     ANGLE_SCALE,
+    JIT_CACHE_ENV,
     JIT_COMPILER_ENV,
     JIT_FLAGS,
     JIT_SWEEP_AGE,
@@ -288,6 +291,59 @@ def compiled(make: Callable[[dict[str, Any]], _T]) -> _T:
                           RuntimeWarning, stacklevel=2)
         _JIT_FAILURES.append(str(exc))
         return made
+
+
+def _cache_folder() -> str | None:
+    """Where compiled functions are kept between processes (JIT_CACHE_ENV, else the user's
+    cache directory), created if need be; None where it cannot be written."""
+    folder = os.environ.get(JIT_CACHE_ENV) or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"),
+        "scara-insert", "jit")
+    if folder == "none":
+        return None
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError:
+        return None
+    return folder if os.access(folder, os.W_OK) else None
+
+
+def cached_compiled(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
+    """The function ``make(options)`` builds, compiled to a shared library kept on disk and
+    named by a hash of its C source, the compiler, its flags and CasADi's version: the first
+    process on a machine compiles it (the shooting method's sub-step Hessian takes ~30 s),
+    every later one loads it in milliseconds.
+
+    Where there is no compiler, no writable cache or the compiler fails, this is
+    :func:`compiled` (JIT per process, or interpreted). The library is written under a
+    temporary name and renamed, so processes compiling the same function at once never load
+    a partial one.
+    """
+    compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
+    folder = _cache_folder()
+    if _JIT_FAILURES or compiler == "none" or shutil.which(compiler) is None or folder is None:
+        return compiled(make)
+    fn = make({})
+    gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
+    gen.add(fn)
+    source = gen.dump()
+    digest = hashlib.sha256("\0".join(
+        [source, compiler, *JIT_FLAGS, ca.CasadiMeta.version()]).encode()).hexdigest()[:20]
+    library = os.path.join(folder, f"{fn.name()}_{digest}.so")
+    if not os.path.exists(library):
+        with tempfile.TemporaryDirectory(dir=folder) as scratch:
+            src = os.path.join(scratch, f"{fn.name()}.c")
+            with open(src, "w") as out:
+                out.write(source)
+            built = os.path.join(scratch, "lib.so")
+            run = subprocess.run([compiler, *JIT_FLAGS, "-fPIC", "-shared", src, "-o", built,
+                                  "-lm"], capture_output=True, text=True, check=False)
+            if run.returncode != 0:
+                warnings.warn(f"compiling {fn.name()} failed; it runs JIT-compiled per process: "
+                              f"{run.stderr[-300:]}", RuntimeWarning, stacklevel=2)
+                return compiled(make)
+            os.replace(built, library)
+    return ca.external(fn.name(), library)
 
 
 @functools.cache

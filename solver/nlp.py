@@ -1,4 +1,4 @@
-"""Minimum-time insertion as a direct-collocation NLP (CasADi + IPOPT), built once per shape.
+"""Minimum-time insertion as a direct transcription NLP (CasADi + IPOPT), built once per shape.
 
 Formulation (all in nondimensional variables; every physical number is a parameter)
 ------------------------------------------------------------------------------------
@@ -11,7 +11,11 @@ Formulation (all in nondimensional variables; every physical number is a paramet
   checks all of [0, 2π) on the full nonlinear model.
 * Each scenario's arm in hand coordinates y = J_H(θ0) Δθ = (Δx, Δy, ρ):
   M_H ÿ + D_H ẏ + K_H y = (F_l u_j, 0), M_H = J⁻ᵀ M J⁻¹ (and so on), collocated with Radau IIA
-  of degree 3 (stiffly accurate: the contact adds a stiff lateral spring) in implicit form.
+  of degree 3 (stiffly accurate: the contact adds a stiff lateral spring) in implicit form; or
+  (Shape.method "shooting") integrated by Q classical Runge-Kutta sub-steps per interval whose
+  end states are variables, Q chosen so that RK4 neither goes unstable nor damps the fastest
+  mode in contact by more than 1 % over the horizon (:func:`shooting_substeps`; the normal
+  force is then a row of g, not a variable). docs/methods.md measures the two side by side.
 * Contact (MODEL.md §2a, the same wedge of cone and bore as the verifier): the remaining offset
   ρ_j of the peg from the hole axis and the push direction n_j come from the chosen law
   ("edge": o = e·u − d, ρ = √(|o|² + ε_o²) ≥ |o|, n = o/ρ; "paper": ρ = e − (Δr_l − rise),
@@ -28,8 +32,9 @@ Formulation (all in nondimensional variables; every physical number is a paramet
   multiplying every equation would put a dense column in the KKT matrix). Minimise Σ h_k plus a
   jerk regularisation that keeps the profile smooth at the servo scale.
 * Derivatives: every collocation and touch row depends on one (interval, direction) pair's
-  variables only, so IPOPT's Jacobian and Lagrangian Hessian are one interval's derivatives,
-  JIT-compiled once per process and mapped over the pairs, then scattered into place
+  variables only (shooting: one (sub-step, direction) pair's), so IPOPT's Jacobian and
+  Lagrangian Hessian are one interval's (sub-step's) derivatives, compiled once per machine
+  (:func:`solver.model.cached_compiled`) and mapped over the pairs, then scattered into place
   (:func:`_structured_derivatives`); CasADi's AD differentiates only the few other rows.
 """
 
@@ -65,12 +70,17 @@ from solver.constants import (
     NLP_IPOPT_WARM_OPTIONS,
     NLP_JERK_REGULARISATION,
     NLP_MESH_GRADING,
+    NLP_METHODS,
     NLP_OFFSET_SMOOTHING,
     NLP_SHAPE_CACHE,
     NLP_SMOOTHING,
+    SHOOTING_AMPLITUDE_LOSS,
+    SHOOTING_MAX_SUBSTEPS,
+    SHOOTING_PHASE,
+    SHOOTING_SUBSTEPS,
 )
 from solver.errors import InvalidParameter
-from solver.model import compiled
+from solver.model import cached_compiled
 
 # Parameter layout (nondimensional), see ProblemData.vector()
 _P_MATRICES = 45  # Ã, B̃, C̃, M̃_E, K̃_E (3x3 each, column-major)
@@ -79,21 +89,42 @@ _P_SCALARS = 9  # f = sin α − μ cos α, κ, sin α, c̃_c, e/R, ε, jerk wei
 
 @dataclass(frozen=True)
 class Shape:
-    """The structure of one NLP: ψ count over [0, π) and number of intervals."""
+    """The structure of one NLP: ψ count over [0, π), number of intervals, and how the arm is
+    discretised inside an interval.
+
+    ``method`` is ``"collocation"`` (Radau IIA of degree NLP_COLLOCATION_DEGREE) or
+    ``"shooting"`` (``substeps`` explicit Runge-Kutta steps per interval, each state a
+    variable: multiple shooting); ``substeps`` is ignored by collocation (keep it 1).
+    """
 
     psi_count: int
     intervals: int
+    method: str = "collocation"
+    substeps: int = 1
 
     def __post_init__(self) -> None:
         if not 1 <= self.psi_count <= 64:
             raise InvalidParameter("psi_count must be in [1, 64]", field="psi_count")
         if not 4 <= self.intervals <= 400:
             raise InvalidParameter("intervals must be in [4, 400]", field="intervals")
+        if self.method not in NLP_METHODS:
+            raise InvalidParameter(f"method must be one of {', '.join(NLP_METHODS)}",
+                                   field="method")
+        top = SHOOTING_MAX_SUBSTEPS if self.method == "shooting" else 1
+        if not 1 <= self.substeps <= top:
+            raise InvalidParameter(f"substeps must be in [1, {top}] for {self.method}",
+                                   field="substeps")
 
     @property
     def psi(self) -> np.ndarray:
         """Planning directions ψ_j = jπ/n, rad, shape (psi_count,)."""
         return np.arange(self.psi_count) * math.pi / self.psi_count
+
+    @property
+    def points(self) -> int:
+        """Arm states per interval and direction after its start (collocation points or
+        sub-step ends; the last is the interval's end)."""
+        return NLP_COLLOCATION_DEGREE if self.method == "collocation" else self.substeps
 
 
 @dataclass(frozen=True)
@@ -171,7 +202,7 @@ class Layout:
     jerk: np.ndarray  # (N,)
     x_knot: np.ndarray  # (n_psi, N + 1, 6)
     x_col: np.ndarray  # (n_psi, N, d, 6)
-    force: np.ndarray  # (n_psi, N, d)
+    force: np.ndarray  # (n_psi, N, d): collocation's force variables; (n_psi, N, 0) shooting
     slack: np.ndarray  # (n_psi,): excess of the terminal energy over its cap (>= 0, penalised)
     size: int
 
@@ -192,9 +223,10 @@ class BuiltNLP:
     lbg: np.ndarray
     ubg: np.ndarray
     energy_rows: np.ndarray  # rows of g holding E_j(T), one per ψ (upper bound set per solve)
-    tau: np.ndarray  # collocation points in (0, 1]
+    tau: np.ndarray  # the interval's points in (0, 1]: Radau's, or the sub-step ends
     build_time: float
     stop: IpoptStop  # both solvers' iteration callback: CasADi holds no reference to it
+    force_rows: np.ndarray  # shooting: rows of g holding N at each sub-step end (n_psi, N, d)
 
 
 class IpoptStop(ca.Callback):
@@ -316,8 +348,8 @@ def _radau(d: int) -> tuple[np.ndarray, np.ndarray]:
     return tau[1:], C
 
 
-def _layout(shape: Shape, d: int) -> Layout:
-    n, N = shape.psi_count, shape.intervals
+def _layout(shape: Shape) -> Layout:
+    n, N, d = shape.psi_count, shape.intervals, shape.points
     counter = iter(range(10**9))
 
     def take(*dims: int) -> np.ndarray:
@@ -330,7 +362,8 @@ def _layout(shape: Shape, d: int) -> Layout:
     jerk = np.zeros(N, dtype=int)
     x_knot = np.zeros((n, N + 1, 6), dtype=int)
     x_col = np.zeros((n, N, d, 6), dtype=int)
-    force = np.zeros((n, N, d), dtype=int)
+    # collocation: the normal force at each point is a variable; shooting: a row of g
+    force = np.zeros((n, N, d if shape.method == "collocation" else 0), dtype=int)
     z[0] = take(3)
     x_knot[:, 0, :] = take(n, 6)
     for k in range(N):
@@ -338,9 +371,9 @@ def _layout(shape: Shape, d: int) -> Layout:
         jerk[k] = take(1)[0]
         for j in range(n):
             x_col[j, k] = take(d, 6)
-            force[j, k] = take(d)
+            force[j, k] = take(force.shape[2])
         z[k + 1] = take(3)
-        x_knot[:, k + 1, :] = x_col[:, k, d - 1, :]  # Radau: the last point is the interval end
+        x_knot[:, k + 1, :] = x_col[:, k, d - 1, :]  # the last point is the interval's end
     slack = take(n)
     return Layout(h, z, jerk, x_knot, x_col, force, slack, next(counter))
 
@@ -402,8 +435,105 @@ def _local_derivatives(d: int) -> tuple[ca.Function, ca.Function]:
     lam = ca.SX.sym("lam", rows.numel())
     hess, _ = ca.hessian(ca.dot(lam, rows), v)
     jac = ca.jacobian(rows, v)
-    return (compiled(lambda o: ca.Function("interval_jac", [v, psi, p], [jac], o)),
-            compiled(lambda o: ca.Function("interval_hess", [v, psi, p, lam], [hess], o)))
+    return (cached_compiled(lambda o: ca.Function("interval_jac", [v, psi, p], [jac], o)),
+            cached_compiled(lambda o: ca.Function("interval_hess", [v, psi, p, lam], [hess],
+                                                  o)))
+
+
+def fastest_mode(data: ProblemData) -> float:
+    """Highest angular frequency of the scaled arm with the contact spring on, rad per unit of
+    the time scale (what a time step must resolve)."""
+    stiff = data.C + np.diag([data.kappa, data.kappa, 0.0])  # arm plus contact spring
+    return float(np.sqrt(np.max(np.abs(np.linalg.eigvals(np.linalg.solve(data.A, stiff))))))
+
+
+def shooting_substeps(data: ProblemData, intervals: int) -> int:
+    """Sub-steps per interval for the shooting method over a nominal horizon of
+    NLP_GUESS_HORIZON time units: at most SHOOTING_PHASE of the fastest mode ω per sub-step,
+    and RK4's numerical damping of that mode over all K sub-steps, K (ωH/K)⁶/144, at most
+    SHOOTING_AMPLITUDE_LOSS, rounded up to one of SHOOTING_SUBSTEPS (``InvalidParameter``
+    beyond the largest: use more intervals or collocation)."""
+    turn = fastest_mode(data) * NLP_GUESS_HORIZON  # phase of the fastest mode over the horizon
+    steps = (turn**6 / (144.0 * SHOOTING_AMPLITUDE_LOSS)) ** 0.2
+    need = max(1, math.ceil(turn / intervals / SHOOTING_PHASE), math.ceil(steps / intervals))
+    # one of a few counts, so that few shapes are ever built (each build takes seconds)
+    q = next((c for c in SHOOTING_SUBSTEPS if c >= need), need)
+    if q > SHOOTING_MAX_SUBSTEPS:
+        raise InvalidParameter(
+            f"the contact is too stiff for {intervals} shooting intervals ({q} sub-steps per "
+            f"interval, at most {SHOOTING_MAX_SUBSTEPS}): use more intervals or method "
+            "collocation", field="intervals")
+    return q
+
+
+@functools.cache
+def _substep_function() -> ca.Function:
+    """Residuals and penetration of one shooting sub-step and one direction.
+
+    (h, z-state[3] at the interval's start, jerk, x0[6], x1[6], (ψ, σ, φ), p) ->
+    (rows[7], wedge): the first six rows are x1 less one classical Runge-Kutta step of the
+    planning model (the same arm and contact law as :func:`_interval_function`) from x0 over
+    φ·h, starting at σ·h into the interval; the seventh is the normal force at x1 (bounded by
+    the NLP, not a variable: a force variable per sub-step took the default's cold solve from
+    53 to 78 IPOPT iterations). Every sub-step of every shape is this one function (σ and φ
+    are inputs), compiled once.
+    """
+    h, jk = ca.SX.sym("h"), ca.SX.sym("jerk")
+    zs = ca.SX.sym("z", 3)
+    x0, x1 = ca.SX.sym("x0", 6), ca.SX.sym("x1", 6)
+    const = ca.SX.sym("c", 3)  # ψ, σ, φ
+    p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
+    A = ca.reshape(p[0:9], 3, 3)
+    B = ca.reshape(p[9:18], 3, 3)
+    Cm = ca.reshape(p[18:27], 3, 3)
+    a_inv = ca.inv(A)
+    law = _Law.of(p)
+    c, s = ca.cos(const[0]), ca.sin(const[0])
+    t0, dt = const[1] * h, const[2] * h
+
+    def axis(t: ca.SX) -> tuple[ca.SX, ca.SX]:
+        return (zs[0] + zs[1] * t + zs[2] * t**2 / 2 + jk * t**3 / 6,
+                zs[1] + zs[2] * t + jk * t**2 / 2)
+
+    def rate(t: ca.SX, x: ca.SX) -> ca.SX:
+        y, yr = x[0:3], x[3:6]
+        force, factor, nx, ny, _ = law.contact(*axis(t), y, yr, c, s)
+        load = ca.vertcat(force * factor * nx, force * factor * ny, 0)
+        return ca.vertcat(yr, a_inv @ (load - B @ yr - Cm @ y))
+
+    k1 = rate(t0, x0)
+    k2 = rate(t0 + dt / 2, x0 + dt / 2 * k1)
+    k3 = rate(t0 + dt / 2, x0 + dt / 2 * k2)
+    k4 = rate(t0 + dt, x0 + dt * k3)
+    step = x0 + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    force, _, _, _, wedge = law.contact(*axis(t0 + dt), x1[0:3], x1[3:6], c, s)
+    return ca.Function("substep", [h, zs, jk, x0, x1, const, p],
+                       [ca.vertcat(x1 - step, force), wedge])
+
+
+@functools.cache
+def _substep_derivatives() -> tuple[ca.Function, ca.Function]:
+    """One sub-step and direction's constraint Jacobian and Lagrangian Hessian with respect to
+    its 17 variables v = (h, z-state, jerk, x0, x1) (see :func:`_local_derivatives`)."""
+    fn = _substep_function()
+    v = ca.SX.sym("v", 17)
+    const = ca.SX.sym("c", 3)
+    p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
+    res, wedge = fn(v[0], v[1:4], v[4], v[5:11], v[11:17], const, p)
+    rows = ca.vertcat(res, wedge)
+    lam = ca.SX.sym("lam", rows.numel())
+    hess, _ = ca.hessian(ca.dot(lam, rows), v)
+    jac = ca.jacobian(rows, v)
+    return (cached_compiled(lambda o: ca.Function("substep_jac", [v, const, p], [jac], o)),
+            cached_compiled(lambda o: ca.Function("substep_hess", [v, const, p, lam], [hess],
+                                                  o)))
+
+
+def warm_cache() -> None:
+    """Compile (or load) both methods' local derivatives now: what an image build runs so that
+    its containers load them from the on-disk cache (solver.model.cached_compiled)."""
+    _local_derivatives(NLP_COLLOCATION_DEGREE)
+    _substep_derivatives()
 
 
 def _assemble(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray,
@@ -419,18 +549,21 @@ def _assemble(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray,
     return ca.MX(sp, ca.mtimes(scatter, values))
 
 
-def _structured_derivatives(d: int, w: ca.SX, pars: ca.SX, f: ca.SX,
-                            g: ca.SX, local_vars: np.ndarray, local_rows: np.ndarray,
-                            local_psi: np.ndarray, psi_offset: int
+def _structured_derivatives(local: tuple[ca.Function, ca.Function], w: ca.SX, pars: ca.SX,
+                            f: ca.SX, g: ca.SX, local_vars: np.ndarray, local_rows: np.ndarray,
+                            local_psi: np.ndarray, psi_offset: int,
+                            local_const: np.ndarray | None = None
                             ) -> tuple[ca.Function, ca.Function]:
-    """IPOPT's constraint Jacobian and (upper) Lagrangian Hessian, assembled from mapped
-    :func:`_local_derivatives` for the rows of the (interval, direction) calls and from CasADi's
-    AD on the few remaining rows (the z axis's cubic, the mesh links, the energy rows).
+    """IPOPT's constraint Jacobian and (upper) Lagrangian Hessian, assembled from the mapped
+    ``local`` derivatives (:func:`_local_derivatives` or :func:`_substep_derivatives`) for the
+    rows of the (interval, direction) or (sub-step, direction) calls and from CasADi's AD on the
+    few remaining rows (the z axis's cubic, the mesh links, the energy rows).
 
     ``local_vars`` (nv, calls) and ``local_rows`` (rows per call, calls) index w and g;
-    ``local_psi`` (calls,) is each call's direction index, at ``psi_offset`` in the parameters.
+    ``local_psi`` (calls,) is each call's direction index, at ``psi_offset`` in the parameters;
+    ``local_const`` (k, calls), if given, are numbers each call takes below its ψ.
     """
-    jac_local, hess_local = _local_derivatives(d)
+    jac_local, hess_local = local
     calls = local_vars.shape[1]
     ng, nx = g.numel(), w.numel()
     rest = np.setdiff1d(np.arange(ng), local_rows.ravel())
@@ -439,6 +572,8 @@ def _structured_derivatives(d: int, w: ca.SX, pars: ca.SX, f: ca.SX,
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
     V = ca.reshape(x[local_vars.ravel(order="F").tolist()], local_vars.shape[0], calls)
     psi = ca.reshape(p[(psi_offset + local_psi).tolist()], 1, calls)
+    if local_const is not None:
+        psi = ca.vertcat(psi, ca.DM(local_const))
     common = p[:_P_MATRICES + _P_SCALARS]
     L = ca.reshape(lam_g[local_rows.ravel(order="F").tolist()], local_rows.shape[0], calls)
 
@@ -523,10 +658,10 @@ def build(shape: Shape) -> BuiltNLP:
     """Formulate and construct the IPOPT solver for ``shape`` (seconds; do it once)."""
     t0 = time.perf_counter()
     keep_freed_memory()
-    d = NLP_COLLOCATION_DEGREE
-    n, N = shape.psi_count, shape.intervals
-    tau, _ = _radau(d)
-    lay = _layout(shape, d)
+    n, N, d = shape.psi_count, shape.intervals, shape.points
+    shooting = shape.method == "shooting"
+    tau = np.arange(1, d + 1) / d if shooting else _radau(d)[0]
+    lay = _layout(shape)
     w = ca.SX.sym("w", lay.size)
     p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
     psi_par = ca.SX.sym("psi", n)
@@ -539,7 +674,9 @@ def build(shape: Shape) -> BuiltNLP:
     g: list[ca.SX] = []
     touch: list[ca.SX] = []  # penetration in force units, kept above -NLP_CONTACT_SLACK
     row_count = 0  # rows of g so far
-    local_vars, res_rows, local_psi = [], [], []  # per (interval, direction) call
+    local_vars, res_rows, local_psi = [], [], []  # per (interval or sub-step, direction) call
+    local_const: list[tuple[float, float]] = []  # shooting: each sub-step's (σ, φ)
+    force_rows = np.zeros((n, N, d if shooting else 0), dtype=int)  # shooting: N's rows of g
 
     def eq(expr: ca.SX) -> None:
         nonlocal row_count
@@ -547,7 +684,8 @@ def build(shape: Shape) -> BuiltNLP:
         row_count += int(expr.numel())
 
     law = _Law.of(p)
-    interval = _interval_function(d)
+    interval = None if shooting else _interval_function(d)
+    substep = _substep_function() if shooting else None
 
     for k in range(N):
         h = w[lay.h[k]]
@@ -562,22 +700,39 @@ def build(shape: Shape) -> BuiltNLP:
         ))
         if k + 1 < N:  # h_{k+1} / h_k = mesh_{k+1} / mesh_k: one degree of freedom, T
             eq(w[lay.h[k + 1]] * mesh[k] - h * mesh[k + 1])
+        zs = ca.vertcat(z0, v0, a0)
         for j in range(n):
-            X = ca.horzcat(w[lay.x_knot[j, k]], *(w[lay.x_col[j, k, m]] for m in range(d)))
-            nf = ca.vertcat(*(w[lay.force[j, k, m]] for m in range(d)))
-            res, wedge = interval(h, ca.vertcat(z0, v0, a0), jk, X, nf, psi_par[j], p)
-            local_vars.append(np.concatenate([
-                [lay.h[k]], lay.z[k], [lay.jerk[k]], lay.x_knot[j, k],
-                lay.x_col[j, k].ravel(), lay.force[j, k]]))
-            res_rows.append(row_count + np.arange(int(res.numel())))
-            local_psi.append(j)
-            eq(res)
-            touch.append(wedge)
+            if interval is not None:
+                X = ca.horzcat(w[lay.x_knot[j, k]], *(w[lay.x_col[j, k, m]] for m in range(d)))
+                nf = ca.vertcat(*(w[lay.force[j, k, m]] for m in range(d)))
+                res, wedge = interval(h, zs, jk, X, nf, psi_par[j], p)
+                local_vars.append(np.concatenate([
+                    [lay.h[k]], lay.z[k], [lay.jerk[k]], lay.x_knot[j, k],
+                    lay.x_col[j, k].ravel(), lay.force[j, k]]))
+                res_rows.append(row_count + np.arange(int(res.numel())))
+                local_psi.append(j)
+                eq(res)
+                touch.append(wedge)
+                continue
+            assert substep is not None
+            for m in range(d):  # one Runge-Kutta sub-step per call, from the state before it
+                start = lay.x_knot[j, k] if m == 0 else lay.x_col[j, k, m - 1]
+                res, wedge = substep(h, zs, jk, w[start], w[lay.x_col[j, k, m]],
+                                     ca.vertcat(psi_par[j], m / d, 1 / d), p)
+                local_vars.append(np.concatenate([
+                    [lay.h[k]], lay.z[k], [lay.jerk[k]], start, lay.x_col[j, k, m]]))
+                res_rows.append(row_count + np.arange(int(res.numel())))
+                force_rows[j, k, m] = row_count + 6
+                local_psi.append(j)
+                local_const.append((m / d, 1 / d))
+                eq(res)
+                touch.append(wedge)
     touch_start = row_count
     for wedge in touch:
         eq(wedge)
+    per_call = 1 if shooting else d  # touch rows per call
     local_rows = np.hstack([np.array(res_rows),
-                            touch_start + np.arange(len(touch) * d).reshape(-1, d)]).T
+                            touch_start + np.arange(len(touch) * per_call).reshape(-1, per_call)]).T
     energy_start = row_count
     for j in range(n):  # lateral energy at the horizon's end, bounded by the planner's cap
         c, s = ca.cos(psi_par[j]), ca.sin(psi_par[j])
@@ -594,18 +749,20 @@ def build(shape: Shape) -> BuiltNLP:
     nlp = {"x": w, "p": ca.vertcat(p, psi_par, mesh, penalty), "f": objective,
            "g": ca.vertcat(*g)}
     jac_g, hess_lag = _structured_derivatives(
-        d, w, nlp["p"], objective, nlp["g"], np.array(local_vars).T, local_rows,
-        np.array(local_psi), _P_MATRICES + _P_SCALARS)
+        _substep_derivatives() if shooting else _local_derivatives(d), w, nlp["p"], objective,
+        nlp["g"], np.array(local_vars).T, local_rows, np.array(local_psi),
+        _P_MATRICES + _P_SCALARS, np.array(local_const).T if shooting else None)
     # asks IPOPT to stop once the job is out of time or unwanted (solver.budget)
-    stop = IpoptStop(f"insertion_{n}x{N}_stop", lay.size, int(nlp["g"].numel()),
+    name = f"insertion_{n}x{N}" + (f"_shooting{d}" if shooting else "")
+    stop = IpoptStop(f"{name}_stop", lay.size, int(nlp["g"].numel()),
                      int(nlp["p"].numel()))
-    solver = ca.nlpsol(f"insertion_{n}x{N}", "ipopt", nlp,
+    solver = ca.nlpsol(name, "ipopt", nlp,
                        {**NLP_IPOPT_OPTIONS, "jac_g": jac_g, "hess_lag": hess_lag,
                         "iteration_callback": stop})
     # the warm instance reuses the cold one's derivative functions
-    shared = {key: solver.get_function(name) for key, name in (
+    shared = {key: solver.get_function(fn) for key, fn in (
         ("hess_lag", "nlp_hess_l"), ("jac_g", "nlp_jac_g"), ("grad_f", "nlp_grad_f"))}
-    warm = ca.nlpsol(f"insertion_{n}x{N}_warm", "ipopt", nlp,
+    warm = ca.nlpsol(f"{name}_warm", "ipopt", nlp,
                      {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS, **shared,
                       "iteration_callback": stop})
     lbg = np.zeros(nlp["g"].numel())
@@ -614,10 +771,12 @@ def build(shape: Shape) -> BuiltNLP:
     touch_rows = np.arange(touch_start, energy_start)
     lbg[touch_rows] = -NLP_CONTACT_SLACK
     ubg[touch_rows] = np.inf
+    lbg[force_rows.ravel()] = -np.inf  # N >= 0 by its law; N <= N_max
+    ubg[force_rows.ravel()] = 1.0
     lbg[energy_rows] = -np.inf
     ubg[energy_rows] = np.inf
     return BuiltNLP(shape, solver, warm, lay, lbg, ubg, energy_rows, tau,
-                    time.perf_counter() - t0, stop)
+                    time.perf_counter() - t0, stop, force_rows)
 
 
 _BUILT: OrderedDict[Shape, BuiltNLP] = OrderedDict()  # most recently used last
@@ -760,9 +919,7 @@ def _simulated_guess(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, mesh: np
     lay = nlp.layout
     n = psi.size
     p = data.vector()
-    stiff = data.C + np.diag([data.kappa, data.kappa, 0.0])  # arm plus contact spring
-    omega = float(np.sqrt(np.max(np.abs(np.linalg.eigvals(np.linalg.solve(data.A, stiff))))))
-    dt = NLP_GUESS_STEP / max(omega, 1e-9)
+    dt = NLP_GUESS_STEP / max(fastest_mode(data), 1e-9)
     margin = 0.5 * NLP_CONTACT_SLACK / (data.kappa * data.sin_alpha)
     t_max = 50.0 * NLP_GUESS_HORIZON
     steps = _guess_steps(n)
@@ -799,7 +956,8 @@ def _simulated_guess(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, mesh: np
         for i in range(3):
             w[lay.x_col[j, ..., i]] = np.interp(t_col, tt, Y[j, i])
             w[lay.x_col[j, ..., 3 + i]] = np.interp(t_col, tt, YR[j, i])
-        w[lay.force[j]] = np.interp(t_col, tt, FF[j])
+        if lay.force.size:
+            w[lay.force[j]] = np.interp(t_col, tt, FF[j])
     return w
 
 
@@ -889,7 +1047,9 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     # final ż >= 0 holds exactly (−1.4e-10 m/s once made the bore run refuse the plan)
     sol = Solution(data.vector(), psi.copy(), np.clip(np.array(out["x"]).ravel(), lbx, ubx),
                    np.array(out["lam_g"]).ravel(), np.array(out["lam_x"]).ravel())
-    rec = SolverRecord(name="ipopt/mumps", status=status, success=success,
+    method = "Radau collocation" if nlp.shape.method == "collocation" else \
+        f"multiple shooting, {nlp.shape.substeps} RK4 sub-step(s) per interval"
+    rec = SolverRecord(name=f"ipopt/mumps ({method})", status=status, success=success,
                        iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,
                        build_time=nlp.build_time, message=f"{status} ({kind})")
     return sol, rec
@@ -903,6 +1063,18 @@ def energy_excess(nlp: BuiltNLP, sol: Solution, energy_cap: np.ndarray) -> float
     """
     cap = np.asarray(energy_cap, dtype=float)
     return float(np.max(sol.x[nlp.layout.slack] / np.maximum(cap, 1e-12)))
+
+
+def point_forces(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, psi: np.ndarray
+                 ) -> np.ndarray:
+    """The NLP's normal force at every point of every interval and direction, (n_psi, N, d),
+    in units of its force bound: collocation's variables, or shooting's rows of g at ``w``."""
+    lay = nlp.layout
+    if lay.force.size:
+        return np.asarray(w[lay.force])
+    par = np.concatenate([data.vector(), psi, np.ones(nlp.shape.intervals), [1.0]])
+    g = np.array(nlp.solver.oracle()(x=w, p=par)["g"]).ravel()  # mesh, penalty: not in N
+    return g[nlp.force_rows]
 
 
 def duration(nlp: BuiltNLP, sol: Solution, data: ProblemData) -> float:

@@ -30,10 +30,12 @@ from solver.constants import (
     DEFAULT_SAMPLE_PERIOD,
     MAX_STAGE_DURATION,
     NLP_DEFAULT_INTERVALS,
+    NLP_DEFAULT_METHOD,
     NLP_DEFAULT_PSI_COUNT,
     NLP_ENERGY_PENALTY,
     NLP_SHAPE_CACHE,
     NLP_WARM_MEMORY,
+    PLAN_AUTO_SUBSTEPS,
     PLAN_CAP_EXCESS,
     PLAN_ENERGY_MARGIN,
     PLAN_ENERGY_SHRINK,
@@ -41,6 +43,7 @@ from solver.constants import (
     PLAN_FLOOR_TRIALS,
     PLAN_MAX_ATTEMPTS,
     PLAN_MAX_EXCHANGES,
+    PLAN_METHODS,
     PLAN_PENALTY_GROWTH,
     PLAN_PENALTY_MAX,
     PLAN_RELAX_ENERGY,
@@ -62,6 +65,8 @@ from solver.nlp import (
     energy_excess,
     get_nlp,
     graded_mesh,
+    point_forces,
+    shooting_substeps,
     solve,
 )
 from solver.params import Chamfer, Limits, RobotParams
@@ -290,7 +295,7 @@ class Planner:
              psi_count: int = NLP_DEFAULT_PSI_COUNT, intervals: int = NLP_DEFAULT_INTERVALS,
              sample_period: float = DEFAULT_SAMPLE_PERIOD,
              verify_psi_count: int = VERIFY_PSI_COUNT, force_tolerance: float = 0.0,
-             warm_start: bool = True) -> Plan:
+             warm_start: bool = True, method: str = NLP_DEFAULT_METHOD) -> Plan:
         """Fastest insertion to the seated depth, verified on ``verify_psi_count`` ψ and refined.
 
         The NLP plans from first contact until z is past the chamfer's corner, with the bore's
@@ -319,6 +324,9 @@ class Planner:
             raise InvalidParameter(f"force_tolerance must be in [0, {MAX_FORCE_TOLERANCE}]",
                                    field="force_tolerance")
         shape = Shape(psi_count, intervals)
+        if method not in PLAN_METHODS:
+            raise InvalidParameter(f"method must be one of {', '.join(PLAN_METHODS)}",
+                                   field="method")
         check_static_feasibility(robot, chamfer, limits)
         bound = lower_bound(robot, chamfer, limits, shape.psi)
         if bound.time > MAX_STAGE_DURATION:
@@ -335,6 +343,8 @@ class Planner:
                                "clearance >= misalignment: no contact, no NLP")
             return self._assemble(motion, None, rec, robot, chamfer, limits, options, bound)
         scale = max(bound.time, 1e-4)
+        shape = _resolved(psi_count, intervals, method, robot, chamfer, limits,
+                          sample_period, scale, corner)
         nlp = self.prepare(shape)
         working = limits
         margin = PLAN_ENERGY_MARGIN
@@ -636,7 +646,8 @@ def _predictions(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, psi: np.ndarra
     knots = np.concatenate([[0.0], np.cumsum(h)])
     n_psi = psi.size
     t_all = np.concatenate([[0.0], (knots[:-1, None] + np.outer(h, nlp.tau)).ravel()])
-    force = np.concatenate([np.zeros((n_psi, 1)), w[lay.force].reshape(n_psi, -1)], axis=1)
+    force = np.concatenate([np.zeros((n_psi, 1)),
+                            point_forces(nlp, data, w, psi).reshape(n_psi, -1)], axis=1)
     defl = np.concatenate([np.zeros((n_psi, 1, 2)),
                            w[lay.x_col[..., 0:2]].reshape(n_psi, -1, 2)], axis=1)
     inside = np.minimum(t, knots[-1])
@@ -646,6 +657,42 @@ def _predictions(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, psi: np.ndarra
         [np.stack([np.interp(inside, t_all, defl[j, :, i]) for i in range(2)], axis=1)
          for j in range(n_psi)])
     return psi.copy(), pred_f, pred_d
+
+
+def _resolved(psi_count: int, intervals: int, method: str, robot: RobotParams,
+              chamfer: Chamfer, limits: Limits, sample_period: float, scale: float,
+              corner: float) -> Shape:
+    """The NLP shape of ``method`` for this arm and contact: shooting with the sub-steps that
+    resolve its fastest mode in contact (:func:`solver.nlp.shooting_substeps`); ``"auto"``:
+    shooting where PLAN_AUTO_SUBSTEPS of them do, collocation otherwise."""
+    if method not in PLAN_METHODS:
+        raise InvalidParameter(f"method must be one of {', '.join(PLAN_METHODS)}",
+                               field="method")
+    if method == "collocation":
+        return Shape(psi_count, intervals, method)
+    data = problem_data(robot, chamfer, limits, sample_period=sample_period, time_scale=scale,
+                        horizon_depth=corner)
+    try:
+        q = shooting_substeps(data, intervals)
+    except InvalidParameter:
+        if method == "shooting":
+            raise
+        return Shape(psi_count, intervals, "collocation")  # too stiff for shooting here
+    if method == "auto" and q > PLAN_AUTO_SUBSTEPS:
+        return Shape(psi_count, intervals, "collocation")
+    return Shape(psi_count, intervals, "shooting", q)
+
+
+def plan_shape(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
+               psi_count: int = NLP_DEFAULT_PSI_COUNT, intervals: int = NLP_DEFAULT_INTERVALS,
+               method: str = NLP_DEFAULT_METHOD, sample_period: float = DEFAULT_SAMPLE_PERIOD,
+               force_tolerance: float = 0.0) -> Shape:
+    """The NLP shape :meth:`Planner.plan` solves this request with (what a service builds
+    before it is ready: the default robot's)."""
+    bound = lower_bound(robot, chamfer, limits, Shape(psi_count, intervals).psi)
+    corner = chamfer.checked_corner(limits.max_contact_force * (1 + force_tolerance))
+    return _resolved(psi_count, intervals, method, robot, chamfer, limits, sample_period,
+                     max(bound.time, 1e-4), corner)
 
 
 _DEFAULT_PLANNER = Planner()

@@ -360,7 +360,7 @@ _IDLE = """
 import json
 from app import jobs
 from solver.nlp import Shape, built_shapes, get_nlp
-get_nlp(jobs.DEFAULT_SHAPE)
+get_nlp(jobs.default_shape())
 get_nlp(Shape(1, 4))  # what a request of another shape built
 jobs._PLANNER._memory[Shape(1, 4)] = []  # and remembered
 jobs.idle()

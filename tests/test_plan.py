@@ -94,11 +94,13 @@ def test_one_dof_minimum_time_matches_analytic() -> None:
 
 
 @pytest.mark.parametrize("edge", [True, False])
+@pytest.mark.parametrize("shape", [Shape(2, 5), Shape(2, 5, "shooting", 2)],
+                         ids=["collocation", "shooting"])
 def test_structured_derivatives_are_casadis_own(monkeypatch: pytest.MonkeyPatch,
-                                                edge: bool) -> None:
-    """The Jacobian and Lagrangian Hessian IPOPT is given, assembled from one interval's
-    mapped derivatives, equal CasADi's AD of the whole NLP (values and pattern) at random
-    points, under both contact laws."""
+                                                edge: bool, shape: Shape) -> None:
+    """The Jacobian and Lagrangian Hessian IPOPT is given, assembled from one interval's (or
+    sub-step's) mapped derivatives, equal CasADi's AD of the whole NLP (values and pattern)
+    at random points, under both contact laws and both methods."""
     given: dict[str, object] = {}
     real = ca.nlpsol
 
@@ -108,7 +110,7 @@ def test_structured_derivatives_are_casadis_own(monkeypatch: pytest.MonkeyPatch,
         return real(name, plugin, problem, opts)
 
     monkeypatch.setattr(nlp_module.ca, "nlpsol", capture)
-    nlp_module.build(Shape(2, 5))
+    nlp_module.build(shape)
     problem, opts = given["nlp"], given["opts"]
     assert isinstance(problem, dict) and isinstance(opts, dict)
     x, p, f, g = problem["x"], problem["p"], problem["f"], problem["g"]
