@@ -62,7 +62,13 @@ def _worker(cases: int) -> None:
     from solver.verify import verify
 
     t0 = time.perf_counter()
-    get_nlp(Shape(8, 40))
+    get_nlp(Shape(8, 40))  # collocation's (every tree's; auto's for stiff contacts)
+    try:  # a tree with more than one method: also the default request's own shape
+        from solver.plan import plan_shape
+    except ImportError:
+        pass
+    else:
+        get_nlp(plan_shape(ibm7545(), Chamfer(), Limits()))
     build = time.perf_counter() - t0
     # the verifier's integrators compiled, as the service does at start-up (not timed; a
     # revision with verify.prepare has more than the default request's)
