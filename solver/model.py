@@ -268,6 +268,12 @@ def jit_options() -> dict[str, Any]:
                             "directory": folder}}
 
 
+def jit_available() -> bool:
+    """Whether :func:`compiled` compiles (a compiler, a writable working directory, and no
+    failure so far in this process) rather than running functions interpreted."""
+    return bool(jit_options()) and not _JIT_FAILURES
+
+
 _T = TypeVar("_T")
 _JIT_FAILURES: list[str] = []  # the compiler's first error, once it has failed in this process
 
@@ -339,8 +345,9 @@ def cached_compiled(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Functio
             run = subprocess.run([compiler, *JIT_FLAGS, "-fPIC", "-shared", src, "-o", built,
                                   "-lm"], capture_output=True, text=True, check=False)
             if run.returncode != 0:
-                warnings.warn(f"compiling {fn.name()} failed; it runs JIT-compiled per process: "
-                              f"{run.stderr[-300:]}", RuntimeWarning, stacklevel=2)
+                warnings.warn(f"compiling {fn.name()} into the cache failed (it is compiled "
+                              f"per process, or interpreted): {run.stderr[-300:]}",
+                              RuntimeWarning, stacklevel=2)
                 return compiled(make)
             os.replace(built, library)
     return ca.external(fn.name(), library)

@@ -55,7 +55,7 @@ from solver.constants import (
     VERIFY_REFINE_RESOLUTION,
 )
 from solver.errors import InfeasibleProblem, InsertionTooSlow, InvalidParameter
-from solver.model import linearize
+from solver.model import jit_available, linearize
 from solver.nlp import (
     BuiltNLP,
     ProblemData,
@@ -664,12 +664,15 @@ def _resolved(psi_count: int, intervals: int, method: str, robot: RobotParams,
               corner: float) -> Shape:
     """The NLP shape of ``method`` for this arm and contact: shooting with the sub-steps that
     resolve its fastest mode in contact (:func:`solver.nlp.shooting_substeps`); ``"auto"``:
-    shooting where PLAN_AUTO_SUBSTEPS of them do, collocation otherwise."""
+    shooting where PLAN_AUTO_SUBSTEPS of them do and functions are compiled, collocation
+    otherwise."""
     if method not in PLAN_METHODS:
         raise InvalidParameter(f"method must be one of {', '.join(PLAN_METHODS)}",
                                field="method")
-    if method == "collocation":
-        return Shape(psi_count, intervals, method)
+    if method == "collocation" or (method == "auto" and not jit_available()):
+        # interpreted, shooting's sub-step Hessian (22k operations) costs more than
+        # collocation's interval (6k)
+        return Shape(psi_count, intervals, "collocation")
     data = problem_data(robot, chamfer, limits, sample_period=sample_period, time_scale=scale,
                         horizon_depth=corner)
     try:

@@ -4,6 +4,10 @@ against the exact free arm, the sub-step rule, shape validation, and a verified 
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,10 +29,11 @@ from solver.nlp import (
     shooting_substeps,
 )
 from solver.params import Chamfer, Limits, RobotParams, ibm7545
-from solver.plan import Plan, Planner, problem_data
+from solver.plan import Plan, Planner, plan_shape, problem_data
 from solver.planning_model import expm
 
 ROBOT = ibm7545()
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _data(robot: RobotParams = ROBOT, chamfer: Chamfer | None = None) -> ProblemData:
@@ -152,3 +157,25 @@ def test_both_methods_plan_the_default_within_a_percent(shooting_plan: Plan,
     colloc = planner.plan(robot, chamfer, Limits(), method="collocation")
     assert colloc.status == "optimal"
     assert math.isclose(shooting_plan.duration, colloc.duration, rel_tol=0.01)
+
+
+def test_auto_plans_with_shooting_where_two_substeps_do_and_compiled() -> None:
+    """auto: shooting at 2 sub-steps for the default arm; collocation for a contact that needs
+    4, and for any contact where nothing is compiled (a subprocess: JIT is decided once per
+    process)."""
+    robot, limits = ibm7545(), Limits()
+    assert plan_shape(robot, Chamfer(), limits) == Shape(8, 40, "shooting", 2)
+    stiff = Chamfer(contact_stiffness=3e7)
+    assert plan_shape(robot, stiff, limits) == Shape(8, 40, "collocation")
+    assert plan_shape(robot, stiff, limits, method="shooting") == Shape(8, 40, "shooting", 4)
+    with pytest.raises(InvalidParameter) as exc:
+        plan_shape(robot, Chamfer(), limits, method="euler")
+    assert exc.value.field == "method"
+    code = ("from solver.params import *; from solver.plan import plan_shape;"
+            "print(plan_shape(ibm7545(), Chamfer(), Limits()).method)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=False, cwd=ROOT,
+                         env={**os.environ, "PYTHONPATH": str(ROOT),
+                              "SCARA_INSERT_JIT_COMPILER": "none"})
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "collocation"
