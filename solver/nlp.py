@@ -431,12 +431,18 @@ def _local_derivatives(d: int) -> tuple[ca.Function, ca.Function]:
     p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
     res, wedge = interval(v[0], v[1:4], v[4], ca.reshape(v[5:5 + 6 * (d + 1)], 6, d + 1),
                           v[5 + 6 * (d + 1):], psi, p)
-    rows = ca.vertcat(res, wedge)
+    return _compiled_derivatives("interval", ca.vertcat(res, wedge), v, psi, p)
+
+
+def _compiled_derivatives(name: str, rows: ca.SX, v: ca.SX, const: ca.SX, p: ca.SX
+                          ) -> tuple[ca.Function, ca.Function]:
+    """The Jacobian of ``rows`` and the Hessian of their λ-weighted sum with respect to ``v``,
+    as compiled functions ``{name}_jac(v, const, p)`` and ``{name}_hess(v, const, p, λ)``."""
     lam = ca.SX.sym("lam", rows.numel())
     hess, _ = ca.hessian(ca.dot(lam, rows), v)
     jac = ca.jacobian(rows, v)
-    return (cached_compiled(lambda o: ca.Function("interval_jac", [v, psi, p], [jac], o)),
-            cached_compiled(lambda o: ca.Function("interval_hess", [v, psi, p, lam], [hess],
+    return (cached_compiled(lambda o: ca.Function(f"{name}_jac", [v, const, p], [jac], o)),
+            cached_compiled(lambda o: ca.Function(f"{name}_hess", [v, const, p, lam], [hess],
                                                   o)))
 
 
@@ -520,13 +526,7 @@ def _substep_derivatives() -> tuple[ca.Function, ca.Function]:
     const = ca.SX.sym("c", 3)
     p = ca.SX.sym("p", _P_MATRICES + _P_SCALARS)
     res, wedge = fn(v[0], v[1:4], v[4], v[5:11], v[11:17], const, p)
-    rows = ca.vertcat(res, wedge)
-    lam = ca.SX.sym("lam", rows.numel())
-    hess, _ = ca.hessian(ca.dot(lam, rows), v)
-    jac = ca.jacobian(rows, v)
-    return (cached_compiled(lambda o: ca.Function("substep_jac", [v, const, p], [jac], o)),
-            cached_compiled(lambda o: ca.Function("substep_hess", [v, const, p, lam], [hess],
-                                                  o)))
+    return _compiled_derivatives("substep", ca.vertcat(res, wedge), v, const, p)
 
 
 def warm_cache() -> None:
