@@ -55,6 +55,7 @@ def default_shape() -> Shape:
                       method=o.method, sample_period=o.sample_period,
                       force_tolerance=o.force_tolerance)
 
+
 def prepare() -> None:
     """Build the default shape's solvers and the verifier's integrators (what a batch worker
     needs before its first hole; a Dask worker's plugin, app.batches.SolverPlugin)."""

@@ -168,9 +168,9 @@ NLP_DEFAULT_PSI_COUNT = 8  # planning directions over [0, π) (mirror-symmetric 
 NLP_DEFAULT_INTERVALS = 40
 # How the NLP discretises the arm inside an interval (solver.nlp.Shape): Radau collocation, or
 # multiple shooting with one classical Runge-Kutta step per sub-step, each sub-step's end state
-# a variable. Measured on the default 8 x 40 cold solve, same start, same machine, one run:
-# collocation 110 IPOPT iterations, shooting 53 at about a third of the time each
-# (benchmarks/bench_methods.py holds the side-by-side table).
+# a variable. Measured on the default 8 x 40 cold solve (benchmarks/bench_methods.py, one run):
+# collocation 110 IPOPT iterations, shooting at 2 sub-steps 58, each 5-40 % cheaper on the
+# robustness cases (docs/methods.md holds the table).
 NLP_METHODS = ("collocation", "shooting")
 # What a plan asks for: one of NLP_METHODS, or "auto" (the default): shooting where
 # PLAN_AUTO_SUBSTEPS sub-steps resolve the contact (the default arm and most softer ones),

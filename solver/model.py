@@ -229,6 +229,13 @@ def _sweep(cwd: str, tmp: str) -> None:
                 shutil.rmtree(path)
 
 
+def _compiler() -> str | None:
+    """The C compiler JIT_COMPILER_ENV names (default gcc), or None: "none", or not on the
+    PATH."""
+    compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
+    return None if compiler == "none" or shutil.which(compiler) is None else compiler
+
+
 @functools.cache
 def jit_options() -> dict[str, Any]:
     """CasADi options that compile generated functions with the system C compiler.
@@ -243,8 +250,8 @@ def jit_options() -> dict[str, Any]:
     exits; what a process that was killed left (and the folder, which CasADi empties only
     after exit handlers ran) is removed by the next process that compiles (:func:`_sweep`).
     """
-    compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
-    if compiler == "none" or shutil.which(compiler) is None:
+    compiler = _compiler()
+    if compiler is None:
         return {}
     cwd = os.getcwd()
     if not os.access(cwd, os.W_OK):
@@ -325,9 +332,9 @@ def cached_compiled(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Functio
     temporary name and renamed, so processes compiling the same function at once never load
     a partial one.
     """
-    compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
+    compiler = _compiler()
     folder = _cache_folder()
-    if _JIT_FAILURES or compiler == "none" or shutil.which(compiler) is None or folder is None:
+    if _JIT_FAILURES or compiler is None or folder is None:
         return compiled(make)
     fn = make({})
     gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})

@@ -683,6 +683,14 @@ def build(shape: Shape) -> BuiltNLP:
         g.append(expr)
         row_count += int(expr.numel())
 
+    def local(res: ca.SX, wedge: ca.SX, variables: np.ndarray, j: int) -> None:
+        """One (interval or sub-step, direction) call: its rows, variables and direction."""
+        local_vars.append(variables)
+        res_rows.append(row_count + np.arange(int(res.numel())))
+        local_psi.append(j)
+        eq(res)
+        touch.append(wedge)
+
     law = _Law.of(p)
     interval = None if shooting else _interval_function(d)
     substep = _substep_function() if shooting else None
@@ -706,27 +714,19 @@ def build(shape: Shape) -> BuiltNLP:
                 X = ca.horzcat(w[lay.x_knot[j, k]], *(w[lay.x_col[j, k, m]] for m in range(d)))
                 nf = ca.vertcat(*(w[lay.force[j, k, m]] for m in range(d)))
                 res, wedge = interval(h, zs, jk, X, nf, psi_par[j], p)
-                local_vars.append(np.concatenate([
+                local(res, wedge, np.concatenate([
                     [lay.h[k]], lay.z[k], [lay.jerk[k]], lay.x_knot[j, k],
-                    lay.x_col[j, k].ravel(), lay.force[j, k]]))
-                res_rows.append(row_count + np.arange(int(res.numel())))
-                local_psi.append(j)
-                eq(res)
-                touch.append(wedge)
+                    lay.x_col[j, k].ravel(), lay.force[j, k]]), j)
                 continue
             assert substep is not None
             for m in range(d):  # one Runge-Kutta sub-step per call, from the state before it
                 start = lay.x_knot[j, k] if m == 0 else lay.x_col[j, k, m - 1]
                 res, wedge = substep(h, zs, jk, w[start], w[lay.x_col[j, k, m]],
                                      ca.vertcat(psi_par[j], m / d, 1 / d), p)
-                local_vars.append(np.concatenate([
-                    [lay.h[k]], lay.z[k], [lay.jerk[k]], start, lay.x_col[j, k, m]]))
-                res_rows.append(row_count + np.arange(int(res.numel())))
                 force_rows[j, k, m] = row_count + 6
-                local_psi.append(j)
                 local_const.append((m / d, 1 / d))
-                eq(res)
-                touch.append(wedge)
+                local(res, wedge, np.concatenate([
+                    [lay.h[k]], lay.z[k], [lay.jerk[k]], start, lay.x_col[j, k, m]]), j)
     touch_start = row_count
     for wedge in touch:
         eq(wedge)

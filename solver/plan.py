@@ -324,9 +324,7 @@ class Planner:
             raise InvalidParameter(f"force_tolerance must be in [0, {MAX_FORCE_TOLERANCE}]",
                                    field="force_tolerance")
         shape = Shape(psi_count, intervals)
-        if method not in PLAN_METHODS:
-            raise InvalidParameter(f"method must be one of {', '.join(PLAN_METHODS)}",
-                                   field="method")
+        _check_method(method)
         check_static_feasibility(robot, chamfer, limits)
         bound = lower_bound(robot, chamfer, limits, shape.psi)
         if bound.time > MAX_STAGE_DURATION:
@@ -343,8 +341,9 @@ class Planner:
                                "clearance >= misalignment: no contact, no NLP")
             return self._assemble(motion, None, rec, robot, chamfer, limits, options, bound)
         scale = max(bound.time, 1e-4)
-        shape = _resolved(psi_count, intervals, method, robot, chamfer, limits,
-                          sample_period, scale, corner)
+        data = problem_data(robot, chamfer, limits, sample_period=sample_period,
+                            time_scale=scale, horizon_depth=corner)
+        shape = _resolved(psi_count, intervals, method, data)
         nlp = self.prepare(shape)
         working = limits
         margin = PLAN_ENERGY_MARGIN
@@ -359,8 +358,6 @@ class Planner:
         # it tightens for a peak the refinement would have found (its next check finds it).
         # A failed plan the loop returns is verified whole again.
         with self._lock:
-            data = problem_data(robot, chamfer, working, sample_period=sample_period,
-                                time_scale=scale, horizon_depth=corner)
             key = data.vector()
             learned = self._neighbour(shape, key) if warm_start else None
             start = learned.solution if learned is not None else None
@@ -659,22 +656,22 @@ def _predictions(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, psi: np.ndarra
     return psi.copy(), pred_f, pred_d
 
 
-def _resolved(psi_count: int, intervals: int, method: str, robot: RobotParams,
-              chamfer: Chamfer, limits: Limits, sample_period: float, scale: float,
-              corner: float) -> Shape:
-    """The NLP shape of ``method`` for this arm and contact: shooting with the sub-steps that
-    resolve its fastest mode in contact (:func:`solver.nlp.shooting_substeps`); ``"auto"``:
-    shooting where PLAN_AUTO_SUBSTEPS of them do and functions are compiled, collocation
-    otherwise."""
+def _check_method(method: str) -> None:
     if method not in PLAN_METHODS:
         raise InvalidParameter(f"method must be one of {', '.join(PLAN_METHODS)}",
                                field="method")
+
+
+def _resolved(psi_count: int, intervals: int, method: str, data: ProblemData) -> Shape:
+    """The NLP shape of ``method`` for the request ``data`` describes: shooting with the
+    sub-steps that resolve its fastest mode in contact (:func:`solver.nlp.shooting_substeps`);
+    ``"auto"``: shooting where PLAN_AUTO_SUBSTEPS of them do and functions are compiled,
+    collocation otherwise."""
+    _check_method(method)
     if method == "collocation" or (method == "auto" and not jit_available()):
         # interpreted, shooting's sub-step Hessian (22k operations) costs more than
         # collocation's interval (6k)
         return Shape(psi_count, intervals, "collocation")
-    data = problem_data(robot, chamfer, limits, sample_period=sample_period, time_scale=scale,
-                        horizon_depth=corner)
     try:
         q = shooting_substeps(data, intervals)
     except InvalidParameter:
@@ -694,8 +691,9 @@ def plan_shape(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
     before it is ready: the default robot's)."""
     bound = lower_bound(robot, chamfer, limits, Shape(psi_count, intervals).psi)
     corner = chamfer.checked_corner(limits.max_contact_force * (1 + force_tolerance))
-    return _resolved(psi_count, intervals, method, robot, chamfer, limits, sample_period,
-                     max(bound.time, 1e-4), corner)
+    return _resolved(psi_count, intervals, method, problem_data(
+        robot, chamfer, limits, sample_period=sample_period,
+        time_scale=max(bound.time, 1e-4), horizon_depth=corner))
 
 
 _DEFAULT_PLANNER = Planner()

@@ -8,12 +8,15 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import get_args
 
 import numpy as np
 import pytest
 
+from schemas.plan import Method
 from solver.constants import (
     NLP_GUESS_HORIZON,
+    PLAN_METHODS,
     SHOOTING_AMPLITUDE_LOSS,
     SHOOTING_MAX_SUBSTEPS,
     SHOOTING_PHASE,
@@ -171,6 +174,7 @@ def test_auto_plans_with_shooting_where_two_substeps_do_and_compiled() -> None:
     with pytest.raises(InvalidParameter) as exc:
         plan_shape(robot, Chamfer(), limits, method="euler")
     assert exc.value.field == "method"
+    assert get_args(Method) == PLAN_METHODS  # the schema offers what the planner takes
     code = ("from solver.params import *; from solver.plan import plan_shape;"
             "print(plan_shape(ibm7545(), Chamfer(), Limits()).method)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
