@@ -38,6 +38,7 @@ from app.pool import (
 )
 from app.settings import Settings
 from schemas.plan import PlanRequest
+from solver import nlp
 from tests import fake_worker
 from tests.helpers import FakePool, free_port, wait_ready
 
@@ -584,49 +585,49 @@ def test_metrics_can_be_protected() -> None:
 
 # --- 7. Cheap rejections never queue ----------------------------------------------------
 
-@pytest.mark.parametrize(
-    ("route", "body", "error", "loc"),
-    [
-        ("/v1/verifications", {"profile": {"t": [0, 0], "z": [0, 0]}}, "invalid_request",
-         ["profile", "t"]),  # the case: now refused by the schema (sample spacing)
-        ("/v1/verifications", {"profile": {"t": [0.1, 1], "z": [0, 1e-4]}},
-         "invalid_parameter", ["profile", "t"]),
-        ("/v1/plans", {"part": {"insertion_depth": 2e-5}}, "invalid_parameter",
-         ["part", "insertion_depth"]),
-        ("/v1/plans", {"part": {"chamfer_angle": 0.3, "friction": 0.5}},
-         "self_locking_chamfer", ["part", "friction"]),
-        ("/v1/plans", {"part": {"misalignment": 0.0003}}, "misalignment_too_large",
-         ["part", "misalignment"]),
-        ("/v1/plans", {"robot": {"joint_angles": [0, 0, 0]}}, "singular_configuration",
-         ["robot", "joint_angles", 1]),
-        # an arm below 1 Hz (1 N·m/rad joints) once took 91 s, 1e-3 N·m/rad the 300 s limit
-        ("/v1/plans", {"robot": {"joint_stiffness": [1.0, 1.0, 1.0]}}, "invalid_parameter",
-         ["robot", "joint_stiffness"]),
-        # 50 s to the seated depth: once an error about a "profile.t" the request never sent
-        ("/v1/plans", {"part": {"insertion_depth": 0.5}, "limits": {"max_z_velocity": 0.01}},
-         "insertion_too_slow", ["limits", "max_z_velocity"]),
-        ("/v1/plans", {"part": {"clearance": 1e-4, "insertion_depth": 0.1},
-                       "limits": {"max_z_velocity": 0.001}},
-         "insertion_too_slow", ["limits", "max_z_velocity"]),
-        ("/v1/verifications", {"robot": {"joint_stiffness": [2e4, 1e4, 1e-6]},
-                               "profile": {"t": [0, 1e-3], "z": [0, 1e-6]}},
-         "invalid_parameter", ["robot", "joint_stiffness"]),
-    ],
-)
+# (route, body, error, loc): refused by the edge's checks, never by a worker.
+# benchmarks/bench_rejections.py times them (a timed assertion here failed on a loaded machine)
+CHEAP_REJECTIONS: list[tuple[str, dict[str, Any], str, list[Any]]] = [
+    ("/v1/verifications", {"profile": {"t": [0, 0], "z": [0, 0]}}, "invalid_request",
+     ["profile", "t"]),  # the case: now refused by the schema (sample spacing)
+    ("/v1/verifications", {"profile": {"t": [0.1, 1], "z": [0, 1e-4]}},
+     "invalid_parameter", ["profile", "t"]),
+    ("/v1/plans", {"part": {"insertion_depth": 2e-5}}, "invalid_parameter",
+     ["part", "insertion_depth"]),
+    ("/v1/plans", {"part": {"chamfer_angle": 0.3, "friction": 0.5}},
+     "self_locking_chamfer", ["part", "friction"]),
+    ("/v1/plans", {"part": {"misalignment": 0.0003}}, "misalignment_too_large",
+     ["part", "misalignment"]),
+    ("/v1/plans", {"robot": {"joint_angles": [0, 0, 0]}}, "singular_configuration",
+     ["robot", "joint_angles", 1]),
+    # an arm below 1 Hz (1 N·m/rad joints) once took 91 s, 1e-3 N·m/rad the 300 s limit
+    ("/v1/plans", {"robot": {"joint_stiffness": [1.0, 1.0, 1.0]}}, "invalid_parameter",
+     ["robot", "joint_stiffness"]),
+    # 50 s to the seated depth: once an error about a "profile.t" the request never sent
+    ("/v1/plans", {"part": {"insertion_depth": 0.5}, "limits": {"max_z_velocity": 0.01}},
+     "insertion_too_slow", ["limits", "max_z_velocity"]),
+    ("/v1/plans", {"part": {"clearance": 1e-4, "insertion_depth": 0.1},
+                   "limits": {"max_z_velocity": 0.001}},
+     "insertion_too_slow", ["limits", "max_z_velocity"]),
+    ("/v1/verifications", {"robot": {"joint_stiffness": [2e4, 1e4, 1e-6]},
+                           "profile": {"t": [0, 1e-3], "z": [0, 1e-6]}},
+     "invalid_parameter", ["robot", "joint_stiffness"]),
+]
+
+
+@pytest.mark.parametrize(("route", "body", "error", "loc"), CHEAP_REJECTIONS)
 def test_cheap_rejections_skip_the_full_queue(route: str, body: dict[str, Any], error: str,
                                               loc: list[Any]) -> None:
     pool = FakePool(exc=PoolBusy("all workers are busy and the queue is full"))
+    shapes = nlp.built_shapes()
     with TestClient(_app(pool)) as c:
-        c.post(route, json=body)  # first call pays for imports and caches
-        times = []
-        for _ in range(5):
-            t0 = time.perf_counter()
-            r = c.post(route, json=body)
-            times.append(time.perf_counter() - t0)
+        r = c.post(route, json=body)
+    # a 422 although every worker is busy and the queue full: refused before the queue,
+    # and without building a solver on the way
     assert r.status_code == 422, r.text
     assert r.json()["error"] == error and r.json()["loc"][: len(loc)] == loc
-    assert sorted(times)[2] < 0.020, times
     assert not pool.jobs
+    assert nlp.built_shapes() == shapes
 
 
 # --- 8, 9, 10. Status codes as documented, all with request_id -------------------------
