@@ -196,7 +196,12 @@ SHOOTING_AMPLITUDE_LOSS = 0.01
 SHOOTING_SUBSTEPS = (2, 4, 8)
 SHOOTING_MAX_SUBSTEPS = SHOOTING_SUBSTEPS[-1]
 NLP_IPOPT_OPTIONS: dict[str, Any] = {
-    "expand": True,
+    # the NLP is an MX graph of mapped per-call functions (solver.nlp._assembled): expanding it
+    # would inline every call again (the shooting shape's 640 sub-steps: 8 s per instance)
+    "expand": False,
+    # no multipliers of the parameters (nothing uses them): their gradient would need the
+    # compiled per-call functions' own derivatives
+    "calc_lam_p": False,
     "print_time": False,
     "ipopt.print_level": 0,
     "ipopt.sb": "yes",

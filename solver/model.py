@@ -321,11 +321,14 @@ def _cache_folder() -> str | None:
     return folder if os.access(folder, os.W_OK) else None
 
 
-def cached_compiled(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
+def cached_compiled(make: Callable[[dict[str, Any]], ca.Function],
+                    with_jacobian: bool = False) -> ca.Function:
     """The function ``make(options)`` builds, compiled to a shared library kept on disk and
     named by a hash of its C source, the compiler, its flags and CasADi's version: the first
     process on a machine compiles it (the shooting method's sub-step Hessian takes ~30 s),
-    every later one loads it in milliseconds.
+    every later one loads it in milliseconds. ``with_jacobian`` puts its Jacobian in the same
+    library (CasADi's ``jac_`` name), so that expressions calling it can be differentiated
+    (once, and only to first order: a loaded library has no further derivatives).
 
     Where there is no compiler, no writable cache or the compiler fails, this is
     :func:`compiled` (JIT per process, or interpreted). The library is written under a
@@ -339,6 +342,8 @@ def cached_compiled(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Functio
     fn = make({})
     gen = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False})
     gen.add(fn)
+    if with_jacobian:
+        gen.add(fn.jacobian())
     source = gen.dump()
     digest = hashlib.sha256("\0".join(
         [source, compiler, *JIT_FLAGS, ca.CasadiMeta.version()]).encode()).hexdigest()[:20]

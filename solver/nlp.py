@@ -416,9 +416,10 @@ def _interval_function(d: int) -> ca.Function:
 
 
 @functools.cache
-def _local_derivatives(d: int) -> tuple[ca.Function, ca.Function]:
-    """One interval and direction's constraint Jacobian and Lagrangian Hessian, with respect to
-    its own 5 + 6(d + 1) + d variables v = (h, z-state, jerk, vec X, N).
+def _local_derivatives(d: int) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """One interval and direction's rows (residuals[7d], then wedges[d]), their constraint
+    Jacobian and their Lagrangian Hessian, with respect to its own 5 + 6(d + 1) + d variables
+    v = (h, z-state, jerk, vec X, N).
 
     The NLP is separable by (interval, direction): every collocation and touch row depends on
     one such v only. Differentiating one copy and mapping it costs milliseconds, where CasADi's
@@ -435,13 +436,18 @@ def _local_derivatives(d: int) -> tuple[ca.Function, ca.Function]:
 
 
 def _compiled_derivatives(name: str, rows: ca.SX, v: ca.SX, const: ca.SX, p: ca.SX
-                          ) -> tuple[ca.Function, ca.Function]:
-    """The Jacobian of ``rows`` and the Hessian of their λ-weighted sum with respect to ``v``,
-    as compiled functions ``{name}_jac(v, const, p)`` and ``{name}_hess(v, const, p, λ)``."""
+                          ) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """``rows``, their Jacobian and the Hessian of their λ-weighted sum with respect to ``v``
+    as compiled functions ``{name}_rows(v, const, p)``, ``{name}_jac(v, const, p)`` and
+    ``{name}_hess(v, const, p, λ)`` (interpreted, the default's 640 sub-step rows took 10 ms
+    of every IPOPT iteration, twice: g and the Jacobian's own g)."""
     lam = ca.SX.sym("lam", rows.numel())
     hess, _ = ca.hessian(ca.dot(lam, rows), v)
     jac = ca.jacobian(rows, v)
-    return (cached_compiled(lambda o: ca.Function(f"{name}_jac", [v, const, p], [jac], o)),
+    # with its Jacobian: CasADi's IPOPT interface differentiates g once at construction
+    return (cached_compiled(lambda o: ca.Function(f"{name}_rows", [v, const, p], [rows], o),
+                            with_jacobian=True),
+            cached_compiled(lambda o: ca.Function(f"{name}_jac", [v, const, p], [jac], o)),
             cached_compiled(lambda o: ca.Function(f"{name}_hess", [v, const, p, lam], [hess],
                                                   o)))
 
@@ -518,9 +524,10 @@ def _substep_function() -> ca.Function:
 
 
 @functools.cache
-def _substep_derivatives() -> tuple[ca.Function, ca.Function]:
-    """One sub-step and direction's constraint Jacobian and Lagrangian Hessian with respect to
-    its 17 variables v = (h, z-state, jerk, x0, x1) (see :func:`_local_derivatives`)."""
+def _substep_derivatives() -> tuple[ca.Function, ca.Function, ca.Function]:
+    """One sub-step and direction's rows (residuals[7], wedge), constraint Jacobian and
+    Lagrangian Hessian with respect to its 17 variables v = (h, z-state, jerk, x0, x1) (see
+    :func:`_local_derivatives`)."""
     fn = _substep_function()
     v = ca.SX.sym("v", 17)
     const = ca.SX.sym("c", 3)
@@ -549,24 +556,27 @@ def _assemble(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray,
     return ca.MX(sp, ca.mtimes(scatter, values))
 
 
-def _structured_derivatives(local: tuple[ca.Function, ca.Function], w: ca.SX, pars: ca.SX,
-                            f: ca.SX, g: ca.SX, local_vars: np.ndarray, local_rows: np.ndarray,
-                            local_psi: np.ndarray, psi_offset: int,
-                            local_const: np.ndarray | None = None
-                            ) -> tuple[ca.Function, ca.Function]:
-    """IPOPT's constraint Jacobian and (upper) Lagrangian Hessian, assembled from the mapped
-    ``local`` derivatives (:func:`_local_derivatives` or :func:`_substep_derivatives`) for the
-    rows of the (interval, direction) or (sub-step, direction) calls and from CasADi's AD on the
-    few remaining rows (the z axis's cubic, the mesh links, the energy rows).
+def _assembled(local: tuple[ca.Function, ca.Function, ca.Function], w: ca.SX, pars: ca.SX,
+               f: ca.SX, rest_g: ca.SX, rest_rows: np.ndarray, local_vars: np.ndarray,
+               local_rows: np.ndarray, local_psi: np.ndarray, psi_offset: int,
+               local_const: np.ndarray | None = None
+               ) -> tuple[dict[str, ca.MX], ca.Function, ca.Function]:
+    """The NLP and IPOPT's constraint Jacobian and (upper) Lagrangian Hessian, the rows of the
+    (interval, direction) or (sub-step, direction) calls being one mapped call of ``local``'s
+    rows function and its derivatives (:func:`_local_derivatives` or
+    :func:`_substep_derivatives`), the few remaining rows ``rest_g`` (the z axis's cubic, the
+    mesh links, the energy rows: rows ``rest_rows`` of g) and ``f`` CasADi expressions in
+    ``w`` and ``pars`` differentiated by its AD.
 
+    Mapped rather than inlined, the graph holds each call once instead of its expression: the
+    shooting shape's 640 sub-steps took 8 s per IPOPT instance to construct inlined.
     ``local_vars`` (nv, calls) and ``local_rows`` (rows per call, calls) index w and g;
     ``local_psi`` (calls,) is each call's direction index, at ``psi_offset`` in the parameters;
     ``local_const`` (k, calls), if given, are numbers each call takes below its ψ.
     """
-    jac_local, hess_local = local
+    rows_local, jac_local, hess_local = local
     calls = local_vars.shape[1]
-    ng, nx = g.numel(), w.numel()
-    rest = np.setdiff1d(np.arange(ng), local_rows.ravel())
+    ng, nx = rest_rows.size + local_rows.size, w.numel()
     x = ca.MX.sym("x", nx)
     p = ca.MX.sym("p", pars.numel())
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
@@ -576,6 +586,14 @@ def _structured_derivatives(local: tuple[ca.Function, ca.Function], w: ca.SX, pa
         psi = ca.vertcat(psi, ca.DM(local_const))
     common = p[:_P_MATRICES + _P_SCALARS]
     L = ca.reshape(lam_g[local_rows.ravel(order="F").tolist()], local_rows.shape[0], calls)
+    # g: the remaining rows, then the calls' columns, put in their rows' order
+    position = np.empty(ng, dtype=int)
+    position[rest_rows] = np.arange(rest_rows.size)
+    position[local_rows.ravel(order="F")] = rest_rows.size + np.arange(local_rows.size)
+    rest_fn = ca.Function("rest_g", [w, pars], [rest_g])
+    g = ca.vertcat(rest_fn(x, p), ca.vec(rows_local.map(calls)(V, psi, common)))
+    g = g[position.tolist()]
+    nlp = {"x": x, "p": p, "f": ca.Function("f", [w, pars], [f])(x, p), "g": g}
 
     def triplets(pattern: ca.Sparsity, row_of: np.ndarray, col_of: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -586,27 +604,24 @@ def _structured_derivatives(local: tuple[ca.Function, ca.Function], w: ca.SX, pa
     # Jacobian: the calls' blocks, then the remaining rows (CasADi's AD: small expressions)
     jl = jac_local.map(calls)(V, psi, common)
     jr, jc = triplets(jac_local.sparsity_out(0), local_rows, local_vars)
-    g_rest = g[rest.tolist()]
-    j_rest = ca.Function("rest_jac", [w, pars], [ca.jacobian(g_rest, w)])
+    j_rest = ca.Function("rest_jac", [w, pars], [ca.jacobian(rest_g, w)])
     rr, rc = (np.asarray(a) for a in j_rest.sparsity_out(0).get_triplet())
-    jac = _assemble((ng, nx), np.concatenate([jr, rest[rr]]), np.concatenate([jc, rc]),
+    jac = _assemble((ng, nx), np.concatenate([jr, rest_rows[rr]]), np.concatenate([jc, rc]),
                     ca.vertcat(jl.nz[:], j_rest(x, p).nz[:]), upper=False)
-    g_fun = ca.Function("g", [w, pars], [g])
-    jac_g = ca.Function("nlp_jac_g", [x, p], [g_fun(x, p), jac], ["x", "p"],
-                        ["g", "jac_g_x"])
+    jac_g = ca.Function("nlp_jac_g", [x, p], [g, jac], ["x", "p"], ["g", "jac_g_x"])
     # Hessian: lam_f f and the remaining rows by AD, the calls' blocks mapped
     hl = hess_local.map(calls)(V, psi, common, L)
     hr, hc = triplets(hess_local.sparsity_out(0), local_vars, local_vars)
-    sym_f, sym_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", rest.size)
-    h_rest_expr, _ = ca.hessian(sym_f * f + ca.dot(sym_g, g_rest), w)
+    sym_f, sym_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", rest_rows.size)
+    h_rest_expr, _ = ca.hessian(sym_f * f + ca.dot(sym_g, rest_g), w)
     h_rest = ca.Function("rest_hess", [w, pars, sym_f, sym_g], [h_rest_expr])
     qr, qc = (np.asarray(a) for a in h_rest.sparsity_out(0).get_triplet())
     hess = _assemble((nx, nx), np.concatenate([hr, qr]), np.concatenate([hc, qc]),
-                     ca.vertcat(hl.nz[:], h_rest(x, p, lam_f, lam_g[rest.tolist()]).nz[:]),
+                     ca.vertcat(hl.nz[:], h_rest(x, p, lam_f, lam_g[rest_rows.tolist()]).nz[:]),
                      upper=True)
     hess_lag = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [hess],
                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
-    return jac_g, hess_lag
+    return nlp, jac_g, hess_lag
 
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
@@ -671,30 +686,29 @@ def build(shape: Shape) -> BuiltNLP:
     K_E = ca.reshape(p[36:45], 3, 3)
     jerk_weight = p[_P_MATRICES + 6]
 
-    g: list[ca.SX] = []
-    touch: list[ca.SX] = []  # penetration in force units, kept above -NLP_CONTACT_SLACK
+    rest: list[ca.SX] = []  # the rows outside the calls, and where they are in g
+    rest_rows: list[np.ndarray] = []
     row_count = 0  # rows of g so far
     local_vars, res_rows, local_psi = [], [], []  # per (interval or sub-step, direction) call
     local_const: list[tuple[float, float]] = []  # shooting: each sub-step's (σ, φ)
     force_rows = np.zeros((n, N, d if shooting else 0), dtype=int)  # shooting: N's rows of g
+    residuals = 7 if shooting else 7 * d  # rows per call before its touch rows (1 or d)
 
     def eq(expr: ca.SX) -> None:
         nonlocal row_count
-        g.append(expr)
+        rest.append(expr)
+        rest_rows.append(row_count + np.arange(int(expr.numel())))
         row_count += int(expr.numel())
 
-    def local(res: ca.SX, wedge: ca.SX, variables: np.ndarray, j: int) -> None:
-        """One (interval or sub-step, direction) call: its rows, variables and direction."""
+    def local(variables: np.ndarray, j: int) -> None:
+        """One (interval or sub-step, direction) call: its variables, residual rows, direction."""
+        nonlocal row_count
         local_vars.append(variables)
-        res_rows.append(row_count + np.arange(int(res.numel())))
+        res_rows.append(row_count + np.arange(residuals))
         local_psi.append(j)
-        eq(res)
-        touch.append(wedge)
+        row_count += residuals
 
     law = _Law.of(p)
-    interval = None if shooting else _interval_function(d)
-    substep = _substep_function() if shooting else None
-
     for k in range(N):
         h = w[lay.h[k]]
         z0, v0, a0 = (w[lay.z[k, i]] for i in range(3))
@@ -708,31 +722,23 @@ def build(shape: Shape) -> BuiltNLP:
         ))
         if k + 1 < N:  # h_{k+1} / h_k = mesh_{k+1} / mesh_k: one degree of freedom, T
             eq(w[lay.h[k + 1]] * mesh[k] - h * mesh[k + 1])
-        zs = ca.vertcat(z0, v0, a0)
+        axis = np.concatenate([[lay.h[k]], lay.z[k], [lay.jerk[k]]])
         for j in range(n):
-            if interval is not None:
-                X = ca.horzcat(w[lay.x_knot[j, k]], *(w[lay.x_col[j, k, m]] for m in range(d)))
-                nf = ca.vertcat(*(w[lay.force[j, k, m]] for m in range(d)))
-                res, wedge = interval(h, zs, jk, X, nf, psi_par[j], p)
-                local(res, wedge, np.concatenate([
-                    [lay.h[k]], lay.z[k], [lay.jerk[k]], lay.x_knot[j, k],
-                    lay.x_col[j, k].ravel(), lay.force[j, k]]), j)
+            if not shooting:
+                local(np.concatenate([axis, lay.x_knot[j, k], lay.x_col[j, k].ravel(),
+                                      lay.force[j, k]]), j)
                 continue
-            assert substep is not None
             for m in range(d):  # one Runge-Kutta sub-step per call, from the state before it
                 start = lay.x_knot[j, k] if m == 0 else lay.x_col[j, k, m - 1]
-                res, wedge = substep(h, zs, jk, w[start], w[lay.x_col[j, k, m]],
-                                     ca.vertcat(psi_par[j], m / d, 1 / d), p)
                 force_rows[j, k, m] = row_count + 6
                 local_const.append((m / d, 1 / d))
-                local(res, wedge, np.concatenate([
-                    [lay.h[k]], lay.z[k], [lay.jerk[k]], start, lay.x_col[j, k, m]]), j)
+                local(np.concatenate([axis, start, lay.x_col[j, k, m]]), j)
     touch_start = row_count
-    for wedge in touch:
-        eq(wedge)
     per_call = 1 if shooting else d  # touch rows per call
+    row_count += len(res_rows) * per_call
     local_rows = np.hstack([np.array(res_rows),
-                            touch_start + np.arange(len(touch) * per_call).reshape(-1, per_call)]).T
+                            touch_start + np.arange(len(res_rows) * per_call
+                                                    ).reshape(-1, per_call)]).T
     energy_start = row_count
     for j in range(n):  # lateral energy at the horizon's end, bounded by the planner's cap
         c, s = ca.cos(psi_par[j]), ca.sin(psi_par[j])
@@ -746,11 +752,10 @@ def build(shape: Shape) -> BuiltNLP:
 
     objective = ca.sum1(w[lay.h]) + jerk_weight * ca.sumsqr(w[lay.jerk]) / N + \
         penalty * ca.sum1(w[lay.slack])
-    nlp = {"x": w, "p": ca.vertcat(p, psi_par, mesh, penalty), "f": objective,
-           "g": ca.vertcat(*g)}
-    jac_g, hess_lag = _structured_derivatives(
-        _substep_derivatives() if shooting else _local_derivatives(d), w, nlp["p"], objective,
-        nlp["g"], np.array(local_vars).T, local_rows, np.array(local_psi),
+    nlp, jac_g, hess_lag = _assembled(
+        _substep_derivatives() if shooting else _local_derivatives(d), w,
+        ca.vertcat(p, psi_par, mesh, penalty), objective, ca.vertcat(*rest),
+        np.concatenate(rest_rows), np.array(local_vars).T, local_rows, np.array(local_psi),
         _P_MATRICES + _P_SCALARS, np.array(local_const).T if shooting else None)
     # asks IPOPT to stop once the job is out of time or unwanted (solver.budget)
     name = f"insertion_{n}x{N}" + (f"_shooting{d}" if shooting else "")

@@ -30,6 +30,7 @@ from solver.bounds import impulse_response, lower_bound
 from solver.budget import time_limit
 from solver.constants import (
     MIN_SAMPLE_SPACING,
+    NLP_COLLOCATION_DEGREE,
     NLP_CONTACT_SLACK,
     NLP_ENERGY_PENALTY,
     NLP_GUESS_CHUNK,
@@ -110,10 +111,24 @@ def test_structured_derivatives_are_casadis_own(monkeypatch: pytest.MonkeyPatch,
         return real(name, plugin, problem, opts)
 
     monkeypatch.setattr(nlp_module.ca, "nlpsol", capture)
-    nlp_module.build(shape)
+    # the per-call functions interpreted, so that the whole NLP expands to one SX graph (a
+    # compiled library cannot be expanded; test_compiled_local_functions_are_the_interpreted)
+    monkeypatch.setattr(nlp_module, "cached_compiled",
+                        lambda make, with_jacobian=False: make({}))
+    for cached in (nlp_module._local_derivatives, nlp_module._substep_derivatives):
+        cached.cache_clear()
+    try:
+        nlp_module.build(shape)
+    finally:
+        for cached in (nlp_module._local_derivatives, nlp_module._substep_derivatives):
+            cached.cache_clear()
     problem, opts = given["nlp"], given["opts"]
     assert isinstance(problem, dict) and isinstance(opts, dict)
-    x, p, f, g = problem["x"], problem["p"], problem["f"], problem["g"]
+    # the whole NLP expanded to one SX graph (its calls inlined), differentiated by CasADi
+    whole = ca.Function("whole", [problem["x"], problem["p"]], [problem["f"], problem["g"]])
+    x = ca.SX.sym("x", problem["x"].numel())
+    p = ca.SX.sym("p", problem["p"].numel())
+    f, g = whole.expand()(x, p)
     lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.numel())
     hess, _ = ca.hessian(lam_f * f + ca.dot(lam_g, g), x)
     jac_ref = ca.Function("jac_ref", [x, p], [ca.jacobian(g, x)])
@@ -132,6 +147,36 @@ def test_structured_derivatives_are_casadis_own(monkeypatch: pytest.MonkeyPatch,
         assert got.sparsity() == want.sparsity()
         scale = float(np.abs(want.full()).max())
         np.testing.assert_allclose(got.full(), want.full(), rtol=0, atol=1e-13 * scale)
+
+
+@pytest.mark.parametrize("method", ["collocation", "shooting"])
+def test_compiled_local_functions_are_the_interpreted(monkeypatch: pytest.MonkeyPatch,
+                                                      method: str) -> None:
+    """The per-call rows, Jacobian and Hessian the NLP maps (compiled, from the on-disk cache)
+    give what the same functions give interpreted, at random points."""
+    def local() -> tuple[ca.Function, ...]:
+        if method == "shooting":
+            return nlp_module._substep_derivatives()
+        return nlp_module._local_derivatives(NLP_COLLOCATION_DEGREE)
+
+    built = local()
+    monkeypatch.setattr(nlp_module, "cached_compiled",
+                        lambda make, with_jacobian=False: make({}))
+    for cached in (nlp_module._local_derivatives, nlp_module._substep_derivatives):
+        cached.cache_clear()
+    try:
+        plain = local()
+    finally:
+        for cached in (nlp_module._local_derivatives, nlp_module._substep_derivatives):
+            cached.cache_clear()
+    rng = np.random.default_rng(3)
+    for fast, slow in zip(built, plain, strict=True):
+        for _ in range(3):
+            args = [rng.normal(size=fast.sparsity_in(i).shape) for i in range(fast.n_in())]
+            args[2][nlp_module._P_MATRICES + 8] = 1.0  # the edge law
+            got, want = fast(*args).full(), slow(*args).full()
+            np.testing.assert_allclose(got, want, rtol=1e-12,
+                                       atol=1e-12 * max(1.0, float(np.abs(want).max())))
 
 
 def test_impulse_response_bound_integrates_to_step_response(robot: RobotParams) -> None:
