@@ -1,8 +1,8 @@
 """The bore windows against a long simulation and a halved tolerance (issue: damped arms).
 
 Run: ``.venv/bin/python benchmarks/check_bore.py [--seconds S] [--figure PNG]``. For the
-default arm, its plan; for the damped default (``ibm7545-damped``), its plan and its best
-constant speed. For each it prints the verifier's bore bound (on the damped arm, its windows
+default arm and the damped default (``ibm7545-damped``), its plan and its best constant
+speed. For each it prints the verifier's bore bound (on the damped arm, its windows
 until the certificate comes down, solver.verify) beside:
 
 * the sup of the wall force over S seconds (default 2) after the bore's entry, simulated by
@@ -105,10 +105,10 @@ def main() -> None:
     for arm_name, robot in (("default", ibm7545()), ("damped default", ibm7545_damped())):
         plan = Planner().plan(robot, part, limits)
         cases.append((f"{arm_name}: plan, T {plan.duration * 1e3:.3f} ms", robot, plan.profile))
-        if robot.joint_damping[0] > 0:
-            speed = best_constant_speed(robot, part, limits, start_duration=plan.duration)
-            cases.append((f"{arm_name}: best constant speed {speed.velocity * 1e3:.4f} mm/s",
-                          robot, constant_speed_profile(speed.velocity, part, limits)))
+        # both arms' speeds: the undamped one's bound is the certificate at its tightest
+        speed = best_constant_speed(robot, part, limits, start_duration=plan.duration)
+        cases.append((f"{arm_name}: best constant speed {speed.velocity * 1e3:.4f} mm/s",
+                      robot, constant_speed_profile(speed.velocity, part, limits)))
     rows, curves = [], []
     for name, robot, profile in cases:
         t0 = time.perf_counter()

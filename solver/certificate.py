@@ -16,15 +16,19 @@ later time follows from E:
 the spring energy of a lateral deflection d is at least ½ dᵀ C⁻¹ d (C = J_H K⁻¹ J_Hᵀ, the
 static compliance; a hand rotation can only add energy), so every reachable state has
 
-    V(o) = ½ (1 − η) dᵀ C⁻¹ d + ½ k_c max(0, ρ − c)² <= E.
+    V(o) = f(|d|_C) + ½ k_c max(0, ρ − c)² <= E,   |d|_C = √(dᵀ C⁻¹ d).
 
-V is convex in d (ρ is convex in d under both laws), and its minimum lies at the resting
-contact, s* ≈ k (e − c) / k_c, well inside the bound; so the smallest V over {s >= s_max} is
-attained on the curve s = s_max. If E is below that value, no later state has s >= s_max, and
-the wall force k_c s stays below k_c s_max. With contact damping, |ṡ| <= |ḋ| is bounded by the
-kinetic energy (at most E, since V >= 0), which bounds c_c ṡ too. η
-(CERTIFICATE_NONLINEAR_MARGIN) covers the arm's second-order kinematics, which the compliance C
-leaves out.
+f(δ) <= ½ δ² is the spring energy's proven floor at the *exact* deflection d
+(:func:`spring_energy_floor`): the arm's second-order kinematics (the exact deflection is not
+J_H Δθ) take at most a share 2bδ of it, b from the link lengths and joint stiffnesses; about
+0.05 % at the default's bore deflections. f is increasing and convex, so V is convex in d (ρ
+is convex in d under both laws), and its minimum lies at the resting contact,
+s* ≈ k (e − c) / k_c, well inside the bound; so the smallest V over {s >= s_max} is attained on
+the curve s = s_max. If E is below that value, no later state has s >= s_max, and the wall force
+k_c s stays below k_c s_max. With contact damping, |ṡ| <= |ḋ| is bounded by the kinetic energy
+(at most E, since V >= 0), which bounds c_c ṡ too. (This replaced a flat allowance of 1 % of
+the arm's energy, which was not proven and, at stiff walls, took most of the narrow window
+between resting on the wall and pressing it at N_max.)
 """
 
 from __future__ import annotations
@@ -36,9 +40,9 @@ import numpy as np
 
 from solver.constants import (
     CERTIFICATE_CACHE,
+    CERTIFICATE_CURVE_ALLOWANCE,
     CERTIFICATE_CURVE_POINTS,
     CERTIFICATE_MAX_STEPS,
-    CERTIFICATE_NONLINEAR_MARGIN,
     CERTIFICATE_SEARCH_STEPS,
 )
 from solver.errors import InvalidParameter
@@ -72,14 +76,41 @@ def _arm_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: n
     return np.asarray(0.5 * (a * a * q_uu + 2 * a * b * q_uw + b * b * q_ww))
 
 
+def spring_energy_floor(linear: np.ndarray, stiffness: np.ndarray, curvature: float
+                        ) -> np.ndarray:
+    """Proven floor f(δ) of the arm's spring energy S = ½ Δθᵀ K Δθ (J) over all joint
+    deflections whose *exact* peg deflection d has the linear model's energy
+    ``linear`` = ½ δ², δ = |d|_C = √(dᵀ C⁻¹ d) (any shape).
+
+    ``stiffness`` is C⁻¹ (2, 2), N/m; ``curvature`` is h = Σᵢ ℓᵢ Σ_{j≤i} 1/k_j, m/J
+    (:attr:`solver.model.Linearization.kinematic_curvature`).
+
+    Proof. With g(t) the peg position at θ0 + tΔθ, R0ᵀ(g(1) − g(0)) = J Δθ + r (J the first two
+    rows of J_H(θ0)) and r = R0ᵀ∫₀¹ (1 − t) g''(t) dt. The peg is Σᵢ ℓᵢ u(αᵢ) with αᵢ the
+    cumulative joint angles, so g'' = −Σᵢ ℓᵢ σᵢ² u(αᵢ(t)), σᵢ = Σ_{j≤i} Δθ_j, and by
+    Cauchy–Schwarz σᵢ² <= (Σ_{j≤i} 1/k_j)(Σ_{j≤i} k_j Δθ_j²) <= (Σ_{j≤i} 1/k_j) 2S: |r| <= h S.
+    The least spring energy of a first-order deflection J Δθ = d − r is ½ |d − r|²_C (the
+    minimum-K-norm solution, C = J K⁻¹ Jᵀ), so √(2S) >= |d − r|_C >= δ − √λ_max(C⁻¹) h S.
+    With x = √(2S) and b = √λ_max(C⁻¹) h / 2, x + b x² >= δ; the left side grows with x, so
+    x >= x* = 2δ / (1 + √(1 + 4bδ)) and S >= f(δ) = ½ x*². f is increasing and convex
+    (f'' = x*'/(1 + 2b x*)² > 0): the least f over a curve is f at the curve's least δ.
+    """
+    b = 0.5 * math.sqrt(float(np.max(np.linalg.eigvalsh(stiffness)))) * curvature
+    delta = np.sqrt(2.0 * np.maximum(linear, 0.0))
+    x = 2.0 * delta / (1.0 + np.sqrt(1.0 + 4.0 * b * delta))
+    return np.asarray(0.5 * x * x)
+
+
 def _min_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: np.ndarray,
-                  margin: float = CERTIFICATE_NONLINEAR_MARGIN) -> np.ndarray:
+                  curvature: float | None) -> np.ndarray:
     """min V over each curve s = const (one per ψ), refined around the best grid point, J.
 
     On the curve ρ = c + s exactly, so the wall's share is ½ k_c max(0, s)² and only the arm's
-    varies along it. ``margin`` is η (0: the linear model's own energy).
+    varies along it: its proven floor (:func:`spring_energy_floor`) at the curve's least linear
+    energy, less CERTIFICATE_CURVE_ALLOWANCE for the grid. ``curvature`` None: the linear
+    model's own energy (no floor, no allowance).
     """
-    arm = (1 - margin) * _arm_on_curve(stiffness, chamfer, psi, s)
+    arm = _arm_on_curve(stiffness, chamfer, psi, s)
     k = np.argmin(arm, axis=1)
     rows = np.arange(arm.shape[0])
     # the curve is smooth and the grid fine: a parabola through three points refines the min
@@ -87,6 +118,8 @@ def _min_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: n
     curv = lo - 2 * mid + hi
     with np.errstate(invalid="ignore", divide="ignore"):
         low = np.where(curv > 0, mid - (hi - lo) ** 2 / (8 * curv), mid)
+    if curvature is not None:
+        low = spring_energy_floor(low, stiffness, curvature) * (1 - CERTIFICATE_CURVE_ALLOWANCE)
     return np.asarray(low + 0.5 * chamfer.contact_stiffness * np.maximum(s, 0.0) ** 2)
 
 
@@ -98,49 +131,48 @@ def bore_energy(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, force: fl
     -------
     rest : (m,) J
         Lowest energy of any state (the peg resting on the wall), as the certificate counts it
-        (the arm's share less η); with ``model_rest``, the linear model's own lowest energy:
-        the floor of the planning NLP's terminal energy. The allowance η takes a share of the
-        window between the two levels that grows like k_c (the window shrinks like 1/k_c):
-        7 % at the default's 1e7 N/m, 36 % at 5e7, 73 % at 1e8 (measured, default arm).
+        (the arm's share its proven floor); with ``model_rest``, the linear model's own lowest
+        energy: the floor of the planning NLP's terminal energy.
     safe : (m,) J
         Lowest energy of a state whose wall force reaches ``force``: a bore state with less
         energy stays below that force for all later time (without contact damping).
     """
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
     stiffness = np.linalg.inv(lin.compliance)
+    h = lin.kinematic_curvature
     s_max = np.full(psi.size, force / chamfer.contact_stiffness)
-    resting = 0.5 * np.add(*_resting_contact(stiffness, chamfer, psi, float(s_max[0])))
-    rest = _min_on_curve(stiffness, chamfer, psi, resting,
-                         0.0 if model_rest else CERTIFICATE_NONLINEAR_MARGIN)
-    return rest, _min_on_curve(stiffness, chamfer, psi, s_max)
+    resting = 0.5 * np.add(*_resting_contact(stiffness, h, chamfer, psi, float(s_max[0])))
+    rest = _min_on_curve(stiffness, chamfer, psi, resting, None if model_rest else h)
+    return rest, _min_on_curve(stiffness, chamfer, psi, s_max, h)
 
 
-def _resting_contact(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, upper: float
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def _resting_contact(stiffness: np.ndarray, curvature: float, chamfer: Chamfer,
+                     psi: np.ndarray, upper: float) -> tuple[np.ndarray, np.ndarray]:
     """A bracket (lo, hi) of the wall penetration s* in [0, upper] of the lowest energy, per ψ
     (golden-section search; the same arm, part and directions are searched once: a
     verification's grid and every search trial on the same arm share them)."""
-    lo, hi = _cached_resting(stiffness.tobytes(), chamfer, psi.tobytes(), upper)
+    lo, hi = _cached_resting(stiffness.tobytes(), curvature, chamfer, psi.tobytes(), upper)
     return lo.copy(), hi.copy()
 
 
 @functools.lru_cache(maxsize=CERTIFICATE_CACHE)
-def _cached_resting(stiffness: bytes, chamfer: Chamfer, psi: bytes, upper: float
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    return _golden(np.frombuffer(stiffness).reshape(2, 2), chamfer, np.frombuffer(psi), upper)
+def _cached_resting(stiffness: bytes, curvature: float, chamfer: Chamfer, psi: bytes,
+                    upper: float) -> tuple[np.ndarray, np.ndarray]:
+    return _golden(np.frombuffer(stiffness).reshape(2, 2), curvature, chamfer,
+                   np.frombuffer(psi), upper)
 
 
-def _golden(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, upper: float
-            ) -> tuple[np.ndarray, np.ndarray]:
+def _golden(stiffness: np.ndarray, curvature: float, chamfer: Chamfer, psi: np.ndarray,
+            upper: float) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = np.zeros(psi.size), np.full(psi.size, upper)
     ratio = (math.sqrt(5) - 1) / 2  # golden section: one new evaluation per step
     m1, m2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
-    v1, v2 = (_min_on_curve(stiffness, chamfer, psi, m) for m in (m1, m2))
+    v1, v2 = (_min_on_curve(stiffness, chamfer, psi, m, curvature) for m in (m1, m2))
     for _ in range(CERTIFICATE_SEARCH_STEPS):  # V_min(s) is unimodal in s
         left = v1 < v2  # the minimum is in [lo, m2]
         hi, lo = np.where(left, m2, hi), np.where(left, lo, m1)
         m_new = np.where(left, hi - ratio * (hi - lo), lo + ratio * (hi - lo))
-        v_new = _min_on_curve(stiffness, chamfer, psi, m_new)
+        v_new = _min_on_curve(stiffness, chamfer, psi, m_new, curvature)
         m1, v1, m2, v2 = (np.where(left, m_new, m2), np.where(left, v_new, v2),
                           np.where(left, m1, m_new), np.where(left, v1, v_new))
         m1, m2, v1, v2 = (np.minimum(m1, m2), np.maximum(m1, m2),
@@ -158,6 +190,7 @@ def force_after(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, energy: n
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
     energy = np.atleast_1d(np.asarray(energy, dtype=float))
     stiffness = np.linalg.inv(lin.compliance)
+    h = lin.kinematic_curvature
     k_c = chamfer.contact_stiffness
     finite = np.isfinite(energy)
     e_safe = np.where(finite, energy, 0.0)
@@ -165,10 +198,10 @@ def force_after(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, energy: n
     # from the bracket's upper end, at or above s*: a bisection from below s* could end
     # below it, under-stating the bound
     span = chamfer.misalignment + chamfer.clearance
-    lo = _resting_contact(stiffness, chamfer, psi, span)[1]
+    lo = _resting_contact(stiffness, h, chamfer, psi, span)[1]
     hi = np.full(psi.size, span)
-    f_lo = _min_on_curve(stiffness, chamfer, psi, lo) - e_safe
-    f_hi = _min_on_curve(stiffness, chamfer, psi, hi) - e_safe
+    f_lo = _min_on_curve(stiffness, chamfer, psi, lo, h) - e_safe
+    f_hi = _min_on_curve(stiffness, chamfer, psi, hi, h) - e_safe
     beyond = f_hi <= 0  # no useful bound
     # The crossing V_min(s) = E is bracketed by [lo, hi] (V_min(lo) <= E < V_min(hi)) and
     # found by false position with the Illinois rule: superlinear on a smooth V_min, and the
@@ -189,7 +222,7 @@ def force_after(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, energy: n
         # then closes from that side, not by ever smaller false-position steps
         mid = np.clip(mid, lo + 0.5 * tol, hi - 0.5 * tol)
         mid = np.where(open_, mid, hi)
-        f_mid = _min_on_curve(stiffness, chamfer, psi, mid) - e_safe
+        f_mid = _min_on_curve(stiffness, chamfer, psi, mid, h) - e_safe
         below = (f_mid <= 0) & open_
         above = (f_mid > 0) & open_
         # Illinois: an end kept twice in a row has its value halved

@@ -49,10 +49,11 @@ MIN_MISALIGNMENT = 1e-6
 # the answer takes minutes: measured on the default arm, 1e9 ran past 150 s and 1e10 hit the
 # 300 s limit. Below it the answer is bounded (~1 min) and honest. Measured on the default arm:
 # verified plans up to 5e7 N/m (3e7 and 5e7 used to end unverified: the NLP paid its energy
-# penalty instead of meeting the cap, see NLP_ENERGY_PENALTY); 7e7 and 1e8 end `unverified`,
-# because the certificate's allowance η for the arm's second-order kinematics
-# (CERTIFICATE_NONLINEAR_MARGIN) takes 51-73 % of the narrow window between resting on the
-# wall and pressing it at N_max, which shrinks like 1/k_c (solver.certificate.bore_energy).
+# penalty instead of meeting the cap, see NLP_ENERGY_PENALTY); 7e7 and 1e8 end `unverified`
+# after 962 and 1,407 IPOPT iterations (135 and 232 s): the loop's calms never bring the bore's
+# energy under the cap. (Not the certificate: its proven kinematic floor takes 4.7 % of the
+# window between resting on the wall and pressing it at N_max at 1e8 N/m, where the old flat
+# 1 % allowance took 73 %.)
 MAX_CONTACT_STIFFNESS = 1e8
 
 # --- Adaptive integration (CasADi cvodes, in scaled units) ------------------------------------
@@ -338,15 +339,16 @@ SYNTHESIS_SAMPLES = 1201  # step-response samples over the synthesis horizon
 SYNTHESIS_PIECES = 48  # pieces of the resampled synthesis profile handed to the verifier
 
 # --- Contact geometry and the bore stage (MODEL.md §2a) -----------------------------------------
-# Relative allowance for the arm's second-order kinematics in the bore's energy certificate: the
-# spring energy of a deflection d is taken as (1 − this)·½ dᵀC⁻¹d. At bore deflections (< 0.1 mm)
-# the exact and first-order deflections differ by < 0.1 % (tests/test_model.py checks 1 % at the
-# much larger static deflection under the full bound).
-CERTIFICATE_NONLINEAR_MARGIN = 1e-2
+# The bore's energy certificate counts the arm's spring energy at its proven floor
+# (solver.certificate.spring_energy_floor), less this share for the curve's grid minimum: 512
+# points and a parabola are at most 9.2e-8 above 16384 points (measured on the default arm, 1e7
+# and 1e8 N/m, both laws; tests/test_verify.py checks that the certificate stays below the fine
+# grid), taken 100x. (Before, a flat, unproven 1 % of the arm's energy stood for both.)
+CERTIFICATE_CURVE_ALLOWANCE = 1e-5
 # Points on the curve s = s_max searched for the lowest energy, refined by a parabola. The
 # arm's energy along it is a degree-2 trigonometric polynomial (edge) or as smooth (paper): 512
 # points agree with 2048 to 7e-8 relative (measured, rest and safe levels and force bounds, both
-# laws), 10^5 times inside CERTIFICATE_NONLINEAR_MARGIN, at a third of the cost.
+# laws), inside CERTIFICATE_CURVE_ALLOWANCE, at a third of the cost of 2048.
 CERTIFICATE_CURVE_POINTS = 512
 # Golden-section and bisection steps on the wall penetration s (range e + c): 0.618^30 and 2^-30
 # of ~0.1 mm are 5e-11 and 1e-13 m (0.5 mN and 1 µN of wall force at 1e7 N/m). The bisection

@@ -387,6 +387,10 @@ class Linearization:
         Hand Jacobian at θ0 (rows: ẋ_H, ẏ_H in m/rad; ω in rad/rad).
     compliance : (2, 2) m/N
         Static lateral compliance C, the upper 2x2 block of J_H K⁻¹ J_Hᵀ.
+    kinematic_curvature : m/J
+        h = Σᵢ ℓᵢ Σ_{j≤i} 1/k_j: the exact deflection of the peg differs from the first-order
+        one by at most h·S, S = ½ Δθᵀ K Δθ the spring energy (see
+        :func:`solver.certificate.spring_energy_floor` for the proof).
     """
 
     M: np.ndarray
@@ -394,6 +398,7 @@ class Linearization:
     D: np.ndarray
     J_H: np.ndarray
     compliance: np.ndarray
+    kinematic_curvature: float
 
     @property
     def lateral_jacobian(self) -> np.ndarray:
@@ -469,7 +474,9 @@ def linearize(robot: RobotParams) -> Linearization:
     J_H = np.array(model.hand_jacobian(zero, p))
     K = np.diag(robot.joint_stiffness)
     C = (J_H @ np.linalg.solve(K, J_H.T))[:2, :2]
-    lin = Linearization(M=M, K=K, D=np.diag(robot.joint_damping), J_H=J_H, compliance=C)
+    flex = np.cumsum(1.0 / np.asarray(robot.joint_stiffness))  # Σ_{j≤i} 1/k_j
+    lin = Linearization(M=M, K=K, D=np.diag(robot.joint_damping), J_H=J_H, compliance=C,
+                        kinematic_curvature=float(np.dot(robot.link_lengths, flex)))
     slowest = float(lin.natural_frequencies()[0])
     if not slowest >= MIN_NATURAL_FREQUENCY:
         raise InvalidParameter(

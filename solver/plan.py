@@ -122,9 +122,10 @@ def energy_cap(robot: RobotParams, chamfer: Chamfer, force: float, psi: np.ndarr
     the verifier's certificate must stay within), so that the bore's energy certificate
     (solver.certificate) holds with room for the verifier's sampled profile and nonlinear arm.
     The rest level is the linear model's (the lowest terminal energy the NLP can reach), not
-    the certificate's, which is lower by its allowance η: from there a cap, and every lower
-    cap after a failed certificate, stays above what the NLP can reach (at 1e8 N/m the
-    certificate's rest level sat 73 % of the way up, and lowered caps fell below the floor).
+    the certificate's, which is lower by its proven kinematic floor: from there a cap, and
+    every lower cap after a failed certificate, stays above what the NLP can reach (under the
+    flat 1 % allowance the floor replaced, the certificate's rest level at 1e8 N/m sat 73 % of
+    the way up, and lowered caps fell below the NLP's floor).
     ``unit`` (N) is the NLP's force scale (its working bound).
     """
     rest, safe = bore_energy(linearize(robot), chamfer, psi, force, model_rest=True)

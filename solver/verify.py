@@ -924,8 +924,7 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
     if simulated:
         after, rebound, windows = _bore_windows(p, ch, lin, chamfer, win, common, psis, x_end)
         # every window's bound holds, and so does the entry's; a simulated rebound is
-        # evidence (never above the entry's bound, unless the certificate's allowance for the
-        # nonlinear arm fell short)
+        # evidence (never above the entry's bound, unless the certificate were wrong)
         bound = np.maximum(np.minimum(bound, after), rebound)
     if histories is not None:
         parts = ([(x1, t1, f1)] if n1 else []) + windows

@@ -12,9 +12,8 @@ import pytest
 import solver.verify as verify_module
 from app.figures import plan_before_edge_law
 from solver.baselines import _closest, constant_speed_profile
-from solver.certificate import _min_on_curve, bore_energy, force_after
+from solver.certificate import _min_on_curve, bore_energy, force_after, spring_energy_floor
 from solver.constants import (
-    CERTIFICATE_NONLINEAR_MARGIN,
     VERIFY_BATCH,
     VERIFY_PSI_MAX_FACTOR,
     VERIFY_PSI_RATE,
@@ -589,10 +588,10 @@ def test_energy_certificate_round_trip_and_rest(robot: RobotParams, chamfer: Cha
     assert np.all(resting > 0.9 * k[0] * travel * (1 - 0.02))
     assert np.all(resting < k[1] * travel)
     assert np.all(force_after(lin, chamfer, psi, np.full(psi.size, np.nan)) == np.inf)
-    # the linear model's own rest level: above the certificate's by its allowance η
-    # (CERTIFICATE_NONLINEAR_MARGIN of the arm's energy), below the safe level
+    # the linear model's own rest level: above the certificate's (whose arm energy is its
+    # proven floor, a few 1e-4 lower at these deflections), below the safe level
     model, _ = bore_energy(lin, chamfer, psi, 30.0, model_rest=True)
-    np.testing.assert_allclose(model - rest, CERTIFICATE_NONLINEAR_MARGIN * model, rtol=0.05)
+    assert np.all(model > rest) and np.all(model - rest < 2e-3 * model)
     assert np.all(model < safe)
 
 
@@ -611,14 +610,17 @@ def test_the_certificates_bound_is_the_crossing_from_above(robot: RobotParams,
         energy = rest + share * (safe - rest)
         force = force_after(lin, part, psi, energy)
         s = force / part.contact_stiffness
-        assert np.all(_min_on_curve(stiffness, part, psi, s) > energy)
-        assert np.all(_min_on_curve(stiffness, part, psi, s - 1e-5 / part.contact_stiffness)
+        h = lin.kinematic_curvature
+        assert np.all(_min_on_curve(stiffness, part, psi, s, h) > energy)
+        assert np.all(_min_on_curve(stiffness, part, psi, s - 1e-5 / part.contact_stiffness, h)
                       <= energy)
 
 
-def test_the_certificates_allowance_eats_a_stiff_walls_window(robot: RobotParams) -> None:
-    """The window between resting on the wall and pressing it at N_max shrinks like 1/k_c; η
-    does not: the share of the window below the linear model's rest level grows with k_c."""
+def test_the_certificates_floor_leaves_a_stiff_walls_window(robot: RobotParams) -> None:
+    """The window between resting on the wall and pressing it at N_max shrinks like 1/k_c;
+    the share of it that the proven kinematic floor gives away grows with k_c but stays
+    small (the flat 1 % allowance it replaced took 7 %, 36 % and 73 % of it: at 1e8 N/m no
+    plan could pass)."""
     lin = linearize(robot)
     psi = np.radians(np.arange(0.0, 180.0, 22.5))
     shares = []
@@ -627,9 +629,68 @@ def test_the_certificates_allowance_eats_a_stiff_walls_window(robot: RobotParams
         rest, safe = bore_energy(lin, part, psi, 35.36)
         model, _ = bore_energy(lin, part, psi, 35.36, model_rest=True)
         shares.append(float(np.max((model - rest) / (safe - rest))))
-    assert shares[0] < 0.1 < shares[1] < 0.5 < shares[2] < 1.0
+    assert 0 < shares[0] < shares[1] < shares[2] < 0.1
     with pytest.raises(ValueError):
         Chamfer(geometry="round")
+
+
+def test_the_spring_energy_floor_holds_on_the_exact_arm(robot: RobotParams) -> None:
+    """spring_energy_floor is below ½ Δθᵀ K Δθ for random joint deflections up to 50x the
+    bore's, with the exact deflection of the nonlinear model (CasADi's forward kinematics,
+    not the proof's own expansion); and close to it where Δθ is the least-energy solution of
+    the linear model, so the floor gives away only the second-order kinematics."""
+    from solver.model import get_model
+    lin = linearize(robot)
+    stiffness = np.linalg.inv(lin.compliance)
+    K = lin.K
+    deflection = get_model().deflection
+    p = robot.vector()
+    rng = np.random.default_rng(11)
+    J = lin.lateral_jacobian
+    for scale in (1e-5, 1e-4, 1e-3, 5e-3):  # rad; the bore's deflections are ~1e-4
+        for _ in range(40):
+            dq = rng.normal(size=3) * scale / np.sqrt(np.diag(K) / K[0, 0])
+            d = np.array(deflection(dq, p)).ravel()
+            linear = 0.5 * d @ stiffness @ d
+            spring = 0.5 * dq @ K @ dq
+            floor = float(spring_energy_floor(np.array(linear), stiffness,
+                                              lin.kinematic_curvature))
+            assert floor <= spring * (1 + 1e-12), (scale, floor, spring)
+        # the least-energy joint deflection for a first-order deflection d: K⁻¹Jᵀ C⁻¹ d
+        d = rng.normal(size=2) * scale * 0.3
+        dq = np.linalg.solve(K, J.T @ stiffness @ d)
+        exact = np.array(deflection(dq, p)).ravel()
+        linear = 0.5 * exact @ stiffness @ exact
+        spring = 0.5 * dq @ K @ dq
+        floor = float(spring_energy_floor(np.array(linear), stiffness, lin.kinematic_curvature))
+        delta = np.sqrt(2 * linear)
+        b = 0.5 * np.sqrt(np.linalg.eigvalsh(stiffness).max()) * lin.kinematic_curvature
+        assert floor <= spring and spring - floor <= 6 * b * delta * spring, (scale, floor)
+
+
+@pytest.mark.parametrize("geometry", ["edge", "paper"])
+def test_the_curve_minimum_is_below_a_fine_grids(robot: RobotParams, geometry: str,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """The certificate's least energy on a curve s = const (512 points, a parabola, the
+    grid allowance) is below the floor of 16384 points' least linear energy, and within
+    1e-5 of it, at stiff and soft walls, resting and pressing."""
+    import solver.certificate as certificate
+    lin = linearize(robot)
+    stiffness = np.linalg.inv(lin.compliance)
+    h = lin.kinematic_curvature
+    psi = np.radians(np.arange(0.0, 360.0, 7.0))
+    for k_c in (1e7, 1e8):
+        part = Chamfer(geometry=geometry, contact_stiffness=k_c)  # type: ignore[arg-type]
+        for force in (5.0, 35.36):
+            s = np.full(psi.size, force / k_c)
+            wall = 0.5 * k_c * s**2
+            got = _min_on_curve(stiffness, part, psi, s, h) - wall
+            with monkeypatch.context() as m:
+                m.setattr(certificate, "CERTIFICATE_CURVE_POINTS", 16384)
+                fine = certificate._arm_on_curve(stiffness, part, psi, s).min(axis=1)
+            want = spring_energy_floor(fine, stiffness, h)
+            assert np.all(got <= want)
+            assert np.all(got >= want * (1 - 1e-5 - 1e-6))
 
 
 @pytest.mark.parametrize("speed", [1e-3, 0.2e-3])
