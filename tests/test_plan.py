@@ -784,7 +784,7 @@ def test_the_plan_is_never_slower_than_a_verified_constant_speed(
     or one that did not verify, gives way to that speed's servo samples, verified as the cell
     runs them; a faster verified plan is kept as it is."""
     limits = Limits()
-    # a verified constant speed (the search's answer is 0.796 mm/s; 0.7 passes with room, so
+    # a verified constant speed (the search's answer is 0.812 mm/s; 0.7 passes with room, so
     # its servo samples pass at once), as best_constant_speed reports one
     ver = verify(robot, chamfer, limits, constant_speed_profile(0.7e-3, chamfer, limits))
     assert ver.passed

@@ -156,7 +156,8 @@ def test_both_methods_plan_the_default_within_a_percent(shooting_plan: Plan,
                                                         planner: Planner, robot: RobotParams,
                                                         chamfer: Chamfer) -> None:
     """Two discretisations of the same planning model: the same optimum to within their
-    discretisation errors (measured 24.811 against 24.831 ms)."""
+    discretisation errors (measured 24.811 against 24.831 ms, under the certificate's former
+    flat allowance)."""
     colloc = planner.plan(robot, chamfer, Limits(), method="collocation")
     assert colloc.status == "optimal"
     assert math.isclose(shooting_plan.duration, colloc.duration, rel_tol=0.01)
