@@ -995,8 +995,14 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
         certificate = force_after(lin, chamfer, psis, energy)
         best = np.minimum(best, np.maximum(sup, certificate))
         windows.append((x2, t2, f2))
-        open_ = (certificate > np.maximum(sup * (1 + VERIFY_BORE_CLOSE), win.bore_floor)) & \
-            (energy < energy_prev * (1 - VERIFY_BORE_MIN_DECAY))
+        # on while a direction's certificate is well above its sup and near the limit, or its
+        # bound is over the limit with the sup under it (the damped default at 1.02 mm/s, ψ =
+        # 211.4°: after one window the sup was 34.95 N and the certificate 35.96 N, within
+        # VERIFY_BORE_CLOSE of it but over the 35.36 N limit, a failure further windows can
+        # remove), and the energy still falls
+        failing = (best > win.limit) & (sup <= win.limit)
+        open_ = ((certificate > np.maximum(sup * (1 + VERIFY_BORE_CLOSE), win.bore_floor))
+                 | failing) & (energy < energy_prev * (1 - VERIFY_BORE_MIN_DECAY))
         if not np.any(open_) and len(windows) >= win.min_windows:
             break
         x_prev, f_prev, t_prev, energy_prev = x2[:, :, -1], f2[:, -1], float(t2[-1]), energy
