@@ -32,10 +32,10 @@ Formulation (all in nondimensional variables; every physical number is a paramet
   multiplying every equation would put a dense column in the KKT matrix). Minimise Σ h_k plus a
   jerk regularisation that keeps the profile smooth at the servo scale.
 * Derivatives: every collocation and touch row depends on one (interval, direction) pair's
-  variables only (shooting: one (sub-step, direction) pair's), so IPOPT's Jacobian and
-  Lagrangian Hessian are one interval's (sub-step's) derivatives, compiled once per machine
-  (:func:`solver.model.cached_compiled`) and mapped over the pairs, then scattered into place
-  (:func:`_structured_derivatives`); CasADi's AD differentiates only the few other rows.
+  variables only (shooting: one (sub-step, direction) pair's), so those rows, IPOPT's Jacobian
+  and its Lagrangian Hessian are one interval's (sub-step's) functions, compiled once per
+  machine (:func:`solver.model.cached_compiled`) and mapped over the pairs in an MX graph, then
+  scattered into place (:func:`_assembled`); CasADi's AD differentiates only the few other rows.
 """
 
 from __future__ import annotations
