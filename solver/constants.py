@@ -370,7 +370,8 @@ VERIFY_SETTLE_PERIODS = 0.5
 VERIFY_BORE_POINTS = 1001  # force samples over each bore window
 # Where damping takes energy out, the window is continued, a window of VERIFY_SETTLE_PERIODS at a
 # time, until the certificate at its end is within VERIFY_BORE_CLOSE of the force simulated so
-# far (then the bound is the simulated one, to that margin), or the energy falls by less than
+# far (then the bound is the simulated one, to that margin) and the bound is within the limit
+# (or the simulated force itself is over it), or the energy falls by less than
 # VERIFY_BORE_MIN_DECAY over a window (an undamped arm: the certificate cannot come down), or
 # after VERIFY_BORE_MAX_WINDOWS windows (0.5 s on the default arm): each window's bound,
 # max(simulated sup so far, certificate at its end), holds for all time, and the least is kept.

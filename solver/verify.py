@@ -955,8 +955,9 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
     simulated where some direction's entry certificate fails (on a damped arm: exceeds
     VERIFY_BORE_SHARE of the limit). A damped arm's energy falls from window to window, and
     the windows go on while a direction still has a certificate above that share and more
-    than VERIFY_BORE_CLOSE above its sup, and an energy that fell by VERIFY_BORE_MIN_DECAY or
-    more over the last window, for VERIFY_BORE_MAX_WINDOWS at most. An undamped arm stops
+    than VERIFY_BORE_CLOSE above its sup, or a bound over the limit with its sup under it,
+    and an energy that fell by VERIFY_BORE_MIN_DECAY or more over the last window, for
+    VERIFY_BORE_MAX_WINDOWS at most. An undamped arm stops
     after the first window, as before.
 
     Returns the bound and the simulated sup per direction (N, (m,) each) and each window's
