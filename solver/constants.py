@@ -19,6 +19,9 @@ JIT_FLAGS = ("-O2",)
 # Folder of compiled NLP derivative libraries kept between processes (solver.model.cached_compiled);
 # default: $XDG_CACHE_HOME/scara-insert/jit; "none": compile per process
 JIT_CACHE_ENV = "SCARA_INSERT_JIT_CACHE"
+# s: a cached library another build of the same function replaced (a new CasADi, a changed
+# model) is deleted once no process has loaded it for this long (each load touches its file)
+JIT_CACHE_MAX_AGE = 30 * 86400.0
 # s: JIT files of a process that no longer runs are removed once untouched this long (a pid
 # another namespace reuses, sharing the folder, may look dead while it runs)
 JIT_SWEEP_AGE = 3600.0

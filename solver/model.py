@@ -23,6 +23,7 @@ import functools
 import glob
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -38,6 +39,7 @@ import numpy as np
 from solver.constants import (
     ANGLE_SCALE,
     JIT_CACHE_ENV,
+    JIT_CACHE_MAX_AGE,
     JIT_COMPILER_ENV,
     JIT_FLAGS,
     JIT_SWEEP_AGE,
@@ -362,7 +364,27 @@ def cached_compiled(make: Callable[[dict[str, Any]], ca.Function],
                               RuntimeWarning, stacklevel=2)
                 return compiled(make)
             os.replace(built, library)
+        _prune(folder, fn.name(), library)
+    with contextlib.suppress(OSError):  # a read-only cache still loads
+        os.utime(library)  # in use: _prune keeps it
     return ca.external(fn.name(), library)
+
+
+def _prune(folder: str, name: str, keep: str) -> list[str]:
+    """Delete the cached libraries of function ``name`` other than ``keep`` that no process
+    has loaded for JIT_CACHE_MAX_AGE (a running process that has one loaded keeps its mapping:
+    deleting a file does not unmap it); the paths deleted."""
+    gone = []
+    cutoff = time.time() - JIT_CACHE_MAX_AGE
+    for path in glob.glob(os.path.join(glob.escape(folder), f"{glob.escape(name)}_*.so")):
+        stem = os.path.basename(path)[len(name) + 1:-3]
+        if path == keep or not re.fullmatch(r"[0-9a-f]{20}", stem):
+            continue  # another function whose name extends this one's, or not ours
+        with contextlib.suppress(OSError):
+            if os.path.getmtime(path) < cutoff:
+                os.remove(path)
+                gone.append(path)
+    return gone
 
 
 @functools.cache

@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import math
+import os
+import time
 from dataclasses import replace
+from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 
-from solver.constants import DEFAULT_FORCE_BOUND
-from solver.model import get_model, linearize
+from solver.constants import DEFAULT_FORCE_BOUND, JIT_CACHE_ENV, JIT_CACHE_MAX_AGE
+from solver.model import cached_compiled, get_model, jit_available, linearize
 from solver.params import RobotParams
 from solver.response import force_response, step_response
 
@@ -166,3 +170,36 @@ def test_the_damped_preset_is_two_percent_in_each_free_mode() -> None:
     np.testing.assert_allclose(-lam.real / np.abs(lam), 0.02, rtol=1e-3)
     np.testing.assert_allclose(np.abs(lam) / (2 * np.pi), linearize(plain).natural_frequencies(),
                                rtol=1e-3)
+
+
+def test_the_jit_cache_drops_replaced_libraries_nobody_loaded_for_a_month(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """cached_compiled keeps the library it loads (and touches it), deletes the same function's
+    other builds untouched for JIT_CACHE_MAX_AGE, and leaves recent ones, other functions'
+    and foreign files alone."""
+    if not jit_available():
+        pytest.skip("no C compiler: nothing is cached")
+    folder = tmp_path
+    monkeypatch.setenv(JIT_CACHE_ENV, str(folder))
+    old = time.time() - 2 * JIT_CACHE_MAX_AGE
+    files = {k: folder / f for k, f in {
+        "stale": "prune_probe_" + "0" * 20 + ".so",  # a replaced build, a month unused
+        "recent": "prune_probe_" + "1" * 20 + ".so",  # another build in use elsewhere
+        "other": "prune_probe_jac_" + "2" * 20 + ".so",  # another function
+        "foreign": "prune_probe_notes.so",  # not a cache name
+    }.items()}
+    for key, path in files.items():
+        path.write_bytes(b"")
+        if key != "recent":
+            os.utime(path, (old, old))
+    x = ca.SX.sym("x")
+    fn = cached_compiled(lambda o: ca.Function("prune_probe", [x], [2 * x], o))
+    assert float(fn(3.0)) == 6.0
+    assert not files["stale"].exists()
+    assert all(files[k].exists() for k in ("recent", "other", "foreign"))
+    loaded = [p for p in folder.glob("prune_probe_*.so") if p not in files.values()]
+    assert len(loaded) == 1 and loaded[0].stat().st_mtime > old + JIT_CACHE_MAX_AGE
+    # a library loaded again is touched: an old mtime becomes now, and it is never pruned
+    os.utime(loaded[0], (old, old))
+    cached_compiled(lambda o: ca.Function("prune_probe", [x], [2 * x], o))
+    assert loaded[0].exists() and loaded[0].stat().st_mtime > old + JIT_CACHE_MAX_AGE
