@@ -21,23 +21,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fastapi.testclient import TestClient
 
-from app.main import create_app
 from app.pool import PoolBusy
-from app.settings import Settings
 from tests.helpers import FakePool
-from tests.test_hardening import CHEAP_REJECTIONS
+from tests.test_hardening import CHEAP_REJECTIONS, _app
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=21)
     args = ap.parse_args()
-    settings = Settings(worker_mode="inline", log_level="warning", warm_up=False)
     print("| route | refused as | at | median ms | max ms |")
     print("|---|---|---|---|---|")
     for route, body, error, loc in CHEAP_REJECTIONS:
         pool = FakePool(exc=PoolBusy("all workers are busy and the queue is full"))
-        with TestClient(create_app(settings, pool=pool)) as c:
+        with TestClient(_app(pool)) as c:  # the test's own in-process app
             c.post(route, json=body)
             times = []
             for _ in range(args.repeat):

@@ -21,7 +21,7 @@ static compliance; a hand rotation can only add energy), so every reachable stat
 f(δ) <= ½ δ² is the spring energy's proven floor at the *exact* deflection d
 (:func:`spring_energy_floor`): the arm's second-order kinematics (the exact deflection is not
 J_H Δθ) take at most a share 2bδ of it, b from the link lengths and joint stiffnesses; about
-0.05 % at the default's bore deflections. f is increasing and convex, so V is convex in d (ρ
+0.06 % at the default's bore deflections. f is increasing and convex, so V is convex in d (ρ
 is convex in d under both laws), and its minimum lies at the resting contact,
 s* ≈ k (e − c) / k_c, well inside the bound; so the smallest V over {s >= s_max} is attained on
 the curve s = s_max. If E is below that value, no later state has s >= s_max, and the wall force

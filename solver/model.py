@@ -370,11 +370,10 @@ def cached_compiled(make: Callable[[dict[str, Any]], ca.Function],
     return ca.external(fn.name(), library)
 
 
-def _prune(folder: str, name: str, keep: str) -> list[str]:
+def _prune(folder: str, name: str, keep: str) -> None:
     """Delete the cached libraries of function ``name`` other than ``keep`` that no process
     has loaded for JIT_CACHE_MAX_AGE (a running process that has one loaded keeps its mapping:
-    deleting a file does not unmap it); the paths deleted."""
-    gone = []
+    deleting a file does not unmap it)."""
     cutoff = time.time() - JIT_CACHE_MAX_AGE
     for path in glob.glob(os.path.join(glob.escape(folder), f"{glob.escape(name)}_*.so")):
         stem = os.path.basename(path)[len(name) + 1:-3]
@@ -383,8 +382,6 @@ def _prune(folder: str, name: str, keep: str) -> list[str]:
         with contextlib.suppress(OSError):
             if os.path.getmtime(path) < cutoff:
                 os.remove(path)
-                gone.append(path)
-    return gone
 
 
 @functools.cache

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -94,6 +96,23 @@ def test_one_dof_minimum_time_matches_analytic() -> None:
     assert duration(nlp, sol, data) == pytest.approx(t_exact, rel=0.01)
 
 
+@contextlib.contextmanager
+def _interpreted_local_functions(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """Within: the NLP's per-call rows, Jacobians and Hessians are built interpreted (not from
+    the on-disk cache); their caches are emptied on the way in and out, so that nothing built
+    inside is used after."""
+    cached = (nlp_module._local_derivatives, nlp_module._substep_derivatives)
+    with monkeypatch.context() as m:
+        m.setattr(nlp_module, "cached_compiled", lambda make, with_jacobian=False: make({}))
+        for fn in cached:
+            fn.cache_clear()
+        try:
+            yield
+        finally:
+            for fn in cached:
+                fn.cache_clear()
+
+
 @pytest.mark.parametrize("edge", [True, False])
 @pytest.mark.parametrize("shape", [Shape(2, 5), Shape(2, 5, "shooting", 2)],
                          ids=["collocation", "shooting"])
@@ -113,15 +132,8 @@ def test_structured_derivatives_are_casadis_own(monkeypatch: pytest.MonkeyPatch,
     monkeypatch.setattr(nlp_module.ca, "nlpsol", capture)
     # the per-call functions interpreted, so that the whole NLP expands to one SX graph (a
     # compiled library cannot be expanded; test_compiled_local_functions_are_the_interpreted)
-    monkeypatch.setattr(nlp_module, "cached_compiled",
-                        lambda make, with_jacobian=False: make({}))
-    for cached in (nlp_module._local_derivatives, nlp_module._substep_derivatives):
-        cached.cache_clear()
-    try:
+    with _interpreted_local_functions(monkeypatch):
         nlp_module.build(shape)
-    finally:
-        for cached in (nlp_module._local_derivatives, nlp_module._substep_derivatives):
-            cached.cache_clear()
     problem, opts = given["nlp"], given["opts"]
     assert isinstance(problem, dict) and isinstance(opts, dict)
     # the whole NLP expanded to one SX graph (its calls inlined), differentiated by CasADi
@@ -160,15 +172,8 @@ def test_compiled_local_functions_are_the_interpreted(monkeypatch: pytest.Monkey
         return nlp_module._local_derivatives(NLP_COLLOCATION_DEGREE)
 
     built = local()
-    monkeypatch.setattr(nlp_module, "cached_compiled",
-                        lambda make, with_jacobian=False: make({}))
-    for cached in (nlp_module._local_derivatives, nlp_module._substep_derivatives):
-        cached.cache_clear()
-    try:
+    with _interpreted_local_functions(monkeypatch):
         plain = local()
-    finally:
-        for cached in (nlp_module._local_derivatives, nlp_module._substep_derivatives):
-            cached.cache_clear()
     rng = np.random.default_rng(3)
     for fast, slow in zip(built, plain, strict=True):
         for _ in range(3):
