@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from solver import budget
 from solver.axis import Motion, at_rest, effective_jerk, run_to_rest, velocity_change
 from solver.constants import (
     BASELINE_HORIZON_FACTOR,
@@ -117,6 +118,10 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     trial's refinement costs as much as its grid). If the answer then fails, it becomes the
     smallest failure and the search resumes below it. The answer returned is always
     confirmed.
+
+    Past the answer-by time (:func:`solver.budget.overdue`) the search stops as at
+    BASELINE_MAX_EVALUATIONS: the largest pass so far, confirmed, is the answer, and the
+    smallest failure above it (``rejected``) says how wide the bracket was left.
     """
     evaluations = 0
     failures: list[tuple[float, float]] = []  # every failing trial, (x, score)
@@ -201,7 +206,7 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     while True:
         far: tuple[float, float] | None = None  # the failure before hi, (x, score)
         last, streak = False, 0  # outcome of the last trial and how many in a row had it
-        while evaluations < BASELINE_MAX_EVALUATIONS and \
+        while evaluations < BASELINE_MAX_EVALUATIONS and not budget.overdue() and \
                 (lo_ver is None or hi - lo > rtol * lo) and \
                 not (lo_ver is None and floor > 0.0 and hi - floor <= rtol * floor):
             # A bracket within (1 + rtol)² closes at its middle in log(x) whichever way that
@@ -241,7 +246,7 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
                 lo, lo_ver, s_lo = guess, ver, s
             else:
                 far, hi, s_hi = (hi, s_hi), guess, s
-        if lo_ver is None or evaluations >= BASELINE_MAX_EVALUATIONS:
+        if lo_ver is None or evaluations >= BASELINE_MAX_EVALUATIONS or budget.overdue():
             if confirmed():
                 break
             continue
@@ -250,7 +255,7 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
         gaps = [(a, b, sb) for (a, sa), (b, sb) in itertools.pairwise(above)
                 if b > a * (1 + rtol) ** 2 and (a, b) not in probed
                 and max(sa, sb) <= 1 + BASELINE_ISLAND_SCORE]
-        if not gaps or len(probed) >= BASELINE_ISLAND_PROBES:
+        if not gaps or len(probed) >= BASELINE_ISLAND_PROBES or budget.overdue():
             if confirmed():
                 break
             continue
@@ -530,3 +535,12 @@ def baselines(robot: object, chamfer: Chamfer, limits: Limits, *, plan_duration:
                                        horizon=BASELINE_HORIZON_FACTOR * plan_duration,
                                        **extra),
     )
+
+
+def synthesis_not_computed(chamfer: Chamfer, limits: Limits, reason: str
+                           ) -> StepSynthesisComparison:
+    """The synthesis baseline's place when it was not computed, with the reason (e.g. a
+    plan's time limit spent on the plan and its floor first)."""
+    magnitude = limits.max_contact_force * chamfer.lateral_factor
+    nothing = StepSynthesisBaseline(math.inf, magnitude, None, None, f"not computed: {reason}")
+    return StepSynthesisComparison(nothing, None, 0)

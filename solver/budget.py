@@ -9,8 +9,14 @@ one such step (or the fraction of a second of its answer after the last one) wit
 keeps its built solvers. Killing it instead (the pool's fallback) costs a rebuild of tens of
 seconds, and in a single-process server nothing can kill the solving thread.
 
-The limit lives in a context variable, so each thread sees only its own job's. Outside
-:func:`time_limit` nothing is ever stopped.
+A plan also has a softer deadline, :func:`answer_by`: past it the optimiser stops (IPOPT at
+its next iteration, the planning loop before its next attempt) and the planner answers with
+what it has, verified as always; nothing raises. The service sets it inside the hard limit,
+with room left for the answer's verification and baselines (app.jobs), so that a plan is
+answered within its admitted time rather than cut off with a timeout.
+
+Both live in context variables, so each thread sees only its own job's. Outside
+:func:`time_limit` and :func:`answer_by` nothing is ever stopped.
 """
 
 from __future__ import annotations
@@ -32,6 +38,9 @@ class _Budget:
 
 
 _BUDGET: ContextVar[_Budget | None] = ContextVar("solver_budget", default=None)
+# (time.monotonic() by which optimisers answer, the seconds given, for messages)
+_ANSWER_BY: ContextVar[tuple[float, float] | None] = ContextVar("solver_answer_by",
+                                                               default=None)
 
 
 @contextmanager
@@ -73,3 +82,44 @@ def exhausted() -> bool:
     except (Cancelled, TimeLimitExceeded):
         return True
     return False
+
+
+def remaining() -> float | None:
+    """Seconds left before the current job's time limit (None: no limit; may be negative)."""
+    budget = _BUDGET.get()
+    if budget is None or budget.deadline is None:
+        return None
+    return budget.deadline - time.monotonic()
+
+
+@contextmanager
+def answer_by(seconds: float | None) -> Iterator[None]:
+    """Within: optimisers stop once ``seconds`` (s from now; None for never) have passed and
+    answer with their best so far (:func:`overdue`). Unlike :func:`time_limit`, nothing is
+    raised: the caller decides what its answer is."""
+    if seconds is not None and not (seconds > 0 and seconds < float("inf")):
+        raise InvalidParameter("the answer-by time must be positive and finite",
+                               field="seconds")
+    token = _ANSWER_BY.set(None if seconds is None else (time.monotonic() + seconds, seconds))
+    try:
+        yield
+    finally:
+        _ANSWER_BY.reset(token)
+
+
+def overdue() -> bool:
+    """Whether the :func:`answer_by` time has passed."""
+    due = _ANSWER_BY.get()
+    return due is not None and time.monotonic() > due[0]
+
+
+def answer_left() -> float | None:
+    """Seconds left before the :func:`answer_by` time (None outside one; may be negative)."""
+    due = _ANSWER_BY.get()
+    return None if due is None else due[0] - time.monotonic()
+
+
+def answer_seconds() -> float | None:
+    """The seconds given to the enclosing :func:`answer_by` (None outside one)."""
+    due = _ANSWER_BY.get()
+    return None if due is None else due[1]

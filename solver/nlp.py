@@ -231,7 +231,9 @@ class BuiltNLP:
 
 class IpoptStop(ca.Callback):
     """IPOPT's iteration callback: ask IPOPT to stop (``User_Requested_Stop``) once the job
-    is exhausted; :func:`solver.nlp.solve` then raises its reason.
+    is exhausted, and :func:`solver.nlp.solve` then raises its reason; or once the plan's
+    answer-by time has passed (:func:`solver.budget.overdue`), and ``solve`` then returns the
+    last iterate as not converged (status BUDGET_STOP).
 
     One instance serves every solve of an NLP; it must live as long as the solver does.
     """
@@ -257,7 +259,7 @@ class IpoptStop(ca.Callback):
         return ca.Sparsity.dense(self._sizes.get(str(ca.nlpsol_out(i)), 0), 1)
 
     def eval(self, arg: Sequence[ca.DM]) -> list[float]:
-        return [1.0 if budget.exhausted() else 0.0]
+        return [1.0 if budget.exhausted() or budget.overdue() else 0.0]
 
 
 @functools.cache
@@ -784,6 +786,10 @@ def build(shape: Shape) -> BuiltNLP:
                     time.perf_counter() - t0, stop, force_rows)
 
 
+# SolverRecord.status of a solve IPOPT stopped at the plan's answer-by time (solver.budget):
+# not one of IPOPT's own, and never a success
+BUDGET_STOP = "Stopped_At_Time_Budget"
+
 _BUILT: OrderedDict[Shape, BuiltNLP] = OrderedDict()  # most recently used last
 _BUILT_LOCK = threading.Lock()
 
@@ -1042,11 +1048,15 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     elapsed = time.perf_counter() - t0
     stats = solver.stats()
     status = str(stats.get("return_status", "unknown"))
+    stopped = ""
     if status == "User_Requested_Stop":
         budget.check()  # raises why IpoptStop stopped it
-        # IpoptStop failed (CasADi turns an exception in a callback into a warning and a
-        # stop): never let that pass for the problem's own answer
-        raise RuntimeError("IPOPT stopped at its iteration callback without a reason")
+        if not budget.overdue():
+            # IpoptStop failed (CasADi turns an exception in a callback into a warning and a
+            # stop): never let that pass for the problem's own answer
+            raise RuntimeError("IPOPT stopped at its iteration callback without a reason")
+        status = BUDGET_STOP
+        stopped = f", stopped at the plan's time budget of {budget.answer_seconds():.3g} s"
     success = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
     # IPOPT relaxes every bound by its bound_relax_factor (1e-8): clip back, so that e.g. the
     # final ż >= 0 holds exactly (−1.4e-10 m/s once made the bore run refuse the plan)
@@ -1056,7 +1066,7 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
         f"multiple shooting, {nlp.shape.substeps} RK4 sub-step(s) per interval"
     rec = SolverRecord(name=f"ipopt/mumps ({method})", status=status, success=success,
                        iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,
-                       build_time=nlp.build_time, message=f"{status} ({kind})")
+                       build_time=nlp.build_time, message=f"{status} ({kind}{stopped})")
     return sol, rec
 
 

@@ -143,8 +143,9 @@ class Attempt:
     # peak is a lower bound and its ψ is located to the grid or that refinement round
     verified_peak: float
     worst_psi: float
-    # "accept", "relax", "exchange", "tighten", "calm", "give up"; after a relaxed re-solve
-    # "accept" or "keep the first"
+    # "accept", "relax", "exchange", "tighten", "calm", "give up", "out of time" (the time
+    # budget passed before the repair it needed); after a relaxed re-solve "accept" or "keep
+    # the first"
     action: str
 
 
@@ -296,7 +297,8 @@ class Planner:
              psi_count: int = NLP_DEFAULT_PSI_COUNT, intervals: int = NLP_DEFAULT_INTERVALS,
              sample_period: float = DEFAULT_SAMPLE_PERIOD,
              verify_psi_count: int = VERIFY_PSI_COUNT, force_tolerance: float = 0.0,
-             warm_start: bool = True, method: str = NLP_DEFAULT_METHOD) -> Plan:
+             warm_start: bool = True, method: str = NLP_DEFAULT_METHOD,
+             time_budget: float | None = None) -> Plan:
         """Fastest insertion to the seated depth, verified on ``verify_psi_count`` ψ and refined.
 
         The NLP plans from first contact until z is past the chamfer's corner, with the bore's
@@ -311,6 +313,14 @@ class Planner:
         at a planning direction itself, or one left after PLAN_MAX_EXCHANGES exchanges,
         tightens the bound by the observed excess (plus a growing margin) instead; a bore
         whose energy certificate fails tightens the energy cap.
+
+        ``time_budget`` (s, None for none) bounds the optimisation: once it has passed, IPOPT
+        stops at its next iteration and the loop makes no further attempt. The plan is then
+        the last solve's, verified whole as always: ``not_converged`` if IPOPT was stopped,
+        ``unverified`` if the loop still had a repair to make, ``optimal`` only if it passed
+        (a relaxed re-solve that was stopped keeps the verified plan before it); the message
+        says the budget was reached. Only the optimisation is bounded: the verification of
+        the answer after it takes what it takes (the caller leaves room for it).
 
         Raises
         ------
@@ -358,7 +368,7 @@ class Planner:
         # verdict (_check), so its peak is a lower bound and the loop calms the bore before
         # it tightens for a peak the refinement would have found (its next check finds it).
         # A failed plan the loop returns is verified whole again.
-        with self._lock:
+        with self._lock, budget.answer_by(time_budget):
             key = data.vector()
             learned = self._neighbour(shape, key) if warm_start else None
             start = learned.solution if learned is not None else None
@@ -386,7 +396,8 @@ class Planner:
                 sol, rec = solve(nlp, data, psi, start, mesh, cap, use_duals=not primal_only,
                                  energy_penalty=penalty)
                 primal_only = False
-                if not rec.success and start is not None:  # cold retry; both are counted
+                if not rec.success and start is not None and not budget.overdue():
+                    # cold retry; both are counted
                     iterations += rec.iterations
                     solve_time += rec.solve_time
                     sol, rec = solve(nlp, data, psi, None, mesh, cap, energy_penalty=penalty)
@@ -397,6 +408,7 @@ class Planner:
                 horizon, slower = _within_speed(_horizon_motion(nlp, data, sol.x, chamfer),
                                                 limits.max_z_velocity)
                 motion = self._seat(horizon, chamfer, limits, sample_period)
+                final_check = budget.overdue()  # then the check is the verdict (_check)
                 result = self._assemble(motion, (nlp, data, sol.x, psi, slower), rec, robot,
                                         chamfer, limits, options, bound, quick=True)
                 v = result.verification
@@ -421,15 +433,23 @@ class Planner:
                 action = "relax" if relax else "accept" if done else \
                     "give up" if attempt == PLAN_MAX_ATTEMPTS else \
                     "exchange" if exchange else "tighten" if not force_ok else "calm"
+                wanted = action
+                if budget.overdue() and action != "accept":  # no further attempt
+                    action = "accept" if action == "relax" else "out of time"
                 history.append(Attempt(tuple(float(x) for x in psi),
                                        working.max_contact_force, result.duration, v.peak,
                                        v.worst_psi, action))
-                if action in ("accept", "give up"):
-                    if not v.passed and not v.peak > v.limit:  # a check that stopped early
+                if action in ("accept", "give up", "out of time"):
+                    if not (v.passed or v.peak > v.limit or final_check):  # stopped early
                         result = self._assemble(motion, (nlp, data, sol.x, psi, slower), rec,
                                                 robot, chamfer, limits, options, bound)
                     if rec.success:
                         self._remember(shape, memory(sol))
+                    if action == "out of time":
+                        result = replace(result, message=(
+                            f"{result.message}; the planning loop stopped at its time budget "
+                            f"of {time_budget:.3g} s after {attempt} solve(s), before the "
+                            f"next ({wanted})"))
                     return replace(result, attempts=tuple(history))
                 start = sol
                 if action == "relax":
@@ -505,9 +525,9 @@ class Planner:
             try:
                 motion = constant_speed_motion(velocity, chamfer, limits,
                                                sample_period=sample_period)
-                with self._lock:
+                with self._lock:  # a failing trial only steps down: its grid's verdict
                     at_speed = self._assemble(motion, None, rec, robot, chamfer, limits,
-                                              options, plan.lower_bound)
+                                              options, plan.lower_bound, settle=True)
             except InfeasibleProblem:  # a motion over the time limit: keep the plan
                 return plan
             if at_speed.status == "optimal" or not at_speed.verification.reached_depth:
@@ -537,13 +557,14 @@ class Planner:
                   nlp_point: tuple[BuiltNLP, ProblemData, np.ndarray, np.ndarray, float]
                   | None,
                   rec: SolverRecord, robot: RobotParams, chamfer: Chamfer, limits: Limits,
-                  options: _Options, bound: LowerBound, *, quick: bool = False) -> Plan:
-        """The plan of ``motion``, verified (``quick``: see :func:`_check`)."""
+                  options: _Options, bound: LowerBound, *, quick: bool = False,
+                  settle: bool = False) -> Plan:
+        """The plan of ``motion``, verified (``quick``, ``settle``: see :func:`_check`)."""
         total = motion.duration
         check_motion_time(chamfer, limits, total)  # a Profile would refuse it, naming its t
         t = servo_samples(total, options.sample_period)
         z, v, a = motion.evaluate(t)
-        ver = _check(robot, chamfer, limits, Profile(t, z, v, a), options, quick)
+        ver = _check(robot, chamfer, limits, Profile(t, z, v, a), options, quick, settle)
         # the cubic pieces are exact in the Hermite form at the knots: Profile's own bisection
         crossing = motion.profile().crossing_time(chamfer.end_depth) if chamfer.touches else 0.0
         T = float(crossing) if crossing is not None else motion.duration
@@ -552,7 +573,9 @@ class Planner:
         else:
             pred_psi, pred_f, pred_d = _predictions(*nlp_point, t, limits, chamfer)
         if not rec.success:
-            status, msg = "not_converged", f"NLP did not converge: {rec.status}"
+            status, msg = "not_converged", (
+                f"NLP did not converge: {rec.message}; its last iterate, verified: "
+                f"{'passed' if ver.passed else 'failed'} ({ver.reason})")
         elif ver.passed:
             status, msg = "optimal", (
                 f"minimum-time plan verified ({chamfer.geometry} contact law, {ver.psi_count} "
@@ -579,7 +602,7 @@ class _Options:
 
 
 def _check(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
-           options: _Options, quick: bool) -> Verification:
+           options: _Options, quick: bool, settle: bool = False) -> Verification:
     """The verification of ``profile``; ``quick``: enough of it for the planning loop.
 
     A quick check is the uniform grid, then its refinement stopped at the first round that
@@ -589,8 +612,16 @@ def _check(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     only adds directions and rounds); its peak is then a lower bound. A peak over the bound
     is refined whole: the loop moves a planning direction to its ψ or tightens by its excess.
     Where the refinement fell back to BDF, all of it is verified again as :func:`verify`
-    does.
+    does. Past the plan's answer-by time (:func:`solver.budget.overdue`) either is the
+    uniform grid's verdict where it fails, unrefined (its peak and bore bound then lower
+    bounds, as the reason says; nothing remains to decide), the whole verification where it
+    passes. So is ``settle``'s, for a caller that needs only the verdict of a failure (the
+    floor's trials step down).
     """
+    if settle or budget.overdue():
+        return verify(robot, chamfer, limits, profile, psi_count=options.verify_psi_count,
+                      tolerance=options.force_tolerance, refine_failures=False)
+
     def whole() -> Verification:
         return verify(robot, chamfer, limits, profile, psi_count=options.verify_psi_count,
                       tolerance=options.force_tolerance)

@@ -255,7 +255,7 @@ def estimated_cost(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile
     """
     lin, corner, settle, _ = _window_bounds(robot, chamfer, limits, tolerance)
     window = _first_window(profile, corner, settle, exact=False)[0]
-    if _damped(robot, chamfer):
+    if damped(robot, chamfer):
         window += VERIFY_BORE_MAX_WINDOWS * settle
     directions = _grid_count(lin, chamfer, psi_count)
     return (VERIFY_COST_OVERHEAD + VERIFY_COST_PER_DIRECTION_SECOND * window * directions,
@@ -1047,10 +1047,10 @@ def _setup(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     """The linearisation (which validates the arm) and the simulated windows of a profile."""
     lin, corner, settle, limit = _window_bounds(robot, chamfer, limits, tolerance)
     return lin, _windows(profile, corner, settle, limit, _method(lin, chamfer),
-                         _damped(robot, chamfer))
+                         damped(robot, chamfer))
 
 
-def _damped(robot: RobotParams, chamfer: Chamfer) -> bool:
+def damped(robot: RobotParams, chamfer: Chamfer) -> bool:
     """Whether joint or contact damping can take energy out of the bore."""
     return any(d > 0 for d in robot.joint_damping) or chamfer.contact_damping > 0
 

@@ -7,6 +7,7 @@ import math
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -19,6 +20,7 @@ import solver.nlp as nlp_module
 import solver.plan as plan_module
 from app.cli import plan_table
 from app.convert import to_response
+from solver import budget
 from solver.axis import Motion, run_to_rest
 from solver.baselines import (
     ConstantSpeedBaseline,
@@ -29,7 +31,7 @@ from solver.baselines import (
     paper_step_synthesis_made_safe,
 )
 from solver.bounds import impulse_response, lower_bound
-from solver.budget import time_limit
+from solver.budget import answer_by, time_limit
 from solver.constants import (
     MIN_SAMPLE_SPACING,
     NLP_COLLOCATION_DEGREE,
@@ -41,7 +43,13 @@ from solver.constants import (
     PLAN_WARM_DISTANCE,
     VERIFY_PSI_COUNT,
 )
-from solver.errors import Cancelled, MisalignmentTooLarge, SelfLockingChamfer, TimeLimitExceeded
+from solver.errors import (
+    Cancelled,
+    InvalidParameter,
+    MisalignmentTooLarge,
+    SelfLockingChamfer,
+    TimeLimitExceeded,
+)
 from solver.model import linearize
 from solver.nlp import (
     BuiltNLP,
@@ -450,6 +458,80 @@ def test_a_stop_is_never_taken_for_a_solver_failure(default_plan: Plan, robot: R
                         horizon_depth=chamfer.checked_corner(Limits().max_contact_force))
     with pytest.raises(RuntimeError, match="without a reason"):
         solve(get_nlp(shape), data, shape.psi)
+
+
+def test_the_answer_by_time_is_a_soft_deadline_of_its_own() -> None:
+    """solver.budget.answer_by: overdue only inside it and once its time has passed, nothing
+    raised; remaining is the hard limit's time left (None without one)."""
+    assert not budget.overdue() and budget.answer_seconds() is None
+    assert budget.remaining() is None
+    with answer_by(None):
+        assert not budget.overdue()
+    with answer_by(60.0):
+        assert not budget.overdue() and budget.answer_seconds() == 60.0
+    with answer_by(1e-6):
+        time.sleep(1e-3)
+        assert budget.overdue()
+        budget.check()  # a soft deadline never raises
+    assert not budget.overdue()
+    with time_limit(30.0):
+        left = budget.remaining()
+        assert left is not None and 0 < left <= 30.0
+    for bad in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(InvalidParameter) as err, answer_by(bad):
+            pass
+        assert err.value.field == "seconds"
+
+
+def test_a_plan_past_its_time_budget_answers_with_its_last_iterate_verified_whole(
+        robot: RobotParams, chamfer: Chamfer) -> None:
+    """A cold default plan given 0.3 s (it takes ~60 iterations, seconds): IPOPT stops at
+    the first iteration past it, no cold retry and no second attempt follow, and the answer
+    is that iterate, not_converged, with a message that says so and the verifier's own
+    verdict on its profile: whole where it passes; where it fails, the grid's, unrefined (out
+    of time, nothing is left to decide), its peak a lower bound of the refined one."""
+    p = Planner().plan(robot, chamfer, Limits(), warm_start=False, time_budget=0.3)
+    assert p.solver.status == nlp_module.BUDGET_STOP and not p.solver.success
+    assert p.status == "not_converged" and len(p.attempts) == 1
+    assert "stopped at the plan's time budget of 0.3 s" in p.message
+    assert p.solver.iterations < 50  # stopped, not converged by chance
+    whole = verify(robot, chamfer, Limits(), p.profile)
+    assert p.verification.passed == whole.passed
+    assert ("passed" if whole.passed else "failed") in p.message
+    if whole.passed:
+        assert p.verification.peak == whole.peak
+    else:
+        unrefined = verify(robot, chamfer, Limits(), p.profile, refine_failures=False)
+        assert p.verification.peak == unrefined.peak <= whole.peak
+        assert "lower bounds of the refined ones" in p.verification.reason
+
+
+def test_a_loop_out_of_time_makes_no_repair_and_says_which_it_needed(
+        robot: RobotParams, chamfer: Chamfer, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The energy cap 4x of the way to the safe level (margin -3) makes the first solve ring
+    in the bore, so the loop would calm it. With the budget over once that solve is checked,
+    the loop stops there: one attempt, "out of time", the plan unverified, and the message
+    names the budget and the repair it did not make. The check made before the budget ran
+    out stopped at the bore's verdict; the answer's is the grid's (failing), unrefined."""
+    monkeypatch.setattr(plan_module, "PLAN_ENERGY_MARGIN", -3.0)
+    checked = False
+    real = plan_module._check
+
+    def check_then_overdue(*args: object) -> Verification:
+        nonlocal checked
+        ver = real(*args)  # type: ignore[arg-type]
+        checked = True
+        return ver
+
+    monkeypatch.setattr(plan_module, "_check", check_then_overdue)
+    monkeypatch.setattr(plan_module.budget, "overdue", lambda: checked)
+    p = Planner().plan(robot, chamfer, Limits(), warm_start=False, time_budget=42.0)
+    assert [a.action for a in p.attempts] == ["out of time"] and p.status == "unverified"
+    assert p.solver.success and p.solver.attempts == 1
+    assert "time budget of 42 s after 1 solve(s), before the next (calm)" in p.message
+    unrefined = verify(robot, chamfer, Limits(), p.profile, refine_failures=False)
+    assert p.verification.bore_bound == unrefined.bore_bound > Limits().max_contact_force
+    assert "lower bounds of the refined ones" in p.verification.reason
 
 
 def test_the_cold_start_rides_the_contact_from_rest_to_the_horizons_end(
