@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from app import precheck
 from app.convert import error_location, hole_out, to_domain, to_response, verification_fields
 from app.settings import get_settings
 from schemas.plan import PlanRequest
@@ -30,8 +31,14 @@ from schemas.tools import (
     VerificationRequest,
     VerificationResult,
 )
-from solver.baselines import baselines
-from solver.budget import time_limit
+from solver.baselines import (
+    Baselines,
+    best_constant_speed,
+    paper_step_synthesis_made_safe,
+    synthesis_not_computed,
+)
+from solver.budget import answer_by, remaining, time_limit
+from solver.constants import BASELINE_HORIZON_FACTOR
 from solver.errors import SolverError, Stopped
 from solver.nlp import Shape, drop_shapes, release_freed_memory
 from solver.plan import Planner, plan_shape
@@ -43,6 +50,8 @@ from solver.verify import prepare as prepare_verifier
 log = logging.getLogger("scara_insert")
 
 _PLANNER = Planner()
+PLAN_MIN_STEP_BUDGET = 0.5  # s: a step that starts at the job's limit still gets a short go
+SYNTHESIS_ROOM = 2.0  # see plan_job
 
 
 @functools.cache
@@ -121,21 +130,59 @@ def run(kind: str, payload: dict[str, Any], seconds: float | None = None,
                 "loc": [], "trace": traceback.format_exc(limit=5)}
 
 
+def _share(own: float, after: float) -> float | None:
+    """Seconds a step may take (None: the job has no time limit): the share ``own`` is of
+    ``own + after`` (estimates, s) of what is left of the job's limit. A ratio of estimates,
+    so it holds on a machine of any speed."""
+    left = remaining()
+    if left is None:
+        return None
+    return max(left * own / (own + after), PLAN_MIN_STEP_BUDGET)
+
+
 def plan_job(payload: dict[str, Any], *, warm_start: bool = True) -> dict[str, Any]:
+    """A plan, its baselines and the floor, within the job's time limit.
+
+    In order of what the answer needs: the plan (its loop given its estimate's share of the
+    time left, app.precheck.plan_parts), the best constant speed (half the baselines' share:
+    it is the floor), the floor, then the paper's synthesis, which is not computed where the
+    time left is less than SYNTHESIS_ROOM times what the constant speed and floor took (its
+    search costs about as much; the reason says so). Each stops optimising or searching at
+    its share (solver.budget.answer_by), so that a plan is answered, verified, within its
+    limit rather than cut off at it.
+    """
     req = PlanRequest.model_validate(payload)
     robot, chamfer, limits = to_domain(req)
     o = req.options
+    loop, answer, base_cost = precheck.plan_parts(req)
     p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                       sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
                       force_tolerance=o.force_tolerance, warm_start=warm_start,
-                      method=o.method)
-    base = baselines(robot, chamfer, limits, plan_duration=p.duration,
-                     psi_count=o.verify_psi_count, tolerance=o.force_tolerance,
-                     sample_period=o.sample_period) if o.baselines else None
-    if base is not None:  # never slower than a verified constant speed we have computed
-        p = _PLANNER.floor(p, base.constant_speed, robot, chamfer, limits,
+                      method=o.method, time_budget=_share(loop, answer + base_cost))
+    base = None
+    if o.baselines:
+        extra: dict[str, Any] = {"psi_count": o.verify_psi_count,
+                                 "tolerance": o.force_tolerance,
+                                 "sample_period": o.sample_period}
+        t0, planned = time.monotonic(), p.duration
+        with answer_by(_share(base_cost / 2, answer + base_cost / 2)):
+            constant = best_constant_speed(robot, chamfer, limits, start_duration=planned,
+                                           **extra)
+        # never slower than a verified constant speed we have computed
+        p = _PLANNER.floor(p, constant, robot, chamfer, limits,
                            sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
                            force_tolerance=o.force_tolerance)
+        spent, left = time.monotonic() - t0, remaining()
+        if left is not None and left < SYNTHESIS_ROOM * spent:
+            synthesis = synthesis_not_computed(chamfer, limits, (
+                f"{left:.3g} s were left of the plan's time limit, less than {SYNTHESIS_ROOM:g}"
+                f" x the {spent:.3g} s the constant speed and the floor took"))
+        else:
+            with answer_by(_share(1.0, 1.0)):  # half: its trial in flight runs past it
+                synthesis = paper_step_synthesis_made_safe(
+                    robot, chamfer, limits, horizon=BASELINE_HORIZON_FACTOR * planned,
+                    **extra)
+        base = Baselines(constant, synthesis)
     return to_response(p, base, payload.get("request_id", str(uuid.uuid4())),
                        domain=(robot, chamfer, limits), tolerance=o.force_tolerance,
                        hole=hole_out(req)).model_dump(

@@ -77,8 +77,13 @@ _BODY_METHODS = {"POST", "PUT", "PATCH"}
 MAX_DRAIN_BYTES = 16_000_000  # of a too-large body read (and dropped) before its 413
 CLIENT_CLOSED = 499  # logged (never sent) when the client left before its answer
 PRIME_RETRY = 1.0  # s between attempts to plan the default request at start-up
-HELD_TO_ESTIMATE = frozenset({"responses", "verifications"})
+HELD_TO_ESTIMATE = frozenset({"plan", "responses", "verifications"})
 JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN = 2.0, 5.0  # a job's limit: factor x its estimate + margin, s
+# The estimates are seconds on the reference machine (app.precheck); this one's wall time is
+# theirs times its speed factor, measured by the default plan at start-up against its own
+# estimate, never below 1 (estimates only grow) nor above this (a start-up that shared the
+# machine with something heavy must not make every limit lax)
+MACHINE_SPEED_MAX = 4.0
 BATCH_DASK_CONCURRENCY = 16  # batch holes in flight on a Dask cluster (default)
 BatchId = Annotated[str, FastApiPath(pattern="^[0-9a-f]{32}$", description="The batch's id.")]
 HoleIndex = Annotated[int, FastApiPath(ge=0, lt=MAX_BATCH_HOLES, description="The hole's "
@@ -166,7 +171,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 
 class _Metrics:
     def __init__(self, pool_depth: Callable[[], int], ready: Callable[[], bool],
-                 cache: _ResponseCache) -> None:
+                 cache: _ResponseCache, speed: Callable[[], float]) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
         self.requests = Counter("scara_requests_total", "HTTP requests", ["route", "status"],
@@ -193,6 +198,10 @@ class _Metrics:
         held.set_function(lambda: float(cache.bytes))
         entries = Gauge("scara_cache_entries", "Cached responses", registry=r)
         entries.set_function(lambda: float(len(cache)))
+        factor = Gauge("scara_machine_speed_factor", "This machine's wall time over the "
+                       "reference machine's, measured by the default plan at start-up (jobs' "
+                       "estimates and limits are scaled by it)", registry=r)
+        factor.set_function(speed)
 
 
 class _ResponseCache:
@@ -521,7 +530,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     """The ASGI app. ``pool`` defaults to one made from the settings at start-up."""
     cfg = settings or get_settings()
     configure_logging(cfg.log_level)
-    state: dict[str, Any] = {"pool": pool, "primed": False}
+    state: dict[str, Any] = {"pool": pool, "primed": False, "speed": 1.0}
     cache = _ResponseCache(cfg.cache_size, cfg.cache_bytes, cfg.cache_entry_bytes)
     jobs = SharedJobs(lambda: metrics.cancelled.inc())
     prime_default = cfg.worker_mode == "process" or cfg.warm_up
@@ -537,7 +546,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         return bool(state["pool"] and state["pool"].ready
                     and (state["primed"] or not prime_default))
 
-    metrics = _Metrics(lambda: the_pool().depth() if state["pool"] else 0, ready, cache)
+    metrics = _Metrics(lambda: the_pool().depth() if state["pool"] else 0, ready, cache,
+                       lambda: float(state["speed"]))
 
     def observe_cost(kind: str, estimate: float, seconds: float) -> None:
         """A job's estimated wall time against what it took (app.precheck's cost model)."""
@@ -607,10 +617,15 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             await asyncio.sleep(PRIME_RETRY / 4)
         req = PlanRequest()
         timeouts = 0
+        estimate = precheck.plan(req)
         while True:
             try:
-                body = await shared("plan", _canonical("plan", req), req,
-                                    precheck.plan_cost(req.options))
+                t0 = time.monotonic()
+                # not held to its estimate: it is what measures this machine against it
+                body = await shared("plan", _canonical("plan", req), req, estimate,
+                                    held=False)
+                state["speed"] = min(max((time.monotonic() - t0) / estimate, 1.0),
+                                     MACHINE_SPEED_MAX)
                 break
             except ServiceError as exc:
                 fields = {"error": exc.error, "reason": exc.message}
@@ -628,7 +643,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                 return
         cache.pin(_canonical("plan", req), body)  # never evicted while we say ready
         state["primed"] = True
-        log.info("ready: default plan cached")
+        log.info("ready: default plan cached", extra={"fields": {
+            "machine_speed_factor": round(state["speed"], 3)}})
         if cfg.announce:
             announce(json.loads(body))
 
@@ -731,15 +747,20 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                                error_location(exc.field)) from exc
 
     async def solve(kind: str, key: str, payload: dict[str, Any],
-                    estimate: float | None) -> bytes:
-        """One job on the pool; its answer as JSON bytes (cached if it is a result)."""
-        # a job whose cost model is sound is held to it: twice its estimate and 5 s at most.
-        # Not plans: their cost varies tenfold with the arm and part. Verifications are: a
-        # failing grid is their verdict unrefined (a profile dwelling 0.5 s in the chamfer at
-        # 72 directions, estimated at 24.4 CPU-s, took 178 refined, 11 as the job runs it;
-        # benchmarks/bench_verify_cost.py)
+                    estimate: float | None, held: bool = True) -> bytes:
+        """One job on the pool; its answer as JSON bytes (cached if it is a result).
+        ``estimate`` (s on the reference machine) is scaled to this one's; ``held``: the job
+        is limited to twice that and 5 s (the pool's solve_timeout otherwise)."""
+        if estimate is not None:
+            estimate *= state["speed"]
+        # A job whose cost model is sound is held to it: twice its estimate and 5 s at most.
+        # Verifications: a failing grid is their verdict unrefined (a profile dwelling 0.5 s
+        # in the chamfer at 72 directions, estimated at 24.4 CPU-s, took 178 refined, 11 as
+        # the job runs it; benchmarks/bench_verify_cost.py). Plans, whose cost varies tenfold
+        # with the arm and part: the job stops optimising in time to answer within it, with
+        # what it has, verified (app.jobs.plan_job, solver.budget.answer_by).
         limit = (JOB_LIMIT_FACTOR * estimate + JOB_LIMIT_MARGIN
-                 if estimate is not None and kind in HELD_TO_ESTIMATE else None)
+                 if held and estimate is not None and kind in HELD_TO_ESTIMATE else None)
         try:
             result = await the_pool().submit(kind, payload, estimate, limit)
         except (PoolNotReady, PoolBusy, WorkerCrashed) as exc:
@@ -768,11 +789,11 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         return str(max(cfg.retry_after, math.ceil(wait) if wait is not None else 0))
 
     async def shared(kind: str, key: str, model: BaseModel,
-                     estimate: float | None = None) -> bytes:
+                     estimate: float | None = None, held: bool = True) -> bytes:
         """The answer of the one job for ``key``, shared by all requests waiting for it; the
         job is cancelled (its worker freed) when the last of them stops waiting."""
         return await jobs.join(key, lambda: solve(kind, key, model.model_dump(mode="json"),
-                                                  estimate))
+                                                  estimate, held))
 
     async def run(request: Request, kind: str, model: BaseModel,
                   estimate: float | None = None) -> tuple[bytes, bool]:

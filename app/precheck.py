@@ -23,16 +23,31 @@ from schemas.tools import ResponseRequest, VerificationRequest
 from solver.bounds import check_static_feasibility
 from solver.model import linearize
 from solver.profile import Profile
-from solver.verify import check_cost
+from solver.verify import check_cost, damped, grid_count
 
 # A fresh plan of the default shape (8 x 40), cold, verified on 72 directions: p50 4.8 s,
 # p95 22 s (README, bench_speed); its baselines ~3.8 s more. Other shapes scale with their
 # KKT system, psi_count x intervals, to a power (the sparse factorisations grow faster than
-# the size); the verification with its direction count.
+# the size); the verification with the directions asked for. A damped arm's checks simulate
+# bore windows until the energy has provably decayed: measured on the damped preset against
+# the default in one run, its loop took PLAN_COST_DAMPED times as long and its baselines
+# PLAN_COST_DAMPED_BASELINES.
 PLAN_COST_DEFAULT = 4.8
 PLAN_COST_COLD = 10.7  # a cold plan, as every batch hole is (bench_batches, p50)
 PLAN_COST_BASELINES = 3.8
 PLAN_COST_SIZE_POWER = 1.3
+PLAN_COST_DAMPED = 3.6
+PLAN_COST_DAMPED_BASELINES = 1.9
+# A stiff contact: the verifier's directions grow with it (solver.verify.grid_count) and so do
+# its integration steps in each. Measured at k_c 3e7 N/m (twice the default's directions)
+# against the default, in one run: a whole verification 5.4x, the baselines 4.8x, the loop
+# 12.8x (746 IPOPT iterations, three calms; the planning loop's time budget stops what the
+# estimate does not see). Cost grows as the direction factor to this power.
+PLAN_COST_STIFF_POWER = 2.0
+# Room after a planning loop stopped at its time budget (app.jobs.loop_budget): the answer's
+# whole verification (default: grid 0.4 s and refinement 1.0 s), in the loop's estimate
+# otherwise
+PLAN_COST_ANSWER = 1.4
 PLAN_DEFAULT_SIZE = 8 * 40
 VERIFY_DEFAULT_DIRECTIONS = 72
 # A step response: ~0.75 s for 72 directions x 401 samples (measured), about linear in both.
@@ -41,8 +56,8 @@ RESPONSE_COST_PER_SAMPLE = 2.5e-5
 
 
 def plan_cost(options: OptionsIn, *, cold: bool = False) -> float:
-    """Estimated wall time of a fresh plan with these options, s (``cold``: without a warm
-    start from a neighbour, as batch holes are planned)."""
+    """Estimated wall time of a fresh plan of the default arm with these options, s
+    (``cold``: without a warm start from a neighbour, as batch holes are planned)."""
     size = options.psi_count * options.intervals / PLAN_DEFAULT_SIZE
     verify = options.verify_psi_count / VERIFY_DEFAULT_DIRECTIONS
     base = PLAN_COST_COLD if cold else PLAN_COST_DEFAULT
@@ -50,13 +65,34 @@ def plan_cost(options: OptionsIn, *, cold: bool = False) -> float:
     return cost + (PLAN_COST_BASELINES * verify if options.baselines else 0.0)
 
 
+def plan_parts(req: PlanRequest) -> tuple[float, float, float]:
+    """Estimated wall times (s, reference machine) of a fresh plan's parts: its planning loop
+    (solves and checks), a whole verification of its answer, and its baselines (0 when not
+    asked for). The arm and part count through the verifier's direction count and damping."""
+    robot, chamfer, _ = to_domain(req)
+    o = req.options
+    size = o.psi_count * o.intervals / PLAN_DEFAULT_SIZE
+    asked = o.verify_psi_count / VERIFY_DEFAULT_DIRECTIONS
+    # the contact's own factor: more directions, and finer integration steps in each
+    stiff = (grid_count(robot, chamfer, VERIFY_DEFAULT_DIRECTIONS) /
+             VERIFY_DEFAULT_DIRECTIONS) ** PLAN_COST_STIFF_POWER
+    dissipates = damped(robot, chamfer)
+    loop = (PLAN_COST_DEFAULT * size**PLAN_COST_SIZE_POWER * max(asked, 1.0) ** 0.5 * stiff *
+            (PLAN_COST_DAMPED if dissipates else 1.0))
+    answer = PLAN_COST_ANSWER * asked * stiff * (PLAN_COST_DAMPED if dissipates else 1.0)
+    base = (PLAN_COST_BASELINES * asked * stiff *
+            (PLAN_COST_DAMPED_BASELINES if dissipates else 1.0)) if o.baselines else 0.0
+    return loop, answer, base
+
+
 def plan(req: PlanRequest) -> float:
     """What :meth:`solver.plan.Planner.plan` checks before it builds or solves anything; the
-    plan's estimated wall time, s."""
+    plan's estimated wall time, s (its loop and baselines, :func:`plan_parts`)."""
     robot, chamfer, limits = to_domain(req)
     linearize(robot)  # singular configuration, mass matrix not positive definite
     check_static_feasibility(robot, chamfer, limits)  # self-locking, misalignment too large
-    return plan_cost(req.options)
+    loop, _, base = plan_parts(req)
+    return loop + base
 
 
 def verification(req: VerificationRequest) -> float:

@@ -345,7 +345,9 @@ class PlanResponse(BaseModel):
         "verified constant speed, returned because it beat the optimised plan or that plan "
         "did not verify (only when baselines are computed; the message says which); "
         "unverified: solved, but the independent verification failed (never safe to run); "
-        "not_converged: the NLP did not converge.")
+        "not_converged: the NLP did not converge, or was stopped at the plan's time "
+        "budget (the message says which; its last iterate is verified all the same, and is "
+        "safe to run only if that verification passed).")
     message: str = Field(description="A sentence on the status.")
     duration: float = Field(description="The chamfer stage: time to reach Δz_end = "
                             "(e − c)·tan α, where the contact leaves the chamfer face, s (not "

@@ -21,9 +21,12 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from app.main import SharedJobs, create_app
+from app import jobs, precheck
+from app.main import MACHINE_SPEED_MAX, SharedJobs, create_app
 from app.settings import Settings
+from schemas.plan import PlanRequest
 from solver.baselines import constant_speed_profile
+from solver.budget import time_limit
 from solver.constants import VERIFY_COST_BUDGET
 from solver.errors import TooExpensive
 from solver.params import Chamfer, Limits, ibm7545
@@ -382,12 +385,13 @@ def test_an_idle_worker_drops_every_shape_but_the_default(keep: bool) -> None:
         assert out["built"] == [[8, 40]] and out["remembered"] == []
 
 
-def test_responses_and_verifications_are_held_to_their_estimates_and_a_plan_is_not() -> None:
-    """Target: no job holds a worker longer than twice its admitted estimate plus 5 s. Met
-    for step responses, whose cost model is simple and sound, and for verifications, whose
-    failing grid is their verdict unrefined (a dwelling profile's refinement took 16x its
-    grid; benchmarks/bench_verify_cost.py). Plans keep the solve timeout: a plan's cost
-    varies tenfold with the arm and part (issue: plans in about a second)."""
+def test_every_job_is_held_to_twice_its_estimate_and_5_s() -> None:
+    """Target: no job holds a worker longer than twice its admitted estimate plus 5 s. Step
+    responses: their cost model is simple and sound. Verifications: their failing grid is
+    their verdict unrefined (a dwelling profile's refinement took 16x its grid;
+    benchmarks/bench_verify_cost.py). Plans: their cost varies tenfold with the arm and part,
+    so the job stops optimising in time to answer within the limit (app.jobs.plan_job); the
+    estimate sees the arm (a damped one's is larger)."""
     robot, chamfer, limits = ibm7545(), Chamfer(), Limits()
     slow = constant_speed_profile(0.2e-3, chamfer, limits)
     assert slow.v is not None and slow.a is not None
@@ -400,8 +404,53 @@ def test_responses_and_verifications_are_held_to_their_estimates_and_a_plan_is_n
         c.post("/v1/verifications", json=body)
         c.post("/v1/responses", json={"samples": 401, "psi_count": 72})
         c.post("/v1/plans", json={"part": {"friction": 0.16}})
-    (v_est, v_limit), (r_est, r_limit), (p_est, p_limit) = pool.costs
+        c.post("/v1/plans", json={"robot": {"preset": "ibm7545-damped"}})
+    (v_est, v_limit), (r_est, r_limit), (p_est, p_limit), (d_est, d_limit) = pool.costs
     assert v_est == pytest.approx(check_cost(robot, chamfer, limits, slow, 72))
     assert v_limit == 2 * v_est + 5
     assert r_est == pytest.approx(0.05 + 2.5e-5 * 72 * 401) and r_limit == 2 * r_est + 5
-    assert p_est is not None and p_est > 4 and p_limit is None
+    assert p_est is not None and p_est > 4 and p_limit == 2 * p_est + 5
+    assert d_est is not None and d_est > 2 * p_est and d_limit == 2 * d_est + 5
+
+
+def test_estimates_are_this_machines_seconds_measured_by_the_default_plan(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The default plan at start-up is not held to its estimate: it measures this machine
+    against it. A pool that takes 0.3 s for a plan estimated at 0.1 s is 3x slower than the
+    reference (counted as at most MACHINE_SPEED_MAX, never below 1), and every later job's
+    estimate, so its limit and the wait it is admitted by, is scaled by that."""
+    monkeypatch.setattr(precheck, "plan", lambda req: 0.1)
+    pool = FakePool(delay=0.3, result={"status": "optimal"})
+    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=True),
+                     pool=pool)
+    with TestClient(app) as c:
+        deadline = time.monotonic() + 10
+        while c.get("/readyz").status_code != 200:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert c.post("/v1/plans", json={"part": {"friction": 0.16}}).status_code == 200
+    (prime_est, prime_limit), (est, limit) = pool.costs
+    assert prime_est == 0.1 and prime_limit is None
+    assert est is not None and 0.3 <= est <= 0.1 * MACHINE_SPEED_MAX
+    assert limit == 2 * est + 5
+
+
+def test_a_plan_jobs_steps_share_its_limit_by_their_estimates() -> None:
+    """app.jobs: the planning loop gets the share of the job's time left that its estimate is
+    of the loop's, the answer's verification's and the baselines'; no limit, no budget. The
+    estimate sees the arm: a damped arm's bore windows, a stiff contact's verifier
+    directions."""
+    req = PlanRequest()
+    loop, answer, base = precheck.plan_parts(req)
+    assert jobs._share(loop, answer + base) is None
+    with time_limit(30.0):
+        share = jobs._share(loop, answer + base)
+    assert share is not None and share == pytest.approx(30 * loop / (loop + answer + base),
+                                                        rel=1e-3)
+    assert precheck.plan(req) == pytest.approx(loop + base)
+    damped = precheck.plan_parts(PlanRequest.model_validate(
+        {"robot": {"preset": "ibm7545-damped"}}))
+    assert damped[0] > 3 * loop and damped[2] > base
+    stiff = precheck.plan_parts(PlanRequest.model_validate(
+        {"part": {"contact_stiffness": 7e7}}))
+    assert stiff[1] > 2 * answer and stiff[2] > 2 * base  # the verifier's 192 directions
