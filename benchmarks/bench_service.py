@@ -34,6 +34,9 @@ tree, in the same run (see each section for how).
   ``--hostile-plans`` fresh ``POST /v1/plans``, each timed with its status and Retry-After;
   (3) 14 step responses of 401 samples at 59-72 directions, then ``POST {}`` (cached or not).
 
+* Held plans (``P``): valid plans whose cost the estimate cannot see well, fresh, against a
+  one-worker server per tree: each one's wall time beside the limit it was held to.
+
 Traffic goes to 127.0.0.1 only; every loop is bounded in count and time and stops by itself.
 """
 
@@ -41,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import random
 import signal
@@ -58,7 +62,7 @@ from trees import ROOT, worktrees
 
 sys.path.insert(0, str(ROOT))
 
-from schemas.plan import PlanResponse
+from schemas.plan import PlanRequest, PlanResponse
 
 
 def free_port() -> int:
@@ -434,6 +438,49 @@ def section_hostile(trees: list[tuple[str, Path]], plans: int) -> None:
         print(f"| {label} | {row1} | {held} | {'; '.join(answers)} | {row3} |")
 
 
+# Valid plans whose cost the estimate cannot see well (measured this session on the Planner
+# itself, unheld: k_c 3e7 took a 130 s loop and 93 s of baselines; 7e7 ended unverified after
+# 135-232 s; the damped arm's plan and baselines took 73 s)
+HELD_PLANS = (
+    {"part": {"contact_stiffness": 3e7}},
+    {"robot": {"preset": "ibm7545-damped"}, "part": {"friction": 0.16}},
+    {"part": {"contact_stiffness": 7e7}},
+    {"part": {"contact_stiffness": 1e8}, "options": {"baselines": False}},
+)
+
+
+def section_held(trees: list[tuple[str, Path]], count: int) -> None:
+    """Plans held to twice their estimate and 5 s (``P``), one worker per tree: the first
+    ``count`` of HELD_PLANS fresh, each one's wall time beside the limit the service held it
+    to (the estimate of app.precheck scaled by the machine's speed factor, which /metrics
+    reports)."""
+    from app import precheck  # this tree's estimate; an older tree's own is not read
+
+    print("\n## Plans held to 2 x estimate + 5 s: one worker per tree, trees one after the "
+          "other\n")
+    print("| tree | request | speed factor | estimate | limit | wall | HTTP | status | "
+          "message (start) |\n|---|---|---|---|---|---|---|---|---|")
+    for label, tree in trees:
+        proc, url = start_server(1, queue=4, tree=tree, solve_timeout=600)
+        try:
+            with httpx.Client(timeout=700) as c:
+                speed = next((float(line.split()[-1]) for line in
+                              c.get(f"{url}/metrics").text.splitlines()
+                              if line.startswith("scara_machine_speed_factor ")), 1.0)
+                for body in HELD_PLANS[:count]:
+                    estimate = speed * precheck.plan(PlanRequest.model_validate(body))
+                    t0 = time.perf_counter()
+                    r = c.post(f"{url}/v1/plans", json=body)
+                    wall = time.perf_counter() - t0
+                    raw = r.json()
+                    status = raw.get("status", raw.get("error", "?"))
+                    print(f"| {label} | `{json.dumps(body)}` | {speed:.2f} | {estimate:.1f} s | "
+                          f"{2 * estimate + 5:.1f} s | {wall:.1f} s | {r.status_code} | "
+                          f"{status} | {str(raw.get('message', ''))[:90]} |", flush=True)
+        finally:
+            stop_server(proc, signal.SIGTERM)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
@@ -452,6 +499,8 @@ def main() -> None:
     ap.add_argument("--stop-rounds", type=int, default=3)
     ap.add_argument("--hostile-plans", type=int, default=5,
                     help="fresh plans sent during row 2 of the hostile section")
+    ap.add_argument("--held-plans", type=int, default=len(HELD_PLANS),
+                    help="how many of HELD_PLANS the held-plans section sends")
     ap.add_argument("--rev", action="append", default=[],
                     help="an older revision to serve beside this tree (repeatable)")
     args = ap.parse_args()
@@ -462,6 +511,8 @@ def main() -> None:
             section_stops(trees, args.stop_limit, args.stop_rounds)
         if "H" in args.sections:
             section_hostile(trees, args.hostile_plans)
+        if "P" in args.sections:
+            section_held(trees, args.held_plans)
         if "L" in args.sections:
             section_load(trees, args.workers, args.duration, args.clients, args.kills,
                          args.port, args.max_wait)
