@@ -530,7 +530,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     """The ASGI app. ``pool`` defaults to one made from the settings at start-up."""
     cfg = settings or get_settings()
     configure_logging(cfg.log_level)
-    state: dict[str, Any] = {"pool": pool, "primed": False, "speed": 1.0}
+    # "speed": this machine's factor, None until the default plan has measured it
+    state: dict[str, Any] = {"pool": pool, "primed": False, "speed": None}
     cache = _ResponseCache(cfg.cache_size, cfg.cache_bytes, cfg.cache_entry_bytes)
     jobs = SharedJobs(lambda: metrics.cancelled.inc())
     prime_default = cfg.worker_mode == "process" or cfg.warm_up
@@ -547,7 +548,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                     and (state["primed"] or not prime_default))
 
     metrics = _Metrics(lambda: the_pool().depth() if state["pool"] else 0, ready, cache,
-                       lambda: float(state["speed"]))
+                       lambda: float(state["speed"] or 1.0))
 
     def observe_cost(kind: str, estimate: float, seconds: float) -> None:
         """A job's estimated wall time against what it took (app.precheck's cost model)."""
@@ -644,7 +645,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         cache.pin(_canonical("plan", req), body)  # never evicted while we say ready
         state["primed"] = True
         log.info("ready: default plan cached", extra={"fields": {
-            "machine_speed_factor": round(state["speed"], 3)}})
+            "machine_speed_factor": round(state["speed"] or 1.0, 3)}})
         if cfg.announce:
             announce(json.loads(body))
 
@@ -750,9 +751,14 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                     estimate: float | None, held: bool = True) -> bytes:
         """One job on the pool; its answer as JSON bytes (cached if it is a result).
         ``estimate`` (s on the reference machine) is scaled to this one's; ``held``: the job
-        is limited to twice that and 5 s (the pool's solve_timeout otherwise)."""
+        is limited to twice that and 5 s (the pool's solve_timeout otherwise). Plans are held
+        only once this machine's speed is measured: an estimate in the reference machine's
+        seconds would cut them short on a slower one (a server that plans nothing at start-up
+        measures nothing)."""
+        speed = state["speed"]
         if estimate is not None:
-            estimate *= state["speed"]
+            estimate *= speed or 1.0
+        held = held and (speed is not None or kind != "plan")
         # A job whose cost model is sound is held to it: twice its estimate and 5 s at most.
         # Verifications: a failing grid is their verdict unrefined (a profile dwelling 0.5 s
         # in the chamfer at 72 directions, estimated at 24.4 CPU-s, took 178 refined, 11 as

@@ -391,26 +391,39 @@ def test_every_job_is_held_to_twice_its_estimate_and_5_s() -> None:
     their verdict unrefined (a dwelling profile's refinement took 16x its grid;
     benchmarks/bench_verify_cost.py). Plans: their cost varies tenfold with the arm and part,
     so the job stops optimising in time to answer within the limit (app.jobs.plan_job); the
-    estimate sees the arm (a damped one's is larger)."""
+    estimate sees the arm (a damped one's is larger). Plans are held once the default plan
+    at start-up has measured this machine (here a pool that answers at once: factor 1);
+    without that measurement they keep the solve timeout."""
     robot, chamfer, limits = ibm7545(), Chamfer(), Limits()
     slow = constant_speed_profile(0.2e-3, chamfer, limits)
     assert slow.v is not None and slow.a is not None
     body = {"profile": {"t": slow.t.tolist(), "z": slow.z.tolist(), "z_velocity": slow.v.tolist(),
                         "z_acceleration": slow.a.tolist()}}
     pool = FakePool(result={"passed": True})
-    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=False),
+    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=True),
                      pool=pool)
     with TestClient(app) as c:
+        deadline = time.monotonic() + 10
+        while c.get("/readyz").status_code != 200:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
         c.post("/v1/verifications", json=body)
         c.post("/v1/responses", json={"samples": 401, "psi_count": 72})
         c.post("/v1/plans", json={"part": {"friction": 0.16}})
         c.post("/v1/plans", json={"robot": {"preset": "ibm7545-damped"}})
-    (v_est, v_limit), (r_est, r_limit), (p_est, p_limit), (d_est, d_limit) = pool.costs
+    (_, prime_limit), (v_est, v_limit), (r_est, r_limit), (p_est, p_limit), \
+        (d_est, d_limit) = pool.costs
+    assert prime_limit is None
     assert v_est == pytest.approx(check_cost(robot, chamfer, limits, slow, 72))
     assert v_limit == 2 * v_est + 5
     assert r_est == pytest.approx(0.05 + 2.5e-5 * 72 * 401) and r_limit == 2 * r_est + 5
     assert p_est is not None and p_est > 4 and p_limit == 2 * p_est + 5
     assert d_est is not None and d_est > 2 * p_est and d_limit == 2 * d_est + 5
+    unmeasured = FakePool(result={"passed": True})
+    with TestClient(create_app(Settings(worker_mode="inline", log_level="warning",
+                                        warm_up=False), pool=unmeasured)) as c:
+        c.post("/v1/plans", json={"part": {"friction": 0.16}})
+    assert unmeasured.costs == [(p_est, None)]
 
 
 def test_estimates_are_this_machines_seconds_measured_by_the_default_plan(
