@@ -459,7 +459,8 @@ def section_held(trees: list[tuple[str, Path]], count: int) -> None:
     print("\n## Plans held to 2 x estimate + 5 s: one worker per tree, trees one after the "
           "other\n")
     print("| tree | request | speed factor | estimate | limit | wall | HTTP | status | "
-          "message (start) |\n|---|---|---|---|---|---|---|---|---|")
+          "verification | constant speed | message (start) |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|")
     for label, tree in trees:
         proc, url = start_server(1, queue=4, tree=tree, solve_timeout=600)
         try:
@@ -474,9 +475,16 @@ def section_held(trees: list[tuple[str, Path]], count: int) -> None:
                     wall = time.perf_counter() - t0
                     raw = r.json()
                     status = raw.get("status", raw.get("error", "?"))
+                    v = raw.get("verification") or {}
+                    verdict = (f"{'passed' if v.get('passed') else 'failed'}, peak "
+                               f"{v.get('peak_contact_force', float('nan')):.2f} N" if v else "-")
+                    cs = ((raw.get("baselines") or {}).get("constant_speed") or {})
+                    cs_t = cs.get("duration")
                     print(f"| {label} | `{json.dumps(body)}` | {speed:.2f} | {estimate:.1f} s | "
                           f"{2 * estimate + 5:.1f} s | {wall:.1f} s | {r.status_code} | "
-                          f"{status} | {str(raw.get('message', ''))[:90]} |", flush=True)
+                          f"{status} | {verdict} | "
+                          f"{'-' if cs_t is None else f'{cs_t * 1e3:.2f} ms'} | "
+                          f"{str(raw.get('message', ''))[:90]} |", flush=True)
         finally:
             stop_server(proc, signal.SIGTERM)
 

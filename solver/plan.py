@@ -506,13 +506,15 @@ class Planner:
         unverified one when that speed is verified. The constant speed's motion is sampled at
         the servo period and verified as the cell runs it (its phase changes fall between
         samples, so the samples are not the baseline's exact profile); only if that passes and
-        is faster (or ``plan`` is not ``optimal``) is it returned, with status
+        is faster (or ``plan`` did not pass its verification) is it returned, with status
         ``"constant_speed"`` and the reason in ``message``. The NLP's record and attempts stay.
         """
         if baseline.verification is None or not baseline.verification.passed or \
                 baseline.velocity <= 0 or not chamfer.touches:
             return plan
-        if plan.status == "optimal" and baseline.duration >= plan.duration:
+        verified = plan.status != "unverified" and plan.verification.passed  # an iterate
+        # stopped at its time budget (not_converged) that passed is verified too
+        if verified and baseline.duration >= plan.duration:
             return plan
         rec = replace(plan.solver, success=True)  # the floor does not depend on the NLP's
         options = _Options(sample_period, verify_psi_count, force_tolerance)
@@ -533,11 +535,10 @@ class Planner:
             if at_speed.status == "optimal" or not at_speed.verification.reached_depth:
                 break
             velocity *= 1 - BASELINE_SPEED_RTOL
-        if at_speed.status != "optimal" or (plan.status == "optimal" and
-                                            at_speed.duration >= plan.duration):
+        if at_speed.status != "optimal" or (verified and at_speed.duration >= plan.duration):
             return plan
         why = (f"faster than the optimised plan ({plan.duration * 1e3:.4g} ms)"
-               if plan.status == "optimal" else
+               if verified else
                f"verified where the optimised plan is {plan.status} ({plan.message})")
         return replace(
             at_speed, status="constant_speed", solver=plan.solver, attempts=plan.attempts,
