@@ -140,8 +140,10 @@ def _share(own: float, after: float) -> float | None:
     return max(left * own / (own + after), PLAN_MIN_STEP_BUDGET)
 
 
-def plan_job(payload: dict[str, Any], *, warm_start: bool = True) -> dict[str, Any]:
-    """A plan, its baselines and the floor, within the job's time limit.
+def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = True
+             ) -> dict[str, Any]:
+    """A plan, its baselines and the floor, within the job's time limit (``held``; a batch
+    hole is not: its result must not depend on the machine or its load).
 
     In order of what the answer needs: the plan (its loop given its estimate's share of the
     time left, app.precheck.plan_parts), the best constant speed (half the baselines' share:
@@ -155,17 +157,21 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True) -> dict[str, A
     robot, chamfer, limits = to_domain(req)
     o = req.options
     loop, answer, base_cost = precheck.plan_parts(req)
+
+    def share(own: float, after: float) -> float | None:
+        return _share(own, after) if held else None
+
     p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                       sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
                       force_tolerance=o.force_tolerance, warm_start=warm_start,
-                      method=o.method, time_budget=_share(loop, answer + base_cost))
+                      method=o.method, time_budget=share(loop, answer + base_cost))
     base = None
     if o.baselines:
         extra: dict[str, Any] = {"psi_count": o.verify_psi_count,
                                  "tolerance": o.force_tolerance,
                                  "sample_period": o.sample_period}
         t0, planned = time.monotonic(), p.duration
-        with answer_by(_share(base_cost / 2, answer + base_cost / 2)):
+        with answer_by(share(base_cost / 2, answer + base_cost / 2)):
             constant = best_constant_speed(robot, chamfer, limits, start_duration=planned,
                                            **extra)
         # never slower than a verified constant speed we have computed
@@ -173,12 +179,12 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True) -> dict[str, A
                            sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
                            force_tolerance=o.force_tolerance)
         spent, left = time.monotonic() - t0, remaining()
-        if left is not None and left < SYNTHESIS_ROOM * spent:
+        if held and left is not None and left < SYNTHESIS_ROOM * spent:
             synthesis = synthesis_not_computed(chamfer, limits, (
                 f"{left:.3g} s were left of the plan's time limit, less than {SYNTHESIS_ROOM:g}"
                 f" x the {spent:.3g} s the constant speed and the floor took"))
         else:
-            with answer_by(_share(1.0, 1.0)):  # half: its trial in flight runs past it
+            with answer_by(share(1.0, 1.0)):  # half: its trial in flight runs past it
                 synthesis = paper_step_synthesis_made_safe(
                     robot, chamfer, limits, horizon=BASELINE_HORIZON_FACTOR * planned,
                     **extra)
@@ -200,7 +206,7 @@ def batch_plan_job(payload: dict[str, Any]) -> dict[str, Any]:
     """
     t0, cpu = time.perf_counter(), time.process_time()
     try:
-        out = {"plan": plan_job(payload, warm_start=False)}
+        out = {"plan": plan_job(payload, warm_start=False, held=False)}
     except SolverError as exc:  # a per-row error (unreachable, infeasible), from this worker
         out = _error(exc)
     return out | {"host": socket.gethostname(), "pid": os.getpid(),

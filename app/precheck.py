@@ -44,10 +44,15 @@ PLAN_COST_DAMPED_BASELINES = 1.9
 # 12.8x (746 IPOPT iterations, three calms; the planning loop's time budget stops what the
 # estimate does not see). Cost grows as the direction factor to this power.
 PLAN_COST_STIFF_POWER = 2.0
-# Room after a planning loop stopped at its time budget (app.jobs.loop_budget): the answer's
+# Room after a planning loop stopped at its time budget (app.jobs.plan_job): the answer's
 # whole verification (default: grid 0.4 s and refinement 1.0 s), in the loop's estimate
 # otherwise
 PLAN_COST_ANSWER = 1.4
+# The default plan at start-up (app.main's prime, which measures the machine): the workers'
+# warm-up has planned it already, so it is one warm IPOPT iteration from its own remembered
+# solution and the whole verification, 0.23-0.30 of a cold plan (measured twice in one run),
+# and its baselines
+PLAN_COST_PRIME_SOLVE = 1.2
 PLAN_DEFAULT_SIZE = 8 * 40
 VERIFY_DEFAULT_DIRECTIONS = 72
 # A step response: ~0.75 s for 72 directions x 401 samples (measured), about linear in both.
@@ -83,6 +88,11 @@ def plan_parts(req: PlanRequest) -> tuple[float, float, float]:
     base = (PLAN_COST_BASELINES * asked * stiff *
             (PLAN_COST_DAMPED_BASELINES if dissipates else 1.0)) if o.baselines else 0.0
     return loop, answer, base
+
+
+def prime_cost() -> float:
+    """Estimated wall time of the default plan at start-up, after the workers' warm-up, s."""
+    return PLAN_COST_PRIME_SOLVE + PLAN_COST_BASELINES
 
 
 def plan(req: PlanRequest) -> float:

@@ -93,14 +93,16 @@ def remaining() -> float | None:
 
 
 @contextmanager
-def answer_by(seconds: float | None) -> Iterator[None]:
+def answer_by(seconds: float | None, *, stated: float | None = None) -> Iterator[None]:
     """Within: optimisers stop once ``seconds`` (s from now; None for never) have passed and
     answer with their best so far (:func:`overdue`). Unlike :func:`time_limit`, nothing is
-    raised: the caller decides what its answer is."""
+    raised: the caller decides what its answer is. ``stated`` (s) is the budget messages name
+    where ``seconds`` is what is left of it; default ``seconds``."""
     if seconds is not None and not (seconds > 0 and seconds < float("inf")):
         raise InvalidParameter("the answer-by time must be positive and finite",
                                field="seconds")
-    token = _ANSWER_BY.set(None if seconds is None else (time.monotonic() + seconds, seconds))
+    token = _ANSWER_BY.set(None if seconds is None else (
+        time.monotonic() + seconds, seconds if stated is None else stated))
     try:
         yield
     finally:
@@ -120,6 +122,6 @@ def answer_left() -> float | None:
 
 
 def answer_seconds() -> float | None:
-    """The seconds given to the enclosing :func:`answer_by` (None outside one)."""
+    """The budget the enclosing :func:`answer_by` states, s (None outside one)."""
     due = _ANSWER_BY.get()
     return None if due is None else due[1]

@@ -321,6 +321,7 @@ PLAN_RELAX_ENERGY = 0.4
 # Speeds tried for the constant-speed floor (Planner.floor), each one baseline bracket below
 # the last: the baseline's exact profile passes, its servo samples may not.
 PLAN_FLOOR_TRIALS = 4
+PLAN_MIN_BUDGET = 0.1  # s: a time budget the build or the lock used up still gets a short solve
 
 # --- Baselines ----------------------------------------------------------------------------------
 BASELINE_HORIZON_FACTOR = 3.0  # synthesis step simulation, in durations of the optimal plan

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -44,6 +45,7 @@ from solver.constants import (
     PLAN_MAX_ATTEMPTS,
     PLAN_MAX_EXCHANGES,
     PLAN_METHODS,
+    PLAN_MIN_BUDGET,
     PLAN_PENALTY_GROWTH,
     PLAN_PENALTY_MAX,
     PLAN_RELAX_ENERGY,
@@ -314,7 +316,8 @@ class Planner:
         tightens the bound by the observed excess (plus a growing margin) instead; a bore
         whose energy certificate fails tightens the energy cap.
 
-        ``time_budget`` (s, None for none) bounds the optimisation: once it has passed, IPOPT
+        ``time_budget`` (s from the call, the solver's build and the planner's lock included;
+        None for none) bounds the optimisation: once it has passed, IPOPT
         stops at its next iteration and the loop makes no further attempt. The plan is then
         the last solve's, verified whole as always: ``not_converged`` if IPOPT was stopped,
         ``unverified`` if the loop still had a repair to make, ``optimal`` only if it passed
@@ -329,6 +332,7 @@ class Planner:
         SelfLockingChamfer, MisalignmentTooLarge
             Physically impossible requests (diagnosis, not failure).
         """
+        entered = time.monotonic()  # the time budget counts from here, the build included
         if not (math.isfinite(sample_period) and 0 < sample_period <= 0.1):
             raise InvalidParameter("sample_period must be in (0, 0.1] s", field="sample_period")
         if not (math.isfinite(force_tolerance) and 0 <= force_tolerance <= MAX_FORCE_TOLERANCE):
@@ -368,7 +372,9 @@ class Planner:
         # verdict (_check), so its peak is a lower bound and the loop calms the bore before
         # it tightens for a peak the refinement would have found (its next check finds it).
         # A failed plan the loop returns is verified whole again.
-        with self._lock, budget.answer_by(time_budget):
+        with self._lock, budget.answer_by(None if time_budget is None else max(
+                time_budget - (time.monotonic() - entered), PLAN_MIN_BUDGET),
+                stated=time_budget):
             key = data.vector()
             learned = self._neighbour(shape, key) if warm_start else None
             start = learned.solution if learned is not None else None
@@ -434,7 +440,7 @@ class Planner:
                     "give up" if attempt == PLAN_MAX_ATTEMPTS else \
                     "exchange" if exchange else "tighten" if not force_ok else "calm"
                 wanted = action
-                if budget.overdue() and action != "accept":  # no further attempt
+                if budget.overdue() and action not in ("accept", "give up"):  # no more
                     action = "accept" if action == "relax" else "out of time"
                 history.append(Attempt(tuple(float(x) for x in psi),
                                        working.max_contact_force, result.duration, v.peak,
@@ -506,14 +512,16 @@ class Planner:
         unverified one when that speed is verified. The constant speed's motion is sampled at
         the servo period and verified as the cell runs it (its phase changes fall between
         samples, so the samples are not the baseline's exact profile); only if that passes and
-        is faster (or ``plan`` did not pass its verification) is it returned, with status
+        is faster (or ``plan`` is not ``optimal``) is it returned, with status
         ``"constant_speed"`` and the reason in ``message``. The NLP's record and attempts stay.
         """
         if baseline.verification is None or not baseline.verification.passed or \
                 baseline.velocity <= 0 or not chamfer.touches:
             return plan
-        verified = plan.status != "unverified" and plan.verification.passed  # an iterate
-        # stopped at its time budget (not_converged) that passed is verified too
+        # Only an optimal plan is kept: a not-converged iterate whose contact verification
+        # passed need not keep the z axis's own limits, nor be continuous at its knots (the
+        # NLP's motion equations hold only at convergence), and the verifier checks neither
+        verified = plan.status == "optimal"
         if verified and baseline.duration >= plan.duration:
             return plan
         rec = replace(plan.solver, success=True)  # the floor does not depend on the NLP's
@@ -575,8 +583,9 @@ class Planner:
             pred_psi, pred_f, pred_d = _predictions(*nlp_point, t, limits, chamfer)
         if not rec.success:
             status, msg = "not_converged", (
-                f"NLP did not converge: {rec.message}; its last iterate, verified: "
-                f"{'passed' if ver.passed else 'failed'} ({ver.reason})")
+                f"NLP did not converge: {rec.message}; not to be run (a not-converged "
+                "iterate need not keep the z axis's limits); its last iterate's contact "
+                f"verification {'passed' if ver.passed else 'failed'} ({ver.reason})")
         elif ver.passed:
             status, msg = "optimal", (
                 f"minimum-time plan verified ({chamfer.geometry} contact law, {ver.psi_count} "

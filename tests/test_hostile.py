@@ -429,10 +429,12 @@ def test_every_job_is_held_to_twice_its_estimate_and_5_s() -> None:
 def test_estimates_are_this_machines_seconds_measured_by_the_default_plan(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """The default plan at start-up is not held to its estimate: it measures this machine
-    against it. A pool that takes 0.3 s for a plan estimated at 0.1 s is 3x slower than the
+    against its own estimate (warm: the workers' warm-up planned it already). A pool that
+    takes 0.3 s for a plan estimated at 0.1 s is 3x slower than the
     reference (counted as at most MACHINE_SPEED_MAX, never below 1), and every later job's
     estimate, so its limit and the wait it is admitted by, is scaled by that."""
     monkeypatch.setattr(precheck, "plan", lambda req: 0.1)
+    monkeypatch.setattr(precheck, "prime_cost", lambda: 0.1)
     pool = FakePool(delay=0.3, result={"status": "optimal"})
     app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=True),
                      pool=pool)

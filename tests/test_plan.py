@@ -897,11 +897,11 @@ def test_the_plan_is_never_slower_than_a_verified_constant_speed(
                   duration=0.001)
     out = planner.floor(bad, base, robot, chamfer, limits)
     assert out.status == "constant_speed" and "unverified" in out.message
-    # a faster verified plan is kept, also an iterate stopped at its time budget that passed
+    # a faster verified plan is kept
     fast = replace(slow, duration=0.5 * base.duration)
     assert planner.floor(fast, base, robot, chamfer, limits) is fast
+    # but not a faster iterate that did not converge (stopped at its time budget), although
+    # its contact verification passed: it need not keep the z axis's limits
     stopped = replace(fast, status="not_converged")
-    assert planner.floor(stopped, base, robot, chamfer, limits) is stopped
-    # but not one that failed: the constant speed replaces it
-    failed = replace(stopped, verification=replace(stopped.verification, passed=False))
-    assert planner.floor(failed, base, robot, chamfer, limits).status == "constant_speed"
+    out = planner.floor(stopped, base, robot, chamfer, limits)
+    assert out.status == "constant_speed" and "not_converged" in out.message
