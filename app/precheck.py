@@ -26,15 +26,16 @@ from solver.profile import Profile
 from solver.verify import check_cost, damped, grid_count
 
 # A fresh plan of the default shape (8 x 40), cold, verified on 72 directions: p50 4.8 s,
-# p95 22 s (README, bench_speed); its baselines ~3.8 s more. Other shapes scale with their
-# KKT system, psi_count x intervals, to a power (the sparse factorisations grow faster than
-# the size); the verification with the directions asked for. A damped arm's checks simulate
-# bore windows until the energy has provably decayed: measured on the damped preset against
-# the default in one run, its loop took PLAN_COST_DAMPED times as long and its baselines
-# PLAN_COST_DAMPED_BASELINES.
+# p95 22 s (README, bench_speed); its baselines about as much again (bench_speed at e667204:
+# 3.6-4.0 s beside 3.8-4.2 s; twice in one process later: 1.0 and 1.9 times a cold default
+# plan). Other shapes scale with their KKT system, psi_count x intervals, to a power (the
+# sparse factorisations grow faster than the size); the verification with the directions
+# asked for. A damped arm's checks simulate bore windows until the energy has provably
+# decayed: measured on the damped preset against the default in one run, its loop took
+# PLAN_COST_DAMPED times as long and its baselines PLAN_COST_DAMPED_BASELINES.
 PLAN_COST_DEFAULT = 4.8
 PLAN_COST_COLD = 10.7  # a cold plan, as every batch hole is (bench_batches, p50)
-PLAN_COST_BASELINES = 3.8
+PLAN_COST_BASELINES = 4.8
 PLAN_COST_SIZE_POWER = 1.3
 PLAN_COST_DAMPED = 3.6
 PLAN_COST_DAMPED_BASELINES = 1.9
