@@ -111,6 +111,14 @@ def test_a_body_too_large_gets_a_readable_413() -> None:
             conn.close()
 
 
+def _until_ready(client: TestClient, seconds: float = 10.0) -> None:
+    """Wait for /readyz 200 (the app's start-up plan of the default, on its pool)."""
+    deadline = time.monotonic() + seconds
+    while client.get("/readyz").status_code != 200:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+
+
 def test_the_docs_page_does_not_keep_the_token() -> None:
     """Row 6: Swagger UI's persistAuthorization wrote the bearer token to localStorage, in
     plain text, for good. The docs page must keep it in memory only."""
@@ -137,10 +145,7 @@ def test_large_valid_answers_never_evict_the_default_plan() -> None:
     app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=True,
                               cache_bytes=1_000_000, cache_entry_bytes=400_000), pool=pool)
     with TestClient(app) as c:
-        deadline = time.monotonic() + 10
-        while c.get("/readyz").status_code != 200:
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+        _until_ready(c)
         for i in range(12):  # 12 x 0.3 MB through a 1 MB cache
             r = c.post("/v1/responses", json={"force": 1.0 + i})
             assert r.status_code == 200
@@ -403,10 +408,7 @@ def test_every_job_is_held_to_twice_its_estimate_and_5_s() -> None:
     app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=True),
                      pool=pool)
     with TestClient(app) as c:
-        deadline = time.monotonic() + 10
-        while c.get("/readyz").status_code != 200:
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+        _until_ready(c)
         c.post("/v1/verifications", json=body)
         c.post("/v1/responses", json={"samples": 401, "psi_count": 72})
         c.post("/v1/plans", json={"part": {"friction": 0.16}})
@@ -439,10 +441,7 @@ def test_estimates_are_this_machines_seconds_measured_by_the_default_plan(
     app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=True),
                      pool=pool)
     with TestClient(app) as c:
-        deadline = time.monotonic() + 10
-        while c.get("/readyz").status_code != 200:
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+        _until_ready(c)
         assert c.post("/v1/plans", json={"part": {"friction": 0.16}}).status_code == 200
     (prime_est, prime_limit), (est, limit) = pool.costs
     assert prime_est == 0.1 and prime_limit is None
