@@ -34,11 +34,10 @@ from schemas.tools import (
 from solver.baselines import (
     Baselines,
     best_constant_speed,
-    paper_step_synthesis_made_safe,
+    step_synthesis_baseline,
     synthesis_not_computed,
 )
 from solver.budget import answer_by, remaining, time_limit
-from solver.constants import BASELINE_HORIZON_FACTOR
 from solver.errors import SolverError, Stopped
 from solver.nlp import Shape, drop_shapes, release_freed_memory
 from solver.plan import Planner, plan_shape
@@ -185,9 +184,8 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
                 f" x the {spent:.3g} s the constant speed and the floor took"))
         else:
             with answer_by(share(1.0, 1.0)):  # half: its trial in flight runs past it
-                synthesis = paper_step_synthesis_made_safe(
-                    robot, chamfer, limits, horizon=BASELINE_HORIZON_FACTOR * planned,
-                    **extra)
+                synthesis = step_synthesis_baseline(robot, chamfer, limits,
+                                                    plan_duration=planned, **extra)
         base = Baselines(constant, synthesis)
     return to_response(p, base, payload.get("request_id", str(uuid.uuid4())),
                        domain=(robot, chamfer, limits), tolerance=o.force_tolerance,

@@ -618,7 +618,6 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
             await asyncio.sleep(PRIME_RETRY / 4)
         req = PlanRequest()
         timeouts = 0
-        precheck.plan(req)  # the checks a request gets
         estimate = precheck.prime_cost()  # warm: the workers' warm-up planned it already
         while True:
             try:

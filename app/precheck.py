@@ -64,17 +64,15 @@ RESPONSE_COST_PER_SAMPLE = 2.5e-5
 def plan_cost(options: OptionsIn, *, cold: bool = False) -> float:
     """Estimated wall time of a fresh plan of the default arm with these options, s
     (``cold``: without a warm start from a neighbour, as batch holes are planned)."""
-    size = options.psi_count * options.intervals / PLAN_DEFAULT_SIZE
-    verify = options.verify_psi_count / VERIFY_DEFAULT_DIRECTIONS
-    base = PLAN_COST_COLD if cold else PLAN_COST_DEFAULT
-    cost = base * size**PLAN_COST_SIZE_POWER * max(verify, 1.0) ** 0.5
-    return cost + (PLAN_COST_BASELINES * verify if options.baselines else 0.0)
+    loop, _, base = plan_parts(PlanRequest(options=options), cold=cold)
+    return loop + base
 
 
-def plan_parts(req: PlanRequest) -> tuple[float, float, float]:
+def plan_parts(req: PlanRequest, *, cold: bool = False) -> tuple[float, float, float]:
     """Estimated wall times (s, reference machine) of a fresh plan's parts: its planning loop
-    (solves and checks), a whole verification of its answer, and its baselines (0 when not
-    asked for). The arm and part count through the verifier's direction count and damping."""
+    (solves and checks; ``cold``: without a warm start from a neighbour), a whole
+    verification of its answer, and its baselines (0 when not asked for). The arm and part
+    count through the verifier's direction count and damping."""
     robot, chamfer, _ = to_domain(req)
     o = req.options
     size = o.psi_count * o.intervals / PLAN_DEFAULT_SIZE
@@ -83,8 +81,8 @@ def plan_parts(req: PlanRequest) -> tuple[float, float, float]:
     stiff = (grid_count(robot, chamfer, VERIFY_DEFAULT_DIRECTIONS) /
              VERIFY_DEFAULT_DIRECTIONS) ** PLAN_COST_STIFF_POWER
     dissipates = damped(robot, chamfer)
-    loop = (PLAN_COST_DEFAULT * size**PLAN_COST_SIZE_POWER * max(asked, 1.0) ** 0.5 * stiff *
-            (PLAN_COST_DAMPED if dissipates else 1.0))
+    loop = ((PLAN_COST_COLD if cold else PLAN_COST_DEFAULT) * size**PLAN_COST_SIZE_POWER *
+            max(asked, 1.0) ** 0.5 * stiff * (PLAN_COST_DAMPED if dissipates else 1.0))
     answer = PLAN_COST_ANSWER * asked * stiff * (PLAN_COST_DAMPED if dissipates else 1.0)
     base = (PLAN_COST_BASELINES * asked * stiff *
             (PLAN_COST_DAMPED_BASELINES if dissipates else 1.0)) if o.baselines else 0.0

@@ -454,7 +454,8 @@ def section_held(trees: list[tuple[str, Path]], count: int) -> None:
     ``count`` of HELD_PLANS fresh, each one's wall time beside the limit the service held it
     to (the estimate of app.precheck scaled by the machine's speed factor, which /metrics
     reports)."""
-    from app import precheck  # this tree's estimate; an older tree's own is not read
+    from app import precheck  # this tree's estimate and limit; an older tree's are not read
+    from app.main import JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN
 
     print("\n## Plans held to 2 x estimate + 5 s: one worker per tree, trees one after the "
           "other\n")
@@ -470,6 +471,7 @@ def section_held(trees: list[tuple[str, Path]], count: int) -> None:
                               if line.startswith("scara_machine_speed_factor ")), 1.0)
                 for body in HELD_PLANS[:count]:
                     estimate = speed * precheck.plan(PlanRequest.model_validate(body))
+                    limit = JOB_LIMIT_FACTOR * estimate + JOB_LIMIT_MARGIN
                     t0 = time.perf_counter()
                     r = c.post(f"{url}/v1/plans", json=body)
                     wall = time.perf_counter() - t0
@@ -481,7 +483,7 @@ def section_held(trees: list[tuple[str, Path]], count: int) -> None:
                     cs = ((raw.get("baselines") or {}).get("constant_speed") or {})
                     cs_t = cs.get("duration")
                     print(f"| {label} | `{json.dumps(body)}` | {speed:.2f} | {estimate:.1f} s | "
-                          f"{2 * estimate + 5:.1f} s | {wall:.1f} s | {r.status_code} | "
+                          f"{limit:.1f} s | {wall:.1f} s | {r.status_code} | "
                           f"{status} | {verdict} | "
                           f"{'-' if cs_t is None else f'{cs_t * 1e3:.2f} ms'} | "
                           f"{str(raw.get('message', ''))[:90]} |", flush=True)

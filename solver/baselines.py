@@ -531,10 +531,21 @@ def baselines(robot: object, chamfer: Chamfer, limits: Limits, *, plan_duration:
                              "sample_period": sample_period}
     return Baselines(
         best_constant_speed(robot, chamfer, limits, start_duration=plan_duration, **extra),
-        paper_step_synthesis_made_safe(robot, chamfer, limits,
-                                       horizon=BASELINE_HORIZON_FACTOR * plan_duration,
-                                       **extra),
+        step_synthesis_baseline(robot, chamfer, limits, plan_duration=plan_duration, **extra),
     )
+
+
+def step_synthesis_baseline(robot: object, chamfer: Chamfer, limits: Limits, *,
+                            plan_duration: float, psi_count: int = VERIFY_PSI_COUNT,
+                            tolerance: float = 0.0,
+                            sample_period: float = DEFAULT_SAMPLE_PERIOD
+                            ) -> StepSynthesisComparison:
+    """The synthesis baseline of a plan whose chamfer stage takes ``plan_duration`` (s): its
+    step simulation covers BASELINE_HORIZON_FACTOR plan durations."""
+    return paper_step_synthesis_made_safe(robot, chamfer, limits,
+                                          horizon=BASELINE_HORIZON_FACTOR * plan_duration,
+                                          psi_count=psi_count, tolerance=tolerance,
+                                          sample_period=sample_period)
 
 
 def synthesis_not_computed(chamfer: Chamfer, limits: Limits, reason: str

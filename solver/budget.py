@@ -115,12 +115,6 @@ def overdue() -> bool:
     return due is not None and time.monotonic() > due[0]
 
 
-def answer_left() -> float | None:
-    """Seconds left before the :func:`answer_by` time (None outside one; may be negative)."""
-    due = _ANSWER_BY.get()
-    return None if due is None else due[0] - time.monotonic()
-
-
 def answer_seconds() -> float | None:
     """The budget the enclosing :func:`answer_by` states, s (None outside one)."""
     due = _ANSWER_BY.get()
