@@ -1,7 +1,8 @@
-"""The NLP's two methods side by side: Radau collocation and multiple shooting (issue 29).
+"""The planner's methods side by side: Radau collocation, multiple shooting, servo (issue 29).
 
 Run: ``.venv/bin/python benchmarks/bench_methods.py [--cases N] [--suite a|b]
-[--methods collocation,shooting]``.
+[--methods collocation,shooting]``; ``--methods auto,servo`` compares today's default with
+the servo-sample planner (solver.servo), whose "IPOPT s" column is its sequential QP's time.
 
 One process; both methods' solvers are built first (not timed in the table; the build times are
 printed), then every case is planned cold by each method in turn, the order alternating from
@@ -75,6 +76,8 @@ def main() -> None:
     args = parser.parse_args()
     methods = args.methods.split(",")
     for method in methods:  # the default robot's shape (shooting: its sub-steps)
+        if method == "servo":  # no NLP: its period function is compiled on first use
+            continue
         t0 = time.perf_counter()
         shape = plan_shape(ibm7545(), Chamfer(), Limits(), method=method)
         get_nlp(shape)

@@ -35,7 +35,7 @@ standard JSON Schema keyword (``minimum``, ``exclusiveMaximum``, ...) in the pub
 # unbounded one. They are the shapes benchmarks/bench_plan.py measures. The verifier runs any
 # direction count on its one compiled shape; the set below keeps the cost of a request bounded.
 _PlanPsiCounts = Literal[4, 8, 16]
-Method = Literal["auto", "collocation", "shooting"]  # solver.constants.PLAN_METHODS
+Method = Literal["auto", "collocation", "shooting", "servo"]  # solver.constants.PLAN_METHODS
 _PlanIntervals = Literal[20, 40, 80, 160]
 _VerifyPsiCounts = Literal[36, 72, 144]
 PLAN_PSI_COUNTS: tuple[int, ...] = get_args(_PlanPsiCounts)
@@ -168,12 +168,15 @@ class OptionsIn(Strict):
         40, description="NLP intervals of the z profile (a cubic each); one of a fixed set "
         "(NLP shapes).")
     method: Method = Field(
-        cast(Method, NLP_DEFAULT_METHOD), description="How the NLP discretises the arm inside "
-        "an interval: Radau collocation, or multiple shooting (classical Runge-Kutta "
+        cast(Method, NLP_DEFAULT_METHOD), description="How the planner discretises the arm "
+        "inside an interval: Radau collocation, or multiple shooting (classical Runge-Kutta "
         "sub-steps that resolve the arm's fastest mode in contact, each sub-step's end state a "
         "variable); auto: shooting where 2 sub-steps resolve the contact (the default arm and "
-        "softer), collocation for stiffer contacts. Every method's plan is verified by the "
-        "same independent simulation; the solver's name says which ran (docs/methods.md).")
+        "softer), collocation for stiffer contacts; servo: no NLP, the jerk of every servo period "
+        "planned on the exactly discretised linear arm by sequential QP, on twice psi_count "
+        "directions (intervals unused; opt-in while it is measured against auto). Every "
+        "method's plan is verified by the same independent simulation; the solver's name says "
+        "which ran (docs/methods.md).")
     sample_period: Real = Field(0.001, ge=MIN_SAMPLE_PERIOD, le=0.01, description="Servo "
                                 "period of the returned trajectory, s; its duration is rounded "
                                 "up to whole periods.")

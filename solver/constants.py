@@ -180,7 +180,7 @@ NLP_METHODS = ("collocation", "shooting")
 # PLAN_AUTO_SUBSTEPS sub-steps resolve the contact (the default arm and most softer ones),
 # else collocation, whose three points per interval then cost less than shooting's sub-steps
 # (measured, benchmarks/bench_methods.py: shooting 2.0-2.4x faster at 2 sub-steps, 0.61x at 4).
-PLAN_METHODS = ("auto", *NLP_METHODS)
+PLAN_METHODS = ("auto", *NLP_METHODS, "servo")  # servo: solver.servo, no NLP
 NLP_DEFAULT_METHOD = "auto"
 PLAN_AUTO_SUBSTEPS = 2
 # Shooting sub-steps per interval (solver.nlp.shooting_substeps), at the nominal horizon
@@ -281,6 +281,31 @@ PLANNING_SUBSTEP_PHASE = 0.25
 PLANNING_MAX_SUBSTEPS = 64  # per servo period; a longer period is refused for that contact
 PLANNING_HORIZON_CACHE = 16  # horizon functions (q, law, periods, directions) kept built
 PLANNING_EXPM_TERMS = 20  # Taylor terms of exp(A) once scaled to norm <= 1/2 (exact to 1e-25)
+
+# --- Servo-sample planner (solver.servo) ----------------------------------------------------------
+# The servo method plans on this many times the request's directions over [0, π): it has no
+# exchange loop, and 8 directions let the bore certificate fail between them (issue 29's
+# outside prototype needed 16).
+SERVO_PSI_FACTOR = 2
+SERVO_TOLERANCE = 1e-4  # relative excess over a row allowed at a solution (force, cap, axis)
+SERVO_MERIT_WEIGHT = 10.0  # penalty on the relative violation against the depth (in corners)
+SERVO_REGULARISATION = 1e-3  # QP Hessian floor per scaled jerk: keeps steps unique and smooth
+SERVO_ROW_REACH = 0.5  # force rows kept in a QP: within this share of the bound of reaching it
+SERVO_QP_ROW_BUCKET = 128  # QP row counts rounded up to this (one built QP per bucket)
+SERVO_TRUST_RADIUS = 0.5  # first trust radius, scaled jerk (1 = the jerk that reaches the corner)
+SERVO_TRUST_MAX = 10.0
+SERVO_TRUST_MIN = 1e-6  # a step or radius below this ends a solve
+SERVO_TRUST_GROWTH = 2.0
+SERVO_TRUST_SHRINK = 0.3
+# QPs per solve of a number of periods. Measured on the default arm (16 directions): 6-12 to
+# the corner from rest; probes one period short of the minimum stall at the cap
+SERVO_MAX_ITERATIONS = 60
+SERVO_PROBE_ITERATIONS = 12
+SERVO_MAX_PERIODS = 400  # periods of the chamfer stage's horizon, at most
+SERVO_GROWTH = 1.25  # periods grow by this while a solve does not reach the corner
+# A cold plan's first guess of its periods: this times the lower bound on T (default arm:
+# lower bound 7.02 ms, fewest periods 26)
+SERVO_GUESS_FACTOR = 3.7
 
 # --- Bounds and diagnosis -----------------------------------------------------------------------
 STATIC_CHECK_PSI_COUNT = 720  # 0.5° over [0, 2π) for the static feasibility check

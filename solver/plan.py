@@ -53,12 +53,15 @@ from solver.constants import (
     PLAN_RELAX_SLACK,
     PLAN_TIGHTEN_MARGIN,
     PLAN_WARM_DISTANCE,
+    SERVO_GUESS_FACTOR,
+    SERVO_PSI_FACTOR,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_RESOLUTION,
 )
 from solver.errors import InfeasibleProblem, InsertionTooSlow, InvalidParameter
 from solver.model import jit_available, linearize
 from solver.nlp import (
+    BUDGET_STOP,
     BuiltNLP,
     ProblemData,
     Shape,
@@ -72,8 +75,10 @@ from solver.nlp import (
     solve,
 )
 from solver.params import Chamfer, Limits, RobotParams
+from solver.planning_model import PlanningModel, sample_maps
 from solver.profile import Profile, servo_samples
-from solver.verify import MAX_FORCE_TOLERANCE, Verification, refine, verify
+from solver.servo import ServoSolution, ZLimits, fewest_periods
+from solver.verify import MAX_FORCE_TOLERANCE, Verification, chamfer_vector, refine, verify
 
 
 def problem_data(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
@@ -260,6 +265,7 @@ class Planner:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._memory: dict[Shape, list[_Memory]] = {}
+        self._servo_memory: list[_ServoMemory] = []
 
     def forget(self, shapes: set[Shape]) -> None:
         """Drop the warm-start memory of ``shapes`` (their solvers were dropped)."""
@@ -355,6 +361,10 @@ class Planner:
             rec = SolverRecord("none", "no_contact", True, 0, 0.0, 0.0,
                                "clearance >= misalignment: no contact, no NLP")
             return self._assemble(motion, None, rec, robot, chamfer, limits, options, bound)
+        if method == "servo":
+            return self._plan_servo(robot, chamfer, limits, options, bound, corner,
+                                    psi_count * SERVO_PSI_FACTOR, warm_start, entered,
+                                    time_budget)
         scale = max(bound.time, 1e-4)
         data = problem_data(robot, chamfer, limits, sample_period=sample_period,
                             time_scale=scale, horizon_depth=corner)
@@ -502,6 +512,116 @@ class Planner:
                                         time_scale=scale, horizon_depth=corner)
         raise AssertionError("unreachable")  # pragma: no cover
 
+    def _plan_servo(self, robot: RobotParams, chamfer: Chamfer, limits: Limits,
+                    options: _Options, bound: LowerBound, corner: float, psi_count: int,
+                    warm_start: bool, entered: float, time_budget: float | None) -> Plan:
+        """:meth:`plan` with ``method="servo"``: the jerks of the servo periods planned on the
+        planning model by sequential QP (:mod:`solver.servo`), verified the same way.
+
+        The loop is the NLP's without exchanges (the servo method plans on SERVO_PSI_FACTOR
+        times the directions instead): a peak over the bound tightens the working bound by its
+        excess, a failed bore certificate shrinks the energy caps' margin, each re-solve from
+        the last jerks. A remembered neighbour (PLAN_WARM_DISTANCE) gives the first jerks, its
+        number of periods and what its loop learned.
+        """
+        period = options.sample_period
+        limit = limits.max_contact_force * (1 + options.force_tolerance)
+        psi = np.arange(psi_count) * (math.pi / psi_count)
+        model = PlanningModel(robot, chamfer, period)
+        a_max = limits.max_z_acceleration
+        axis = ZLimits(limits.max_z_velocity, a_max,
+                       effective_jerk(limits.max_z_jerk, a_max, period))
+        key = _servo_key(robot, chamfer, limits, period, psi_count)
+        working, margin = limit, PLAN_ENERGY_MARGIN
+        start: np.ndarray | None = None
+        guess = max(3, math.ceil(SERVO_GUESS_FACTOR * bound.time / period))
+        with self._lock, budget.answer_by(None if time_budget is None else max(
+                time_budget - (time.monotonic() - entered), PLAN_MIN_BUDGET),
+                stated=time_budget):
+            near = self._servo_neighbour(key) if warm_start else None
+            if near is not None:
+                start, guess = near.jerk, near.jerk.size
+                working, margin = limit * near.force_ratio, near.margin
+            history: list[Attempt] = []
+            iterations = evaluations = 0
+            solve_time = 0.0
+            for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
+                budget.check()
+                caps = energy_cap(robot, chamfer, limit, psi, margin, 1.0) * \
+                    chamfer.misalignment
+                t0 = time.perf_counter()
+                sol, its, evals = fewest_periods(model, psi, corner, working, caps, axis,
+                                                 guess, start)
+                solve_time += time.perf_counter() - t0
+                iterations += its
+                evaluations += evals
+                status = "Reached_Corner" if sol.reached else (
+                    BUDGET_STOP if budget.overdue() else "Corner_Not_Reached")
+                rec = SolverRecord(
+                    "servo-sqp (qpoases)", status, sol.reached, iterations, solve_time, 0.0,
+                    f"{sol.periods} servo periods to the corner, {iterations} QPs, "
+                    f"{evaluations} model simulations of {psi.size} directions"
+                    if sol.reached else
+                    f"no motion of {sol.periods} servo periods reached the corner within the "
+                    f"bounds (depth {sol.depth / corner:.4g} of it, rows over by "
+                    f"{sol.violation:.3g})", attempt)
+                horizon, slower = _within_speed(_servo_motion(sol.jerk, period),
+                                                limits.max_z_velocity)
+                motion = self._seat(horizon, chamfer, limits, period)
+                final_check = budget.overdue()
+                result = self._assemble(motion, None, rec, robot, chamfer, limits, options,
+                                        bound, quick=True)
+                result = replace(result, predicted_psi=psi.copy(),
+                                 predicted_force=_servo_forces(sol, result.t, slower),
+                                 predicted_deflection=np.zeros((psi.size, 0, 2)))
+                v = result.verification
+                done = result.status == "optimal" or not sol.reached or not v.reached_depth
+                action = "accept" if done else "give up" if attempt == PLAN_MAX_ATTEMPTS \
+                    else "tighten" if v.peak > v.limit else "calm"
+                wanted = action
+                if budget.overdue() and action not in ("accept", "give up"):
+                    action = "out of time"
+                history.append(Attempt(tuple(float(x) for x in psi), working, result.duration,
+                                       v.peak, v.worst_psi, action))
+                if action in ("accept", "give up", "out of time"):
+                    if not (v.passed or v.peak > v.limit or final_check):  # stopped early
+                        result = replace(
+                            self._assemble(motion, None, rec, robot, chamfer, limits,
+                                           options, bound),
+                            predicted_psi=result.predicted_psi,
+                            predicted_force=result.predicted_force,
+                            predicted_deflection=result.predicted_deflection)
+                    if sol.reached:
+                        self._servo_remember(_ServoMemory(key, sol.jerk, working / limit,
+                                                          margin))
+                    if action == "out of time":
+                        result = replace(result, message=(
+                            f"{result.message}; the planning loop stopped at its time budget "
+                            f"of {time_budget:.3g} s after {attempt} solve(s), before the "
+                            f"next ({wanted})"))
+                    return replace(result, attempts=tuple(history))
+                start, guess = sol.jerk, sol.periods
+                if action == "tighten":
+                    tightenings = sum(a.action == "tighten" for a in history)
+                    working *= limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * tightenings)
+                else:
+                    margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _servo_neighbour(self, key: np.ndarray) -> _ServoMemory | None:
+        if not self._servo_memory:
+            return None
+        dist = [float(np.linalg.norm((m.key - key) / (np.abs(m.key) + np.abs(key) + 1e-9)))
+                for m in self._servo_memory if m.key.shape == key.shape]
+        if not dist:
+            return None
+        k = int(np.argmin(dist))
+        return self._servo_memory[k] if dist[k] <= PLAN_WARM_DISTANCE else None
+
+    def _servo_remember(self, entry: _ServoMemory) -> None:
+        self._servo_memory.append(entry)
+        del self._servo_memory[:-NLP_WARM_MEMORY]
+
     def floor(self, plan: Plan, baseline: ConstantSpeedBaseline, robot: RobotParams,
               chamfer: Chamfer, limits: Limits, *, sample_period: float = DEFAULT_SAMPLE_PERIOD,
               verify_psi_count: int = VERIFY_PSI_COUNT, force_tolerance: float = 0.0) -> Plan:
@@ -644,6 +764,40 @@ def _check(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     if ver.peak > ver.limit:
         ver = refine(robot, chamfer, limits, profile, grid, failed_grid=grid.final)
     return whole() if ver.integration != grid.integration else ver
+
+
+@dataclass(frozen=True)
+class _ServoMemory:
+    """A servo plan the planner remembers: its request, jerks and what its loop learned."""
+
+    key: np.ndarray
+    jerk: np.ndarray
+    force_ratio: float
+    margin: float
+
+
+def _servo_key(robot: RobotParams, chamfer: Chamfer, limits: Limits, period: float,
+               psi_count: int) -> np.ndarray:
+    """What servo requests are matched by: every number of the request, and the grid."""
+    return np.concatenate([robot.vector(), chamfer_vector(chamfer),
+                           [limits.max_contact_force, limits.max_z_velocity,
+                            limits.max_z_acceleration, limits.max_z_jerk or 0.0, period * 1e3,
+                            float(psi_count)]])
+
+
+def _servo_motion(jerk: np.ndarray, period: float) -> Motion:
+    """Constant jerk per servo period from rest: the knots are the servo samples."""
+    states = sample_maps(jerk.size, period) @ jerk
+    states[0] = 0.0
+    return Motion(np.arange(jerk.size + 1) * period, states, jerk.copy())
+
+
+def _servo_forces(sol: ServoSolution, t: np.ndarray, slower: float) -> np.ndarray:
+    """The planning model's normal force (N) per direction at times t, held after the
+    horizon; on the executed time axis, ``slower`` (>= 1) times the model's."""
+    pred = sol.prediction
+    inside = np.minimum(t, pred.t[-1] * slower)
+    return np.stack([np.interp(inside, pred.t * slower, row) for row in pred.normal])
 
 
 def _horizon_motion(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, chamfer: Chamfer

@@ -45,7 +45,7 @@ from solver.constants import (
     PLANNING_SUBSTEP_PHASE,
 )
 from solver.errors import InvalidParameter
-from solver.model import Linearization, compiled, linearize
+from solver.model import Linearization, cached_compiled, linearize
 from solver.params import Chamfer, RobotParams
 from solver.verify import chamfer_vector, contact_force_expr
 
@@ -195,7 +195,7 @@ def _period(q: int, edge: bool) -> ca.Function:
     motion = ca.vertcat(s, jk)
     outs = [xi, normal, wall, ca.jacobian(xi, x), ca.jacobian(xi, motion),
             ca.jacobian(normal, x), ca.jacobian(normal, motion)]
-    return compiled(lambda opts: ca.Function(
+    return cached_compiled(lambda opts: ca.Function(
         f"planning_period_{q}_{'edge' if edge else 'paper'}",
         [x, s, jk, psi, arm, ch], outs, {**opts, "cse": True}))
 
@@ -272,6 +272,9 @@ class Prediction:
     d_normal : (m, n, k) or None
         ∂normal/∂jerk, per unit jerk (m/s³) of each of the k periods.
     d_energy : (m, k) or None
+    d_state : (m, 6, k) or None
+        ∂state/∂jerk: with the energy's Hessian in the state, the energy's curvature in the
+        jerks (a Gauss-Newton term for the planner's QP).
     """
 
     t: np.ndarray
@@ -281,6 +284,7 @@ class Prediction:
     energy: np.ndarray
     d_normal: np.ndarray | None = None
     d_energy: np.ndarray | None = None
+    d_state: np.ndarray | None = None
 
     def peak(self) -> np.ndarray:
         """Largest normal force per direction (m,), N."""
@@ -372,7 +376,8 @@ class PlanningModel:
         if sensitivities:
             d_energy = np.einsum("mi,mik->mk", np.array(e_out[1]).T, S)
         return Prediction(np.arange(n * q + 1) * self.h, normal, wall, x.T.copy(), energy,
-                          d_normal if sensitivities else None, d_energy)
+                          d_normal if sensitivities else None, d_energy,
+                          S if sensitivities else None)
 
 
 @functools.cache

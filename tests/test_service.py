@@ -261,3 +261,17 @@ def test_solver_failures_never_leak_tracebacks() -> None:
         r = c.post("/v1/plans", json=FAST)
         assert r.status_code == 500 and r.json()["error"] == "internal_error"
         assert "Traceback" not in json.dumps(r.json())
+
+
+def test_the_servo_method_is_served_and_validates(client: TestClient) -> None:
+    """options.method "servo" plans on the servo samples (solver.servo) and says so."""
+    r = client.post("/v1/plans", json={"options": {"method": "servo", "baselines": False}})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    PlanResponse.model_validate(body)
+    assert body["status"] == "optimal"
+    assert body["solver"]["name"].startswith("servo")
+    assert len(body["predicted"]["psi"]) == 16
+    assert body["verification"]["passed"]
+    bad = client.post("/v1/plans", json={"options": {"method": "servos"}})
+    assert bad.status_code == 422 and "method" in bad.text

@@ -1,0 +1,116 @@
+"""The servo-sample planner (solver.servo, ``method="servo"``): known answers and invariants."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from solver.axis import effective_jerk
+from solver.bounds import kinematic_time
+from solver.errors import InvalidParameter
+from solver.params import Chamfer, Limits, RobotParams
+from solver.plan import Planner, energy_cap
+from solver.planning_model import PlanningModel, sample_maps
+from solver.servo import (
+    ZLimits,
+    deepest,
+    dilated_start,
+    fewest_periods,
+    rest_to_speed,
+)
+
+PERIOD = 1e-3
+PSI = np.arange(16) * math.pi / 16
+
+
+def _axis(limits: Limits) -> ZLimits:
+    a = limits.max_z_acceleration
+    return ZLimits(limits.max_z_velocity, a, effective_jerk(limits.max_z_jerk, a, PERIOD))
+
+
+def test_starts_end_at_the_depth_they_are_given_and_bad_input_is_named() -> None:
+    depth = 4e-5
+    cold = rest_to_speed(20, PERIOD, depth)
+    assert sample_maps(20, PERIOD)[20, 0] @ cold == pytest.approx(depth, rel=1e-12)
+    for n in (14, 20, 31):
+        start = dilated_start(cold, n, PERIOD, depth)
+        assert start.shape == (n,)
+        assert sample_maps(n, PERIOD)[n, 0] @ start == pytest.approx(depth, rel=1e-12)
+    with pytest.raises(InvalidParameter) as err:
+        rest_to_speed(2, PERIOD, depth)
+    assert err.value.field == "periods"
+    with pytest.raises(InvalidParameter) as err:
+        dilated_start(np.zeros((2, 2)), 5, PERIOD, depth)
+    assert err.value.field == "jerk"
+
+
+def test_without_contact_the_fewest_periods_are_the_z_axis_own_minimum_time(
+        robot: RobotParams, chamfer: Chamfer) -> None:
+    """Force bound and caps out of reach: only the z axis limits the motion, and the fewest
+    whole periods to the corner bracket the axis's own minimum time (solver.bounds)."""
+    a = 0.5  # m/s²: a slow axis, so that the minimum spans many periods
+    limits = Limits(max_z_acceleration=a, max_z_jerk=a / PERIOD)
+    model = PlanningModel(robot, chamfer, PERIOD)
+    corner = chamfer.checked_corner(limits.max_contact_force)
+    sol, iterations, _ = fewest_periods(model, PSI, corner, 1e9, np.full(PSI.size, 1e9),
+                                        _axis(limits), 30)
+    t_min = kinematic_time(corner, limits)
+    assert sol.reached and sol.violation == 0
+    assert t_min <= sol.periods * PERIOD <= t_min + 2 * PERIOD
+    states = sample_maps(sol.periods, PERIOD) @ sol.jerk
+    assert np.all(np.abs(states[:, 2]) <= a * (1 + 1e-4))
+    assert np.all(np.abs(sol.jerk) <= a / PERIOD * (1 + 1e-9))
+    assert iterations > 0
+
+
+def test_the_deepest_motion_keeps_every_row_in_an_independent_simulation(
+        robot: RobotParams, chamfer: Chamfer) -> None:
+    limits = Limits()
+    model = PlanningModel(robot, chamfer, PERIOD)
+    corner = chamfer.checked_corner(limits.max_contact_force)
+    bound = limits.max_contact_force
+    caps = energy_cap(robot, chamfer, bound, PSI, 0.12, 1.0) * chamfer.misalignment
+    sol = deepest(model, PSI, rest_to_speed(26, PERIOD, corner), corner, bound, caps,
+                  _axis(limits))
+    assert sol.reached
+    again = model.simulate(sol.jerk, PSI)  # without sensitivities: another compiled call
+    assert float(again.normal.max()) <= bound * (1 + 1e-4)
+    assert np.all(again.energy <= caps * (1 + 1e-4))
+    assert sample_maps(26, PERIOD)[26, 0] @ sol.jerk == pytest.approx(corner, rel=1e-4)
+    # and a bound the axis cannot meet in 8 periods is reported, not hidden
+    short = deepest(model, PSI, rest_to_speed(8, PERIOD, corner), corner, bound, caps,
+                    _axis(limits), max_iterations=10)
+    assert not short.reached and (short.depth < corner * (1 - 1e-4) or short.violation > 0)
+
+
+def test_a_servo_plan_is_verified_on_its_servo_grid_and_agrees_with_the_nlp(
+        robot: RobotParams, chamfer: Chamfer, planner: Planner) -> None:
+    limits = Limits()
+    fresh = Planner()
+    plan = fresh.plan(robot, chamfer, limits, method="servo")
+    assert plan.status == "optimal", plan.message
+    assert plan.solver.name.startswith("servo")
+    v = plan.verification
+    assert v.passed and v.peak <= v.limit and v.bore_bound <= v.limit
+    # the horizon's knots are the servo samples, and the samples are the motion itself
+    knots = plan.motion.knots
+    horizon = knots[knots <= plan.duration + PERIOD]
+    assert np.allclose(horizon / PERIOD, np.round(horizon / PERIOD), atol=1e-9)
+    z, zd, zdd = plan.motion.evaluate(plan.t)
+    assert np.allclose(z, plan.z) and np.allclose(zd, plan.z_velocity)
+    assert np.allclose(zdd, plan.z_acceleration)
+    assert np.all(np.abs(plan.z_velocity) <= limits.max_z_velocity * (1 + 1e-9))
+    assert np.all(np.abs(plan.z_acceleration) <= limits.max_z_acceleration * (1 + 1e-4))
+    assert plan.predicted_force.shape == (16, plan.t.size)
+    # two planners on two models (collocated NLP, exactly discretised servo periods) agree on
+    # the minimum time within a servo period's worth
+    nlp = planner.plan(robot, chamfer, limits)
+    assert nlp.status == "optimal"
+    assert abs(plan.duration - nlp.duration) <= 1.5 * PERIOD
+    # a neighbour starts from the remembered jerks: fewer QPs than the cold plan
+    near = fresh.plan(robot.replace(joint_stiffness=(2.1e4, 1e4, 150.0)), chamfer, limits,
+                      method="servo")
+    assert near.status == "optimal"
+    assert near.solver.iterations < plan.solver.iterations
