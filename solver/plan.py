@@ -462,10 +462,7 @@ class Planner:
                     if rec.success:
                         self._remember(shape, memory(sol))
                     if action == "out of time":
-                        result = replace(result, message=(
-                            f"{result.message}; the planning loop stopped at its time budget "
-                            f"of {time_budget:.3g} s after {attempt} solve(s), before the "
-                            f"next ({wanted})"))
+                        result = _out_of_time(result, time_budget, attempt, wanted)
                     return replace(result, attempts=tuple(history))
                 start = sol
                 if action == "relax":
@@ -595,10 +592,7 @@ class Planner:
                         self._servo_remember(_ServoMemory(key, sol.jerk, working / limit,
                                                           margin))
                     if action == "out of time":
-                        result = replace(result, message=(
-                            f"{result.message}; the planning loop stopped at its time budget "
-                            f"of {time_budget:.3g} s after {attempt} solve(s), before the "
-                            f"next ({wanted})"))
+                        result = _out_of_time(result, time_budget, attempt, wanted)
                     return replace(result, attempts=tuple(history))
                 start, guess = sol.jerk, sol.periods
                 if action == "tighten":
@@ -764,6 +758,13 @@ def _check(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     if ver.peak > ver.limit:
         ver = refine(robot, chamfer, limits, profile, grid, failed_grid=grid.final)
     return whole() if ver.integration != grid.integration else ver
+
+
+def _out_of_time(result: Plan, time_budget: float | None, attempt: int, wanted: str) -> Plan:
+    """``result`` with its message saying the loop stopped at its budget before ``wanted``."""
+    return replace(result, message=(
+        f"{result.message}; the planning loop stopped at its time budget of "
+        f"{time_budget:.3g} s after {attempt} solve(s), before the next ({wanted})"))
 
 
 @dataclass(frozen=True)
