@@ -58,7 +58,12 @@ from solver.constants import (
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_RESOLUTION,
 )
-from solver.errors import InfeasibleProblem, InsertionTooSlow, InvalidParameter
+from solver.errors import (
+    InfeasibleProblem,
+    InsertionTooSlow,
+    InvalidParameter,
+    NotConverged,
+)
 from solver.model import jit_available, linearize
 from solver.nlp import (
     BUDGET_STOP,
@@ -564,7 +569,14 @@ class Planner:
                     f"{sol.violation:.3g})", attempt)
                 horizon, slower = _within_speed(_servo_motion(sol.jerk, period),
                                                 limits.max_z_velocity)
-                motion = self._seat(horizon, chamfer, limits, period)
+                try:
+                    motion = self._seat(horizon, chamfer, limits, period)
+                except InfeasibleProblem as exc:  # not the request's diagnosis: the iterate's
+                    if sol.reached:
+                        raise
+                    raise NotConverged(f"the servo planner found no motion to the corner "
+                                       f"({rec.message}), and its last iterate cannot be run "
+                                       f"to the seated depth: {exc}", status=status) from exc
                 final_check = budget.overdue()
                 result = self._assemble(motion, None, rec, robot, chamfer, limits, options,
                                         bound, quick=True)

@@ -258,7 +258,13 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
         grad = np.concatenate([-z_row, [SERVO_MERIT_WEIGHT]])
         lbx = np.concatenate([np.maximum(-radius, -j_box - u), [0.0]])
         ubx = np.concatenate([np.minimum(radius, j_box - u), [np.inf]])
-        out = _qp(n + 1, bucket)(h=hess, g=grad, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        qp = _qp(n + 1, bucket)
+        out = qp(h=hess, g=grad, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        if not qp.stats()["success"]:  # its x is not a step: try a smaller region
+            radius *= SERVO_TRUST_SHRINK
+            if radius < SERVO_TRUST_MIN:
+                break
+            continue
         x = np.asarray(out["x"]).ravel()
         step, elastic = x[:n], max(float(x[n]), 0.0)
         lam = np.asarray(out["lam_a"]).ravel()[force.size:nonlinear]
@@ -297,12 +303,12 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
                    ) -> tuple[ServoSolution, int, int]:
     """The fewest servo periods whose deepest motion reaches ``corner``, and that motion.
 
-    Starts at ``guess`` periods (from ``start``'s jerks, dilated onto them, or at rest to a
-    constant speed). Up by SERVO_GROWTH until a solve reaches the corner, then down one
-    period at a time, each probe started from the last success and given
-    SERVO_PROBE_ITERATIONS, until one does not. Returns (the solution with the fewest periods
-    that reached the corner, or the last failure if none did; QP iterations of all solves;
-    model simulations of all solves).
+    Starts at ``guess`` periods (from ``start``'s jerks, dilated onto them, then cold if
+    that does not reach the corner; or at rest to a constant speed). Up by SERVO_GROWTH
+    until a solve reaches the corner, then down one period at a time, each probe started
+    from the last success and given SERVO_PROBE_ITERATIONS, until one does not. Returns (the
+    solution with the fewest periods that reached the corner, or the last failure if none
+    did; QP iterations of all solves; model simulations of all solves).
     """
     if not (isinstance(guess, int) and 3 <= guess <= SERVO_MAX_PERIODS):
         raise InvalidParameter(f"guess must be an integer in [3, {SERVO_MAX_PERIODS}]",
@@ -321,11 +327,17 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
     first = dilated_start(start, n, period, corner) if start is not None \
         else rest_to_speed(n, period, corner)
     sol = run(n, first, SERVO_MAX_ITERATIONS)
+    if not sol.reached and start is not None and not budget.overdue():
+        # a neighbour's jerks can start in a region the QPs do not leave (measured: all
+        # joint stiffnesses x1.05 stalled at the neighbour's 26 periods): start cold there
+        first = rest_to_speed(n, period, corner)
+        sol = run(n, first, SERVO_MAX_ITERATIONS)
     while not sol.reached:
         if n >= SERVO_MAX_PERIODS or budget.overdue():
             return sol, iterations, evaluations
         n = min(SERVO_MAX_PERIODS, max(n + 1, math.ceil(n * SERVO_GROWTH)))
-        sol = run(n, dilated_start(sol.jerk, n, period, corner), SERVO_MAX_ITERATIONS)
+        # from the first start run slower, not from the failed iterate (which may be far off)
+        sol = run(n, dilated_start(first, n, period, corner), SERVO_MAX_ITERATIONS)
     best = sol
     while best.periods > 3 and not budget.overdue():
         probe = run(best.periods - 1,
