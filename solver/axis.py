@@ -84,6 +84,25 @@ class Motion:
         scale = np.array([1.0, 1.0 / factor, 1.0 / factor**2])
         return Motion(self.knots * factor, self.states * scale, self.jerk / factor**3)
 
+    def crossing_time(self, depth: float) -> float | None:
+        """First knot-bracketed time (s) at which z reaches ``depth`` (m), None if it never
+        does: bisection on the exact cubic between the knots around it (pieces of any length:
+        :meth:`profile` refuses those shorter than a servo could run)."""
+        above = np.flatnonzero(self.states[:, 0] >= depth)
+        if above.size == 0:
+            return None
+        k = int(above[0])
+        if k == 0:
+            return 0.0
+        lo, hi = float(self.knots[k - 1]), float(self.knots[k])
+        for _ in range(_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            if self.evaluate(np.array([mid]))[0][0] >= depth:
+                hi = mid
+            else:
+                lo = mid
+        return hi
+
     def profile(self) -> Profile:
         """The exact profile: samples at the knots (every piece is a cubic)."""
         return Profile(self.knots, self.states[:, 0], self.states[:, 1], self.states[:, 2])

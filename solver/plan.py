@@ -700,8 +700,9 @@ class Planner:
         t = servo_samples(total, options.sample_period)
         z, v, a = motion.evaluate(t)
         ver = _check(robot, chamfer, limits, Profile(t, z, v, a), options, quick, settle)
-        # the cubic pieces are exact in the Hermite form at the knots: Profile's own bisection
-        crossing = motion.profile().crossing_time(chamfer.end_depth) if chamfer.touches else 0.0
+        # on the exact cubic pieces (the run to rest can leave one shorter than a servo could
+        # run, which a Profile refuses: a servo horizon's end state did, bench_methods case 0)
+        crossing = motion.crossing_time(chamfer.end_depth) if chamfer.touches else 0.0
         T = float(crossing) if crossing is not None else motion.duration
         if nlp_point is None:
             pred_psi, pred_f, pred_d = np.zeros(0), np.zeros((0, t.size)), np.zeros((0, t.size, 2))

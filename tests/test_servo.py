@@ -114,3 +114,22 @@ def test_a_servo_plan_is_verified_on_its_servo_grid_and_agrees_with_the_nlp(
                       method="servo")
     assert near.status == "optimal"
     assert near.solver.iterations < plan.solver.iterations
+
+
+def test_a_motions_crossing_time_is_exact_and_takes_pieces_shorter_than_a_servo_runs() -> None:
+    """Motion.crossing_time bisects the exact cubics: it equals Profile's where a Profile
+    exists, and answers where the run to rest leaves a piece a Profile refuses (a ramp of
+    1 µs: what made a servo plan's assembly fail)."""
+    from solver.axis import at_rest, run_to_rest
+
+    smooth = run_to_rest(at_rest().then([(0.002, 20.0), (0.002, -20.0)]), 0.01, 0.05, 50,
+                         5e4)
+    assert smooth.crossing_time(4e-5) == pytest.approx(
+        smooth.profile().crossing_time(4e-5), abs=1e-12)
+    tiny = run_to_rest(at_rest().then([(0.01, 5.0)]), 0.01, 0.05, 50, 5e4)
+    with pytest.raises(InvalidParameter):
+        tiny.profile()
+    t = tiny.crossing_time(4e-5)
+    assert t is not None
+    assert tiny.evaluate(np.array([t]))[0][0] == pytest.approx(4e-5, rel=1e-9)
+    assert tiny.crossing_time(1.0) is None
