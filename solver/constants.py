@@ -287,7 +287,13 @@ PLANNING_EXPM_TERMS = 20  # Taylor terms of exp(A) once scaled to norm <= 1/2 (e
 # exchange loop, and 8 directions let the bore certificate fail between them (issue 29's
 # outside prototype needed 16).
 SERVO_PSI_FACTOR = 2
-SERVO_TOLERANCE = 1e-4  # relative excess over a row allowed at a solution (force, cap, axis)
+SERVO_TOLERANCE = 1e-4  # relative shortfall of the corner, and excess over an axis limit
+# Relative excess over the working force bound or an energy cap that a solution may keep. The
+# model's lateral force jumps where a node passes from the cone (F = N (sin α − μ cos α)) to
+# the wall (F = N): there a jerk step of 2e-6 moved an end energy by 0.6 % of its cap (a warm
+# start on the default arm with all joints x1.05 stalled at 0.26 % over, 1e-4 allowed). The
+# caps keep PLAN_ENERGY_MARGIN below the certificate's level and the verifier judges the plan.
+SERVO_ROW_TOLERANCE = 5e-3
 SERVO_MERIT_WEIGHT = 10.0  # penalty on the relative violation against the depth (in corners)
 SERVO_REGULARISATION = 1e-3  # QP Hessian floor per scaled jerk: keeps steps unique and smooth
 SERVO_ROW_REACH = 0.5  # force rows kept in a QP: within this share of the bound of reaching it

@@ -562,7 +562,8 @@ class Planner:
                 rec = SolverRecord(
                     "servo-sqp (qpoases)", status, sol.reached, iterations, solve_time, 0.0,
                     f"{sol.periods} servo periods to the corner, {iterations} QPs, "
-                    f"{evaluations} model simulations of {psi.size} directions"
+                    f"{evaluations} model simulations of {psi.size} directions, "
+                    f"{'from a remembered neighbour' if near is not None else 'cold'}"
                     if sol.reached else
                     f"no motion of {sol.periods} servo periods reached the corner within the "
                     f"bounds (depth {sol.depth / corner:.4g} of it, rows over by "

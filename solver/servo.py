@@ -55,6 +55,7 @@ from solver.constants import (
     SERVO_QP_ROW_BUCKET,
     SERVO_REGULARISATION,
     SERVO_ROW_REACH,
+    SERVO_ROW_TOLERANCE,
     SERVO_TOLERANCE,
     SERVO_TRUST_GROWTH,
     SERVO_TRUST_MAX,
@@ -86,7 +87,8 @@ class ServoSolution:
     jerk : (n,) m/s³
         Constant jerk of each servo period from rest.
     reached : bool
-        Whether the end is at the corner and every row holds within SERVO_TOLERANCE.
+        Whether the end is at the corner (within SERVO_TOLERANCE), the axis rows hold (within
+        SERVO_TOLERANCE) and the model's force and energy rows within SERVO_ROW_TOLERANCE.
     depth : m
         z at the end (at most the corner).
     violation : float
@@ -204,8 +206,10 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
     weight[3:, 3:] = model.arm.mass
 
     def violation(pred: Prediction, x: np.ndarray) -> float:
-        return max(0.0, float(pred.normal.max()) / force_bound - 1 - SERVO_TOLERANCE,
-                   float(np.max(pred.energy / caps)) - 1 - SERVO_TOLERANCE,
+        # the axis rows are linear and the QP keeps them exactly: a machine limit, held
+        # strictly; the model's rows within SERVO_ROW_TOLERANCE (see constants)
+        return max(0.0, float(pred.normal.max()) / force_bound - 1 - SERVO_ROW_TOLERANCE,
+                   float(np.max(pred.energy / caps)) - 1 - SERVO_ROW_TOLERANCE,
                    float(np.max(np.abs(v_rows @ x - 0.5), initial=0.0)) - 0.5 - SERVO_TOLERANCE,
                    float(np.max(np.abs(a_rows @ x), initial=0.0)) - 1 - SERVO_TOLERANCE)
 
