@@ -55,6 +55,7 @@ from solver.constants import (
     PLAN_WARM_DISTANCE,
     SERVO_GUESS_FACTOR,
     SERVO_PSI_FACTOR,
+    SERVO_RELAX_SLACK,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_RESOLUTION,
 )
@@ -547,6 +548,7 @@ class Planner:
             history: list[Attempt] = []
             iterations = evaluations = 0
             solve_time = 0.0
+            best: tuple[Plan, _ServoMemory] | None = None  # verified, before a relaxed solve
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
                 budget.check()
                 caps = energy_cap(robot, chamfer, limit, psi, margin, 1.0) * \
@@ -585,10 +587,25 @@ class Planner:
                                  predicted_force=_servo_forces(sol, result.t, slower),
                                  predicted_deflection=np.zeros((psi.size, 0, 2)))
                 v = result.verification
+                if best is not None:  # the relaxed re-solve: keep whichever verified is faster
+                    if result.status == "optimal" and result.duration < best[0].duration:
+                        best = (result, _ServoMemory(key, sol.jerk, working / limit, margin))
+                    history.append(Attempt(tuple(float(x) for x in psi), working,
+                                           result.duration, v.peak, v.worst_psi,
+                                           "accept" if best[0] is result else "keep the first"))
+                    self._servo_remember(best[1])
+                    return replace(best[0], attempts=tuple(history))
                 done = result.status == "optimal" or not sol.reached or not v.reached_depth
-                action = "accept" if done else "give up" if attempt == PLAN_MAX_ATTEMPTS \
-                    else "tighten" if v.peak > v.limit else "calm"
+                slack = min(v.limit / max(v.peak, 1e-12), v.limit / max(v.bore_bound, 1e-12))
+                relax = result.status == "optimal" and slack > 1 + SERVO_RELAX_SLACK and \
+                    attempt < PLAN_MAX_ATTEMPTS
+                action = "relax" if relax else "accept" if done else \
+                    "give up" if attempt == PLAN_MAX_ATTEMPTS else \
+                    "tighten" if v.peak > v.limit else "calm"
                 wanted = action
+                if budget.overdue() and action == "relax":
+                    action = "accept"
+
                 if budget.overdue() and action not in ("accept", "give up"):
                     action = "out of time"
                 history.append(Attempt(tuple(float(x) for x in psi), working, result.duration,
@@ -608,7 +625,16 @@ class Planner:
                         result = _out_of_time(result, time_budget, attempt, wanted)
                     return replace(result, attempts=tuple(history))
                 start, guess = sol.jerk, sol.periods
-                if action == "tighten":
+                if action == "relax":
+                    # verified with room in force and in the bore: the caps' margin and the
+                    # working bound cost time (the NLP's loop does the same, its threshold
+                    # PLAN_RELAX_SLACK; a servo re-solve is cheap enough to try at less)
+                    best = (result, _ServoMemory(key, sol.jerk, working / limit, margin))
+                    if margin <= PLAN_ENERGY_MARGIN:
+                        margin *= PLAN_RELAX_ENERGY
+                    working *= min(v.limit / max(v.peak, 1e-12), 1 + PLAN_RELAX_FORCE) * \
+                        (1 - PLAN_TIGHTEN_MARGIN)
+                elif action == "tighten":
                     tightenings = sum(a.action == "tighten" for a in history)
                     working *= limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * tightenings)
                 else:

@@ -247,8 +247,12 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
         lba = np.full(bucket, -1.0)  # padding rows 0 <= 1 hold
         uba = np.ones(bucket)
         lba[:nonlinear + 1] = -np.inf
-        uba[:force.size] = -force
-        uba[force.size:nonlinear] = -energy
+        # the model's rows aim at half their tolerance: inside what the merit accepts, with
+        # room for the linearisation's error (aimed at the bound itself, a row within the
+        # tolerance made the QP pay to fix what the merit accepts, so that no step gained
+        # depth: bench 5b case 2 stalled at 0.998 of the corner)
+        uba[:force.size] = 0.5 * SERVO_ROW_TOLERANCE - force
+        uba[force.size:nonlinear] = 0.5 * SERVO_ROW_TOLERANCE - energy
         uba[nonlinear] = 1.0 - z_row @ u
         lba[nonlinear + 1:nonlinear + 1 + n] = -v_rows @ u  # downwards only: 0 <= ż
         uba[nonlinear + 1:nonlinear + 1 + n] = 1 - v_rows @ u
