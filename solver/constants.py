@@ -312,11 +312,6 @@ SERVO_GROWTH = 1.25  # periods grow by this while a solve does not reach the cor
 # A cold plan's first guess of its periods: this times the lower bound on T (default arm:
 # lower bound 7.02 ms, fewest periods 26)
 SERVO_GUESS_FACTOR = 3.7
-# A verified servo plan with this much room (force and bore bound, relative) is planned once
-# more with the caps' margin and the working bound eased, as the NLP's loop does at
-# PLAN_RELAX_SLACK: the servo planner holds its caps hard, where the NLP pays a penalty to
-# exceed them (bench 5b case 2: 3.6 % room, T 38.1 ms against the NLP's 26.0 ms)
-SERVO_RELAX_SLACK = 0.02
 
 # --- Bounds and diagnosis -----------------------------------------------------------------------
 STATIC_CHECK_PSI_COUNT = 720  # 0.5° over [0, 2π) for the static feasibility check

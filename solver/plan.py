@@ -55,7 +55,6 @@ from solver.constants import (
     PLAN_WARM_DISTANCE,
     SERVO_GUESS_FACTOR,
     SERVO_PSI_FACTOR,
-    SERVO_RELAX_SLACK,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_RESOLUTION,
 )
@@ -597,7 +596,7 @@ class Planner:
                     return replace(best[0], attempts=tuple(history))
                 done = result.status == "optimal" or not sol.reached or not v.reached_depth
                 slack = min(v.limit / max(v.peak, 1e-12), v.limit / max(v.bore_bound, 1e-12))
-                relax = result.status == "optimal" and slack > 1 + SERVO_RELAX_SLACK and \
+                relax = result.status == "optimal" and slack > 1 + PLAN_RELAX_SLACK and \
                     attempt < PLAN_MAX_ATTEMPTS
                 action = "relax" if relax else "accept" if done else \
                     "give up" if attempt == PLAN_MAX_ATTEMPTS else \
@@ -627,8 +626,9 @@ class Planner:
                 start, guess = sol.jerk, sol.periods
                 if action == "relax":
                     # verified with room in force and in the bore: the caps' margin and the
-                    # working bound cost time (the NLP's loop does the same, its threshold
-                    # PLAN_RELAX_SLACK; a servo re-solve is cheap enough to try at less)
+                    # working bound cost time, as in the NLP's loop (at 2 % room instead of
+                    # PLAN_RELAX_SLACK's 5 %, bench_methods: the relaxed plan was kept on 2 of
+                    # 7 rows, and the extra verification made the median plan 1.5x slower)
                     best = (result, _ServoMemory(key, sol.jerk, working / limit, margin))
                     if margin <= PLAN_ENERGY_MARGIN:
                         margin *= PLAN_RELAX_ENERGY
