@@ -19,8 +19,9 @@ any misalignment). Per case and method:
   both methods' plans the same way);
 * warm: the same Planner again with the joint stiffness changed by 5 % (a neighbour).
 
-The ratio column is collocation's plan time over shooting's. Times are wall-clock seconds on
-this machine: compare the columns, not the absolutes.
+The ratio columns are the second method's T over the first's and the first's plan time over
+the second's (``--methods collocation,shooting``: collocation's plan time over shooting's).
+Times are wall-clock seconds on this machine: compare the columns, not the absolutes.
 """
 
 from __future__ import annotations
@@ -103,7 +104,8 @@ def main() -> None:
                   f"{row['actions']} | {row['warm']:.2f} ({row['warm_iterations']}) |",
                   flush=True)
     if len(methods) == 2:
-        print("\n| case | T shooting / collocation | plan time collocation / shooting |\n"
+        first, second = methods
+        print(f"\n| case | T {second} / {first} | plan time {first} / {second} |\n"
               "|---|---|---|")
         ratios = []
         for name, *_ in cases:
