@@ -14,7 +14,7 @@ import numpy as np
 
 from solver.constants import MIN_SAMPLE_SPACING
 from solver.errors import InfeasibleProblem
-from solver.profile import Profile
+from solver.profile import Profile, first_crossing
 
 _BISECTIONS = 100
 
@@ -88,20 +88,8 @@ class Motion:
         """First knot-bracketed time (s) at which z reaches ``depth`` (m), None if it never
         does: bisection on the exact cubic between the knots around it (pieces of any length:
         :meth:`profile` refuses those shorter than a servo could run)."""
-        above = np.flatnonzero(self.states[:, 0] >= depth)
-        if above.size == 0:
-            return None
-        k = int(above[0])
-        if k == 0:
-            return 0.0
-        lo, hi = float(self.knots[k - 1]), float(self.knots[k])
-        for _ in range(_BISECTIONS):
-            mid = 0.5 * (lo + hi)
-            if self.evaluate(np.array([mid]))[0][0] >= depth:
-                hi = mid
-            else:
-                lo = mid
-        return hi
+        return first_crossing(self.knots, self.states[:, 0], lambda t: float(
+            self.evaluate(np.array([t]))[0][0]), depth)
 
     def profile(self) -> Profile:
         """The exact profile: samples at the knots (every piece is a cubic)."""

@@ -54,6 +54,7 @@ from solver.constants import (
     PLAN_TIGHTEN_MARGIN,
     PLAN_WARM_DISTANCE,
     SERVO_GUESS_FACTOR,
+    SERVO_MAX_PERIODS,
     SERVO_PSI_FACTOR,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_RESOLUTION,
@@ -190,7 +191,8 @@ class Plan:
     predicted_force : (m, n) N
         Predicted contact force for each planning ψ at the sample times (up to T).
     predicted_deflection : (m, n, 2) m
-        Predicted hand deflection (Δx, Δy) in {H0}.
+        Predicted hand deflection (Δx, Δy) in {H0}; (m, 0, 2) for the servo method, whose
+        planning model keeps only the end state.
     verification : Verification
     solver : SolverRecord
     lower_bound : LowerBound
@@ -536,7 +538,13 @@ class Planner:
         key = _servo_key(robot, chamfer, limits, period, psi_count)
         working, margin = limit, PLAN_ENERGY_MARGIN
         start: np.ndarray | None = None
-        guess = max(3, math.ceil(SERVO_GUESS_FACTOR * bound.time / period))
+        if bound.time / period > SERVO_MAX_PERIODS:
+            raise InvalidParameter(
+                f"the servo method plans at most {SERVO_MAX_PERIODS} servo periods, and this "
+                f"chamfer stage takes at least {bound.time:.3g} s ({bound.time / period:.0f} "
+                "periods): use a longer sample_period or another method", field="sample_period")
+        guess = min(SERVO_MAX_PERIODS, max(3, math.ceil(SERVO_GUESS_FACTOR * bound.time /
+                                                        period)))
         with self._lock, budget.answer_by(None if time_budget is None else max(
                 time_budget - (time.monotonic() - entered), PLAN_MIN_BUDGET),
                 stated=time_budget):
@@ -555,6 +563,7 @@ class Planner:
                 t0 = time.perf_counter()
                 sol, its, evals = fewest_periods(model, psi, corner, working, caps, axis,
                                                  guess, start)
+                cut = budget.overdue()  # the search may have stopped above the fewest periods
                 solve_time += time.perf_counter() - t0
                 iterations += its
                 evaluations += evals
@@ -564,7 +573,9 @@ class Planner:
                     "servo-sqp (qpoases)", status, sol.reached, iterations, solve_time, 0.0,
                     f"{sol.periods} servo periods to the corner, {iterations} QPs, "
                     f"{evaluations} model simulations of {psi.size} directions, "
-                    f"{'from a remembered neighbour' if near is not None else 'cold'}"
+                    f"{'from a remembered neighbour' if near is not None else 'cold'}" +
+                    ("; the period search stopped at its time budget: fewer periods may reach "
+                     "the corner" if cut else "")
                     if sol.reached else
                     f"no motion of {sol.periods} servo periods reached the corner within the "
                     f"bounds (depth {sol.depth / corner:.4g} of it, rows over by "
@@ -574,6 +585,10 @@ class Planner:
                 try:
                     motion = self._seat(horizon, chamfer, limits, period)
                 except InfeasibleProblem as exc:  # not the request's diagnosis: the iterate's
+                    if best is not None:  # the relaxed solve's: the verified plan stands
+                        history.append(Attempt(tuple(float(x) for x in psi), working, math.nan,
+                                               math.nan, math.nan, "keep the first"))
+                        return replace(best[0], attempts=tuple(history))
                     if sol.reached:
                         raise
                     raise NotConverged(f"the servo planner found no motion to the corner "
@@ -635,8 +650,8 @@ class Planner:
                     working *= min(v.limit / max(v.peak, 1e-12), 1 + PLAN_RELAX_FORCE) * \
                         (1 - PLAN_TIGHTEN_MARGIN)
                 elif action == "tighten":
-                    tightenings = sum(a.action == "tighten" for a in history)
-                    working *= limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * tightenings)
+                    tightenings = sum(a.action == "tighten" for a in history)  # this one too
+                    working *= limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
                 else:
                     margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
         raise AssertionError("unreachable")  # pragma: no cover
@@ -737,7 +752,8 @@ class Planner:
             pred_psi, pred_f, pred_d = _predictions(*nlp_point, t, limits, chamfer)
         if not rec.success:
             status, msg = "not_converged", (
-                f"NLP did not converge: {rec.message}; not to be run (a not-converged "
+                f"{'the servo planner' if rec.name.startswith('servo') else 'NLP'} did not "
+                f"converge: {rec.message}; not to be run (a not-converged "
                 "iterate need not keep the z axis's limits); its last iterate's contact "
                 f"verification {'passed' if ver.passed else 'failed'} ({ver.reason})")
         elif ver.passed:

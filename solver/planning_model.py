@@ -380,7 +380,7 @@ class PlanningModel:
                           S if sensitivities else None)
 
 
-@functools.cache
+@functools.lru_cache(maxsize=PLANNING_HORIZON_CACHE)
 def sample_maps(n: int, period: float) -> np.ndarray:
     """(z, ż, z̈) at the n + 1 samples of n periods of constant jerk from rest, per unit jerk
     of each period: shape (n + 1, 3, n), read-only (the state is linear in the jerks)."""

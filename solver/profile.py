@@ -9,11 +9,13 @@ z, ż, z̈; cubic with z, ż; linear with z alone, which is how a position-mode 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from solver.constants import (
+    CROSSING_BISECTIONS,
     MAX_PROFILE_ACCELERATION,
     MAX_PROFILE_DEPTH,
     MAX_PROFILE_SPEED,
@@ -174,20 +176,28 @@ class Profile:
 
     def crossing_time(self, depth: float) -> float | None:
         """First time (s) at which z reaches ``depth``, or None if it never does."""
-        above = np.flatnonzero(self.z >= depth)
-        if above.size == 0:
-            return None
-        k = int(above[0])
-        if k == 0:
-            return 0.0
-        lo, hi = float(self.t[k - 1]), float(self.t[k])
-        for _ in range(60):  # bisection on the interpolating polynomial
-            mid = 0.5 * (lo + hi)
-            if self.evaluate(np.array([mid]))[0][0] >= depth:
-                hi = mid
-            else:
-                lo = mid
-        return hi
+        return first_crossing(self.t, self.z, lambda t: float(
+            self.evaluate(np.array([t]))[0][0]), depth)
+
+
+def first_crossing(t: np.ndarray, z: np.ndarray, z_at: Callable[[float], float], depth: float
+                   ) -> float | None:
+    """First time (s) at which z reaches ``depth`` (m): the first sample at or past it, then
+    bisection of ``z_at`` (z between the samples) back to the one before; None if none is."""
+    above = np.flatnonzero(z >= depth)
+    if above.size == 0:
+        return None
+    k = int(above[0])
+    if k == 0:
+        return 0.0
+    lo, hi = float(t[k - 1]), float(t[k])
+    for _ in range(CROSSING_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        if z_at(mid) >= depth:
+            hi = mid
+        else:
+            lo = mid
+    return hi
 
 
 def servo_samples(duration: float, period: float) -> np.ndarray:

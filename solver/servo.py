@@ -18,9 +18,12 @@ by the end, up to the chamfer's corner, with
   depth starts from the horizon's end), |jerk| within its own limit.
 
 Each iteration solves one dense QP (CasADi's qpOASES interface) on the linearised force and
-energy rows that a step within the trust region can reach, with an elastic variable that keeps
-it feasible from any start (an ℓ∞ penalty, as in Sℓ1QP). Its Hessian is the Gauss-Newton
-curvature of the energy rows weighted by their last multipliers: the energy is quadratic in
+energy rows that a step within the trust region can reach, with an elastic variable on those
+rows (an ℓ∞ penalty, as in Sℓ1QP), so that a start over the bound or a cap still has steps; the
+z axis's rows are linear and held exactly (the start's jerks are clipped to their limit), and
+the end is at z̈ = 0, as the NLP's horizon ends (the run to rest then starts within the speed
+limit). Its Hessian is the Gauss-Newton curvature of the energy rows weighted by their last
+multipliers: the energy is quadratic in
 the arm's state, and without that term the iterates creep along the curved cap with a
 shrinking radius (measured on the default arm: 39 iterations stalled at 0.977 of the corner
 without it, 11 to the corner with it). Steps are accepted on the merit −depth + weight ·
@@ -36,10 +39,13 @@ Only numpy and casadi are used; the verifier (:mod:`solver.verify`) judges what 
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import math
 import os
 import sys
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import casadi as ca
@@ -47,13 +53,20 @@ import numpy as np
 
 from solver import budget
 from solver.constants import (
+    SERVO_ACCEPT_RATIO,
+    SERVO_CONVERGED_GAIN,
+    SERVO_EXPAND_RATIO,
+    SERVO_EXPAND_REACH,
     SERVO_GROWTH,
     SERVO_MAX_ITERATIONS,
     SERVO_MAX_PERIODS,
+    SERVO_MAX_SENSITIVITY_BYTES,
     SERVO_MERIT_WEIGHT,
     SERVO_PROBE_ITERATIONS,
+    SERVO_QP_CACHE,
     SERVO_QP_ROW_BUCKET,
     SERVO_REGULARISATION,
+    SERVO_ROW_AIM,
     SERVO_ROW_REACH,
     SERVO_ROW_TOLERANCE,
     SERVO_TOLERANCE,
@@ -66,7 +79,7 @@ from solver.constants import (
 from solver.errors import InvalidParameter
 from solver.planning_model import PlanningModel, Prediction, sample_maps
 
-_QP_CACHE: dict[tuple[int, int], ca.Function] = {}
+_QP_CACHE: OrderedDict[tuple[int, int], ca.Function] = OrderedDict()  # LRU, SERVO_QP_CACHE
 
 
 @dataclass(frozen=True)
@@ -135,11 +148,22 @@ def _qp(variables: int, rows: int) -> ca.Function:
                 os.dup2(null.fileno(), 1)
                 qp(h=np.eye(variables), g=np.zeros(variables), a=np.zeros((rows, variables)),
                    lba=-1.0, uba=1.0, lbx=-1.0, ubx=1.0)
+                sys.stdout.flush()  # what Python buffered of the banner goes to /dev/null too
+                _libc_flush()
         finally:
             os.dup2(saved, 1)
             os.close(saved)
         _QP_CACHE[key] = qp
+        while len(_QP_CACHE) > SERVO_QP_CACHE:
+            _QP_CACHE.popitem(last=False)
+    _QP_CACHE.move_to_end(key)
     return _QP_CACHE[key]
+
+
+def _libc_flush() -> None:
+    """fflush(NULL): C's buffered stdout, where a library's printf waits."""
+    with contextlib.suppress(OSError, AttributeError):  # no C library to flush here
+        ctypes.CDLL(None).fflush(None)
 
 
 def dilated_start(jerk: np.ndarray, periods: int, period: float, depth: float) -> np.ndarray:
@@ -192,8 +216,14 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
     n, m = start.size, psi.size
     if caps.shape != (m,) or not np.all(caps > 0):
         raise InvalidParameter("caps must be positive, shape (m,) like psi", field="caps")
-    if not (corner > 0 and force_bound > 0):
-        raise InvalidParameter("corner and force_bound must be positive", field="corner")
+    if not (math.isfinite(corner) and corner > 0):
+        raise InvalidParameter("corner must be positive and finite", field="corner")
+    if not (math.isfinite(force_bound) and force_bound > 0):
+        raise InvalidParameter("force_bound must be positive and finite", field="force_bound")
+    if start.ndim != 1 or not 3 <= start.size <= SERVO_MAX_PERIODS or \
+            not np.all(np.isfinite(start)):
+        raise InvalidParameter(f"start must be finite jerks, shape (n,), 3 <= n <= "
+                               f"{SERVO_MAX_PERIODS}", field="start")
     maps = sample_maps(n, model.sample_period)
     scale = 6 * corner / (n * model.sample_period) ** 3  # jerk unit: reaches the corner
     j_box = axis.jerk / scale
@@ -211,7 +241,8 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
         return max(0.0, float(pred.normal.max()) / force_bound - 1 - SERVO_ROW_TOLERANCE,
                    float(np.max(pred.energy / caps)) - 1 - SERVO_ROW_TOLERANCE,
                    float(np.max(np.abs(v_rows @ x - 0.5), initial=0.0)) - 0.5 - SERVO_TOLERANCE,
-                   float(np.max(np.abs(a_rows @ x), initial=0.0)) - 1 - SERVO_TOLERANCE)
+                   float(np.max(np.abs(a_rows @ x), initial=0.0)) - 1 - SERVO_TOLERANCE,
+                   abs(float(a_rows[-1] @ x)) - SERVO_TOLERANCE)
 
     def merit(x: np.ndarray, viol: float) -> float:
         return -min(float(z_row @ x), 1.0) + SERVO_MERIT_WEIGHT * viol
@@ -223,6 +254,7 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
     multipliers = np.zeros(m)
     iterations = 0
     for iterations in range(1, max_iterations + 1):  # noqa: B007 (the count is reported)
+        budget.check()  # a cancelled job or one past its hard limit stops here
         if budget.overdue():
             break
         assert pred.d_normal is not None and pred.d_energy is not None
@@ -235,7 +267,7 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
         g_energy = pred.d_energy * scale / caps[:, None]
         energy = pred.energy / caps - 1.0
         nonlinear = force.size + m
-        rows = nonlinear + 1 + 2 * n
+        rows = nonlinear + 2 + 2 * n
         bucket = -(-rows // SERVO_QP_ROW_BUCKET) * SERVO_QP_ROW_BUCKET
         a = np.zeros((bucket, n + 1))
         a[:force.size, :n] = g_force
@@ -243,21 +275,23 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
         a[:nonlinear, n] = -1.0  # the elastic variable
         a[nonlinear, :n] = z_row
         a[nonlinear + 1:nonlinear + 1 + n, :n] = v_rows
-        a[nonlinear + 1 + n:rows, :n] = a_rows
+        a[nonlinear + 1 + n:rows - 1, :n] = a_rows
+        a[rows - 1, :n] = a_rows[-1]  # z̈ = 0 at the end, as the NLP's horizon ends
         lba = np.full(bucket, -1.0)  # padding rows 0 <= 1 hold
         uba = np.ones(bucket)
         lba[:nonlinear + 1] = -np.inf
-        # the model's rows aim at half their tolerance: inside what the merit accepts, with
+        # the model's rows aim inside their tolerance: within what the merit accepts, with
         # room for the linearisation's error (aimed at the bound itself, a row within the
         # tolerance made the QP pay to fix what the merit accepts, so that no step gained
         # depth: bench 5b case 2 stalled at 0.998 of the corner)
-        uba[:force.size] = 0.5 * SERVO_ROW_TOLERANCE - force
-        uba[force.size:nonlinear] = 0.5 * SERVO_ROW_TOLERANCE - energy
+        uba[:force.size] = SERVO_ROW_AIM * SERVO_ROW_TOLERANCE - force
+        uba[force.size:nonlinear] = SERVO_ROW_AIM * SERVO_ROW_TOLERANCE - energy
         uba[nonlinear] = 1.0 - z_row @ u
         lba[nonlinear + 1:nonlinear + 1 + n] = -v_rows @ u  # downwards only: 0 <= ż
         uba[nonlinear + 1:nonlinear + 1 + n] = 1 - v_rows @ u
-        lba[nonlinear + 1 + n:rows] = -1 - a_rows @ u
-        uba[nonlinear + 1 + n:rows] = 1 - a_rows @ u
+        lba[nonlinear + 1 + n:rows - 1] = -1 - a_rows @ u
+        uba[nonlinear + 1 + n:rows - 1] = 1 - a_rows @ u
+        lba[rows - 1] = uba[rows - 1] = -a_rows[-1] @ u
         hess = np.zeros((n + 1, n + 1))
         hess[:n, :n] = np.eye(n) * SERVO_REGULARISATION
         for j in np.flatnonzero(multipliers > 0):
@@ -286,14 +320,14 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
         trial_viol = violation(trial_pred, trial)
         actual = merit(trial, trial_viol) - merit(u, viol)
         ratio = actual / predicted if predicted < 0 else (1.0 if actual <= 0 else -1.0)
-        if ratio > 0.1:
+        if ratio > SERVO_ACCEPT_RATIO:
             u, viol = trial, trial_viol
             pred = model.simulate(u * scale, psi, sensitivities=True)
             evaluations += 1
             multipliers = np.maximum(lam, 0.0)
-            if ratio > 0.75 and length > 0.9 * radius:
+            if ratio > SERVO_EXPAND_RATIO and length > SERVO_EXPAND_REACH * radius:
                 radius = min(SERVO_TRUST_GROWTH * radius, SERVO_TRUST_MAX)
-            if viol == 0 and -predicted < SERVO_TOLERANCE * 1e-3:
+            if viol == 0 and -predicted < SERVO_CONVERGED_GAIN:
                 break
         else:
             multipliers = np.maximum(multipliers, lam)
@@ -304,6 +338,12 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
     reached = viol == 0 and depth >= corner * (1 - SERVO_TOLERANCE)
     return ServoSolution(u * scale, reached, depth, viol, iterations, evaluations,
                          time.perf_counter() - t0, pred)
+
+
+def sensitivity_bytes(model: PlanningModel, directions: int, periods: int) -> int:
+    """Bytes of one simulation's force sensitivities (the largest array of a QP iteration;
+    the QP's constraint matrix is at most as large)."""
+    return 8 * directions * (model.q * periods + 1) * periods
 
 
 def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_bound: float,
@@ -341,9 +381,11 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
         first = rest_to_speed(n, period, corner)
         sol = run(n, first, SERVO_MAX_ITERATIONS)
     while not sol.reached:
-        if n >= SERVO_MAX_PERIODS or budget.overdue():
+        grown = min(SERVO_MAX_PERIODS, max(n + 1, math.ceil(n * SERVO_GROWTH)))
+        if n >= SERVO_MAX_PERIODS or budget.overdue() or \
+                sensitivity_bytes(model, psi.size, grown) > SERVO_MAX_SENSITIVITY_BYTES:
             return sol, iterations, evaluations
-        n = min(SERVO_MAX_PERIODS, max(n + 1, math.ceil(n * SERVO_GROWTH)))
+        n = grown
         # from the first start run slower, not from the failed iterate (which may be far off)
         sol = run(n, dilated_start(first, n, period, corner), SERVO_MAX_ITERATIONS)
     best = sol

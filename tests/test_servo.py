@@ -47,10 +47,11 @@ def test_starts_end_at_the_depth_they_are_given_and_bad_input_is_named() -> None
     assert err.value.field == "jerk"
 
 
-def test_without_contact_the_fewest_periods_are_the_z_axis_own_minimum_time(
+def test_with_bound_and_caps_out_of_reach_the_fewest_periods_are_the_z_axis_own_minimum(
         robot: RobotParams, chamfer: Chamfer) -> None:
     """Force bound and caps out of reach: only the z axis limits the motion, and the fewest
-    whole periods to the corner bracket the axis's own minimum time (solver.bounds)."""
+    whole periods to the corner bracket the axis's own minimum time (solver.bounds), which
+    ends at rest (z̈ = 0 at the end costs at most the periods it takes to ramp it down)."""
     a = 0.5  # m/s²: a slow axis, so that the minimum spans many periods
     limits = Limits(max_z_acceleration=a, max_z_jerk=a / PERIOD)
     model = PlanningModel(robot, chamfer, PERIOD)
@@ -62,6 +63,8 @@ def test_without_contact_the_fewest_periods_are_the_z_axis_own_minimum_time(
     assert t_min <= sol.periods * PERIOD <= t_min + 2 * PERIOD
     states = sample_maps(sol.periods, PERIOD) @ sol.jerk
     assert np.all(np.abs(states[:, 2]) <= a * (1 + 1e-4))
+    assert abs(states[-1, 2]) <= a * 1e-4  # the horizon ends without acceleration
+    assert np.all(states[:, 1] >= -limits.max_z_velocity * 1e-4)
     assert np.all(np.abs(sol.jerk) <= a / PERIOD * (1 + 1e-9))
     assert iterations > 0
 
@@ -84,10 +87,19 @@ def test_the_deepest_motion_keeps_every_row_in_an_independent_simulation(
     states = sample_maps(26, PERIOD) @ sol.jerk
     assert np.all(states[:, 1] >= -limits.max_z_velocity * 1e-4)
     assert sample_maps(26, PERIOD)[26, 0] @ sol.jerk == pytest.approx(corner, rel=1e-4)
-    # and a bound the axis cannot meet in 8 periods is reported, not hidden
+    assert abs(states[-1, 2]) <= limits.max_z_acceleration * 1e-4
+    # 8 periods are too few under this bound (the lower bound on T is 6.9 ms, the fewest
+    # periods 26): the solve says so, and its prediction shows why
     short = deepest(model, PSI, rest_to_speed(8, PERIOD, corner), corner, bound, caps,
-                    _axis(limits), max_iterations=10)
-    assert not short.reached and (short.depth < corner * (1 - 1e-4) or short.violation > 0)
+                    _axis(limits))
+    assert not short.reached
+    over = max(float(short.prediction.normal.max()) / bound,
+               float(np.max(short.prediction.energy / caps)))
+    assert short.depth < corner * (1 - 1e-4) or over > 1 + SERVO_ROW_TOLERANCE
+    with pytest.raises(InvalidParameter) as err:
+        deepest(model, PSI, rest_to_speed(8, PERIOD, corner), corner, -1.0, caps,
+                _axis(limits))
+    assert err.value.field == "force_bound"
 
 
 def test_a_servo_plan_is_verified_on_its_servo_grid_and_agrees_with_the_nlp(
@@ -140,3 +152,23 @@ def test_a_motions_crossing_time_is_exact_and_takes_pieces_shorter_than_a_servo_
     assert t is not None
     assert tiny.evaluate(np.array([t]))[0][0] == pytest.approx(4e-5, rel=1e-9)
     assert tiny.crossing_time(1.0) is None
+
+
+def test_a_servo_plan_past_its_budget_is_still_verified_and_a_too_long_stage_is_refused(
+        robot: RobotParams, chamfer: Chamfer) -> None:
+    """A budget far too short stops the QPs where they are: the answer is verified all the
+    same and says what stopped. A chamfer stage longer than the servo method's periods is
+    refused at once, naming the field that decides it."""
+    limits = Limits()
+    plan = Planner().plan(robot, chamfer, limits, method="servo", time_budget=0.3)
+    assert plan.verification.psi_count >= 72  # verified whole, as every plan
+    if plan.status == "optimal":  # only if the search still reached the corner in time
+        assert "stopped at its time budget" in plan.solver.message
+    else:
+        assert plan.status in ("not_converged", "unverified")
+        assert plan.solver.status in ("Stopped_At_Time_Budget", "Corner_Not_Reached")
+    slow = limits.replace(max_z_velocity=2e-4)  # 0.2 mm/s: 0.2 s to the chamfer's end
+    shallow = chamfer.replace(insertion_depth=1e-4)  # seated 0.1 mm down, within 10 s
+    with pytest.raises(InvalidParameter) as err:
+        Planner().plan(robot, shallow, slow, method="servo", sample_period=1e-4)
+    assert err.value.field == "sample_period" and "at most 400 servo periods" in str(err.value)
