@@ -130,24 +130,23 @@ class ServoSolution:
 def _qp(variables: int, rows: int) -> ca.Function:
     """A dense qpOASES QP of this size, built once (its sparsity is all that is fixed).
 
-    qpOASES prints its copyright banner to the process's stdout on an instance's first
-    solve, whatever its print level; the service's stdout is one JSON line per event, so that
-    first solve (a trivial one, once per size and process) runs with file descriptor 1 on
-    /dev/null. Another thread's write in those microseconds would be lost with it.
+    qpOASES prints its copyright banner to the process's stdout when an instance is built,
+    whatever its print level; the service's stdout is one JSON line per event, so the build
+    (once per size and process) runs with file descriptor 1 on /dev/null. Another thread's
+    write in those milliseconds would be lost with it.
     """
     key = (variables, rows)
     if key not in _QP_CACHE:
         h = ca.Sparsity.dense(variables, variables)
         a = ca.Sparsity.dense(rows, variables)
-        qp = ca.conic("servo_qp", "qpoases", {"h": h, "a": a},
-                      {"printLevel": "none", "error_on_fail": False})
         sys.stdout.flush()
+        _libc_flush()
         saved = os.dup(1)
         try:
             with open(os.devnull, "w") as null:
                 os.dup2(null.fileno(), 1)
-                qp(h=np.eye(variables), g=np.zeros(variables), a=np.zeros((rows, variables)),
-                   lba=-1.0, uba=1.0, lbx=-1.0, ubx=1.0)
+                qp = ca.conic("servo_qp", "qpoases", {"h": h, "a": a},
+                              {"printLevel": "none", "error_on_fail": False})
                 sys.stdout.flush()  # what Python buffered of the banner goes to /dev/null too
                 _libc_flush()
         finally:

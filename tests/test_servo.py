@@ -172,3 +172,20 @@ def test_a_servo_plan_past_its_budget_is_still_verified_and_a_too_long_stage_is_
     with pytest.raises(InvalidParameter) as err:
         Planner().plan(robot, shallow, slow, method="servo", sample_period=1e-4)
     assert err.value.field == "sample_period" and "at most 400 servo periods" in str(err.value)
+
+
+def test_the_qp_solver_prints_nothing_to_stdout() -> None:
+    """qpOASES prints a copyright banner when an instance is built; the service's stdout is
+    one JSON line per event, so building the servo planner's QPs writes nothing there (the
+    banner went to the service's log before the build was redirected)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import numpy as np; from solver.servo import _qp; q = _qp(3, 128); "
+            "q(h=np.eye(3), g=np.ones(3), a=np.zeros((128, 3)), lba=-1, uba=1, lbx=-1, "
+            "ubx=1); _qp(4, 128); print('end')")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1], timeout=120, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout == "end\n"
