@@ -303,6 +303,7 @@ SERVO_TRUST_RADIUS = 0.5  # first trust radius, scaled jerk (1 = the jerk that r
 SERVO_TRUST_MAX = 10.0
 SERVO_TRUST_MIN = 1e-6  # a step or radius below this ends a solve
 SERVO_TRUST_GROWTH = 2.0
+SERVO_TRUST_SHRINK = 0.3  # a rejected step's length times this is the next radius
 SERVO_ACCEPT_RATIO = 0.1  # a step is taken when the merit gains this share of the predicted
 SERVO_EXPAND_RATIO = 0.75  # ... and the region grows when it gains this share
 SERVO_EXPAND_REACH = 0.9  # ... with a step this close to the region's edge
@@ -314,7 +315,6 @@ SERVO_QP_CACHE = 16  # built QPs (variables x row bucket) kept per process, LRU
 # A period count whose force sensitivities would take more than this is not planned (the QP's
 # matrix is as large): 128 directions x 400 periods x 6 sub-steps would be 1 GB
 SERVO_MAX_SENSITIVITY_BYTES = 256 * 2**20
-SERVO_TRUST_SHRINK = 0.3
 # QPs per solve of a number of periods. Measured on the default arm (16 directions): 6-12 to
 # the corner from rest; probes one period short of the minimum stall at the cap
 SERVO_MAX_ITERATIONS = 60

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -289,8 +290,7 @@ class Planner:
         memory = self._memory.get(shape, [])
         if not memory:
             return None
-        dist = [float(np.linalg.norm((m.key - key) / (np.abs(m.key) + np.abs(key) + 1e-9)))
-                for m in memory]
+        dist = [_relative_distance(m.key, key) for m in memory]
         k = int(np.argmin(dist))
         return memory[k], dist[k]
 
@@ -389,9 +389,7 @@ class Planner:
         # verdict (_check), so its peak is a lower bound and the loop calms the bore before
         # it tightens for a peak the refinement would have found (its next check finds it).
         # A failed plan the loop returns is verified whole again.
-        with self._lock, budget.answer_by(None if time_budget is None else max(
-                time_budget - (time.monotonic() - entered), PLAN_MIN_BUDGET),
-                stated=time_budget):
+        with self._lock, _answer_by(time_budget, entered):
             key = data.vector()
             learned = self._neighbour(shape, key) if warm_start else None
             start = learned.solution if learned is not None else None
@@ -545,9 +543,7 @@ class Planner:
                 "periods): use a longer sample_period or another method", field="sample_period")
         guess = min(SERVO_MAX_PERIODS, max(3, math.ceil(SERVO_GUESS_FACTOR * bound.time /
                                                         period)))
-        with self._lock, budget.answer_by(None if time_budget is None else max(
-                time_budget - (time.monotonic() - entered), PLAN_MIN_BUDGET),
-                stated=time_budget):
+        with self._lock, _answer_by(time_budget, entered):
             near = self._servo_neighbour(key) if warm_start else None
             if near is not None:
                 start, guess = near.jerk, near.jerk.size
@@ -568,7 +564,7 @@ class Planner:
                 iterations += its
                 evaluations += evals
                 status = "Reached_Corner" if sol.reached else (
-                    BUDGET_STOP if budget.overdue() else "Corner_Not_Reached")
+                    BUDGET_STOP if cut else "Corner_Not_Reached")
                 rec = SolverRecord(
                     "servo-sqp (qpoases)", status, sol.reached, iterations, solve_time, 0.0,
                     f"{sol.periods} servo periods to the corner, {iterations} QPs, "
@@ -595,11 +591,16 @@ class Planner:
                                        f"({rec.message}), and its last iterate cannot be run "
                                        f"to the seated depth: {exc}", status=status) from exc
                 final_check = budget.overdue()
-                result = self._assemble(motion, None, rec, robot, chamfer, limits, options,
-                                        bound, quick=True)
-                result = replace(result, predicted_psi=psi.copy(),
-                                 predicted_force=_servo_forces(sol, result.t, slower),
-                                 predicted_deflection=np.zeros((psi.size, 0, 2)))
+
+                def assembled(quick: bool, sol: ServoSolution = sol, motion: Motion = motion,
+                              rec: SolverRecord = rec, slower: float = slower) -> Plan:
+                    out = self._assemble(motion, None, rec, robot, chamfer, limits, options,
+                                         bound, quick=quick)
+                    return replace(out, predicted_psi=psi.copy(),
+                                   predicted_force=_servo_forces(sol, out.t, slower),
+                                   predicted_deflection=np.zeros((psi.size, 0, 2)))
+
+                result = assembled(quick=True)
                 v = result.verification
                 if best is not None:  # the relaxed re-solve: keep whichever verified is faster
                     if result.status == "optimal" and result.duration < best[0].duration:
@@ -617,21 +618,13 @@ class Planner:
                     "give up" if attempt == PLAN_MAX_ATTEMPTS else \
                     "tighten" if v.peak > v.limit else "calm"
                 wanted = action
-                if budget.overdue() and action == "relax":
-                    action = "accept"
-
-                if budget.overdue() and action not in ("accept", "give up"):
-                    action = "out of time"
+                if budget.overdue() and action not in ("accept", "give up"):  # no more
+                    action = "accept" if action == "relax" else "out of time"
                 history.append(Attempt(tuple(float(x) for x in psi), working, result.duration,
                                        v.peak, v.worst_psi, action))
                 if action in ("accept", "give up", "out of time"):
                     if not (v.passed or v.peak > v.limit or final_check):  # stopped early
-                        result = replace(
-                            self._assemble(motion, None, rec, robot, chamfer, limits,
-                                           options, bound),
-                            predicted_psi=result.predicted_psi,
-                            predicted_force=result.predicted_force,
-                            predicted_deflection=result.predicted_deflection)
+                        result = assembled(quick=False)
                     if sol.reached:
                         self._servo_remember(_ServoMemory(key, sol.jerk, working / limit,
                                                           margin))
@@ -641,9 +634,9 @@ class Planner:
                 start, guess = sol.jerk, sol.periods
                 if action == "relax":
                     # verified with room in force and in the bore: the caps' margin and the
-                    # working bound cost time, as in the NLP's loop (at 2 % room instead of
-                    # PLAN_RELAX_SLACK's 5 %, bench_methods: the relaxed plan was kept on 2 of
-                    # 7 rows, and the extra verification made the median plan 1.5x slower)
+                    # working bound cost time, as in the NLP's loop, at its PLAN_RELAX_SLACK
+                    # (at 2 % the relaxed plan was kept on 2 of 7 bench_methods rows, and the
+                    # extra verification made the median plan 1.5x slower)
                     best = (result, _ServoMemory(key, sol.jerk, working / limit, margin))
                     if margin <= PLAN_ENERGY_MARGIN:
                         margin *= PLAN_RELAX_ENERGY
@@ -659,8 +652,8 @@ class Planner:
     def _servo_neighbour(self, key: np.ndarray) -> _ServoMemory | None:
         if not self._servo_memory:
             return None
-        dist = [float(np.linalg.norm((m.key - key) / (np.abs(m.key) + np.abs(key) + 1e-9)))
-                for m in self._servo_memory if m.key.shape == key.shape]
+        dist = [_relative_distance(m.key, key) for m in self._servo_memory
+                if m.key.shape == key.shape]
         if not dist:
             return None
         k = int(np.argmin(dist))
@@ -816,6 +809,19 @@ def _check(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profil
     return whole() if ver.integration != grid.integration else ver
 
 
+def _answer_by(time_budget: float | None, entered: float) -> AbstractContextManager[None]:
+    """The planning loop's :func:`solver.budget.answer_by`: what is left of ``time_budget``
+    (s) since the call ``entered`` (monotonic s), at least PLAN_MIN_BUDGET; the messages name
+    the budget as given."""
+    return budget.answer_by(None if time_budget is None else max(
+        time_budget - (time.monotonic() - entered), PLAN_MIN_BUDGET), stated=time_budget)
+
+
+def _relative_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """How far two requests' keys are apart, each number relative to its size."""
+    return float(np.linalg.norm((a - b) / (np.abs(a) + np.abs(b) + 1e-9)))
+
+
 def _out_of_time(result: Plan, time_budget: float | None, attempt: int, wanted: str) -> Plan:
     """``result`` with its message saying the loop stopped at its budget before ``wanted``."""
     return replace(result, message=(
@@ -838,7 +844,7 @@ def _servo_key(robot: RobotParams, chamfer: Chamfer, limits: Limits, period: flo
     """What servo requests are matched by: every number of the request, and the grid."""
     return np.concatenate([robot.vector(), chamfer_vector(chamfer),
                            [limits.max_contact_force, limits.max_z_velocity,
-                            limits.max_z_acceleration, limits.max_z_jerk or 0.0, period * 1e3,
+                            limits.max_z_acceleration, limits.max_z_jerk or 0.0, period,
                             float(psi_count)]])
 
 
