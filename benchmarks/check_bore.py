@@ -42,7 +42,7 @@ def _long_sup(robot: object, part: Chamfer, limits: Limits, profile: Profile,
     (N), and the simulated history."""
     settle = verifier._window_bounds(robot, part, limits, 0.0)[2]  # type: ignore[arg-type]
     names = ("VERIFY_BORE_MAX_WINDOWS", "VERIFY_BORE_CLOSE", "VERIFY_BORE_SHARE",
-             "VERIFY_BORE_MIN_DECAY", "_damped")
+             "VERIFY_BORE_MIN_DECAY", "damped")
     saved = [getattr(verifier, name) for name in names]
     # every window run, on either arm: no stopping rule
     for name, value in zip(names, (math.ceil(seconds / settle), -1.0, 0.0, -math.inf,

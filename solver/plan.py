@@ -85,7 +85,14 @@ from solver.params import Chamfer, Limits, RobotParams
 from solver.planning_model import PlanningModel, sample_maps
 from solver.profile import Profile, servo_samples
 from solver.servo import ServoSolution, ZLimits, fewest_periods
-from solver.verify import MAX_FORCE_TOLERANCE, Verification, chamfer_vector, refine, verify
+from solver.verify import (
+    MAX_FORCE_TOLERANCE,
+    Verification,
+    chamfer_vector,
+    damped,
+    refine,
+    verify,
+)
 
 
 def problem_data(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
@@ -129,7 +136,7 @@ def problem_data(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
 
 
 def energy_cap(robot: RobotParams, chamfer: Chamfer, force: float, psi: np.ndarray,
-               margin: float, unit: float) -> np.ndarray:
+               margin: float, unit: float, credit: float = 1.0) -> np.ndarray:
     """Cap on each planning direction's lateral energy at the horizon's end, units e·``unit``.
 
     The rest level plus (1 − margin) of the way to the safe level at ``force`` (N, the force
@@ -140,10 +147,41 @@ def energy_cap(robot: RobotParams, chamfer: Chamfer, force: float, psi: np.ndarr
     every lower cap after a failed certificate, stays above what the NLP can reach (under the
     flat 1 % allowance the floor replaced, the certificate's rest level at 1e8 N/m sat 73 % of
     the way up, and lowered caps fell below the NLP's floor).
-    ``unit`` (N) is the NLP's force scale (its working bound).
+    ``unit`` (N) is the NLP's force scale (its working bound). ``credit`` (>= 1) scales the
+    way up: on a damped arm, the share of the entry energy the verifier's bore windows showed
+    is taken out (:func:`decay_credit`); 1 assumes none is, as the certificate alone does.
     """
     rest, safe = bore_energy(linearize(robot), chamfer, psi, force, model_rest=True)
-    return (rest + (1 - margin) * (safe - rest)) / (chamfer.misalignment * unit)
+    return (rest + (1 - margin) * credit * (safe - rest)) / (chamfer.misalignment * unit)
+
+
+def decay_credit(robot: RobotParams, chamfer: Chamfer, psi: np.ndarray, force: float,
+                 verification: Verification, margin: float, credit: float) -> float:
+    """The energy caps' credit for a damped arm's bore, from a verified plan planned with
+    ``margin`` and ``credit`` (:func:`energy_cap`) whose bore bound came out at
+    ``verification.bore_bound`` (N), under ``force`` (N).
+
+    The certificate alone assumes the bore keeps the energy the peg enters it with. On a
+    damped arm the verifier simulates the bore's windows until the energy has decayed, and
+    its bound (the windows' sup, then the certificate at their end) is below what the entry
+    energy would certify: the windows took out a share of it. The plan entered with at most
+    the cap, rest + (1 − margin)·credit·(safe − rest), and its bound is that of an energy
+    safe(B) at the bore's entry; the least ratio over ``psi`` of the two above-rest parts,
+    times the credit it was planned with, is the credit for planning up to the safe level
+    after the decay: entry energy ≈ rest + (1 − margin)·credit'·(safe − rest). It is never
+    below ``credit`` (a bound that came out higher is the calm step's business), and on an
+    undamped arm it is ``credit``: its energy cannot fall. The verifier judges the plan; a
+    relaxed plan that fails is not kept.
+    """
+    bound = verification.bore_bound
+    if not damped(robot, chamfer) or not (math.isfinite(bound) and 0 < bound < force):
+        return credit
+    lin = linearize(robot)
+    rest, safe = bore_energy(lin, chamfer, psi, force, model_rest=True)
+    _, reached = bore_energy(lin, chamfer, psi, bound, model_rest=True)
+    above = np.maximum(reached - rest, 1e-300)
+    ratio = (1 - margin) * credit * (safe - rest) / above
+    return max(credit, float(np.min(ratio)))
 
 
 @dataclass(frozen=True)
@@ -235,6 +273,7 @@ class _Memory:
     force_ratio: float  # the bound the NLP enforced, over the request's N_max
     margin: float  # the energy caps' margin
     penalty: float  # the caps' penalty weight
+    credit: float = 1.0  # the caps' damped-bore credit (decay_credit)
 
 
 def _copy_slot(nlp: BuiltNLP, sol: Solution, src: int, dst: int) -> Solution:
@@ -380,6 +419,7 @@ class Planner:
         working = limits
         margin = PLAN_ENERGY_MARGIN
         penalty = NLP_ENERGY_PENALTY
+        credit = 1.0
         iterations = 0
         solve_time = 0.0
         history: list[Attempt] = []
@@ -397,7 +437,7 @@ class Planner:
                 # A close neighbour's loop already found how far its NLP's margins must give
                 # (tightened bound, calmer bore, dearer penalty): start there rather than
                 # repeat those solves (robustness case 0 at joint stiffness x1.05: 3 solves).
-                margin, penalty = learned.margin, learned.penalty
+                margin, penalty, credit = learned.margin, learned.penalty, learned.credit
                 working = limits.replace(
                     max_contact_force=limits.max_contact_force * learned.force_ratio)
                 data = problem_data(robot, chamfer, working, sample_period=sample_period,
@@ -407,13 +447,14 @@ class Planner:
 
             def memory(sol: Solution) -> _Memory:  # the loop's state as it is now
                 return _Memory(key, sol, working.max_contact_force / limits.max_contact_force,
-                               margin, penalty)
+                               margin, penalty, credit)
 
             # Intervals estimated at ~1.3x the lower bound; none shorter than a servo period.
             mesh = graded_mesh(intervals, floor=sample_period * intervals / (1.3 * scale))
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
                 budget.check()
-                cap = energy_cap(robot, chamfer, limit, psi, margin, working.max_contact_force)
+                cap = energy_cap(robot, chamfer, limit, psi, margin, working.max_contact_force,
+                                 credit)
                 sol, rec = solve(nlp, data, psi, start, mesh, cap, use_duals=not primal_only,
                                  energy_penalty=penalty)
                 primal_only = False
@@ -475,6 +516,10 @@ class Planner:
                     # energy cap's, the sampled profile's) cost time. Plan once more with them
                     # eased by what the verifier measured; the faster verified plan is kept.
                     best = (result, memory(sol))
+                    # a damped arm's bore windows took out a share of the entry energy:
+                    # plan on it (issue 31: the damped default's bore bound was 32.3 N
+                    # against 35.4, its caps binding)
+                    credit = decay_credit(robot, chamfer, psi, limit, v, margin, credit)
                     # but not an energy margin that failed certificates raised (here or in
                     # the neighbour it was learned from): on robustness case 5 (3 calms)
                     # easing it failed the bore again, a solve of 173 iterations for nothing;
@@ -534,7 +579,7 @@ class Planner:
         axis = ZLimits(limits.max_z_velocity, a_max,
                        effective_jerk(limits.max_z_jerk, a_max, period))
         key = _servo_key(robot, chamfer, limits, period, psi_count)
-        working, margin = limit, PLAN_ENERGY_MARGIN
+        working, margin, credit = limit, PLAN_ENERGY_MARGIN, 1.0
         start: np.ndarray | None = None
         if bound.time / period > SERVO_MAX_PERIODS:
             raise InvalidParameter(
@@ -547,14 +592,14 @@ class Planner:
             near = self._servo_neighbour(key) if warm_start else None
             if near is not None:
                 start, guess = near.jerk, near.jerk.size
-                working, margin = limit * near.force_ratio, near.margin
+                working, margin, credit = limit * near.force_ratio, near.margin, near.credit
             history: list[Attempt] = []
             iterations = evaluations = 0
             solve_time = 0.0
             best: tuple[Plan, _ServoMemory] | None = None  # verified, before a relaxed solve
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
                 budget.check()
-                caps = energy_cap(robot, chamfer, limit, psi, margin, 1.0) * \
+                caps = energy_cap(robot, chamfer, limit, psi, margin, 1.0, credit) * \
                     chamfer.misalignment
                 t0 = time.perf_counter()
                 sol, its, evals = fewest_periods(model, psi, corner, working, caps, axis,
@@ -604,7 +649,8 @@ class Planner:
                 v = result.verification
                 if best is not None:  # the relaxed re-solve: keep whichever verified is faster
                     if result.status == "optimal" and result.duration < best[0].duration:
-                        best = (result, _ServoMemory(key, sol.jerk, working / limit, margin))
+                        best = (result, _ServoMemory(key, sol.jerk, working / limit, margin,
+                                                     credit))
                     history.append(Attempt(tuple(float(x) for x in psi), working,
                                            result.duration, v.peak, v.worst_psi,
                                            "accept" if best[0] is result else "keep the first"))
@@ -627,7 +673,7 @@ class Planner:
                         result = assembled(quick=False)
                     if sol.reached:
                         self._servo_remember(_ServoMemory(key, sol.jerk, working / limit,
-                                                          margin))
+                                                          margin, credit))
                     if action == "out of time":
                         result = _out_of_time(result, time_budget, attempt, wanted)
                     return replace(result, attempts=tuple(history))
@@ -637,7 +683,8 @@ class Planner:
                     # working bound cost time, as in the NLP's loop, at its PLAN_RELAX_SLACK
                     # (at 2 % the relaxed plan was kept on 2 of 7 bench_methods rows, and the
                     # extra verification made the median plan 1.5x slower)
-                    best = (result, _ServoMemory(key, sol.jerk, working / limit, margin))
+                    best = (result, _ServoMemory(key, sol.jerk, working / limit, margin, credit))
+                    credit = decay_credit(robot, chamfer, psi, limit, v, margin, credit)
                     if margin <= PLAN_ENERGY_MARGIN:
                         margin *= PLAN_RELAX_ENERGY
                     working *= min(v.limit / max(v.peak, 1e-12), 1 + PLAN_RELAX_FORCE) * \
@@ -837,6 +884,7 @@ class _ServoMemory:
     jerk: np.ndarray
     force_ratio: float
     margin: float
+    credit: float = 1.0
 
 
 def _servo_key(robot: RobotParams, chamfer: Chamfer, limits: Limits, period: float,

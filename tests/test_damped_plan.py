@@ -1,0 +1,88 @@
+"""Planning on a damped arm's bore (issue 31, item 2): the energy caps' decay credit."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from solver.baselines import constant_speed_profile
+from solver.certificate import bore_energy
+from solver.constants import PLAN_ENERGY_MARGIN, PLAN_RELAX_ENERGY
+from solver.model import linearize
+from solver.params import Chamfer, Limits, RobotParams, ibm7545_damped
+from solver.plan import Planner, decay_credit, energy_cap
+from solver.verify import Verification, verify
+
+PSI = np.arange(8) * (np.pi / 8)  # the default planning directions
+
+
+@pytest.fixture(scope="module")
+def verification(robot: RobotParams) -> Verification:
+    """A real verification to vary the bore bound of (a slow constant speed, few directions)."""
+    part, limits = Chamfer(), Limits()
+    return verify(robot, part, limits, constant_speed_profile(0.4e-3, part, limits),
+                  psi_count=8)
+
+
+def test_an_undamped_bore_earns_no_credit(robot: RobotParams,
+                                          verification: Verification) -> None:
+    """Undamped, the bore's energy cannot fall: whatever the bound, the credit is unchanged."""
+    force = Limits().max_contact_force
+    for bound in (0.5 * force, 0.9 * force, 1.2 * force):
+        got = decay_credit(robot, Chamfer(), PSI, force, replace(verification, bore_bound=bound),
+                           PLAN_ENERGY_MARGIN, 1.0)
+        assert got == 1.0
+
+
+def test_a_damped_credit_plans_the_decayed_energy_up_to_the_safe_level(
+        verification: Verification) -> None:
+    """Damped: a plan entering the bore with its cap (margin m, credit c) whose bound came out
+    at B < N_max took out the share ρ(ψ) = (safe(B) − rest)/((1 − m)·c·(safe − rest)) of its
+    above-rest entry energy. With the new credit c', a cap at any margin m' decayed by ρ stays
+    within (1 − m')·(safe − rest) at every direction, with equality at the tightest: the whole
+    credit is used and none beyond it. A lower bound earns more; a bound the margin alone
+    explains (0.95 N_max: the margin's 12 % of energy is ~5 % of force) earns none, nor one at or
+    over the limit, nor one that is not finite."""
+    robot, part = ibm7545_damped(), Chamfer()
+    force = Limits().max_contact_force
+    lin = linearize(robot)
+    rest, safe = bore_energy(lin, part, PSI, force, model_rest=True)
+    margin, credit = PLAN_ENERGY_MARGIN, 1.0
+    credits = []
+    for bound in (0.9 * force, 0.8 * force, 0.7 * force):
+        new = decay_credit(robot, part, PSI, force, replace(verification, bore_bound=bound),
+                           margin, credit)
+        _, reached = bore_energy(lin, part, PSI, bound, model_rest=True)
+        share = (reached - rest) / ((1 - margin) * credit * (safe - rest))
+        relaxed = margin * PLAN_RELAX_ENERGY
+        cap = energy_cap(robot, part, force, PSI, relaxed, 1.0, new) * part.misalignment
+        decayed = share * (cap - rest)
+        assert np.all(decayed <= (1 - relaxed) * (safe - rest) * (1 + 1e-12))
+        assert np.max(decayed / ((1 - relaxed) * (safe - rest))) == pytest.approx(1.0, rel=1e-9)
+        credits.append(new)
+    assert 1.0 < credits[0] < credits[1] < credits[2]
+    for bound in (0.95 * force, force, 1.1 * force, np.inf, np.nan):
+        assert decay_credit(robot, part, PSI, force, replace(verification, bore_bound=bound),
+                            margin, 1.3) == 1.3
+    # a credit already earned is never taken back by a bound that used less of it
+    assert decay_credit(robot, part, PSI, force, replace(verification, bore_bound=0.99 * force),
+                        margin, 2.0) == 2.0
+
+
+@pytest.mark.slow
+def test_the_damped_default_plans_on_its_bores_decay(planner: Planner, robot: RobotParams
+                                                     ) -> None:
+    """ibm7545-damped (2 % in each free mode): its caps bind at the certificate's safe level,
+    while the windows leave its bore bound ~9 % under the limit. The relaxed re-solve plans on
+    the measured decay: the plan is verified, and its chamfer stage is at least 5 % shorter
+    than the undamped arm's (issue 31's target; 4.6 % without the credit)."""
+    part, limits = Chamfer(), Limits()
+    undamped = Planner().plan(robot, part, limits)
+    damped = planner.plan(ibm7545_damped(), part, limits)
+    assert undamped.status == "optimal" and damped.status == "optimal"
+    assert damped.verification.passed
+    assert damped.verification.bore_bound <= damped.verification.limit
+    assert [a.action for a in damped.attempts][-2:] == ["relax", "accept"]
+    assert damped.duration <= 0.95 * undamped.duration
