@@ -24,10 +24,11 @@ from distributed.diagnostics.plugin import WorkerPlugin
 
 from app.convert import json_safe
 from app.pool import WAIT_SMOOTHING, JobTimeout, Pool, PoolBusy, PoolNotReady, WorkerCrashed
-from app.precheck import plan_cost
+from app.precheck import hole_cost, job_limit, plan_cost
 from app.store import BatchStore, Hole
 from schemas.batch import BatchRequest, finite_or_none
 from schemas.plan import OptionsIn
+from solver.errors import SolverError
 
 log = logging.getLogger("scara_insert")
 
@@ -49,21 +50,44 @@ class Executor(Protocol):
     async def stop(self) -> None: ...
 
 
+def hole_estimate(payload: dict[str, Any], speed: float | None
+                  ) -> tuple[float, float | None]:
+    """A hole's estimated wall time on this machine (s) and the limit it is held to: twice
+    that and 5 s, as every job (app.main), once the machine's ``speed`` factor is measured;
+    None before (an estimate in the reference machine's seconds could cut holes short on a
+    slower one, and the pool's solve timeout holds them then).
+
+    A hole is held by that limit only, never by a budget that would make it optimise less:
+    a plan cut short by time would depend on the machine and its load, and a batch gives the
+    same plans on every pool and cluster. So a hole either gets the plan it gets everywhere,
+    or, past its limit, the row's error ``timeout``, which says so.
+    """
+    try:
+        cost = hole_cost(payload)
+    except SolverError:  # the worker refuses it at once, with the row's error
+        cost = plan_cost(OptionsIn.model_validate(payload.get("options", {})), cold=True)
+    estimate = cost * (speed or 1.0)
+    return estimate, job_limit(estimate) if speed is not None else None
+
+
 class PoolExecutor:
-    """Holes as jobs on the service's own worker pool."""
+    """Holes as jobs on the service's own worker pool; ``speed`` gives this machine's speed
+    factor (None until the default plan at start-up has measured it)."""
 
     name = "pool"
 
-    def __init__(self, pool: Callable[[], Pool]) -> None:
+    def __init__(self, pool: Callable[[], Pool],
+                 speed: Callable[[], float | None] = lambda: None) -> None:
         self._pool = pool
+        self._speed = speed
 
     async def start(self) -> None:
         return None
 
     async def plan(self, payload: dict[str, Any]) -> dict[str, Any]:
-        estimate = plan_cost(OptionsIn.model_validate(payload.get("options", {})), cold=True)
+        estimate, limit = hole_estimate(payload, self._speed())
         try:
-            result = await self._pool().submit("batch_plan", payload, estimate)
+            result = await self._pool().submit("batch_plan", payload, estimate, limit)
         except (PoolBusy, PoolNotReady) as exc:
             raise Retry(str(exc)) from exc
         except JobTimeout as exc:
@@ -112,12 +136,16 @@ class SolverPlugin(WorkerPlugin):
 
 
 class DaskExecutor:
-    """Holes as tasks on a Dask distributed cluster (``SCARA_INSERT_DASK_SCHEDULER``)."""
+    """Holes as tasks on a Dask distributed cluster (``SCARA_INSERT_DASK_SCHEDULER``), each
+    held to the sooner of ``timeout`` and its limit (:func:`hole_estimate`, with this
+    machine's ``speed``: the cluster's workers are taken to be as fast)."""
 
-    def __init__(self, address: str, timeout: float) -> None:
+    def __init__(self, address: str, timeout: float,
+                 speed: Callable[[], float | None] = lambda: None) -> None:
         self.address = address
         self.name = f"dask:{address}"
         self._timeout = timeout
+        self._speed = speed
         self._client: Any = None
 
     async def start(self) -> None:
@@ -129,7 +157,9 @@ class DaskExecutor:
     async def plan(self, payload: dict[str, Any]) -> dict[str, Any]:
         if self._client is None:
             raise Retry("the Dask client is not connected yet")
-        future = self._client.submit(dask_task, payload, self._timeout, pure=False)
+        _, limit = hole_estimate(payload, self._speed())
+        seconds = self._timeout if limit is None else min(self._timeout, limit)
+        future = self._client.submit(dask_task, payload, seconds, pure=False)
         try:
             return dict(await future)
         except asyncio.CancelledError:

@@ -78,7 +78,6 @@ MAX_DRAIN_BYTES = 16_000_000  # of a too-large body read (and dropped) before it
 CLIENT_CLOSED = 499  # logged (never sent) when the client left before its answer
 PRIME_RETRY = 1.0  # s between attempts to plan the default request at start-up
 HELD_TO_ESTIMATE = frozenset({"plan", "responses", "verifications"})
-JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN = 2.0, 5.0  # a job's limit: factor x its estimate + margin, s
 # The estimates are seconds on the reference machine (app.precheck); this one's wall time is
 # theirs times its speed factor, measured by the default plan at start-up against its own
 # estimate, never below 1 (estimates only grow) nor above this (a start-up that shared the
@@ -585,15 +584,20 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         state["runner"].store.close()
         await state["pool"].stop()
 
+    def speed() -> float | None:
+        """This machine's speed factor, once the default plan has measured it (None before)."""
+        value: float | None = state["speed"]
+        return value
+
     def batch_runner() -> BatchRunner:
         """The batch runner on the pool or the Dask cluster, over the data directory's
         database; it resumes the batches a previous run left unfinished."""
         executor: Executor
         if cfg.dask_scheduler:
-            executor = DaskExecutor(cfg.dask_scheduler, cfg.solve_timeout)
+            executor = DaskExecutor(cfg.dask_scheduler, cfg.solve_timeout, speed)
             concurrency = cfg.batch_concurrency or BATCH_DASK_CONCURRENCY
         else:
-            executor = PoolExecutor(the_pool)
+            executor = PoolExecutor(the_pool, speed)
             workers = cfg.workers if cfg.worker_mode == "process" else 1
             concurrency = cfg.batch_concurrency or max(1, workers - 1)
         return BatchRunner(BatchStore(cfg.data_dir), executor, concurrency,
@@ -765,7 +769,7 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         # the job runs it; benchmarks/bench_verify_cost.py). Plans, whose cost varies tenfold
         # with the arm and part: the job stops optimising in time to answer within it, with
         # what it has, verified (app.jobs.plan_job, solver.budget.answer_by).
-        limit = (JOB_LIMIT_FACTOR * estimate + JOB_LIMIT_MARGIN
+        limit = (precheck.job_limit(estimate)
                  if held and estimate is not None and kind in HELD_TO_ESTIMATE else None)
         try:
             result = await the_pool().submit(kind, payload, estimate, limit)

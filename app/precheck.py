@@ -61,6 +61,21 @@ RESPONSE_COST_OVERHEAD = 0.05
 RESPONSE_COST_PER_SAMPLE = 2.5e-5
 
 
+JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN = 2.0, 5.0  # a job's limit: factor x its estimate + margin, s
+
+
+def job_limit(estimate: float) -> float:
+    """The time limit (s) a job estimated at ``estimate`` (s, this machine) is held to."""
+    return JOB_LIMIT_FACTOR * estimate + JOB_LIMIT_MARGIN
+
+
+def hole_cost(payload: dict[str, object]) -> float:
+    """Estimated wall time of one batch hole (a plan request, planned cold), s on the
+    reference machine: its own arm, part and options, as :func:`plan` counts a plan's."""
+    loop, _, base = plan_parts(PlanRequest.model_validate(payload), cold=True)
+    return loop + base
+
+
 def plan_cost(options: OptionsIn, *, cold: bool = False) -> float:
     """Estimated wall time of a fresh plan of the default arm with these options, s
     (``cold``: without a warm start from a neighbour, as batch holes are planned)."""

@@ -455,7 +455,7 @@ def section_held(trees: list[tuple[str, Path]], count: int) -> None:
     to (the estimate of app.precheck scaled by the machine's speed factor, which /metrics
     reports)."""
     from app import precheck  # this tree's estimate and limit; an older tree's are not read
-    from app.main import JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN
+    from app.precheck import JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN
 
     print("\n## Plans held to 2 x estimate + 5 s: one worker per tree, trees one after the "
           "other\n")

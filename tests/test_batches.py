@@ -360,3 +360,74 @@ def test_a_grid_of_the_default_robot_is_the_same_on_dask(tmp_path: Path, cluster
     assert all(pool[k]["status"] == "optimal" and pool[k]["peak_contact_force"] > 10
                for k in (1, 3, 5, 7))
     assert [_same(r) for r in rows["dask"]] == [_same(r) for r in pool]
+
+
+# --- holds (issue: hostile requests) ---------------------------------------------------------
+
+
+def test_a_hole_is_estimated_from_its_own_request_and_held_once_the_machine_is_measured(
+        ) -> None:
+    """A hole's estimate is its own request's (a stiff contact's is larger than the
+    default's), scaled by this machine's speed factor, and its limit is twice that and 5 s,
+    as every other job's; before the factor is measured, no limit (the pool's timeout)."""
+    import asyncio
+
+    from app.batches import PoolExecutor
+    from app.precheck import hole_cost
+    from tests.helpers import FakePool
+
+    default = {"hole": {"x": 0.4, "y": 0.25}}
+    stiff = {"hole": {"x": 0.4, "y": 0.25}, "part": {"contact_stiffness": 3e7}}
+    pool = FakePool(result={"plan": {}})
+    speed: list[float | None] = [2.0]
+    executor = PoolExecutor(lambda: pool, lambda: speed[0])  # type: ignore[arg-type, return-value]
+
+    async def holes() -> None:
+        for payload in (default, stiff):
+            await executor.plan(payload)
+        speed[0] = None
+        await executor.plan(default)
+
+    asyncio.run(holes())
+    (d_est, d_limit), (s_est, s_limit), (u_est, u_limit) = pool.costs
+    assert d_est == pytest.approx(2.0 * hole_cost(default)) and d_limit == 2 * d_est + 5
+    assert s_est is not None and s_est > 3 * d_est and s_limit == 2 * s_est + 5
+    assert u_est == pytest.approx(hole_cost(default)) and u_limit is None
+
+
+def test_a_hole_past_its_limit_is_the_rows_timeout_and_its_worker_serves_on(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A real pool (workers that run their jobs under the job's limit as a solver job does):
+    a hole estimated at 0.5 s is held to 6 s; one that would take 30 s is the row's error
+    ``timeout`` at that limit, never a plan cut short, and the same worker plans the next."""
+    import asyncio
+
+    import app.batches
+    import app.pool
+    from app.batches import PoolExecutor
+    from app.pool import ProcessPool
+    from tests import fake_worker
+
+    monkeypatch.setattr(app.pool, "_worker_main", fake_worker.polite_worker)
+    monkeypatch.setattr(app.batches, "hole_cost", lambda payload: 0.5)
+
+    async def scenario() -> tuple[dict[str, Any], float, dict[str, Any], list[int], list[int]]:
+        pool = ProcessPool(workers=1, queue_size=4, timeout=300.0, stop_grace=20.0)
+        await pool.start()
+        try:
+            while not pool.ready:
+                await asyncio.sleep(0.05)
+            before = pool.worker_pids()
+            executor = PoolExecutor(lambda: pool, lambda: 1.0)
+            t0 = time.monotonic()
+            late = await executor.plan({"seconds": 30})
+            took = time.monotonic() - t0
+            quick = await pool.submit("batch_plan", {"seconds": 0.1})
+            return late, took, quick, before, pool.worker_pids()
+        finally:
+            await pool.stop()
+
+    late, took, quick, before, after = asyncio.run(scenario())
+    assert late["error"] == "timeout" and "time limit of 6 s" in late["message"], late
+    assert 5.5 < took < 15
+    assert quick["slept"] == 0.1 and quick["pid"] == before[0] and after == before
