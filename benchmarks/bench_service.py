@@ -28,11 +28,13 @@ tree, in the same run (see each section for how).
   (a job of ~0.1 s) measures how long until the worker serves again, and the worker's pid says
   whether it was replaced. Trees one after the other.
 
-* Hostile (``H``): rows 1-3 of the hostile-requests issue replayed against a one-worker
+* Hostile (``H``): rows 1-4 of the hostile-requests issue replayed against a one-worker
   server per tree: (1) a verification of 2048 samples dwelling in the chamfer for 9.9 s at 144
   directions; (2) while an admitted long verification runs (a 0.5 s dwell at 72 directions),
-  ``--hostile-plans`` fresh ``POST /v1/plans``, each timed with its status and Retry-After;
-  (3) 14 step responses of 401 samples at 59-72 directions, then ``POST {}`` (cached or not).
+  ``--hostile-plans`` fresh ``POST /v1/plans``, each timed with its status and Retry-After,
+  beside the time the long job really had left; (3) 14 step responses of 401 samples at
+  59-72 directions, then ``POST {}`` (cached or not); (4) as (2) while the largest plan runs
+  (16 ψ x 160 intervals, 144 verification directions, both baselines).
 
 * Held plans (``P``): valid plans whose cost the estimate cannot see well, fresh, against a
   one-worker server per tree: each one's wall time beside the limit it was held to.
@@ -45,6 +47,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import os
 import random
 import signal
@@ -393,49 +396,72 @@ def dwell(seconds: float, psi_count: int, samples: int = 2040) -> dict:
     return {"profile": {"t": t.tolist(), "z": z.tolist()}, "verify_psi_count": psi_count}
 
 
-def _hold(url: str, out: dict[str, str]) -> None:
-    """Row 2's long job: an admitted verification (a 0.5 s dwell at 72 directions)."""
+ROW4 = {"options": {"psi_count": 16, "intervals": 160, "verify_psi_count": 144}}  # largest
+
+
+def _hold(url: str, path: str, body: dict, out: dict[str, object]) -> None:
+    """A long job held by the one worker (row 2's verification, row 4's largest plan): its
+    answer and when it came (perf_counter s)."""
     t = time.perf_counter()
-    r = httpx.post(f"{url}/v1/verifications", json=dwell(0.5, 72), timeout=400)
-    out["answer"] = f"{r.status_code} after {time.perf_counter() - t:.1f} s"
+    r = httpx.post(f"{url}{path}", json=body, timeout=700)
+    out["end"] = time.perf_counter()
+    raw = r.json()
+    what = raw.get("status", raw.get("error", ""))
+    out["answer"] = f"{r.status_code} {what} after {out['end'] - t:.1f} s"
+
+
+def _meanwhile(c: httpx.Client, url: str, path: str, body: dict, plans: int
+               ) -> tuple[str, list[str]]:
+    """Hold the worker with ``body`` and send ``plans`` fresh plans meanwhile, 0.5 s apart:
+    each one's status and latency, and for a 503 its Retry-After beside the time the long job
+    really had left when it was refused."""
+    long: dict[str, object] = {}
+    holder = threading.Thread(target=_hold, args=(url, path, body, long))
+    holder.start()
+    time.sleep(1.0)
+    refused = []
+    for i in range(plans):
+        t = time.perf_counter()
+        r = c.post(f"{url}/v1/plans", json={"part": {"friction": 0.16 + 0.001 * i},
+                                            "options": {"baselines": False}})
+        refused.append((t, r.status_code, time.perf_counter() - t,
+                        r.headers.get("retry-after")))
+        time.sleep(0.5)
+    holder.join()
+    end = float(long.get("end", math.nan))  # type: ignore[arg-type]
+    answers = [f"{code} in {took:.2f} s" + (f" (Retry-After {after} s, {end - t:.1f} s left)"
+                                              if after is not None else "")
+               for t, code, took, after in refused]
+    return str(long.get("answer", "?")), answers
 
 
 def section_hostile(trees: list[tuple[str, Path]], plans: int) -> None:
-    print("\n## Hostile rows 1-3: one worker per tree (max_wait 5 s), trees one after the "
+    print("\n## Hostile rows 1-4: one worker per tree (max_wait 5 s), trees one after the "
           "other\n")
     rows = []
     for label, tree in trees:
-        proc, url = start_server(1, queue=8, tree=tree, max_wait=5.0, solve_timeout=300)
+        proc, url = start_server(1, queue=8, tree=tree, max_wait=5.0, solve_timeout=600)
         try:
-            with httpx.Client(timeout=400) as c:
+            with httpx.Client(timeout=700) as c:
                 t0 = time.perf_counter()
                 r = c.post(f"{url}/v1/verifications", json=dwell(9.9, 144))
                 row1 = (f"{r.status_code} {r.json().get('error', '')} after "
                         f"{time.perf_counter() - t0:.2f} s")
-                long: dict[str, str] = {}
-                holder = threading.Thread(target=_hold, args=(url, long))
-                holder.start()
-                time.sleep(1.0)
-                answers = []
-                for i in range(plans):
-                    t = time.perf_counter()
-                    r = c.post(f"{url}/v1/plans", json={"part": {"friction": 0.16 + 0.001 * i},
-                                                        "options": {"baselines": False}})
-                    answers.append(f"{r.status_code} in {time.perf_counter() - t:.2f} s"
-                                   f" (Retry-After {r.headers.get('retry-after', '-')})")
-                    time.sleep(0.5)
-                holder.join()
+                row2 = _meanwhile(c, url, "/v1/verifications", dwell(0.5, 72), plans)
                 for k in range(14):
                     c.post(f"{url}/v1/responses", json={"samples": 401, "psi_count": 59 + k})
                 r = c.post(f"{url}/v1/plans", json={})
                 row3 = f"{r.status_code}, X-Cache {r.headers.get('x-cache')}"
+                row4 = _meanwhile(c, url, "/v1/plans", ROW4, plans)
         finally:
             stop_server(proc, signal.SIGTERM)
-        rows.append((label, row1, long.get("answer", "?"), answers, row3))
+        rows.append((label, row1, row2, row3, row4))
     print("| tree | row 1: 9.9 s dwell x 144 | row 2: long verification | row 2: fresh plans "
-          "meanwhile | row 3: POST {} after 14 large responses |\n|---|---|---|---|---|")
-    for label, row1, held, answers, row3 in rows:
-        print(f"| {label} | {row1} | {held} | {'; '.join(answers)} | {row3} |")
+          "meanwhile | row 3: POST {} after 14 large responses | row 4: largest plan | "
+          "row 4: fresh plans meanwhile |\n|---|---|---|---|---|---|---|")
+    for label, row1, (held2, answers2), row3, (held4, answers4) in rows:
+        print(f"| {label} | {row1} | {held2} | {'; '.join(answers2)} | {row3} | {held4} | "
+              f"{'; '.join(answers4)} |")
 
 
 # Valid plans whose cost the estimate cannot see well (measured this session on the Planner
