@@ -437,7 +437,9 @@ class Planner:
                 # A close neighbour's loop already found how far its NLP's margins must give
                 # (tightened bound, calmer bore, dearer penalty): start there rather than
                 # repeat those solves (robustness case 0 at joint stiffness x1.05: 3 solves).
-                margin, penalty, credit = learned.margin, learned.penalty, learned.credit
+                margin, penalty = learned.margin, learned.penalty
+                # a damped neighbour's credit is no undamped arm's (its energy cannot fall)
+                credit = learned.credit if damped(robot, chamfer) else 1.0
                 working = limits.replace(
                     max_contact_force=limits.max_contact_force * learned.force_ratio)
                 data = problem_data(robot, chamfer, working, sample_period=sample_period,
@@ -592,7 +594,8 @@ class Planner:
             near = self._servo_neighbour(key) if warm_start else None
             if near is not None:
                 start, guess = near.jerk, near.jerk.size
-                working, margin, credit = limit * near.force_ratio, near.margin, near.credit
+                working, margin = limit * near.force_ratio, near.margin
+                credit = near.credit if damped(robot, chamfer) else 1.0
             history: list[Attempt] = []
             iterations = evaluations = 0
             solve_time = 0.0
