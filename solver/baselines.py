@@ -23,25 +23,33 @@ import numpy as np
 
 from solver import budget
 from solver.axis import Motion, at_rest, effective_jerk, run_to_rest, velocity_change
+from solver.certificate import force_after
 from solver.constants import (
     BASELINE_HORIZON_FACTOR,
     BASELINE_ISLAND_PROBES,
     BASELINE_ISLAND_SCORE,
     BASELINE_MAX_EVALUATIONS,
+    BASELINE_MODEL_DIRECTIONS,
+    BASELINE_MODEL_RTOL,
+    BASELINE_MODEL_SPREAD,
+    BASELINE_MODEL_TRIALS,
     BASELINE_REFINE_NEAR,
     BASELINE_SPEED_RTOL,
     DEFAULT_SAMPLE_PERIOD,
     MIN_Z_VELOCITY,
     PSI_STUDY_COUNT,
+    SERVO_MAX_PERIODS,
     SYNTHESIS_PIECES,
     SYNTHESIS_SAMPLES,
     VERIFY_PSI_COUNT,
 )
-from solver.errors import NotConverged
-from solver.params import Chamfer, Limits
+from solver.errors import InvalidParameter, NotConverged
+from solver.model import linearize
+from solver.params import Chamfer, Limits, RobotParams
+from solver.planning_model import PlanningModel
 from solver.profile import Profile
 from solver.response import paper_synthesis, step_responses
-from solver.verify import Verification, grid_count, refine, verify
+from solver.verify import Verification, damped, grid_count, refine, verify
 
 
 @dataclass(frozen=True)
@@ -334,15 +342,112 @@ class ConstantSpeedBaseline:
     evaluations: int
 
 
+def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
+                             sample_period: float = DEFAULT_SAMPLE_PERIOD,
+                             tolerance: float = 0.0, guess: float | None = None
+                             ) -> float | None:
+    """The planning model's largest constant speed (m/s): where its predicted peak force and
+    the certificate of its predicted energy at the bore's entry stay within the limit.
+
+    The model (:class:`solver.planning_model.PlanningModel`: the linearised arm, discretised
+    exactly, and the verifier's contact law) runs :func:`constant_speed_motion` from first
+    contact to the corner's crossing, in as many periods as the servo's, each a little shorter
+    so that the last ends there, on BASELINE_MODEL_DIRECTIONS directions over [0, π) (the linear
+    arm is symmetric under ψ -> ψ + π); its score is max(peak, certificate) / limit, and the
+    speed where it crosses 1 is found by false position in log-log (from ``guess``, m/s), to
+    BASELINE_MODEL_RTOL. It predicts where the verified answer is; it proves nothing (the
+    search verifies every trial). None where it does not apply: a damped arm (its bore's
+    decay is the verifier's windows, which the model does not run), a servo period too long
+    for the contact, a chamfer stage of more than SERVO_MAX_PERIODS periods, or no crossing
+    within BASELINE_MODEL_TRIALS simulations.
+    """
+    if damped(robot, chamfer) or not chamfer.touches:
+        return None
+    try:
+        model = PlanningModel(robot, chamfer, sample_period)
+    except InvalidParameter:
+        return None
+    lin = linearize(robot)
+    psi = np.arange(BASELINE_MODEL_DIRECTIONS) * (math.pi / BASELINE_MODEL_DIRECTIONS)
+    corner = chamfer.corner_depth(limits.max_contact_force)
+    limit = limits.max_contact_force * (1 + tolerance)
+    top = limits.max_z_velocity
+
+    def log_score(v: float) -> float:
+        budget.check()
+        motion = constant_speed_motion(v, chamfer, limits, sample_period=sample_period)
+        crossing = motion.crossing_time(corner)
+        if crossing is None:
+            raise _NoPrediction
+        # periods that end exactly at the corner, where the certificate takes the energy: the
+        # linear model's bore is not energy-exact, and a horizon ending a period past it
+        # made the score jump with the period count (the speed found moved by 2 %)
+        n = max(1, math.ceil(crossing / sample_period))
+        if n > SERVO_MAX_PERIODS:
+            raise _NoPrediction
+        period = crossing / n
+        at = PlanningModel(robot, chamfer, period, substep_count=model.q)
+        z, rate, acc = motion.evaluate(np.arange(n + 1) * period)
+        pred = at.predict(np.stack([z[:-1], rate[:-1], acc[:-1]], axis=1),
+                          np.diff(acc) / period, psi, interpreted=True)
+        bore = force_after(lin, chamfer, psi, pred.energy)
+        worst = max(float(pred.normal.max()), float(bore.max()))
+        return math.log(worst / limit) if worst > 0 else -math.inf
+
+    v = min(guess if guess is not None and 0 < guess < top else 0.1 * top, top)
+    trials = 0
+    try:
+        f = log_score(v)
+        trials += 1
+        lo, f_lo, hi, f_hi = (v, f, math.nan, math.nan) if f <= 0 else (math.nan, math.nan, v, f)
+        while (math.isnan(lo) or math.isnan(hi)) and trials < BASELINE_MODEL_TRIALS:
+            v = min(2 * lo, top) if math.isnan(hi) else hi / 2
+            if math.isnan(hi) and lo >= top:
+                return top  # passes at v_max: nothing to bracket
+            f = log_score(v)
+            trials += 1
+            if f <= 0:
+                lo, f_lo = v, f
+            else:
+                hi, f_hi = v, f
+        side = 0  # Illinois: halve the value of an end kept twice in a row
+        while not (math.isnan(lo) or math.isnan(hi)) and hi > lo * (1 + BASELINE_MODEL_RTOL) \
+                and trials < BASELINE_MODEL_TRIALS:
+            a, b = math.log(lo), math.log(hi)
+            x = b - f_hi * (b - a) / (f_hi - f_lo) if math.isfinite(f_lo) else 0.5 * (a + b)
+            v = math.exp(min(max(x, a + 0.05 * (b - a)), b - 0.05 * (b - a)))
+            f = log_score(v)
+            trials += 1
+            if f <= 0:
+                lo, f_lo = v, f
+                if side == -1:
+                    f_hi /= 2
+                side = -1
+            else:
+                hi, f_hi = v, f
+                if side == 1:
+                    f_lo /= 2
+                side = 1
+    except _NoPrediction:
+        return None
+    return None if math.isnan(lo) or math.isnan(hi) else lo
+
+
+class _NoPrediction(Exception):
+    """The planning model cannot run this constant speed (see predicted_constant_speed)."""
+
+
 def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
                         psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
                         sample_period: float = DEFAULT_SAMPLE_PERIOD,
                         start_duration: float | None = None) -> ConstantSpeedBaseline:
     """The largest verified cruise speed, to BASELINE_SPEED_RTOL (see :func:`largest_passing`).
 
-    ``start_duration`` (s), e.g. the optimal plan's chamfer stage, makes the search's first
-    trial the speed that covers Δz_end in that time, instead of v_max: the same answer, in
-    fewer and cheaper trials (see ``start`` in :func:`largest_passing`).
+    The search's first trial (``start`` in :func:`largest_passing`) is BASELINE_MODEL_SPREAD
+    above the planning model's prediction (:func:`predicted_constant_speed`) on an undamped
+    arm; where the model does not apply, the speed that covers Δz_end in ``start_duration``
+    (s), e.g. the optimal plan's chamfer stage; without either, v_max. Only the trials move:
+    every answer is verified as before.
     """
 
     def profile(v: float) -> Profile:
@@ -368,7 +473,16 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
     start = None
     if start_duration is not None and start_duration > 0 and chamfer.end_depth > 0:
         start = chamfer.end_depth / start_duration
-    found = largest_passing(check, limits.max_z_velocity, start=start, confirm=confirm)
+    top = limits.max_z_velocity
+    predicted = predicted_constant_speed(robot, chamfer, limits,  # type: ignore[arg-type]
+                                         sample_period=sample_period, tolerance=tolerance,
+                                         guess=start)
+    if predicted is not None:
+        # just above the model's crossing: a failure there is cheap (its first batch of
+        # directions fails) and bounds the bracket close above the answer
+        start = predicted * (1 + BASELINE_MODEL_SPREAD)
+    found = largest_passing(check, top, start=start if start is not None and start < top
+                            else None, confirm=confirm)
     if found.passed is None:
         return ConstantSpeedBaseline(0.0, math.inf, None, found.rejected, found.evaluations)
     return ConstantSpeedBaseline(found.value, found.passed.chamfer_time, found.passed,

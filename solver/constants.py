@@ -382,6 +382,15 @@ BASELINE_ISLAND_SCORE = 0.1
 # Such gaps tried per search, the widest first: every gap of a slowly rising score (case 3)
 # took all 24 trials; 2 probes cost ~0.7 s where no island is
 BASELINE_ISLAND_PROBES = 2
+# The constant-speed search's first trial is this much above the planning model's crossing
+# speed (solver.baselines.predicted_constant_speed), on an undamped arm:
+# measured on the default arm and robustness cases 0-5, the model's speed was 0.906-1.000 of
+# the verified answer, never above it (why it is low was not measured). On a damped arm the
+# model's bore has no windows: it was 9 % low, and it is not used.
+BASELINE_MODEL_SPREAD = 0.04
+BASELINE_MODEL_DIRECTIONS = 16  # planning-model directions over [0, π) for that prediction
+BASELINE_MODEL_RTOL = 5e-3  # its crossing speed, relative
+BASELINE_MODEL_TRIALS = 16  # model simulations for it, at most
 SYNTHESIS_SAMPLES = 1201  # step-response samples over the synthesis horizon
 SYNTHESIS_PIECES = 48  # pieces of the resampled synthesis profile handed to the verifier
 

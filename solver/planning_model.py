@@ -154,18 +154,8 @@ def _law(edge: bool) -> ca.Function:
                        {"cse": True})
 
 
-@functools.cache
-def _period(q: int, edge: bool) -> ca.Function:
-    """One servo period of Q = ``q`` sub-steps for one direction, with its Jacobians.
-
-    (x (6), s (3), j, ψ, arm (79), chamfer (8)) ->
-    (x⁺ (6), N (q), p_wall (q), ∂x⁺/∂x (6x6), ∂x⁺/∂(s, j) (6x4), ∂N/∂x (qx6), ∂N/∂(s, j) (qx4)),
-    with s = (z, ż, z̈) at the period's start and j its constant jerk: z(t) inside the period
-    is the cubic they define, so four numbers carry the period's whole dependence on the
-    motion. N and p_wall are at nodes 1..q (node 0 is the previous period's last). Where the
-    law has a kink (contact starts, the corner) the Jacobian is that of the side CasADi's
-    if_else takes.
-    """
+def _period_graph(q: int, edge: bool) -> tuple[list[ca.SX], ca.SX, ca.SX, ca.SX]:
+    """One servo period's inputs (x, s, j, ψ, arm, chamfer) and its x⁺, N (q) and p_wall (q)."""
     law = _law(edge)
     x = ca.SX.sym("x", _STATE)
     s = ca.SX.sym("s", 3)
@@ -191,26 +181,55 @@ def _period(q: int, edge: bool) -> ca.Function:
         n1, f0, pw = law(xi[0:2], xi[3:5], zi, vi, psi, ch)
         normals.append(n1)
         walls.append(pw)
-    normal, wall = ca.vertcat(*normals), ca.vertcat(*walls)
+    return [x, s, jk, psi, arm, ch], xi, ca.vertcat(*normals), ca.vertcat(*walls)
+
+
+@functools.cache
+def _period(q: int, edge: bool) -> ca.Function:
+    """One servo period of Q = ``q`` sub-steps for one direction, with its Jacobians.
+
+    (x (6), s (3), j, ψ, arm (79), chamfer (8)) ->
+    (x⁺ (6), N (q), p_wall (q), ∂x⁺/∂x (6x6), ∂x⁺/∂(s, j) (6x4), ∂N/∂x (qx6), ∂N/∂(s, j) (qx4)),
+    with s = (z, ż, z̈) at the period's start and j its constant jerk: z(t) inside the period
+    is the cubic they define, so four numbers carry the period's whole dependence on the
+    motion. N and p_wall are at nodes 1..q (node 0 is the previous period's last). Where the
+    law has a kink (contact starts, the corner) the Jacobian is that of the side CasADi's
+    if_else takes.
+    """
+    inputs, xi, normal, wall = _period_graph(q, edge)
+    x, s, jk = inputs[0], inputs[1], inputs[2]
     motion = ca.vertcat(s, jk)
     outs = [xi, normal, wall, ca.jacobian(xi, x), ca.jacobian(xi, motion),
             ca.jacobian(normal, x), ca.jacobian(normal, motion)]
     return cached_compiled(lambda opts: ca.Function(
-        f"planning_period_{q}_{'edge' if edge else 'paper'}",
-        [x, s, jk, psi, arm, ch], outs, {**opts, "cse": True}))
+        f"planning_period_{q}_{'edge' if edge else 'paper'}", inputs, outs,
+        {**opts, "cse": True}))
+
+
+@functools.cache
+def _period_values(q: int, edge: bool) -> ca.Function:
+    """:func:`_period`'s first three outputs alone, interpreted (CasADi's virtual machine):
+    nothing is compiled, so a sub-step count no process has used before costs no compile
+    (the compiled period function with its Jacobians took ~15 s to build at Q = 6). Measured
+    at Q = 6, 30 periods, 16 directions: 14.5 ms a call against the compiled one's 10.2."""
+    inputs, xi, normal, wall = _period_graph(q, edge)
+    return ca.Function(f"planning_values_{q}_{'edge' if edge else 'paper'}", inputs,
+                       [xi, normal, wall], {"cse": True})
 
 
 @functools.lru_cache(maxsize=PLANNING_HORIZON_CACHE)
-def _horizon(q: int, edge: bool, n: int, m: int, sensitivities: bool) -> ca.Function:
+def _horizon(q: int, edge: bool, n: int, m: int, sensitivities: bool,
+             interpreted: bool = False) -> ca.Function:
     """n periods for m directions in one call, with forward sensitivities to the n jerks.
 
     (s (3 x n), j (1 x n), ∂(s, j)/∂jerk (4 x n·n), ψ (1 x m), arm, chamfer) ->
     (x_end (6 x m), N (q·n x m), p_wall (q·n x m), ∂x_end/∂jerk (6·n x m), ∂N/∂jerk
     (q·n·n x m)); without ``sensitivities`` the last two are absent. The compiled period
     (:func:`_period`) does the work; mapaccum and map keep the loops out of Python, whose
-    call overhead was most of a simulation's time.
+    call overhead was most of a simulation's time. ``interpreted`` (without sensitivities):
+    the period's values alone, compiling nothing (:func:`_period_values`).
     """
-    period = _period(q, edge)
+    period = _period_values(q, edge) if interpreted and not sensitivities else _period(q, edge)
     x, S = ca.MX.sym("x", _STATE), ca.MX.sym("S", _STATE, n)
     s, j, dm = ca.MX.sym("s", 3), ca.MX.sym("j"), ca.MX.sym("dm", 4, n)
     psi = ca.MX.sym("psi")
@@ -336,48 +355,87 @@ class PlanningModel:
             directions).
         """
         jerk = np.asarray(jerk, dtype=float)
-        psi = np.atleast_1d(np.asarray(psi, dtype=float))
         if jerk.ndim != 1 or jerk.size < 1 or not np.all(np.isfinite(jerk)):
             raise InvalidParameter("jerk must be a finite vector, shape (n,), n >= 1",
                                    field="jerk")
-        if psi.ndim != 1 or psi.size < 1 or not np.all(np.isfinite(psi)):
-            raise InvalidParameter("psi must be a finite vector, shape (m,)", field="psi")
-        n, m, q = jerk.size, psi.size, self.q
+        psi = _directions(psi)
+        n = jerk.size
         maps = sample_maps(n, self.sample_period)  # (n + 1, 3, n): (z, ż, z̈) per unit jerk
         states = maps @ jerk  # (n + 1, 3)
-        edge = self.chamfer.geometry == "edge"
-        run = _horizon(q, edge, n, m, sensitivities)
-        row = psi[None, :]
+        if not sensitivities:
+            return self.predict(states[:-1], jerk, psi)
+        run = _horizon(self.q, self.chamfer.geometry == "edge", n, psi.size, True)
         # the period's motion inputs: its start state and jerk, and their derivatives
         motion = np.concatenate([maps[:-1], np.eye(n)[:, None, :]], axis=1)  # (n, 4, n)
-        if sensitivities:
-            out = run(states[:-1].T, jerk[None, :], np.hstack(list(motion)), row,
-                      self._arm, self._chamfer)
-        else:
-            out = run(states[:-1].T, jerk[None, :], row, self._arm, self._chamfer)
+        out = run(states[:-1].T, jerk[None, :], np.hstack(list(motion)), psi[None, :],
+                  self._arm, self._chamfer)
+        return self._prediction(out, n, psi, sensitivities=True)
+
+    def predict(self, starts: np.ndarray, jerk: np.ndarray, psi: np.ndarray, *,
+                interpreted: bool = False) -> Prediction:
+        """Simulate every direction along any motion that is one cubic per servo period.
+
+        Parameters
+        ----------
+        starts : (n, 3) m, m/s, m/s²
+            (z, ż, z̈) at the start of each period, z from first contact; the first start need
+            not be at rest (the arm is, at first contact).
+        jerk : (n,) m/s³
+            Each period's constant jerk.
+        psi : (m,) rad
+        interpreted : bool
+            Evaluate without compiling anything (a little slower; for callers that must not
+            wait for a first compile of this sub-step count, :func:`_period_values`).
+        """
+        starts = np.asarray(starts, dtype=float)
+        jerk = np.asarray(jerk, dtype=float)
+        if jerk.ndim != 1 or jerk.size < 1 or not np.all(np.isfinite(jerk)):
+            raise InvalidParameter("jerk must be a finite vector, shape (n,), n >= 1",
+                                   field="jerk")
+        if starts.shape != (jerk.size, 3) or not np.all(np.isfinite(starts)):
+            raise InvalidParameter(f"starts must be finite, shape ({jerk.size}, 3)",
+                                   field="starts")
+        psi = _directions(psi)
+        n = jerk.size
+        run = _horizon(self.q, self.chamfer.geometry == "edge", n, psi.size, False,
+                       interpreted)
+        out = run(starts.T, jerk[None, :], psi[None, :], self._arm, self._chamfer)
+        return self._prediction(out, n, psi, sensitivities=False)
+
+    def _prediction(self, out: list[ca.DM], n: int, psi: np.ndarray, *, sensitivities: bool
+                    ) -> Prediction:
+        """A horizon function's outputs for ``psi`` as a :class:`Prediction`."""
+        m, q = psi.size, self.q
+        row = psi[None, :]
         x = np.array(out[0])  # (6, m)
         normal = np.zeros((m, n * q + 1))
         wall = np.zeros((m, n * q + 1))
         wall[:, 0] = -self.chamfer.clearance
         normal[:, 1:] = np.array(out[1]).T
         wall[:, 1:] = np.array(out[2]).T
+        S = d_normal = d_energy = None
         if sensitivities:
             S = np.array(out[3]).T.reshape(m, n, _STATE).transpose(0, 2, 1)  # (m, 6, n)
             d_normal = np.zeros((m, n * q + 1, n))
             # per period a (q x n) block, column-major: (n periods, n jerks, q nodes)
             d_normal[:, 1:] = np.array(out[4]).T.reshape(m, n, n, q).transpose(
                 0, 1, 3, 2).reshape(m, n * q, n)
-        arm = self._arm[:, None]
-        ch = self._chamfer[:, None]
+        edge = self.chamfer.geometry == "edge"
         e_fun = _energy(edge).map(m) if m > 1 else _energy(edge)
-        e_out = e_fun(x, row, arm, ch)
+        e_out = e_fun(x, row, self._arm[:, None], self._chamfer[:, None])
         energy = np.array(e_out[0]).ravel()
-        d_energy = None
-        if sensitivities:
+        if S is not None:
             d_energy = np.einsum("mi,mik->mk", np.array(e_out[1]).T, S)
         return Prediction(np.arange(n * q + 1) * self.h, normal, wall, x.T.copy(), energy,
-                          d_normal if sensitivities else None, d_energy,
-                          S if sensitivities else None)
+                          d_normal, d_energy, S)
+
+
+def _directions(psi: np.ndarray) -> np.ndarray:
+    """ψ as a finite vector, shape (m,), m >= 1 (InvalidParameter naming ``psi`` otherwise)."""
+    out = np.atleast_1d(np.asarray(psi, dtype=float))
+    if out.ndim != 1 or out.size < 1 or not np.all(np.isfinite(out)):
+        raise InvalidParameter("psi must be a finite vector, shape (m,)", field="psi")
+    return out
 
 
 @functools.lru_cache(maxsize=PLANNING_HORIZON_CACHE)

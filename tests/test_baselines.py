@@ -214,3 +214,28 @@ def test_a_provisional_pass_needs_a_confirm() -> None:
     _, _, check, _ = _provisional(0.37, 0.0)
     with pytest.raises(ValueError, match="confirm"):
         largest_passing(check, 1.0)  # type: ignore[arg-type]
+
+
+def test_the_planning_models_constant_speed_is_bracketed_by_the_verifier() -> None:
+    """The planning model's crossing speed (the linearised arm, the exact law, the entry's
+    certificate) is just below where the verifier's verdict switches: on the default arm the
+    verifier passes it and fails the speed twice BASELINE_MODEL_SPREAD above it (the search
+    starts one spread above it). A damped arm gets no prediction (the model has no bore
+    windows), nor a contact that never happens."""
+    from solver.baselines import constant_speed_profile, predicted_constant_speed
+    from solver.constants import BASELINE_MODEL_SPREAD
+    from solver.params import Chamfer, Limits, ibm7545, ibm7545_damped
+    from solver.verify import verify
+
+    robot, part, limits = ibm7545(), Chamfer(), Limits()
+    v = predicted_constant_speed(robot, part, limits)
+    assert v is not None and 0 < v < limits.max_z_velocity
+    below = verify(robot, part, limits,
+                   constant_speed_profile(v, part, limits))
+    above = verify(robot, part, limits,
+                   constant_speed_profile(v * (1 + 2 * BASELINE_MODEL_SPREAD), part, limits),
+                   refine_failures=False)
+    assert below.passed and not above.passed
+    assert predicted_constant_speed(ibm7545_damped(), part, limits) is None
+    assert predicted_constant_speed(robot, part.replace(clearance=2 * part.misalignment),
+                                    limits) is None
