@@ -584,6 +584,10 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         state["runner"].store.close()
         await state["pool"].stop()
 
+    # threads of one verification that run at once (its wall time for the wait estimate)
+    parallel = precheck.verification_parallelism(
+        cfg.workers if cfg.worker_mode == "process" else 1)
+
     def speed() -> float | None:
         """This machine's speed factor, once the default plan has measured it (None before)."""
         value: float | None = state["speed"]
@@ -771,6 +775,9 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         # what it has, verified (app.jobs.plan_job, solver.budget.answer_by).
         limit = (precheck.job_limit(estimate)
                  if held and estimate is not None and kind in HELD_TO_ESTIMATE else None)
+        if kind == "verifications" and estimate is not None:
+            # its estimate is CPU time over VERIFY_THREADS threads; the wait counts wall time
+            estimate = precheck.verification_wall(estimate, parallel)
         try:
             result = await the_pool().submit(kind, payload, estimate, limit)
         except (PoolNotReady, PoolBusy, WorkerCrashed) as exc:

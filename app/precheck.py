@@ -15,12 +15,15 @@ verifications by the verifier's own cost model (solver.verify.estimated_cost).
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from app.convert import to_domain
 from schemas.plan import OptionsIn, PlanRequest
 from schemas.tools import ResponseRequest, VerificationRequest
 from solver.bounds import check_static_feasibility
+from solver.constants import VERIFY_COST_OVERHEAD, VERIFY_THREADS
 from solver.model import linearize
 from solver.profile import Profile
 from solver.verify import check_cost, damped, grid_count
@@ -62,6 +65,25 @@ RESPONSE_COST_PER_SAMPLE = 2.5e-5
 
 
 JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN = 2.0, 5.0  # a job's limit: factor x its estimate + margin, s
+
+
+def verification_wall(cost: float, parallel: int) -> float:
+    """A verification's expected wall time (s) from its estimated CPU time ``cost`` (s,
+    :func:`solver.verify.estimated_cost`): its directions run on VERIFY_THREADS threads,
+    ``parallel`` of them at once (the cores each worker has to itself). What the wait for a
+    worker counts; its limit stays on the CPU time (a worker that shares its cores takes
+    that long).
+
+    Measured (benchmarks/bench_service.py ``H``, one worker on 2 cores): a 0.5 s dwell at 72
+    directions, estimated at 24.4 CPU-s, answered in 8.0 s; the plans refused meanwhile were
+    told Retry-After 26-28 s where the CPU time counted as wall time."""
+    return VERIFY_COST_OVERHEAD + max(cost - VERIFY_COST_OVERHEAD, 0.0) / max(1, parallel)
+
+
+def verification_parallelism(workers: int) -> int:
+    """Threads of one verification that run at once with ``workers`` workers on this
+    machine's cores (at least 1, at most VERIFY_THREADS)."""
+    return max(1, min(VERIFY_THREADS, (os.cpu_count() or 1) // max(1, workers)))
 
 
 def job_limit(estimate: float) -> float:

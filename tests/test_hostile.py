@@ -416,8 +416,15 @@ def test_every_job_is_held_to_twice_its_estimate_and_5_s() -> None:
     (_, prime_limit), (v_est, v_limit), (r_est, r_limit), (p_est, p_limit), \
         (d_est, d_limit) = pool.costs
     assert prime_limit is None
-    assert v_est == pytest.approx(check_cost(robot, chamfer, limits, slow, 72))
-    assert v_limit == 2 * v_est + 5
+    # the limit from its CPU time; the wait from its wall time, its threads at once
+    cpu = check_cost(robot, chamfer, limits, slow, 72)
+    assert v_limit == pytest.approx(2 * cpu + 5)
+    assert v_est == pytest.approx(precheck.verification_wall(
+        cpu, precheck.verification_parallelism(1)))
+    assert (v_est < cpu) == (precheck.verification_parallelism(1) > 1)
+    # as many workers as cores: each verification has one core, its wall time its CPU time
+    assert precheck.verification_parallelism(os.cpu_count() or 1) == 1
+    assert precheck.verification_wall(cpu, 1) == pytest.approx(cpu)
     assert r_est == pytest.approx(0.05 + 2.5e-5 * 72 * 401) and r_limit == 2 * r_est + 5
     assert p_est is not None and p_est > 4 and p_limit == 2 * p_est + 5
     assert d_est is not None and d_est > 2 * p_est and d_limit == 2 * d_est + 5
