@@ -764,8 +764,13 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         seconds would cut them short on a slower one (a server that plans nothing at start-up
         measures nothing)."""
         speed = state["speed"]
-        if estimate is not None:
+        # what the wait counts: a verification's estimate is CPU time over VERIFY_THREADS
+        # threads, its wall time less where they run at once (its limit stays on the CPU time)
+        wait = estimate if estimate is None or kind != "verifications" else \
+            precheck.verification_wall(estimate, parallel)
+        if estimate is not None and wait is not None:
             estimate *= speed or 1.0
+            wait *= speed or 1.0
         held = held and (speed is not None or kind != "plan")
         # A job whose cost model is sound is held to it: twice its estimate and 5 s at most.
         # Verifications: a failing grid is their verdict unrefined (a profile dwelling 0.5 s
@@ -775,11 +780,8 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         # what it has, verified (app.jobs.plan_job, solver.budget.answer_by).
         limit = (precheck.job_limit(estimate)
                  if held and estimate is not None and kind in HELD_TO_ESTIMATE else None)
-        if kind == "verifications" and estimate is not None:
-            # its estimate is CPU time over VERIFY_THREADS threads; the wait counts wall time
-            estimate = precheck.verification_wall(estimate, parallel)
         try:
-            result = await the_pool().submit(kind, payload, estimate, limit)
+            result = await the_pool().submit(kind, payload, wait, limit)
         except (PoolNotReady, PoolBusy, WorkerCrashed) as exc:
             code = {PoolNotReady: "not_ready", PoolBusy: "busy",
                     WorkerCrashed: "worker_crashed"}[type(exc)]

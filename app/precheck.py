@@ -7,10 +7,11 @@ millisecond (the static check ~0.3 ms), so a request that can only be refused is
 once, also while every worker is busy, instead of after the queue.
 
 Each function raises the same :class:`solver.errors.SolverError` the worker would, and
-returns the job's estimated wall time in a worker (s on the reference machine, this repository's
-2-core sandbox): the pool's wait estimate counts it (app.pool.Workload). Plans and step
-responses are estimated from their size with the constants below (measured, default robot);
-verifications by the verifier's own cost model (solver.verify.estimated_cost).
+returns the job's estimate (s on the reference machine, this repository's 2-core sandbox):
+plans and step responses their wall time in a worker, estimated from their size with the
+constants below (measured, default robot); verifications their CPU time, by the verifier's
+own cost model (solver.verify.estimated_cost), whose wall time for the pool's wait estimate
+(app.pool.Workload) is :func:`verification_wall`.
 """
 
 from __future__ import annotations
@@ -83,7 +84,9 @@ def verification_wall(cost: float, parallel: int) -> float:
 def verification_parallelism(workers: int) -> int:
     """Threads of one verification that run at once with ``workers`` workers on this
     machine's cores (at least 1, at most VERIFY_THREADS)."""
-    return max(1, min(VERIFY_THREADS, (os.cpu_count() or 1) // max(1, workers)))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else \
+        (os.cpu_count() or 1)  # the cores this process may use, not the machine's
+    return max(1, min(VERIFY_THREADS, cores // max(1, workers)))
 
 
 def job_limit(estimate: float) -> float:

@@ -4,8 +4,8 @@ Run: ``.venv/bin/python benchmarks/bench_baselines.py [--cases N]``. For the def
 damped preset and N robustness cases (benchmarks/bench_plan.py, misalignment below each arm's
 static capacity), in one process: the case is planned once (the default method), then
 :func:`solver.baselines.best_constant_speed` runs twice from the plan's chamfer time, as the
-service runs it: with the planning model's prediction bracketing its first two trials
-(today), and with the prediction switched off (the search before it: its first trial from the
+service runs it: with its first trial just above the planning model's prediction (today),
+and with the prediction switched off (the search before it: its first trial from the
 plan's chamfer time). The two alternate which goes first from case to case, so the machine's
 drift falls on both. Per case: the prediction and what it cost, each search's answer, trials
 (verifier runs) and wall time, and the ratio of the times. Every answer is verified by the

@@ -30,8 +30,11 @@ from solver.constants import (
     BASELINE_ISLAND_SCORE,
     BASELINE_MAX_EVALUATIONS,
     BASELINE_MODEL_DIRECTIONS,
+    BASELINE_MODEL_FIRST,
+    BASELINE_MODEL_GUARD,
     BASELINE_MODEL_RTOL,
     BASELINE_MODEL_SPREAD,
+    BASELINE_MODEL_STEP,
     BASELINE_MODEL_TRIALS,
     BASELINE_REFINE_NEAR,
     BASELINE_SPEED_RTOL,
@@ -369,8 +372,8 @@ def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limit
         return None
     lin = linearize(robot)
     psi = np.arange(BASELINE_MODEL_DIRECTIONS) * (math.pi / BASELINE_MODEL_DIRECTIONS)
-    corner = chamfer.corner_depth(limits.max_contact_force)
     limit = limits.max_contact_force * (1 + tolerance)
+    corner = chamfer.corner_depth(limit)  # the verifier's, at its limit
     top = limits.max_z_velocity
 
     def log_score(v: float) -> float:
@@ -391,19 +394,21 @@ def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limit
         pred = at.predict(np.stack([z[:-1], rate[:-1], acc[:-1]], axis=1),
                           np.diff(acc) / period, psi, interpreted=True)
         bore = force_after(lin, chamfer, psi, pred.energy)
-        worst = max(float(pred.normal.max()), float(bore.max()))
+        worst = max(float(np.max(pred.normal)), float(np.max(bore)))
+        if math.isnan(worst):
+            raise _NoPrediction  # never a pass
         return math.log(worst / limit) if worst > 0 else -math.inf
 
-    v = min(guess if guess is not None and 0 < guess < top else 0.1 * top, top)
+    v = guess if guess is not None and 0 < guess < top else BASELINE_MODEL_FIRST * top
     trials = 0
     try:
         f = log_score(v)
         trials += 1
         lo, f_lo, hi, f_hi = (v, f, math.nan, math.nan) if f <= 0 else (math.nan, math.nan, v, f)
         while (math.isnan(lo) or math.isnan(hi)) and trials < BASELINE_MODEL_TRIALS:
-            v = min(2 * lo, top) if math.isnan(hi) else hi / 2
             if math.isnan(hi) and lo >= top:
                 return top  # passes at v_max: nothing to bracket
+            v = min(BASELINE_MODEL_STEP * lo, top) if math.isnan(hi) else hi / BASELINE_MODEL_STEP
             f = log_score(v)
             trials += 1
             if f <= 0:
@@ -414,8 +419,12 @@ def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limit
         while not (math.isnan(lo) or math.isnan(hi)) and hi > lo * (1 + BASELINE_MODEL_RTOL) \
                 and trials < BASELINE_MODEL_TRIALS:
             a, b = math.log(lo), math.log(hi)
-            x = b - f_hi * (b - a) / (f_hi - f_lo) if math.isfinite(f_lo) else 0.5 * (a + b)
-            v = math.exp(min(max(x, a + 0.05 * (b - a)), b - 0.05 * (b - a)))
+            # false position where both ends' scores are finite (force_after is inf where it
+            # has no bound), the middle otherwise; never closer to an end than the guard
+            x = b - f_hi * (b - a) / (f_hi - f_lo) \
+                if math.isfinite(f_lo) and math.isfinite(f_hi) else 0.5 * (a + b)
+            guard = BASELINE_MODEL_GUARD * (b - a)
+            v = math.exp(min(max(x, a + guard), b - guard))
             f = log_score(v)
             trials += 1
             if f <= 0:
@@ -430,6 +439,8 @@ def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limit
                 side = 1
     except _NoPrediction:
         return None
+    if not math.isnan(lo) and lo >= top:
+        return top
     return None if math.isnan(lo) or math.isnan(hi) else lo
 
 

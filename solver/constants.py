@@ -360,6 +360,10 @@ PLAN_PENALTY_MAX = 1e5
 PLAN_RELAX_SLACK = 0.05
 PLAN_RELAX_FORCE = 0.15
 PLAN_RELAX_ENERGY = 0.4
+# A damped arm's energy caps are credited with the share of the entry energy its bore's
+# windows took out (solver.plan.decay_credit) up to this factor of the way up to the safe
+# level (the damped default's was 1.176)
+PLAN_CREDIT_MAX = 2.0
 
 # Speeds tried for the constant-speed floor (Planner.floor), each one baseline bracket below
 # the last: the baseline's exact profile passes, its servo samples may not.
@@ -391,6 +395,9 @@ BASELINE_MODEL_SPREAD = 0.04
 BASELINE_MODEL_DIRECTIONS = 16  # planning-model directions over [0, π) for that prediction
 BASELINE_MODEL_RTOL = 5e-3  # its crossing speed, relative
 BASELINE_MODEL_TRIALS = 16  # model simulations for it, at most
+BASELINE_MODEL_FIRST = 0.1  # its first speed without a guess, a share of v_max
+BASELINE_MODEL_STEP = 2.0  # its bracketing steps, a factor in speed
+BASELINE_MODEL_GUARD = 0.05  # a false-position trial keeps this share of the bracket from its ends
 SYNTHESIS_SAMPLES = 1201  # step-response samples over the synthesis horizon
 SYNTHESIS_PIECES = 48  # pieces of the resampled synthesis profile handed to the verifier
 

@@ -39,6 +39,7 @@ from solver.constants import (
     NLP_WARM_MEMORY,
     PLAN_AUTO_SUBSTEPS,
     PLAN_CAP_EXCESS,
+    PLAN_CREDIT_MAX,
     PLAN_ENERGY_MARGIN,
     PLAN_ENERGY_SHRINK,
     PLAN_EXCHANGE_MIN_GAP,
@@ -141,7 +142,9 @@ def energy_cap(robot: RobotParams, chamfer: Chamfer, force: float, psi: np.ndarr
 
     The rest level plus (1 − margin) of the way to the safe level at ``force`` (N, the force
     the verifier's certificate must stay within), so that the bore's energy certificate
-    (solver.certificate) holds with room for the verifier's sampled profile and nonlinear arm.
+    (solver.certificate) holds with room for the verifier's sampled profile and nonlinear arm
+    (with a ``credit`` above 1, past the safe level: the bore's windows must then bring it
+    down).
     The rest level is the linear model's (the lowest terminal energy the NLP can reach), not
     the certificate's, which is lower by its proven kinematic floor: from there a cap, and
     every lower cap after a failed certificate, stays above what the NLP can reach (under the
@@ -170,8 +173,8 @@ def decay_credit(robot: RobotParams, chamfer: Chamfer, psi: np.ndarray, force: f
     times the credit it was planned with, is the credit for planning up to the safe level
     after the decay: entry energy ≈ rest + (1 − margin)·credit'·(safe − rest). It is never
     below ``credit`` (a bound that came out higher is the calm step's business), and on an
-    undamped arm it is ``credit``: its energy cannot fall. The verifier judges the plan; a
-    relaxed plan that fails is not kept.
+    undamped arm it is ``credit``: its energy cannot fall. It is at most PLAN_CREDIT_MAX. The
+    verifier judges the plan; a relaxed plan that fails is not kept.
     """
     bound = verification.bore_bound
     if not damped(robot, chamfer) or not (math.isfinite(bound) and 0 < bound < force):
@@ -179,9 +182,11 @@ def decay_credit(robot: RobotParams, chamfer: Chamfer, psi: np.ndarray, force: f
     lin = linearize(robot)
     rest, safe = bore_energy(lin, chamfer, psi, force, model_rest=True)
     _, reached = bore_energy(lin, chamfer, psi, bound, model_rest=True)
-    above = np.maximum(reached - rest, 1e-300)
+    above = reached - rest
+    if not np.all(above > 0):  # a bound at the rest level measures no decay
+        return credit
     ratio = (1 - margin) * credit * (safe - rest) / above
-    return max(credit, float(np.min(ratio)))
+    return min(max(credit, float(np.min(ratio))), PLAN_CREDIT_MAX)
 
 
 @dataclass(frozen=True)

@@ -72,17 +72,40 @@ def test_a_damped_credit_plans_the_decayed_energy_up_to_the_safe_level(
 
 
 @pytest.mark.slow
-def test_the_damped_default_plans_on_its_bores_decay(planner: Planner, robot: RobotParams
-                                                     ) -> None:
+def test_the_damped_default_plans_on_its_bores_decay(robot: RobotParams) -> None:
     """ibm7545-damped (2 % in each free mode): its caps bind at the certificate's safe level,
     while the windows leave its bore bound ~9 % under the limit. The relaxed re-solve plans on
     the measured decay: the plan is verified, and its chamfer stage is at least 5 % shorter
     than the undamped arm's (issue 31's target; 4.6 % without the credit)."""
     part, limits = Chamfer(), Limits()
     undamped = Planner().plan(robot, part, limits)
-    damped = planner.plan(ibm7545_damped(), part, limits)
+    damped = Planner().plan(ibm7545_damped(), part, limits)  # cold: no neighbour's credit
     assert undamped.status == "optimal" and damped.status == "optimal"
     assert damped.verification.passed
     assert damped.verification.bore_bound <= damped.verification.limit
     assert [a.action for a in damped.attempts][-2:] == ["relax", "accept"]
     assert damped.duration <= 0.95 * undamped.duration
+
+
+def test_a_bound_at_the_rest_level_earns_no_credit_and_none_is_unbounded(
+        verification: Verification) -> None:
+    """A bore bound at or under the resting contact's force (0.3 N_max: its safe level is not
+    above the rest level in every direction) measures no decay: the credit stays. One just
+    above it (0.5 N_max, whose uncapped credit would be ~4) earns PLAN_CREDIT_MAX."""
+    from solver.constants import PLAN_CREDIT_MAX
+
+    robot, part = ibm7545_damped(), Chamfer()
+    force = Limits().max_contact_force
+    lin = linearize(robot)
+    rest, safe = bore_energy(lin, part, PSI, force, model_rest=True)
+    for share, uncapped in ((0.3, False), (0.5, True)):
+        bound = share * force
+        _, reached = bore_energy(lin, part, PSI, bound, model_rest=True)
+        assert bool(np.all(reached > rest)) == uncapped
+        got = decay_credit(robot, part, PSI, force, replace(verification, bore_bound=bound),
+                           PLAN_ENERGY_MARGIN, 1.1)
+        if uncapped:
+            ratio = (1 - PLAN_ENERGY_MARGIN) * 1.1 * (safe - rest) / (reached - rest)
+            assert np.min(ratio) > PLAN_CREDIT_MAX and got == PLAN_CREDIT_MAX
+        else:
+            assert got == 1.1

@@ -423,7 +423,7 @@ def test_every_job_is_held_to_twice_its_estimate_and_5_s() -> None:
         cpu, precheck.verification_parallelism(1)))
     assert (v_est < cpu) == (precheck.verification_parallelism(1) > 1)
     # as many workers as cores: each verification has one core, its wall time its CPU time
-    assert precheck.verification_parallelism(os.cpu_count() or 1) == 1
+    assert precheck.verification_parallelism(len(os.sched_getaffinity(0))) == 1
     assert precheck.verification_wall(cpu, 1) == pytest.approx(cpu)
     assert r_est == pytest.approx(0.05 + 2.5e-5 * 72 * 401) and r_limit == 2 * r_est + 5
     assert p_est is not None and p_est > 4 and p_limit == 2 * p_est + 5
