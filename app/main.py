@@ -764,13 +764,13 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         seconds would cut them short on a slower one (a server that plans nothing at start-up
         measures nothing)."""
         speed = state["speed"]
-        # what the wait counts: a verification's estimate is CPU time over VERIFY_THREADS
-        # threads, its wall time less where they run at once (its limit stays on the CPU time)
-        wait = estimate if estimate is None or kind != "verifications" else \
-            precheck.verification_wall(estimate, parallel)
-        if estimate is not None and wait is not None:
+        wait = None  # what the wait for a worker counts, s on this machine
+        if estimate is not None:
+            # a verification's estimate is CPU time over VERIFY_THREADS threads, its wall
+            # time less where they run at once (its limit stays on the CPU time)
+            wait = (speed or 1.0) * (precheck.verification_wall(estimate, parallel)
+                                     if kind == "verifications" else estimate)
             estimate *= speed or 1.0
-            wait *= speed or 1.0
         held = held and (speed is not None or kind != "plan")
         # A job whose cost model is sound is held to it: twice its estimate and 5 s at most.
         # Verifications: a failing grid is their verdict unrefined (a profile dwelling 0.5 s

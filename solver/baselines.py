@@ -49,7 +49,7 @@ from solver.constants import (
 from solver.errors import InvalidParameter, NotConverged
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams
-from solver.planning_model import PlanningModel
+from solver.planning_model import PlanningModel, substeps
 from solver.profile import Profile
 from solver.response import paper_synthesis, step_responses
 from solver.verify import Verification, damped, grid_count, refine, verify
@@ -366,11 +366,11 @@ def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limit
     """
     if damped(robot, chamfer) or not chamfer.touches:
         return None
+    lin = linearize(robot)
     try:
-        model = PlanningModel(robot, chamfer, sample_period)
+        q = substeps(lin, chamfer, sample_period)  # the sub-step the contact needs
     except InvalidParameter:
         return None
-    lin = linearize(robot)
     psi = np.arange(BASELINE_MODEL_DIRECTIONS) * (math.pi / BASELINE_MODEL_DIRECTIONS)
     limit = limits.max_contact_force * (1 + tolerance)
     corner = chamfer.corner_depth(limit)  # the verifier's, at its limit
@@ -389,7 +389,7 @@ def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limit
         if n > SERVO_MAX_PERIODS:
             raise _NoPrediction
         period = crossing / n
-        at = PlanningModel(robot, chamfer, period, substep_count=model.q)
+        at = PlanningModel(robot, chamfer, period, substep_count=q)
         z, rate, acc = motion.evaluate(np.arange(n + 1) * period)
         pred = at.predict(np.stack([z[:-1], rate[:-1], acc[:-1]], axis=1),
                           np.diff(acc) / period, psi, interpreted=True)
@@ -492,8 +492,7 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
         # just above the model's crossing: a failure there is cheap (its first batch of
         # directions fails) and bounds the bracket close above the answer
         start = predicted * (1 + BASELINE_MODEL_SPREAD)
-    found = largest_passing(check, top, start=start if start is not None and start < top
-                            else None, confirm=confirm)
+    found = largest_passing(check, top, start=start, confirm=confirm)  # a start >= top: none
     if found.passed is None:
         return ConstantSpeedBaseline(0.0, math.inf, None, found.rejected, found.evaluations)
     return ConstantSpeedBaseline(found.value, found.passed.chamfer_time, found.passed,

@@ -354,10 +354,7 @@ class PlanningModel:
             Also return ∂normal/∂jerk and ∂energy/∂jerk (forward mode, one pass for all
             directions).
         """
-        jerk = np.asarray(jerk, dtype=float)
-        if jerk.ndim != 1 or jerk.size < 1 or not np.all(np.isfinite(jerk)):
-            raise InvalidParameter("jerk must be a finite vector, shape (n,), n >= 1",
-                                   field="jerk")
+        jerk = _jerks(jerk)
         psi = _directions(psi)
         n = jerk.size
         maps = sample_maps(n, self.sample_period)  # (n + 1, 3, n): (z, ż, z̈) per unit jerk
@@ -388,10 +385,7 @@ class PlanningModel:
             wait for a first compile of this sub-step count, :func:`_period_values`).
         """
         starts = np.asarray(starts, dtype=float)
-        jerk = np.asarray(jerk, dtype=float)
-        if jerk.ndim != 1 or jerk.size < 1 or not np.all(np.isfinite(jerk)):
-            raise InvalidParameter("jerk must be a finite vector, shape (n,), n >= 1",
-                                   field="jerk")
+        jerk = _jerks(jerk)
         if starts.shape != (jerk.size, 3) or not np.all(np.isfinite(starts)):
             raise InvalidParameter(f"starts must be finite, shape ({jerk.size}, 3)",
                                    field="starts")
@@ -428,6 +422,14 @@ class PlanningModel:
             d_energy = np.einsum("mi,mik->mk", np.array(e_out[1]).T, S)
         return Prediction(np.arange(n * q + 1) * self.h, normal, wall, x.T.copy(), energy,
                           d_normal, d_energy, S)
+
+
+def _jerks(jerk: np.ndarray) -> np.ndarray:
+    """Jerks as a finite vector, shape (n,), n >= 1 (InvalidParameter naming ``jerk``)."""
+    out = np.asarray(jerk, dtype=float)
+    if out.ndim != 1 or out.size < 1 or not np.all(np.isfinite(out)):
+        raise InvalidParameter("jerk must be a finite vector, shape (n,), n >= 1", field="jerk")
+    return out
 
 
 def _directions(psi: np.ndarray) -> np.ndarray:

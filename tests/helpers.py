@@ -12,6 +12,13 @@ import httpx
 import pytest
 
 
+async def started(pool: Any) -> None:
+    """Start ``pool`` and wait until its workers are ready (a pool test's first step)."""
+    await pool.start()
+    while not pool.ready:
+        await asyncio.sleep(0.05)
+
+
 def free_port(ports: range) -> int | None:
     """The first port of ``ports`` free on 127.0.0.1 (None if all are taken)."""
     for port in ports:

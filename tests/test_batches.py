@@ -30,7 +30,7 @@ from app.main import create_app
 from app.settings import Settings
 from app.store import BatchStore
 from schemas.batch import BatchRequest, GridIn
-from tests.helpers import free_port, wait_ready
+from tests.helpers import free_port, started, wait_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 FREE_PART = {"misalignment": 1e-4, "clearance": 2e-4}  # c >= e: no contact, no NLP
@@ -413,10 +413,8 @@ def test_a_hole_past_its_limit_is_the_rows_timeout_and_its_worker_serves_on(
 
     async def scenario() -> tuple[dict[str, Any], float, dict[str, Any], list[int], list[int]]:
         pool = ProcessPool(workers=1, queue_size=4, timeout=300.0, stop_grace=20.0)
-        await pool.start()
+        await started(pool)
         try:
-            while not pool.ready:
-                await asyncio.sleep(0.05)
             before = pool.worker_pids()
             executor = PoolExecutor(lambda: pool, lambda: 1.0)
             t0 = time.monotonic()

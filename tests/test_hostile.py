@@ -32,7 +32,7 @@ from solver.errors import TooExpensive
 from solver.params import Chamfer, Limits, ibm7545
 from solver.profile import Profile
 from solver.verify import check_cost, estimated_cost
-from tests.helpers import FakePool, free_port, wait_ready
+from tests.helpers import FakePool, free_port, started, wait_ready
 
 PORTS = range(8640, 8650)  # this file's ports for live servers
 ROOT = Path(__file__).resolve().parents[1]
@@ -284,12 +284,6 @@ def fake_workers(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(app.pool, "_worker_main", fake_worker.sleepy_worker)
 
 
-async def _ready(pool: Any) -> None:
-    await pool.start()
-    while not pool.ready:
-        await asyncio.sleep(0.05)
-
-
 def test_a_long_job_turns_a_fresh_plan_away_at_once_with_its_remaining_time(
         fake_workers: None) -> None:
     """One worker runs a job estimated at 40 s (row 1's verification): a fresh plan gets 503
@@ -299,7 +293,7 @@ def test_a_long_job_turns_a_fresh_plan_away_at_once_with_its_remaining_time(
 
     async def scenario() -> tuple[PoolBusy, float, dict[str, Any]]:
         pool = ProcessPool(workers=1, queue_size=8, timeout=60.0, max_wait=5.0)
-        await _ready(pool)
+        await started(pool)
         try:
             for _ in range(5):  # a cheap history
                 await pool.submit("plan", {"seconds": 0.0}, 0.1)
@@ -331,7 +325,7 @@ def test_background_jobs_leave_one_worker_to_plans(fake_workers: None) -> None:
 
     async def scenario() -> tuple[float, float]:
         pool = ProcessPool(workers=2, queue_size=8, timeout=60.0, max_wait=None)
-        await _ready(pool)
+        await started(pool)
         try:
             t0 = time.monotonic()
             background = [asyncio.create_task(pool.submit("verifications", {"seconds": 1.5},
