@@ -187,7 +187,8 @@ class _Metrics:
         self.cancelled = Counter("scara_cancelled_total", "Jobs cancelled because no client "
                                  "waited for them any more", registry=r)
         self.cost_ratio = Histogram(
-            "scara_job_cost_ratio", "A job's wall time in its worker over its estimate",
+            "scara_job_cost_ratio", "A job's wall time in its worker over the time it "
+            "was expected to take (what the wait counted)",
             ["kind"], buckets=(.25, .5, .75, 1, 1.5, 2, 3, 5, 10), registry=r)
         depth = Gauge("scara_queue_depth", "Requests waiting or being solved", registry=r)
         depth.set_function(lambda: float(pool_depth()))
@@ -549,11 +550,12 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
     metrics = _Metrics(lambda: the_pool().depth() if state["pool"] else 0, ready, cache,
                        lambda: float(state["speed"] or 1.0))
 
-    def observe_cost(kind: str, estimate: float, seconds: float) -> None:
-        """A job's estimated wall time against what it took (app.precheck's cost model)."""
-        if estimate > 0:
-            metrics.cost_ratio.labels(kind).observe(seconds / estimate)
-        log.info("job cost", extra={"fields": {"kind": kind, "estimated_s": round(estimate, 3),
+    def observe_cost(kind: str, expected: float, seconds: float) -> None:
+        """A job's expected wall time (what the wait counted, app.precheck.expected_wall)
+        against what it took."""
+        if expected > 0:
+            metrics.cost_ratio.labels(kind).observe(seconds / expected)
+        log.info("job cost", extra={"fields": {"kind": kind, "expected_s": round(expected, 3),
                                                "seconds": round(seconds, 3)}})
 
     @contextlib.asynccontextmanager
@@ -766,10 +768,9 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
         speed = state["speed"]
         wait = None  # what the wait for a worker counts, s on this machine
         if estimate is not None:
-            # a verification's estimate is CPU time over VERIFY_THREADS threads, its wall
-            # time less where they run at once (its limit stays on the CPU time)
-            wait = (speed or 1.0) * (precheck.verification_wall(estimate, parallel)
-                                     if kind == "verifications" else estimate)
+            # the wait counts what the job is expected to take; its limit, the estimate (a
+            # verification's on its CPU time, though its threads run at once)
+            wait = (speed or 1.0) * precheck.expected_wall(kind, estimate, parallel)
             estimate *= speed or 1.0
         held = held and (speed is not None or kind != "plan")
         # A job whose cost model is sound is held to it: twice its estimate and 5 s at most.

@@ -115,7 +115,7 @@ OVERRUN_SHARE = 0.5  # ... and this share of the time it has run (a job past its
 @dataclass
 class _Job:
     kind: str
-    estimate: float  # s of wall time in a worker; 0 where nothing is known
+    estimate: float  # s of wall time it is expected to take in a worker; 0: nothing known
     started: float | None = None  # time.monotonic() when it got a worker
     limit: float | None = None  # its own time limit, s (the pool's when None)
     seconds: float | None = None  # its wall time in the worker, once it has answered
@@ -125,7 +125,8 @@ class Workload:
     """The jobs a pool has queued and running, each with its own estimated cost, and how long
     a new request would wait for a worker.
 
-    A job's estimate is the request's own (its cost model, :mod:`app.precheck`); without one,
+    A job's estimate is the time the request is expected to take (its cost model,
+    :func:`app.precheck.expected_wall`; its limit is set apart from it); without one,
     the running mean of that kind of job. The wait is found by handing the queued jobs out in
     order, each to the worker free first, as the pool does: a running job frees its worker
     after its remaining estimate (one past its estimate after OVERRUN_SHARE of the time it

@@ -10,8 +10,9 @@ Each function raises the same :class:`solver.errors.SolverError` the worker woul
 returns the job's estimate (s on the reference machine, this repository's 2-core sandbox):
 plans and step responses their wall time in a worker, estimated from their size with the
 constants below (measured, default robot); verifications their CPU time, by the verifier's
-own cost model (solver.verify.estimated_cost), whose wall time for the pool's wait estimate
-(app.pool.Workload) is :func:`verification_wall`.
+own cost model (solver.verify.estimated_cost), whose wall time is :func:`verification_wall`.
+The estimates set each job's limit (:func:`job_limit`); what the pool's wait estimate
+(app.pool.Workload) counts is the time expected, :func:`expected_wall`.
 """
 
 from __future__ import annotations
@@ -30,16 +31,17 @@ from solver.profile import Profile
 from solver.verify import check_cost, damped, grid_count
 
 # A fresh plan of the default shape (8 x 40), cold, verified on 72 directions: p50 4.8 s,
-# p95 22 s (README, bench_speed); its baselines about as much again (bench_speed at e667204:
-# 3.6-4.0 s beside 3.8-4.2 s; twice in one process later: 1.0 and 1.9 times a cold default
-# plan). Other shapes scale with their KKT system, psi_count x intervals, to a power (the
-# sparse factorisations grow faster than the size); the verification with the directions
-# asked for. A damped arm's checks simulate bore windows until the energy has provably
-# decayed: measured on the damped preset against the default in one run, its loop took
-# PLAN_COST_DAMPED times as long and its baselines PLAN_COST_DAMPED_BASELINES.
+# p95 22 s (README, bench_speed); its baselines 6.0 s (the default plan's, in the start-up's
+# plan below, at 8cea20f: the constant speed 5.1-6.7 s, its four near-limit trials each a grid
+# and a refinement, and the synthesis 0.8-1.1 s; twice in one process). Other shapes scale
+# with their KKT system, psi_count x intervals, to a power (the sparse factorisations grow
+# faster than the size); the verification with the directions asked for. A damped arm's
+# checks simulate bore windows until the energy has provably decayed: measured on the damped
+# preset against the default in one run, its loop took PLAN_COST_DAMPED times as long and its
+# baselines PLAN_COST_DAMPED_BASELINES.
 PLAN_COST_DEFAULT = 4.8
 PLAN_COST_COLD = 10.7  # a cold plan, as every batch hole is (bench_batches, p50)
-PLAN_COST_BASELINES = 4.8
+PLAN_COST_BASELINES = 6.0
 PLAN_COST_SIZE_POWER = 1.3
 PLAN_COST_DAMPED = 3.6
 PLAN_COST_DAMPED_BASELINES = 1.9
@@ -55,9 +57,10 @@ PLAN_COST_STIFF_POWER = 2.0
 PLAN_COST_ANSWER = 1.4
 # The default plan at start-up (app.main's prime, which measures the machine): the workers'
 # warm-up has planned it already, so it is one warm IPOPT iteration from its own remembered
-# solution and the whole verification, 0.23-0.30 of a cold plan (measured twice in one run),
-# and its baselines
-PLAN_COST_PRIME_SOLVE = 1.2
+# solution and the whole verification (1.65 and 2.2 s, in the same process as the baselines
+# above), and its baselines. At 1.2 + 4.8 s the prime read this machine, the reference, as
+# 1.12-1.51x slower than itself (three starts), and every estimate by that much longer.
+PLAN_COST_PRIME_SOLVE = 2.0
 PLAN_DEFAULT_SIZE = 8 * 40
 VERIFY_DEFAULT_DIRECTIONS = 72
 # A step response: ~0.75 s for 72 directions x 401 samples (measured), about linear in both.
@@ -66,6 +69,18 @@ RESPONSE_COST_PER_SAMPLE = 2.5e-5
 
 
 JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN = 2.0, 5.0  # a job's limit: factor x its estimate + margin, s
+# What a job is expected to take, as a share of its estimate: the wait a refused request is
+# told (Retry-After) and the wait of the jobs queued after it. The estimates above are
+# upper-side on purpose, because they set the limits (a job is held to twice its estimate
+# and 5 s, and a plan's loop gets its estimate's share of that); counted whole, they made
+# Retry-After 2.1-2.5x the time really left. Each share is the median of wall time over
+# estimate (this machine's) per kind, from benchmarks/bench_service.py E (12 fresh jobs one
+# after the other on one worker), the geometric mean of two runs 20 minutes apart whose medians
+# differed by 1.4-1.5x (this machine's own drift): plans 0.71 and 1.0 (within a run 0.28-1.79:
+# a warm neighbour without baselines the least, a stiff contact the most), verifications 0.48
+# and 0.72, step responses 0.62 and 0.60. Batch holes are not measured: their estimate counts
+# whole.
+EXPECTED_SHARE = {"plan": 0.84, "verifications": 0.59, "responses": 0.61}
 
 
 def verification_wall(cost: float, parallel: int) -> float:
@@ -79,6 +94,14 @@ def verification_wall(cost: float, parallel: int) -> float:
     directions, estimated at 24.4 CPU-s, answered in 8.0 s; the plans refused meanwhile were
     told Retry-After 26-28 s where the CPU time counted as wall time."""
     return VERIFY_COST_OVERHEAD + max(cost - VERIFY_COST_OVERHEAD, 0.0) / max(1, parallel)
+
+
+def expected_wall(kind: str, estimate: float, parallel: int) -> float:
+    """The wall time (s, the estimate's machine) a job of ``kind`` estimated at ``estimate``
+    (s; a verification's in CPU-seconds, run ``parallel`` threads at once) is expected to
+    take: what the wait for a worker counts (EXPECTED_SHARE of the estimate's wall time)."""
+    wall = verification_wall(estimate, parallel) if kind == "verifications" else estimate
+    return EXPECTED_SHARE.get(kind, 1.0) * wall
 
 
 def verification_parallelism(workers: int) -> int:

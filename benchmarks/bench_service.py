@@ -36,6 +36,11 @@ tree, in the same run (see each section for how).
   59-72 directions, then ``POST {}`` (cached or not); (4) as (2) while the largest plan runs
   (16 ψ x 160 intervals, 144 verification directions, both baselines).
 
+* Estimates (``E``): fresh jobs of every kind (plans of several shapes, a stiff contact, the
+  damped arm; verifications; step responses), one after the other to a one-worker server per
+  tree: the wait estimate the pool counted for each beside its wall time in the worker (the
+  server's "job cost" log lines), and per kind the ratios' median and range.
+
 * Held plans (``P``): valid plans whose cost the estimate cannot see well, fresh, against a
   one-worker server per tree: each one's wall time beside the limit it was held to.
 
@@ -46,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import math
 import os
@@ -97,18 +103,22 @@ def rss_mb(pid: int) -> float:
 
 def start_server(workers: int, queue: int, port: int | None = None,
                  max_wait: float | None = None, tree: Path = ROOT,
-                 solve_timeout: float | None = None) -> tuple[subprocess.Popen[bytes], str]:
+                 solve_timeout: float | None = None, log_path: Path | None = None
+                 ) -> tuple[subprocess.Popen[bytes], str]:
     """A server from ``tree``, once ready; one that exits or is not ready within 600 s ends
-    the benchmark with the tail of its stderr."""
+    the benchmark with the tail of its stderr (``log_path``: its log, at level info, kept
+    there)."""
     port = port or free_port()
     env = {**os.environ, "SCARA_INSERT_WORKERS": str(workers),
            **({} if solve_timeout is None else
               {"SCARA_INSERT_SOLVE_TIMEOUT": str(solve_timeout)}),
-           "SCARA_INSERT_QUEUE_SIZE": str(queue), "SCARA_INSERT_LOG_LEVEL": "warning",
+           "SCARA_INSERT_QUEUE_SIZE": str(queue),
+           "SCARA_INSERT_LOG_LEVEL": "warning" if log_path is None else "info",
            "SCARA_INSERT_WORKER_MODE": "process"}
     if max_wait is not None:
         env["SCARA_INSERT_MAX_WAIT"] = str(max_wait)
-    with tempfile.TemporaryFile() as log:  # the child keeps writing to its own descriptor
+    with (tempfile.TemporaryFile() if log_path is None else open(log_path, "w+b")) as log:
+        # the child keeps writing to its own descriptor
         proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory",
                                  "app.main:app_factory", "--host", "127.0.0.1", "--port",
                                  str(port), "--log-level", "warning",
@@ -517,6 +527,79 @@ def section_held(trees: list[tuple[str, Path]], count: int) -> None:
             stop_server(proc, signal.SIGTERM)
 
 
+# Fresh jobs of every kind whose cost the estimates must follow: plans of each shape, stiffness
+# and damping, verifications of dwells and directions, step responses (each body its own, so
+# none is a cache hit)
+ESTIMATED = (
+    ("/v1/plans", {"part": {"friction": 0.151}}),
+    ("/v1/plans", {"part": {"friction": 0.152}, "options": {"baselines": False}}),
+    ("/v1/plans", {"part": {"friction": 0.153},
+                   "options": {"psi_count": 16, "intervals": 80, "baselines": False}}),
+    ("/v1/plans", {"part": {"friction": 0.154},
+                   "options": {"intervals": 160, "baselines": False}}),
+    ("/v1/plans", {"part": {"contact_stiffness": 3e7}, "options": {"baselines": False}}),
+    ("/v1/plans", {"robot": {"preset": "ibm7545-damped"}, "part": {"friction": 0.155},
+                   "options": {"baselines": False}}),
+    ("/v1/plans", {"part": {"friction": 0.156}, **ROW4}),
+    ("/v1/verifications", dwell(0.5, 72)),
+    ("/v1/verifications", dwell(0.2, 144, 510)),
+    ("/v1/verifications", dwell(0.05, 72, 200)),
+    ("/v1/responses", {"samples": 401, "psi_count": 72}),
+    ("/v1/responses", {"samples": 201, "psi_count": 36}),
+)
+
+
+def _label(body: dict) -> str:
+    """A short name of an ESTIMATED body (a verification's profile by its dwell)."""
+    if "profile" in body:
+        t = body["profile"]["t"]
+        return f"dwell {t[-9]:.2f} s x {len(t)} samples, {body['verify_psi_count']} ψ"
+    return json.dumps(body)
+
+
+def section_estimates(trees: list[tuple[str, Path]]) -> None:
+    """Each tree's estimates against what its jobs took (``E``): the ESTIMATED requests, one
+    after the other, to a one-worker server per tree, and from its log ("job cost") the wait
+    estimate the pool counted for each job beside its wall time in the worker; per kind, the
+    ratios' median and range. What a Retry-After is made of."""
+    print("\n## Estimates against wall time: one worker per tree, jobs one after the other\n")
+    print("| tree | request | HTTP | wait estimate | wall in worker | ratio |\n"
+          "|---|---|---|---|---|---|")
+    summary = []
+    for label, tree in trees:
+        with tempfile.TemporaryDirectory() as tmp:
+            log_path = Path(tmp) / "server.log"
+            proc, url = start_server(1, queue=4, tree=tree, solve_timeout=600,
+                                     log_path=log_path)
+            codes = []
+            try:
+                with httpx.Client(timeout=700) as c:
+                    for path, body in ESTIMATED:
+                        codes.append(c.post(f"{url}{path}", json=body).status_code)
+            finally:
+                stop_server(proc, signal.SIGTERM)
+            costs = []
+            for line in log_path.read_text(errors="replace").splitlines():
+                with contextlib.suppress(ValueError):
+                    entry = json.loads(line)
+                    if entry.get("message") == "job cost":
+                        costs.append(entry)
+        costs = costs[-len(ESTIMATED):]  # after the start-up's own (the default plan)
+        ratios: dict[str, list[float]] = {}
+        for (path, body), code, cost in zip(ESTIMATED, codes, costs, strict=False):
+            # the wait the pool counted (older trees log it as estimated_s)
+            wait = cost.get("expected_s", cost.get("estimated_s", math.nan))
+            ratio = cost["seconds"] / wait
+            ratios.setdefault(cost["kind"], []).append(ratio)
+            print(f"| {label} | `{path}` {_label(body)} | {code} | {wait:.2f} s "
+                  f"| {cost['seconds']:.2f} s | {ratio:.2f} |", flush=True)
+        summary += [(label, kind, r) for kind, r in ratios.items()]
+    print("\n| tree | kind | jobs | ratio median | min | max |\n|---|---|---|---|---|---|")
+    for label, kind, r in summary:
+        print(f"| {label} | {kind} | {len(r)} | {np.median(r):.2f} | {min(r):.2f} | "
+              f"{max(r):.2f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=60.0)
@@ -547,6 +630,8 @@ def main() -> None:
             section_stops(trees, args.stop_limit, args.stop_rounds)
         if "H" in args.sections:
             section_hostile(trees, args.hostile_plans)
+        if "E" in args.sections:
+            section_estimates(trees)
         if "P" in args.sections:
             section_held(trees, args.held_plans)
         if "L" in args.sections:

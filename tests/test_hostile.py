@@ -407,26 +407,48 @@ def test_every_job_is_held_to_twice_its_estimate_and_5_s() -> None:
         c.post("/v1/responses", json={"samples": 401, "psi_count": 72})
         c.post("/v1/plans", json={"part": {"friction": 0.16}})
         c.post("/v1/plans", json={"robot": {"preset": "ibm7545-damped"}})
-    (_, prime_limit), (v_est, v_limit), (r_est, r_limit), (p_est, p_limit), \
-        (d_est, d_limit) = pool.costs
+    (_, prime_limit), (v_wait, v_limit), (r_wait, r_limit), (p_wait, p_limit), \
+        (d_wait, d_limit) = pool.costs
     assert prime_limit is None
-    # the limit from its CPU time; the wait from its wall time, its threads at once
+    share = precheck.EXPECTED_SHARE
+    # the limit from its estimated CPU time; the wait from the wall time it is expected to
+    # take, its threads at once
     cpu = check_cost(robot, chamfer, limits, slow, 72)
     assert v_limit == pytest.approx(2 * cpu + 5)
-    assert v_est == pytest.approx(precheck.verification_wall(
+    assert v_wait == pytest.approx(share["verifications"] * precheck.verification_wall(
         cpu, precheck.verification_parallelism(1)))
-    assert (v_est < cpu) == (precheck.verification_parallelism(1) > 1)
+    assert v_wait < cpu
     # as many workers as cores: each verification has one core, its wall time its CPU time
     assert precheck.verification_parallelism(len(os.sched_getaffinity(0))) == 1
     assert precheck.verification_wall(cpu, 1) == pytest.approx(cpu)
-    assert r_est == pytest.approx(0.05 + 2.5e-5 * 72 * 401) and r_limit == 2 * r_est + 5
-    assert p_est is not None and p_est > 4 and p_limit == 2 * p_est + 5
-    assert d_est is not None and d_est > 2 * p_est and d_limit == 2 * d_est + 5
+    r_est = 0.05 + 2.5e-5 * 72 * 401
+    assert r_limit == pytest.approx(2 * r_est + 5) and r_wait == pytest.approx(
+        share["responses"] * r_est)
+    assert p_wait is not None and d_wait is not None
+    p_est, d_est = p_wait / share["plan"], d_wait / share["plan"]
+    assert p_est > 4 and p_limit == pytest.approx(2 * p_est + 5)
+    assert d_est > 2 * p_est and d_limit == pytest.approx(2 * d_est + 5)
     unmeasured = FakePool(result={"passed": True})
     with TestClient(create_app(Settings(worker_mode="inline", log_level="warning",
                                         warm_up=False), pool=unmeasured)) as c:
         c.post("/v1/plans", json={"part": {"friction": 0.16}})
-    assert unmeasured.costs == [(p_est, None)]
+    assert unmeasured.costs == [(p_wait, None)]
+
+
+def test_the_wait_counts_the_time_expected_not_the_estimate_that_sets_the_limit() -> None:
+    """Row 2's Retry-After: the estimates are upper-side because they set the limits, and a
+    wait that counted them whole was 2.1-2.5x the time really left (bench_service H). The
+    wait counts each kind's measured share of its estimate, never more than the estimate, and
+    a kind that is not measured (batch holes) whole."""
+    for kind, share in precheck.EXPECTED_SHARE.items():
+        assert 0.25 <= share < 1.0, kind
+        assert precheck.expected_wall(kind, 10.0, 1) == pytest.approx(share * 10.0)
+    assert precheck.expected_wall("batch_plan", 10.0, 2) == 10.0
+    # a verification's: the share of its wall time, which its parallel threads shorten
+    two = precheck.expected_wall("verifications", 24.4, 2)
+    assert two == pytest.approx(precheck.EXPECTED_SHARE["verifications"] *
+                                precheck.verification_wall(24.4, 2))
+    assert two < precheck.expected_wall("verifications", 24.4, 1)
 
 
 def test_estimates_are_this_machines_seconds_measured_by_the_default_plan(
@@ -435,7 +457,8 @@ def test_estimates_are_this_machines_seconds_measured_by_the_default_plan(
     against its own estimate (warm: the workers' warm-up planned it already). A pool that
     takes 0.3 s for a plan estimated at 0.1 s is 3x slower than the
     reference (counted as at most MACHINE_SPEED_MAX, never below 1), and every later job's
-    estimate, so its limit and the wait it is admitted by, is scaled by that."""
+    estimate, so its limit and the wait it is admitted by (its expected share of it), is
+    scaled by that."""
     monkeypatch.setattr(precheck, "plan", lambda req: 0.1)
     monkeypatch.setattr(precheck, "prime_cost", lambda: 0.1)
     pool = FakePool(delay=0.3, result={"status": "optimal"})
@@ -444,10 +467,13 @@ def test_estimates_are_this_machines_seconds_measured_by_the_default_plan(
     with TestClient(app) as c:
         _until_ready(c)
         assert c.post("/v1/plans", json={"part": {"friction": 0.16}}).status_code == 200
-    (prime_est, prime_limit), (est, limit) = pool.costs
-    assert prime_est == 0.1 and prime_limit is None
-    assert est is not None and 0.3 <= est <= 0.1 * MACHINE_SPEED_MAX
-    assert limit == 2 * est + 5
+    (prime_wait, prime_limit), (wait, limit) = pool.costs
+    share = precheck.EXPECTED_SHARE["plan"]
+    assert prime_wait == pytest.approx(share * 0.1) and prime_limit is None
+    assert limit is not None and wait is not None
+    est = (limit - 5) / 2  # the estimate on this machine, what the limit is made of
+    assert 0.3 <= est <= 0.1 * MACHINE_SPEED_MAX
+    assert wait == pytest.approx(share * est)  # the wait: the time expected, as fast
 
 
 def test_a_plan_jobs_steps_share_its_limit_by_their_estimates() -> None:
