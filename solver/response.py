@@ -30,7 +30,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter, NotConverged
 from solver.geometry import compat_depth_law, wrap_angle
-from solver.model import compiled, get_model, linearize
+from solver.model import cached_jit, get_model, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, RobotParams
 from solver.profile import check_time_grid
 from solver.vectorize import Vectorized
@@ -67,8 +67,8 @@ def _integrator(steps_per_call: int, n_scenarios: int) -> ca.Function:
         "max_num_steps": RESPONSE_MAX_STEPS,
         "show_eval_warnings": False,
     }
-    integ = compiled(lambda jit: ca.integrator(f"lateral_{steps_per_call}", "cvodes", dae, 0.0,
-                                               grid, {**opts, **jit}))
+    integ = cached_jit(lambda jit: ca.integrator(f"lateral_{steps_per_call}", "cvodes", dae, 0.0,
+                                                 grid, {**opts, **jit}))
     return integ if n_scenarios == 1 else integ.map(n_scenarios)
 
 

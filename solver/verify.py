@@ -106,7 +106,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter, NotConverged, TooExpensive
 from solver.geometry import offset, penetration
-from solver.model import Linearization, compiled, get_model, linearize
+from solver.model import Linearization, cached_jit, get_model, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, Limits, RobotParams
 from solver.profile import POLY_ORDER, Profile
 from solver.vectorize import Vectorized
@@ -338,7 +338,7 @@ def _integrator(window: str, method: str) -> dict[int, ca.Function]:
     grid = np.linspace(0.0, 1.0, points)[1:]
     adams = {**VERIFY_NONSTIFF_OPTIONS, "reltol": VERIFY_RTOL * VERIFY_NONSTIFF_TOL_FACTOR,
              "abstol": VERIFY_ATOL * VERIFY_NONSTIFF_TOL_FACTOR}
-    integ = compiled(lambda jit: ca.integrator(
+    integ = cached_jit(lambda jit: ca.integrator(
         f"verify_{window}", "cvodes", {"x": x, "t": s, "p": par, "ode": ode}, 0.0, grid,
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
          "show_eval_warnings": False, **(adams if method == "adams" else {}), **jit},

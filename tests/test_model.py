@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import shutil
+import subprocess
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -12,7 +16,12 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from solver.constants import DEFAULT_FORCE_BOUND, JIT_CACHE_ENV, JIT_CACHE_MAX_AGE
+from solver.constants import (
+    DEFAULT_FORCE_BOUND,
+    JIT_CACHE_ENV,
+    JIT_CACHE_MAX_AGE,
+    JIT_COMPILER_ENV,
+)
 from solver.model import cached_compiled, get_model, jit_available, linearize
 from solver.params import RobotParams
 from solver.response import force_response, step_response
@@ -203,3 +212,56 @@ def test_the_jit_cache_drops_replaced_libraries_nobody_loaded_for_a_month(
     os.utime(loaded[0], (old, old))
     cached_compiled(lambda o: ca.Function("prune_probe", [x], [2 * x], o))
     assert loaded[0].exists() and loaded[0].stat().st_mtime > old + JIT_CACHE_MAX_AGE
+
+
+_SPRING = """
+import json, math
+import casadi as ca
+from solver.model import cached_jit
+x, t = ca.SX.sym("x", 2), ca.SX.sym("t")
+omega = 2 * math.pi * 5.0  # rad/s: a 5 Hz spring-mass
+integ = cached_jit(lambda jit: ca.integrator("spring_probe", "cvodes",
+    {"x": x, "t": t, "ode": ca.vertcat(x[1], -omega**2 * x[0])}, 0.0, [0.01, 0.05, 0.13],
+    {"reltol": 1e-10, "abstol": 1e-12, **jit}))
+print(json.dumps(ca.DM(integ(x0=[1.0, 0.0])["xf"]).full().tolist()))
+"""
+
+
+def test_a_jit_compiled_integrator_is_compiled_once_per_machine(tmp_path: Path) -> None:
+    """cached_jit: the first process compiles the integrator and saves it with its machine
+    code; the next loads it without calling the compiler, and integrates the same numbers
+    (a 1-DOF spring-mass from rest at x0 = 1: x(t) = cos ωt). A damaged file is built and
+    written again."""
+    if not jit_available():
+        pytest.skip("no C compiler: nothing is compiled")
+    compiler = shutil.which(os.environ.get(JIT_COMPILER_ENV, "gcc"))
+    assert compiler is not None
+    calls = tmp_path / "calls"
+    wrapper = tmp_path / "cc"
+    wrapper.write_text(f'#!/bin/sh\necho "$@" >> {calls}\nexec {compiler} "$@"\n')
+    wrapper.chmod(0o755)
+    cache = tmp_path / "cache"
+    env = {**os.environ, JIT_CACHE_ENV: str(cache), JIT_COMPILER_ENV: str(wrapper)}
+
+    def run() -> tuple[np.ndarray, int]:
+        calls.write_text("")
+        out = subprocess.run([sys.executable, "-c", _SPRING], cwd=tmp_path, env=env,
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return np.array(json.loads(out.stdout.strip().splitlines()[-1])), \
+            len(calls.read_text().splitlines())
+
+    first, compiles = run()
+    omega = 2 * np.pi * 5.0
+    np.testing.assert_allclose(first[0], np.cos(omega * np.array([0.01, 0.05, 0.13])),
+                               atol=1e-7)
+    saved = list(cache.glob("spring_probe_*.casadi"))
+    assert compiles > 0 and len(saved) == 1
+    again, compiles = run()
+    assert compiles == 0
+    np.testing.assert_array_equal(again, first)  # the same machine code
+    saved[0].write_bytes(saved[0].read_bytes()[:1000])  # damaged: cut short
+    rebuilt, compiles = run()
+    assert compiles > 0
+    np.testing.assert_array_equal(rebuilt, first)
+    assert run()[1] == 0  # written whole again
