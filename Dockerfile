@@ -43,11 +43,13 @@ ENV PATH="/opt/venv/bin:$PATH" \
 USER scara
 # a writable working directory (CasADi's JIT writes its generated sources there)
 WORKDIR /home/scara
-# the NLP's derivative libraries, compiled once into the image's cache
-# (~/.cache/scara-insert/jit, solver.model.cached_compiled): a container starts without the
-# shooting method's ~30 s compile
+# the NLP's derivative libraries and the verifier's and step responses' integrators, compiled
+# once into the image's cache (~/.cache/scara-insert/jit, solver.model.cached_compiled and
+# cached_jit): a container starts without the shooting method's ~30 s compile and the
+# integrators' 16-21 s
 RUN if [ "$JIT_COMPILER" != none ]; then \
-        python -c "from solver import nlp; nlp.warm_cache()"; \
+        python -c "from solver import nlp, response, verify; nlp.warm_cache(); \
+verify.prepare(); response.prepare()"; \
     fi
 EXPOSE 8000
 # alive (GET /healthz); /readyz turns 200 once the solvers are built (about a minute)

@@ -72,6 +72,13 @@ def _integrator(steps_per_call: int, n_scenarios: int) -> ca.Function:
     return integ if n_scenarios == 1 else integ.map(n_scenarios)
 
 
+def prepare() -> None:
+    """Build (or load, :func:`solver.model.cached_jit`) both integrators the step responses
+    use, e.g. where an image is built, so that its containers load them."""
+    _integrator(1, 1)
+    _integrator(RESPONSE_CHUNK_STEPS, RESPONSE_BATCH)
+
+
 def _run(integ: ca.Function, x0: np.ndarray, par: np.ndarray, t_start: float) -> np.ndarray:
     try:
         return np.array(integ(x0=x0, p=par)["xf"])
