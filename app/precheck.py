@@ -73,14 +73,17 @@ JOB_LIMIT_FACTOR, JOB_LIMIT_MARGIN = 2.0, 5.0  # a job's limit: factor x its est
 # told (Retry-After) and the wait of the jobs queued after it. The estimates above are
 # upper-side on purpose, because they set the limits (a job is held to twice its estimate
 # and 5 s, and a plan's loop gets its estimate's share of that); counted whole, they made
-# Retry-After 2.1-2.5x the time really left. Each share is the median of wall time over
-# estimate (this machine's) per kind, from benchmarks/bench_service.py E (12 fresh jobs one
-# after the other on one worker), the geometric mean of two runs 20 minutes apart whose medians
-# differed by 1.4-1.5x (this machine's own drift): plans 0.71 and 1.0 (within a run 0.28-1.79:
-# a warm neighbour without baselines the least, a stiff contact the most), verifications 0.48
-# and 0.72, step responses 0.62 and 0.60. Batch holes are not measured: their estimate counts
-# whole.
-EXPECTED_SHARE = {"plan": 0.84, "verifications": 0.59, "responses": 0.61}
+# Retry-After 1.9-2.9x the time really left (bench_service H at 8cea20f). Each share is wall
+# time over this machine's estimate (the reference's times the speed factor), median per
+# kind, from benchmarks/bench_service.py E (12 fresh jobs one after the other on one worker:
+# 7 plans, 3 verifications, 2 step responses), the geometric mean of two runs 20 minutes
+# apart whose medians differed by up to 1.34x (this machine's own drift): plans 0.80 and 1.00,
+# verifications 0.54 and 0.72, step responses 0.69 and 0.60. (The first run's server read its
+# speed factor as 1.12 from the start-up plan's stale estimate; its ratios are taken at the
+# factor 1.0 that estimate now gives.) Within a run plans spread 0.3-2.0: a warm neighbour
+# without baselines the least, a stiff contact the most. Batch holes are not measured: their
+# estimate counts whole.
+EXPECTED_SHARE = {"plan": 0.89, "verifications": 0.62, "responses": 0.64}
 
 
 def verification_wall(cost: float, parallel: int) -> float:

@@ -584,12 +584,18 @@ def section_estimates(trees: list[tuple[str, Path]]) -> None:
                     entry = json.loads(line)
                     if entry.get("message") == "job cost":
                         costs.append(entry)
-        costs = costs[-len(ESTIMATED):]  # after the start-up's own (the default plan)
+        # one line per job answered, after the start-up's own (the default plan): pair them
+        # only where every request was answered
+        if codes.count(200) != len(ESTIMATED) or len(costs) < len(ESTIMATED):
+            print(f"| {label} | (not every request was answered 200 with a job cost: "
+                  f"{codes}, {len(costs)} cost lines; not paired) | | | | |")
+            continue
+        costs = costs[-len(ESTIMATED):]
         ratios: dict[str, list[float]] = {}
-        for (path, body), code, cost in zip(ESTIMATED, codes, costs, strict=False):
+        for (path, body), code, cost in zip(ESTIMATED, codes, costs, strict=True):
             # the wait the pool counted (older trees log it as estimated_s)
             wait = cost.get("expected_s", cost.get("estimated_s", math.nan))
-            ratio = cost["seconds"] / wait
+            ratio = cost["seconds"] / wait if wait > 0 else math.nan
             ratios.setdefault(cost["kind"], []).append(ratio)
             print(f"| {label} | `{path}` {_label(body)} | {code} | {wait:.2f} s "
                   f"| {cost['seconds']:.2f} s | {ratio:.2f} |", flush=True)

@@ -308,7 +308,9 @@ def compiled(make: Callable[[dict[str, Any]], _T]) -> _T:
         return made
 
 
-_SAVED = ".casadi"  # cached_jit's files: a serialized Function, its machine code embedded
+# cached_jit's files: a serialized Function, the folder of the library it links to, and a
+# file being written
+_SAVED, _LIBS, _SCRATCH = ".casadi", ".lib", ".tmp"
 
 
 def _cache_folder() -> str | None:
@@ -368,24 +370,28 @@ def cached_compiled(make: Callable[[dict[str, Any]], ca.Function],
                 return compiled(make)
             os.replace(built, library)
         _prune(folder, fn.name(), library)
-    with contextlib.suppress(OSError):  # a read-only cache still loads
+    with contextlib.suppress(OSError):  # a library another user owns still loads
         os.utime(library)  # in use: _prune keeps it
     return ca.external(fn.name(), library)
 
 
 def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
-    """``make(options)`` as :func:`compiled` builds it, JIT-compiled in this process, kept on
-    disk with its machine code embedded (CasADi's ``jit_serialize`` "embed" and
-    :meth:`casadi.Function.save`), under a hash of its interpreted form (``make({})``
-    serialized), the compiler, its flags and CasADi's version. The first process on a machine
-    compiles it, every later one loads it: the same machine code, so the same results. For
-    functions that are compiled whole, such as integrators: an integrator built over a
+    """``make(options)`` as :func:`compiled` builds it, JIT-compiled once per machine: the
+    first process compiles it into a folder of its own in the JIT cache, keeps the library
+    there and saves the function beside it, linked to that library (CasADi's
+    ``jit_serialize`` "link" and :meth:`casadi.Function.save`), under a hash of its
+    interpreted form (``make({})`` serialized), the compiler, its flags and CasADi's version.
+    Every later process loads it: the same machine code, so the same results. For functions
+    that are compiled whole, such as integrators: an integrator built over a
     :func:`cached_compiled` right-hand side calls it through a wrapper and verified 13-24 %
-    slower (measured), while loading this one took 0.5-0.8 s for the verifier's four where
-    compiling them took 10.5-21 s.
+    slower (measured). A new worker's verifier integrators: 0.35 s loaded, 8.7 s compiled
+    (benchmarks/bench_startup.py). ("embed" was tried first: a load writes the embedded
+    library back to the absolute path it was compiled at, a temporary folder of the
+    compiling process, or reuses whatever file is there.)
 
     Where there is no compiler or no writable cache, or JIT has failed, this is
-    :func:`compiled`. A file that does not load is built and written again.
+    :func:`compiled`. A saved function whose library does not load (damaged, or pruned) is
+    built and saved again.
     """
     compiler = _compiler()
     folder = _cache_folder()
@@ -395,31 +401,57 @@ def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
     digest = hashlib.sha256("\0".join(
         [plain.serialize(), compiler, *JIT_FLAGS, ca.CasadiMeta.version()]).encode()
     ).hexdigest()[:20]
-    path = os.path.join(folder, f"{plain.name()}_{digest}{_SAVED}")
+    stem = f"{plain.name()}_{digest}"
+    path = os.path.join(folder, stem + _SAVED)
     if os.path.exists(path):
-        with contextlib.suppress(RuntimeError):  # damaged or partial: built again below
+        with contextlib.suppress(RuntimeError):  # damaged, or its library gone: built again
             fn = ca.Function.load(path)
-            with contextlib.suppress(OSError):  # a read-only cache still loads
-                os.utime(path)  # in use: _prune keeps it
+            for used in [path, *glob.glob(os.path.join(glob.escape(folder),
+                                                       glob.escape(stem) + _LIBS + "*"))]:
+                with contextlib.suppress(OSError):  # another user's files still load
+                    os.utime(used)  # in use: _prune keeps them
             return fn
-    fn = compiled(lambda jit: make({**jit, "jit_serialize": "embed"} if jit else jit))
-    if not _JIT_FAILURES:  # compiled, not the interpreted fallback
-        scratch = f"{path}.{os.getpid()}.tmp"
-        try:
-            fn.save(scratch)
-            os.replace(scratch, path)  # whole or not at all, for a process loading it now
-        except (OSError, RuntimeError):
-            with contextlib.suppress(OSError):
-                os.remove(scratch)
-        _prune(folder, plain.name(), path, _SAVED)
+    libs = tempfile.mkdtemp(prefix=stem + _LIBS, dir=folder)  # this build's, kept
+
+    def build(jit: dict[str, Any]) -> ca.Function:
+        if not jit:  # the interpreted fallback
+            return make(jit)
+        return make({**jit, "jit_serialize": "link", "jit_options": {
+            **jit["jit_options"], "directory": libs, "cleanup": False}})
+
+    fn = compiled(build)
+    if _JIT_FAILURES:  # interpreted: nothing to keep
+        shutil.rmtree(libs, ignore_errors=True)
+        return fn
+    handle, scratch = tempfile.mkstemp(prefix=stem + ".", suffix=_SCRATCH, dir=folder)
+    os.close(handle)
+    try:
+        fn.save(scratch)
+        os.replace(scratch, path)  # whole or not at all, for a process loading it now
+    except (OSError, RuntimeError):
+        with contextlib.suppress(OSError):
+            os.remove(scratch)
+    _prune(folder, plain.name(), path, _SAVED)
     return fn
 
 
 def _prune(folder: str, name: str, keep: str, suffix: str = ".so") -> None:
     """Delete the cached files (``suffix``) of function ``name`` other than ``keep`` that no
     process has loaded for JIT_CACHE_MAX_AGE (a running process that has a library loaded
-    keeps its mapping: deleting a file does not unmap it)."""
+    keeps its mapping: deleting a file does not unmap it), and for :func:`cached_jit`'s files
+    the library folders and unfinished writes of that age as well."""
     cutoff = time.time() - JIT_CACHE_MAX_AGE
+    if suffix == _SAVED:  # its library folders (touched by every load) and unfinished writes
+        extra = re.compile(rf"[0-9a-f]{{20}}({re.escape(_LIBS)}\w+|\.\w+{re.escape(_SCRATCH)})")
+        for path in glob.glob(os.path.join(glob.escape(folder), f"{glob.escape(name)}_*")):
+            if not extra.fullmatch(os.path.basename(path)[len(name) + 1:]):
+                continue
+            with contextlib.suppress(OSError):
+                if os.path.getmtime(path) < cutoff:
+                    if os.path.isdir(path):
+                        shutil.rmtree(path)
+                    else:
+                        os.remove(path)
     pattern = f"{glob.escape(name)}_*{suffix}"
     for path in glob.glob(os.path.join(glob.escape(folder), pattern)):
         stem = os.path.basename(path)[len(name) + 1:-len(suffix)]

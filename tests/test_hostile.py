@@ -437,7 +437,7 @@ def test_every_job_is_held_to_twice_its_estimate_and_5_s() -> None:
 
 def test_the_wait_counts_the_time_expected_not_the_estimate_that_sets_the_limit() -> None:
     """Row 2's Retry-After: the estimates are upper-side because they set the limits, and a
-    wait that counted them whole was 2.1-2.5x the time really left (bench_service H). The
+    wait that counted them whole was 1.9-2.9x the time really left (bench_service H). The
     wait counts each kind's measured share of its estimate, never more than the estimate, and
     a kind that is not measured (batch holes) whole."""
     for kind, share in precheck.EXPECTED_SHARE.items():

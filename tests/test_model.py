@@ -228,10 +228,11 @@ print(json.dumps(ca.DM(integ(x0=[1.0, 0.0])["xf"]).full().tolist()))
 
 
 def test_a_jit_compiled_integrator_is_compiled_once_per_machine(tmp_path: Path) -> None:
-    """cached_jit: the first process compiles the integrator and saves it with its machine
-    code; the next loads it without calling the compiler, and integrates the same numbers
-    (a 1-DOF spring-mass from rest at x0 = 1: x(t) = cos ωt). A damaged file is built and
-    written again."""
+    """cached_jit: the first process compiles the integrator into the cache and saves it
+    linked to that library; the next loads it without calling the compiler, and integrates
+    the same numbers (a 1-DOF spring-mass from rest at x0 = 1: x(t) = cos ωt). A damaged
+    file, or one whose library is gone, is built and written again; a compiler that fails
+    leaves the function interpreted (the same numbers to the tolerance) and nothing saved."""
     if not jit_available():
         pytest.skip("no C compiler: nothing is compiled")
     compiler = shutil.which(os.environ.get(JIT_COMPILER_ENV, "gcc"))
@@ -260,8 +261,51 @@ def test_a_jit_compiled_integrator_is_compiled_once_per_machine(tmp_path: Path) 
     again, compiles = run()
     assert compiles == 0
     np.testing.assert_array_equal(again, first)  # the same machine code
+    libraries = list(cache.glob("spring_probe_*.lib*/*.so"))
+    assert len(libraries) == 1  # what the saved function links to, in the cache
     saved[0].write_bytes(saved[0].read_bytes()[:1000])  # damaged: cut short
     rebuilt, compiles = run()
     assert compiles > 0
     np.testing.assert_array_equal(rebuilt, first)
     assert run()[1] == 0  # written whole again
+    for library in cache.glob("spring_probe_*.lib*/*.so"):
+        library.unlink()  # its library gone (pruned, say)
+    again, compiles = run()
+    assert compiles > 0
+    np.testing.assert_array_equal(again, first)
+    # a compiler that fails: interpreted, and nothing kept
+    shutil.rmtree(cache)
+    wrapper.write_text(f'#!/bin/sh\necho "$@" >> {calls}\nexit 1\n')
+    interpreted, compiles = run()
+    assert compiles > 0
+    np.testing.assert_allclose(interpreted, first, rtol=1e-6, atol=1e-9)
+    assert not list(cache.glob("spring_probe_*"))
+
+
+def test_the_jit_cache_drops_saved_integrators_libraries_and_writes_nobody_used_for_a_month(
+        tmp_path: Path) -> None:
+    """cached_jit's leftovers: a library folder or an unfinished write of a function that no
+    load touched for JIT_CACHE_MAX_AGE is deleted; recent ones, other functions' and foreign
+    names are left alone."""
+    from solver.model import _prune
+
+    old = time.time() - 2 * JIT_CACHE_MAX_AGE
+    digest = "a" * 20
+    stale_lib, recent_lib = tmp_path / f"probe_{digest}.libx1", tmp_path / f"probe_{digest}.liby2"
+    for lib in (stale_lib, recent_lib):
+        lib.mkdir()
+        (lib / "tmp_casadi_compiler_shellX.so").write_bytes(b"")
+    stale_write = tmp_path / f"probe_{digest}.k3j.tmp"
+    other = tmp_path / f"probe_other_{digest}.libz"  # another function's name
+    foreign = tmp_path / "probe_notes.lib"
+    for path in (stale_write, foreign):
+        path.write_bytes(b"")
+    other.mkdir()
+    for path in (stale_lib, stale_write, other, foreign):
+        os.utime(path, (old, old))
+    keep = tmp_path / f"probe_{digest}.casadi"
+    keep.write_bytes(b"")
+    _prune(str(tmp_path), "probe", str(keep), ".casadi")
+    assert not stale_lib.exists() and not stale_write.exists()
+    assert recent_lib.exists() and keep.exists() and foreign.exists()
+    assert other.exists()  # "probe_other_..." is not probe's: its rest is not a digest
