@@ -311,6 +311,7 @@ def compiled(make: Callable[[dict[str, Any]], _T]) -> _T:
 # cached_jit's files: a serialized Function, the folder of the library it links to, and a
 # file being written
 _SAVED, _LIBS, _SCRATCH = ".casadi", ".lib", ".tmp"
+_JIT_SERIALIZE = "link"  # in the hash too: a file saved another way is never loaded as this
 
 
 def _cache_folder() -> str | None:
@@ -399,8 +400,8 @@ def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
         return compiled(make)
     plain = make({})
     digest = hashlib.sha256("\0".join(
-        [plain.serialize(), compiler, *JIT_FLAGS, ca.CasadiMeta.version()]).encode()
-    ).hexdigest()[:20]
+        [plain.serialize(), compiler, *JIT_FLAGS, ca.CasadiMeta.version(), _JIT_SERIALIZE]
+    ).encode()).hexdigest()[:20]
     stem = f"{plain.name()}_{digest}"
     path = os.path.join(folder, stem + _SAVED)
     if os.path.exists(path):
@@ -416,7 +417,7 @@ def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
     def build(jit: dict[str, Any]) -> ca.Function:
         if not jit:  # the interpreted fallback
             return make(jit)
-        return make({**jit, "jit_serialize": "link", "jit_options": {
+        return make({**jit, "jit_serialize": _JIT_SERIALIZE, "jit_options": {
             **jit["jit_options"], "directory": libs, "cleanup": False}})
 
     fn = compiled(build)
