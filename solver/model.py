@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import fcntl
 import functools
 import glob
 import hashlib
@@ -308,9 +309,9 @@ def compiled(make: Callable[[dict[str, Any]], _T]) -> _T:
         return made
 
 
-# cached_jit's files: a serialized Function, the folder of the library it links to, and a
-# file being written
-_SAVED, _LIBS, _SCRATCH = ".casadi", ".lib", ".tmp"
+# cached_jit's files: a serialized Function, the folder of the library it links to, a file
+# being written, and the lock its builders take
+_SAVED, _LIBS, _SCRATCH, _LOCK = ".casadi", ".lib", ".tmp", ".lock"
 _JIT_SERIALIZE = "link"  # in the hash too: a file saved another way is never loaded as this
 
 
@@ -404,35 +405,55 @@ def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
     ).encode()).hexdigest()[:20]
     stem = f"{plain.name()}_{digest}"
     path = os.path.join(folder, stem + _SAVED)
-    if os.path.exists(path):
-        with contextlib.suppress(RuntimeError):  # damaged, or its library gone: built again
-            fn = ca.Function.load(path)
-            for used in [path, *glob.glob(os.path.join(glob.escape(folder),
-                                                       glob.escape(stem) + _LIBS + "*"))]:
-                with contextlib.suppress(OSError):  # another user's files still load
-                    os.utime(used)  # in use: _prune keeps them
-            return fn
-    libs = tempfile.mkdtemp(prefix=stem + _LIBS, dir=folder)  # this build's, kept
-
-    def build(jit: dict[str, Any]) -> ca.Function:
-        if not jit:  # the interpreted fallback
-            return make(jit)
-        return make({**jit, "jit_serialize": _JIT_SERIALIZE, "jit_options": {
-            **jit["jit_options"], "directory": libs, "cleanup": False}})
-
-    fn = compiled(build)
-    if _JIT_FAILURES:  # interpreted: nothing to keep
-        shutil.rmtree(libs, ignore_errors=True)
+    fn = _load_saved(path, folder, stem)
+    if fn is not None:
         return fn
-    handle, scratch = tempfile.mkstemp(prefix=stem + ".", suffix=_SCRATCH, dir=folder)
-    os.close(handle)
-    try:
-        fn.save(scratch)
-        os.replace(scratch, path)  # whole or not at all, for a process loading it now
-    except (OSError, RuntimeError):
-        with contextlib.suppress(OSError):
-            os.remove(scratch)
+    # one build per machine: a process that finds another building this function waits for it
+    # and loads what it saved (the lock goes with a process that dies)
+    with open(os.path.join(folder, stem + _LOCK), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        fn = _load_saved(path, folder, stem)
+        if fn is not None:
+            return fn
+        for stale in glob.glob(os.path.join(glob.escape(folder), glob.escape(stem) + _LIBS + "*")):
+            shutil.rmtree(stale, ignore_errors=True)  # what a file that no longer loads linked
+        libs = tempfile.mkdtemp(prefix=stem + _LIBS, dir=folder)  # this build's, kept
+
+        def build(jit: dict[str, Any]) -> ca.Function:
+            if not jit:  # the interpreted fallback
+                return make(jit)
+            return make({**jit, "jit_serialize": _JIT_SERIALIZE, "jit_options": {
+                **jit["jit_options"], "directory": libs, "cleanup": False}})
+
+        fn = compiled(build)
+        if _JIT_FAILURES:  # interpreted: nothing to keep
+            shutil.rmtree(libs, ignore_errors=True)
+            return fn
+        handle, scratch = tempfile.mkstemp(prefix=stem + ".", suffix=_SCRATCH, dir=folder)
+        os.close(handle)
+        try:
+            fn.save(scratch)
+            os.replace(scratch, path)  # whole or not at all, for a process loading it now
+        except (OSError, RuntimeError):
+            with contextlib.suppress(OSError):
+                os.remove(scratch)
     _prune(folder, plain.name(), path, _SAVED)
+    return fn
+
+
+def _load_saved(path: str, folder: str, stem: str) -> ca.Function | None:
+    """The function :func:`cached_jit` saved at ``path``, its files touched (in use: _prune
+    keeps them); None if there is none, or it does not load (damaged, its library gone)."""
+    if not os.path.exists(path):
+        return None
+    try:
+        fn = ca.Function.load(path)
+    except RuntimeError:
+        return None
+    for used in [path, *glob.glob(os.path.join(glob.escape(folder),
+                                               glob.escape(stem) + _LIBS + "*"))]:
+        with contextlib.suppress(OSError):  # another user's files still load
+            os.utime(used)
     return fn
 
 
@@ -442,8 +463,9 @@ def _prune(folder: str, name: str, keep: str, suffix: str = ".so") -> None:
     keeps its mapping: deleting a file does not unmap it), and for :func:`cached_jit`'s files
     the library folders and unfinished writes of that age as well."""
     cutoff = time.time() - JIT_CACHE_MAX_AGE
-    if suffix == _SAVED:  # its library folders (touched by every load) and unfinished writes
-        extra = re.compile(rf"[0-9a-f]{{20}}({re.escape(_LIBS)}\w+|\.\w+{re.escape(_SCRATCH)})")
+    if suffix == _SAVED:  # its library folders (touched by every load), unfinished writes, locks
+        extra = re.compile(rf"[0-9a-f]{{20}}({re.escape(_LIBS)}\w+|\.\w+{re.escape(_SCRATCH)}|"
+                           rf"{re.escape(_LOCK)})")
         for path in glob.glob(os.path.join(glob.escape(folder), f"{glob.escape(name)}_*")):
             if not extra.fullmatch(os.path.basename(path)[len(name) + 1:]):
                 continue

@@ -252,7 +252,19 @@ def test_a_jit_compiled_integrator_is_compiled_once_per_machine(tmp_path: Path) 
         return np.array(json.loads(out.stdout.strip().splitlines()[-1])), \
             len(calls.read_text().splitlines())
 
+    # two processes at once on an empty cache: one compiles, the other waits and loads it
+    calls.write_text("")
+    both = [subprocess.Popen([sys.executable, "-c", _SPRING], cwd=tmp_path, env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in both]
+    assert all(p.returncode == 0 for p in both), [err[-2000:] for _, err in outs]
+    once = len(calls.read_text().splitlines())
+    assert len(list(cache.glob("spring_probe_*.lib*"))) == 1
+    shutil.rmtree(cache)
     first, compiles = run()
+    assert compiles == once  # the second process compiled nothing
+    assert [json.loads(o.strip().splitlines()[-1]) for o, _ in outs] == [first.tolist()] * 2
     omega = 2 * np.pi * 5.0
     np.testing.assert_allclose(first[0], np.cos(omega * np.array([0.01, 0.05, 0.13])),
                                atol=1e-7)
@@ -279,7 +291,8 @@ def test_a_jit_compiled_integrator_is_compiled_once_per_machine(tmp_path: Path) 
     interpreted, compiles = run()
     assert compiles > 0
     np.testing.assert_allclose(interpreted, first, rtol=1e-6, atol=1e-9)
-    assert not list(cache.glob("spring_probe_*"))
+    assert not list(cache.glob("spring_probe_*.casadi"))
+    assert not list(cache.glob("spring_probe_*.lib*"))  # (its builders' lock file stays)
 
 
 def test_the_jit_cache_drops_saved_integrators_libraries_and_writes_nobody_used_for_a_month(
@@ -296,16 +309,17 @@ def test_the_jit_cache_drops_saved_integrators_libraries_and_writes_nobody_used_
         lib.mkdir()
         (lib / "tmp_casadi_compiler_shellX.so").write_bytes(b"")
     stale_write = tmp_path / f"probe_{digest}.k3j.tmp"
+    stale_lock = tmp_path / f"probe_{digest}.lock"
     other = tmp_path / f"probe_other_{digest}.libz"  # another function's name
     foreign = tmp_path / "probe_notes.lib"
-    for path in (stale_write, foreign):
+    for path in (stale_write, stale_lock, foreign):
         path.write_bytes(b"")
     other.mkdir()
-    for path in (stale_lib, stale_write, other, foreign):
+    for path in (stale_lib, stale_write, stale_lock, other, foreign):
         os.utime(path, (old, old))
     keep = tmp_path / f"probe_{digest}.casadi"
     keep.write_bytes(b"")
     _prune(str(tmp_path), "probe", str(keep), ".casadi")
-    assert not stale_lib.exists() and not stale_write.exists()
+    assert not stale_lib.exists() and not stale_write.exists() and not stale_lock.exists()
     assert recent_lib.exists() and keep.exists() and foreign.exists()
     assert other.exists()  # "probe_other_..." is not probe's: its rest is not a digest
