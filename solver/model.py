@@ -383,10 +383,11 @@ def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
     there and saves the function beside it, linked to that library (CasADi's
     ``jit_serialize`` "link" and :meth:`casadi.Function.save`), under a hash of its
     interpreted form (``make({})`` serialized), the compiler, its flags and CasADi's version.
-    Every later process loads it: the same machine code, so the same results. For functions
-    that are compiled whole, such as integrators: an integrator built over a
-    :func:`cached_compiled` right-hand side calls it through a wrapper and verified 13-24 %
-    slower (measured). A new worker's verifier integrators: 0.33 s loaded, 8.6 s compiled
+    One process builds it at a time: another that finds it building waits on its lock and
+    loads what it saved. Every later process loads it: the same machine code, so the same
+    results. For functions that are compiled whole, such as integrators: an integrator built
+    over a :func:`cached_compiled` right-hand side calls it through a wrapper and verified
+    13-24 % slower (measured). A new worker's verifier integrators: 0.33 s loaded, 8.6 s compiled
     (benchmarks/bench_startup.py). ("embed" was tried first: a load writes the embedded
     library back to the absolute path it was compiled at, a temporary folder of the
     compiling process, or reuses whatever file is there.)
