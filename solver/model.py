@@ -313,6 +313,9 @@ def compiled(make: Callable[[dict[str, Any]], _T]) -> _T:
 # being written, and the lock its builders take
 _SAVED, _LIBS, _SCRATCH, _LOCK = ".casadi", ".lib", ".tmp", ".lock"
 _JIT_SERIALIZE = "link"  # in the hash too: a file saved another way is never loaded as this
+# what else cached_jit leaves beside a saved function, for _prune: its library folders
+# (touched by every load), unfinished writes and its builders' lock
+_LEFTOVERS = (re.escape(_LIBS) + r"\w+", r"\.\w+" + re.escape(_SCRATCH), re.escape(_LOCK))
 
 
 def _cache_folder() -> str | None:
@@ -354,8 +357,7 @@ def cached_compiled(make: Callable[[dict[str, Any]], ca.Function],
     if with_jacobian:
         gen.add(fn.jacobian())
     source = gen.dump()
-    digest = hashlib.sha256("\0".join(
-        [source, compiler, *JIT_FLAGS, ca.CasadiMeta.version()]).encode()).hexdigest()[:20]
+    digest = _digest(source, compiler)
     library = os.path.join(folder, f"{fn.name()}_{digest}.so")
     if not os.path.exists(library):
         with tempfile.TemporaryDirectory(dir=folder) as scratch:
@@ -401,9 +403,7 @@ def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
     if _JIT_FAILURES or compiler is None or folder is None or not jit_options():
         return compiled(make)
     plain = make({})
-    digest = hashlib.sha256("\0".join(
-        [plain.serialize(), compiler, *JIT_FLAGS, ca.CasadiMeta.version(), _JIT_SERIALIZE]
-    ).encode()).hexdigest()[:20]
+    digest = _digest(plain.serialize(), compiler, _JIT_SERIALIZE)
     stem = f"{plain.name()}_{digest}"
     path = os.path.join(folder, stem + _SAVED)
     fn = _load_saved(path, folder, stem)
@@ -416,7 +416,7 @@ def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
         fn = _load_saved(path, folder, stem)
         if fn is not None:
             return fn
-        for stale in glob.glob(os.path.join(glob.escape(folder), glob.escape(stem) + _LIBS + "*")):
+        for stale in _libraries(folder, stem):
             shutil.rmtree(stale, ignore_errors=True)  # what a file that no longer loads linked
         libs = tempfile.mkdtemp(prefix=stem + _LIBS, dir=folder)  # this build's, kept
 
@@ -438,7 +438,7 @@ def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
         except (OSError, RuntimeError):
             with contextlib.suppress(OSError):
                 os.remove(scratch)
-    _prune(folder, plain.name(), path, _SAVED)
+    _prune(folder, plain.name(), path, _SAVED, _LEFTOVERS)
     return fn
 
 
@@ -451,39 +451,42 @@ def _load_saved(path: str, folder: str, stem: str) -> ca.Function | None:
         fn = ca.Function.load(path)
     except RuntimeError:
         return None
-    for used in [path, *glob.glob(os.path.join(glob.escape(folder),
-                                               glob.escape(stem) + _LIBS + "*"))]:
+    for used in [path, *_libraries(folder, stem)]:
         with contextlib.suppress(OSError):  # another user's files still load
             os.utime(used)
     return fn
 
 
-def _prune(folder: str, name: str, keep: str, suffix: str = ".so") -> None:
-    """Delete the cached files (``suffix``) of function ``name`` other than ``keep`` that no
-    process has loaded for JIT_CACHE_MAX_AGE (a running process that has a library loaded
-    keeps its mapping: deleting a file does not unmap it), and for :func:`cached_jit`'s files
-    the library folders and unfinished writes of that age as well."""
+def _libraries(folder: str, stem: str) -> list[str]:
+    """The library folders :func:`cached_jit` built for ``stem`` (name and digest)."""
+    return glob.glob(os.path.join(glob.escape(folder), glob.escape(stem) + _LIBS + "*"))
+
+
+def _digest(source: str, compiler: str, *more: str) -> str:
+    """The JIT cache's name for ``source`` (C source, or a function's serialized form)
+    compiled by ``compiler`` with JIT_FLAGS under this CasADi version, and ``more``."""
+    return hashlib.sha256("\0".join([source, compiler, *JIT_FLAGS, ca.CasadiMeta.version(),
+                                      *more]).encode()).hexdigest()[:20]
+
+
+def _prune(folder: str, name: str, keep: str, suffix: str = ".so",
+           leftovers: tuple[str, ...] = ()) -> None:
+    """Delete the cached files (``suffix``) of function ``name`` other than ``keep``, and its
+    ``leftovers`` (regular expressions of what may follow a digest), that no process has
+    touched for JIT_CACHE_MAX_AGE (a running process that has a library loaded keeps its
+    mapping: deleting a file does not unmap it)."""
     cutoff = time.time() - JIT_CACHE_MAX_AGE
-    if suffix == _SAVED:  # its library folders (touched by every load), unfinished writes, locks
-        extra = re.compile(rf"[0-9a-f]{{20}}({re.escape(_LIBS)}\w+|\.\w+{re.escape(_SCRATCH)}|"
-                           rf"{re.escape(_LOCK)})")
-        for path in glob.glob(os.path.join(glob.escape(folder), f"{glob.escape(name)}_*")):
-            if not extra.fullmatch(os.path.basename(path)[len(name) + 1:]):
-                continue
-            with contextlib.suppress(OSError):
-                if os.path.getmtime(path) < cutoff:
-                    if os.path.isdir(path):
-                        shutil.rmtree(path)
-                    else:
-                        os.remove(path)
-    pattern = f"{glob.escape(name)}_*{suffix}"
-    for path in glob.glob(os.path.join(glob.escape(folder), pattern)):
-        stem = os.path.basename(path)[len(name) + 1:-len(suffix)]
-        if path == keep or not re.fullmatch(r"[0-9a-f]{20}", stem):
-            continue  # another function whose name extends this one's, or not ours
+    # another function whose name extends this one's, or a name not ours, does not match
+    ours = re.compile(rf"[0-9a-f]{{20}}({'|'.join([re.escape(suffix), *leftovers])})")
+    for path in glob.glob(os.path.join(glob.escape(folder), f"{glob.escape(name)}_*")):
+        if path == keep or not ours.fullmatch(os.path.basename(path)[len(name) + 1:]):
+            continue
         with contextlib.suppress(OSError):
             if os.path.getmtime(path) < cutoff:
-                os.remove(path)
+                if os.path.isdir(path):
+                    shutil.rmtree(path)
+                else:
+                    os.remove(path)
 
 
 @functools.cache

@@ -300,7 +300,7 @@ def test_the_jit_cache_drops_saved_integrators_libraries_and_writes_nobody_used_
     """cached_jit's leftovers: a library folder or an unfinished write of a function that no
     load touched for JIT_CACHE_MAX_AGE is deleted; recent ones, other functions' and foreign
     names are left alone."""
-    from solver.model import _prune
+    from solver.model import _LEFTOVERS, _prune
 
     old = time.time() - 2 * JIT_CACHE_MAX_AGE
     digest = "a" * 20
@@ -319,7 +319,7 @@ def test_the_jit_cache_drops_saved_integrators_libraries_and_writes_nobody_used_
         os.utime(path, (old, old))
     keep = tmp_path / f"probe_{digest}.casadi"
     keep.write_bytes(b"")
-    _prune(str(tmp_path), "probe", str(keep), ".casadi")
+    _prune(str(tmp_path), "probe", str(keep), ".casadi", _LEFTOVERS)
     assert not stale_lib.exists() and not stale_write.exists() and not stale_lock.exists()
     assert recent_lib.exists() and keep.exists() and foreign.exists()
     assert other.exists()  # "probe_other_..." is not probe's: its rest is not a digest
