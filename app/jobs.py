@@ -41,6 +41,7 @@ from solver.budget import answer_by, remaining, time_limit
 from solver.errors import SolverError, Stopped
 from solver.nlp import Shape, drop_shapes, release_freed_memory
 from solver.plan import Planner, plan_shape
+from solver.planning_model import prepare as prepare_planning_model
 from solver.profile import Profile
 from solver.response import step_responses
 from solver.verify import check_cost, verify
@@ -72,11 +73,15 @@ def prepare() -> None:
 
 
 def warm_up() -> None:
-    """Build the default shape's solvers and every verifier integrator (both windows, both
-    methods), seed the warm-start memory and compile the step response's, at start-up."""
+    """Build the default shape's solvers, every verifier integrator (both windows, both
+    methods) and the servo method's planning model for the default request, seed the
+    warm-start memory and compile the step response's, at start-up."""
     _PLANNER.prepare(default_shape())
     prepare_verifier()
-    plan_job(PlanRequest().model_dump(mode="json") | {"options": {"baselines": False}})
+    req = PlanRequest()
+    robot, chamfer, _ = to_domain(req)
+    prepare_planning_model(robot, chamfer, req.options.sample_period)  # the servo method's
+    plan_job(req.model_dump(mode="json") | {"options": {"baselines": False}})
     responses_job({})
 
 

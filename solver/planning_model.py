@@ -206,6 +206,14 @@ def _period(q: int, edge: bool) -> ca.Function:
         {**opts, "cse": True}))
 
 
+def prepare(robot: RobotParams, chamfer: Chamfer, sample_period: float) -> None:
+    """Compile (or load from the JIT cache) the period function the planning model needs for
+    this arm, part and servo period (s), e.g. at start-up: a servo plan of the default
+    request then compiles nothing (its first compile, ~15 s, ran inside the plan's held job,
+    which a loaded machine cut short as not_converged)."""
+    _period(substeps(linearize(robot), chamfer, sample_period), chamfer.geometry == "edge")
+
+
 @functools.cache
 def _period_values(q: int, edge: bool) -> ca.Function:
     """:func:`_period`'s first three outputs alone, interpreted (CasADi's virtual machine):
