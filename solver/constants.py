@@ -145,7 +145,7 @@ VERIFY_NONSTIFF_TOL_FACTOR = 0.1  # Adams' rtol and atol, relative to VERIFY_RTO
 VERIFY_COST_OVERHEAD = 1.0
 VERIFY_COST_PER_DIRECTION_SECOND = 0.65
 VERIFY_COST_BUDGET = 60.0
-VERIFY_THREADS = 2  # parallel directions (CasADi thread map; the CI machine has 2 cores)
+VERIFY_THREADS = 2  # integrator copies run at once, a thread each (verify._Lanes; CI has 2 cores)
 
 # --- Optimal control NLP ------------------------------------------------------------------------
 NLP_COLLOCATION_DEGREE = 3  # Radau IIA, order 5, stiffly accurate

@@ -56,7 +56,9 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import TypeVar
 
@@ -298,12 +300,67 @@ def prepare() -> None:
         _integrator(window, method)
 
 
+_POOL: tuple[int, ThreadPoolExecutor] | None = None  # (the pid that made it, the pool)
+
+
+def _pool() -> ThreadPoolExecutor:
+    """The threads of lanes 1.. (lane 0 is the caller's), made again in a forked child (a
+    pool's threads do not survive a fork, and one inherited would never run its work)."""
+    global _POOL
+    if _POOL is None or _POOL[0] != os.getpid():
+        _POOL = (os.getpid(), ThreadPoolExecutor(max(1, VERIFY_THREADS - 1),
+                                                 thread_name_prefix="verify-lane"))
+    return _POOL[1]
+
+
+class _Lanes:
+    """One integrator as VERIFY_THREADS independent copies, one per thread: a call's
+    directions are split into contiguous parts, each integrated by its own copy at once.
+
+    Not CasADi's thread map of one Function: its threads contend for that Function's memory
+    (a mutex taken on every right-hand-side evaluation), and on this 2-core machine a thread
+    map of 24 default directions took 0.049-0.054 s against 0.048-0.049 s serial, with 1.6
+    times the CPU; two copies (deserialized from the first, so they share its compiled
+    library, not its memory) from two threads took 0.026-0.033 s. Each direction is the
+    same computation either way, so the numbers do not depend on the split.
+    """
+
+    def __init__(self, integ: ca.Function) -> None:
+        self.copies = (integ, *(ca.Function.deserialize(integ.serialize())
+                                for _ in range(VERIFY_THREADS - 1)))
+        self._maps: dict[tuple[int, int], ca.Function] = {}
+
+    def _mapped(self, lane: int, size: int) -> ca.Function:
+        key = (lane, size)
+        if key not in self._maps:  # a map compiles nothing: it calls the copy in a loop
+            self._maps[key] = self.copies[lane].map(size)
+        return self._maps[key]
+
+    def run(self, x0: np.ndarray, par: np.ndarray) -> np.ndarray:
+        """``x0`` (6, m) and ``par`` (·, m) per direction; the outputs of every direction
+        side by side, (6, m · outputs), as one map over m directions gives them."""
+        m = x0.shape[1]
+        parts = np.array_split(np.arange(m), min(len(self.copies), m))
+
+        def call(lane: int, cols: np.ndarray) -> np.ndarray:
+            f = self._mapped(lane, cols.size)
+            return np.array(f(x0=x0[:, cols], p=par[:, cols])["xf"])
+
+        try:
+            others = [_pool().submit(call, lane, cols)
+                      for lane, cols in enumerate(parts[1:], start=1)]
+            first = call(0, parts[0])
+            return np.concatenate([first, *(f.result() for f in others)], axis=1)
+        except RuntimeError as exc:
+            raise NotConverged(f"verification integrator failed: {exc}",
+                               status="integrator_failed") from exc
+
+
 @functools.cache
-def _integrator(window: str, method: str) -> dict[int, ca.Function]:
+def _integrator(window: str, method: str) -> _Lanes:
     """cvodes over VERIFY_CHUNK_PIECES pieces of the profile (``"chunk"``) or over the bore
     window (``"bore"``), with ``method`` "adams" (VERIFY_NONSTIFF_OPTIONS) or "bdf" (cvodes'
-    default, with Newton); mapped over each of VERIFY_BATCH_SIZES directions on VERIFY_THREADS
-    threads (the maps call the one integrator: they compile nothing).
+    default, with Newton), one copy per thread lane (:class:`_Lanes`).
 
     These four are the only integrators the verifier ever builds, whatever the profile or the
     direction count: a request cannot make it compile anything. A profile is integrated a
@@ -343,7 +400,7 @@ def _integrator(window: str, method: str) -> dict[int, ca.Function]:
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
          "show_eval_warnings": False, **(adams if method == "adams" else {}), **jit},
     ))
-    return {size: integ.map(size, "thread", VERIFY_THREADS) for size in VERIFY_BATCH_SIZES}
+    return _Lanes(integ)
 
 
 @functools.cache
@@ -841,14 +898,6 @@ def _batches(n: int) -> list[int]:
     return sizes
 
 
-def _run(integ: ca.Function, x0: np.ndarray, par: np.ndarray) -> np.ndarray:
-    try:
-        return np.array(integ(x0=x0, p=par)["xf"])
-    except RuntimeError as exc:
-        raise NotConverged(f"verification integrator failed: {exc}",
-                           status="integrator_failed") from exc
-
-
 @dataclass(frozen=True)
 class History:
     """Simulated contact of one batch of directions over the verified motion (SI units).
@@ -878,13 +927,13 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
     n1 = t1.size
     x_end = np.zeros((6, m))
     states = []
-    chunk = _integrator("chunk", win.method)[m]
+    chunk = _integrator("chunk", win.method)
     for k in range(win.starts.size):  # cvodes restarts between chunks
         budget.check()  # a job past its limit stops here (a chunk takes milliseconds)
         par = np.vstack([*common, np.full((1, m), win.lengths[k] / TIME_SCALE),
                          np.repeat(win.knots[k][:, None], m, axis=1),
                          np.repeat(win.coef[k].reshape(-1, order="F")[:, None], m, axis=1)])
-        xk = _run(chunk, x_end, par).reshape(6, m, per_chunk)
+        xk = chunk.run(x_end, par).reshape(6, m, per_chunk)
         states.append(xk)
         x_end = xk[:, :, -1]
     if n1:
@@ -966,7 +1015,7 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
     m = psis.size
     n2 = VERIFY_BORE_POINTS - 1
     par = np.vstack([*common, np.full((1, m), win.settle / TIME_SCALE)])
-    integ = _integrator("bore", win.method)[m]
+    integ = _integrator("bore", win.method)
     x_prev = x_entry
     f_prev = _forces(True, x_entry, p, ch, psis, 0.0, 0.0)
     t_prev = win.bore_start
@@ -976,7 +1025,7 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
     windows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for _ in range(VERIFY_BORE_MAX_WINDOWS):
         budget.check()
-        x2 = _run(integ, x_prev, par).reshape(6, m, n2)
+        x2 = integ.run(x_prev, par).reshape(6, m, n2)
         f2 = _forces(True, x2.reshape(6, -1), p, ch, np.repeat(psis, n2), 0.0,
                      0.0).reshape(m, n2)
         t2 = t_prev + np.linspace(0.0, win.settle, VERIFY_BORE_POINTS)[1:]

@@ -24,7 +24,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter, NotConverged
 from solver.model import linearize
-from solver.params import Chamfer, Limits, RobotParams, ibm7545_damped
+from solver.params import Chamfer, Limits, RobotParams, ibm7545, ibm7545_damped
 from solver.profile import Profile
 from solver.verify import force_histories, grid_count, peak_forces, refine, verify
 
@@ -865,6 +865,53 @@ def test_a_jump_over_psi_ends_the_refinement(monkeypatch: pytest.MonkeyPatch) ->
     assert len(sampled) < 20  # rounds
     last = np.sort(sampled[-1])
     assert np.min(np.diff(last)) < math.degrees(VERIFY_REFINE_RESOLUTION) / 10
+
+
+def _lane_peak(conn: object) -> None:  # in a forked child: the parent's lanes, its own threads
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(0.6e-3, part, lim)
+    psis = np.radians([10.0, 100.0, 190.0, 280.0])
+    conn.send(peak_forces(ibm7545(), part, lim, profile, psis).tolist())  # type: ignore[attr-defined]
+
+
+def test_the_integrator_lanes_give_every_direction_as_one_copy_does(
+        robot: RobotParams) -> None:
+    """Each lane is a copy of the one integrator with memory of its own: splitting a call's
+    directions over the lanes changes no number, and a process forked after the lanes ran
+    (its parent's pool threads gone) still integrates on them."""
+    import multiprocessing as mp
+
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(0.6e-3, part, lim)
+    _, win = verify_module._setup(robot, part, lim, profile, 0.0)
+    lanes = verify_module._integrator("chunk", win.method)
+    assert len(lanes.copies) == verify_module.VERIFY_THREADS >= 2
+    assert len({id(c) for c in lanes.copies}) == len(lanes.copies)
+    one = verify_module._Lanes(lanes.copies[0])
+    one.copies = one.copies[:1]
+    m = 5  # split 3 + 2
+    psis = np.linspace(0.2, 5.0, m)
+    common = [np.repeat(robot.vector()[:, None], m, axis=1),
+              np.repeat(verify_module.chamfer_vector(part)[:, None], m, axis=1), psis[None, :]]
+    par = np.vstack([*common, np.full((1, m), win.lengths[0] / verify_module.TIME_SCALE),
+                     np.repeat(win.knots[0][:, None], m, axis=1),
+                     np.repeat(win.coef[0].reshape(-1, order="F")[:, None], m, axis=1)])
+    x0 = np.zeros((6, m))
+    split, alone = lanes.run(x0, par), one.run(x0, par)
+    assert split.shape == alone.shape == (6, m * (verify_module.VERIFY_CHUNK_POINTS - 1))
+    assert np.array_equal(split, alone) and np.any(split != 0.0)
+    # forked after the pool's threads started: the child makes its own
+    psis4 = np.radians([10.0, 100.0, 190.0, 280.0])
+    here = peak_forces(robot, part, lim, profile, psis4)
+    parent, child = mp.get_context("fork").Pipe()
+    proc = mp.get_context("fork").Process(target=_lane_peak, args=(child,), daemon=True)
+    proc.start()
+    try:
+        assert parent.poll(60), "the forked child did not answer (an inherited, dead pool)"
+        assert np.array_equal(np.array(parent.recv()), here)
+    finally:
+        proc.kill()
+        proc.join(10)
 
 
 def test_directions_are_simulated_alike_in_batches_of_any_size(
