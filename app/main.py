@@ -170,7 +170,8 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 
 class _Metrics:
     def __init__(self, pool_depth: Callable[[], int], ready: Callable[[], bool],
-                 cache: _ResponseCache, speed: Callable[[], float]) -> None:
+                 cache: _ResponseCache, speed: Callable[[], float],
+                 pace: Callable[[], float]) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
         self.requests = Counter("scara_requests_total", "HTTP requests", ["route", "status"],
@@ -202,6 +203,10 @@ class _Metrics:
                        "reference machine's, measured by the default plan at start-up (jobs' "
                        "estimates and limits are scaled by it)", registry=r)
         factor.set_function(speed)
+        paced = Gauge("scara_wait_pace", "Recent jobs' wall time over their expected time "
+                      "(app.pool.Workload.pace, 0.5-2): the wait for a worker counts expected "
+                      "times scaled by it", registry=r)
+        paced.set_function(pace)
 
 
 class _ResponseCache:
@@ -548,15 +553,17 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                     and (state["primed"] or not prime_default))
 
     metrics = _Metrics(lambda: the_pool().depth() if state["pool"] else 0, ready, cache,
-                       lambda: float(state["speed"] or 1.0))
+                       lambda: float(state["speed"] or 1.0),
+                       lambda: the_pool().pace() if state["pool"] else 1.0)
 
     def observe_cost(kind: str, expected: float, seconds: float) -> None:
         """A job's expected wall time (what the wait counted, app.precheck.expected_wall)
         against what it took."""
         if expected > 0:
             metrics.cost_ratio.labels(kind).observe(seconds / expected)
-        log.info("job cost", extra={"fields": {"kind": kind, "expected_s": round(expected, 3),
-                                               "seconds": round(seconds, 3)}})
+        log.info("job cost", extra={"fields": {
+            "kind": kind, "expected_s": round(expected, 3), "seconds": round(seconds, 3),
+            "pace": round(the_pool().pace(), 3) if state["pool"] else 1.0}})
 
     @contextlib.asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:

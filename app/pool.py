@@ -16,6 +16,7 @@ SIGKILL) notices within :data:`ORPHAN_POLL` seconds and kills its group itself.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import heapq
 import logging
@@ -31,6 +32,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any, Protocol
+
+import numpy as np
 
 from app import fastclock
 
@@ -71,6 +74,7 @@ class Pool(Protocol):
                      limit: float | None = None) -> dict[str, Any]: ...
     async def stop(self) -> None: ...
     def depth(self) -> int: ...
+    def pace(self) -> float: ...
     def worker_pids(self) -> list[int]: ...
 
 
@@ -108,6 +112,17 @@ def _answer(result: dict[str, Any]) -> dict[str, Any]:
 # always finds a worker free of them, or waits behind plans only
 BACKGROUND_KINDS = frozenset({"verifications", "responses", "batch_plan"})
 MIN_REMAINING = 0.5  # s: the least a running job past its estimate is still expected to take
+# The pace: the wall time of recent jobs over what each was expected to take, their median
+# weighted by expected time over the last PACE_WINDOW s of it together with PACE_PRIOR s at 1
+# (the start-up's measurement), bounded to PACE_BOUNDS. Every expected time the wait counts is
+# multiplied by it, so the wait follows the machine's drift (2x within an hour here, which the
+# start-up measurement alone cannot follow). Weighted by expected time, jobs move it by what
+# they cost: a client's cheap requests that run fast (five 0.1 s plans answered at once, then a
+# 40 s job's wait asked) leave it at 1, and to move it at all a mix of jobs must outweigh the
+# prior; the bounds cap what any mix can do.
+PACE_WINDOW = 300.0  # s of expected work
+PACE_PRIOR = 60.0  # s of expected work at pace 1 that every median includes
+PACE_BOUNDS = (0.5, 2.0)
 OVERRUN_SHARE = 0.5  # ... and this share of the time it has run (a job past its estimate is
 # likely a long one: a cold batch hole estimated at 10.7 s was seen to run 45 s)
 
@@ -116,6 +131,7 @@ OVERRUN_SHARE = 0.5  # ... and this share of the time it has run (a job past its
 class _Job:
     kind: str
     estimate: float  # s of wall time it is expected to take in a worker; 0: nothing known
+    modelled: bool = False  # the estimate is its cost model's (not a kind's running mean)
     started: float | None = None  # time.monotonic() when it got a worker
     limit: float | None = None  # its own time limit, s (the pool's when None)
     seconds: float | None = None  # its wall time in the worker, once it has answered
@@ -135,7 +151,8 @@ class Workload:
     queued for that lane as ahead of it, and a background job waits for a lane slot. Above
     ``limit`` (s) a request is turned away at once (503 with that wait as Retry-After)
     instead of waiting in the queue: cheap requests cannot talk a long job's wait down, as a
-    mean over recent jobs could. Before anything is known, nothing is refused.
+    mean over recent jobs could. Before anything is known, nothing is refused. Every expected
+    time counted is scaled by :meth:`pace`.
     """
 
     def __init__(self, workers: int, limit: float | None,
@@ -145,28 +162,37 @@ class Workload:
         self.background = background
         self._jobs: list[_Job] = []  # in arrival order
         self._means: dict[str, float] = {}
+        self._paces: collections.deque[tuple[float, float]] = collections.deque()  # ratio, s
+
+    def pace(self) -> float:
+        """Recent jobs' wall time over their expected time (see PACE_WINDOW)."""
+        ranked = sorted([*self._paces, (1.0, PACE_PRIOR)])
+        weights = np.cumsum([w for _, w in ranked])
+        median = ranked[int(np.searchsorted(weights, 0.5 * weights[-1]))][0]
+        return min(max(median, PACE_BOUNDS[0]), PACE_BOUNDS[1])
 
     def mean(self, kind: str) -> float | None:
         """Running mean wall time of ``kind``'s jobs, s (None before the first)."""
         return self._means.get(kind)
 
-    def _remaining(self, job: _Job, now: float) -> float:
+    def _remaining(self, job: _Job, now: float, pace: float) -> float:
         if not job.estimate or job.started is None:
             return 0.0
         ran = now - job.started
-        left = job.estimate - ran
+        left = pace * job.estimate - ran
         return left if left > 0 else max(OVERRUN_SHARE * ran, MIN_REMAINING)
 
     def expected_wait(self, kind: str = "") -> float:
         """s until a worker is expected to be free for a new job of ``kind``."""
         now = time.monotonic()
+        pace = self.pace()
         lane = self.workers - 1 if self.workers > 1 else self.workers  # background slots
         running = [j for j in self._jobs if j.started is not None]
-        free = [self._remaining(j, now) for j in running]
+        free = [self._remaining(j, now, pace) for j in running]
         free += [0.0] * max(self.workers - len(free), 0)
         heapq.heapify(free)
-        lane_busy = [self._remaining(j, now) for j in running if j.kind in self.background]
-        queue = [(j.kind, j.estimate) for j in self._jobs if j.started is None]
+        lane_busy = [self._remaining(j, now, pace) for j in running if j.kind in self.background]
+        queue = [(j.kind, pace * j.estimate) for j in self._jobs if j.started is None]
         queue.append((kind, -1.0))  # the new job: its wait is what is asked
         t = 0.0
         while True:
@@ -192,7 +218,8 @@ class Workload:
             raise PoolBusy(f"every worker is busy: the expected wait (~{wait:.0f} s, from the "
                            "estimates of the jobs running and queued) is longer than the "
                            f"limit of {self.limit:g} s", retry_after=wait)
-        job = _Job(kind, estimate if estimate is not None else self._means.get(kind, 0.0))
+        job = _Job(kind, estimate if estimate is not None else self._means.get(kind, 0.0),
+                   modelled=estimate is not None and estimate > 0)
         self._jobs.append(job)
         return job
 
@@ -208,6 +235,10 @@ class Workload:
             old = self._means.get(job.kind)
             self._means[job.kind] = seconds if old is None else (
                 WAIT_SMOOTHING * seconds + (1 - WAIT_SMOOTHING) * old)
+            if job.modelled:
+                self._paces.append((seconds / job.estimate, job.estimate))
+                while sum(w for _, w in self._paces) - self._paces[0][1] >= PACE_WINDOW:
+                    self._paces.popleft()  # the window keeps PACE_WINDOW s of the newest
 
     @contextlib.contextmanager
     def accounted(self, kind: str, estimate: float | None, limit: float | None,
@@ -434,6 +465,10 @@ class ProcessPool:
         """Requests waiting for a worker plus those being solved."""
         return self._waiting + self._running
 
+    def pace(self) -> float:
+        """:meth:`Workload.pace`."""
+        return self.workload.pace()
+
     def worker_pids(self) -> list[int]:
         return [w.process.pid for w in self._all if w.process.pid is not None]
 
@@ -582,6 +617,9 @@ class InlinePool:
 
     def depth(self) -> int:
         return len(self._stops)
+
+    def pace(self) -> float:
+        return self.workload.pace()
 
     def worker_pids(self) -> list[int]:
         return [os.getpid()]

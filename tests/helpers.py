@@ -86,5 +86,8 @@ class FakePool:
     def depth(self) -> int:
         return 0
 
+    def pace(self) -> float:
+        return 1.0
+
     def worker_pids(self) -> list[int]:
         return []

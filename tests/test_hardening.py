@@ -29,6 +29,9 @@ from fastapi.testclient import TestClient
 from app import fastclock
 from app.main import PRIME_RETRY, create_app
 from app.pool import (
+    PACE_BOUNDS,
+    PACE_PRIOR,
+    PACE_WINDOW,
     JobTimeout,
     PoolBusy,
     PoolNotReady,
@@ -254,6 +257,43 @@ def test_the_wait_is_the_work_ahead_by_each_jobs_own_estimate() -> None:
     two.admit("plan", 3.0)  # queued: starts in ~4 s, on the worker that is then free
     assert two.expected_wait() == pytest.approx(7.0, abs=0.1)
     Workload(workers=1, limit=None).admit("plan", 1e6)  # no limit set
+
+
+def test_the_wait_follows_the_pace_of_recent_jobs_weighted_by_their_cost_and_bounded() -> None:
+    """Issue 32: this machine's pace drifted 2x within an hour, and a wait scaled only by
+    the start-up measurement told Retry-After 99-100 s with 47-49 s left. Expected times are
+    scaled by the recent jobs' wall time over expected time, weighted by expected time
+    against a prior of PACE_PRIOR s at 1 (cheap jobs move it by what they cost), bounded, and
+    only from jobs with a cost model."""
+    w = Workload(workers=1, limit=None)
+
+    def done(estimate: float | None, seconds: float, count: int = 1) -> None:
+        for _ in range(count):
+            job = w.admit("plan", estimate)
+            w.start(job)
+            w.finish(job, seconds)
+
+    assert w.pace() == 1.0
+    done(0.1, 0.0, 50)  # fifty cheap jobs answered at once weigh 5 s against the prior
+    assert w.pace() == 1.0
+    done(None, 70.0, 10)  # no cost model: a running mean only, no pace
+    assert w.pace() == 1.0
+    jobs = math.ceil(PACE_PRIOR / 10.0) + 1  # a little more expected work than the prior
+    done(10.0, 7.0, jobs)
+    assert w.pace() == pytest.approx(0.7)
+    w.start(w.admit("plan", 20.0))
+    assert w.expected_wait() == pytest.approx(14.0, abs=0.1)  # 0.7 x 20 s left
+    queued = w.admit("plan", 10.0)
+    assert w.expected_wait() == pytest.approx(21.0, abs=0.1)  # and 0.7 x 10 s queued
+    # no mix moves it past its bounds
+    done(10.0, 100.0, 3 * jobs)
+    assert w.pace() == PACE_BOUNDS[1]
+    done(10.0, 0.1, 3 * jobs)
+    assert w.pace() == PACE_BOUNDS[0]
+    # the window keeps the newest PACE_WINDOW s of expected work: the old ratios leave it
+    done(10.0, 12.0, math.ceil(PACE_WINDOW / 10.0) + 1)
+    assert w.pace() == pytest.approx(1.2)
+    w.finish(queued, None)
 
 
 def test_background_jobs_queued_for_their_lane_do_not_hold_back_a_plan() -> None:
