@@ -345,6 +345,45 @@ class ConstantSpeedBaseline:
     evaluations: int
 
 
+def _model_scores(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
+                  sample_period: float, tolerance: float
+                  ) -> Callable[[float, np.ndarray], np.ndarray] | None:
+    """The planning model's score of a constant speed v (m/s) per direction ψ (rad, (m,)):
+    the larger of its predicted peak force and the certificate of its predicted energy at the
+    bore's entry, (m,) N (see :func:`predicted_constant_speed`). None where the model does not
+    apply; the function raises _NoPrediction where it cannot run that speed."""
+    if damped(robot, chamfer) or not chamfer.touches:
+        return None
+    lin = linearize(robot)
+    try:
+        q = substeps(lin, chamfer, sample_period)  # the sub-step the contact needs
+    except InvalidParameter:
+        return None
+    corner = chamfer.corner_depth(limits.max_contact_force * (1 + tolerance))  # the verifier's
+
+    def scores(v: float, psi: np.ndarray) -> np.ndarray:
+        budget.check()
+        motion = constant_speed_motion(v, chamfer, limits, sample_period=sample_period)
+        crossing = motion.crossing_time(corner)
+        if crossing is None:
+            raise _NoPrediction
+        # periods that end exactly at the corner, where the certificate takes the energy: the
+        # linear model's bore is not energy-exact, and a horizon ending a period past it
+        # made the score jump with the period count (the speed found moved by 2 %)
+        n = max(1, math.ceil(crossing / sample_period))
+        if n > SERVO_MAX_PERIODS:
+            raise _NoPrediction
+        period = crossing / n
+        at = PlanningModel(robot, chamfer, period, substep_count=q)
+        z, rate, acc = motion.evaluate(np.arange(n + 1) * period)
+        pred = at.predict(np.stack([z[:-1], rate[:-1], acc[:-1]], axis=1),
+                          np.diff(acc) / period, psi, interpreted=True)
+        bore = force_after(lin, chamfer, psi, pred.energy)
+        return np.maximum(np.max(pred.normal, axis=1), bore)
+
+    return scores
+
+
 def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
                              sample_period: float = DEFAULT_SAMPLE_PERIOD,
                              tolerance: float = 0.0, guess: float | None = None
@@ -364,37 +403,16 @@ def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limit
     for the contact, a chamfer stage of more than SERVO_MAX_PERIODS periods, or no crossing
     within BASELINE_MODEL_TRIALS simulations.
     """
-    if damped(robot, chamfer) or not chamfer.touches:
-        return None
-    lin = linearize(robot)
-    try:
-        q = substeps(lin, chamfer, sample_period)  # the sub-step the contact needs
-    except InvalidParameter:
+    scores = _model_scores(robot, chamfer, limits, sample_period=sample_period,
+                           tolerance=tolerance)
+    if scores is None:
         return None
     psi = np.arange(BASELINE_MODEL_DIRECTIONS) * (math.pi / BASELINE_MODEL_DIRECTIONS)
     limit = limits.max_contact_force * (1 + tolerance)
-    corner = chamfer.corner_depth(limit)  # the verifier's, at its limit
     top = limits.max_z_velocity
 
     def log_score(v: float) -> float:
-        budget.check()
-        motion = constant_speed_motion(v, chamfer, limits, sample_period=sample_period)
-        crossing = motion.crossing_time(corner)
-        if crossing is None:
-            raise _NoPrediction
-        # periods that end exactly at the corner, where the certificate takes the energy: the
-        # linear model's bore is not energy-exact, and a horizon ending a period past it
-        # made the score jump with the period count (the speed found moved by 2 %)
-        n = max(1, math.ceil(crossing / sample_period))
-        if n > SERVO_MAX_PERIODS:
-            raise _NoPrediction
-        period = crossing / n
-        at = PlanningModel(robot, chamfer, period, substep_count=q)
-        z, rate, acc = motion.evaluate(np.arange(n + 1) * period)
-        pred = at.predict(np.stack([z[:-1], rate[:-1], acc[:-1]], axis=1),
-                          np.diff(acc) / period, psi, interpreted=True)
-        bore = force_after(lin, chamfer, psi, pred.energy)
-        worst = max(float(np.max(pred.normal)), float(np.max(bore)))
+        worst = float(np.max(scores(v, psi)))
         if math.isnan(worst):
             raise _NoPrediction  # never a pass
         return math.log(worst / limit) if worst > 0 else -math.inf
@@ -442,6 +460,23 @@ def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limit
     if not math.isnan(lo) and lo >= top:
         return top
     return None if math.isnan(lo) or math.isnan(hi) else lo
+
+
+def _model_priority(robot: RobotParams, chamfer: Chamfer, limits: Limits, v: float,
+                    count: int, *, sample_period: float, tolerance: float
+                    ) -> np.ndarray | None:
+    """The planning model's score of constant speed ``v`` (m/s) at each of the verifier's
+    ``count`` grid directions, (count,) N, finite (no bound ranks first, as in _closest);
+    None where the model does not run it."""
+    scores = _model_scores(robot, chamfer, limits, sample_period=sample_period,
+                           tolerance=tolerance)
+    if scores is None:
+        return None
+    try:
+        out = scores(v, np.linspace(0.0, 2 * math.pi, count, endpoint=False))
+    except _NoPrediction:
+        return None
+    return np.where(np.isfinite(out), out, np.finfo(float).max)
 
 
 class _NoPrediction(Exception):
@@ -492,6 +527,11 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
         # just above the model's crossing: a failure there is cheap (its first batch of
         # directions fails) and bounds the bracket close above the answer
         start = predicted * (1 + BASELINE_MODEL_SPREAD)
+        # the first trial screens the directions the model scores highest there (a trial's
+        # own scores order the later ones): a first failure costs one batch, not the grid
+        closest = _model_priority(robot, chamfer, limits,  # type: ignore[arg-type]
+                                  start, count, sample_period=sample_period,
+                                  tolerance=tolerance)
     found = largest_passing(check, top, start=start, confirm=confirm)  # a start >= top: none
     if found.passed is None:
         return ConstantSpeedBaseline(0.0, math.inf, None, found.rejected, found.evaluations)

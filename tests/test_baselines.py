@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 from solver.baselines import BelowRange, largest_passing
@@ -239,3 +240,35 @@ def test_the_planning_models_constant_speed_is_bracketed_by_the_verifier() -> No
     assert predicted_constant_speed(ibm7545_damped(), part, limits) is None
     assert predicted_constant_speed(robot, part.replace(clearance=2 * part.misalignment),
                                     limits) is None
+
+
+def test_the_first_constant_speed_trial_screens_the_directions_the_model_scores_highest(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The first trial, one BASELINE_MODEL_SPREAD above the model's crossing, fails on the
+    default arm: screened by the planning model's per-direction scores it is one batch of
+    VERIFY_BATCH directions, not the grid, and the search finds the same speed as without the
+    model's scores (they only order the directions simulated)."""
+    import solver.baselines as baselines_module
+    from solver.constants import VERIFY_BATCH
+    from solver.params import Chamfer, Limits, ibm7545
+    from solver.verify import grid_count
+
+    robot, part, limits = ibm7545(), Chamfer(), Limits()
+    real = baselines_module.verify
+    first: list[tuple[object, int, bool]] = []
+
+    def recorded(*args: object, **kwargs: object) -> object:
+        out = real(*args, **kwargs)  # type: ignore[arg-type]
+        first.append((kwargs.get("priority"), out.psi.size, out.final and not out.passed))
+        return out
+
+    monkeypatch.setattr(baselines_module, "verify", recorded)
+    screened = baselines_module.best_constant_speed(robot, part, limits)
+    priority, simulated, failed = first[0]
+    assert isinstance(priority, np.ndarray) and priority.shape == (grid_count(robot, part, 72),)
+    assert np.all(np.isfinite(priority)) and failed and simulated == VERIFY_BATCH
+    first.clear()
+    monkeypatch.setattr(baselines_module, "_model_priority", lambda *a, **k: None)
+    unscreened = baselines_module.best_constant_speed(robot, part, limits)
+    assert first[0][0] is None and first[0][1] == grid_count(robot, part, 72)
+    assert screened.velocity == unscreened.velocity
