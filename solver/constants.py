@@ -116,9 +116,11 @@ VERIFY_MAX_PIECES = 4096  # ... unless the window would then hold more pieces th
 # m: a profile may pass the seated depth by this much between samples (the default plan's
 # quintic samples do by 17 nm); deeper is the hole's bottom, which the verifier does not model
 VERIFY_SEATED_OVERSHOOT = 1e-6
-VERIFY_BATCH = 24  # directions per integrator call, and the grid's unit (see grid_count)
-VERIFY_BATCH_SIZES = (VERIFY_BATCH, 12, 6, 2)  # the calls' sizes, descending, each a thread
-# multiple: the rest of a direction count after whole batches of 24 is simulated in smaller ones
+VERIFY_BATCH = 24  # the grid's unit (see grid_count) and a screened trial's directions
+# Directions per integrator call (verify._batches): as many as VERIFY_CALL_MAX, or fewer where
+# the window is long, so that no call holds more direction-samples than one of VERIFY_BATCH
+# directions did over the longest window (VERIFY_MAX_PIECES pieces): its memory stays as it was.
+VERIFY_CALL_MAX = 4 * VERIFY_BATCH
 VERIFY_RTOL = 1e-8
 VERIFY_ATOL = 1e-10  # mrad and mrad/ms
 VERIFY_MAX_STEPS = 500_000

@@ -73,12 +73,12 @@ from solver.constants import (
     TIME_SCALE,
     VERIFY_ATOL,
     VERIFY_BATCH,
-    VERIFY_BATCH_SIZES,
     VERIFY_BORE_CLOSE,
     VERIFY_BORE_MAX_WINDOWS,
     VERIFY_BORE_MIN_DECAY,
     VERIFY_BORE_POINTS,
     VERIFY_BORE_SHARE,
+    VERIFY_CALL_MAX,
     VERIFY_CHUNK_PIECES,
     VERIFY_CHUNK_POINTS,
     VERIFY_COST_BUDGET,
@@ -865,37 +865,41 @@ def _simulate(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile:
     """Peak force, its time and the bore bound for each ψ (in batches, see :func:`_batches`),
     and the most bore windows any batch simulated (at least one with ``histories``)."""
     n = psis.size
-    sizes = _batches(n)
-    padded = np.concatenate([psis, np.full(sum(sizes) - n, psis[0] if n else 0.0)])
+    sizes = _batches(n, win.starts.size * (VERIFY_CHUNK_POINTS - 1))
     peaks, times, bounds = [], [], []
     ch = chamfer_vector(chamfer)
     p = robot.vector()
     windows = 0
     for i, size in zip(np.cumsum([0, *sizes])[:-1], sizes, strict=True):
-        chunk = padded[i:i + size]
-        pk, tk, bk, window = _simulate_batch(p, ch, chamfer, lin, profile, win, chunk,
-                                             histories)
+        pk, tk, bk, window = _simulate_batch(p, ch, chamfer, lin, profile, win,
+                                             psis[i:i + size], histories)
         peaks.append(pk)
         times.append(tk)
         bounds.append(bk)
         windows = max(windows, window)
-    return (np.concatenate(peaks)[:n], np.concatenate(times)[:n], np.concatenate(bounds)[:n],
-            windows)
+    if not sizes:
+        return np.zeros(0), np.zeros(0), np.zeros(0), 0
+    return np.concatenate(peaks), np.concatenate(times), np.concatenate(bounds), windows
 
 
-def _batches(n: int) -> list[int]:
-    """Integrator calls for ``n`` directions: sizes from VERIFY_BATCH_SIZES, largest first,
-    at most one padded direction. (Padded to whole VERIFY_BATCH, the plot's 9 histories
-    simulated 24 and a refinement round of 80 directions 96.)"""
-    sizes: list[int] = []
-    left = n
-    for size in VERIFY_BATCH_SIZES:
-        while left >= size:
-            sizes.append(size)
-            left -= size
-    if left > 0:
-        sizes.append(VERIFY_BATCH_SIZES[-1])
-    return sizes
+# the direction-samples of one call of VERIFY_BATCH directions over the longest window
+_CALL_SAMPLES = (VERIFY_BATCH * (VERIFY_MAX_PIECES // VERIFY_CHUNK_PIECES) *
+                 (VERIFY_CHUNK_POINTS - 1))
+
+
+def _batches(n: int, samples: int = 0) -> list[int]:
+    """Integrator calls for ``n`` directions whose chamfer window has ``samples`` force
+    samples: as few as VERIFY_CALL_MAX directions each, and no more direction-samples than
+    _CALL_SAMPLES, allow (at least one direction), their sizes within one of each other.
+
+    The lanes take any size, so nothing is padded. (Calls of fixed sizes 24, 12, 6 and 2,
+    which CasADi's thread map needed, made a verification 12 calls of the post-processing
+    and the lanes' dispatch instead of 4: measured side by side on the default plan and its
+    best constant speed, 1.44-1.91 s against 1.30-1.66 s for both, the same numbers.)"""
+    if n <= 0:
+        return []
+    per = max(1, min(VERIFY_CALL_MAX, _CALL_SAMPLES // max(samples, 1)))
+    return [len(part) for part in np.array_split(np.arange(n), -(-n // per))]
 
 
 @dataclass(frozen=True)
@@ -971,7 +975,8 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
         simulated = histories is not None or bool(np.any(need))
     windows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     if simulated:
-        after, rebound, windows = _bore_windows(p, ch, lin, chamfer, win, common, psis, x_end)
+        after, rebound, windows = _bore_windows(p, ch, lin, chamfer, win, common, psis, x_end,
+                                                keep=histories is not None)
         # every window's bound holds, and so does the entry's; a simulated rebound is
         # evidence (never above the entry's bound, unless the certificate were wrong)
         bound = np.maximum(np.minimum(bound, after), rebound)
@@ -990,7 +995,7 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
 
 def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Chamfer,
                   win: _Windows, common: list[np.ndarray], psis: np.ndarray,
-                  x_entry: np.ndarray
+                  x_entry: np.ndarray, *, keep: bool = True
                   ) -> tuple[np.ndarray, np.ndarray,
                              list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
     """Simulate the bore from its entry, window by window, and bound the wall force after it.
@@ -1010,7 +1015,9 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
     after the first window, as before.
 
     Returns the bound and the simulated sup per direction (N, (m,) each) and each window's
-    (states (6, m, k), times (k,) s, wall forces (m, k) N).
+    (states (6, m, k), times (k,) s, wall forces (m, k) N); without ``keep``, empty arrays in
+    their place (one per window simulated: a caller that only counts them holds one window at
+    a time, not up to VERIFY_BORE_MAX_WINDOWS).
     """
     m = psis.size
     n2 = VERIFY_BORE_POINTS - 1
@@ -1044,7 +1051,7 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
         energy = _bore_energy()(x2[:, :, -1], p, ch, psis)[0].ravel()
         certificate = force_after(lin, chamfer, psis, energy)
         best = np.minimum(best, np.maximum(sup, certificate))
-        windows.append((x2, t2, f2))
+        windows.append((x2, t2, f2) if keep else (np.zeros((6, m, 0)), t2[:0], f2[:, :0]))
         # on while a direction's certificate is well above its sup and near the limit, or its
         # bound is over the limit with the sup under it (the damped default at 1.02 mm/s, ψ =
         # 211.4°: after one window the sup was 34.95 N and the certificate 35.96 N, within

@@ -916,14 +916,20 @@ def test_the_integrator_lanes_give_every_direction_as_one_copy_does(
 
 def test_directions_are_simulated_alike_in_batches_of_any_size(
         robot: RobotParams, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Whole batches of VERIFY_BATCH, then smaller ones with at most one padded direction; a
-    direction's peak and its history do not depend on which batch simulated it."""
-    sizes = verify_module.VERIFY_BATCH_SIZES
-    for n in range(1, 3 * VERIFY_BATCH + 2):
-        calls = verify_module._batches(n)
-        assert set(calls) <= set(sizes) and calls == sorted(calls, reverse=True)
-        assert 0 <= sum(calls) - n <= 1
-        assert calls.count(VERIFY_BATCH) == n // VERIFY_BATCH
+    """Calls of at most VERIFY_CALL_MAX directions, fewer where the window is long (no call
+    holds more direction-samples than one of VERIFY_BATCH over the longest window), sizes
+    within one of each other, nothing padded; a direction's peak and its history do not
+    depend on which call simulated it."""
+    cap = verify_module.VERIFY_CALL_MAX
+    longest = (verify_module.VERIFY_MAX_PIECES // verify_module.VERIFY_CHUNK_PIECES) * (
+        verify_module.VERIFY_CHUNK_POINTS - 1)
+    for samples, most in ((0, cap), (512, cap), (longest, VERIFY_BATCH),
+                          (4 * longest, VERIFY_BATCH // 4)):
+        for n in range(1, 2 * cap + 2):
+            calls = verify_module._batches(n, samples)
+            assert sum(calls) == n and max(calls) - min(calls) <= 1
+            assert max(calls) <= most and len(calls) == -(-n // most)
+    assert verify_module._batches(0) == []
     # every direction comes back where it was asked for (a batch that echoes its directions)
     seen: list[int] = []
 
@@ -935,18 +941,23 @@ def test_directions_are_simulated_alike_in_batches_of_any_size(
     lim, part = Limits(), Chamfer()
     profile = constant_speed_profile(0.6e-3, part, lim)
     lin, win = verify_module._setup(robot, part, lim, profile, 0.0)
+    samples = win.times().size
     with monkeypatch.context() as m:
         m.setattr(verify_module, "_simulate_batch", echo)
-        for n in range(1, 3 * VERIFY_BATCH + 2):
+        for n in range(1, 2 * cap + 2):
             psis = np.linspace(0.1, 6.0, n)
             seen.clear()
             peak, when, bound, _ = verify_module._simulate(robot, part, lin, profile, win, psis)
             assert np.array_equal(peak, psis) and np.array_equal(when, psis + 1.0)
-            assert np.array_equal(bound, psis + 2.0) and seen == verify_module._batches(n)
-    psis = np.radians(np.arange(0.0, 360.0, 15.0))  # 24: one whole batch
+            assert np.array_equal(bound, psis + 2.0)
+            assert seen == verify_module._batches(n, samples)
+    psis = np.radians(np.arange(0.0, 360.0, 15.0))  # 24: one call
     whole = peak_forces(robot, part, lim, profile, psis)
-    split = peak_forces(robot, part, lim, profile, psis[:9])  # 6 + 2 + 2, one padded
+    with monkeypatch.context() as m:
+        m.setattr(verify_module, "VERIFY_CALL_MAX", 5)  # 5 + 5 + 5 + 5 + 4
+        assert np.array_equal(peak_forces(robot, part, lim, profile, psis), whole)
+    split = peak_forces(robot, part, lim, profile, psis[:9])
     assert np.array_equal(split, whole[:9])
-    one = force_histories(robot, part, lim, profile, psis[3:4])  # 2, one padded
+    one = force_histories(robot, part, lim, profile, psis[3:4])
     assert np.array_equal(one.normal[0], force_histories(robot, part, lim, profile,
                                                           psis[:9]).normal[3])
