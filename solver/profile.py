@@ -8,6 +8,7 @@ z, ż, z̈; cubic with z, ż; linear with z alone, which is how a position-mode 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -142,9 +143,15 @@ class Profile:
 
         Returns
         -------
-        (n − 1, POLY_ORDER) array
+        (n − 1, POLY_ORDER) array, read-only
             Row k holds c_0..c_5 with z(t) = Σ c_i τ^i on [t_k, t_{k+1}].
         """
+        return self._coefficients
+
+    @functools.cached_property
+    def _coefficients(self) -> np.ndarray:
+        # computed once per profile: evaluate() is called point by point (a crossing's
+        # bisection: 60 calls), and each rebuilt them for every piece
         h = np.diff(self.t)
         z0, z1 = self.z[:-1], self.z[1:]
         if self.v is None:
@@ -158,7 +165,9 @@ class Profile:
             basis = np.stack([z0, self.v[:-1] * h, self.a[:-1] * h**2,
                               z1, self.v[1:] * h, self.a[1:] * h**2], axis=1)
             s_coef = basis @ _QUINTIC
-        return s_coef / h[:, None] ** np.arange(POLY_ORDER)  # s = τ/h
+        out = s_coef / h[:, None] ** np.arange(POLY_ORDER)  # s = τ/h
+        out.setflags(write=False)
+        return out
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(z, ż, z̈) at times t (s); beyond the last sample the last piece is extended."""
