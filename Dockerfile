@@ -43,13 +43,17 @@ ENV PATH="/opt/venv/bin:$PATH" \
 USER scara
 # a writable working directory (CasADi's JIT writes its generated sources there)
 WORKDIR /home/scara
-# the NLP's derivative libraries and the verifier's and step responses' integrators, compiled
-# once into the image's cache (~/.cache/scara-insert/jit, solver.model.cached_compiled and
-# cached_jit): a container starts without the shooting method's ~30 s compile and the
-# integrators' 16-21 s
+# the NLP's derivative libraries, the verifier's and step responses' integrators and the
+# servo method's planning model for the default request, compiled once into the image's cache
+# (~/.cache/scara-insert/jit, solver.model.cached_compiled and cached_jit): a container starts
+# without the shooting method's ~30 s compile, the integrators' 16-21 s and the planning
+# model's ~15 s
 RUN if [ "$JIT_COMPILER" != none ]; then \
-        python -c "from solver import nlp, response, verify; nlp.warm_cache(); \
-verify.prepare(); response.prepare()"; \
+        python -c "from solver import nlp, planning_model, response, verify; \
+from app.convert import to_domain; from schemas.plan import PlanRequest; \
+nlp.warm_cache(); verify.prepare(); response.prepare(); req = PlanRequest(); \
+robot, part, _ = to_domain(req); \
+planning_model.prepare(robot, part, req.options.sample_period)"; \
     fi
 EXPOSE 8000
 # alive (GET /healthz); /readyz turns 200 once the solvers are built (about a minute)

@@ -563,8 +563,8 @@ def section_estimates(trees: list[tuple[str, Path]]) -> None:
     estimate the pool counted for each job beside its wall time in the worker; per kind, the
     ratios' median and range. What a Retry-After is made of."""
     print("\n## Estimates against wall time: one worker per tree, jobs one after the other\n")
-    print("| tree | request | HTTP | wait estimate | wall in worker | ratio |\n"
-          "|---|---|---|---|---|---|")
+    print("| tree | request | HTTP | wait estimate | wall in worker | ratio | pace after |\n"
+          "|---|---|---|---|---|---|---|")
     summary = []
     for label, tree in trees:
         with tempfile.TemporaryDirectory() as tmp:
@@ -588,7 +588,7 @@ def section_estimates(trees: list[tuple[str, Path]]) -> None:
         # only where every request was answered
         if codes.count(200) != len(ESTIMATED) or len(costs) < len(ESTIMATED):
             print(f"| {label} | (not every request was answered 200 with a job cost: "
-                  f"{codes}, {len(costs)} cost lines; not paired) | | | | |")
+                  f"{codes}, {len(costs)} cost lines; not paired) | | | | | |")
             continue
         costs = costs[-len(ESTIMATED):]
         ratios: dict[str, list[float]] = {}
@@ -597,8 +597,12 @@ def section_estimates(trees: list[tuple[str, Path]]) -> None:
             wait = cost.get("expected_s", cost.get("estimated_s", math.nan))
             ratio = cost["seconds"] / wait if wait > 0 else math.nan
             ratios.setdefault(cost["kind"], []).append(ratio)
+            # the pace the wait scales expected times by once this job is done (older trees
+            # have none: their waits counted the expected times alone)
+            pace = cost.get("pace")
             print(f"| {label} | `{path}` {_label(body)} | {code} | {wait:.2f} s "
-                  f"| {cost['seconds']:.2f} s | {ratio:.2f} |", flush=True)
+                  f"| {cost['seconds']:.2f} s | {ratio:.2f} | "
+                  f"{'—' if pace is None else f'{pace:.2f}'} |", flush=True)
         summary += [(label, kind, r) for kind, r in ratios.items()]
     print("\n| tree | kind | jobs | ratio median | min | max |\n|---|---|---|---|---|---|")
     for label, kind, r in summary:
