@@ -113,15 +113,18 @@ def _answer(result: dict[str, Any]) -> dict[str, Any]:
 BACKGROUND_KINDS = frozenset({"verifications", "responses", "batch_plan"})
 MIN_REMAINING = 0.5  # s: the least a running job past its estimate is still expected to take
 # The pace: the wall time of recent jobs over what each was expected to take, their median
-# weighted by expected time over the last PACE_WINDOW s of it together with PACE_PRIOR s at 1
-# (the start-up's measurement), bounded to PACE_BOUNDS. Every expected time the wait counts is
-# multiplied by it, so the wait follows the machine's drift (2x within an hour here, which the
-# start-up measurement alone cannot follow). Weighted by expected time, jobs move it by what
-# they cost: a client's cheap requests that run fast (five 0.1 s plans answered at once, then a
-# 40 s job's wait asked) leave it at 1, and to move it at all a mix of jobs must outweigh the
-# prior; the bounds cap what any mix can do.
-PACE_WINDOW = 300.0  # s of expected work
-PACE_PRIOR = 60.0  # s of expected work at pace 1 that every median includes
+# weighted over the last PACE_WINDOW s of weight together with PACE_PRIOR s at 1 (the start-up's
+# measurement), bounded to PACE_BOUNDS. Every expected time the wait counts is multiplied by
+# it, so the wait follows the machine's drift (2x within an hour here, which the start-up
+# measurement alone cannot follow). A job weighs the least of its expected time, the time it
+# took and PACE_JOB_WEIGHT: what it cost the worker, and never more than a share of the prior.
+# So to move the pace at all a client's jobs must outweigh the prior in worker time actually
+# spent: cheap requests answered at once (five 0.1 s plans before a 40 s job's wait is asked,
+# or a plan estimated at 90 s whose part never touches, answered in 0.25 s) leave it at 1,
+# one long job cannot set it alone, and the bounds cap what any mix can do.
+PACE_WINDOW = 300.0  # s of weight
+PACE_PRIOR = 60.0  # s of weight at pace 1 that every median includes
+PACE_JOB_WEIGHT = PACE_PRIOR / 4  # s: the most one job weighs
 PACE_BOUNDS = (0.5, 2.0)
 OVERRUN_SHARE = 0.5  # ... and this share of the time it has run (a job past its estimate is
 # likely a long one: a cold batch hole estimated at 10.7 s was seen to run 45 s)
@@ -236,7 +239,8 @@ class Workload:
             self._means[job.kind] = seconds if old is None else (
                 WAIT_SMOOTHING * seconds + (1 - WAIT_SMOOTHING) * old)
             if job.modelled:
-                self._paces.append((seconds / job.estimate, job.estimate))
+                self._paces.append((seconds / job.estimate,
+                                    min(job.estimate, seconds, PACE_JOB_WEIGHT)))
                 while sum(w for _, w in self._paces) - self._paces[0][1] >= PACE_WINDOW:
                     self._paces.popleft()  # the window keeps PACE_WINDOW s of the newest
 

@@ -46,7 +46,7 @@ from solver.constants import (
     SYNTHESIS_SAMPLES,
     VERIFY_PSI_COUNT,
 )
-from solver.errors import InvalidParameter, NotConverged
+from solver.errors import InfeasibleProblem, InvalidParameter, NotConverged
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams
 from solver.planning_model import PlanningModel, substeps
@@ -467,14 +467,17 @@ def _model_priority(robot: RobotParams, chamfer: Chamfer, limits: Limits, v: flo
                     ) -> np.ndarray | None:
     """The planning model's score of constant speed ``v`` (m/s) at each of the verifier's
     ``count`` grid directions, (count,) N, finite (no bound ranks first, as in _closest);
-    None where the model does not run it."""
+    None where the model does not run it, or ``v`` is not below v_max (the search then
+    starts at v_max, which a model prediction within BASELINE_MODEL_SPREAD of it gives)."""
+    if not 0.0 < v < limits.max_z_velocity:  # no trial there (largest_passing: none)
+        return None
     scores = _model_scores(robot, chamfer, limits, sample_period=sample_period,
                            tolerance=tolerance)
     if scores is None:
         return None
     try:
         out = scores(v, np.linspace(0.0, 2 * math.pi, count, endpoint=False))
-    except _NoPrediction:
+    except (_NoPrediction, InfeasibleProblem, InvalidParameter):  # nothing to order by
         return None
     return np.where(np.isfinite(out), out, np.finfo(float).max)
 

@@ -379,6 +379,23 @@ def cached_compiled(make: Callable[[dict[str, Any]], ca.Function],
     return ca.external(fn.name(), library)
 
 
+def cached_jit_copies(make: Callable[[dict[str, Any]], ca.Function], count: int
+                      ) -> tuple[ca.Function, ...]:
+    """:func:`cached_jit`'s function and up to ``count`` − 1 more copies of it, each with
+    memory of its own (for threads, which contend for one function's memory): loaded again
+    from the saved file, linked to the same library, so nothing is compiled again. Where
+    there is no saved file (no compiler, no writable cache, JIT failed) there is one copy
+    only: deserializing a function compiled without the cache compiles it again (CasADi's
+    ``jit_serialize`` "source")."""
+    fn, path = _cached_jit(make)
+    if path is None or count <= 1:
+        return (fn,)
+    try:
+        return (fn, *(ca.Function.load(path) for _ in range(count - 1)))
+    except RuntimeError:  # removed or damaged meanwhile: the one copy still serves
+        return (fn,)
+
+
 def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
     """``make(options)`` as :func:`compiled` builds it, JIT-compiled once per machine: the
     first process compiles it into a folder of its own in the JIT cache, keeps the library
@@ -398,24 +415,30 @@ def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
     :func:`compiled`. A saved function whose library does not load (damaged, or pruned) is
     built and saved again.
     """
+    return _cached_jit(make)[0]
+
+
+def _cached_jit(make: Callable[[dict[str, Any]], ca.Function]
+                ) -> tuple[ca.Function, str | None]:
+    """:func:`cached_jit`, and the file it is saved in (None: not saved)."""
     compiler = _compiler()
     folder = _cache_folder()
     if _JIT_FAILURES or compiler is None or folder is None or not jit_options():
-        return compiled(make)
+        return compiled(make), None
     plain = make({})
     digest = _digest(plain.serialize(), compiler, _JIT_SERIALIZE)
     stem = f"{plain.name()}_{digest}"
     path = os.path.join(folder, stem + _SAVED)
     fn = _load_saved(path, folder, stem)
     if fn is not None:
-        return fn
+        return fn, path
     # one build per machine: a process that finds another building this function waits for it
     # and loads what it saved (the lock goes with a process that dies)
     with open(os.path.join(folder, stem + _LOCK), "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         fn = _load_saved(path, folder, stem)
         if fn is not None:
-            return fn
+            return fn, path
         for stale in _libraries(folder, stem):
             shutil.rmtree(stale, ignore_errors=True)  # what a file that no longer loads linked
         libs = tempfile.mkdtemp(prefix=stem + _LIBS, dir=folder)  # this build's, kept
@@ -429,7 +452,7 @@ def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
         fn = compiled(build)
         if _JIT_FAILURES:  # interpreted: nothing to keep
             shutil.rmtree(libs, ignore_errors=True)
-            return fn
+            return fn, None
         handle, scratch = tempfile.mkstemp(prefix=stem + ".", suffix=_SCRATCH, dir=folder)
         os.close(handle)
         try:
@@ -438,8 +461,11 @@ def cached_jit(make: Callable[[dict[str, Any]], ca.Function]) -> ca.Function:
         except (OSError, RuntimeError):
             with contextlib.suppress(OSError):
                 os.remove(scratch)
+            saved = None
+        else:
+            saved = path
     _prune(folder, plain.name(), path, _SAVED, _LEFTOVERS)
-    return fn
+    return fn, saved
 
 
 def _load_saved(path: str, folder: str, stem: str) -> ca.Function | None:

@@ -108,7 +108,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter, NotConverged, TooExpensive
 from solver.geometry import offset, penetration
-from solver.model import Linearization, cached_jit, get_model, linearize
+from solver.model import Linearization, cached_jit_copies, get_model, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, Limits, RobotParams
 from solver.profile import POLY_ORDER, Profile
 from solver.vectorize import Vectorized
@@ -320,14 +320,16 @@ class _Lanes:
     Not CasADi's thread map of one Function: its threads contend for that Function's memory
     (a mutex taken on every right-hand-side evaluation), and on this 2-core machine a thread
     map of 24 default directions took 0.049-0.054 s against 0.048-0.049 s serial, with 1.6
-    times the CPU; two copies (deserialized from the first, so they share its compiled
-    library, not its memory) from two threads took 0.026-0.033 s. Each direction is the
-    same computation either way, so the numbers do not depend on the split.
+    times the CPU; two copies (:func:`solver.model.cached_jit_copies`: loaded from the JIT
+    cache's file, so they share its compiled library, not its memory) from two threads took
+    0.026-0.033 s. A whole verification of the default plan, the three interleaved in one
+    process: 0.53 s (median of 5) against 0.63 thread-mapped and 0.67 serial. Each direction
+    is the same computation either way, so the numbers do not depend on the split. Without
+    the JIT cache there is one copy (a second would be compiled again): serial.
     """
 
-    def __init__(self, integ: ca.Function) -> None:
-        self.copies = (integ, *(ca.Function.deserialize(integ.serialize())
-                                for _ in range(VERIFY_THREADS - 1)))
+    def __init__(self, copies: tuple[ca.Function, ...]) -> None:
+        self.copies = copies
         self._maps: dict[tuple[int, int], ca.Function] = {}
 
     def _mapped(self, lane: int, size: int) -> ca.Function:
@@ -346,9 +348,10 @@ class _Lanes:
             f = self._mapped(lane, cols.size)
             return np.array(f(x0=x0[:, cols], p=par[:, cols])["xf"])
 
+        # submitted outside the try: an executor shut down (the interpreter exiting) is
+        # not an integrator's failure
+        others = [_pool().submit(call, lane, cols) for lane, cols in enumerate(parts[1:], start=1)]
         try:
-            others = [_pool().submit(call, lane, cols)
-                      for lane, cols in enumerate(parts[1:], start=1)]
             first = call(0, parts[0])
             return np.concatenate([first, *(f.result() for f in others)], axis=1)
         except RuntimeError as exc:
@@ -395,12 +398,11 @@ def _integrator(window: str, method: str) -> _Lanes:
     grid = np.linspace(0.0, 1.0, points)[1:]
     adams = {**VERIFY_NONSTIFF_OPTIONS, "reltol": VERIFY_RTOL * VERIFY_NONSTIFF_TOL_FACTOR,
              "abstol": VERIFY_ATOL * VERIFY_NONSTIFF_TOL_FACTOR}
-    integ = cached_jit(lambda jit: ca.integrator(
+    return _Lanes(cached_jit_copies(lambda jit: ca.integrator(
         f"verify_{window}", "cvodes", {"x": x, "t": s, "p": par, "ode": ode}, 0.0, grid,
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
          "show_eval_warnings": False, **(adams if method == "adams" else {}), **jit},
-    ))
-    return _Lanes(integ)
+    ), VERIFY_THREADS))
 
 
 @functools.cache
@@ -1051,7 +1053,9 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
         energy = _bore_energy()(x2[:, :, -1], p, ch, psis)[0].ravel()
         certificate = force_after(lin, chamfer, psis, energy)
         best = np.minimum(best, np.maximum(sup, certificate))
-        windows.append((x2, t2, f2) if keep else (np.zeros((6, m, 0)), t2[:0], f2[:, :0]))
+        # (fresh empty arrays: views of x2, t2, f2 would keep them alive)
+        windows.append((x2, t2, f2) if keep else (np.zeros((6, m, 0)), np.zeros(0),
+                                                  np.zeros((m, 0))))
         # on while a direction's certificate is well above its sup and near the limit, or its
         # bound is over the limit with the sup under it (the damped default at 1.02 mm/s, ψ =
         # 211.4°: after one window the sup was 34.95 N and the certificate 35.96 N, within

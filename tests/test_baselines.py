@@ -272,3 +272,17 @@ def test_the_first_constant_speed_trial_screens_the_directions_the_model_scores_
     unscreened = baselines_module.best_constant_speed(robot, part, limits)
     assert first[0][0] is None and first[0][1] == grid_count(robot, part, 72)
     assert screened.velocity == unscreened.velocity
+
+
+def test_a_model_crossing_near_the_speed_limit_starts_the_search_at_it() -> None:
+    """Review finding: where the model's crossing is within BASELINE_MODEL_SPREAD of v_max,
+    the first trial lies above v_max; ordering its directions ran a constant speed the axis
+    cannot reach, and InfeasibleProblem escaped the baseline (a plan's whole answer became 422
+    after the plan had run). The search starts at v_max, as it did before the ordering."""
+    from solver.baselines import best_constant_speed
+    from solver.params import Chamfer, Limits, ibm7545
+
+    limits = Limits(max_contact_force=1000.0)
+    found = best_constant_speed(ibm7545(), Chamfer(), limits, start_duration=0.01)
+    assert found.velocity == limits.max_z_velocity and found.verification is not None
+    assert found.verification.passed

@@ -30,6 +30,7 @@ from app import fastclock
 from app.main import PRIME_RETRY, create_app
 from app.pool import (
     PACE_BOUNDS,
+    PACE_JOB_WEIGHT,
     PACE_PRIOR,
     PACE_WINDOW,
     JobTimeout,
@@ -262,9 +263,9 @@ def test_the_wait_is_the_work_ahead_by_each_jobs_own_estimate() -> None:
 def test_the_wait_follows_the_pace_of_recent_jobs_weighted_by_their_cost_and_bounded() -> None:
     """Issue 32: this machine's pace drifted 2x within an hour, and a wait scaled only by
     the start-up measurement told Retry-After 99-100 s with 47-49 s left. Expected times are
-    scaled by the recent jobs' wall time over expected time, weighted by expected time
-    against a prior of PACE_PRIOR s at 1 (cheap jobs move it by what they cost), bounded, and
-    only from jobs with a cost model."""
+    scaled by recent jobs' wall time over expected time; a job weighs what it cost the worker
+    (the least of expected, taken and PACE_JOB_WEIGHT), against a prior of PACE_PRIOR s at 1;
+    bounded; only jobs with a cost model count."""
     w = Workload(workers=1, limit=None)
 
     def done(estimate: float | None, seconds: float, count: int = 1) -> None:
@@ -274,11 +275,15 @@ def test_the_wait_follows_the_pace_of_recent_jobs_weighted_by_their_cost_and_bou
             w.finish(job, seconds)
 
     assert w.pace() == 1.0
-    done(0.1, 0.0, 50)  # fifty cheap jobs answered at once weigh 5 s against the prior
+    done(0.1, 0.0, 50)  # fifty cheap jobs answered at once weigh nothing
+    done(90.0, 0.25, 4)  # jobs expected long, answered at once (a part that never touches)
+    assert w.pace() == 1.0
+    done(61.0, 122.0)  # one long job, slow: it weighs PACE_JOB_WEIGHT, not 61 s
     assert w.pace() == 1.0
     done(None, 70.0, 10)  # no cost model: a running mean only, no pace
     assert w.pace() == 1.0
-    jobs = math.ceil(PACE_PRIOR / 10.0) + 1  # a little more expected work than the prior
+    # a little more worker time than the prior and the slow job
+    jobs = math.ceil((PACE_PRIOR + PACE_JOB_WEIGHT) / 7.0) + 1
     done(10.0, 7.0, jobs)
     assert w.pace() == pytest.approx(0.7)
     w.start(w.admit("plan", 20.0))
@@ -288,11 +293,14 @@ def test_the_wait_follows_the_pace_of_recent_jobs_weighted_by_their_cost_and_bou
     # no mix moves it past its bounds
     done(10.0, 100.0, 3 * jobs)
     assert w.pace() == PACE_BOUNDS[1]
-    done(10.0, 0.1, 3 * jobs)
+    done(10.0, 0.1, 300)  # 30 s of worker time at 0.01: outweighed by the slow jobs still
+    assert w.pace() == PACE_BOUNDS[1]
+    done(30.0, 1.0, 200)  # 200 s of worker time at 0.03: most of the window's newest 300 s
     assert w.pace() == PACE_BOUNDS[0]
-    # the window keeps the newest PACE_WINDOW s of expected work: the old ratios leave it
+    # the window keeps the newest PACE_WINDOW s of weight: the old ratios leave it
     done(10.0, 12.0, math.ceil(PACE_WINDOW / 10.0) + 1)
     assert w.pace() == pytest.approx(1.2)
+    assert PACE_JOB_WEIGHT < PACE_PRIOR
     w.finish(queued, None)
 
 

@@ -323,3 +323,47 @@ def test_the_jit_cache_drops_saved_integrators_libraries_and_writes_nobody_used_
     assert not stale_lib.exists() and not stale_write.exists() and not stale_lock.exists()
     assert recent_lib.exists() and keep.exists() and foreign.exists()
     assert other.exists()  # "probe_other_..." is not probe's: its rest is not a digest
+
+
+_SPRING_COPIES = """
+import json, math
+import casadi as ca
+from solver.model import cached_jit_copies
+x, t = ca.SX.sym("x", 2), ca.SX.sym("t")
+omega = 2 * math.pi * 5.0  # rad/s: a 5 Hz spring-mass, as _SPRING
+copies = cached_jit_copies(lambda jit: ca.integrator("spring_probe", "cvodes",
+    {"x": x, "t": t, "ode": ca.vertcat(x[1], -omega**2 * x[0])}, 0.0, [0.01, 0.05, 0.13],
+    {"reltol": 1e-10, "abstol": 1e-12, **jit}), 3)
+print(json.dumps([len(copies), len({id(c) for c in copies})]
+                 + [ca.DM(c(x0=[1.0, 0.0])["xf"]).full().tolist() for c in copies]))
+"""
+
+
+def test_copies_of_a_cached_integrator_are_loaded_not_compiled_again(tmp_path: Path) -> None:
+    """cached_jit_copies (the verifier's lanes): with the JIT cache, the extra copies are
+    loaded from its file (the compiler runs as often as for one) and integrate the same
+    numbers; without it, there is one copy (a second would be compiled again)."""
+    if not jit_available():
+        pytest.skip("no C compiler: nothing is compiled")
+    compiler = shutil.which(os.environ.get(JIT_COMPILER_ENV, "gcc"))
+    assert compiler is not None
+    calls = tmp_path / "calls"
+    wrapper = tmp_path / "cc"
+    wrapper.write_text(f'#!/bin/sh\necho "$@" >> {calls}\nexec {compiler} "$@"\n')
+    wrapper.chmod(0o755)
+
+    def run(script: str, cache: str) -> tuple[list[object], int]:
+        calls.write_text("")
+        env = {**os.environ, JIT_CACHE_ENV: cache, JIT_COMPILER_ENV: str(wrapper)}
+        out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env,
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return json.loads(out.stdout.strip().splitlines()[-1]), \
+            len(calls.read_text().splitlines())
+
+    one, compiles_one = run(_SPRING, str(tmp_path / "a"))
+    three, compiles_three = run(_SPRING_COPIES, str(tmp_path / "b"))
+    assert three[:2] == [3, 3] and compiles_three == compiles_one > 0
+    assert three[2:] == [one] * 3
+    alone, _ = run(_SPRING_COPIES, "none")
+    assert alone[:2] == [1, 1] and alone[2:] == [one]
