@@ -579,11 +579,13 @@ def paper_step_synthesis(robot: object, chamfer: Chamfer, limits: Limits, *,
                          horizon: float, psi_count: int = VERIFY_PSI_COUNT,
                          step_scale: float = 1.0, tolerance: float = 0.0,
                          sample_period: float = DEFAULT_SAMPLE_PERIOD,
-                         grid_only: bool = False) -> StepSynthesisBaseline:
+                         grid_only: bool = False, priority: np.ndarray | None = None
+                         ) -> StepSynthesisBaseline:
     """Synthesise (paper Sect. V) and verify; ``horizon`` (s) bounds the step simulation.
 
-    ``grid_only`` is passed to :func:`solver.verify.verify`: a search's trial needs the
-    verdict on the grid (its answer is refined), the published synthesis its worst direction.
+    ``grid_only`` and ``priority`` are passed to :func:`solver.verify.verify`: a search's
+    trial needs the verdict on the grid (its answer is refined), screened by an earlier
+    trial's scores; the published synthesis its worst direction.
 
     The step is ``step_scale`` times the allowed lateral force N_max (sin α − μ cos α). The
     paper stops at Δz_end; here the axis then holds its final speed until the peg is past the
@@ -623,7 +625,8 @@ def paper_step_synthesis(robot: object, chamfer: Chamfer, limits: Limits, *,
                       np.concatenate([v[:-1], [v_end], tail.states[1:, 1]]))
     try:
         ver = verify(robot, chamfer, limits, profile,  # type: ignore[arg-type]
-                     psi_count=psi_count, tolerance=tolerance, grid_only=grid_only)
+                     psi_count=psi_count, tolerance=tolerance, grid_only=grid_only,
+                     priority=priority if grid_only else None)
     except NotConverged as exc:
         return StepSynthesisBaseline(syn.duration, magnitude, profile, None, exc.message)
     return StepSynthesisBaseline(syn.duration, magnitude, profile, ver)
@@ -654,15 +657,25 @@ def paper_step_synthesis_made_safe(robot: object, chamfer: Chamfer, limits: Limi
     if ver is None or ver.passed:
         return StepSynthesisComparison(published, published if ver else None, evaluations)
     trials: dict[float, StepSynthesisBaseline] = {}
+    # as the constant speed's: each trial simulates first the grid directions where the
+    # trials before it (the published synthesis first) came closest to the limit, and a
+    # failure there is its verdict (the published synthesis failing at 4.8x the bound under
+    # the paper's law, its trials' grids took 1.9-2.6 s each)
+    count = grid_count(robot, chamfer, psi_count)  # type: ignore[arg-type]
+    closest = _closest(None, ver, count)
 
     def check(scale: float) -> Verification | None:
+        nonlocal closest
         trial = paper_step_synthesis(robot, chamfer, limits, horizon=2 * horizon / scale,
-                                     step_scale=scale, grid_only=True, **extra)
+                                     step_scale=scale, grid_only=True, priority=closest,
+                                     **extra)
         if trial.profile is None:
             # the envelope never reached Δz_end within the (longer) horizon: the response to a
             # smaller step is smaller still (the arm is linear near θ0), so none below does
             raise BelowRange
         trials[scale] = trial
+        if trial.verification is not None:
+            closest = _closest(closest, trial.verification, count)
         return trial.verification
 
     def confirm(scale: float, grid: Verification) -> Verification:

@@ -41,6 +41,7 @@ from solver.constants import (
     PLAN_CAP_EXCESS,
     PLAN_ENERGY_MARGIN,
     PLAN_WARM_DISTANCE,
+    VERIFY_BATCH,
     VERIFY_PSI_COUNT,
 )
 from solver.errors import (
@@ -290,11 +291,25 @@ def test_a_synthesis_that_never_reaches_the_chamfer_end_says_why(robot: RobotPar
 
 
 def test_a_synthesis_that_no_safe_step_completes_ends_the_search(
-        robot: RobotParams, paper_part: Chamfer) -> None:
+        robot: RobotParams, paper_part: Chamfer, monkeypatch: pytest.MonkeyPatch) -> None:
     """Under the paper's law the default's synthesis peaks at ~1.9x the bound before the bore
     (whose certificate allows ~5x), and a step small enough to be safe never moves the arm by
     e. The search used to halve the step (doubling the simulated horizon) for all 24 trials:
-    minutes, then the service's time limit."""
+    minutes, then the service's time limit. Each trial is screened by the scores of those
+    before it (the published synthesis first): its failure is one batch of directions."""
+    import solver.baselines as baselines_module
+
+    real = baselines_module.verify
+    trials: list[tuple[bool, int, bool]] = []  # (screened, directions, failed for good)
+
+    def recorded(*args: object, **kwargs: object) -> object:
+        out = real(*args, **kwargs)  # type: ignore[arg-type]
+        if kwargs.get("grid_only"):
+            trials.append((kwargs.get("priority") is not None, out.psi.size,
+                           out.final and not out.passed))
+        return out
+
+    monkeypatch.setattr(baselines_module, "verify", recorded)
     lim = Limits()
     comp = paper_step_synthesis_made_safe(robot, paper_part, lim, horizon=0.03)
     assert comp.published.verification is not None
@@ -302,6 +317,8 @@ def test_a_synthesis_that_no_safe_step_completes_ends_the_search(
     assert comp.published.verification.bore_bound > 3.0 * lim.max_contact_force
     assert comp.safe is None
     assert comp.evaluations <= 12
+    assert trials and all(screened for screened, _, _ in trials)
+    assert all(n == VERIFY_BATCH for _, n, failed in trials if failed)
 
 
 @pytest.fixture(scope="module")
