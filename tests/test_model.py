@@ -227,12 +227,9 @@ print(json.dumps(ca.DM(integ(x0=[1.0, 0.0])["xf"]).full().tolist()))
 """
 
 
-def test_a_jit_compiled_integrator_is_compiled_once_per_machine(tmp_path: Path) -> None:
-    """cached_jit: the first process compiles the integrator into the cache and saves it
-    linked to that library; the next loads it without calling the compiler, and integrates
-    the same numbers (a 1-DOF spring-mass from rest at x0 = 1: x(t) = cos ωt). A damaged
-    file, or one whose library is gone, is built and written again; a compiler that fails
-    leaves the function interpreted (the same numbers to the tolerance) and nothing saved."""
+def _counting_compiler(tmp_path: Path) -> tuple[Path, Path]:
+    """A wrapper around the JIT's C compiler that logs each call (one line) to a file; the
+    test is skipped without a compiler. Returns (the log, the wrapper)."""
     if not jit_available():
         pytest.skip("no C compiler: nothing is compiled")
     compiler = shutil.which(os.environ.get(JIT_COMPILER_ENV, "gcc"))
@@ -241,6 +238,16 @@ def test_a_jit_compiled_integrator_is_compiled_once_per_machine(tmp_path: Path) 
     wrapper = tmp_path / "cc"
     wrapper.write_text(f'#!/bin/sh\necho "$@" >> {calls}\nexec {compiler} "$@"\n')
     wrapper.chmod(0o755)
+    return calls, wrapper
+
+
+def test_a_jit_compiled_integrator_is_compiled_once_per_machine(tmp_path: Path) -> None:
+    """cached_jit: the first process compiles the integrator into the cache and saves it
+    linked to that library; the next loads it without calling the compiler, and integrates
+    the same numbers (a 1-DOF spring-mass from rest at x0 = 1: x(t) = cos ωt). A damaged
+    file, or one whose library is gone, is built and written again; a compiler that fails
+    leaves the function interpreted (the same numbers to the tolerance) and nothing saved."""
+    calls, wrapper = _counting_compiler(tmp_path)
     cache = tmp_path / "cache"
     env = {**os.environ, JIT_CACHE_ENV: str(cache), JIT_COMPILER_ENV: str(wrapper)}
 
@@ -343,14 +350,7 @@ def test_copies_of_a_cached_integrator_are_loaded_not_compiled_again(tmp_path: P
     """cached_jit_copies (the verifier's lanes): with the JIT cache, the extra copies are
     loaded from its file (the compiler runs as often as for one) and integrate the same
     numbers; without it, there is one copy (a second would be compiled again)."""
-    if not jit_available():
-        pytest.skip("no C compiler: nothing is compiled")
-    compiler = shutil.which(os.environ.get(JIT_COMPILER_ENV, "gcc"))
-    assert compiler is not None
-    calls = tmp_path / "calls"
-    wrapper = tmp_path / "cc"
-    wrapper.write_text(f'#!/bin/sh\necho "$@" >> {calls}\nexec {compiler} "$@"\n')
-    wrapper.chmod(0o755)
+    calls, wrapper = _counting_compiler(tmp_path)
 
     def run(script: str, cache: str) -> tuple[list[object], int]:
         calls.write_text("")
