@@ -642,8 +642,11 @@ def create_app(settings: Settings | None = None, pool: Pool | None = None) -> Fa
                 # not held to its estimate: it is what measures this machine against it
                 body = await shared("plan", _canonical("plan", req), req, estimate,
                                     held=False)
-                state["speed"] = min(max((time.monotonic() - t0) / estimate, 1.0),
-                                     MACHINE_SPEED_MAX)
+                measured = (time.monotonic() - t0) / estimate
+                state["speed"] = min(max(measured, 1.0), MACHINE_SPEED_MAX)
+                # what the factor does not scale (a machine faster than the reference, or
+                # slower than its maximum) starts the wait's pace
+                the_pool().set_pace_prior(measured / state["speed"])
                 break
             except ServiceError as exc:
                 fields = {"error": exc.error, "reason": exc.message}

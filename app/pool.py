@@ -20,6 +20,7 @@ import collections
 import contextlib
 import heapq
 import logging
+import math
 import multiprocessing as mp
 import os
 import shutil
@@ -75,6 +76,7 @@ class Pool(Protocol):
     async def stop(self) -> None: ...
     def depth(self) -> int: ...
     def pace(self) -> float: ...
+    def set_pace_prior(self, pace: float) -> None: ...
     def worker_pids(self) -> list[int]: ...
 
 
@@ -112,22 +114,23 @@ def _answer(result: dict[str, Any]) -> dict[str, Any]:
 # always finds a worker free of them, or waits behind plans only
 BACKGROUND_KINDS = frozenset({"verifications", "responses", "batch_plan"})
 MIN_REMAINING = 0.5  # s: the least a running job past its estimate is still expected to take
-# The pace: the wall time of recent jobs over what each was expected to take, their median
-# weighted over the last PACE_WINDOW s of weight together with PACE_PRIOR s at 1 (the start-up's
-# measurement), bounded to PACE_BOUNDS. Every expected time the wait counts is multiplied by
-# it, so the wait follows the machine's drift (2x within an hour here, which the start-up
-# measurement alone cannot follow). A job weighs the least of its expected time, the time it
-# took and PACE_JOB_WEIGHT: what it cost the worker, and never more than a share of the prior.
-# So to move the pace at all a client's jobs must outweigh the prior in worker time actually
-# spent: cheap requests answered at once (five 0.1 s plans before a 40 s job's wait is asked,
-# or a plan estimated at 90 s whose part never touches, answered in 0.25 s) leave it at 1,
-# one long job cannot set it alone, and the bounds cap what any mix can do.
-PACE_WINDOW = 300.0  # s of weight
-PACE_PRIOR = 60.0  # s of weight at pace 1 that every median includes
-PACE_JOB_WEIGHT = PACE_PRIOR / 4  # s: the most one job weighs
-PACE_BOUNDS = (0.5, 2.0)
 OVERRUN_SHARE = 0.5  # ... and this share of the time it has run (a job past its estimate is
 # likely a long one: a cold batch hole estimated at 10.7 s was seen to run 45 s)
+# The pace: the wall time of recent jobs over what each was expected to take, their median
+# weighted over the last PACE_WINDOW s of weight together with PACE_PRIOR s at the start-up's
+# measurement (Workload.set_prior; 1 until then), bounded to PACE_BOUNDS. Every expected time
+# the wait counts is multiplied by it, so the wait follows the machine's drift (2x within an
+# hour here, which the machine speed factor, measured once and never below 1, cannot follow).
+# A job weighs the least of its expected time, the time it took and PACE_JOB_WEIGHT: what it
+# cost the worker, never more than a share of the prior. So to move the pace at all a
+# client's jobs must outweigh the prior in worker time actually spent: cheap requests answered
+# at once (five 0.1 s plans before a 40 s job's wait is asked, or a plan estimated at 90 s
+# whose part never touches, answered in 0.25 s) leave it where it was, one long job cannot set
+# it alone, and the bounds cap what any mix can do.
+PACE_WINDOW = 300.0  # s of weight
+PACE_PRIOR = 60.0  # s of weight at the prior's pace that every median includes
+PACE_JOB_WEIGHT = PACE_PRIOR / 4  # s: the most one job weighs
+PACE_BOUNDS = (0.5, 2.0)
 
 
 @dataclass
@@ -166,10 +169,21 @@ class Workload:
         self._jobs: list[_Job] = []  # in arrival order
         self._means: dict[str, float] = {}
         self._paces: collections.deque[tuple[float, float]] = collections.deque()  # ratio, s
+        self._prior = 1.0
+
+    def set_prior(self, pace: float) -> None:
+        """The start-up's measurement of this machine's pace (its default plan's wall time over
+        its estimate, past what the machine speed factor already scales: a machine faster than
+        the reference reads 1 there, never less, because that factor also sets the jobs'
+        limits). It replaces what the pace had (the start-up plan itself, whose expected time
+        was not yet scaled), bounded to PACE_BOUNDS. The server's own job: no client's."""
+        self._prior = min(max(pace, PACE_BOUNDS[0]), PACE_BOUNDS[1]) \
+            if math.isfinite(pace) else 1.0
+        self._paces.clear()
 
     def pace(self) -> float:
         """Recent jobs' wall time over their expected time (see PACE_WINDOW)."""
-        ranked = sorted([*self._paces, (1.0, PACE_PRIOR)])
+        ranked = sorted([*self._paces, (self._prior, PACE_PRIOR)])
         weights = np.cumsum([w for _, w in ranked])
         median = ranked[int(np.searchsorted(weights, 0.5 * weights[-1]))][0]
         return min(max(median, PACE_BOUNDS[0]), PACE_BOUNDS[1])
@@ -473,6 +487,10 @@ class ProcessPool:
         """:meth:`Workload.pace`."""
         return self.workload.pace()
 
+    def set_pace_prior(self, pace: float) -> None:
+        """:meth:`Workload.set_prior`."""
+        self.workload.set_prior(pace)
+
     def worker_pids(self) -> list[int]:
         return [w.process.pid for w in self._all if w.process.pid is not None]
 
@@ -624,6 +642,9 @@ class InlinePool:
 
     def pace(self) -> float:
         return self.workload.pace()
+
+    def set_pace_prior(self, pace: float) -> None:
+        self.workload.set_prior(pace)
 
     def worker_pids(self) -> list[int]:
         return [os.getpid()]

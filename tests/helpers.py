@@ -62,6 +62,7 @@ class FakePool:
         self.jobs: list[tuple[str, dict[str, Any]]] = []
         self.costs: list[tuple[float | None, float | None]] = []  # (estimate, limit) per job
         self.cancelled = 0
+        self.pace_prior: float | None = None  # what the start-up measured, once it has
 
     async def start(self) -> None:
         await asyncio.sleep(0)
@@ -88,6 +89,9 @@ class FakePool:
 
     def pace(self) -> float:
         return 1.0
+
+    def set_pace_prior(self, pace: float) -> None:
+        self.pace_prior = pace
 
     def worker_pids(self) -> list[int]:
         return []

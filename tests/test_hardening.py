@@ -304,6 +304,30 @@ def test_the_wait_follows_the_pace_of_recent_jobs_weighted_by_their_cost_and_bou
     w.finish(queued, None)
 
 
+def test_the_pace_starts_at_what_the_start_up_measured_past_the_speed_factor() -> None:
+    """The start-up's own plan sets the prior (bounded), replacing what came before it; a
+    client's cheap jobs then leave the pace there, as they left it at 1."""
+    w = Workload(workers=1, limit=None)
+    job = w.admit("plan", 7.12)  # the start-up plan, its expected time not scaled yet
+    w.start(job)
+    w.finish(job, 3.6)
+    w.set_prior(0.45)  # measured: 3.6 s against its 8 s estimate, the factor reading 1
+    assert w.pace() == PACE_BOUNDS[0]  # bounded; the start-up job itself is gone
+    w.set_prior(0.7)
+    assert w.pace() == pytest.approx(0.7)
+    for _ in range(50):
+        job = w.admit("plan", 0.1)
+        w.start(job)
+        w.finish(job, 0.0)
+    assert w.pace() == pytest.approx(0.7)
+    w.start(w.admit("verifications", 40.0))
+    assert w.expected_wait() == pytest.approx(28.0, abs=0.1)
+    w.set_prior(float("nan"))
+    assert w.pace() == 1.0
+    w.set_prior(9.0)
+    assert w.pace() == PACE_BOUNDS[1]
+
+
 def test_background_jobs_queued_for_their_lane_do_not_hold_back_a_plan() -> None:
     """Review finding: with 2 workers, a batch hole running and two verifications queued
     behind it (they may take one worker only), fresh plans were refused while the other

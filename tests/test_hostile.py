@@ -474,6 +474,23 @@ def test_estimates_are_this_machines_seconds_measured_by_the_default_plan(
     est = (limit - 5) / 2  # the estimate on this machine, what the limit is made of
     assert 0.3 <= est <= 0.1 * MACHINE_SPEED_MAX
     assert wait == pytest.approx(share * est)  # the wait: the time expected, as fast
+    # 3x slower, within the factor's range: nothing is left for the pace's prior
+    assert pool.pace_prior == pytest.approx(1.0)
+
+
+def test_a_machine_faster_than_the_reference_starts_the_waits_pace_below_one(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The machine speed factor never goes below 1 (it also sets every job's limit, and a
+    fast hour would otherwise cut plans short in the next slow one), so on a machine faster
+    than the reference the start-up plan's measurement starts the wait's pace instead: a
+    plan estimated at 1 s that takes ~0.4 s gives a prior of ~0.4 (the pace bounds it)."""
+    monkeypatch.setattr(precheck, "prime_cost", lambda: 1.0)
+    pool = FakePool(delay=0.4, result={"status": "optimal"})
+    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=True),
+                     pool=pool)
+    with TestClient(app) as c:
+        _until_ready(c)
+    assert pool.pace_prior is not None and 0.4 <= pool.pace_prior < 0.6
 
 
 def test_a_plan_jobs_steps_share_its_limit_by_their_estimates() -> None:
