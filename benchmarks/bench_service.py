@@ -420,11 +420,12 @@ def _hold(url: str, path: str, body: dict, out: dict[str, object]) -> None:
     out["answer"] = f"{r.status_code} {what} after {out['end'] - t:.1f} s"
 
 
-def _meanwhile(c: httpx.Client, url: str, path: str, body: dict, plans: int
-               ) -> tuple[str, list[str]]:
-    """Hold the worker with ``body`` and send ``plans`` fresh plans meanwhile, 0.5 s apart:
-    each one's status and latency, and for a 503 its Retry-After beside the time the long job
-    really had left when it was refused."""
+def _meanwhile(c: httpx.Client, url: str, path: str, body: dict, plans: int,
+               friction: float = 0.16) -> tuple[str, list[str]]:
+    """Hold the worker with ``body`` and send ``plans`` fresh plans meanwhile, 0.5 s apart
+    (frictions from ``friction`` up, so that another row's plans, answered and cached, are
+    not these): each one's status and latency, and for a 503 its Retry-After beside the time
+    the long job really had left when it was refused."""
     long: dict[str, object] = {}
     holder = threading.Thread(target=_hold, args=(url, path, body, long))
     holder.start()
@@ -432,7 +433,7 @@ def _meanwhile(c: httpx.Client, url: str, path: str, body: dict, plans: int
     refused = []
     for i in range(plans):
         t = time.perf_counter()
-        r = c.post(f"{url}/v1/plans", json={"part": {"friction": 0.16 + 0.001 * i},
+        r = c.post(f"{url}/v1/plans", json={"part": {"friction": friction + 0.001 * i},
                                             "options": {"baselines": False}})
         refused.append((t, r.status_code, time.perf_counter() - t,
                         r.headers.get("retry-after")))
@@ -462,7 +463,7 @@ def section_hostile(trees: list[tuple[str, Path]], plans: int) -> None:
                     c.post(f"{url}/v1/responses", json={"samples": 401, "psi_count": 59 + k})
                 r = c.post(f"{url}/v1/plans", json={})
                 row3 = f"{r.status_code}, X-Cache {r.headers.get('x-cache')}"
-                row4 = _meanwhile(c, url, "/v1/plans", ROW4, plans)
+                row4 = _meanwhile(c, url, "/v1/plans", ROW4, plans, friction=0.17)
         finally:
             stop_server(proc, signal.SIGTERM)
         rows.append((label, row1, row2, row3, row4))
