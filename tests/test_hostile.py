@@ -451,6 +451,21 @@ def test_the_wait_counts_the_time_expected_not_the_estimate_that_sets_the_limit(
     assert two < precheck.expected_wall("verifications", 24.4, 1)
 
 
+def _primed(monkeypatch: pytest.MonkeyPatch, prime_cost: float, delay: float,
+            plan: dict[str, Any] | None = None) -> FakePool:
+    """A server on a pool whose every job takes ``delay`` s, its start-up plan estimated at
+    ``prime_cost`` s, started until ready (and ``plan`` then posted, answered 200)."""
+    monkeypatch.setattr(precheck, "prime_cost", lambda: prime_cost)
+    pool = FakePool(delay=delay, result={"status": "optimal"})
+    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=True),
+                     pool=pool)
+    with TestClient(app) as c:
+        _until_ready(c)
+        if plan is not None:
+            assert c.post("/v1/plans", json=plan).status_code == 200
+    return pool
+
+
 def test_estimates_are_this_machines_seconds_measured_by_the_default_plan(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """The default plan at start-up is not held to its estimate: it measures this machine
@@ -460,13 +475,7 @@ def test_estimates_are_this_machines_seconds_measured_by_the_default_plan(
     estimate, so its limit and the wait it is admitted by (its expected share of it), is
     scaled by that."""
     monkeypatch.setattr(precheck, "plan", lambda req: 0.1)
-    monkeypatch.setattr(precheck, "prime_cost", lambda: 0.1)
-    pool = FakePool(delay=0.3, result={"status": "optimal"})
-    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=True),
-                     pool=pool)
-    with TestClient(app) as c:
-        _until_ready(c)
-        assert c.post("/v1/plans", json={"part": {"friction": 0.16}}).status_code == 200
+    pool = _primed(monkeypatch, 0.1, 0.3, {"part": {"friction": 0.16}})
     (prime_wait, prime_limit), (wait, limit) = pool.costs
     share = precheck.EXPECTED_SHARE["plan"]
     assert prime_wait == pytest.approx(share * 0.1) and prime_limit is None
@@ -484,12 +493,7 @@ def test_a_machine_faster_than_the_reference_starts_the_waits_pace_below_one(
     fast hour would otherwise cut plans short in the next slow one), so on a machine faster
     than the reference the start-up plan's measurement starts the wait's pace instead: a
     plan estimated at 1 s that takes ~0.4 s gives a prior of ~0.4 (the pace bounds it)."""
-    monkeypatch.setattr(precheck, "prime_cost", lambda: 1.0)
-    pool = FakePool(delay=0.4, result={"status": "optimal"})
-    app = create_app(Settings(worker_mode="inline", log_level="warning", warm_up=True),
-                     pool=pool)
-    with TestClient(app) as c:
-        _until_ready(c)
+    pool = _primed(monkeypatch, 1.0, 0.4)
     assert pool.pace_prior is not None and 0.4 <= pool.pace_prior < 0.6
 
 
