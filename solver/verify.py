@@ -976,9 +976,10 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
         need = ~(bound <= win.bore_floor)
         simulated = histories is not None or bool(np.any(need))
     windows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    count = 0  # bore windows simulated
     if simulated:
-        after, rebound, windows = _bore_windows(p, ch, lin, chamfer, win, common, psis, x_end,
-                                                keep=histories is not None)
+        after, rebound, count = _bore_windows(p, ch, lin, chamfer, win, common, psis, x_end,
+                                              windows if histories is not None else None)
         # every window's bound holds, and so does the entry's; a simulated rebound is
         # evidence (never above the entry's bound, unless the certificate were wrong)
         bound = np.maximum(np.minimum(bound, after), rebound)
@@ -992,14 +993,14 @@ def _simulate_batch(p: np.ndarray, ch: np.ndarray, chamfer: Chamfer, lin: Linear
                                  np.moveaxis(defl, 0, -1)))
     bad = ~np.isfinite(peak)
     peak[bad] = np.inf  # NaN counts as the worst, never as zero
-    return peak, when, np.where(np.isnan(bound), np.inf, bound), len(windows)
+    return peak, when, np.where(np.isnan(bound), np.inf, bound), count
 
 
 def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Chamfer,
                   win: _Windows, common: list[np.ndarray], psis: np.ndarray,
-                  x_entry: np.ndarray, *, keep: bool = True
-                  ) -> tuple[np.ndarray, np.ndarray,
-                             list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+                  x_entry: np.ndarray,
+                  kept: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, int]:
     """Simulate the bore from its entry, window by window, and bound the wall force after it.
 
     Each window is ``win.settle`` long (VERIFY_SETTLE_PERIODS of the slowest lateral mode)
@@ -1016,10 +1017,10 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
     VERIFY_BORE_MAX_WINDOWS at most. An undamped arm stops
     after the first window, as before.
 
-    Returns the bound and the simulated sup per direction (N, (m,) each) and each window's
-    (states (6, m, k), times (k,) s, wall forces (m, k) N); without ``keep``, empty arrays in
-    their place (one per window simulated: a caller that only counts them holds one window at
-    a time, not up to VERIFY_BORE_MAX_WINDOWS).
+    Returns the bound and the simulated sup per direction (N, (m,) each) and how many windows
+    were simulated; each window's (states (6, m, k), times (k,) s, wall forces (m, k) N) is
+    appended to ``kept`` where given (otherwise only one window is held at a time, not up to
+    VERIFY_BORE_MAX_WINDOWS).
     """
     m = psis.size
     n2 = VERIFY_BORE_POINTS - 1
@@ -1031,7 +1032,7 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
     energy_prev = _bore_energy()(x_entry, p, ch, psis)[0].ravel()
     sup = np.zeros(m)
     best = np.full(m, np.inf)
-    windows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    count = 0
     for _ in range(VERIFY_BORE_MAX_WINDOWS):
         budget.check()
         x2 = integ.run(x_prev, par).reshape(6, m, n2)
@@ -1053,9 +1054,9 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
         energy = _bore_energy()(x2[:, :, -1], p, ch, psis)[0].ravel()
         certificate = force_after(lin, chamfer, psis, energy)
         best = np.minimum(best, np.maximum(sup, certificate))
-        # (fresh empty arrays: views of x2, t2, f2 would keep them alive)
-        windows.append((x2, t2, f2) if keep else (np.zeros((6, m, 0)), np.zeros(0),
-                                                  np.zeros((m, 0))))
+        count += 1
+        if kept is not None:
+            kept.append((x2, t2, f2))
         # on while a direction's certificate is well above its sup and near the limit, or its
         # bound is over the limit with the sup under it (the damped default at 1.02 mm/s, ψ =
         # 211.4°: after one window the sup was 34.95 N and the certificate 35.96 N, within
@@ -1064,10 +1065,10 @@ def _bore_windows(p: np.ndarray, ch: np.ndarray, lin: Linearization, chamfer: Ch
         failing = (best > win.limit) & (sup <= win.limit)
         open_ = ((certificate > np.maximum(sup * (1 + VERIFY_BORE_CLOSE), win.bore_floor))
                  | failing) & (energy < energy_prev * (1 - VERIFY_BORE_MIN_DECAY))
-        if not np.any(open_) and len(windows) >= win.min_windows:
+        if not np.any(open_) and count >= win.min_windows:
             break
         x_prev, f_prev, t_prev, energy_prev = x2[:, :, -1], f2[:, -1], float(t2[-1]), energy
-    return best, sup, windows
+    return best, sup, count
 
 
 def force_histories(robot: RobotParams, chamfer: Chamfer, limits: Limits, profile: Profile,
