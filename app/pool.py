@@ -130,6 +130,11 @@ OVERRUN_SHARE = 0.5  # ... and this share of the time it has run (a job past its
 PACE_WINDOW = 300.0  # s of weight
 PACE_PRIOR = 60.0  # s of weight at the prior's pace that every median includes
 PACE_JOB_WEIGHT = PACE_PRIOR / 4  # s: the most one job weighs
+# s: a job that cost the worker less is no sample (its time is mostly the pool's own round
+# trip): without this floor a flood of near-free jobs grew the window by one entry each, up to
+# PACE_WINDOW over their tiny weights (20,000 jobs of 2 ms: 20,000 entries, 2.9 ms for every
+# wait asked), where now it holds at most PACE_WINDOW / PACE_MIN_WEIGHT + 1
+PACE_MIN_WEIGHT = 0.5
 PACE_BOUNDS = (0.5, 2.0)
 
 
@@ -252,9 +257,9 @@ class Workload:
             old = self._means.get(job.kind)
             self._means[job.kind] = seconds if old is None else (
                 WAIT_SMOOTHING * seconds + (1 - WAIT_SMOOTHING) * old)
-            if job.modelled:
-                self._paces.append((seconds / job.estimate,
-                                    min(job.estimate, seconds, PACE_JOB_WEIGHT)))
+            weight = min(job.estimate, seconds, PACE_JOB_WEIGHT)
+            if job.modelled and weight >= PACE_MIN_WEIGHT:
+                self._paces.append((seconds / job.estimate, weight))
                 while sum(w for _, w in self._paces) - self._paces[0][1] >= PACE_WINDOW:
                     self._paces.popleft()  # the window keeps PACE_WINDOW s of the newest
 

@@ -31,6 +31,7 @@ from app.main import PRIME_RETRY, create_app
 from app.pool import (
     PACE_BOUNDS,
     PACE_JOB_WEIGHT,
+    PACE_MIN_WEIGHT,
     PACE_PRIOR,
     PACE_WINDOW,
     JobTimeout,
@@ -326,6 +327,24 @@ def test_the_pace_starts_at_what_the_start_up_measured_past_the_speed_factor() -
     assert w.pace() == 1.0
     w.set_prior(9.0)
     assert w.pace() == PACE_BOUNDS[1]
+
+
+def test_the_paces_window_stays_small_under_a_flood_of_near_free_jobs() -> None:
+    """Review of this change: a job's weight is the time it cost, so jobs answered in
+    milliseconds added an entry each while hardly filling the window (20,000 of them: 20,000
+    entries, sorted for every wait asked). A job cheaper than PACE_MIN_WEIGHT is no sample."""
+    w = Workload(workers=1, limit=None)
+    for _ in range(20_000):
+        job = w.admit("plan", 1.0)
+        w.start(job)
+        w.finish(job, 0.002)
+    assert len(w._paces) == 0 and w.pace() == 1.0
+    for _ in range(2_000):
+        job = w.admit("plan", 1.0)
+        w.start(job)
+        w.finish(job, PACE_MIN_WEIGHT)  # each weighs the floor: the window's most entries
+    assert len(w._paces) <= PACE_WINDOW / PACE_MIN_WEIGHT + 1
+    assert w.pace() == pytest.approx(PACE_MIN_WEIGHT)
 
 
 def test_background_jobs_queued_for_their_lane_do_not_hold_back_a_plan() -> None:
