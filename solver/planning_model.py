@@ -14,13 +14,15 @@ where the verifier (:mod:`solver.verify`) is the judge and stays independent of 
   input only; the arm's own modes are exact). The sub-step resolves the contact's fastest mode
   (PLANNING_SUBSTEP_PHASE rad of it per sub-step), so an integer number Q of them spans one
   servo period;
-* z(t) is a motion from rest with constant jerk per servo period: what a servo-sampled plan
-  executes exactly (the quintic Hermite through its samples is the cubic itself), so the
-  model's z(t) is the verifier's.
+* z(t) is the quintic Hermite through servo samples (z, ż, z̈): what the cell executes from a
+  servo-sampled plan and the verifier simulates, so the model's z(t) is the verifier's. A
+  motion of constant jerk per period is one such (the quintic through its samples is the
+  cubic itself).
 
 :meth:`PlanningModel.simulate` returns the normal force at every node, the wall overlap and
 the lateral energy at the end (what the bore's certificate needs, :mod:`solver.certificate`),
-and on request their forward sensitivities with respect to the jerk of every period.
+and on request their forward sensitivities with respect to any variables the samples are
+linear in (the samples themselves, or the jerk of every period).
 
 What it leaves out, and the verifier does not: the arm's second-order kinematics (M(θ),
 V(θ, θ̇), the exact deflection). On the default arm the linear model's peak differs from the
@@ -47,6 +49,7 @@ from solver.constants import (
 from solver.errors import InvalidParameter
 from solver.model import Linearization, cached_compiled, linearize
 from solver.params import Chamfer, RobotParams
+from solver.profile import QUINTIC
 from solver.verify import chamfer_vector, contact_force_expr
 
 _STATE = 6  # (y, ẏ): hand deflection (m, m, rad) and its rate, {H0}
@@ -155,11 +158,14 @@ def _law(edge: bool) -> ca.Function:
 
 
 def _period_graph(q: int, edge: bool) -> tuple[list[ca.SX], ca.SX, ca.SX, ca.SX]:
-    """One servo period's inputs (x, s, j, ψ, arm, chamfer) and its x⁺, N (q) and p_wall (q)."""
+    """One servo period's inputs (x, s, ψ, arm, chamfer) and its x⁺, N (q) and p_wall (q).
+
+    s = (z₀, ż₀, z̈₀, z₁, ż₁, z̈₁): the samples at the period's two ends, z(t) between them
+    their quintic Hermite (:data:`solver.profile.QUINTIC`), which is what the cell runs.
+    """
     law = _law(edge)
     x = ca.SX.sym("x", _STATE)
-    s = ca.SX.sym("s", 3)
-    jk = ca.SX.sym("j")
+    s = ca.SX.sym("s", 6)
     psi = ca.SX.sym("psi")
     arm = ca.SX.sym("arm", _ARM_PARAMS)
     ch = ca.SX.sym("chamfer", _CHAMFER_PARAMS)
@@ -167,13 +173,17 @@ def _period_graph(q: int, edge: bool) -> tuple[list[ca.SX], ca.SX, ca.SX, ca.SX]
     g0 = ca.reshape(arm[36:48], 6, 2)
     g1 = ca.reshape(arm[48:60], 6, 2)
     h = arm[78]
+    period = q * h
+    scaled = ca.vertcat(s[0], s[1] * period, s[2] * period**2,
+                        s[3], s[4] * period, s[5] * period**2)
+    coef = ca.mtimes(ca.DM(QUINTIC.T), scaled)  # z(σ) = Σ coef_i σ^i, σ = t / period
     _, f0, _ = law(x[0:2], x[3:5], s[0], s[1], psi, ch)
     xi = x
     normals, walls = [], []
     for i in range(1, q + 1):
-        t = i * h
-        zi = s[0] + s[1] * t + s[2] * t**2 / 2 + jk * t**3 / 6
-        vi = s[1] + s[2] * t + jk * t**2 / 2
+        sigma = i / q
+        zi = sum(coef[k] * sigma**k for k in range(6))
+        vi = sum(k * coef[k] * sigma ** (k - 1) for k in range(1, 6)) / period
         free = phi @ xi + g0 @ f0
         held = free + g1 @ f0  # predicted with the force held over the sub-step
         _, f_pred, _ = law(held[0:2], held[3:5], zi, vi, psi, ch)
@@ -181,26 +191,25 @@ def _period_graph(q: int, edge: bool) -> tuple[list[ca.SX], ca.SX, ca.SX, ca.SX]
         n1, f0, pw = law(xi[0:2], xi[3:5], zi, vi, psi, ch)
         normals.append(n1)
         walls.append(pw)
-    return [x, s, jk, psi, arm, ch], xi, ca.vertcat(*normals), ca.vertcat(*walls)
+    return [x, s, psi, arm, ch], xi, ca.vertcat(*normals), ca.vertcat(*walls)
 
 
 @functools.cache
 def _period(q: int, edge: bool) -> ca.Function:
     """One servo period of Q = ``q`` sub-steps for one direction, with its Jacobians.
 
-    (x (6), s (3), j, ψ, arm (79), chamfer (8)) ->
-    (x⁺ (6), N (q), p_wall (q), ∂x⁺/∂x (6x6), ∂x⁺/∂(s, j) (6x4), ∂N/∂x (qx6), ∂N/∂(s, j) (qx4)),
-    with s = (z, ż, z̈) at the period's start and j its constant jerk: z(t) inside the period
-    is the cubic they define, so four numbers carry the period's whole dependence on the
-    motion. N and p_wall are at nodes 1..q (node 0 is the previous period's last). Where the
-    law has a kink (contact starts, the corner) the Jacobian is that of the side CasADi's
-    if_else takes.
+    (x (6), s (6), ψ, arm (79), chamfer (8)) ->
+    (x⁺ (6), N (q), p_wall (q), ∂x⁺/∂x (6x6), ∂x⁺/∂s (6x6), ∂N/∂x (qx6), ∂N/∂s (qx6)), with
+    s the samples (z, ż, z̈) at the period's start and end: z(t) inside the period is their
+    quintic Hermite (a cubic of constant jerk is one), so six numbers carry the period's
+    whole dependence on the motion. N and p_wall are at nodes 1..q (node 0 is the previous
+    period's last). Where the law has a kink (contact starts, the corner) the Jacobian is
+    that of the side CasADi's if_else takes.
     """
     inputs, xi, normal, wall = _period_graph(q, edge)
-    x, s, jk = inputs[0], inputs[1], inputs[2]
-    motion = ca.vertcat(s, jk)
-    outs = [xi, normal, wall, ca.jacobian(xi, x), ca.jacobian(xi, motion),
-            ca.jacobian(normal, x), ca.jacobian(normal, motion)]
+    x, s = inputs[0], inputs[1]
+    outs = [xi, normal, wall, ca.jacobian(xi, x), ca.jacobian(xi, s),
+            ca.jacobian(normal, x), ca.jacobian(normal, s)]
     return cached_compiled(lambda opts: ca.Function(
         f"planning_period_{q}_{'edge' if edge else 'paper'}", inputs, outs,
         {**opts, "cse": True}))
@@ -226,42 +235,28 @@ def _period_values(q: int, edge: bool) -> ca.Function:
 
 
 @functools.lru_cache(maxsize=PLANNING_HORIZON_CACHE)
-def _horizon(q: int, edge: bool, n: int, m: int, sensitivities: bool,
-             interpreted: bool = False) -> ca.Function:
-    """n periods for m directions in one call, with forward sensitivities to the n jerks.
+def _horizon(q: int, edge: bool, n: int, m: int, jacobians: bool, interpreted: bool = False
+             ) -> ca.Function:
+    """n periods for m directions in one call.
 
-    (s (3 x n), j (1 x n), ∂(s, j)/∂jerk (4 x n·n), ψ (1 x m), arm, chamfer) ->
-    (x_end (6 x m), N (q·n x m), p_wall (q·n x m), ∂x_end/∂jerk (6·n x m), ∂N/∂jerk
-    (q·n·n x m)); without ``sensitivities`` the last two are absent. The compiled period
-    (:func:`_period`) does the work; mapaccum and map keep the loops out of Python, whose
-    call overhead was most of a simulation's time. ``interpreted`` (without sensitivities):
-    the period's values alone, compiling nothing (:func:`_period_values`).
+    (S (6 x n), ψ (1 x m), arm, chamfer) -> (x_end (6 x m), N (q x n·m), p_wall (q x n·m)),
+    with column p of S the samples at period p's two ends; with ``jacobians`` also every
+    period's ∂x⁺/∂x, ∂x⁺/∂s (6 x 6·n·m each), ∂N/∂x and ∂N/∂s (q x 6·n·m each), from which
+    :meth:`PlanningModel.simulate_samples` chains the sensitivities to any variables in
+    numpy: carried through CasADi, 6·k of them per period, they cost 5-10 times the
+    simulation. The compiled period (:func:`_period`) does the work; mapaccum and map keep
+    the loops out of Python. ``interpreted`` (values only): compiling nothing
+    (:func:`_period_values`).
     """
-    period = _period_values(q, edge) if interpreted and not sensitivities else _period(q, edge)
-    x, S = ca.MX.sym("x", _STATE), ca.MX.sym("S", _STATE, n)
-    s, j, dm = ca.MX.sym("s", 3), ca.MX.sym("j"), ca.MX.sym("dm", 4, n)
-    psi = ca.MX.sym("psi")
+    period = _period_values(q, edge) if interpreted and not jacobians else _period(q, edge)
+    x, s, psi = ca.MX.sym("x", _STATE), ca.MX.sym("s", 6), ca.MX.sym("psi")
     arm, ch = ca.MX.sym("arm", _ARM_PARAMS), ca.MX.sym("chamfer", _CHAMFER_PARAMS)
-    out = period(x, s, j, psi, arm, ch)
-    if sensitivities:
-        step = ca.Function("planning_step", [ca.vertcat(x, ca.vec(S)), s, j, dm, psi, arm, ch],
-                           [ca.vertcat(out[0], ca.vec(out[3] @ S + out[4] @ dm)), out[1],
-                            out[2], ca.vec(out[5] @ S + out[6] @ dm)])
-    else:
-        step = ca.Function("planning_step", [x, s, j, psi, arm, ch], [out[0], out[1], out[2]])
+    out = period.call([x, s, psi, arm, ch])
+    step = ca.Function("planning_step", [x, s, psi, arm, ch], out if jacobians else out[:3])
     run = step.mapaccum("planning_periods", n)
-    sx, jx, dmx = ca.MX.sym("s", 3, n), ca.MX.sym("j", 1, n), ca.MX.sym("dm", 4, n * n)
-    px = ca.MX.sym("psi")
-    if sensitivities:
-        acc, normal, wall, dn = run(ca.DM.zeros(_STATE * (n + 1)), sx, jx, dmx, px, arm, ch)
-        last = acc[:, -1]
-        one = ca.Function("planning_direction", [sx, jx, dmx, px, arm, ch],
-                          [last[0:_STATE], ca.vec(normal), ca.vec(wall), last[_STATE:],
-                           ca.vec(dn)])
-    else:
-        acc, normal, wall = run(ca.DM.zeros(_STATE), sx, jx, px, arm, ch)
-        one = ca.Function("planning_direction", [sx, jx, px, arm, ch],
-                          [acc[:, -1], ca.vec(normal), ca.vec(wall)])
+    sx, px = ca.MX.sym("S", 6, n), ca.MX.sym("psi")
+    acc, *rest = run(ca.DM.zeros(_STATE), sx, px, arm, ch)
+    one = ca.Function("planning_direction", [sx, px, arm, ch], [acc[:, -1], *rest])
     return one.map(m) if m > 1 else one
 
 
@@ -297,11 +292,12 @@ class Prediction:
     energy : (m,) J
         Lateral energy at the last node, with the wall's share (solver.certificate's E).
     d_normal : (m, n, k) or None
-        ∂normal/∂jerk, per unit jerk (m/s³) of each of the k periods.
+        ∂normal/∂u for the k variables u of the simulation's basis (per unit jerk of each
+        period for :meth:`PlanningModel.simulate`).
     d_energy : (m, k) or None
     d_state : (m, 6, k) or None
-        ∂state/∂jerk: with the energy's Hessian in the state, the energy's curvature in the
-        jerks (a Gauss-Newton term for the planner's QP).
+        ∂state/∂u: with the energy's Hessian in the state, the energy's curvature in the
+        variables (a Gauss-Newton term for the planner's QP).
     """
 
     t: np.ndarray
@@ -355,26 +351,54 @@ class PlanningModel:
         Parameters
         ----------
         jerk : (n,) m/s³
-            Jerk of each servo period: the motion the cell executes exactly from the samples
-            (the quintic Hermite through them is the cubic itself).
+            Jerk of each servo period (the quintic Hermite through the samples of such a
+            motion is the cubic itself).
         psi : (m,) rad
         sensitivities : bool
-            Also return ∂normal/∂jerk and ∂energy/∂jerk (forward mode, one pass for all
-            directions).
+            Also return the sensitivities to the n jerks (:meth:`simulate_samples`).
         """
         jerk = _jerks(jerk)
+        maps = sample_maps(jerk.size, self.sample_period)  # (n + 1, 3, n) per unit jerk
+        return self.simulate_samples(maps @ jerk, psi, basis=maps if sensitivities else None)
+
+    def simulate_samples(self, samples: np.ndarray, psi: np.ndarray, *,
+                         basis: np.ndarray | None = None, interpreted: bool = False
+                         ) -> Prediction:
+        """Simulate every direction along the quintic Hermite through servo samples.
+
+        Parameters
+        ----------
+        samples : (n + 1, 3) m, m/s, m/s²
+            (z, ż, z̈) at the servo samples 0, P, ..., n·P, z from first contact (the arm is at
+            rest there; the motion need not be).
+        psi : (m,) rad
+        basis : (n + 1, 3, k), optional
+            ∂samples/∂u for k variables u: the prediction then carries the forward
+            sensitivities of the forces, the end state and the energy to u (one pass for all
+            directions).
+        interpreted : bool
+            Without ``basis``: evaluate without compiling anything (a little slower; for
+            callers that must not wait for a first compile of this sub-step count,
+            :func:`_period_values`).
+        """
+        samples = np.asarray(samples, dtype=float)
+        if samples.ndim != 2 or samples.shape[0] < 2 or samples.shape[1] != 3 or \
+                not np.all(np.isfinite(samples)):
+            raise InvalidParameter("samples must be finite, shape (n + 1, 3), n >= 1",
+                                   field="samples")
         psi = _directions(psi)
-        n = jerk.size
-        maps = sample_maps(n, self.sample_period)  # (n + 1, 3, n): (z, ż, z̈) per unit jerk
-        states = maps @ jerk  # (n + 1, 3)
-        if not sensitivities:
-            return self.predict(states[:-1], jerk, psi)
-        run = _horizon(self.q, self.chamfer.geometry == "edge", n, psi.size, True)
-        # the period's motion inputs: its start state and jerk, and their derivatives
-        motion = np.concatenate([maps[:-1], np.eye(n)[:, None, :]], axis=1)  # (n, 4, n)
-        out = run(states[:-1].T, jerk[None, :], np.hstack(list(motion)), psi[None, :],
-                  self._arm, self._chamfer)
-        return self._prediction(out, n, psi, sensitivities=True)
+        n = samples.shape[0] - 1
+        ends = np.hstack([samples[:-1], samples[1:]]).T  # (6, n): each period's two ends
+        edge = self.chamfer.geometry == "edge"
+        if basis is not None:
+            basis = np.asarray(basis, dtype=float)
+            if basis.ndim != 3 or basis.shape[:2] != (n + 1, 3) or basis.shape[2] < 1 or \
+                    not np.all(np.isfinite(basis)):
+                raise InvalidParameter(f"basis must be finite, shape ({n + 1}, 3, k), k >= 1",
+                                       field="basis")
+        run = _horizon(self.q, edge, n, psi.size, basis is not None, interpreted)
+        return self._prediction(buffered_call(run, ends, psi[None, :], self._arm,
+                                              self._chamfer), n, psi, basis)
 
     def predict(self, starts: np.ndarray, jerk: np.ndarray, psi: np.ndarray, *,
                 interpreted: bool = False) -> Prediction:
@@ -389,47 +413,88 @@ class PlanningModel:
             Each period's constant jerk.
         psi : (m,) rad
         interpreted : bool
-            Evaluate without compiling anything (a little slower; for callers that must not
-            wait for a first compile of this sub-step count, :func:`_period_values`).
+            See :meth:`simulate_samples`.
         """
         starts = np.asarray(starts, dtype=float)
         jerk = _jerks(jerk)
         if starts.shape != (jerk.size, 3) or not np.all(np.isfinite(starts)):
             raise InvalidParameter(f"starts must be finite, shape ({jerk.size}, 3)",
                                    field="starts")
-        psi = _directions(psi)
-        n = jerk.size
-        run = _horizon(self.q, self.chamfer.geometry == "edge", n, psi.size, False,
-                       interpreted)
-        out = run(starts.T, jerk[None, :], psi[None, :], self._arm, self._chamfer)
-        return self._prediction(out, n, psi, sensitivities=False)
+        p = self.sample_period
+        last, j = starts[-1], jerk[-1]
+        end = [last[0] + last[1] * p + last[2] * p**2 / 2 + j * p**3 / 6,
+               last[1] + last[2] * p + j * p**2 / 2, last[2] + j * p]
+        return self.simulate_samples(np.vstack([starts, end]), psi, interpreted=interpreted)
 
-    def _prediction(self, out: list[ca.DM], n: int, psi: np.ndarray, *, sensitivities: bool
-                    ) -> Prediction:
-        """A horizon function's outputs for ``psi`` as a :class:`Prediction`."""
+    def _prediction(self, out: list[np.ndarray], n: int, psi: np.ndarray,
+                    basis: np.ndarray | None) -> Prediction:
+        """A horizon function's outputs for ``psi`` as a :class:`Prediction`; with ``basis``
+        ((n + 1, 3, k): ∂samples/∂u) the sensitivities to u, chained period by period."""
         m, q = psi.size, self.q
         row = psi[None, :]
-        x = np.array(out[0])  # (6, m)
+        x = out[0]  # (6, m)
         normal = np.zeros((m, n * q + 1))
         wall = np.zeros((m, n * q + 1))
         wall[:, 0] = -self.chamfer.clearance
-        normal[:, 1:] = np.array(out[1]).T
-        wall[:, 1:] = np.array(out[2]).T
+        # (q, m·n): direction-major, then period; each period's nodes in order
+        normal[:, 1:] = out[1].reshape(q, m, n).transpose(1, 2, 0).reshape(m, -1)
+        wall[:, 1:] = out[2].reshape(q, m, n).transpose(1, 2, 0).reshape(m, -1)
         S = d_normal = d_energy = None
-        if sensitivities:
-            S = np.array(out[3]).T.reshape(m, n, _STATE).transpose(0, 2, 1)  # (m, 6, n)
-            d_normal = np.zeros((m, n * q + 1, n))
-            # per period a (q x n) block, column-major: (n periods, n jerks, q nodes)
-            d_normal[:, 1:] = np.array(out[4]).T.reshape(m, n, n, q).transpose(
-                0, 1, 3, 2).reshape(m, n * q, n)
+        if basis is not None:
+            k = basis.shape[2]
+            jx, js = (o.reshape(_STATE, m, n, 6).transpose(1, 2, 0, 3)
+                      for o in out[3:5])  # (m, n, 6, 6)
+            nx, ns = (o.reshape(q, m, n, 6).transpose(1, 2, 0, 3)
+                      for o in out[5:7])  # (m, n, q, 6)
+            d_ends = np.concatenate([basis[:-1], basis[1:]], axis=1)  # (n, 6, k)
+            S = np.zeros((m, _STATE, k))
+            d_normal = np.zeros((m, n * q + 1, k))
+            for p in range(n):
+                # period p's forces from its start state's sensitivity and its samples'
+                d_normal[:, 1 + p * q:1 + (p + 1) * q] = nx[:, p] @ S + ns[:, p] @ d_ends[p]
+                S = jx[:, p] @ S + js[:, p] @ d_ends[p]
         edge = self.chamfer.geometry == "edge"
         e_fun = _energy(edge).map(m) if m > 1 else _energy(edge)
-        e_out = e_fun(x, row, self._arm[:, None], self._chamfer[:, None])
-        energy = np.array(e_out[0]).ravel()
+        e_out = buffered_call(e_fun, x, row, self._arm[:, None], self._chamfer[:, None])
+        energy = e_out[0].ravel()
         if S is not None:
-            d_energy = np.einsum("mi,mik->mk", np.array(e_out[1]).T, S)
+            d_energy = np.einsum("mi,mik->mk", e_out[1].T, S)
         return Prediction(np.arange(n * q + 1) * self.h, normal, wall, x.T.copy(), energy,
                           d_normal, d_energy, S)
+
+
+def buffered_call(f: ca.Function, *args: np.ndarray | float) -> list[np.ndarray]:
+    """``f`` evaluated on dense numpy arguments, its dense outputs as numpy arrays.
+
+    Through CasADi's FunctionBuffer (numpy memory in and out, no DM): converting a DM of
+    14,000 numbers to numpy took 1.3 ms, 0.4 of a sensitivity simulation's time; the buffer
+    costs microseconds. One buffer per call, so that concurrent calls share no memory.
+    """
+    buf, run = f.buffer()
+    keep = []
+    for i, a in enumerate(args):
+        rows, cols = f.size_in(i)
+        arr = np.asarray(a, dtype=float)
+        arr = arr.reshape(rows, -1) if arr.ndim < 2 else arr
+        if arr.shape[0] != rows or cols % arr.shape[1]:
+            raise ValueError(f"{f.name()}: argument {i} has shape {arr.shape}, not "
+                             f"({rows}, {cols}) or a repeated part of it")
+        # a map's unmapped argument is repeated across its copies, as a DM call does
+        flat = np.tile(arr, (1, cols // arr.shape[1])).ravel(order="F")
+        keep.append(flat)
+        # the stubs ask for a size beside the buffer; the binding takes the buffer alone
+        buf.set_arg(i, memoryview(flat))  # type: ignore[call-arg, arg-type]
+    outs = []
+    for i in range(f.n_out()):
+        if not f.sparsity_out(i).is_dense():
+            raise ValueError(f"{f.name()}: output {i} is not dense")
+        out = np.zeros(f.size_out(i)[::-1])  # transposed: filled column-major
+        buf.set_res(i, memoryview(out.reshape(-1)))  # type: ignore[call-arg, arg-type]
+        outs.append(out)
+    run()
+    if buf.ret() != 0:
+        raise RuntimeError(f"{f.name()} failed to evaluate")
+    return [o.T for o in outs]
 
 
 def _jerks(jerk: np.ndarray) -> np.ndarray:

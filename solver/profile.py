@@ -26,7 +26,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter
 
-_QUINTIC = np.array([  # rows: coefficients of s^0..s^5 for z0, v0 h, a0 h², z1, v1 h, a1 h²
+QUINTIC = np.array([  # rows: coefficients of s^0..s^5 for z0, v0 h, a0 h², z1, v1 h, a1 h²
     [1, 0, 0, -10, 15, -6],
     [0, 1, 0, -6, 8, -3],
     [0, 0, 0.5, -1.5, 1.5, -0.5],
@@ -164,7 +164,7 @@ class Profile:
         else:
             basis = np.stack([z0, self.v[:-1] * h, self.a[:-1] * h**2,
                               z1, self.v[1:] * h, self.a[1:] * h**2], axis=1)
-            s_coef = basis @ _QUINTIC
+            s_coef = basis @ QUINTIC
         out = s_coef / h[:, None] ** np.arange(POLY_ORDER)  # s = τ/h
         out.setflags(write=False)
         return out

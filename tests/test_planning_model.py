@@ -12,7 +12,7 @@ from solver.bounds import hand_space
 from solver.errors import InvalidParameter
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams, ibm7545
-from solver.planning_model import PlanningModel, discretise, expm
+from solver.planning_model import PlanningModel, discretise, expm, sample_maps
 from solver.verify import force_histories
 
 PERIOD = 1e-3
@@ -129,6 +129,53 @@ def test_sensitivities_equal_finite_differences() -> None:
         fd_e = (pu.energy - pd.energy) / (2 * step)
         np.testing.assert_allclose(pred.d_energy[:, k], fd_e, rtol=1e-4,
                                    atol=1e-6 * np.abs(fd_e).max())
+
+
+def test_sensitivities_to_the_samples_equal_finite_differences() -> None:
+    """The quintic Hermite through samples that no cubic per period passes through (each
+    sample's rate and acceleration moved off the cubic's): the chained sensitivities to
+    every sample value against central differences."""
+    model = PlanningModel(ibm7545(), Chamfer(), PERIOD)
+    samples = sample_maps(30, PERIOD) @ _steps(30, 2, 1.2e-3)
+    rng = np.random.default_rng(7)
+    samples[1:, 1] *= 1 + 0.1 * rng.standard_normal(30)
+    samples[1:, 2] += 0.2 * rng.standard_normal(30)
+    psi = np.array([0.0, 0.7, 2.1])
+    basis = np.zeros((31, 3, 90))
+    for k in range(30):
+        basis[k + 1, :, 3 * k:3 * k + 3] = np.eye(3)
+    pred = model.simulate_samples(samples, psi, basis=basis)
+    assert pred.d_normal is not None and pred.d_energy is not None
+    assert pred.normal.max() > 20.0
+    for var in (0, 4, 17, 35, 89):
+        p, c = divmod(var, 3)
+        step = 1e-6 * max(1.0, abs(samples[p + 1, c])) * (1e-4, 1e-2, 1.0)[c]
+        up, down = samples.copy(), samples.copy()
+        up[p + 1, c] += step
+        down[p + 1, c] -= step
+        pu, pd = model.simulate_samples(up, psi), model.simulate_samples(down, psi)
+        fd = (pu.normal - pd.normal) / (2 * step)
+        scale = np.abs(pred.d_normal[:, :, var]).max()
+        assert scale > 0
+        close = np.abs(fd - pred.d_normal[:, :, var]) <= 1e-4 * scale
+        assert close.mean() > 0.99, (var, close.mean())
+        fd_e = (pu.energy - pd.energy) / (2 * step)
+        np.testing.assert_allclose(pred.d_energy[:, var], fd_e, rtol=1e-4,
+                                   atol=1e-6 * np.abs(fd_e).max())
+
+
+def test_a_cubic_per_period_is_simulated_the_same_as_its_samples() -> None:
+    """The quintic Hermite through the samples of a constant-jerk motion is that motion:
+    its period starts and jerks (each period's end propagated from them) and its samples
+    give the same forces to round-off."""
+    model = PlanningModel(ibm7545(), Chamfer(), PERIOD)
+    jerk = _steps(25, 3, 1.0e-3)
+    psi = np.array([0.3, 1.9])
+    states = sample_maps(25, PERIOD) @ jerk
+    b = model.simulate_samples(states, psi)
+    c = model.predict(states[:-1], jerk, psi)
+    np.testing.assert_allclose(c.normal, b.normal, rtol=0, atol=1e-9)
+    assert b.normal.max() > 10.0
 
 
 @pytest.mark.slow  # compiles a second period function (Q = 12), ~18 s
