@@ -2,11 +2,14 @@
 
 A :class:`Motion` is what the planner and the baselines hand to the cell before sampling: knots,
 the state (z, ż, z̈) at each knot and a constant jerk between knots, so every piece is a cubic
-that the quintic Hermite through (z, ż, z̈) samples at the knots reproduces exactly.
+that the quintic Hermite through (z, ż, z̈) samples at the knots reproduces exactly. The servo
+planner's horizon is itself a run of servo samples: its pieces (the first ``hermite``) are the
+quintic Hermite through their knots, which the cell runs as they are.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -30,12 +33,23 @@ class Motion:
     states : (n + 1, 3) m, m/s, m/s²
         (z, ż, z̈) at the knots.
     jerk : (n,) m/s³
-        Constant jerk on each piece.
+        Constant jerk on each piece; on a Hermite piece its mean, (z̈₁ − z̈₀)/h.
+    hermite : int
+        The first ``hermite`` pieces are the quintic Hermite through their knots' states (a
+        servo planner's samples), the others cubics of their jerk.
     """
 
     knots: np.ndarray
     states: np.ndarray
     jerk: np.ndarray
+    hermite: int = 0
+
+    @functools.cached_property
+    def _prefix(self) -> Profile:
+        """The Hermite pieces as the profile they are (their first knot at 0)."""
+        k = self.hermite + 1
+        return Profile(self.knots[:k], self.states[:k, 0], self.states[:k, 1],
+                       self.states[:k, 2])
 
     @property
     def duration(self) -> float:
@@ -52,6 +66,9 @@ class Motion:
         z = z0 + v0 * tau + a0 * tau**2 / 2 + j * tau**3 / 6
         v = v0 + a0 * tau + j * tau**2 / 2
         a = a0 + j * tau
+        if self.hermite:
+            inside = t <= self.knots[self.hermite]
+            z[inside], v[inside], a[inside] = self._prefix.evaluate(t[inside])
         after = t > self.knots[-1]
         tail = t[after] - self.knots[-1]
         z[after] = self.states[-1, 0] + self.states[-1, 1] * tail
@@ -62,16 +79,25 @@ class Motion:
     def peak_speed(self) -> float:
         """Largest |ż| over the whole motion, exactly (m/s).
 
-        ż is quadratic on a piece, so besides the knots it has one candidate per piece: the
-        vertex at τ = −z̈₀/j, where z̈ changes sign inside the piece.
+        ż is quadratic on a cubic piece, so besides the knots it has one candidate per piece:
+        the vertex at τ = −z̈₀/j, where z̈ changes sign inside the piece. On a Hermite piece
+        the candidates are the real roots of z̈, a cubic, inside it.
         """
         v0, a0, j = self.states[:-1, 1], self.states[:-1, 2], self.jerk
         h = np.diff(self.knots)
         with np.errstate(divide="ignore", invalid="ignore"):
             tau = np.where(j != 0, -a0 / j, -1.0)
         inside = (tau > 0) & (tau < h)
+        inside[:self.hermite] = False
         vertex = np.where(inside, v0 + a0 * tau + j * tau**2 / 2, 0.0)
-        return float(max(np.max(np.abs(self.states[:, 1])), np.max(np.abs(vertex), initial=0.0)))
+        peak = max(np.max(np.abs(self.states[:, 1])), np.max(np.abs(vertex), initial=0.0))
+        for k, c in enumerate(self._prefix.coefficients() if self.hermite else ()):
+            roots = np.roots([20 * c[5], 12 * c[4], 6 * c[3], 2 * c[2]])
+            for r in roots[np.isreal(roots)].real:
+                if 0 < r < h[k]:
+                    peak = max(peak, abs(float(np.polyval(
+                        [5 * c[5], 4 * c[4], 3 * c[3], 2 * c[2], c[1]], r))))
+        return float(peak)
 
     def dilated(self, factor: float) -> Motion:
         """The same path run ``factor`` (>= 1) times slower: z(t / factor).
@@ -82,7 +108,8 @@ class Motion:
         if not (math.isfinite(factor) and factor >= 1.0):
             raise ValueError(f"factor must be finite and >= 1, got {factor!r}")
         scale = np.array([1.0, 1.0 / factor, 1.0 / factor**2])
-        return Motion(self.knots * factor, self.states * scale, self.jerk / factor**3)
+        return Motion(self.knots * factor, self.states * scale, self.jerk / factor**3,
+                      self.hermite)
 
     def crossing_time(self, depth: float) -> float | None:
         """First knot-bracketed time (s) at which z reaches ``depth`` (m), None if it never
@@ -92,7 +119,8 @@ class Motion:
             self.evaluate(np.array([t]))[0][0]), depth)
 
     def profile(self) -> Profile:
-        """The exact profile: samples at the knots (every piece is a cubic)."""
+        """The exact profile: samples at the knots (every piece is a cubic or a quintic
+        Hermite through them)."""
         return Profile(self.knots, self.states[:, 0], self.states[:, 1], self.states[:, 2])
 
     def then(self, phases: list[tuple[float, float]]) -> Motion:
@@ -106,7 +134,7 @@ class Motion:
                                     v0 + a0 * dur + j * dur**2 / 2, a0 + j * dur]))
             knots.append(knots[-1] + dur)
             jerk.append(j)
-        return Motion(np.array(knots), np.array(states), np.array(jerk))
+        return Motion(np.array(knots), np.array(states), np.array(jerk), self.hermite)
 
 
 def at_rest() -> Motion:
@@ -185,7 +213,7 @@ def run_to_rest(start: Motion, depth: float, v_max: float, a_max: float, j_max: 
     out = first.then(phases)
     states = out.states.copy()
     states[-1] = (depth, 0.0, 0.0)  # remove round-off: the plan ends exactly at rest
-    return Motion(out.knots, states, out.jerk)
+    return Motion(out.knots, states, out.jerk, out.hermite)
 
 
 def effective_jerk(max_z_jerk: float | None, a_max: float, sample_period: float) -> float:

@@ -300,6 +300,7 @@ SERVO_ROW_TOLERANCE = 5e-3
 SERVO_MERIT_WEIGHT = 10.0  # penalty on the relative violation against the depth (in corners)
 SERVO_REGULARISATION = 1e-3  # QP Hessian floor per scaled jerk: keeps steps unique and smooth
 SERVO_ROW_REACH = 0.5  # force rows kept in a QP: within this share of the bound of reaching it
+SERVO_ROW_NEIGHBOURS = 2  # ... and within this many nodes of a local maximum in time
 SERVO_QP_ROW_BUCKET = 128  # QP row counts rounded up to this (one built QP per bucket)
 SERVO_TRUST_RADIUS = 0.5  # first trust radius, scaled jerk (1 = the jerk that reaches the corner)
 SERVO_TRUST_MAX = 10.0
@@ -314,6 +315,7 @@ SERVO_CONVERGED_GAIN = 1e-7  # a feasible iterate whose QP predicts less gain (c
 # accepts, with room for the linearisation's error
 SERVO_ROW_AIM = 0.5
 SERVO_QP_CACHE = 16  # built QPs (variables x row bucket) kept per process, LRU
+SERVO_QP_PRIMAL_TOL = 1e-9  # DAQP's primal feasibility tolerance (its default left rows 6e-4 over)
 # A period count whose force sensitivities would take more than this is not planned (the QP's
 # matrix is as large): 128 directions x 400 periods x 6 sub-steps would be 1 GB
 SERVO_MAX_SENSITIVITY_BYTES = 256 * 2**20
@@ -321,6 +323,7 @@ SERVO_MAX_SENSITIVITY_BYTES = 256 * 2**20
 # the corner from rest; probes one period short of the minimum stall at the cap
 SERVO_MAX_ITERATIONS = 60
 SERVO_PROBE_ITERATIONS = 12
+SERVO_POLISH_ROUNDS = 3  # polishes of the fewest periods' motion toward an earlier chamfer end
 SERVO_MAX_PERIODS = 400  # periods of the chamfer stage's horizon, at most
 SERVO_GROWTH = 1.25  # periods grow by this while a solve does not reach the corner
 # A cold plan's first guess of its periods: this times the lower bound on T (default arm:

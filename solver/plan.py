@@ -83,7 +83,7 @@ from solver.nlp import (
     solve,
 )
 from solver.params import Chamfer, Limits, RobotParams
-from solver.planning_model import PlanningModel, sample_maps
+from solver.planning_model import PlanningModel
 from solver.profile import Profile, servo_samples
 from solver.servo import ServoSolution, ZLimits, fewest_periods
 from solver.verify import (
@@ -598,7 +598,7 @@ class Planner:
         with self._lock, _answer_by(time_budget, entered):
             near = self._servo_neighbour(key) if warm_start else None
             if near is not None:
-                start, guess = near.jerk, near.jerk.size
+                start, guess = near.samples, near.samples.shape[0] - 1
                 working, margin = limit * near.force_ratio, near.margin
                 credit = near.credit if damped(robot, chamfer) else 1.0
             history: list[Attempt] = []
@@ -611,7 +611,7 @@ class Planner:
                     chamfer.misalignment
                 t0 = time.perf_counter()
                 sol, its, evals = fewest_periods(model, psi, corner, working, caps, axis,
-                                                 guess, start)
+                                                 guess, start, target=chamfer.end_depth)
                 cut = budget.overdue()  # the search may have stopped above the fewest periods
                 solve_time += time.perf_counter() - t0
                 iterations += its
@@ -619,7 +619,7 @@ class Planner:
                 status = "Reached_Corner" if sol.reached else (
                     BUDGET_STOP if cut else "Corner_Not_Reached")
                 rec = SolverRecord(
-                    "servo-sqp (qpoases)", status, sol.reached, iterations, solve_time, 0.0,
+                    "servo-sqp (daqp)", status, sol.reached, iterations, solve_time, 0.0,
                     f"{sol.periods} servo periods to the corner, {iterations} QPs, "
                     f"{evaluations} model simulations of {psi.size} directions, "
                     f"{'from a remembered neighbour' if near is not None else 'cold'}" +
@@ -629,7 +629,7 @@ class Planner:
                     f"no motion of {sol.periods} servo periods reached the corner within the "
                     f"bounds (depth {sol.depth / corner:.4g} of it, rows over by "
                     f"{sol.violation:.3g})", attempt)
-                horizon, slower = _within_speed(_servo_motion(sol.jerk, period),
+                horizon, slower = _within_speed(_servo_motion(sol.samples, period),
                                                 limits.max_z_velocity)
                 try:
                     motion = self._seat(horizon, chamfer, limits, period)
@@ -657,7 +657,7 @@ class Planner:
                 v = result.verification
                 if best is not None:  # the relaxed re-solve: keep whichever verified is faster
                     if result.status == "optimal" and result.duration < best[0].duration:
-                        best = (result, _ServoMemory(key, sol.jerk, working / limit, margin,
+                        best = (result, _ServoMemory(key, sol.samples, working / limit, margin,
                                                      credit))
                     history.append(Attempt(tuple(float(x) for x in psi), working,
                                            result.duration, v.peak, v.worst_psi,
@@ -680,18 +680,18 @@ class Planner:
                     if not (v.passed or v.peak > v.limit or final_check):  # stopped early
                         result = assembled(quick=False)
                     if sol.reached:
-                        self._servo_remember(_ServoMemory(key, sol.jerk, working / limit,
+                        self._servo_remember(_ServoMemory(key, sol.samples, working / limit,
                                                           margin, credit))
                     if action == "out of time":
                         result = _out_of_time(result, time_budget, attempt, wanted)
                     return replace(result, attempts=tuple(history))
-                start, guess = sol.jerk, sol.periods
+                start, guess = sol.samples, sol.periods
                 if action == "relax":
                     # verified with room in force and in the bore: the caps' margin and the
                     # working bound cost time, as in the NLP's loop, at its PLAN_RELAX_SLACK
                     # (at 2 % the relaxed plan was kept on 2 of 7 bench_methods rows, and the
                     # extra verification made the median plan 1.5x slower)
-                    best = (result, _ServoMemory(key, sol.jerk, working / limit, margin, credit))
+                    best = (result, _ServoMemory(key, sol.samples, working / limit, margin, credit))
                     credit = decay_credit(robot, chamfer, psi, limit, v, margin, credit)
                     if margin <= PLAN_ENERGY_MARGIN:
                         margin *= PLAN_RELAX_ENERGY
@@ -886,10 +886,10 @@ def _out_of_time(result: Plan, time_budget: float | None, attempt: int, wanted: 
 
 @dataclass(frozen=True)
 class _ServoMemory:
-    """A servo plan the planner remembers: its request, jerks and what its loop learned."""
+    """A servo plan the planner remembers: its request, samples and what its loop learned."""
 
     key: np.ndarray
-    jerk: np.ndarray
+    samples: np.ndarray
     force_ratio: float
     margin: float
     credit: float = 1.0
@@ -904,11 +904,12 @@ def _servo_key(robot: RobotParams, chamfer: Chamfer, limits: Limits, period: flo
                             float(psi_count)]])
 
 
-def _servo_motion(jerk: np.ndarray, period: float) -> Motion:
-    """Constant jerk per servo period from rest: the knots are the servo samples."""
-    states = sample_maps(jerk.size, period) @ jerk
+def _servo_motion(samples: np.ndarray, period: float) -> Motion:
+    """The quintic Hermite through servo samples from rest: the knots are the samples."""
+    states = np.array(samples, dtype=float)
     states[0] = 0.0
-    return Motion(np.arange(jerk.size + 1) * period, states, jerk.copy())
+    n = states.shape[0] - 1
+    return Motion(np.arange(n + 1) * period, states, np.diff(states[:, 2]) / period, n)
 
 
 def _servo_forces(sol: ServoSolution, t: np.ndarray, slower: float) -> np.ndarray:

@@ -1,12 +1,14 @@
-"""The planner on the servo samples: the planning model's jerks per period, by sequential QP.
+"""The planner on the servo samples: (z, ż, z̈) at every servo period, by sequential QP.
 
-The cell executes a servo-sampled plan exactly as constant jerk per period (the quintic
-Hermite through (z, ż, z̈) samples is the cubic itself, :mod:`solver.axis`), so the variables
-here are those jerks and nothing finer than the servo period is planned that the cell would
-lose. The model is :class:`solver.planning_model.PlanningModel` (the arm linearised about θ0,
-discretised exactly, under the verifier's own contact law): one simulation of every planning
-direction gives the normal forces at every sub-step node, the lateral energy at the end and
-their forward sensitivities to every jerk.
+The cell runs a servo-sampled plan as the quintic Hermite through its (z, ż, z̈) samples
+(docs/execution.md), so the variables here are those samples: nothing finer than the servo
+period is planned that the cell would lose, and nothing the cell runs is left out. (Until
+issue 29's second stop the variables were one jerk per period, a cubic per period: one degree
+of freedom where the samples have three, and plans 4-60 % slower than the NLP's on six of
+seven benchmark rows.) The model is :class:`solver.planning_model.PlanningModel` (the arm
+linearised about θ0, discretised exactly, under the verifier's own contact law): one
+simulation of every planning direction gives the normal forces at every sub-step node, the
+lateral energy at the end and their sensitivities to every sample.
 
 For a fixed number of periods n, :func:`deepest` finds the motion from rest that gets deepest
 by the end, up to the chamfer's corner, with
@@ -14,25 +16,27 @@ by the end, up to the chamfer's corner, with
 * N_j(t) <= the working force bound at every node of every planning direction ψ_j,
 * E_j(n·P) <= cap_j, the bore's energy caps (:func:`solver.plan.energy_cap`), which the
   certificate needs the horizon to end past the corner for,
-* 0 <= ż <= v_max and |z̈| <= a_max at every sample (downwards only: the run to the seated
-  depth starts from the horizon's end), |jerk| within its own limit.
+* ż <= v_max, |z̈| <= a_max and |jerk| <= j_max over the whole of every period (through the
+  Bernstein coefficients of the quintic's derivatives, :func:`hermite_bernstein`), 0 <= ż
+  at the samples (downwards only: the run to the seated depth starts from the horizon's
+  end), z̈ = 0 at the end.
 
-Each iteration solves one dense QP (CasADi's qpOASES interface) on the linearised force and
+Each iteration solves one dense QP (CasADi's DAQP interface) on the linearised force and
 energy rows that a step within the trust region can reach, with an elastic variable on those
 rows (an ℓ∞ penalty, as in Sℓ1QP), so that a start over the bound or a cap still has steps; the
-z axis's rows are linear and held exactly (the start's jerks are clipped to their limit), and
-the end is at z̈ = 0, as the NLP's horizon ends (the run to rest then starts within the speed
-limit). Its Hessian is the Gauss-Newton curvature of the energy rows weighted by their last
-multipliers: the energy is quadratic in
-the arm's state, and without that term the iterates creep along the curved cap with a
-shrinking radius (measured on the default arm: 39 iterations stalled at 0.977 of the corner
-without it, 11 to the corner with it). Steps are accepted on the merit −depth + weight ·
-violation by the ratio of actual to predicted change (a trust-region method).
+z axis's rows are linear and held exactly (the start is projected onto them), and the end is
+at z̈ = 0, as the NLP's horizon ends (the run to rest then starts within the speed limit). Its
+Hessian is the Gauss-Newton curvature of the energy rows weighted by their last multipliers:
+the energy is quadratic in the arm's state, and without that term the iterates creep along
+the curved cap with a shrinking radius (measured on the default arm: 39 iterations stalled at
+0.977 of the corner without it, 11 to the corner with it). Steps are accepted on the merit
+−depth + weight · violation by the ratio of actual to predicted change (a trust-region
+method).
 
 :func:`fewest_periods` searches n: feasibility is monotone in n (waiting at rest is always
 allowed), so the fewest periods that reach the corner is the servo-sampled minimum time,
 searched down from a guess one period at a time with each solve started from the last
-(time-dilated onto the new grid).
+(time-dilated onto the new grid), or cold where that start does not reach the corner.
 
 Only numpy and casadi are used; the verifier (:mod:`solver.verify`) judges what comes out.
 """
@@ -62,11 +66,14 @@ from solver.constants import (
     SERVO_MAX_PERIODS,
     SERVO_MAX_SENSITIVITY_BYTES,
     SERVO_MERIT_WEIGHT,
+    SERVO_POLISH_ROUNDS,
     SERVO_PROBE_ITERATIONS,
     SERVO_QP_CACHE,
+    SERVO_QP_PRIMAL_TOL,
     SERVO_QP_ROW_BUCKET,
     SERVO_REGULARISATION,
     SERVO_ROW_AIM,
+    SERVO_ROW_NEIGHBOURS,
     SERVO_ROW_REACH,
     SERVO_ROW_TOLERANCE,
     SERVO_TOLERANCE,
@@ -78,6 +85,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter
 from solver.planning_model import PlanningModel, Prediction, sample_maps
+from solver.profile import QUINTIC, Profile
 
 _QP_CACHE: OrderedDict[tuple[int, int], ca.Function] = OrderedDict()  # LRU, SERVO_QP_CACHE
 
@@ -97,8 +105,9 @@ class ServoSolution:
 
     Attributes
     ----------
-    jerk : (n,) m/s³
-        Constant jerk of each servo period from rest.
+    samples : (n + 1, 3) m, m/s, m/s²
+        (z, ż, z̈) at the servo samples 0, P, ..., n·P, from rest; the motion is their quintic
+        Hermite.
     reached : bool
         Whether the end is at the corner (within SERVO_TOLERANCE), the axis rows hold (within
         SERVO_TOLERANCE) and the model's force and energy rows within SERVO_ROW_TOLERANCE.
@@ -113,7 +122,7 @@ class ServoSolution:
         The model's forces and energy along the final jerks.
     """
 
-    jerk: np.ndarray
+    samples: np.ndarray
     reached: bool
     depth: float
     violation: float
@@ -124,16 +133,21 @@ class ServoSolution:
 
     @property
     def periods(self) -> int:
-        return int(self.jerk.size)
+        return int(self.samples.shape[0] - 1)
 
 
 def _qp(variables: int, rows: int) -> ca.Function:
-    """A dense qpOASES QP of this size, built once (its sparsity is all that is fixed).
+    """A dense DAQP QP of this size, built once (its sparsity is all that is fixed).
 
-    qpOASES prints its copyright banner to the process's stdout when an instance is built,
-    whatever its print level; the service's stdout is one JSON line per event, so the build
-    (once per size and process) runs with file descriptor 1 on /dev/null. Another thread's
-    write in those milliseconds would be lost with it.
+    DAQP (a dual active-set method for dense, strictly convex QPs) solved the default plan's
+    93 QPs in 1.6-1.9 s where qpOASES took 6.1-6.2 s, with the same steps to 1e-7 at its
+    primal tolerance SERVO_QP_PRIMAL_TOL (at DAQP's default a row came out 6e-4 over). The
+    Hessian must be positive definite: the elastic variable carries the regularisation too.
+
+    The build runs with file descriptor 1 on /dev/null: the service's stdout is one JSON line
+    per event, and a QP library that prints a banner when an instance is built (qpOASES did,
+    whatever its print level) must not write there. Another thread's write in those
+    milliseconds would be lost with it.
     """
     key = (variables, rows)
     if key not in _QP_CACHE:
@@ -145,9 +159,10 @@ def _qp(variables: int, rows: int) -> ca.Function:
         try:
             with open(os.devnull, "w") as null:
                 os.dup2(null.fileno(), 1)
-                qp = ca.conic("servo_qp", "qpoases", {"h": h, "a": a},
-                              {"printLevel": "none", "error_on_fail": False})
-                sys.stdout.flush()  # what Python buffered of the banner goes to /dev/null too
+                qp = ca.conic("servo_qp", "daqp", {"h": h, "a": a},
+                              {"error_on_fail": False,
+                               "daqp": {"primal_tol": SERVO_QP_PRIMAL_TOL}})
+                sys.stdout.flush()  # what Python buffered goes to /dev/null too
                 _libc_flush()
         finally:
             os.dup2(saved, 1)
@@ -165,71 +180,131 @@ def _libc_flush() -> None:
         ctypes.CDLL(None).fflush(None)
 
 
-def dilated_start(jerk: np.ndarray, periods: int, period: float, depth: float) -> np.ndarray:
-    """``jerk`` (the old grid's, m/s³) run on ``periods`` periods instead, scaled to end at
-    ``depth`` (m): the same path slower or faster, a start for a neighbouring n."""
-    jerk = np.asarray(jerk, dtype=float)
-    if jerk.ndim != 1 or jerk.size < 1:
-        raise InvalidParameter("jerk must be a vector, shape (n,), n >= 1", field="jerk")
-    factor = periods / jerk.size
-    src = np.minimum(((np.arange(periods) + 0.5) / factor).astype(int), jerk.size - 1)
-    out = jerk[src] / factor**3
-    end = float(sample_maps(periods, period)[periods, 0] @ out)
+def _near_maxima(force: np.ndarray) -> np.ndarray:
+    """(m, N) bool: nodes within SERVO_ROW_NEIGHBOURS of a local maximum in time of their
+    row (a plateau's nodes all count). Between maxima a row's force is lower on both sides,
+    so a step that keeps every maximum and its neighbours under the bound keeps the others
+    unless it moves a maximum further than that: the step's ratio test then rejects it."""
+    up = np.ones(force.shape, dtype=bool)
+    up[:, 1:] = force[:, 1:] >= force[:, :-1]
+    down = np.ones(force.shape, dtype=bool)
+    down[:, :-1] = force[:, :-1] >= force[:, 1:]
+    peak = up & down
+    out = peak.copy()
+    for shift in range(1, SERVO_ROW_NEIGHBOURS + 1):
+        out[:, shift:] |= peak[:, :-shift]
+        out[:, :-shift] |= peak[:, shift:]
+    return out
+
+
+def hermite_bernstein(period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ż, z̈ and the jerk of one period's quintic Hermite in Bernstein form, as rows over the
+    period's two end samples s = (z₀, ż₀, z̈₀, z₁, ż₁, z̈₁) in SI.
+
+    Returns (5 x 6, 4 x 6, 3 x 6): row k of each times s is the k-th Bernstein coefficient of
+    ż (a quartic in σ = t/P), z̈ (a cubic) and the jerk (a quadratic). A polynomial on [0, 1]
+    lies in the hull of its Bernstein coefficients, so bounds on them bound the derivative
+    over the whole period, not only at the samples (the first and last coefficients are the
+    values at the samples themselves).
+    """
+    unit = np.array([1.0, period, period**2, 1.0, period, period**2])
+    mono = QUINTIC.T * unit[None, :]  # (6 powers, 6 samples): z(σ) = Σ_i mono[i] · s σ^i
+    out = []
+    for order in (1, 2, 3):
+        degree = 5 - order
+        deriv = np.array([math.perm(i + order, order) * mono[i + order]
+                          for i in range(degree + 1)]) / period**order
+        convert = np.array([[math.comb(k, i) / math.comb(degree, i) if i <= k else 0.0
+                             for i in range(degree + 1)] for k in range(degree + 1)])
+        out.append(convert @ deriv)
+    return out[0], out[1], out[2]
+
+
+def dilated_start(samples: np.ndarray, periods: int, period: float, depth: float
+                  ) -> np.ndarray:
+    """``samples`` (the old grid's, (n + 1, 3) in m, m/s, m/s²) run on ``periods`` periods
+    instead, scaled to end at ``depth`` (m): the same path slower or faster, a start for a
+    neighbouring n. Shape (periods + 1, 3)."""
+    samples = np.asarray(samples, dtype=float)
+    if samples.ndim != 2 or samples.shape[0] < 2 or samples.shape[1] != 3 or \
+            not np.all(np.isfinite(samples)):
+        raise InvalidParameter("samples must be finite, shape (n + 1, 3), n >= 1",
+                               field="samples")
+    old = samples.shape[0] - 1
+    factor = old / periods  # new time t runs the old path at t · factor
+    path = Profile(np.arange(old + 1) * period, samples[:, 0] - samples[0, 0], samples[:, 1],
+                   samples[:, 2])
+    z, v, a = path.evaluate(np.arange(periods + 1) * period * factor)
+    out = np.stack([z, v * factor, a * factor**2], axis=1)
+    out[0] = 0.0
+    out[-1, 2] = 0.0  # the horizon ends at z̈ = 0
+    end = float(out[-1, 0])
     return out * (depth / end) if end > 0 else out
 
 
 def rest_to_speed(periods: int, period: float, depth: float) -> np.ndarray:
     """A cold start: up to the constant speed that reaches ``depth`` (m) at the end, in two
-    periods, then held."""
+    periods of constant jerk, then held. Samples, shape (periods + 1, 3)."""
     if periods < 3:
         raise InvalidParameter("periods must be at least 3", field="periods")
     speed = depth / ((periods - 1) * period)
     jerk = np.zeros(periods)
     jerk[0], jerk[1] = speed / period**2, -speed / period**2
-    return jerk
+    return sample_maps(periods, period) @ jerk
 
 
 def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: float,
             force_bound: float, caps: np.ndarray, axis: ZLimits, *,
-            max_iterations: int = SERVO_MAX_ITERATIONS) -> ServoSolution:
-    """The deepest motion (up to ``corner``) in ``start.size`` servo periods (see module doc).
+            max_iterations: int = SERVO_MAX_ITERATIONS, early: int | None = None
+            ) -> ServoSolution:
+    """The deepest motion (up to ``corner``) in ``start.shape[0] - 1`` servo periods (see
+    module doc); with ``early``, the motion that ends at the corner and is deepest at sample
+    ``early`` (a polish: what brings a shallower depth, the chamfer's end, sooner).
 
     Parameters
     ----------
     model : PlanningModel
     psi : (m,) rad
         Planning directions.
-    start : (n,) m/s³
-        Starting jerks; n is the number of periods.
+    start : (n + 1, 3) m, m/s, m/s²
+        Starting samples (z, ż, z̈) at 0, P, ..., n·P; n is the number of periods. The first
+        is the rest at first contact whatever it says.
     corner : m
         Depth the horizon must end at (past the chamfer's corner).
     force_bound : N
     caps : (m,) J
         Energy cap per direction at the end.
     axis : ZLimits
+    early : int, optional
+        1 <= early < n: the end is held at the corner (``start`` should reach it) and z at
+        sample ``early`` is maximised instead.
     """
     t0 = time.perf_counter()
     psi = np.atleast_1d(np.asarray(psi, dtype=float))
     caps = np.asarray(caps, dtype=float)
     start = np.asarray(start, dtype=float)
-    n, m = start.size, psi.size
+    m = psi.size
     if caps.shape != (m,) or not np.all(caps > 0):
         raise InvalidParameter("caps must be positive, shape (m,) like psi", field="caps")
     if not (math.isfinite(corner) and corner > 0):
         raise InvalidParameter("corner must be positive and finite", field="corner")
     if not (math.isfinite(force_bound) and force_bound > 0):
         raise InvalidParameter("force_bound must be positive and finite", field="force_bound")
-    if start.ndim != 1 or not 3 <= start.size <= SERVO_MAX_PERIODS or \
-            not np.all(np.isfinite(start)):
-        raise InvalidParameter(f"start must be finite jerks, shape (n,), 3 <= n <= "
+    if start.ndim != 2 or start.shape[1] != 3 or \
+            not 3 <= start.shape[0] - 1 <= SERVO_MAX_PERIODS or not np.all(np.isfinite(start)):
+        raise InvalidParameter(f"start must be finite samples, shape (n + 1, 3), 3 <= n <= "
                                f"{SERVO_MAX_PERIODS}", field="start")
-    maps = sample_maps(n, model.sample_period)
-    scale = 6 * corner / (n * model.sample_period) ** 3  # jerk unit: reaches the corner
-    j_box = axis.jerk / scale
-    u = np.clip(start / scale, -j_box, j_box)  # a start outside the jerk box would have no step
-    z_row = maps[n, 0] * scale / corner
-    v_rows = maps[1:, 1] * scale / axis.velocity
-    a_rows = maps[1:, 2] * scale / axis.acceleration
+    n = start.shape[0] - 1
+    k = 3 * n
+    if early is not None and not (isinstance(early, int) and 1 <= early < n):
+        raise InvalidParameter(f"early must be an integer in [1, {n - 1}]", field="early")
+    lay = _SampleLayout(n, model.sample_period, corner, axis)
+    if early is not None:
+        lay.lo[k - 3] = 1.0  # the end at the corner
+    u = lay.feasible(lay.scaled(start))
+    z_row = lay.z_end
+    goal = z_row if early is None else np.eye(k)[3 * (early - 1)]
+    goal_cap = 1.0 if early is None else np.inf
     weight = np.zeros((6, 6))  # the energy's Hessian in the state (y, ẏ)
     weight[:3, :3] = model.arm.stiffness
     weight[3:, 3:] = model.arm.mass
@@ -239,67 +314,69 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
         # strictly; the model's rows within SERVO_ROW_TOLERANCE (see constants)
         return max(0.0, float(pred.normal.max()) / force_bound - 1 - SERVO_ROW_TOLERANCE,
                    float(np.max(pred.energy / caps)) - 1 - SERVO_ROW_TOLERANCE,
-                   float(np.max(np.abs(v_rows @ x - 0.5), initial=0.0)) - 0.5 - SERVO_TOLERANCE,
-                   float(np.max(np.abs(a_rows @ x), initial=0.0)) - 1 - SERVO_TOLERANCE,
-                   abs(float(a_rows[-1] @ x)) - SERVO_TOLERANCE)
+                   lay.axis_violation(x) - SERVO_TOLERANCE)
 
     def merit(x: np.ndarray, viol: float) -> float:
-        return -min(float(z_row @ x), 1.0) + SERVO_MERIT_WEIGHT * viol
+        return -min(float(goal @ x), goal_cap) + SERVO_MERIT_WEIGHT * viol
 
-    pred = model.simulate(u * scale, psi, sensitivities=True)
+    def simulate(x: np.ndarray, sensitivities: bool = False) -> Prediction:
+        return model.simulate_samples(lay.samples(x), psi,
+                                      basis=lay.basis if sensitivities else None)
+
+    pred = simulate(u, True)
     evaluations = 1
     viol = violation(pred, u)
     radius = SERVO_TRUST_RADIUS
     multipliers = np.zeros(m)
     iterations = 0
+    lin_a, lin_lo, lin_hi = lay.rows, lay.rows_lo, lay.rows_hi
+    lin_reach = np.abs(lin_a).sum(axis=1)  # the most a unit step changes each axis row
     for iterations in range(1, max_iterations + 1):  # noqa: B007 (the count is reported)
         budget.check()  # a cancelled job or one past its hard limit stops here
         if budget.overdue():
             break
         assert pred.d_normal is not None and pred.d_energy is not None
         assert pred.d_state is not None
-        g_force = pred.d_normal[:, 1:, :].reshape(-1, n) * scale / force_bound
+        g_force = pred.d_normal[:, 1:, :].reshape(-1, k) / force_bound
         force = pred.normal[:, 1:].reshape(-1) / force_bound - 1.0
-        # only rows a step in the trust region can bring near the bound
-        near = force + np.abs(g_force).sum(axis=1) * radius > -SERVO_ROW_REACH
+        # only rows a step in the trust region can bring near the bound, and of those the
+        # ones at or beside a local maximum in time of their direction's force
+        near = (force + np.abs(g_force).sum(axis=1) * radius > -SERVO_ROW_REACH) & \
+            _near_maxima(pred.normal[:, 1:]).reshape(-1)
         g_force, force = g_force[near], force[near]
-        g_energy = pred.d_energy * scale / caps[:, None]
+        g_energy = pred.d_energy / caps[:, None]
         energy = pred.energy / caps - 1.0
         nonlinear = force.size + m
-        rows = nonlinear + 2 + 2 * n
+        # the axis rows a step within the trust region can reach (the others hold whatever
+        # the step: they are linear, so this drops nothing that could bind)
+        here = lin_a @ u
+        live = (np.minimum(here - lin_lo, lin_hi - here) <= lin_reach * radius)
+        rows = nonlinear + int(live.sum())
         bucket = -(-rows // SERVO_QP_ROW_BUCKET) * SERVO_QP_ROW_BUCKET
-        a = np.zeros((bucket, n + 1))
-        a[:force.size, :n] = g_force
-        a[force.size:nonlinear, :n] = g_energy
-        a[:nonlinear, n] = -1.0  # the elastic variable
-        a[nonlinear, :n] = z_row
-        a[nonlinear + 1:nonlinear + 1 + n, :n] = v_rows
-        a[nonlinear + 1 + n:rows - 1, :n] = a_rows
-        a[rows - 1, :n] = a_rows[-1]  # z̈ = 0 at the end, as the NLP's horizon ends
+        a = np.zeros((bucket, k + 1))
+        a[:force.size, :k] = g_force
+        a[force.size:nonlinear, :k] = g_energy
+        a[:nonlinear, k] = -1.0  # the elastic variable
+        a[nonlinear:rows, :k] = lin_a[live]
         lba = np.full(bucket, -1.0)  # padding rows 0 <= 1 hold
         uba = np.ones(bucket)
-        lba[:nonlinear + 1] = -np.inf
+        lba[:nonlinear] = -np.inf
         # the model's rows aim inside their tolerance: within what the merit accepts, with
         # room for the linearisation's error (aimed at the bound itself, a row within the
         # tolerance made the QP pay to fix what the merit accepts, so that no step gained
         # depth: bench 5b case 2 stalled at 0.998 of the corner)
         uba[:force.size] = SERVO_ROW_AIM * SERVO_ROW_TOLERANCE - force
         uba[force.size:nonlinear] = SERVO_ROW_AIM * SERVO_ROW_TOLERANCE - energy
-        uba[nonlinear] = 1.0 - z_row @ u
-        lba[nonlinear + 1:nonlinear + 1 + n] = -v_rows @ u  # downwards only: 0 <= ż
-        uba[nonlinear + 1:nonlinear + 1 + n] = 1 - v_rows @ u
-        lba[nonlinear + 1 + n:rows - 1] = -1 - a_rows @ u
-        uba[nonlinear + 1 + n:rows - 1] = 1 - a_rows @ u
-        lba[rows - 1] = uba[rows - 1] = -a_rows[-1] @ u
-        hess = np.zeros((n + 1, n + 1))
-        hess[:n, :n] = np.eye(n) * SERVO_REGULARISATION
+        lba[nonlinear:rows] = lin_lo[live] - here[live]
+        uba[nonlinear:rows] = lin_hi[live] - here[live]
+        hess = np.eye(k + 1) * SERVO_REGULARISATION  # the elastic's too: DAQP needs it
         for j in np.flatnonzero(multipliers > 0):
-            s = pred.d_state[j] * scale
-            hess[:n, :n] += multipliers[j] / caps[j] * s.T @ weight @ s
-        grad = np.concatenate([-z_row, [SERVO_MERIT_WEIGHT]])
-        lbx = np.concatenate([np.maximum(-radius, -j_box - u), [0.0]])
-        ubx = np.concatenate([np.minimum(radius, j_box - u), [np.inf]])
-        qp = _qp(n + 1, bucket)
+            st = pred.d_state[j]
+            hess[:k, :k] += multipliers[j] / caps[j] * st.T @ weight @ st
+        grad = np.concatenate([-goal, [SERVO_MERIT_WEIGHT]])
+        lbx = np.concatenate([np.maximum(-radius, lay.lo - u), [0.0]])
+        ubx = np.concatenate([np.minimum(radius, lay.hi - u), [np.inf]])
+        qp = _qp(k + 1, bucket)
         out = qp(h=hess, g=grad, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         if not qp.stats()["success"]:  # its x is not a step: try a smaller region
             radius *= SERVO_TRUST_SHRINK
@@ -307,21 +384,21 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
                 break
             continue
         x = np.asarray(out["x"]).ravel()
-        step, elastic = x[:n], max(float(x[n]), 0.0)
+        step, elastic = x[:k], max(float(x[k]), 0.0)
         lam = np.asarray(out["lam_a"]).ravel()[force.size:nonlinear]
-        predicted = -float(z_row @ step) + SERVO_MERIT_WEIGHT * (elastic - viol)
+        predicted = -float(goal @ step) + SERVO_MERIT_WEIGHT * (elastic - viol)
         length = float(np.max(np.abs(step), initial=0.0))
         if length < SERVO_TRUST_MIN:
             break
         trial = u + step
-        trial_pred = model.simulate(trial * scale, psi)
+        trial_pred = simulate(trial)
         evaluations += 1
         trial_viol = violation(trial_pred, trial)
         actual = merit(trial, trial_viol) - merit(u, viol)
         ratio = actual / predicted if predicted < 0 else (1.0 if actual <= 0 else -1.0)
         if ratio > SERVO_ACCEPT_RATIO:
             u, viol = trial, trial_viol
-            pred = model.simulate(u * scale, psi, sensitivities=True)
+            pred = simulate(u, True)
             evaluations += 1
             multipliers = np.maximum(lam, 0.0)
             if ratio > SERVO_EXPAND_RATIO and length > SERVO_EXPAND_REACH * radius:
@@ -335,27 +412,110 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
                 break
     depth = float(z_row @ u) * corner
     reached = viol == 0 and depth >= corner * (1 - SERVO_TOLERANCE)
-    return ServoSolution(u * scale, reached, depth, viol, iterations, evaluations,
+    return ServoSolution(lay.samples(u), reached, depth, viol, iterations, evaluations,
                          time.perf_counter() - t0, pred)
+
+
+class _SampleLayout:
+    """The QP's variables for n periods: the samples 1..n, (z, ż, z̈) each, scaled.
+
+    u[3(k−1) + c] is component c of sample k in units of the corner, the mean speed that
+    reaches it over the horizon and that speed per horizon (sample 0 is the rest at first
+    contact). Held exactly from the first QP on: ż <= v_max and |z̈| <= a_max through every
+    period's Bernstein coefficients (:func:`hermite_bernstein`), so over the whole quintic
+    the cell runs, not only at its samples; |Δz̈| <= j_max·P per period (the execution
+    contract's jerk: without max_z_jerk, a_max per period); 0 <= ż at the samples (downwards
+    only, as before), z <= the corner and z̈ = 0 at the end. With bounds at the samples alone
+    the quintic between them is free: an axis of 0.5 m/s² "reached" a corner it needs 13 ms
+    for in 3 periods, accelerating at 12 m/s² inside the first.
+    """
+
+    def __init__(self, n: int, period: float, corner: float, axis: ZLimits) -> None:
+        horizon = n * period
+        self.unit = np.array([corner, corner / horizon, corner / horizon**2])
+        k = 3 * n
+        self.basis = np.zeros((n + 1, 3, k))
+        for p in range(1, n + 1):
+            for c in range(3):
+                self.basis[p, c, 3 * (p - 1) + c] = self.unit[c]
+        self.basis.setflags(write=False)
+        self.z_end = np.zeros(k)
+        self.z_end[k - 3] = 1.0
+        inf = np.inf
+        lo = np.tile([-inf, 0.0, -axis.acceleration], n) / np.tile(self.unit, n)
+        hi = np.tile([inf, axis.velocity, axis.acceleration], n) / np.tile(self.unit, n)
+        hi[k - 3] = 1.0  # up to the corner
+        lo[k - 1] = hi[k - 1] = 0.0  # z̈ = 0 at the end, as the NLP's horizon ends
+        self.lo, self.hi = lo, hi
+        bv, ba, _ = hermite_bernstein(period)
+        ends = np.concatenate([self.basis[:-1], self.basis[1:]], axis=1)  # (n, 6, k)
+        # the interior coefficients: the first and last are the samples, bounded above
+        speed = np.einsum("ri,pik->prk", bv[1:-1], ends).reshape(-1, k)
+        accel = np.einsum("ri,pik->prk", ba[1:-1], ends).reshape(-1, k)
+        # the jerk as the execution contract states it: the change of z̈ over a period (the
+        # NLP's executed plans, quintics through samples of jerk-limited cubics, reach 2.2-3.2
+        # times the limit in their jerk's Bernstein hull; held to that hull, the servo plan
+        # of bench 5b case 2 took 34 periods to the corner, the NLP's 32)
+        jerk = ends[:, 5] - ends[:, 2]
+        self.rows = np.vstack([speed, accel, jerk])
+        v, a, j = axis.velocity, axis.acceleration, axis.jerk * period
+        self.rows_lo = np.concatenate([np.full(speed.shape[0], -v),
+                                       np.full(accel.shape[0], -a), np.full(jerk.shape[0], -j)])
+        self.rows_hi = -self.rows_lo
+        self._scale = self.rows_hi.copy()
+        self._bound_scale = np.tile([corner, axis.velocity, axis.acceleration], n)
+
+    def scaled(self, samples: np.ndarray) -> np.ndarray:
+        return (samples[1:] / self.unit).ravel()
+
+    def samples(self, u: np.ndarray) -> np.ndarray:
+        return self.basis @ u
+
+    def axis_violation(self, u: np.ndarray) -> float:
+        """Largest excess over an axis row or bound, relative to its limit."""
+        here = self.rows @ u
+        rows = np.maximum(self.rows_lo - here, here - self.rows_hi) / self._scale
+        bounds = np.maximum(self.lo - u, u - self.hi) * np.tile(self.unit, u.size // 3) / \
+            self._bound_scale
+        return max(0.0, float(np.max(rows)), float(np.max(bounds)))
+
+    def feasible(self, u0: np.ndarray) -> np.ndarray:
+        """The nearest point to ``u0`` (scaled least squares) that keeps every axis row."""
+        if self.axis_violation(u0) == 0.0:
+            return u0
+        k = u0.size
+        qp = _qp(k, self.rows.shape[0])
+        out = qp(h=np.eye(k), g=-u0, a=self.rows, lba=self.rows_lo, uba=self.rows_hi,
+                 lbx=self.lo, ubx=self.hi)
+        return np.asarray(out["x"]).ravel() if qp.stats()["success"] else \
+            np.clip(u0, self.lo, self.hi)
 
 
 def sensitivity_bytes(model: PlanningModel, directions: int, periods: int) -> int:
     """Bytes of one simulation's force sensitivities (the largest array of a QP iteration;
     the QP's constraint matrix is at most as large)."""
-    return 8 * directions * (model.q * periods + 1) * periods
+    return 8 * directions * (model.q * periods + 1) * 3 * periods
 
 
 def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_bound: float,
-                   caps: np.ndarray, axis: ZLimits, guess: int, start: np.ndarray | None = None
-                   ) -> tuple[ServoSolution, int, int]:
+                   caps: np.ndarray, axis: ZLimits, guess: int, start: np.ndarray | None = None,
+                   target: float | None = None) -> tuple[ServoSolution, int, int]:
     """The fewest servo periods whose deepest motion reaches ``corner``, and that motion.
 
-    Starts at ``guess`` periods (from ``start``'s jerks, dilated onto them, then cold if
+    Starts at ``guess`` periods (from ``start``'s samples, dilated onto them, then cold if
     that does not reach the corner; or at rest to a constant speed). Up by SERVO_GROWTH
     until a solve reaches the corner, then down one period at a time, each probe started
     from the last success and given SERVO_PROBE_ITERATIONS, until one does not. Returns (the
     solution with the fewest periods that reached the corner, or the last failure if none
     did; QP iterations of all solves; model simulations of all solves).
+
+    With ``target`` (m, below the corner: the chamfer's end, where the plan's T is read), the
+    motion found is then polished: its end held at the corner, the depth at the last sample
+    before it crosses ``target`` is maximised (:func:`deepest`'s ``early``), and again from
+    there while that brings the crossing a sample earlier (at most SERVO_POLISH_ROUNDS). The
+    fewest periods decide when the corner is reached; where the chamfer's end is crossed
+    before it is the polish's (measured on bench 5b case 2: the corner at 34 periods both
+    ways, the chamfer's end at X ms before and Y ms after).
     """
     if not (isinstance(guess, int) and 3 <= guess <= SERVO_MAX_PERIODS):
         raise InvalidParameter(f"guess must be an integer in [3, {SERVO_MAX_PERIODS}]",
@@ -363,9 +523,9 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
     period = model.sample_period
     iterations = evaluations = 0
 
-    def run(n: int, jerk: np.ndarray, cap: int) -> ServoSolution:
+    def run(n: int, samples: np.ndarray, cap: int) -> ServoSolution:
         nonlocal iterations, evaluations
-        sol = deepest(model, psi, jerk, corner, force_bound, caps, axis, max_iterations=cap)
+        sol = deepest(model, psi, samples, corner, force_bound, caps, axis, max_iterations=cap)
         iterations += sol.iterations
         evaluations += sol.evaluations
         return sol
@@ -389,10 +549,33 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
         sol = run(n, dilated_start(first, n, period, corner), SERVO_MAX_ITERATIONS)
     best = sol
     while best.periods > 3 and not budget.overdue():
-        probe = run(best.periods - 1,
-                    dilated_start(best.jerk, best.periods - 1, period, corner),
+        fewer = best.periods - 1
+        probe = run(fewer, dilated_start(best.samples, fewer, period, corner),
                     SERVO_PROBE_ITERATIONS)
+        if not probe.reached and not budget.overdue():
+            # the last motion run faster can start in a basin the QPs do not leave (a cold
+            # start reached 33 and 35 periods on bench 5b case 2, where the dilated one
+            # stopped at 36): try the cold start too before giving up on fewer periods
+            probe = run(fewer, rest_to_speed(fewer, period, corner), SERVO_PROBE_ITERATIONS)
         if not probe.reached:
             break
         best = probe
+    if target is None or not 0 < target < corner:
+        return best, iterations, evaluations
+    for _ in range(SERVO_POLISH_ROUNDS):
+        if budget.overdue():
+            break
+        below = np.flatnonzero(best.samples[:, 0] < target)
+        last = int(below[-1]) if below.size else 0
+        if not 1 <= last < best.periods:
+            break
+        sol = deepest(model, psi, best.samples, corner, force_bound, caps, axis,
+                      max_iterations=SERVO_PROBE_ITERATIONS, early=last)
+        iterations += sol.iterations
+        evaluations += sol.evaluations
+        if not sol.reached or sol.samples[last, 0] <= best.samples[last, 0]:
+            break
+        best = sol
+        if sol.samples[last, 0] < target:  # the crossing moved within the same period
+            break
     return best, iterations, evaluations

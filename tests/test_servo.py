@@ -13,7 +13,7 @@ from solver.constants import SERVO_ROW_TOLERANCE
 from solver.errors import InvalidParameter
 from solver.params import Chamfer, Limits, RobotParams
 from solver.plan import Planner, energy_cap
-from solver.planning_model import PlanningModel, sample_maps
+from solver.planning_model import PlanningModel
 from solver.servo import (
     ZLimits,
     deepest,
@@ -34,17 +34,21 @@ def _axis(limits: Limits) -> ZLimits:
 def test_starts_end_at_the_depth_they_are_given_and_bad_input_is_named() -> None:
     depth = 4e-5
     cold = rest_to_speed(20, PERIOD, depth)
-    assert sample_maps(20, PERIOD)[20, 0] @ cold == pytest.approx(depth, rel=1e-12)
+    assert cold.shape == (21, 3)
+    assert cold[-1, 0] == pytest.approx(depth, rel=1e-12)
+    np.testing.assert_array_equal(cold[0], 0.0)
     for n in (14, 20, 31):
         start = dilated_start(cold, n, PERIOD, depth)
-        assert start.shape == (n,)
-        assert sample_maps(n, PERIOD)[n, 0] @ start == pytest.approx(depth, rel=1e-12)
+        assert start.shape == (n + 1, 3)
+        assert start[-1, 0] == pytest.approx(depth, rel=1e-12)
+        # the same path in n periods: speed at the end scaled by the time ratio
+        assert start[-1, 1] == pytest.approx(cold[-1, 1] * 20 / n, rel=1e-9)
     with pytest.raises(InvalidParameter) as err:
         rest_to_speed(2, PERIOD, depth)
     assert err.value.field == "periods"
     with pytest.raises(InvalidParameter) as err:
         dilated_start(np.zeros((2, 2)), 5, PERIOD, depth)
-    assert err.value.field == "jerk"
+    assert err.value.field == "samples"
 
 
 def test_with_bound_and_caps_out_of_reach_the_fewest_periods_are_the_z_axis_own_minimum(
@@ -61,11 +65,20 @@ def test_with_bound_and_caps_out_of_reach_the_fewest_periods_are_the_z_axis_own_
     t_min = kinematic_time(corner, limits)
     assert sol.reached and sol.violation == 0
     assert t_min <= sol.periods * PERIOD <= t_min + 2 * PERIOD
-    states = sample_maps(sol.periods, PERIOD) @ sol.jerk
+    states = sol.samples
     assert np.all(np.abs(states[:, 2]) <= a * (1 + 1e-4))
     assert abs(states[-1, 2]) <= a * 1e-4  # the horizon ends without acceleration
     assert np.all(states[:, 1] >= -limits.max_z_velocity * 1e-4)
-    assert np.all(np.abs(sol.jerk) <= a / PERIOD * (1 + 1e-9))
+    # the quintic the cell runs between the samples keeps the limits too, not only the samples
+    from solver.profile import Profile
+
+    knots = np.arange(sol.periods + 1) * PERIOD
+    t = np.linspace(0.0, knots[-1], 200 * sol.periods + 1)
+    _, zd, zdd = Profile(knots, states[:, 0], states[:, 1], states[:, 2]).evaluate(t)
+    assert np.max(np.abs(zdd)) <= a * (1 + 1e-4)
+    assert np.max(zd) <= limits.max_z_velocity * (1 + 1e-4)
+    # the jerk as the execution contract states it: z̈ changes by at most j·P per period
+    assert np.max(np.abs(np.diff(states[:, 2]))) <= a * (1 + 1e-4)
     assert iterations > 0
 
 
@@ -79,14 +92,14 @@ def test_the_deepest_motion_keeps_every_row_in_an_independent_simulation(
     sol = deepest(model, PSI, rest_to_speed(26, PERIOD, corner), corner, bound, caps,
                   _axis(limits))
     assert sol.reached
-    again = model.simulate(sol.jerk, PSI)  # without sensitivities: another compiled call
+    again = model.simulate_samples(sol.samples, PSI)  # without sensitivities: another call
     # the model's rows hold to the solver's stated tolerance (the lateral force jumps at the
     # cone/wall switch: solver.constants.SERVO_ROW_TOLERANCE), the axis rows strictly
     assert float(again.normal.max()) <= bound * (1 + SERVO_ROW_TOLERANCE)
     assert np.all(again.energy <= caps * (1 + SERVO_ROW_TOLERANCE))
-    states = sample_maps(26, PERIOD) @ sol.jerk
+    states = sol.samples
     assert np.all(states[:, 1] >= -limits.max_z_velocity * 1e-4)
-    assert sample_maps(26, PERIOD)[26, 0] @ sol.jerk == pytest.approx(corner, rel=1e-4)
+    assert states[-1, 0] == pytest.approx(corner, rel=1e-4)
     assert abs(states[-1, 2]) <= limits.max_z_acceleration * 1e-4
     # 8 periods are too few under this bound (the lower bound on T is 6.9 ms, the fewest
     # periods 26): the solve says so, and its prediction shows why
@@ -121,11 +134,12 @@ def test_a_servo_plan_is_verified_on_its_servo_grid_and_agrees_with_the_nlp(
     assert np.all(np.abs(plan.z_velocity) <= limits.max_z_velocity * (1 + 1e-9))
     assert np.all(np.abs(plan.z_acceleration) <= limits.max_z_acceleration * (1 + 1e-4))
     assert plan.predicted_force.shape == (16, plan.t.size)
-    # two planners on two models (collocated NLP, exactly discretised servo periods) agree on
-    # the minimum time within a servo period's worth
+    # two planners on two models (the NLP on its smoothed law, the servo samples on the
+    # exactly discretised arm): the servo plan, which searches the very motions the cell
+    # runs, is no slower than the NLP's by more than a period, and above the lower bound
     nlp = planner.plan(robot, chamfer, limits)
     assert nlp.status == "optimal"
-    assert abs(plan.duration - nlp.duration) <= 1.5 * PERIOD
+    assert plan.lower_bound.time <= plan.duration <= nlp.duration + PERIOD
     # a neighbour starts from the remembered jerks (and says so), and is verified the same way
     assert plan.solver.message.endswith("cold")
     near = fresh.plan(robot.replace(joint_stiffness=(2.1e4, 1e4, 150.0)), chamfer, limits,
@@ -152,6 +166,37 @@ def test_a_motions_crossing_time_is_exact_and_takes_pieces_shorter_than_a_servo_
     assert t is not None
     assert tiny.evaluate(np.array([t]))[0][0] == pytest.approx(4e-5, rel=1e-9)
     assert tiny.crossing_time(1.0) is None
+
+
+def test_a_motion_of_hermite_pieces_is_the_profile_through_its_knots() -> None:
+    """A servo horizon's Motion: its Hermite pieces evaluate as the Profile through the same
+    samples, its exact peak speed is what dense sampling finds (to the sampling's
+    resolution, never below), dilation runs the same path slower, and the run to rest
+    appends cubic pieces that keep it."""
+    from solver.axis import Motion, run_to_rest
+    from solver.profile import Profile
+
+    rng = np.random.default_rng(11)
+    n = 12
+    states = np.zeros((n + 1, 3))
+    states[1:, 0] = np.cumsum(rng.uniform(0.5e-6, 4e-6, n))
+    states[1:, 1] = rng.uniform(0.5e-3, 3e-3, n)
+    states[1:, 2] = rng.uniform(-2.0, 2.0, n)
+    states[-1, 2] = 0.0
+    knots = np.arange(n + 1) * PERIOD
+    m = Motion(knots, states, np.diff(states[:, 2]) / PERIOD, n)
+    t = np.linspace(0, n * PERIOD, 4001)
+    ref = Profile(knots, states[:, 0], states[:, 1], states[:, 2]).evaluate(t)
+    for got, want in zip(m.evaluate(t), ref, strict=True):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 + 1e-12 * np.abs(want).max())
+    dense = float(np.max(np.abs(ref[1])))
+    assert dense <= m.peak_speed() <= dense * (1 + 1e-5)
+    slow = m.dilated(1.3)
+    np.testing.assert_allclose(slow.evaluate(t * 1.3)[0], ref[0], rtol=0, atol=1e-15)
+    seated = run_to_rest(m, 1e-3, 0.05, 50.0, 5e4)
+    assert seated.hermite == n
+    np.testing.assert_allclose(seated.evaluate(t)[0], ref[0], rtol=0, atol=1e-15)
+    assert seated.states[-1, 0] == 1e-3 and seated.peak_speed() <= 0.05 * (1 + 1e-9)
 
 
 def test_a_servo_plan_past_its_budget_is_still_verified_and_a_too_long_stage_is_refused(
