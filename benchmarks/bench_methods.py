@@ -54,6 +54,7 @@ def _row(name: str, method: str, robot, part, limits) -> dict[str, object]:
         row["status"] = f"diagnosed: {exc.code}"
         return row
     row.update(plan=time.perf_counter() - t0, status=plan.status, T=plan.duration * 1e3,
+               total=plan.total_duration * 1e3,
                solver=plan.solver.name,
                peak=plan.verification.peak, bore=plan.verification.bore_bound,
                limit=plan.verification.limit, iterations=plan.solver.iterations,
@@ -88,25 +89,27 @@ def main() -> None:
     cases += [(f"5{args.suite} case {i}", *random_case(rng, feasible=args.suite == "b"))
               for i in range(args.cases)]
     rows: list[dict[str, object]] = []
-    print("\n| case | method | status | T ms | peak / bore / limit N | iterations | IPOPT s | "
-          "plan s | loop | warm s (it) |\n|---|---|---|---|---|---|---|---|---|---|", flush=True)
+    print("\n| case | method | status | T ms | seated ms | peak / bore / limit N | iterations | "
+          "IPOPT s | plan s | loop | warm s (it) |\n|---|---|---|---|---|---|---|---|---|---|---|",
+          flush=True)
     for i, (name, robot, part, limits) in enumerate(cases):
         order = methods if i % 2 == 0 else methods[::-1]
         for method in order:
             row = _row(name, method, robot, part, limits)
             rows.append(row)
             if "plan" not in row:
-                print(f"| {name} | {method} | {row['status']} | | | | | | | |", flush=True)
+                print(f"| {name} | {method} | {row['status']} | | | | | | | | |", flush=True)
                 continue
             print(f"| {name} | {method} | {row['status']} | {row['T']:.3f} | "
+                  f"{row['total']:.3f} | "
                   f"{row['peak']:.2f} / {row['bore']:.2f} / {row['limit']:.2f} | "
                   f"{row['iterations']} | {row['ipopt']:.2f} | {row['plan']:.2f} | "
                   f"{row['actions']} | {row['warm']:.2f} ({row['warm_iterations']}) |",
                   flush=True)
     if len(methods) == 2:
         first, second = methods
-        print(f"\n| case | T {second} / {first} | plan time {first} / {second} |\n"
-              "|---|---|---|")
+        print(f"\n| case | T {second} / {first} | seated {second} / {first} | "
+              f"plan time {first} / {second} |\n|---|---|---|---|")
         ratios = []
         for name, *_ in cases:
             a, b = (next(r for r in rows if r["case"] == name and r["method"] == m)
@@ -114,6 +117,7 @@ def main() -> None:
             if "plan" in a and "plan" in b:
                 ratios.append(float(a["plan"]) / float(b["plan"]))  # type: ignore[arg-type]
                 print(f"| {name} | {float(b['T']) / float(a['T']):.4f} | "  # type: ignore[arg-type]
+                      f"{float(b['total']) / float(a['total']):.4f} | "  # type: ignore[arg-type]
                       f"{ratios[-1]:.2f} |")
         if ratios:
             print(f"\nplan time ratio p50 {statistics.median(ratios):.2f}, "

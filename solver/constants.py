@@ -290,6 +290,12 @@ PLANNING_EXPM_TERMS = 20  # Taylor terms of exp(A) once scaled to norm <= 1/2 (e
 # exchange loop, and 8 directions let the bore certificate fail between them (issue 29's
 # outside prototype needed 16).
 SERVO_PSI_FACTOR = 2
+# The first solve's working force bound, a share of the limit: the planning model's peak (the
+# linearised arm) ran 1.4-2.5 % under the verifier's on the rows that needed a tightening (the
+# default, bench 5b cases 0 and 3), and each tightening is a whole search and verification
+# more. Measured on the default and bench 5b cases 0-4 (one run beside 1.0): the worst chamfer
+# T against the NLP's 1.02 (1.11 at 1.0), the six plans 46 s (41 s).
+SERVO_FIRST_BOUND = 0.985
 SERVO_TOLERANCE = 1e-4  # relative shortfall of the corner, and excess over an axis limit
 # Relative excess over the working force bound or an energy cap that a solution may keep. The
 # model's lateral force jumps where a node passes from the cone (F = N (sin α − μ cos α)) to
@@ -297,6 +303,11 @@ SERVO_TOLERANCE = 1e-4  # relative shortfall of the corner, and excess over an a
 # start on the default arm with all joints x1.05 stalled at 0.26 % over, 1e-4 allowed). The
 # caps keep PLAN_ENERGY_MARGIN below the certificate's level and the verifier judges the plan.
 SERVO_ROW_TOLERANCE = 5e-3
+# The energy rows' share: the caps sit PLAN_ENERGY_MARGIN (12 %) below the certificate's level,
+# so 2 % over a cap is still 10 % under it, and the verifier judges the bore. At 5e-3 every
+# start stalled 1.2-1.6 % over a cap on bench 5b case 2 at 32 periods (the NLP's horizon) and
+# the search ended at 34; at 2 % it reached 30 from two of four starts.
+SERVO_ENERGY_TOLERANCE = 2e-2
 SERVO_MERIT_WEIGHT = 10.0  # penalty on the relative violation against the depth (in corners)
 SERVO_REGULARISATION = 1e-3  # QP Hessian floor per scaled jerk: keeps steps unique and smooth
 SERVO_ROW_REACH = 0.5  # force rows kept in a QP: within this share of the bound of reaching it
@@ -324,8 +335,11 @@ SERVO_MAX_SENSITIVITY_BYTES = 256 * 2**20
 SERVO_MAX_ITERATIONS = 60
 SERVO_PROBE_ITERATIONS = 12
 SERVO_POLISH_ROUNDS = 3  # polishes of the fewest periods' motion toward an earlier chamfer end
+SERVO_POLISH_ITERATIONS = 30  # QPs per polish (at 12, bench 5b case 2 ended 0.7 ms later)
+SERVO_POLISH_EXTRA = 1  # ... and of this many periods more
 SERVO_MAX_PERIODS = 400  # periods of the chamfer stage's horizon, at most
 SERVO_GROWTH = 1.25  # periods grow by this while a solve does not reach the corner
+SERVO_WARM_STEPS = 3  # ... by one at a time for this many, from a start that reached it before
 # A cold plan's first guess of its periods: this times the lower bound on T (default arm:
 # lower bound 7.02 ms, fewest periods 26)
 SERVO_GUESS_FACTOR = 3.7

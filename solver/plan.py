@@ -55,6 +55,7 @@ from solver.constants import (
     PLAN_RELAX_SLACK,
     PLAN_TIGHTEN_MARGIN,
     PLAN_WARM_DISTANCE,
+    SERVO_FIRST_BOUND,
     SERVO_GUESS_FACTOR,
     SERVO_MAX_PERIODS,
     SERVO_PSI_FACTOR,
@@ -85,7 +86,7 @@ from solver.nlp import (
 from solver.params import Chamfer, Limits, RobotParams
 from solver.planning_model import PlanningModel
 from solver.profile import Profile, servo_samples
-from solver.servo import ServoSolution, ZLimits, fewest_periods
+from solver.servo import ServoSolution, ZLimits, fewest_periods, polish
 from solver.verify import (
     MAX_FORCE_TOLERANCE,
     Verification,
@@ -586,7 +587,7 @@ class Planner:
         axis = ZLimits(limits.max_z_velocity, a_max,
                        effective_jerk(limits.max_z_jerk, a_max, period))
         key = _servo_key(robot, chamfer, limits, period, psi_count)
-        working, margin, credit = limit, PLAN_ENERGY_MARGIN, 1.0
+        working, margin, credit = limit * SERVO_FIRST_BOUND, PLAN_ENERGY_MARGIN, 1.0
         start: np.ndarray | None = None
         if bound.time / period > SERVO_MAX_PERIODS:
             raise InvalidParameter(
@@ -600,18 +601,60 @@ class Planner:
             if near is not None:
                 start, guess = near.samples, near.samples.shape[0] - 1
                 working, margin = limit * near.force_ratio, near.margin
+                if near.psi is not None:
+                    psi = near.psi.copy()
                 credit = near.credit if damped(robot, chamfer) else 1.0
             history: list[Attempt] = []
             iterations = evaluations = 0
             solve_time = 0.0
             best: tuple[Plan, _ServoMemory] | None = None  # verified, before a relaxed solve
+            solved: tuple[ServoSolution, float, np.ndarray, np.ndarray] | None = None
+
+            def polished(result: Plan, inputs: tuple[ServoSolution, float, np.ndarray,
+                                                     np.ndarray]) -> Plan:
+                """``result``, or its motion polished toward an earlier chamfer end
+                (:func:`solver.servo.polish`) where that verifies and is faster."""
+                nonlocal iterations, evaluations, solve_time
+                sol, bound_used, caps_used, psi_used = inputs
+                if result.status != "optimal" or budget.overdue() or \
+                        not 0 < chamfer.end_depth < corner:
+                    return result
+                t0 = time.perf_counter()
+                out, its, evals = polish(model, psi_used, sol, corner, bound_used, caps_used,
+                                         axis, chamfer.end_depth)
+                solve_time += time.perf_counter() - t0
+                iterations += its
+                evaluations += evals
+                rec = replace(result.solver, iterations=iterations, solve_time=solve_time,
+                              message=f"{result.solver.message}; polished toward the "
+                              f"chamfer's end: {out.periods} periods, {its} QPs")
+                if out is sol:
+                    return replace(result, solver=rec)
+                try:
+                    horizon, slower = _within_speed(_servo_motion(out.samples, period),
+                                                    limits.max_z_velocity)
+                    motion = self._seat(horizon, chamfer, limits, period)
+                except InfeasibleProblem:
+                    return replace(result, solver=rec)
+                plan = self._assemble(motion, None, rec, robot, chamfer, limits, options, bound)
+                v = plan.verification
+                keep = plan.status == "optimal" and plan.duration < result.duration
+                history.append(Attempt(tuple(float(x) for x in psi_used), bound_used,
+                                       plan.duration, v.peak, v.worst_psi,
+                                       "polish" if keep else "keep the first"))
+                if not keep:
+                    return replace(result, solver=rec)
+                return replace(plan, predicted_psi=psi_used.copy(),
+                               predicted_force=_servo_forces(out, plan.t, slower),
+                               predicted_deflection=np.zeros((psi_used.size, 0, 2)))
+
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
                 budget.check()
                 caps = energy_cap(robot, chamfer, limit, psi, margin, 1.0, credit) * \
                     chamfer.misalignment
                 t0 = time.perf_counter()
                 sol, its, evals = fewest_periods(model, psi, corner, working, caps, axis,
-                                                 guess, start, target=chamfer.end_depth)
+                                                 guess, start)
                 cut = budget.overdue()  # the search may have stopped above the fewest periods
                 solve_time += time.perf_counter() - t0
                 iterations += its
@@ -646,31 +689,43 @@ class Planner:
                 final_check = budget.overdue()
 
                 def assembled(quick: bool, sol: ServoSolution = sol, motion: Motion = motion,
-                              rec: SolverRecord = rec, slower: float = slower) -> Plan:
+                              rec: SolverRecord = rec, slower: float = slower,
+                              planned: np.ndarray = psi) -> Plan:
                     out = self._assemble(motion, None, rec, robot, chamfer, limits, options,
                                          bound, quick=quick)
-                    return replace(out, predicted_psi=psi.copy(),
+                    return replace(out, predicted_psi=planned.copy(),
                                    predicted_force=_servo_forces(sol, out.t, slower),
-                                   predicted_deflection=np.zeros((psi.size, 0, 2)))
+                                   predicted_deflection=np.zeros((planned.size, 0, 2)))
 
                 result = assembled(quick=True)
                 v = result.verification
                 if best is not None:  # the relaxed re-solve: keep whichever verified is faster
                     if result.status == "optimal" and result.duration < best[0].duration:
                         best = (result, _ServoMemory(key, sol.samples, working / limit, margin,
-                                                     credit))
+                                                     credit, psi.copy()))
                     history.append(Attempt(tuple(float(x) for x in psi), working,
                                            result.duration, v.peak, v.worst_psi,
                                            "accept" if best[0] is result else "keep the first"))
                     self._servo_remember(best[1])
-                    return replace(best[0], attempts=tuple(history))
+                    assert solved is not None
+                    final = polished(best[0], (sol, working, caps, psi) if best[0] is result
+                                     else solved)
+                    return replace(final, attempts=tuple(history))
                 done = result.status == "optimal" or not sol.reached or not v.reached_depth
                 slack = min(v.limit / max(v.peak, 1e-12), v.limit / max(v.bore_bound, 1e-12))
                 relax = result.status == "optimal" and slack > 1 + PLAN_RELAX_SLACK and \
                     attempt < PLAN_MAX_ATTEMPTS
+                # the verdict's worst direction, where the model was not asked: a direction
+                # more (the servo planner's directions are a list of its own, not NLP slots)
+                # before a tighter bound or energy margin everywhere (default arm, all joints
+                # x1.05: two tightenings moved the verified peak from 36.15 to 36.04 N)
+                over = v.peak > v.limit
+                worst = float(np.mod(v.worst_psi if over else v.bore_worst_psi, math.pi))
+                exchange = _angle_gap(worst, psi) > PLAN_EXCHANGE_MIN_GAP and \
+                    sum(a.action == "exchange" for a in history) < PLAN_MAX_EXCHANGES
                 action = "relax" if relax else "accept" if done else \
                     "give up" if attempt == PLAN_MAX_ATTEMPTS else \
-                    "tighten" if v.peak > v.limit else "calm"
+                    "exchange" if exchange else "tighten" if over else "calm"
                 wanted = action
                 if budget.overdue() and action not in ("accept", "give up"):  # no more
                     action = "accept" if action == "relax" else "out of time"
@@ -681,9 +736,11 @@ class Planner:
                         result = assembled(quick=False)
                     if sol.reached:
                         self._servo_remember(_ServoMemory(key, sol.samples, working / limit,
-                                                          margin, credit))
+                                                          margin, credit, psi.copy()))
                     if action == "out of time":
                         result = _out_of_time(result, time_budget, attempt, wanted)
+                    elif action == "accept":
+                        result = polished(result, (sol, working, caps, psi))
                     return replace(result, attempts=tuple(history))
                 start, guess = sol.samples, sol.periods
                 if action == "relax":
@@ -691,12 +748,16 @@ class Planner:
                     # working bound cost time, as in the NLP's loop, at its PLAN_RELAX_SLACK
                     # (at 2 % the relaxed plan was kept on 2 of 7 bench_methods rows, and the
                     # extra verification made the median plan 1.5x slower)
-                    best = (result, _ServoMemory(key, sol.samples, working / limit, margin, credit))
+                    best = (result, _ServoMemory(key, sol.samples, working / limit, margin, credit,
+                                                 psi.copy()))
+                    solved = (sol, working, caps, psi)
                     credit = decay_credit(robot, chamfer, psi, limit, v, margin, credit)
                     if margin <= PLAN_ENERGY_MARGIN:
                         margin *= PLAN_RELAX_ENERGY
                     working *= min(v.limit / max(v.peak, 1e-12), 1 + PLAN_RELAX_FORCE) * \
                         (1 - PLAN_TIGHTEN_MARGIN)
+                elif action == "exchange":
+                    psi = np.sort(np.append(psi, worst))
                 elif action == "tighten":
                     tightenings = sum(a.action == "tighten" for a in history)  # this one too
                     working *= limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
@@ -893,6 +954,7 @@ class _ServoMemory:
     force_ratio: float
     margin: float
     credit: float = 1.0
+    psi: np.ndarray | None = None  # its planning directions, exchanged-in ones included
 
 
 def _servo_key(robot: RobotParams, chamfer: Chamfer, limits: Limits, period: float,

@@ -50,7 +50,7 @@ import os
 import sys
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -59,6 +59,7 @@ from solver import budget
 from solver.constants import (
     SERVO_ACCEPT_RATIO,
     SERVO_CONVERGED_GAIN,
+    SERVO_ENERGY_TOLERANCE,
     SERVO_EXPAND_RATIO,
     SERVO_EXPAND_REACH,
     SERVO_GROWTH,
@@ -66,6 +67,8 @@ from solver.constants import (
     SERVO_MAX_PERIODS,
     SERVO_MAX_SENSITIVITY_BYTES,
     SERVO_MERIT_WEIGHT,
+    SERVO_POLISH_EXTRA,
+    SERVO_POLISH_ITERATIONS,
     SERVO_POLISH_ROUNDS,
     SERVO_PROBE_ITERATIONS,
     SERVO_QP_CACHE,
@@ -82,6 +85,7 @@ from solver.constants import (
     SERVO_TRUST_MIN,
     SERVO_TRUST_RADIUS,
     SERVO_TRUST_SHRINK,
+    SERVO_WARM_STEPS,
 )
 from solver.errors import InvalidParameter
 from solver.planning_model import PlanningModel, Prediction, sample_maps
@@ -110,7 +114,8 @@ class ServoSolution:
         Hermite.
     reached : bool
         Whether the end is at the corner (within SERVO_TOLERANCE), the axis rows hold (within
-        SERVO_TOLERANCE) and the model's force and energy rows within SERVO_ROW_TOLERANCE.
+        SERVO_TOLERANCE) and the model's force rows within SERVO_ROW_TOLERANCE, its energy
+        rows within SERVO_ENERGY_TOLERANCE.
     depth : m
         z at the end (at most the corner).
     violation : float
@@ -313,7 +318,7 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
         # the axis rows are linear and the QP keeps them exactly: a machine limit, held
         # strictly; the model's rows within SERVO_ROW_TOLERANCE (see constants)
         return max(0.0, float(pred.normal.max()) / force_bound - 1 - SERVO_ROW_TOLERANCE,
-                   float(np.max(pred.energy / caps)) - 1 - SERVO_ROW_TOLERANCE,
+                   float(np.max(pred.energy / caps)) - 1 - SERVO_ENERGY_TOLERANCE,
                    lay.axis_violation(x) - SERVO_TOLERANCE)
 
     def merit(x: np.ndarray, viol: float) -> float:
@@ -366,7 +371,7 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
         # tolerance made the QP pay to fix what the merit accepts, so that no step gained
         # depth: bench 5b case 2 stalled at 0.998 of the corner)
         uba[:force.size] = SERVO_ROW_AIM * SERVO_ROW_TOLERANCE - force
-        uba[force.size:nonlinear] = SERVO_ROW_AIM * SERVO_ROW_TOLERANCE - energy
+        uba[force.size:nonlinear] = SERVO_ROW_AIM * SERVO_ENERGY_TOLERANCE - energy
         lba[nonlinear:rows] = lin_lo[live] - here[live]
         uba[nonlinear:rows] = lin_hi[live] - here[live]
         hess = np.eye(k + 1) * SERVO_REGULARISATION  # the elastic's too: DAQP needs it
@@ -498,8 +503,8 @@ def sensitivity_bytes(model: PlanningModel, directions: int, periods: int) -> in
 
 
 def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_bound: float,
-                   caps: np.ndarray, axis: ZLimits, guess: int, start: np.ndarray | None = None,
-                   target: float | None = None) -> tuple[ServoSolution, int, int]:
+                   caps: np.ndarray, axis: ZLimits, guess: int, start: np.ndarray | None = None
+                   ) -> tuple[ServoSolution, int, int]:
     """The fewest servo periods whose deepest motion reaches ``corner``, and that motion.
 
     Starts at ``guess`` periods (from ``start``'s samples, dilated onto them, then cold if
@@ -508,14 +513,6 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
     from the last success and given SERVO_PROBE_ITERATIONS, until one does not. Returns (the
     solution with the fewest periods that reached the corner, or the last failure if none
     did; QP iterations of all solves; model simulations of all solves).
-
-    With ``target`` (m, below the corner: the chamfer's end, where the plan's T is read), the
-    motion found is then polished: its end held at the corner, the depth at the last sample
-    before it crosses ``target`` is maximised (:func:`deepest`'s ``early``), and again from
-    there while that brings the crossing a sample earlier (at most SERVO_POLISH_ROUNDS). The
-    fewest periods decide when the corner is reached; where the chamfer's end is crossed
-    before it is the polish's (measured on bench 5b case 2: the corner at 34 periods both
-    ways, the chamfer's end at X ms before and Y ms after).
     """
     if not (isinstance(guess, int) and 3 <= guess <= SERVO_MAX_PERIODS):
         raise InvalidParameter(f"guess must be an integer in [3, {SERVO_MAX_PERIODS}]",
@@ -533,20 +530,29 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
     n = guess
     first = dilated_start(start, n, period, corner) if start is not None \
         else rest_to_speed(n, period, corner)
-    sol = run(n, first, SERVO_MAX_ITERATIONS)
+    # a start that reached the corner before (a neighbour's, the last attempt's) reaches it
+    # again within a probe's iterations or needs another period or two: a solve that fails
+    # runs to its cap, 60 QPs, 1.5 s on the default arm
+    sol = run(n, first, SERVO_MAX_ITERATIONS if start is None else SERVO_PROBE_ITERATIONS)
     if not sol.reached and start is not None and not budget.overdue():
-        # a neighbour's jerks can start in a region the QPs do not leave (measured: all
+        # a neighbour's samples can start in a region the QPs do not leave (measured: all
         # joint stiffnesses x1.05 stalled at the neighbour's 26 periods): start cold there
-        first = rest_to_speed(n, period, corner)
-        sol = run(n, first, SERVO_MAX_ITERATIONS)
+        sol = run(n, rest_to_speed(n, period, corner), SERVO_PROBE_ITERATIONS)
+    steps = 0
     while not sol.reached:
-        grown = min(SERVO_MAX_PERIODS, max(n + 1, math.ceil(n * SERVO_GROWTH)))
+        steps += 1
+        # from a start that reached the corner, a period at a time (at most
+        # SERVO_WARM_STEPS of them); from rest, SERVO_GROWTH at a time
+        warm = start is not None and steps <= SERVO_WARM_STEPS
+        grown = min(SERVO_MAX_PERIODS,
+                    n + 1 if warm else max(n + 1, math.ceil(n * SERVO_GROWTH)))
         if n >= SERVO_MAX_PERIODS or budget.overdue() or \
                 sensitivity_bytes(model, psi.size, grown) > SERVO_MAX_SENSITIVITY_BYTES:
             return sol, iterations, evaluations
         n = grown
         # from the first start run slower, not from the failed iterate (which may be far off)
-        sol = run(n, dilated_start(first, n, period, corner), SERVO_MAX_ITERATIONS)
+        sol = run(n, dilated_start(first, n, period, corner),
+                  SERVO_PROBE_ITERATIONS if warm else SERVO_MAX_ITERATIONS)
     best = sol
     while best.periods > 3 and not budget.overdue():
         fewer = best.periods - 1
@@ -560,22 +566,63 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
         if not probe.reached:
             break
         best = probe
-    if target is None or not 0 < target < corner:
-        return best, iterations, evaluations
-    for _ in range(SERVO_POLISH_ROUNDS):
-        if budget.overdue():
-            break
-        below = np.flatnonzero(best.samples[:, 0] < target)
-        last = int(below[-1]) if below.size else 0
-        if not 1 <= last < best.periods:
-            break
-        sol = deepest(model, psi, best.samples, corner, force_bound, caps, axis,
-                      max_iterations=SERVO_PROBE_ITERATIONS, early=last)
-        iterations += sol.iterations
-        evaluations += sol.evaluations
-        if not sol.reached or sol.samples[last, 0] <= best.samples[last, 0]:
-            break
-        best = sol
-        if sol.samples[last, 0] < target:  # the crossing moved within the same period
-            break
     return best, iterations, evaluations
+
+
+def polish(model: PlanningModel, psi: np.ndarray, best: ServoSolution, corner: float,
+           force_bound: float, caps: np.ndarray, axis: ZLimits, target: float
+           ) -> tuple[ServoSolution, int, int]:
+    """``best`` (a motion that reaches ``corner``) polished toward an earlier crossing of
+    ``target`` (m, below the corner: the chamfer's end, where a plan's T is read).
+
+    Its end held at the corner, the depth at the last sample before the motion crosses
+    ``target`` is maximised (:func:`deepest`'s ``early``), and again from there while the
+    crossing comes sooner (at most SERVO_POLISH_ROUNDS). That is done on best's periods and
+    on SERVO_POLISH_EXTRA more, and the motion that crosses ``target`` first is returned
+    (``best`` if nothing crosses it sooner): the fewest periods decide when the corner is
+    reached, and a horizon a period longer can reach the chamfer's end sooner (bench 5b case
+    2: 28.11 ms at its fewest 30 periods, 26.13 ms at 31; the NLP's 26.01). Returns (the
+    motion, QP iterations, model simulations).
+    """
+    if not 0 < target < corner:
+        raise InvalidParameter("target must be positive and below the corner", field="target")
+    period = model.sample_period
+    iterations = evaluations = 0
+
+    def crossing(sol: ServoSolution) -> float:
+        t = Profile(np.arange(sol.periods + 1) * period, sol.samples[:, 0], sol.samples[:, 1],
+                    sol.samples[:, 2]).crossing_time(target)
+        return math.inf if t is None else t
+
+    def run(sol: ServoSolution, cap: int, early: int | None = None) -> ServoSolution:
+        nonlocal iterations, evaluations
+        out = deepest(model, psi, sol.samples, corner, force_bound, caps, axis,
+                      max_iterations=cap, early=early)
+        iterations += out.iterations
+        evaluations += out.evaluations
+        return out
+
+    def polished(sol: ServoSolution) -> ServoSolution:
+        for _ in range(SERVO_POLISH_ROUNDS):
+            below = np.flatnonzero(sol.samples[:, 0] < target)
+            last = int(below[-1]) if below.size else 0
+            if budget.overdue() or not 1 <= last < sol.periods:
+                break
+            out = run(sol, SERVO_POLISH_ITERATIONS, last)
+            if not out.reached or crossing(out) >= crossing(sol):
+                break
+            sol = out
+        return sol
+
+    fastest = polished(best)
+    for extra in range(1, SERVO_POLISH_EXTRA + 1):
+        more = best.periods + extra
+        if budget.overdue() or more > SERVO_MAX_PERIODS:
+            break
+        longer = replace(best, samples=dilated_start(best.samples, more, period, corner))
+        longer = run(longer, SERVO_PROBE_ITERATIONS)
+        if longer.reached:
+            longer = polished(longer)
+            if crossing(longer) < crossing(fastest):
+                fastest = longer
+    return fastest, iterations, evaluations

@@ -9,7 +9,7 @@ import pytest
 
 from solver.axis import effective_jerk
 from solver.bounds import kinematic_time
-from solver.constants import SERVO_ROW_TOLERANCE
+from solver.constants import SERVO_ENERGY_TOLERANCE, SERVO_ROW_TOLERANCE
 from solver.errors import InvalidParameter
 from solver.params import Chamfer, Limits, RobotParams
 from solver.plan import Planner, energy_cap
@@ -93,10 +93,11 @@ def test_the_deepest_motion_keeps_every_row_in_an_independent_simulation(
                   _axis(limits))
     assert sol.reached
     again = model.simulate_samples(sol.samples, PSI)  # without sensitivities: another call
-    # the model's rows hold to the solver's stated tolerance (the lateral force jumps at the
-    # cone/wall switch: solver.constants.SERVO_ROW_TOLERANCE), the axis rows strictly
+    # the model's rows hold to the solver's stated tolerances (the lateral force jumps at the
+    # cone/wall switch: solver.constants.SERVO_ROW_TOLERANCE, SERVO_ENERGY_TOLERANCE), the
+    # axis rows strictly
     assert float(again.normal.max()) <= bound * (1 + SERVO_ROW_TOLERANCE)
-    assert np.all(again.energy <= caps * (1 + SERVO_ROW_TOLERANCE))
+    assert np.all(again.energy <= caps * (1 + SERVO_ENERGY_TOLERANCE))
     states = sol.samples
     assert np.all(states[:, 1] >= -limits.max_z_velocity * 1e-4)
     assert states[-1, 0] == pytest.approx(corner, rel=1e-4)
@@ -106,9 +107,9 @@ def test_the_deepest_motion_keeps_every_row_in_an_independent_simulation(
     short = deepest(model, PSI, rest_to_speed(8, PERIOD, corner), corner, bound, caps,
                     _axis(limits))
     assert not short.reached
-    over = max(float(short.prediction.normal.max()) / bound,
-               float(np.max(short.prediction.energy / caps)))
-    assert short.depth < corner * (1 - 1e-4) or over > 1 + SERVO_ROW_TOLERANCE
+    over = max(float(short.prediction.normal.max()) / bound - SERVO_ROW_TOLERANCE,
+               float(np.max(short.prediction.energy / caps)) - SERVO_ENERGY_TOLERANCE)
+    assert short.depth < corner * (1 - 1e-4) or over > 1
     with pytest.raises(InvalidParameter) as err:
         deepest(model, PSI, rest_to_speed(8, PERIOD, corner), corner, -1.0, caps,
                 _axis(limits))
@@ -133,7 +134,9 @@ def test_a_servo_plan_is_verified_on_its_servo_grid_and_agrees_with_the_nlp(
     assert np.allclose(zdd, plan.z_acceleration)
     assert np.all(np.abs(plan.z_velocity) <= limits.max_z_velocity * (1 + 1e-9))
     assert np.all(np.abs(plan.z_acceleration) <= limits.max_z_acceleration * (1 + 1e-4))
-    assert plan.predicted_force.shape == (16, plan.t.size)
+    # the 16 planning directions and any the loop exchanged in where the verifier found worse
+    assert plan.predicted_psi.size >= 16
+    assert plan.predicted_force.shape == (plan.predicted_psi.size, plan.t.size)
     # two planners on two models (the NLP on its smoothed law, the servo samples on the
     # exactly discretised arm): the servo plan, which searches the very motions the cell
     # runs, is no slower than the NLP's by more than a period, and above the lower bound
@@ -141,11 +144,11 @@ def test_a_servo_plan_is_verified_on_its_servo_grid_and_agrees_with_the_nlp(
     assert nlp.status == "optimal"
     assert plan.lower_bound.time <= plan.duration <= nlp.duration + PERIOD
     # a neighbour starts from the remembered jerks (and says so), and is verified the same way
-    assert plan.solver.message.endswith("cold")
+    assert ", cold" in plan.solver.message
     near = fresh.plan(robot.replace(joint_stiffness=(2.1e4, 1e4, 150.0)), chamfer, limits,
                       method="servo")
     assert near.status == "optimal", near.message
-    assert near.solver.message.endswith("from a remembered neighbour")
+    assert "from a remembered neighbour" in near.solver.message
     assert abs(near.duration - plan.duration) <= 1.5 * PERIOD
 
 
@@ -166,6 +169,35 @@ def test_a_motions_crossing_time_is_exact_and_takes_pieces_shorter_than_a_servo_
     assert t is not None
     assert tiny.evaluate(np.array([t]))[0][0] == pytest.approx(4e-5, rel=1e-9)
     assert tiny.crossing_time(1.0) is None
+
+
+def test_bernstein_rows_hold_the_quintic_between_the_samples() -> None:
+    """hermite_bernstein: on a constant-jerk cubic the jerk's coefficients are that jerk and
+    z̈'s are its values at thirds of the period (a linear function's Bernstein coefficients);
+    on random quintics every derivative lies in the hull of its coefficients, whose first and
+    last are the samples' own values."""
+    from solver.profile import Profile
+    from solver.servo import hermite_bernstein
+
+    bv, ba, bj = hermite_bernstein(PERIOD)
+    z0, v0, a0, j = 1e-6, 2e-3, 3.0, -4e3
+    p = PERIOD
+    s = np.array([z0, v0, a0, z0 + v0 * p + a0 * p**2 / 2 + j * p**3 / 6,
+                  v0 + a0 * p + j * p**2 / 2, a0 + j * p])
+    np.testing.assert_allclose(bj @ s, j, rtol=1e-9)
+    np.testing.assert_allclose(ba @ s, a0 + j * p * np.arange(4) / 3, rtol=1e-9)
+    rng = np.random.default_rng(5)
+    t = np.linspace(0.0, PERIOD, 2001)
+    for _ in range(20):
+        s = rng.normal(size=6) * np.array([1e-5, 1e-2, 10.0, 1e-5, 1e-2, 10.0])
+        _, v, a = Profile(np.array([0.0, PERIOD]), np.array([0.0, s[3] - s[0]]),
+                          s[[1, 4]], s[[2, 5]]).evaluate(t)
+        for rows, values, ends in ((bv, v, s[[1, 4]]), (ba, a, s[[2, 5]])):
+            coef = rows @ s
+            np.testing.assert_allclose(coef[[0, -1]], ends, rtol=1e-9, atol=1e-12)
+            span = coef.max() - coef.min()
+            assert coef.min() - 1e-9 * span <= values.min()
+            assert values.max() <= coef.max() + 1e-9 * span
 
 
 def test_a_motion_of_hermite_pieces_is_the_profile_through_its_knots() -> None:
