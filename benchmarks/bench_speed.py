@@ -1,6 +1,7 @@
 """How long a fresh answer takes: an older revision and this tree, side by side in one run.
 
-Run: ``.venv/bin/python benchmarks/bench_speed.py [--rev REV ...] [--cases N]``. Each older
+Run: ``.venv/bin/python benchmarks/bench_speed.py [--rev REV ...] [--cases N] [--method M]``
+(``--method``: the plans' ``options.method`` in every tree, default ``auto``). Each older
 revision (default: the commit before the speed work; ``--rev`` may be given several times) is
 checked out into a temporary git worktree; each tree gets its own worker process (so none
 inherits another's compiled functions), built one after the other, and then every case is
@@ -40,7 +41,7 @@ from pathlib import Path
 from trees import BEFORE, ROOT, worktrees
 
 
-def _worker(cases: int) -> None:
+def _worker(cases: int, method: str) -> None:
     """Measure in this process's tree: the build first, then one case per index read from
     stdin; one JSON object per line on stdout."""
     sys.path.insert(0, str(Path.cwd()))
@@ -85,7 +86,7 @@ def _worker(cases: int) -> None:
         planner = Planner()
         t0 = time.perf_counter()
         try:
-            plan = planner.plan(robot, part, limits)
+            plan = planner.plan(robot, part, limits, method=method)
         except InfeasibleProblem as exc:
             row["status"] = f"diagnosed: {exc.code}"
             print(json.dumps(row), flush=True)
@@ -98,7 +99,7 @@ def _worker(cases: int) -> None:
         neighbour = robot.replace(joint_stiffness=tuple(
             1.05 * k for k in robot.joint_stiffness))
         t0 = time.perf_counter()
-        warm = planner.plan(neighbour, part, limits)
+        warm = planner.plan(neighbour, part, limits, method=method)
         row.update(warm=time.perf_counter() - t0, warm_status=warm.status)
         t0 = time.perf_counter()
         base = baselines(robot, part, limits, plan_duration=plan.duration)
@@ -127,10 +128,12 @@ def _worker_env(tree: Path, folder: str) -> dict[str, str]:
     return env
 
 
-def _start(tree: Path, cases: int, folder: str) -> tuple[subprocess.Popen[str], float]:
+def _start(tree: Path, cases: int, folder: str, method: str
+           ) -> tuple[subprocess.Popen[str], float]:
     """A worker in ``tree``, once it has built its solver, and its build time (s)."""
     proc = subprocess.Popen([sys.executable, str(ROOT / "benchmarks" / "bench_speed.py"),
-                             "--worker", "--cases", str(cases)], cwd=tree, text=True,
+                             "--worker", "--cases", str(cases), "--method", method],
+                            cwd=tree, text=True,
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             env=_worker_env(tree, folder))
     return proc, float(_reply(proc)["build"])  # type: ignore[arg-type]
@@ -144,7 +147,7 @@ def _reply(proc: subprocess.Popen[str]) -> dict[str, object]:
     raise RuntimeError(f"a worker ended (exit {proc.wait()}) without its answer")
 
 
-def _measure(trees: list[tuple[str, Path]], cases: int
+def _measure(trees: list[tuple[str, Path]], cases: int, method: str
              ) -> dict[str, tuple[float, list[dict[str, object]]]]:
     """Every case in every tree, interleaved: case k starts with tree k mod (number of trees)."""
     workers: dict[str, tuple[subprocess.Popen[str], float]] = {}
@@ -154,7 +157,7 @@ def _measure(trees: list[tuple[str, Path]], cases: int
         for i, (label, tree) in enumerate(trees):  # one after the other: builds do not overlap
             folder = os.path.join(scratch.name, str(i))
             os.mkdir(folder)
-            workers[label] = _start(tree, cases, folder)
+            workers[label] = _start(tree, cases, folder, method)
         labels = [label for label, _ in trees]
         for k in range(cases + 1):
             for label in labels[k % len(labels):] + labels[:k % len(labels)]:
@@ -187,13 +190,14 @@ def main() -> None:
     ap.add_argument("--rev", action="append", help="an older revision to compare with "
                     f"(repeatable; default {BEFORE})")
     ap.add_argument("--cases", type=int, default=5, help="robustness cases besides the default")
+    ap.add_argument("--method", default="auto", help="options.method of every plan")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        _worker(args.cases)
+        _worker(args.cases, args.method)
         return
     with worktrees(args.rev or [BEFORE], "bench_speed_") as trees:
-        results = _measure(trees, args.cases)
+        results = _measure(trees, args.cases, args.method)
     labels = list(results)
     first, last = labels[0], labels[-1]
     print(f"\n{len(results[first][1])} problems: the default and {args.cases} robustness "

@@ -388,15 +388,21 @@ class PlanningModel:
                                    field="samples")
         psi = _directions(psi)
         n = samples.shape[0] - 1
-        ends = np.hstack([samples[:-1], samples[1:]]).T  # (6, n): each period's two ends
-        edge = self.chamfer.geometry == "edge"
         if basis is not None:
             basis = np.asarray(basis, dtype=float)
             if basis.ndim != 3 or basis.shape[:2] != (n + 1, 3) or basis.shape[2] < 1 or \
                     not np.all(np.isfinite(basis)):
                 raise InvalidParameter(f"basis must be finite, shape ({n + 1}, 3, k), k >= 1",
                                        field="basis")
-        run = _horizon(self.q, edge, n, psi.size, basis is not None, interpreted)
+        ends = np.hstack([samples[:-1], samples[1:]]).T  # (6, n): each period's two ends
+        return self._run(ends, psi, basis, interpreted)
+
+    def _run(self, ends: np.ndarray, psi: np.ndarray, basis: np.ndarray | None,
+             interpreted: bool) -> Prediction:
+        """The horizon on per-period end pairs ``ends`` (6 x n), as a Prediction."""
+        n = ends.shape[1]
+        run = _horizon(self.q, self.chamfer.geometry == "edge", n, psi.size, basis is not None,
+                       interpreted)
         return self._prediction(buffered_call(run, ends, psi[None, :], self._arm,
                                               self._chamfer), n, psi, basis)
 
@@ -420,11 +426,13 @@ class PlanningModel:
         if starts.shape != (jerk.size, 3) or not np.all(np.isfinite(starts)):
             raise InvalidParameter(f"starts must be finite, shape ({jerk.size}, 3)",
                                    field="starts")
+        # each period is the cubic from its own start: its end is that cubic's, which need
+        # not be the next period's start (a motion whose knots fall between the periods)
         p = self.sample_period
-        last, j = starts[-1], jerk[-1]
-        end = [last[0] + last[1] * p + last[2] * p**2 / 2 + j * p**3 / 6,
-               last[1] + last[2] * p + j * p**2 / 2, last[2] + j * p]
-        return self.simulate_samples(np.vstack([starts, end]), psi, interpreted=interpreted)
+        z, v, a = starts[:, 0], starts[:, 1], starts[:, 2]
+        ends = np.stack([z + v * p + a * p**2 / 2 + jerk * p**3 / 6,
+                         v + a * p + jerk * p**2 / 2, a + jerk * p], axis=1)
+        return self._run(np.hstack([starts, ends]).T, _directions(psi), None, interpreted)
 
     def _prediction(self, out: list[np.ndarray], n: int, psi: np.ndarray,
                     basis: np.ndarray | None) -> Prediction:

@@ -271,7 +271,9 @@ def test_the_servo_method_is_served_and_validates(client: TestClient) -> None:
     PlanResponse.model_validate(body)
     assert body["status"] == "optimal"
     assert body["solver"]["name"].startswith("servo")
-    assert len(body["predicted"]["psi"]) == 16
+    # its 16 planning directions and any the loop exchanged in where the verifier found worse
+    assert len(body["predicted"]["psi"]) >= 16
+    assert len(body["predicted"]["peak_contact_force"]) == len(body["predicted"]["psi"])
     assert body["verification"]["passed"]
     bad = client.post("/v1/plans", json={"options": {"method": "servos"}})
     assert bad.status_code == 422 and "method" in bad.text
