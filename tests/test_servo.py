@@ -82,6 +82,39 @@ def test_with_bound_and_caps_out_of_reach_the_fewest_periods_are_the_z_axis_own_
     assert iterations > 0
 
 
+def test_the_polish_crosses_the_target_no_later_and_no_faster_than_the_axis_allows(
+        robot: RobotParams, chamfer: Chamfer) -> None:
+    """Bound and caps out of reach on a slow axis: polishing the fewest periods' motion
+    toward half the corner still ends at the corner, crosses the half no later than before,
+    and no sooner than |z̈| <= a_max from rest allows (√(2d/a)); a target outside (0, corner)
+    is refused, naming it."""
+    from solver.profile import Profile
+    from solver.servo import polish
+
+    a = 0.5
+    limits = Limits(max_z_acceleration=a, max_z_jerk=a / PERIOD)
+    model = PlanningModel(robot, chamfer, PERIOD)
+    corner = chamfer.checked_corner(limits.max_contact_force)
+    caps = np.full(PSI.size, 1e9)
+    sol, _, _ = fewest_periods(model, PSI, corner, 1e9, caps, _axis(limits), 30)
+    target = 0.5 * corner
+
+    def crossing(samples: np.ndarray) -> float:
+        knots = np.arange(samples.shape[0]) * PERIOD
+        t = Profile(knots, samples[:, 0], samples[:, 1], samples[:, 2]).crossing_time(target)
+        assert t is not None
+        return t
+
+    out, iterations, _ = polish(model, PSI, sol, corner, 1e9, caps, _axis(limits), target)
+    assert out.reached and out.samples[-1, 0] == pytest.approx(corner, rel=1e-4)
+    assert crossing(out.samples) <= crossing(sol.samples)
+    assert crossing(out.samples) >= math.sqrt(2 * target / a) * (1 - 1e-6)
+    assert iterations > 0
+    with pytest.raises(InvalidParameter) as err:
+        polish(model, PSI, sol, corner, 1e9, caps, _axis(limits), corner)
+    assert err.value.field == "target"
+
+
 def test_the_deepest_motion_keeps_every_row_in_an_independent_simulation(
         robot: RobotParams, chamfer: Chamfer) -> None:
     limits = Limits()
