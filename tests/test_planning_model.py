@@ -12,7 +12,7 @@ from solver.bounds import hand_space
 from solver.errors import InvalidParameter
 from solver.model import linearize
 from solver.params import Chamfer, Limits, RobotParams, ibm7545
-from solver.planning_model import PlanningModel, discretise, expm, sample_maps
+from solver.planning_model import PlanningModel, Prediction, discretise, expm, sample_maps
 from solver.verify import force_histories
 
 PERIOD = 1e-3
@@ -107,6 +107,21 @@ def test_damping_takes_out_what_it_dissipates() -> None:
         x = nxt
 
 
+def _matches_differences(pred: Prediction, up: Prediction, down: Prediction, step: float,
+                         k: int) -> None:
+    """pred's sensitivities to variable k against central differences over ±step."""
+    assert pred.d_normal is not None and pred.d_energy is not None
+    fd = (up.normal - down.normal) / (2 * step)
+    scale = np.abs(pred.d_normal[:, :, k]).max()
+    assert scale > 0
+    # a node at a kink of the law (contact starts, the corner) has one-sided slopes
+    close = np.abs(fd - pred.d_normal[:, :, k]) <= 1e-4 * scale
+    assert close.mean() > 0.99, (k, close.mean())
+    fd_e = (up.energy - down.energy) / (2 * step)
+    np.testing.assert_allclose(pred.d_energy[:, k], fd_e, rtol=1e-4,
+                               atol=1e-6 * np.abs(fd_e).max())
+
+
 def test_sensitivities_equal_finite_differences() -> None:
     model = PlanningModel(ibm7545(), Chamfer(), PERIOD)
     jerk = _steps(30, 2, 1.2e-3)
@@ -119,16 +134,8 @@ def test_sensitivities_equal_finite_differences() -> None:
         up, down = jerk.copy(), jerk.copy()
         up[k] += step
         down[k] -= step
-        pu, pd = model.simulate(up, psi), model.simulate(down, psi)
-        fd = (pu.normal - pd.normal) / (2 * step)
-        scale = np.abs(pred.d_normal[:, :, k]).max()
-        assert scale > 0
-        # a node at a kink of the law (contact starts, the corner) has one-sided slopes
-        close = np.abs(fd - pred.d_normal[:, :, k]) <= 1e-4 * scale
-        assert close.mean() > 0.99, (k, close.mean())
-        fd_e = (pu.energy - pd.energy) / (2 * step)
-        np.testing.assert_allclose(pred.d_energy[:, k], fd_e, rtol=1e-4,
-                                   atol=1e-6 * np.abs(fd_e).max())
+        _matches_differences(pred, model.simulate(up, psi), model.simulate(down, psi), step,
+                             k)
 
 
 def test_sensitivities_to_the_samples_equal_finite_differences() -> None:
@@ -153,15 +160,8 @@ def test_sensitivities_to_the_samples_equal_finite_differences() -> None:
         up, down = samples.copy(), samples.copy()
         up[p + 1, c] += step
         down[p + 1, c] -= step
-        pu, pd = model.simulate_samples(up, psi), model.simulate_samples(down, psi)
-        fd = (pu.normal - pd.normal) / (2 * step)
-        scale = np.abs(pred.d_normal[:, :, var]).max()
-        assert scale > 0
-        close = np.abs(fd - pred.d_normal[:, :, var]) <= 1e-4 * scale
-        assert close.mean() > 0.99, (var, close.mean())
-        fd_e = (pu.energy - pd.energy) / (2 * step)
-        np.testing.assert_allclose(pred.d_energy[:, var], fd_e, rtol=1e-4,
-                                   atol=1e-6 * np.abs(fd_e).max())
+        _matches_differences(pred, model.simulate_samples(up, psi),
+                             model.simulate_samples(down, psi), step, var)
 
 
 def test_a_cubic_per_period_is_simulated_the_same_as_its_samples() -> None:
