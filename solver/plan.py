@@ -203,7 +203,8 @@ class Attempt:
     worst_psi: float
     # "accept", "relax", "exchange", "tighten", "calm", "give up", "out of time" (the time
     # budget passed before the repair it needed); after a relaxed re-solve "accept" or "keep
-    # the first"
+    # the first"; the servo method's polish of its verified plan "polish" (kept) or "keep the
+    # first"
     action: str
 
 
@@ -625,17 +626,24 @@ class Planner:
                 solve_time += time.perf_counter() - t0
                 iterations += its
                 evaluations += evals
-                rec = replace(result.solver, iterations=iterations, solve_time=solve_time,
-                              message=f"{result.solver.message}; polished toward the "
-                              f"chamfer's end: {out.periods} periods, {its} QPs")
+                done = f"{result.solver.message}; a polish toward the chamfer's end " \
+                    f"({out.periods} periods, {its} QPs)"
+
+                def unpolished(why: str) -> Plan:
+                    return replace(result, solver=replace(
+                        result.solver, iterations=iterations, solve_time=solve_time,
+                        message=f"{done} {why}: the plan is the unpolished one"))
+
                 if out is sol:
-                    return replace(result, solver=rec)
+                    return unpolished("found no earlier crossing")
                 try:
                     horizon, slower = _within_speed(_servo_motion(out.samples, period),
                                                     limits.max_z_velocity)
                     motion = self._seat(horizon, chamfer, limits, period)
-                except InfeasibleProblem:
-                    return replace(result, solver=rec)
+                except InfeasibleProblem as exc:
+                    return unpolished(f"cannot be run to the seated depth ({exc})")
+                rec = replace(result.solver, iterations=iterations, solve_time=solve_time,
+                              message=f"{done} is the plan")
                 plan = self._assemble(motion, None, rec, robot, chamfer, limits, options, bound)
                 v = plan.verification
                 keep = plan.status == "optimal" and plan.duration < result.duration
@@ -643,7 +651,8 @@ class Planner:
                                        plan.duration, v.peak, v.worst_psi,
                                        "polish" if keep else "keep the first"))
                 if not keep:
-                    return replace(result, solver=rec)
+                    return unpolished("failed its verification" if plan.status != "optimal"
+                                      else "was no faster")
                 return replace(plan, predicted_psi=psi_used.copy(),
                                predicted_force=_servo_forces(out, plan.t, slower),
                                predicted_deflection=np.zeros((psi_used.size, 0, 2)))
