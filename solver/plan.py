@@ -571,18 +571,23 @@ class Planner:
     def _plan_servo(self, robot: RobotParams, chamfer: Chamfer, limits: Limits,
                     options: _Options, bound: LowerBound, corner: float, psi_count: int,
                     warm_start: bool, entered: float, time_budget: float | None) -> Plan:
-        """:meth:`plan` with ``method="servo"``: the jerks of the servo periods planned on the
-        planning model by sequential QP (:mod:`solver.servo`), verified the same way.
+        """:meth:`plan` with ``method="servo"``: the servo samples planned on the planning
+        model by sequential QP (:mod:`solver.servo`), verified the same way.
 
-        The loop is the NLP's without exchanges (the servo method plans on SERVO_PSI_FACTOR
-        times the directions instead): a peak over the bound tightens the working bound by its
-        excess, a failed bore certificate shrinks the energy caps' margin, each re-solve from
-        the last jerks. A remembered neighbour (PLAN_WARM_DISTANCE) gives the first jerks, its
-        number of periods and what its loop learned.
+        The loop is the NLP's on SERVO_PSI_FACTOR times the directions: a verdict's worst
+        direction that no planning direction is near joins them (at most PLAN_MAX_EXCHANGES
+        beyond the grid, carried over from a neighbour included), a peak over the bound
+        tightens the working bound by its excess, a failed bore certificate shrinks the energy
+        caps' margin, a plan with room relaxes once, each re-solve from the last samples. The
+        verified plan is then polished toward an earlier chamfer end (:func:`solver.servo.
+        polish`), kept only if that verifies and is faster. A remembered neighbour
+        (PLAN_WARM_DISTANCE) gives the first samples, their number of periods, its directions
+        and what its loop learned.
         """
         period = options.sample_period
         limit = limits.max_contact_force * (1 + options.force_tolerance)
         psi = np.arange(psi_count) * (math.pi / psi_count)
+        grid = psi.size
         model = PlanningModel(robot, chamfer, period)
         a_max = limits.max_z_acceleration
         axis = ZLimits(limits.max_z_velocity, a_max,
@@ -602,7 +607,7 @@ class Planner:
             if near is not None:
                 start, guess = near.samples, near.samples.shape[0] - 1
                 working, margin = limit * near.force_ratio, near.margin
-                if near.psi is not None:
+                if near.psi is not None and near.psi.size <= grid + PLAN_MAX_EXCHANGES:
                     psi = near.psi.copy()
                 credit = near.credit if damped(robot, chamfer) else 1.0
             history: list[Attempt] = []
@@ -689,7 +694,8 @@ class Planner:
                     if best is not None:  # the relaxed solve's: the verified plan stands
                         history.append(Attempt(tuple(float(x) for x in psi), working, math.nan,
                                                math.nan, math.nan, "keep the first"))
-                        return replace(best[0], attempts=tuple(history))
+                        assert solved is not None
+                        return replace(polished(best[0], solved), attempts=tuple(history))
                     if sol.reached:
                         raise
                     raise NotConverged(f"the servo planner found no motion to the corner "
@@ -730,8 +736,10 @@ class Planner:
                 # x1.05: two tightenings moved the verified peak from 36.15 to 36.04 N)
                 over = v.peak > v.limit
                 worst = float(np.mod(v.worst_psi if over else v.bore_worst_psi, math.pi))
+                # (counted against the grid, so that directions carried over from neighbour
+                # to neighbour stay bounded)
                 exchange = _angle_gap(worst, psi) > PLAN_EXCHANGE_MIN_GAP and \
-                    sum(a.action == "exchange" for a in history) < PLAN_MAX_EXCHANGES
+                    psi.size < grid + PLAN_MAX_EXCHANGES
                 action = "relax" if relax else "accept" if done else \
                     "give up" if attempt == PLAN_MAX_ATTEMPTS else \
                     "exchange" if exchange else "tighten" if over else "calm"

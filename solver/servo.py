@@ -124,7 +124,7 @@ class ServoSolution:
         QPs solved and model simulations run.
     solve_time : s
     prediction : Prediction
-        The model's forces and energy along the final jerks.
+        The model's forces and energy along the final samples.
     """
 
     samples: np.ndarray
@@ -502,6 +502,14 @@ def sensitivity_bytes(model: PlanningModel, directions: int, periods: int) -> in
     return 8 * directions * (model.q * periods + 1) * 3 * periods
 
 
+def fitting_periods(model: PlanningModel, directions: int) -> int:
+    """The most periods (at least 3) whose sensitivities fit SERVO_MAX_SENSITIVITY_BYTES."""
+    n = SERVO_MAX_PERIODS
+    while n > 3 and sensitivity_bytes(model, directions, n) > SERVO_MAX_SENSITIVITY_BYTES:
+        n -= 1
+    return n
+
+
 def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_bound: float,
                    caps: np.ndarray, axis: ZLimits, guess: int, start: np.ndarray | None = None
                    ) -> tuple[ServoSolution, int, int]:
@@ -527,7 +535,7 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
         evaluations += sol.evaluations
         return sol
 
-    n = guess
+    n = min(guess, fitting_periods(model, psi.size))
     first = dilated_start(start, n, period, corner) if start is not None \
         else rest_to_speed(n, period, corner)
     # a start that reached the corner before (a neighbour's, the last attempt's) reaches it
@@ -542,7 +550,8 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
     while not sol.reached:
         steps += 1
         # from a start that reached the corner, a period at a time (at most
-        # SERVO_WARM_STEPS of them); from rest, SERVO_GROWTH at a time
+        # SERVO_WARM_STEPS of them); then, or from rest, SERVO_GROWTH at a time, cold: the
+        # given start may be in a region the QPs do not leave
         warm = start is not None and steps <= SERVO_WARM_STEPS
         grown = min(SERVO_MAX_PERIODS,
                     n + 1 if warm else max(n + 1, math.ceil(n * SERVO_GROWTH)))
@@ -550,8 +559,9 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
                 sensitivity_bytes(model, psi.size, grown) > SERVO_MAX_SENSITIVITY_BYTES:
             return sol, iterations, evaluations
         n = grown
-        # from the first start run slower, not from the failed iterate (which may be far off)
-        sol = run(n, dilated_start(first, n, period, corner),
+        # from the start run slower, not from the failed iterate (which may be far off)
+        sol = run(n, dilated_start(first, n, period, corner) if warm
+                  else rest_to_speed(n, period, corner),
                   SERVO_PROBE_ITERATIONS if warm else SERVO_MAX_ITERATIONS)
     best = sol
     while best.periods > 3 and not budget.overdue():
@@ -617,7 +627,7 @@ def polish(model: PlanningModel, psi: np.ndarray, best: ServoSolution, corner: f
     fastest = polished(best)
     for extra in range(1, SERVO_POLISH_EXTRA + 1):
         more = best.periods + extra
-        if budget.overdue() or more > SERVO_MAX_PERIODS:
+        if budget.overdue() or more > fitting_periods(model, psi.size):
             break
         longer = replace(best, samples=dilated_start(best.samples, more, period, corner))
         longer = run(longer, SERVO_PROBE_ITERATIONS)

@@ -164,18 +164,36 @@ def test_sensitivities_to_the_samples_equal_finite_differences() -> None:
                              model.simulate_samples(down, psi), step, var)
 
 
-def test_a_cubic_per_period_is_simulated_the_same_as_its_samples() -> None:
-    """The quintic Hermite through the samples of a constant-jerk motion is that motion:
-    its period starts and jerks (each period's end propagated from them) and its samples
-    give the same forces to round-off."""
-    model = PlanningModel(ibm7545(), Chamfer(), PERIOD)
-    jerk = _steps(25, 3, 1.0e-3)
-    psi = np.array([0.3, 1.9])
-    states = sample_maps(25, PERIOD) @ jerk
-    b = model.simulate_samples(states, psi)
-    c = model.predict(states[:-1], jerk, psi)
-    np.testing.assert_allclose(c.normal, b.normal, rtol=0, atol=1e-9)
-    assert b.normal.max() > 10.0
+def test_the_quintic_between_samples_follows_the_nonlinear_verifier() -> None:
+    """Samples no cubic per period passes through (the rates and accelerations of a cubic
+    motion's samples moved off it): the model's forces along their quintic Hermite against
+    the verifier's nonlinear arm driven by the same Profile, within a few per cent of the
+    bound, as for a cubic (test_the_linear_model_follows_the_nonlinear_verifier)."""
+    from solver.axis import Motion
+
+    robot, chamfer, limits = ibm7545(), Chamfer(), Limits()
+    model = PlanningModel(robot, chamfer, PERIOD)
+    n = 60
+    samples = sample_maps(n, PERIOD) @ _steps(n, 2, 0.8e-3)
+    k = np.arange(1, n + 1)
+    samples[1:, 1] *= 1 + 0.08 * np.sin(k / 3.0)
+    samples[1:, 2] += 0.3 * np.cos(k / 2.0)
+    samples[-1, 2] = 0.0
+    psi = np.array([0.0, math.radians(32.0), math.radians(100.0)])
+    pred = model.simulate_samples(samples, psi)
+    knots = np.arange(n + 1) * PERIOD
+    motion = Motion(knots, samples, np.diff(samples[:, 2]) / PERIOD, n)
+    seated = run_to_rest(motion, chamfer.insertion_depth, limits.max_z_velocity,
+                         limits.max_z_acceleration, limits.max_z_acceleration / PERIOD)
+    hist = force_histories(robot, chamfer, limits, seated.profile(), psi)
+    inside = (hist.t > 0) & (hist.t <= knots[-1])
+    bound = limits.max_contact_force
+    for i in range(psi.size):
+        ref = hist.normal[i, inside]
+        ours = np.interp(hist.t[inside], pred.t, pred.normal[i])
+        assert ref.max() > 0.3 * bound  # in contact: a comparison of something
+        assert np.max(np.abs(ours - ref)) < 0.06 * bound, (i, np.max(np.abs(ours - ref)))
+        assert pred.peak()[i] == pytest.approx(ref.max(), rel=0.05)
 
 
 @pytest.mark.slow  # compiles a second period function (Q = 12), ~18 s

@@ -9,7 +9,7 @@ import pytest
 
 from solver.axis import effective_jerk
 from solver.bounds import kinematic_time
-from solver.constants import SERVO_ENERGY_TOLERANCE, SERVO_ROW_TOLERANCE
+from solver.constants import PLAN_MAX_EXCHANGES, SERVO_ENERGY_TOLERANCE, SERVO_ROW_TOLERANCE
 from solver.errors import InvalidParameter
 from solver.params import Chamfer, Limits, RobotParams
 from solver.plan import Planner, energy_cap
@@ -82,10 +82,10 @@ def test_with_bound_and_caps_out_of_reach_the_fewest_periods_are_the_z_axis_own_
     assert iterations > 0
 
 
-def test_the_polish_crosses_the_target_no_later_and_no_faster_than_the_axis_allows(
+def test_the_polish_crosses_the_target_sooner_and_no_sooner_than_the_axis_allows(
         robot: RobotParams, chamfer: Chamfer) -> None:
     """Bound and caps out of reach on a slow axis: polishing the fewest periods' motion
-    toward half the corner still ends at the corner, crosses the half no later than before,
+    toward half the corner still ends at the corner, crosses the half sooner than before,
     and no sooner than |z̈| <= a_max from rest allows (√(2d/a)); a target outside (0, corner)
     is refused, naming it."""
     from solver.profile import Profile
@@ -107,7 +107,9 @@ def test_the_polish_crosses_the_target_no_later_and_no_faster_than_the_axis_allo
 
     out, iterations, _ = polish(model, PSI, sol, corner, 1e9, caps, _axis(limits), target)
     assert out.reached and out.samples[-1, 0] == pytest.approx(corner, rel=1e-4)
-    assert crossing(out.samples) <= crossing(sol.samples)
+    # the fewest periods' motion was not shaped for the half: the polish crosses it sooner
+    # (measured 9.386 -> 9.355 ms), never sooner than the acceleration limit allows (9.107)
+    assert crossing(out.samples) < crossing(sol.samples)
     assert crossing(out.samples) >= math.sqrt(2 * target / a) * (1 - 1e-6)
     assert iterations > 0
     with pytest.raises(InvalidParameter) as err:
@@ -168,7 +170,7 @@ def test_a_servo_plan_is_verified_on_its_servo_grid_and_agrees_with_the_nlp(
     assert np.all(np.abs(plan.z_velocity) <= limits.max_z_velocity * (1 + 1e-9))
     assert np.all(np.abs(plan.z_acceleration) <= limits.max_z_acceleration * (1 + 1e-4))
     # the 16 planning directions and any the loop exchanged in where the verifier found worse
-    assert plan.predicted_psi.size >= 16
+    assert 16 <= plan.predicted_psi.size <= 16 + PLAN_MAX_EXCHANGES
     assert plan.predicted_force.shape == (plan.predicted_psi.size, plan.t.size)
     # two planners on two models (the NLP on its smoothed law, the servo samples on the
     # exactly discretised arm): the servo plan, which searches the very motions the cell
@@ -182,6 +184,8 @@ def test_a_servo_plan_is_verified_on_its_servo_grid_and_agrees_with_the_nlp(
                       method="servo")
     assert near.status == "optimal", near.message
     assert "from a remembered neighbour" in near.solver.message
+    # the directions it inherits and adds stay bounded: exchanges count against the grid
+    assert 16 <= near.predicted_psi.size <= 16 + PLAN_MAX_EXCHANGES
     assert abs(near.duration - plan.duration) <= 1.5 * PERIOD
 
 
