@@ -777,7 +777,15 @@ class Planner:
                     psi = np.sort(np.append(psi, worst))
                 elif action == "tighten":
                     tightenings = sum(a.action == "tighten" for a in history)  # this one too
-                    working *= limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
+                    # from what the model predicted at the planning direction nearest the
+                    # verdict's worst, where that is below the working bound: scaling the
+                    # bound alone left such a plan unchanged (default arm, joints x1.05: five
+                    # tightenings, the same T, the verified peak over each time)
+                    nearest = int(np.argmin(_angle_distances(worst, psi)))
+                    predicted = float(result.predicted_force[nearest].max())
+                    base = min(working, predicted) if predicted > 0 else working
+                    working = base * limit / v.peak * \
+                        (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
                 else:
                     margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
         raise AssertionError("unreachable")  # pragma: no cover
