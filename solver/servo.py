@@ -16,10 +16,10 @@ by the end, up to the chamfer's corner, with
 * N_j(t) <= the working force bound at every node of every planning direction ψ_j,
 * E_j(n·P) <= cap_j, the bore's energy caps (:func:`solver.plan.energy_cap`), which the
   certificate needs the horizon to end past the corner for,
-* ż <= v_max, |z̈| <= a_max and |jerk| <= j_max over the whole of every period (through the
-  Bernstein coefficients of the quintic's derivatives, :func:`hermite_bernstein`), 0 <= ż
-  at the samples (downwards only: the run to the seated depth starts from the horizon's
-  end), z̈ = 0 at the end.
+* ż <= v_max and |z̈| <= a_max over the whole of every period (through the Bernstein
+  coefficients of the quintic's derivatives, :func:`hermite_bernstein`), |Δz̈| <= j_max·P per
+  period (the execution contract's jerk), 0 <= ż at the samples (downwards only: the run to
+  the seated depth starts from the horizon's end), z̈ = 0 at the end.
 
 Each iteration solves one dense QP (CasADi's DAQP interface) on the linearised force and
 energy rows that a step within the trust region can reach, with an elastic variable on those
@@ -50,7 +50,7 @@ import os
 import sys
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -303,13 +303,14 @@ def deepest(model: PlanningModel, psi: np.ndarray, start: np.ndarray, corner: fl
     k = 3 * n
     if early is not None and not (isinstance(early, int) and 1 <= early < n):
         raise InvalidParameter(f"early must be an integer in [1, {n - 1}]", field="early")
-    lay = _SampleLayout(n, model.sample_period, corner, axis)
-    if early is not None:
-        lay.lo[k - 3] = 1.0  # the end at the corner
+    lay = _SampleLayout(n, model.sample_period, corner, axis, at_corner=early is not None)
     u = lay.feasible(lay.scaled(start))
     z_row = lay.z_end
-    goal = z_row if early is None else np.eye(k)[3 * (early - 1)]
-    goal_cap = 1.0 if early is None else np.inf
+    if early is None:
+        goal, goal_cap = z_row, 1.0
+    else:
+        goal, goal_cap = np.zeros(k), np.inf
+        goal[3 * (early - 1)] = 1.0
     weight = np.zeros((6, 6))  # the energy's Hessian in the state (y, ẏ)
     weight[:3, :3] = model.arm.stiffness
     weight[3:, 3:] = model.arm.mass
@@ -435,7 +436,8 @@ class _SampleLayout:
     for in 3 periods, accelerating at 12 m/s² inside the first.
     """
 
-    def __init__(self, n: int, period: float, corner: float, axis: ZLimits) -> None:
+    def __init__(self, n: int, period: float, corner: float, axis: ZLimits, *,
+                 at_corner: bool = False) -> None:
         horizon = n * period
         self.unit = np.array([corner, corner / horizon, corner / horizon**2])
         k = 3 * n
@@ -449,7 +451,9 @@ class _SampleLayout:
         inf = np.inf
         lo = np.tile([-inf, 0.0, -axis.acceleration], n) / np.tile(self.unit, n)
         hi = np.tile([inf, axis.velocity, axis.acceleration], n) / np.tile(self.unit, n)
-        hi[k - 3] = 1.0  # up to the corner
+        hi[k - 3] = 1.0  # up to the corner (``at_corner``: at it)
+        if at_corner:
+            lo[k - 3] = 1.0
         lo[k - 1] = hi[k - 1] = 0.0  # z̈ = 0 at the end, as the NLP's horizon ends
         self.lo, self.hi = lo, hi
         bv, ba, _ = hermite_bernstein(period)
@@ -467,21 +471,21 @@ class _SampleLayout:
         self.rows_lo = np.concatenate([np.full(speed.shape[0], -v),
                                        np.full(accel.shape[0], -a), np.full(jerk.shape[0], -j)])
         self.rows_hi = -self.rows_lo
-        self._scale = self.rows_hi.copy()
-        self._bound_scale = np.tile([corner, axis.velocity, axis.acceleration], n)
+        # a bound's excess in u, relative to its limit
+        self._bound_scale = np.tile(self.unit / [corner, axis.velocity, axis.acceleration], n)
 
     def scaled(self, samples: np.ndarray) -> np.ndarray:
         return (samples[1:] / self.unit).ravel()
 
     def samples(self, u: np.ndarray) -> np.ndarray:
-        return self.basis @ u
+        """The samples (n + 1, 3) of u: the rest at first contact, then u in SI."""
+        return np.vstack([np.zeros((1, 3)), u.reshape(-1, 3) * self.unit])
 
     def axis_violation(self, u: np.ndarray) -> float:
         """Largest excess over an axis row or bound, relative to its limit."""
         here = self.rows @ u
-        rows = np.maximum(self.rows_lo - here, here - self.rows_hi) / self._scale
-        bounds = np.maximum(self.lo - u, u - self.hi) * np.tile(self.unit, u.size // 3) / \
-            self._bound_scale
+        rows = np.maximum(self.rows_lo - here, here - self.rows_hi) / self.rows_hi
+        bounds = np.maximum(self.lo - u, u - self.hi) * self._bound_scale
         return max(0.0, float(np.max(rows)), float(np.max(bounds)))
 
     def feasible(self, u0: np.ndarray) -> np.ndarray:
@@ -510,6 +514,23 @@ def fitting_periods(model: PlanningModel, directions: int) -> int:
     return n
 
 
+class _Search:
+    """:func:`deepest` on one problem, its QPs and model simulations counted over calls."""
+
+    def __init__(self, model: PlanningModel, psi: np.ndarray, corner: float,
+                 force_bound: float, caps: np.ndarray, axis: ZLimits) -> None:
+        self.model, self.psi, self.corner = model, psi, corner
+        self.force_bound, self.caps, self.axis = force_bound, caps, axis
+        self.iterations = self.evaluations = 0
+
+    def run(self, samples: np.ndarray, cap: int, early: int | None = None) -> ServoSolution:
+        sol = deepest(self.model, self.psi, samples, self.corner, self.force_bound, self.caps,
+                      self.axis, max_iterations=cap, early=early)
+        self.iterations += sol.iterations
+        self.evaluations += sol.evaluations
+        return sol
+
+
 def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_bound: float,
                    caps: np.ndarray, axis: ZLimits, guess: int, start: np.ndarray | None = None
                    ) -> tuple[ServoSolution, int, int]:
@@ -526,26 +547,20 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
         raise InvalidParameter(f"guess must be an integer in [3, {SERVO_MAX_PERIODS}]",
                                field="guess")
     period = model.sample_period
-    iterations = evaluations = 0
-
-    def run(n: int, samples: np.ndarray, cap: int) -> ServoSolution:
-        nonlocal iterations, evaluations
-        sol = deepest(model, psi, samples, corner, force_bound, caps, axis, max_iterations=cap)
-        iterations += sol.iterations
-        evaluations += sol.evaluations
-        return sol
-
-    n = min(guess, fitting_periods(model, psi.size))
+    search = _Search(model, psi, corner, force_bound, caps, axis)
+    run = search.run
+    most = fitting_periods(model, psi.size)
+    n = min(guess, most)
     first = dilated_start(start, n, period, corner) if start is not None \
         else rest_to_speed(n, period, corner)
     # a start that reached the corner before (a neighbour's, the last attempt's) reaches it
     # again within a probe's iterations or needs another period or two: a solve that fails
     # runs to its cap, 60 QPs, 1.5 s on the default arm
-    sol = run(n, first, SERVO_MAX_ITERATIONS if start is None else SERVO_PROBE_ITERATIONS)
+    sol = run(first, SERVO_MAX_ITERATIONS if start is None else SERVO_PROBE_ITERATIONS)
     if not sol.reached and start is not None and not budget.overdue():
         # a neighbour's samples can start in a region the QPs do not leave (measured: all
         # joint stiffnesses x1.05 stalled at the neighbour's 26 periods): start cold there
-        sol = run(n, rest_to_speed(n, period, corner), SERVO_PROBE_ITERATIONS)
+        sol = run(rest_to_speed(n, period, corner), SERVO_PROBE_ITERATIONS)
     steps = 0
     while not sol.reached:
         steps += 1
@@ -555,28 +570,26 @@ def fewest_periods(model: PlanningModel, psi: np.ndarray, corner: float, force_b
         warm = start is not None and steps <= SERVO_WARM_STEPS
         grown = min(SERVO_MAX_PERIODS,
                     n + 1 if warm else max(n + 1, math.ceil(n * SERVO_GROWTH)))
-        if n >= SERVO_MAX_PERIODS or budget.overdue() or \
-                sensitivity_bytes(model, psi.size, grown) > SERVO_MAX_SENSITIVITY_BYTES:
-            return sol, iterations, evaluations
+        if n >= SERVO_MAX_PERIODS or budget.overdue() or grown > most:
+            return sol, search.iterations, search.evaluations
         n = grown
         # from the start run slower, not from the failed iterate (which may be far off)
-        sol = run(n, dilated_start(first, n, period, corner) if warm
+        sol = run(dilated_start(first, n, period, corner) if warm
                   else rest_to_speed(n, period, corner),
                   SERVO_PROBE_ITERATIONS if warm else SERVO_MAX_ITERATIONS)
     best = sol
     while best.periods > 3 and not budget.overdue():
         fewer = best.periods - 1
-        probe = run(fewer, dilated_start(best.samples, fewer, period, corner),
-                    SERVO_PROBE_ITERATIONS)
+        probe = run(dilated_start(best.samples, fewer, period, corner), SERVO_PROBE_ITERATIONS)
         if not probe.reached and not budget.overdue():
             # the last motion run faster can start in a basin the QPs do not leave (a cold
             # start reached 33 and 35 periods on bench 5b case 2, where the dilated one
             # stopped at 36): try the cold start too before giving up on fewer periods
-            probe = run(fewer, rest_to_speed(fewer, period, corner), SERVO_PROBE_ITERATIONS)
+            probe = run(rest_to_speed(fewer, period, corner), SERVO_PROBE_ITERATIONS)
         if not probe.reached:
             break
         best = probe
-    return best, iterations, evaluations
+    return best, search.iterations, search.evaluations
 
 
 def polish(model: PlanningModel, psi: np.ndarray, best: ServoSolution, corner: float,
@@ -597,20 +610,12 @@ def polish(model: PlanningModel, psi: np.ndarray, best: ServoSolution, corner: f
     if not 0 < target < corner:
         raise InvalidParameter("target must be positive and below the corner", field="target")
     period = model.sample_period
-    iterations = evaluations = 0
+    search = _Search(model, psi, corner, force_bound, caps, axis)
 
     def crossing(sol: ServoSolution) -> float:
         t = Profile(np.arange(sol.periods + 1) * period, sol.samples[:, 0], sol.samples[:, 1],
                     sol.samples[:, 2]).crossing_time(target)
         return math.inf if t is None else t
-
-    def run(sol: ServoSolution, cap: int, early: int | None = None) -> ServoSolution:
-        nonlocal iterations, evaluations
-        out = deepest(model, psi, sol.samples, corner, force_bound, caps, axis,
-                      max_iterations=cap, early=early)
-        iterations += out.iterations
-        evaluations += out.evaluations
-        return out
 
     def polished(sol: ServoSolution) -> ServoSolution:
         for _ in range(SERVO_POLISH_ROUNDS):
@@ -618,7 +623,7 @@ def polish(model: PlanningModel, psi: np.ndarray, best: ServoSolution, corner: f
             last = int(below[-1]) if below.size else 0
             if budget.overdue() or not 1 <= last < sol.periods:
                 break
-            out = run(sol, SERVO_POLISH_ITERATIONS, last)
+            out = search.run(sol.samples, SERVO_POLISH_ITERATIONS, last)
             if not out.reached or crossing(out) >= crossing(sol):
                 break
             sol = out
@@ -629,10 +634,10 @@ def polish(model: PlanningModel, psi: np.ndarray, best: ServoSolution, corner: f
         more = best.periods + extra
         if budget.overdue() or more > fitting_periods(model, psi.size):
             break
-        longer = replace(best, samples=dilated_start(best.samples, more, period, corner))
-        longer = run(longer, SERVO_PROBE_ITERATIONS)
+        longer = search.run(dilated_start(best.samples, more, period, corner),
+                            SERVO_PROBE_ITERATIONS)
         if longer.reached:
             longer = polished(longer)
             if crossing(longer) < crossing(fastest):
                 fastest = longer
-    return fastest, iterations, evaluations
+    return fastest, search.iterations, search.evaluations
