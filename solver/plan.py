@@ -607,7 +607,8 @@ class Planner:
             if near is not None:
                 start, guess = near.samples, near.samples.shape[0] - 1
                 working, margin = limit * near.force_ratio, near.margin
-                if near.psi is not None and near.psi.size <= grid + PLAN_MAX_EXCHANGES:
+                # its directions, unless it planned on another grid
+                if near.psi.size <= grid + PLAN_MAX_EXCHANGES:
                     psi = near.psi.copy()
                 credit = near.credit if damped(robot, chamfer) else 1.0
             history: list[Attempt] = []
@@ -615,6 +616,11 @@ class Planner:
             solve_time = 0.0
             best: tuple[Plan, _ServoMemory] | None = None  # verified, before a relaxed solve
             solved: tuple[ServoSolution, float, np.ndarray, np.ndarray] | None = None
+
+            def remembered(sol: ServoSolution) -> _ServoMemory:
+                """``sol`` and what the loop has learned so far, for a neighbour."""
+                return _ServoMemory(key, sol.samples, working / limit, margin, credit,
+                                    psi.copy())
 
             def polished(result: Plan, inputs: tuple[ServoSolution, float, np.ndarray,
                                                      np.ndarray]) -> Plan:
@@ -642,9 +648,7 @@ class Planner:
                 if out is sol:
                     return unpolished("found no earlier crossing")
                 try:
-                    horizon, slower = _within_speed(_servo_motion(out.samples, period),
-                                                    limits.max_z_velocity)
-                    motion = self._seat(horizon, chamfer, limits, period)
+                    motion, slower = self._servo_seated(out, chamfer, limits, period)
                 except InfeasibleProblem as exc:
                     return unpolished(f"cannot be run to the seated depth ({exc})")
                 rec = replace(result.solver, iterations=iterations, solve_time=solve_time,
@@ -658,9 +662,7 @@ class Planner:
                 if not keep:
                     return unpolished("failed its verification" if plan.status != "optimal"
                                       else "was no faster")
-                return replace(plan, predicted_psi=psi_used.copy(),
-                               predicted_force=_servo_forces(out, plan.t, slower),
-                               predicted_deflection=np.zeros((psi_used.size, 0, 2)))
+                return _with_servo_predictions(plan, out, psi_used, slower)
 
             for attempt in range(1, PLAN_MAX_ATTEMPTS + 1):
                 budget.check()
@@ -686,10 +688,8 @@ class Planner:
                     f"no motion of {sol.periods} servo periods reached the corner within the "
                     f"bounds (depth {sol.depth / corner:.4g} of it, rows over by "
                     f"{sol.violation:.3g})", attempt)
-                horizon, slower = _within_speed(_servo_motion(sol.samples, period),
-                                                limits.max_z_velocity)
                 try:
-                    motion = self._seat(horizon, chamfer, limits, period)
+                    motion, slower = self._servo_seated(sol, chamfer, limits, period)
                 except InfeasibleProblem as exc:  # not the request's diagnosis: the iterate's
                     if best is not None:  # the relaxed solve's: the verified plan stands
                         history.append(Attempt(tuple(float(x) for x in psi), working, math.nan,
@@ -708,16 +708,13 @@ class Planner:
                               planned: np.ndarray = psi) -> Plan:
                     out = self._assemble(motion, None, rec, robot, chamfer, limits, options,
                                          bound, quick=quick)
-                    return replace(out, predicted_psi=planned.copy(),
-                                   predicted_force=_servo_forces(sol, out.t, slower),
-                                   predicted_deflection=np.zeros((planned.size, 0, 2)))
+                    return _with_servo_predictions(out, sol, planned, slower)
 
                 result = assembled(quick=True)
                 v = result.verification
                 if best is not None:  # the relaxed re-solve: keep whichever verified is faster
                     if result.status == "optimal" and result.duration < best[0].duration:
-                        best = (result, _ServoMemory(key, sol.samples, working / limit, margin,
-                                                     credit, psi.copy()))
+                        best = (result, remembered(sol))
                     history.append(Attempt(tuple(float(x) for x in psi), working,
                                            result.duration, v.peak, v.worst_psi,
                                            "accept" if best[0] is result else "keep the first"))
@@ -752,8 +749,7 @@ class Planner:
                     if not (v.passed or v.peak > v.limit or final_check):  # stopped early
                         result = assembled(quick=False)
                     if sol.reached:
-                        self._servo_remember(_ServoMemory(key, sol.samples, working / limit,
-                                                          margin, credit, psi.copy()))
+                        self._servo_remember(remembered(sol))
                     if action == "out of time":
                         result = _out_of_time(result, time_budget, attempt, wanted)
                     elif action == "accept":
@@ -765,8 +761,7 @@ class Planner:
                     # working bound cost time, as in the NLP's loop, at its PLAN_RELAX_SLACK
                     # (at 2 % the relaxed plan was kept on 2 of 7 bench_methods rows, and the
                     # extra verification made the median plan 1.5x slower)
-                    best = (result, _ServoMemory(key, sol.samples, working / limit, margin, credit,
-                                                 psi.copy()))
+                    best = (result, remembered(sol))
                     solved = (sol, working, caps, psi)
                     credit = decay_credit(robot, chamfer, psi, limit, v, margin, credit)
                     if margin <= PLAN_ENERGY_MARGIN:
@@ -789,6 +784,15 @@ class Planner:
                 else:
                     margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
         raise AssertionError("unreachable")  # pragma: no cover
+
+    def _servo_seated(self, sol: ServoSolution, chamfer: Chamfer, limits: Limits,
+                      period: float) -> tuple[Motion, float]:
+        """A servo solution's horizon, run slower where it exceeds v_max between samples,
+        then to the seated depth, and that slow-down factor (InfeasibleProblem where the
+        axis cannot stop in time)."""
+        horizon, slower = _within_speed(_servo_motion(sol.samples, period),
+                                        limits.max_z_velocity)
+        return self._seat(horizon, chamfer, limits, period), slower
 
     def _servo_neighbour(self, key: np.ndarray) -> _ServoMemory | None:
         if not self._servo_memory:
@@ -978,8 +982,8 @@ class _ServoMemory:
     samples: np.ndarray
     force_ratio: float
     margin: float
-    credit: float = 1.0
-    psi: np.ndarray | None = None  # its planning directions, exchanged-in ones included
+    credit: float
+    psi: np.ndarray  # its planning directions, exchanged-in ones included
 
 
 def _servo_key(robot: RobotParams, chamfer: Chamfer, limits: Limits, period: float,
@@ -997,6 +1001,15 @@ def _servo_motion(samples: np.ndarray, period: float) -> Motion:
     states[0] = 0.0
     n = states.shape[0] - 1
     return Motion(np.arange(n + 1) * period, states, np.diff(states[:, 2]) / period, n)
+
+
+def _with_servo_predictions(plan: Plan, sol: ServoSolution, psi: np.ndarray, slower: float
+                            ) -> Plan:
+    """``plan`` with the planning model's forces along ``sol`` at its directions ``psi``
+    (no deflections: the servo method predicts none)."""
+    return replace(plan, predicted_psi=psi.copy(),
+                   predicted_force=_servo_forces(sol, plan.t, slower),
+                   predicted_deflection=np.zeros((psi.size, 0, 2)))
 
 
 def _servo_forces(sol: ServoSolution, t: np.ndarray, slower: float) -> np.ndarray:
