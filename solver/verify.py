@@ -116,6 +116,8 @@ from solver.vectorize import Vectorized
 _CHAMFER_PARAMS = 8  # α, μ, R, k_c, c_c, e, c, edge (1) or paper (0)
 _DENSE_PER_PIECE = 32  # samples per profile piece to find where z stays past the corner
 _NO_KNOT = 1e12  # start time (TIME_SCALE units) of padding pieces: never reached
+_ROUNDING_PIECE = 1e-9  # of the piece before it: a last piece this short is the entry's rounding
+_NEAR_NEIGHBOUR = 1e-3  # of a sample interval: no curvature from an outer neighbour this close
 MAX_FORCE_TOLERANCE = 0.05  # largest accepted options.force_tolerance
 _T = TypeVar("_T")
 
@@ -514,9 +516,13 @@ def _corner_peak(t: np.ndarray, force: np.ndarray, rate: np.ndarray, events: np.
         tx = np.clip((fb - fa + ra * ta - rb * tb) / (ra - rb), ta, tb)
         cands.append((np.where(kinked & (ra > 0) & (rb < 0), fa + ra * (tx - ta), -np.inf), tx))
         # events: each side extrapolated to where its indicator changes sign
+        # the curvature from an outer neighbour only where it is not much closer than the
+        # interval is long: from one 1e-17 s away it is rounding over its spacing squared
         h0, h3 = ta - t0, t3 - tb
-        same0 = np.all((events[:, 0] < 0) == (events[:, 1] < 0), axis=-1) & (h0 > 0)
-        same3 = np.all((events[:, 3] < 0) == (events[:, 2] < 0), axis=-1) & (h3 > 0)
+        same0 = np.all((events[:, 0] < 0) == (events[:, 1] < 0), axis=-1) & \
+            (h0 > _NEAR_NEIGHBOUR * h)
+        same3 = np.all((events[:, 3] < 0) == (events[:, 2] < 0), axis=-1) & \
+            (h3 > _NEAR_NEIGHBOUR * h)
         k0 = np.where(same0, 2 * (f0 - fa + ra * h0) / h0**2, 0.0)  # curvature left of ta
         k3 = np.where(same3, 2 * (f3 - fb - rb * h3) / h3**2, 0.0)  # right of tb
         for e in range(events.shape[-1]):
@@ -841,6 +847,11 @@ def _windows(profile: Profile, corner: float, settle: float, limit: float, metho
     starts = list(profile.t[:used])
     ends = list(np.minimum(profile.t[1:used + 1], bore_start))
     coef = [c * TIME_SCALE ** np.arange(POLY_ORDER) for c in coef_si[:used]]
+    if used > 1 and ends[-1] - starts[-1] <= _ROUNDING_PIECE * (ends[-2] - starts[-2]):
+        # the entry bisected a rounding past a sample (a plan that ends at the corner there):
+        # a piece of ~1e-17 s moves nothing, and its samples 1e-17 s apart made the corner
+        # estimate divide by their spacing squared (a 35 N peak reported as 6e10 N)
+        del starts[-1], ends[-1], coef[-1]
     if bore_start > profile.duration:  # held at the last sample afterwards (the axis stops)
         starts.append(profile.duration)
         ends.append(bore_start)

@@ -347,6 +347,49 @@ def test_a_smooth_maximum_between_samples_is_the_hermite_maximum() -> None:
     assert peak[0] >= force.max()
 
 
+def test_a_corner_beside_a_sample_repeated_a_rounding_later_is_not_overstated() -> None:
+    """The samples around a servo plan's corner, as the verifier had them (its window ended a
+    rounding, 7e-18 s, past a sample, which was then sampled twice): the curvature from a
+    neighbour that close is rounding over its spacing squared, and a 35 N corner came out as
+    6.3e10 N. The corner is within each side's tangent to it."""
+    t = np.array([0.022890625, 0.0229453125, 0.023, 0.023 + 6.9e-18])
+    force = np.array([33.156170153735495, 34.12878265139629, 34.74154496431935,
+                      34.74154496431935])
+    rate = np.array([20005.851226782743, 15819.01853371217, -4428.164906464545,
+                     -4428.164906464831])
+    events = np.array([[-1.9067703184333558e-07, 3.3156170153735496e-06],
+                       [-8.1017158569054873e-08, 3.4128782651396294e-06],
+                       [1.7977612816062643e-08, 3.4741544964319349e-06],
+                       [1.7977612816071960e-08, 3.4741544964319349e-06]])
+    value, when = verify_module._corner_peak(t[None], force[None], rate[None], events[None])
+    tangent = force[1] + rate[1] * (when[0] - t[1])  # the cone side's, to the face change
+    assert t[1] < when[0] < t[2]
+    assert value[0] == pytest.approx(max(tangent, force[2] + rate[2] * (when[0] - t[2])))
+
+
+def test_an_entry_a_rounding_past_a_sample_adds_no_piece(robot: RobotParams) -> None:
+    """A constant speed whose sample is one rounding short of the corner: the window's end is
+    bisected a rounding past that sample, and the piece between them (~1e-17 s) is not kept:
+    no two samples of the window are closer than the profile's own spacing allows."""
+    part, lim = Chamfer(), Limits()
+    corner = part.corner_depth(lim.max_contact_force)
+    t = np.arange(0.0, 0.031, 1e-3)
+    z = corner * t / t[23]
+    z[23] = np.nextafter(corner, 0.0)
+    z[24:] = np.maximum(z[24:], corner)
+    z = np.append(z, part.insertion_depth)
+    t = np.append(t, t[-1] + 0.2)
+    profile = Profile(t, z)
+    _, win = verify_module._setup(robot, part, lim, profile, 0.0)
+    assert win.bore_start == pytest.approx(t[23], abs=1e-15) and win.bore_start > t[23]
+    assert np.min(np.diff(win.times())) > 1e-7
+    assert win.times()[-1] == t[23]
+    ver = verify(robot, part, lim, profile, psi_count=24, grid_only=True)
+    history = force_histories(robot, part, lim, profile, ver.psi)
+    sampled = np.max(history.normal, axis=1)
+    assert np.all(ver.peak_contact_force <= 1.02 * sampled)
+
+
 def test_split_pieces_are_the_same_polynomial() -> None:
     """A 5 ms piece in 1 ms pieces, each re-expanded about its own start: the same z(t)."""
     rng = np.random.default_rng(1)
