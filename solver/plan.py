@@ -201,7 +201,8 @@ class Attempt:
     # peak is a lower bound and its ψ is located to the grid or that refinement round
     verified_peak: float
     worst_psi: float
-    # "accept", "relax", "exchange", "tighten", "calm", "give up", "out of time" (the time
+    # "accept", "relax", "exchange", "move" (the servo method: a planning direction onto a
+    # worst one just beside it), "tighten", "calm", "give up", "out of time" (the time
     # budget passed before the repair it needed); after a relaxed re-solve "accept" or "keep
     # the first"; the servo method's polish of its verified plan "polish" (kept) or "keep the
     # first"
@@ -737,9 +738,16 @@ class Planner:
                 # to neighbour stay bounded)
                 exchange = _angle_gap(worst, psi) > PLAN_EXCHANGE_MIN_GAP and \
                     psi.size < grid + PLAN_MAX_EXCHANGES
+                # a worst direction just beside a planning one (a steep maximum over ψ: the
+                # edge law's cusp at the corner) moves it there: from its flank a tighter
+                # bound need not reach the top
+                move = over and not exchange and \
+                    _angle_gap(worst, psi) > VERIFY_REFINE_RESOLUTION and \
+                    sum(a.action == "move" for a in history) < PLAN_MAX_EXCHANGES
                 action = "relax" if relax else "accept" if done else \
                     "give up" if attempt == PLAN_MAX_ATTEMPTS else \
-                    "exchange" if exchange else "tighten" if over else "calm"
+                    "exchange" if exchange else "move" if move else \
+                    "tighten" if over else "calm"
                 wanted = action
                 if budget.overdue() and action not in ("accept", "give up"):  # no more
                     action = "accept" if action == "relax" else "out of time"
@@ -770,6 +778,10 @@ class Planner:
                         (1 - PLAN_TIGHTEN_MARGIN)
                 elif action == "exchange":
                     psi = np.sort(np.append(psi, worst))
+                elif action == "move":
+                    psi = psi.copy()
+                    psi[int(np.argmin(_angle_distances(worst, psi)))] = worst
+                    psi = np.sort(psi)
                 elif action == "tighten":
                     tightenings = sum(a.action == "tighten" for a in history)  # this one too
                     # from what the model predicted at the planning direction nearest the

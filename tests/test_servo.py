@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -9,7 +10,12 @@ import pytest
 
 from solver.axis import effective_jerk
 from solver.bounds import kinematic_time
-from solver.constants import PLAN_MAX_EXCHANGES, SERVO_ENERGY_TOLERANCE, SERVO_ROW_TOLERANCE
+from solver.constants import (
+    PLAN_EXCHANGE_MIN_GAP,
+    PLAN_MAX_EXCHANGES,
+    SERVO_ENERGY_TOLERANCE,
+    SERVO_ROW_TOLERANCE,
+)
 from solver.errors import InvalidParameter
 from solver.params import Chamfer, Limits, RobotParams
 from solver.plan import Planner, energy_cap
@@ -187,6 +193,31 @@ def test_a_servo_plan_is_verified_on_its_servo_grid_and_agrees_with_the_nlp(
     # the directions it inherits and adds stay bounded: exchanges count against the grid
     assert 16 <= near.predicted_psi.size <= 16 + PLAN_MAX_EXCHANGES
     assert abs(near.duration - plan.duration) <= 1.5 * PERIOD
+
+
+def test_a_worst_direction_beside_a_planning_one_moves_it_there(
+        robot: RobotParams, chamfer: Chamfer) -> None:
+    """The default arm with every joint 1.05x stiffer, from the default's servo plan: its
+    verified peak is over the bound on a steep maximum over ψ (the edge law's cusp at the
+    corner) 0.3° beside a planning direction that the exchange put there. Tightened from that
+    direction's flank, the plan came back the same three times (T 22.633, 22.634, 22.634 ms,
+    the peak 36.2 N each time); the planning direction moves onto the worst one instead, and
+    the next plan is verified."""
+    limits = Limits()
+    planner = Planner()
+    assert planner.plan(robot, chamfer, limits, method="servo").status == "optimal"
+    stiffer = robot.replace(joint_stiffness=tuple(1.05 * k for k in robot.joint_stiffness))
+    plan = planner.plan(stiffer, chamfer, limits, method="servo")
+    assert plan.status == "optimal", plan.message
+    actions = [a.action for a in plan.attempts]
+    assert "move" in actions and "tighten" not in actions
+    for before, after in itertools.pairwise(plan.attempts):
+        if before.action == "move":
+            worst = before.worst_psi % math.pi
+            assert min(abs(worst - x) for x in after.psi) < 1e-12
+            assert len(after.psi) == len(before.psi)  # moved, not added
+            gap = min(min(abs(worst - x), math.pi - abs(worst - x)) for x in before.psi)
+            assert gap <= PLAN_EXCHANGE_MIN_GAP
 
 
 def test_a_motions_crossing_time_is_exact_and_takes_pieces_shorter_than_a_servo_runs() -> None:
