@@ -441,7 +441,11 @@ class ProcessPool:
 
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
-        self._idle = asyncio.Queue()
+        # the worker freed last takes the next job: one client's requests (an integrator on
+        # the planner page, a request at a time) go to the same worker, whose warm-start
+        # memory holds their last plans; a queue in turn sent every second one to the other
+        # worker, cold (app.jobs.plan_job; each worker remembers only what it planned)
+        self._idle = asyncio.LifoQueue()
         self._background = asyncio.Semaphore(max(1, self._n - 1))
         if self._fast_clock:
             self._clock = await self._loop.run_in_executor(self._threads, fastclock.compiled)

@@ -459,6 +459,31 @@ def test_a_job_past_its_limit_stops_itself_and_keeps_its_worker(polite_workers: 
     assert after == before and ok["pid"] == before[0]
 
 
+def test_one_clients_requests_go_to_the_worker_that_served_it_last(polite_workers: None
+                                                                   ) -> None:
+    """The worker freed last takes the next job (its warm-start memory holds that client's
+    last plans): sequential requests all go to one worker, where a queue in turn alternated
+    them; jobs at once still use every worker."""
+    async def scenario() -> tuple[list[int], list[int], list[int]]:
+        pool = ProcessPool(workers=2, queue_size=2, timeout=30.0, stop_grace=20.0)
+        await pool.start()
+        try:
+            while not pool.ready or len(pool.worker_pids()) < 2:
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(0.2)  # both built and idle
+            one_by_one = [(await pool.submit("sleep", {"seconds": 0}))["pid"]
+                          for _ in range(4)]
+            together = await asyncio.gather(*(pool.submit("sleep", {"seconds": 0.5})
+                                              for _ in range(2)))
+            return one_by_one, [r["pid"] for r in together], pool.worker_pids()
+        finally:
+            await pool.stop()
+
+    one_by_one, together, pids = asyncio.run(scenario())
+    assert len(set(one_by_one)) == 1 and one_by_one[0] in pids
+    assert sorted(together) == sorted(pids)
+
+
 def test_a_cancelled_job_stops_and_its_worker_serves_again(polite_workers: None) -> None:
     """Nobody awaits the answer (client gone): the pool asks the job to stop, and the
     worker, which answers within the grace, is idle again instead of killed and rebuilt."""
