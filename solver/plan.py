@@ -549,7 +549,14 @@ class Planner:
                     start = _copy_slot(nlp, sol, int(np.argmin(gaps)), slot)
                     psi = psi.copy()
                     psi[slot] = worst
-                elif action == "calm":  # the bore's certificate failed: less energy at T
+                if action in ("exchange", "tighten") and v.bore_bound > v.limit:
+                    # the bore's certificate failed too: calm it in the same re-solve (one at
+                    # a time, robustness case 4 took five solves, exchange, tighten, calm,
+                    # calm; together three, the same T). Its start is then primal only, as
+                    # after a calm.
+                    margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
+                    primal_only = True
+                if action == "calm":  # the bore's certificate failed: less energy at T
                     if energy_excess(nlp, sol, cap) > PLAN_CAP_EXCESS and \
                             penalty < PLAN_PENALTY_MAX:
                         # the NLP paid the penalty rather than meet the cap (a stiff contact
@@ -560,7 +567,7 @@ class Planner:
                     # the old point breaks the lower cap: a warm start from it (μ = 1e-6)
                     # ran 1000 iterations, 52 s; the cold instance starts from its primal point
                     primal_only = True
-                else:
+                elif action == "tighten":
                     tightenings = sum(a.action == "tighten" for a in history)
                     ratio = limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
                     working = working.replace(

@@ -734,6 +734,34 @@ class _Stop(Exception):
     pass
 
 
+def test_a_check_that_fails_in_force_and_in_the_bore_repairs_both_at_once(
+        robot: RobotParams) -> None:
+    """Robustness case 4 (benchmarks/bench_plan.py, seed 4): its first plan breaks the bound
+    (89.4 N against 88.9 N) and its bore's certificate (94.5 N). Repairing one at a time took
+    five solves (exchange, tighten, calm, calm); with the energy caps lowered in the same
+    re-solve as each force repair, three, at the same T (33.50 ms)."""
+    arm = robot.replace(link_masses=(11.441898243841006, 9.99631288638396, 4.834920987570223),
+                        link_inertias=(0.28192859414396826, 0.05571830403490032,
+                                       0.004805184397967767),
+                        joint_stiffness=(21283.71439537203, 10220.655783677457,
+                                         293.7989252350326),
+                        joint_angles=(0.0, 2.213876020436059, -0.71715578964447))
+    part = Chamfer(misalignment=0.0001851756346698776, contact_stiffness=6086642.966036365)
+    limits = Limits(max_contact_force=88.87904354649476)
+    planner = Planner()
+    p = planner.plan(arm, part, limits)
+    assert p.status == "optimal", p.message
+    actions = [a.action for a in p.attempts]
+    first = p.attempts[0]
+    assert first.verified_peak > limits.max_contact_force and actions[0] == "exchange"
+    assert "calm" not in actions and len(actions) <= 3, actions
+    # the caps came down with the force repairs (a larger margin under the certificate):
+    # what the planner remembers for a neighbour
+    (entry,) = [m for memory in planner._memory.values() for m in memory]
+    assert entry.margin > PLAN_ENERGY_MARGIN
+    assert p.duration == pytest.approx(33.50e-3, rel=2e-3)
+
+
 @pytest.mark.slow
 def test_a_larger_misalignment_gets_a_verified_plan(robot: RobotParams,
                                                     chamfer: Chamfer) -> None:
