@@ -354,8 +354,9 @@ BOUND_TIME_STEPS = 20_001  # samples of the impulse response over 4 slowest peri
 # (T 43.8 ms, 73 s); at 6 it ended unverified. The robustness suite needs at most 6.
 PLAN_MAX_ATTEMPTS = 8
 PLAN_MAX_EXCHANGES = 3  # after these, only tighten: the worst ψ can wander between slots
+# (the servo loop's moves count the same way, and apart)
 PLAN_EXCHANGE_MIN_GAP = 0.035  # rad (2°): a worst ψ closer than this to a planning ψ is not
-# exchanged in; the bound is tightened instead
+# exchanged in; the bound is tightened instead (the servo loop first moves that ψ onto it)
 PLAN_TIGHTEN_MARGIN = 0.005  # extra relative margin when tightening after a failed check
 # The NLP caps each direction's lateral energy at the horizon's end at the rest level plus
 # (1 − this) of the way to the bore certificate's safe level; a failed certificate shrinks the

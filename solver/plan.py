@@ -549,14 +549,12 @@ class Planner:
                     start = _copy_slot(nlp, sol, int(np.argmin(gaps)), slot)
                     psi = psi.copy()
                     psi[slot] = worst
-                if action in ("exchange", "tighten") and v.bore_bound > v.limit:
-                    # the bore's certificate failed too: calm it in the same re-solve (one at
-                    # a time, robustness case 4 took five solves, exchange, tighten, calm,
-                    # calm; together three, the same T). Its start is then primal only, as
-                    # after a calm.
-                    margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
-                    primal_only = True
-                if action == "calm":  # the bore's certificate failed: less energy at T
+                # the bore's certificate failed, alone or with the force: less energy at T.
+                # With the force, in the same re-solve as its repair (one at a time, robustness
+                # case 4 took five solves, exchange, tighten, calm, calm; together three, the
+                # same T).
+                if action == "calm" or (action in ("exchange", "tighten") and
+                                        v.bore_bound > v.limit):
                     if energy_excess(nlp, sol, cap) > PLAN_CAP_EXCESS and \
                             penalty < PLAN_PENALTY_MAX:
                         # the NLP paid the penalty rather than meet the cap (a stiff contact
@@ -567,7 +565,7 @@ class Planner:
                     # the old point breaks the lower cap: a warm start from it (μ = 1e-6)
                     # ran 1000 iterations, 52 s; the cold instance starts from its primal point
                     primal_only = True
-                elif action == "tighten":
+                if action == "tighten":
                     tightenings = sum(a.action == "tighten" for a in history)
                     ratio = limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
                     working = working.replace(
@@ -585,7 +583,9 @@ class Planner:
         The loop is the NLP's on SERVO_PSI_FACTOR times the directions: a verdict's worst
         direction that no planning direction is near joins them (at most PLAN_MAX_EXCHANGES
         beyond the grid, carried over from a neighbour included), a peak over the bound
-        tightens the working bound by its excess, a failed bore certificate shrinks the energy
+        tightens the working bound by its excess (one within PLAN_EXCHANGE_MIN_GAP of a planning
+        direction, but not on it, moves that direction onto it first), a failed bore
+        certificate shrinks the energy
         caps' margin, a plan with room relaxes once, each re-solve from the last samples. The
         verified plan is then polished toward an earlier chamfer end (:func:`solver.servo.
         polish`), kept only if that verifies and is faster. A remembered neighbour
@@ -748,9 +748,9 @@ class Planner:
                 # a worst direction just beside a planning one (a steep maximum over ψ: the
                 # edge law's cusp at the corner) moves it there: from its flank a tighter
                 # bound need not reach the top
-                move = over and not exchange and \
-                    _angle_gap(worst, psi) > VERIFY_REFINE_RESOLUTION and \
-                    sum(a.action == "move" for a in history) < PLAN_MAX_EXCHANGES
+                move = over and \
+                    VERIFY_REFINE_RESOLUTION < _angle_gap(worst, psi) <= PLAN_EXCHANGE_MIN_GAP \
+                    and sum(a.action == "move" for a in history) < PLAN_MAX_EXCHANGES
                 action = "relax" if relax else "accept" if done else \
                     "give up" if attempt == PLAN_MAX_ATTEMPTS else \
                     "exchange" if exchange else "move" if move else \

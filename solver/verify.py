@@ -117,7 +117,9 @@ _CHAMFER_PARAMS = 8  # α, μ, R, k_c, c_c, e, c, edge (1) or paper (0)
 _DENSE_PER_PIECE = 32  # samples per profile piece to find where z stays past the corner
 _NO_KNOT = 1e12  # start time (TIME_SCALE units) of padding pieces: never reached
 _ROUNDING_PIECE = 1e-9  # of the piece before it: a last piece this short is the entry's rounding
-_NEAR_NEIGHBOUR = 1e-3  # of a sample interval: no curvature from an outer neighbour this close
+# of a sample interval: no curvature from an outer neighbour this close (the curvature's term
+# grows a force sample's own error by (interval / spacing)²: 1e4 at this ratio)
+_NEAR_NEIGHBOUR = 1e-2
 MAX_FORCE_TOLERANCE = 0.05  # largest accepted options.force_tolerance
 _T = TypeVar("_T")
 

@@ -468,9 +468,8 @@ def test_one_clients_requests_go_to_the_worker_that_served_it_last(polite_worker
         pool = ProcessPool(workers=2, queue_size=2, timeout=30.0, stop_grace=20.0)
         await pool.start()
         try:
-            while not pool.ready or len(pool.worker_pids()) < 2:
+            while len(pool._live) < 2:  # both workers ready and idle
                 await asyncio.sleep(0.05)
-            await asyncio.sleep(0.2)  # both built and idle
             one_by_one = [(await pool.submit("sleep", {"seconds": 0}))["pid"]
                           for _ in range(4)]
             together = await asyncio.gather(*(pool.submit("sleep", {"seconds": 0.5})
