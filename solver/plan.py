@@ -741,16 +741,17 @@ class Planner:
                 # x1.05: two tightenings moved the verified peak from 36.15 to 36.04 N)
                 over = v.peak > v.limit
                 worst = float(np.mod(v.worst_psi if over else v.bore_worst_psi, math.pi))
+                distances = _angle_distances(worst, psi)
+                nearest = int(np.argmin(distances))  # the planning direction nearest it
+                gap = float(distances[nearest])
                 # (counted against the grid, so that directions carried over from neighbour
                 # to neighbour stay bounded)
-                exchange = _angle_gap(worst, psi) > PLAN_EXCHANGE_MIN_GAP and \
-                    psi.size < grid + PLAN_MAX_EXCHANGES
+                exchange = gap > PLAN_EXCHANGE_MIN_GAP and psi.size < grid + PLAN_MAX_EXCHANGES
                 # a worst direction just beside a planning one (a steep maximum over ψ: the
                 # edge law's cusp at the corner) moves it there: from its flank a tighter
                 # bound need not reach the top
-                move = over and \
-                    VERIFY_REFINE_RESOLUTION < _angle_gap(worst, psi) <= PLAN_EXCHANGE_MIN_GAP \
-                    and sum(a.action == "move" for a in history) < PLAN_MAX_EXCHANGES
+                move = over and VERIFY_REFINE_RESOLUTION < gap <= PLAN_EXCHANGE_MIN_GAP and \
+                    sum(a.action == "move" for a in history) < PLAN_MAX_EXCHANGES
                 action = "relax" if relax else "accept" if done else \
                     "give up" if attempt == PLAN_MAX_ATTEMPTS else \
                     "exchange" if exchange else "move" if move else \
@@ -787,7 +788,7 @@ class Planner:
                     psi = np.sort(np.append(psi, worst))
                 elif action == "move":
                     psi = psi.copy()
-                    psi[int(np.argmin(_angle_distances(worst, psi)))] = worst
+                    psi[nearest] = worst
                     psi = np.sort(psi)
                 elif action == "tighten":
                     tightenings = sum(a.action == "tighten" for a in history)  # this one too
@@ -795,7 +796,6 @@ class Planner:
                     # verdict's worst, where that is below the working bound: scaling the
                     # bound alone left such a plan unchanged (default arm, joints x1.05: five
                     # tightenings, the same T, the verified peak over each time)
-                    nearest = int(np.argmin(_angle_distances(worst, psi)))
                     predicted = float(result.predicted_force[nearest].max())
                     base = min(working, predicted) if predicted > 0 else working
                     working = base * limit / v.peak * \

@@ -517,9 +517,9 @@ def _corner_peak(t: np.ndarray, force: np.ndarray, rate: np.ndarray, events: np.
         # the ends' tangents, where N rises at one and falls at the other
         tx = np.clip((fb - fa + ra * ta - rb * tb) / (ra - rb), ta, tb)
         cands.append((np.where(kinked & (ra > 0) & (rb < 0), fa + ra * (tx - ta), -np.inf), tx))
-        # events: each side extrapolated to where its indicator changes sign
         # the curvature from an outer neighbour only where it is not much closer than the
-        # interval is long: from one 1e-17 s away it is rounding over its spacing squared
+        # interval is long (_NEAR_NEIGHBOUR): from one 1e-17 s away it is rounding over its
+        # spacing squared
         h0, h3 = ta - t0, t3 - tb
         same0 = np.all((events[:, 0] < 0) == (events[:, 1] < 0), axis=-1) & \
             (h0 > _NEAR_NEIGHBOUR * h)
@@ -527,6 +527,7 @@ def _corner_peak(t: np.ndarray, force: np.ndarray, rate: np.ndarray, events: np.
             (h3 > _NEAR_NEIGHBOUR * h)
         k0 = np.where(same0, 2 * (f0 - fa + ra * h0) / h0**2, 0.0)  # curvature left of ta
         k3 = np.where(same3, 2 * (f3 - fb - rb * h3) / h3**2, 0.0)  # right of tb
+        # events: each side extrapolated to where its indicator changes sign
         for e in range(events.shape[-1]):
             ga, gb = events[:, 1, e], events[:, 2, e]
             te = ta + h * np.clip(ga / (ga - gb), 0.0, 1.0)
