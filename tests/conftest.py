@@ -1,8 +1,17 @@
-"""Shared fixtures: the default robot and chamfer, and the model's 72-direction step study."""
+"""Shared fixtures: the default robot and chamfer, and the model's 72-direction step study.
+
+The test workers (pytest-xdist) run with app.fastclock's coarse ``clock()`` preloaded, as the
+service's solver workers do: without it a third of every in-process verification is CasADi
+reading the CPU time through a system call (tests/test_verify.py, one process: 83 s without,
+53 s with). The controller builds the library before it starts the workers; each worker drops it
+from its environment at once, so that the processes a test starts (servers, probes, the JIT's
+compilers) get the system's clock as they would anywhere. ``-n 0`` runs without it.
+"""
 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -10,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app import fastclock
 from solver.constants import DEFAULT_FORCE_BOUND
 from solver.params import Chamfer, RobotParams, ibm7545, paper_chamfer
 from solver.plan import Planner
@@ -19,6 +29,25 @@ from solver.response import LateralResponse, step_responses
 # directory: every app and server a test starts gets a directory of its own instead (servers of
 # module fixtures share this session one), so no test resumes another's batches.
 os.environ["SCARA_INSERT_DATA_DIR"] = tempfile.mkdtemp(prefix="scara_insert_test_data_")
+
+_TEST_CLOCK = "SCARA_INSERT_TEST_CLOCK"  # the preloaded library's path, for the workers to drop
+if os.environ.get("PYTEST_XDIST_WORKER") and os.environ.get(_TEST_CLOCK):
+    fastclock.drop(os.environ.pop(_TEST_CLOCK))
+
+
+def pytest_xdist_setupnodes(config: pytest.Config, specs: object) -> None:
+    """In the controller, before the workers start: preload the coarse clock into them."""
+    library = None if os.environ.get(_TEST_CLOCK) else fastclock.compiled()
+    if library is None:
+        return  # no compiler (the tests run with the system clock), or already preloaded
+    folder = tempfile.mkdtemp(prefix="scara_insert_test_clock_")
+    path = fastclock.install(library, folder)
+    if path is None:
+        shutil.rmtree(folder, ignore_errors=True)
+        return
+    config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
+    os.environ["LD_PRELOAD"] = fastclock.preload(path)
+    os.environ[_TEST_CLOCK] = path
 
 
 @pytest.fixture(autouse=True)

@@ -93,3 +93,17 @@ def test_no_compiler_no_library(monkeypatch: pytest.MonkeyPatch) -> None:
     assert fastclock.compiled() is None
     monkeypatch.setenv("SCARA_INSERT_JIT_COMPILER", "false")  # on the PATH, always fails
     assert fastclock.compiled() is None
+
+
+def test_a_test_worker_has_the_library_loaded_but_not_in_its_environment() -> None:
+    """tests/conftest.py: the xdist workers run the solver as the service's workers do, and
+    the processes a test starts get the system's clock()."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        pytest.skip("not an xdist worker (-n 0): the tests run with the system clock()")
+    if fastclock.compiled() is None:
+        pytest.skip("no C compiler for app.fastclock")
+    maps = Path("/proc/self/maps")
+    if not maps.exists():
+        pytest.skip("no /proc/self/maps here")
+    assert f"/{fastclock.LIBRARY}" in maps.read_text()
+    assert fastclock.LIBRARY not in os.environ.get("LD_PRELOAD", "")
