@@ -13,6 +13,11 @@ Sub-commands:
   with a progress bar; writes the summary table (CSV).
 * ``map FILE.json [--out PNG] [--scheduler ADDR] [--csv F | --from-csv F]``: a grid batch
   drawn as heat maps of chamfer T, speed-up and force margin (app.maps).
+* ``fast-clock``: the path of app.fastclock's library (for ``LD_PRELOAD`` of Dask workers).
+
+The commands that solve in this process run themselves again, once, with app.fastclock's coarse
+``clock()`` preloaded, as the service's workers run (``SCARA_INSERT_FAST_CLOCK=false``, or no C
+compiler: they run as they are).
 """
 
 from __future__ import annotations
@@ -229,6 +234,18 @@ def _map(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fast_clock(args: argparse.Namespace) -> int:
+    from app import fastclock
+
+    library = fastclock.cached()
+    if library is None:
+        print("error: no coarse clock() here (no C compiler, or no writable cache folder)",
+              file=sys.stderr)
+        return 1
+    print(library)
+    return 0
+
+
 def _serve(args: argparse.Namespace) -> int:
     import logging
 
@@ -300,15 +317,51 @@ def build_parser() -> argparse.ArgumentParser:
                     "same request, from batch or GET /v1/batches/{id}) instead of planning")
     mp.add_argument("--timeout", type=float, default=300.0, help="time limit per hole, s")
     mp.set_defaults(func=_map)
+    fc = sub.add_parser("fast-clock", help="print the path of the coarse clock() library (for "
+                        "LD_PRELOAD of Dask workers), built once in the JIT's cache folder")
+    fc.set_defaults(func=_fast_clock)
     return parser
+
+
+_CLOCK_MARK = "SCARA_INSERT_CLI_CLOCK"  # the library this command re-ran itself with
+
+
+def _with_fast_clock(argv: list[str]) -> None:
+    """Run this command again in this process with app.fastclock's library preloaded (exec:
+    the same pid, streams and exit code), unless it has been, or the setting or the machine
+    says no. In the run with it, drop it from the environment: the processes it starts (the
+    JIT's compilers) get the system's clock(), as in the service's workers."""
+    from app import fastclock
+
+    done = os.environ.pop(_CLOCK_MARK, None)
+    if done is not None:
+        fastclock.drop(done)
+        return
+    try:
+        from app.settings import Settings
+
+        wanted = Settings().fast_clock
+    except pydantic.ValidationError:
+        wanted = False  # a setting the service would refuse: this command runs as it is
+    library = fastclock.cached() if wanted and sys.executable else None
+    if library is None:
+        return
+    env = {**os.environ, "LD_PRELOAD": fastclock.preload(library), _CLOCK_MARK: library}
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # -P: the working directory is not put first on the path (its own app/ would be run)
+    os.execve(sys.executable, [sys.executable, "-P", "-m", "app.cli", *argv], env)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    command_line = argv is None  # the console script's own process, not a caller's
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
         argv = ["plan", *argv]  # plan is the default sub-command
     args = parser.parse_args(argv)
+    if command_line and args.command not in ("serve", "fast-clock"):  # serve's workers do
+        _with_fast_clock(argv)
     try:
         return int(args.func(args))
     except SolverError as exc:

@@ -16,10 +16,16 @@ starts run with the system's ``clock()``.
 The library is compiled from :data:`SOURCE` with the C compiler the JIT uses, once per pool,
 and copied into each worker's scratch folder (gone with it). Without a compiler, or where it
 fails, workers start as they are; ``SCARA_INSERT_FAST_CLOCK=false`` turns it off.
+
+The console script's commands that solve in their own process (``plan``, ``batch`` and ``map``
+without a scheduler, ``reproduce``) run themselves again with it preloaded (:func:`cached`:
+one copy in the JIT's cache folder, built by the first): the default ``scara-insert`` took
+10.7 s with the system clock and 6.8 s with this one.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import re
@@ -29,6 +35,7 @@ import sys
 import tempfile
 
 from solver.constants import JIT_COMPILER_ENV
+from solver.model import cache_folder
 
 log = logging.getLogger("scara_insert")
 
@@ -83,6 +90,30 @@ def compiled() -> bytes | None:
         log.warning("fast clock not built; workers use the system clock()",
                     extra={"fields": {"reason": str(exc)[-300:]}})
         return None
+
+
+def cached() -> str | None:
+    """The library's path in the JIT's cache folder (:func:`solver.model.cache_folder`),
+    compiled there by the first process that asks (named by a hash of :data:`SOURCE` and the
+    compiler, written whole or not at all); None without a compiler, a writable cache folder,
+    or a folder LD_PRELOAD can name."""
+    folder = cache_folder()
+    compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
+    if folder is None:
+        return None
+    digest = hashlib.sha256(f"{SOURCE}\0{compiler}".encode()).hexdigest()[:20]
+    path = os.path.join(folder, f"{LIBRARY[:-3]}_{digest}.so")
+    if os.path.exists(path):
+        return None if re.search(r"[:\s]", path) else path
+    library = compiled()
+    if library is None:
+        return None
+    with tempfile.TemporaryDirectory(prefix=".fastclock_", dir=folder) as scratch:
+        built = install(library, scratch)
+        if built is None:
+            return None
+        os.replace(built, path)  # atomic: another process sees the whole file or none
+    return path
 
 
 def install(library: bytes, folder: str) -> str | None:

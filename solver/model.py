@@ -318,7 +318,7 @@ _JIT_SERIALIZE = "link"  # in the hash too: a file saved another way is never lo
 _LEFTOVERS = (re.escape(_LIBS) + r"\w+", r"\.\w+" + re.escape(_SCRATCH), re.escape(_LOCK))
 
 
-def _cache_folder() -> str | None:
+def cache_folder() -> str | None:
     """Where compiled functions are kept between processes (JIT_CACHE_ENV, else the user's
     cache directory), created if need be; None where it cannot be written."""
     folder = os.environ.get(JIT_CACHE_ENV) or os.path.join(
@@ -348,7 +348,7 @@ def cached_compiled(make: Callable[[dict[str, Any]], ca.Function],
     a partial one.
     """
     compiler = _compiler()
-    folder = _cache_folder()
+    folder = cache_folder()
     if _JIT_FAILURES or compiler is None or folder is None:
         return compiled(make)
     fn = make({})
@@ -422,7 +422,7 @@ def _cached_jit(make: Callable[[dict[str, Any]], ca.Function]
                 ) -> tuple[ca.Function, str | None]:
     """:func:`cached_jit`, and the file it is saved in (None: not saved)."""
     compiler = _compiler()
-    folder = _cache_folder()
+    folder = cache_folder()
     if _JIT_FAILURES or compiler is None or folder is None or not jit_options():
         return compiled(make), None
     plain = make({})

@@ -107,3 +107,32 @@ def test_a_test_worker_has_the_library_loaded_but_not_in_its_environment() -> No
         pytest.skip("no /proc/self/maps here")
     assert f"/{fastclock.LIBRARY}" in maps.read_text()
     assert fastclock.LIBRARY not in os.environ.get("LD_PRELOAD", "")
+
+
+def test_the_console_script_reruns_itself_with_the_cached_library(tmp_path: Path) -> None:
+    """app.cli: a command that solves in its own process runs again with the library built
+    once in the JIT's cache folder; the run it execs gives the same answer and exit code."""
+    if fastclock.compiled() is None:
+        pytest.skip("no C compiler for app.fastclock")
+    cache = tmp_path / "jit"
+    request = tmp_path / "bad.json"
+    request.write_text('{"robot": {"preset": "nope"}}', encoding="utf-8")
+    code = ("import sys; sys.argv = ['scara-insert', 'plan', '--request', sys.argv[1]]; "
+            "from app.cli import main; sys.exit(main())")
+    env = {k: v for k, v in os.environ.items() if k != "LD_PRELOAD"}
+    env["SCARA_INSERT_JIT_CACHE"] = str(cache)
+    for _ in range(2):  # built by the first run, found by the second
+        res = subprocess.run([sys.executable, "-c", code, str(request)], capture_output=True,
+                             text=True, timeout=120, check=False, env=env, cwd=ROOT)
+        assert res.returncode == 2, res.stderr
+        assert "robot.preset" in res.stderr and res.stderr.count("error [") == 1
+        built = sorted(p.name for p in cache.iterdir())
+        assert len(built) == 1 and built[0].startswith("fastclock_") and built[0].endswith(".so")
+    printed = subprocess.run([sys.executable, "-m", "app.cli", "fast-clock"], capture_output=True,
+                             text=True, timeout=60, check=False, env=env, cwd=ROOT)
+    assert printed.returncode == 0 and printed.stdout.strip() == str(cache / built[0])
+    off = subprocess.run([sys.executable, "-c", code, str(request)], capture_output=True,
+                         text=True, timeout=120, check=False, cwd=ROOT,
+                         env={**env, "SCARA_INSERT_FAST_CLOCK": "false",
+                              "SCARA_INSERT_JIT_CACHE": str(tmp_path / "off")})
+    assert off.returncode == 2 and not (tmp_path / "off").exists()
