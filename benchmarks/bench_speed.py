@@ -44,6 +44,9 @@ from trees import BEFORE, ROOT, worktrees
 def _worker(cases: int, method: str) -> None:
     """Measure in this process's tree: the build first, then one case per index read from
     stdin; one JSON object per line on stdout."""
+    # the default method is asked for by not naming one: trees from before options.method
+    # (issue 29's start, b8ea255) take no such argument
+    chosen = {} if method == "auto" else {"method": method}
     sys.path.insert(0, str(Path.cwd()))
     sys.path.insert(0, str(Path.cwd() / "benchmarks"))
     library = os.environ.pop(_PRELOADED, None)
@@ -86,7 +89,7 @@ def _worker(cases: int, method: str) -> None:
         planner = Planner()
         t0 = time.perf_counter()
         try:
-            plan = planner.plan(robot, part, limits, method=method)
+            plan = planner.plan(robot, part, limits, **chosen)
         except InfeasibleProblem as exc:
             row["status"] = f"diagnosed: {exc.code}"
             print(json.dumps(row), flush=True)
@@ -99,7 +102,7 @@ def _worker(cases: int, method: str) -> None:
         neighbour = robot.replace(joint_stiffness=tuple(
             1.05 * k for k in robot.joint_stiffness))
         t0 = time.perf_counter()
-        warm = planner.plan(neighbour, part, limits, method=method)
+        warm = planner.plan(neighbour, part, limits, **chosen)
         row.update(warm=time.perf_counter() - t0, warm_status=warm.status)
         t0 = time.perf_counter()
         base = baselines(robot, part, limits, plan_duration=plan.duration)
