@@ -122,7 +122,11 @@ class SolverPlugin(WorkerPlugin):
     name = "scara-insert-solvers"
 
     def setup(self, worker: Any) -> None:
-        from app import jobs
+        from app import fastclock, jobs
+
+        # a worker started with LD_PRELOAD=$(scara-insert fast-clock) has it loaded: the
+        # processes it starts (the JIT's compilers) get the system's clock(), as the pool's do
+        fastclock.drop_ours()
 
         # CasADi's JIT writes its C sources to the working directory (solver.model): a worker
         # killed before its exit handlers would leave them wherever it was started, so it

@@ -16,8 +16,8 @@ Sub-commands:
 * ``fast-clock``: the path of app.fastclock's library (for ``LD_PRELOAD`` of Dask workers).
 
 The commands that solve in this process run themselves again, once, with app.fastclock's coarse
-``clock()`` preloaded, as the service's workers run (``SCARA_INSERT_FAST_CLOCK=false``, or no C
-compiler: they run as they are).
+``clock()`` preloaded, as the service's workers run (``SCARA_INSERT_FAST_CLOCK=false``, no C
+compiler, no writable cache folder, or one LD_PRELOAD cannot name: they run as they are).
 """
 
 from __future__ import annotations
@@ -239,8 +239,8 @@ def _fast_clock(args: argparse.Namespace) -> int:
 
     library = fastclock.cached()
     if library is None:
-        print("error: no coarse clock() here (no C compiler, or no writable cache folder)",
-              file=sys.stderr)
+        print("error: no coarse clock() here (no C compiler, no writable cache folder, or one "
+              "whose path LD_PRELOAD cannot name: a space or a colon)", file=sys.stderr)
         return 1
     print(library)
     return 0
@@ -324,44 +324,63 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _CLOCK_MARK = "SCARA_INSERT_CLI_CLOCK"  # the library this command re-ran itself with
+_CLOCK_SETTING = "SCARA_INSERT_FAST_CLOCK"  # app.settings.Settings.fast_clock's variable
 
 
-def _with_fast_clock(argv: list[str]) -> None:
-    """Run this command again in this process with app.fastclock's library preloaded (exec:
-    the same pid, streams and exit code), unless it has been, or the setting or the machine
-    says no. In the run with it, drop it from the environment: the processes it starts (the
-    JIT's compilers) get the system's clock(), as in the service's workers."""
+def _fast_clock_wanted() -> bool:
+    """The service's ``fast_clock`` setting, read alone (another setting the service would
+    refuse is no concern of a command that plans here); a value it would refuse: no."""
+    value = next((v for k, v in os.environ.items() if k.upper() == _CLOCK_SETTING), "true")
+    try:
+        return bool(pydantic.TypeAdapter(bool).validate_python(value))
+    except pydantic.ValidationError:
+        return False
+
+
+def _with_fast_clock() -> None:
+    """Run this command again in this process with app.fastclock's library preloaded (exec,
+    with the interpreter's own command line: the same pid, streams, code and exit code),
+    unless it has been, or the setting or the machine says no. In the run with it, drop it
+    from the environment: the processes it starts (the JIT's compilers, a pool's workers) get
+    the system's clock(), as the service's workers' do."""
     from app import fastclock
 
     done = os.environ.pop(_CLOCK_MARK, None)
     if done is not None:
         fastclock.drop(done)
         return
-    try:
-        from app.settings import Settings
-
-        wanted = Settings().fast_clock
-    except pydantic.ValidationError:
-        wanted = False  # a setting the service would refuse: this command runs as it is
-    library = fastclock.cached() if wanted and sys.executable else None
+    library = fastclock.cached() if _fast_clock_wanted() and sys.executable else None
     if library is None:
         return
     env = {**os.environ, "LD_PRELOAD": fastclock.preload(library), _CLOCK_MARK: library}
-    sys.stdout.flush()
-    sys.stderr.flush()
-    # -P: the working directory is not put first on the path (its own app/ would be run)
-    os.execve(sys.executable, [sys.executable, "-P", "-m", "app.cli", *argv], env)
+    for stream in (sys.stdout, sys.stderr):
+        if stream is not None:
+            stream.flush()
+    try:
+        os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
+    except OSError:
+        return  # this run goes on with the system's clock()
+
+
+def _plans_here(args: argparse.Namespace) -> bool:
+    """Whether the command solves in this process (not on a Dask cluster, not from a CSV;
+    ``serve``'s workers preload the library themselves)."""
+    if args.command in ("serve", "fast-clock"):
+        return False
+    return not (getattr(args, "scheduler", None) or getattr(args, "from_csv", None))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The console script. Called without ``argv`` (the command line: the script itself), a
+    command that plans here may exec this process again with the fast clock (above)."""
     parser = build_parser()
     command_line = argv is None  # the console script's own process, not a caller's
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
         argv = ["plan", *argv]  # plan is the default sub-command
     args = parser.parse_args(argv)
-    if command_line and args.command not in ("serve", "fast-clock"):  # serve's workers do
-        _with_fast_clock(argv)
+    if command_line and _plans_here(args):
+        _with_fast_clock()
     try:
         return int(args.func(args))
     except SolverError as exc:

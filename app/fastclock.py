@@ -17,10 +17,10 @@ The library is compiled from :data:`SOURCE` with the C compiler the JIT uses, on
 and copied into each worker's scratch folder (gone with it). Without a compiler, or where it
 fails, workers start as they are; ``SCARA_INSERT_FAST_CLOCK=false`` turns it off.
 
-The console script's commands that solve in their own process (``plan``, ``batch`` and ``map``
-without a scheduler, ``reproduce``) run themselves again with it preloaded (:func:`cached`:
+The console script's commands that solve in their own process (``plan``, ``reproduce``, and
+``batch`` and ``map`` planning here) run themselves again with it preloaded (:func:`cached`:
 one copy in the JIT's cache folder, built by the first): the default ``scara-insert`` took
-10.7 s with the system clock and 6.8 s with this one.
+10.7 s with the system clock and 6.8-7.2 s with this one.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import platform
 import re
 import shutil
 import subprocess
@@ -92,27 +93,48 @@ def compiled() -> bytes | None:
         return None
 
 
+def _loads(path: str) -> bool:
+    """Whether a Python process preloading ``path`` starts cleanly (where it lies: a cache
+    folder on a noexec mount, or a file built for another machine, would not load)."""
+    try:
+        probe = subprocess.run([sys.executable, "-c", _LOAD_CHECK],
+                               env={**os.environ, "LD_PRELOAD": path}, capture_output=True,
+                               text=True, timeout=COMPILE_TIMEOUT, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return False
+    return probe.returncode == 0 and not probe.stderr.strip()
+
+
 def cached() -> str | None:
     """The library's path in the JIT's cache folder (:func:`solver.model.cache_folder`),
-    compiled there by the first process that asks (named by a hash of :data:`SOURCE` and the
-    compiler, written whole or not at all); None without a compiler, a writable cache folder,
-    or a folder LD_PRELOAD can name."""
+    compiled there by the first process that asks and checked to load from there (named by a
+    hash of :data:`SOURCE`, the compiler and the machine; written whole or not at all). None
+    without a compiler, a writable cache folder, or a folder LD_PRELOAD can name, or where
+    building or writing it fails: the caller then runs with the system's clock()."""
     folder = cache_folder()
-    compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
     if folder is None:
         return None
-    digest = hashlib.sha256(f"{SOURCE}\0{compiler}".encode()).hexdigest()[:20]
-    path = os.path.join(folder, f"{LIBRARY[:-3]}_{digest}.so")
+    compiler = os.environ.get(JIT_COMPILER_ENV, "gcc")
+    key = "\0".join([SOURCE, compiler, platform.machine()])
+    digest = hashlib.sha256(key.encode()).hexdigest()[:20]
+    path = os.path.abspath(os.path.join(folder, f"{LIBRARY[:-3]}_{digest}.so"))
+    if re.search(r"[:\s]", path):
+        return None  # LD_PRELOAD could not name it: nothing to build
     if os.path.exists(path):
-        return None if re.search(r"[:\s]", path) else path
+        return path
     library = compiled()
     if library is None:
         return None
-    with tempfile.TemporaryDirectory(prefix=".fastclock_", dir=folder) as scratch:
-        built = install(library, scratch)
-        if built is None:
-            return None
-        os.replace(built, path)  # atomic: another process sees the whole file or none
+    try:
+        with tempfile.TemporaryDirectory(prefix=".fastclock_", dir=folder) as scratch:
+            built = install(library, scratch)
+            if built is None or not _loads(built):
+                return None
+            os.replace(built, path)  # atomic: another process sees the whole file or none
+    except OSError as exc:  # a full disk, another user's folder: the system clock, then
+        log.warning("fast clock not kept in the cache folder",
+                    extra={"fields": {"folder": folder, "reason": str(exc)[-300:]}})
+        return None
     return path
 
 
@@ -127,6 +149,19 @@ def install(library: bytes, folder: str) -> str | None:
     with open(path, "wb") as f:
         f.write(library)
     return path
+
+
+def drop_ours() -> None:
+    """Remove every library of this module's making from ``LD_PRELOAD`` (a process started
+    with ``LD_PRELOAD=$(scara-insert fast-clock)``, e.g. a Dask worker, has it loaded
+    already), so that the processes it starts get the system's clock()."""
+    current = os.environ.get("LD_PRELOAD")
+    if current is None:
+        return
+    ours = re.compile(rf"{re.escape(LIBRARY[:-3])}(_[0-9a-f]{{20}})?\.so")
+    for entry in re.split(r"[:\s]+", current):
+        if entry and ours.fullmatch(os.path.basename(entry)):
+            drop(entry)
 
 
 def preload(library: str) -> str:

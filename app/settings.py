@@ -15,7 +15,7 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="SCARA_INSERT_", extra="ignore")
 
-    workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1, le=64,
+    workers: int = Field(default_factory=lambda: min(os.cpu_count() or 1, 64), ge=1, le=64,
                          description="Solver worker processes (each holds its built solvers).")
     worker_mode: Literal["process", "inline"] = Field(
         "process", description="process: a pool of worker processes; inline: one solver "

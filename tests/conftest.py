@@ -35,6 +35,7 @@ if os.environ.get("PYTEST_XDIST_WORKER") and os.environ.get(_TEST_CLOCK):
     fastclock.drop(os.environ.pop(_TEST_CLOCK))
 
 
+@pytest.hookimpl(optionalhook=True)  # xdist's hook: unknown under -p no:xdist
 def pytest_xdist_setupnodes(config: pytest.Config, specs: object) -> None:
     """In the controller, before the workers start: preload the coarse clock into them."""
     library = None if os.environ.get(_TEST_CLOCK) else fastclock.compiled()
@@ -45,9 +46,15 @@ def pytest_xdist_setupnodes(config: pytest.Config, specs: object) -> None:
     if path is None:
         shutil.rmtree(folder, ignore_errors=True)
         return
-    config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
     os.environ["LD_PRELOAD"] = fastclock.preload(path)
     os.environ[_TEST_CLOCK] = path
+
+    def restore() -> None:  # the controller's environment as it was (pytest.main twice)
+        os.environ.pop(_TEST_CLOCK, None)
+        fastclock.drop(path)
+        shutil.rmtree(folder, ignore_errors=True)
+
+    config.add_cleanup(restore)
 
 
 @pytest.fixture(autouse=True)

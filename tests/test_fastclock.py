@@ -109,30 +109,70 @@ def test_a_test_worker_has_the_library_loaded_but_not_in_its_environment() -> No
     assert fastclock.LIBRARY not in os.environ.get("LD_PRELOAD", "")
 
 
+# At each start and exit of an interpreter running app.cli (not of the library's load probes):
+# whether the library is mapped, and whether LD_PRELOAD lists it.
+_SITECUSTOMIZE = """
+import atexit, os, sys
+def _note(tag):
+    mapped = "fastclock_" in open("/proc/self/maps").read()
+    listed = "fastclock_" in os.environ.get("LD_PRELOAD", "")
+    with open(os.environ["CLOCK_PROBE_LOG"], "a") as f:
+        f.write(f"{tag} {os.getpid()} {mapped} {listed}\\n")
+if os.environ.get("CLOCK_PROBE_LOG") and "app.cli" in " ".join(sys.orig_argv):
+    _note("start")
+    atexit.register(_note, "exit")
+"""
+
+
 def test_the_console_script_reruns_itself_with_the_cached_library(tmp_path: Path) -> None:
-    """app.cli: a command that solves in its own process runs again with the library built
-    once in the JIT's cache folder; the run it execs gives the same answer and exit code."""
+    """app.cli: a command that solves in its own process execs itself once with the library
+    built in the JIT's cache folder, and the processes that run starts do not inherit it;
+    the answer and the exit code are the run's own."""
     if fastclock.compiled() is None:
         pytest.skip("no C compiler for app.fastclock")
+    if not Path("/proc/self/maps").exists():
+        pytest.skip("no /proc/self/maps here")
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_SITECUSTOMIZE, encoding="utf-8")
     cache = tmp_path / "jit"
     request = tmp_path / "bad.json"
     request.write_text('{"robot": {"preset": "nope"}}', encoding="utf-8")
     code = ("import sys; sys.argv = ['scara-insert', 'plan', '--request', sys.argv[1]]; "
             "from app.cli import main; sys.exit(main())")
     env = {k: v for k, v in os.environ.items() if k != "LD_PRELOAD"}
-    env["SCARA_INSERT_JIT_CACHE"] = str(cache)
-    for _ in range(2):  # built by the first run, found by the second
+    env.update(SCARA_INSERT_JIT_CACHE=str(cache), PYTHONPATH=str(site))
+
+    def run(log: Path, **more: str) -> subprocess.CompletedProcess[str]:
         res = subprocess.run([sys.executable, "-c", code, str(request)], capture_output=True,
-                             text=True, timeout=120, check=False, env=env, cwd=ROOT)
+                             text=True, timeout=120, check=False, cwd=ROOT,
+                             env={**env, "CLOCK_PROBE_LOG": str(log), **more})
         assert res.returncode == 2, res.stderr
         assert "robot.preset" in res.stderr and res.stderr.count("error [") == 1
+        return res
+
+    for k in range(2):  # built by the first run, found by the second
+        log = tmp_path / f"run{k}.log"
+        run(log)
+        notes = [line.split() for line in log.read_text().splitlines()]
+        pids = {pid for _, pid, _, _ in notes}
+        # one process: started without it, started again with it, exited without it listed
+        assert len(pids) == 1
+        assert [(tag, mapped, listed) for tag, _, mapped, listed in notes] == [
+            ("start", "False", "False"), ("start", "True", "True"), ("exit", "True", "False")]
         built = sorted(p.name for p in cache.iterdir())
         assert len(built) == 1 and built[0].startswith("fastclock_") and built[0].endswith(".so")
     printed = subprocess.run([sys.executable, "-m", "app.cli", "fast-clock"], capture_output=True,
                              text=True, timeout=60, check=False, env=env, cwd=ROOT)
     assert printed.returncode == 0 and printed.stdout.strip() == str(cache / built[0])
-    off = subprocess.run([sys.executable, "-c", code, str(request)], capture_output=True,
-                         text=True, timeout=120, check=False, cwd=ROOT,
-                         env={**env, "SCARA_INSERT_FAST_CLOCK": "false",
-                              "SCARA_INSERT_JIT_CACHE": str(tmp_path / "off")})
-    assert off.returncode == 2 and not (tmp_path / "off").exists()
+    off = tmp_path / "off.log"
+    run(off, SCARA_INSERT_FAST_CLOCK="false", SCARA_INSERT_JIT_CACHE=str(tmp_path / "none"))
+    assert [line.split()[0] for line in off.read_text().splitlines()] == ["start", "exit"]
+    assert not (tmp_path / "none").exists()
+
+
+def test_drop_ours_removes_only_this_modules_libraries(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("LD_PRELOAD", "/c/fastclock_0123456789abcdef0123.so:/x/libjemalloc.so "
+                       "/t/fastclock.so:/y/fastclock_extra.so")
+    fastclock.drop_ours()
+    assert os.environ["LD_PRELOAD"] == "/x/libjemalloc.so:/y/fastclock_extra.so"

@@ -277,3 +277,16 @@ def test_the_servo_method_is_served_and_validates(client: TestClient) -> None:
     assert body["verification"]["passed"]
     bad = client.post("/v1/plans", json={"options": {"method": "servos"}})
     assert bad.status_code == 422 and "method" in bad.text
+
+
+def test_the_default_worker_count_is_within_its_own_bound(monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    """One worker per core, at most 64 (the field's bound): on a 128-core machine the service
+    used to refuse its own default at start-up."""
+    import os
+
+    monkeypatch.delenv("SCARA_INSERT_WORKERS", raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 128)
+    assert Settings().workers == 64
+    monkeypatch.setattr(os, "cpu_count", lambda: None)
+    assert Settings().workers == 1
