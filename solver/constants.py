@@ -366,6 +366,13 @@ PLAN_TIGHTEN_MARGIN = 0.005  # extra relative margin when tightening after a fai
 # margin to ~0.3, where the planner used to start.
 PLAN_ENERGY_MARGIN = 0.12
 PLAN_ENERGY_SHRINK = 0.8
+# ... by at most that: a bore bound over the limit by a share x shrinks it by PLAN_CALM_GAIN · x,
+# at least PLAN_CALM_MIN_STEP (solver.plan.calmed). A full step for a 0.04 % excess took
+# robustness case 4's bore bound from 88.92 to 83.37 N against 88.88, and its T from 32.91 to
+# 33.50 ms; in proportion, 14 rows of bench_laws lost nothing and three gained 1.8-4.9 % in T,
+# two of them a solve fewer (a step of 20x the excess took out ~6x it there).
+PLAN_CALM_GAIN = 20.0
+PLAN_CALM_MIN_STEP = 0.02
 # A failed certificate after a solve that left an energy above its cap by more than this share
 # of the cap raises the penalty by PLAN_PENALTY_GROWTH (up to PLAN_PENALTY_MAX) instead of
 # lowering the cap

@@ -38,6 +38,8 @@ from solver.constants import (
     NLP_SHAPE_CACHE,
     NLP_WARM_MEMORY,
     PLAN_AUTO_SUBSTEPS,
+    PLAN_CALM_GAIN,
+    PLAN_CALM_MIN_STEP,
     PLAN_CAP_EXCESS,
     PLAN_CREDIT_MAX,
     PLAN_ENERGY_MARGIN,
@@ -292,6 +294,19 @@ def _copy_slot(nlp: BuiltNLP, sol: Solution, src: int, dst: int) -> Solution:
         x[idx[dst]] = x[idx[src]]
         lam_x[idx[dst]] = lam_x[idx[src]]
     return Solution(sol.key, sol.psi, x, sol.lam_g, lam_x)
+
+
+def calmed(margin: float, bore_ratio: float) -> float:
+    """The energy caps' margin after a failed bore certificate whose bound is ``bore_ratio``
+    times the limit: the caps' share of the way from rest to the safe level, ``1 − margin``,
+    shrunk in proportion to the excess (PLAN_CALM_GAIN times it, at least PLAN_CALM_MIN_STEP,
+    at most the full step PLAN_ENERGY_SHRINK). A calm for another reason (a bound within the
+    limit, or none) takes the full step."""
+    full = 1.0 - PLAN_ENERGY_SHRINK
+    excess = bore_ratio - 1.0
+    step = min(max(PLAN_CALM_GAIN * excess, PLAN_CALM_MIN_STEP), full) \
+        if math.isfinite(excess) and excess > 0 else full
+    return 1.0 - (1.0 - margin) * (1.0 - step)
 
 
 def _angle_distances(a: float, grid: np.ndarray) -> np.ndarray:
@@ -561,7 +576,7 @@ class Planner:
                         # makes the cap dear): a lower cap would be ignored the same way
                         penalty *= PLAN_PENALTY_GROWTH
                     else:
-                        margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
+                        margin = calmed(margin, v.bore_bound / v.limit)
                     # the old point breaks the lower cap: a warm start from it (μ = 1e-6)
                     # ran 1000 iterations, 52 s; the cold instance starts from its primal point
                     primal_only = True
@@ -801,7 +816,7 @@ class Planner:
                     working = base * limit / v.peak * \
                         (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
                 else:
-                    margin = 1 - (1 - margin) * PLAN_ENERGY_SHRINK
+                    margin = calmed(margin, v.bore_bound / v.limit)
         raise AssertionError("unreachable")  # pragma: no cover
 
     def _servo_seated(self, sol: ServoSolution, chamfer: Chamfer, limits: Limits,

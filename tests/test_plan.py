@@ -38,8 +38,11 @@ from solver.constants import (
     NLP_CONTACT_SLACK,
     NLP_ENERGY_PENALTY,
     NLP_GUESS_CHUNK,
+    PLAN_CALM_GAIN,
+    PLAN_CALM_MIN_STEP,
     PLAN_CAP_EXCESS,
     PLAN_ENERGY_MARGIN,
+    PLAN_ENERGY_SHRINK,
     PLAN_WARM_DISTANCE,
     VERIFY_BATCH,
     VERIFY_PSI_COUNT,
@@ -64,7 +67,7 @@ from solver.nlp import (
     solve,
 )
 from solver.params import Chamfer, Limits, RobotParams
-from solver.plan import Plan, Planner, _Options, energy_cap, problem_data
+from solver.plan import Plan, Planner, _Options, calmed, energy_cap, problem_data
 from solver.response import force_response
 from solver.verify import Verification, verify
 
@@ -739,7 +742,10 @@ def test_a_check_that_fails_in_force_and_in_the_bore_repairs_both_at_once(
     """Robustness case 4 (benchmarks/bench_plan.py, seed 4): its first plan breaks the bound
     (89.4 N against 88.9 N) and its bore's certificate (94.5 N). Repairing one at a time took
     five solves (exchange, tighten, calm, calm); with the energy caps lowered in the same
-    re-solve as each force repair, three, at the same T (33.50 ms)."""
+    re-solve as each force repair, three, at the same T (33.50 ms). The second check's bore
+    bound was over by 0.04 %: the caps' full step took it to 83.4 N and T to 33.50 ms; a step
+    in proportion (solver.plan.calmed) leaves it at 88.4 N and T at 32.91 ms (issue 29's
+    starting tree planned 32.94 ms)."""
     arm = robot.replace(link_masses=(11.441898243841006, 9.99631288638396, 4.834920987570223),
                         link_inertias=(0.28192859414396826, 0.05571830403490032,
                                        0.004805184397967767),
@@ -759,7 +765,22 @@ def test_a_check_that_fails_in_force_and_in_the_bore_repairs_both_at_once(
     # what the planner remembers for a neighbour
     (entry,) = [m for memory in planner._memory.values() for m in memory]
     assert entry.margin > PLAN_ENERGY_MARGIN
-    assert p.duration == pytest.approx(33.50e-3, rel=2e-3)
+    assert p.verification.bore_bound >= 0.99 * limits.max_contact_force
+    assert p.duration == pytest.approx(32.91e-3, rel=2e-3)
+
+
+def test_a_calm_is_in_proportion_to_the_bores_excess() -> None:
+    """The caps' share of the way to the safe level, 1 − margin, shrinks by PLAN_CALM_GAIN
+    times the bore bound's excess over the limit, at least PLAN_CALM_MIN_STEP and at most
+    the full step; any other failure takes the full step."""
+    share = 1 - PLAN_ENERGY_MARGIN
+    full = 1 - PLAN_ENERGY_SHRINK
+    for ratio, step in ((1.0004, PLAN_CALM_MIN_STEP), (1.002, PLAN_CALM_GAIN * 0.002),
+                        (1.05, full), (1.0, full), (0.9, full), (math.inf, full),
+                        (math.nan, full)):
+        assert 1 - calmed(PLAN_ENERGY_MARGIN, ratio) == pytest.approx(share * (1 - step),
+                                                                     rel=1e-12), ratio
+    assert PLAN_CALM_MIN_STEP < PLAN_CALM_GAIN * 0.002 < full  # the middle case is in between
 
 
 @pytest.mark.slow
