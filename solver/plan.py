@@ -309,6 +309,14 @@ def calmed(margin: float, bore_ratio: float) -> float:
     return 1.0 - (1.0 - margin) * (1.0 - step)
 
 
+def _tighten_margin(history: list[Attempt]) -> float:
+    """The factor below the verified excess that a tightening takes the bound to: one
+    PLAN_TIGHTEN_MARGIN more for each tightening so far, this one (already in ``history``)
+    counted, so that the first takes 2 of them."""
+    tightenings = sum(a.action == "tighten" for a in history)
+    return 1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings)
+
+
 def _angle_distances(a: float, grid: np.ndarray) -> np.ndarray:
     """Distances (rad) from a to each grid angle, modulo π (the ψ ↔ ψ + π symmetry)."""
     d = np.mod(a - grid, math.pi)
@@ -581,8 +589,7 @@ class Planner:
                     # ran 1000 iterations, 52 s; the cold instance starts from its primal point
                     primal_only = True
                 if action == "tighten":
-                    tightenings = sum(a.action == "tighten" for a in history)
-                    ratio = limit / v.peak * (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
+                    ratio = limit / v.peak * _tighten_margin(history)
                     working = working.replace(
                         max_contact_force=working.max_contact_force * ratio)
                     data = problem_data(robot, chamfer, working, sample_period=sample_period,
@@ -806,15 +813,13 @@ class Planner:
                     psi[nearest] = worst
                     psi = np.sort(psi)
                 elif action == "tighten":
-                    tightenings = sum(a.action == "tighten" for a in history)  # this one too
                     # from what the model predicted at the planning direction nearest the
                     # verdict's worst, where that is below the working bound: scaling the
                     # bound alone left such a plan unchanged (default arm, joints x1.05: five
                     # tightenings, the same T, the verified peak over each time)
                     predicted = float(result.predicted_force[nearest].max())
                     base = min(working, predicted) if predicted > 0 else working
-                    working = base * limit / v.peak * \
-                        (1 - PLAN_TIGHTEN_MARGIN * (1 + tightenings))
+                    working = base * limit / v.peak * _tighten_margin(history)
                 else:
                     margin = calmed(margin, v.bore_bound / v.limit)
         raise AssertionError("unreachable")  # pragma: no cover

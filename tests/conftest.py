@@ -11,7 +11,6 @@ compilers) get the system's clock as they would anywhere. ``-n 0`` runs without 
 from __future__ import annotations
 
 import os
-import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -31,28 +30,25 @@ from solver.response import LateralResponse, step_responses
 os.environ["SCARA_INSERT_DATA_DIR"] = tempfile.mkdtemp(prefix="scara_insert_test_data_")
 
 _TEST_CLOCK = "SCARA_INSERT_TEST_CLOCK"  # the preloaded library's path, for the workers to drop
+PRELOADED_CLOCK: str | None = None  # in a worker: the library it runs with (tests/test_fastclock)
 if os.environ.get("PYTEST_XDIST_WORKER") and os.environ.get(_TEST_CLOCK):
-    fastclock.drop(os.environ.pop(_TEST_CLOCK))
+    PRELOADED_CLOCK = os.environ.pop(_TEST_CLOCK)
+    fastclock.drop(PRELOADED_CLOCK)
 
 
 @pytest.hookimpl(optionalhook=True)  # xdist's hook: unknown under -p no:xdist
 def pytest_xdist_setupnodes(config: pytest.Config, specs: object) -> None:
-    """In the controller, before the workers start: preload the coarse clock into them."""
-    library = None if os.environ.get(_TEST_CLOCK) else fastclock.compiled()
-    if library is None:
-        return  # no compiler (the tests run with the system clock), or already preloaded
-    folder = tempfile.mkdtemp(prefix="scara_insert_test_clock_")
-    path = fastclock.install(library, folder)
+    """In the controller, before the workers start: preload the coarse clock into them (the
+    console script's copy in the JIT's cache folder, built there once)."""
+    path = None if os.environ.get(_TEST_CLOCK) else fastclock.cached()
     if path is None:
-        shutil.rmtree(folder, ignore_errors=True)
-        return
+        return  # no compiler or cache folder (the system clock), or already preloaded
     os.environ["LD_PRELOAD"] = fastclock.preload(path)
     os.environ[_TEST_CLOCK] = path
 
     def restore() -> None:  # the controller's environment as it was (pytest.main twice)
         os.environ.pop(_TEST_CLOCK, None)
         fastclock.drop(path)
-        shutil.rmtree(folder, ignore_errors=True)
 
     config.add_cleanup(restore)
 

@@ -98,15 +98,18 @@ def test_no_compiler_no_library(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_a_test_worker_has_the_library_loaded_but_not_in_its_environment() -> None:
     """tests/conftest.py: the xdist workers run the solver as the service's workers do, and
     the processes a test starts get the system's clock()."""
+    from tests.conftest import PRELOADED_CLOCK
+
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         pytest.skip("not an xdist worker (-n 0): the tests run with the system clock()")
-    if fastclock.compiled() is None:
-        pytest.skip("no C compiler for app.fastclock")
+    if fastclock.cached() is None:
+        pytest.skip("no C compiler or cache folder for app.fastclock")
     maps = Path("/proc/self/maps")
     if not maps.exists():
         pytest.skip("no /proc/self/maps here")
-    assert f"/{fastclock.LIBRARY}" in maps.read_text()
-    assert fastclock.LIBRARY not in os.environ.get("LD_PRELOAD", "")
+    assert PRELOADED_CLOCK is not None and fastclock.cached() == PRELOADED_CLOCK
+    assert PRELOADED_CLOCK in maps.read_text()
+    assert "fastclock" not in os.environ.get("LD_PRELOAD", "")
 
 
 # At each start and exit of an interpreter running app.cli (not of the library's load probes):
