@@ -742,9 +742,9 @@ def test_a_check_that_fails_in_force_and_in_the_bore_repairs_both_at_once(
     """Robustness case 4 (benchmarks/bench_plan.py, seed 4): its first plan breaks the bound
     (89.4 N against 88.9 N) and its bore's certificate (94.5 N). Repairing one at a time took
     five solves (exchange, tighten, calm, calm); with the energy caps lowered in the same
-    re-solve as each force repair, three, at the same T (33.50 ms). The second check's bore
-    bound was over by 0.04 %: the caps' full step took it to 83.4 N and T to 33.50 ms; a step
-    in proportion (solver.plan.calmed) leaves it at 88.4 N and T at 32.91 ms (issue 29's
+    re-solve as each force repair, three. The second check's bore bound was over by 0.04 %:
+    the caps' full step took it to 83.4 N and T to 33.50 ms (in either number of solves); a
+    step in proportion (solver.plan.calmed) leaves it at 88.4 N and T at 32.91 ms (issue 29's
     starting tree planned 32.94 ms)."""
     arm = robot.replace(link_masses=(11.441898243841006, 9.99631288638396, 4.834920987570223),
                         link_inertias=(0.28192859414396826, 0.05571830403490032,
