@@ -7,6 +7,12 @@ run faster on two cores). The same algorithm run once over numpy arrays, one ope
 time for all points, costs ~10 ns per point and operation, several times less. The algorithm
 is CasADi's own (its instruction list), so nothing is written twice; an operation not listed
 in ``_UNARY`` or ``_BINARY`` is refused when the evaluator is built, never guessed.
+
+The instruction list is CasADi's after its common-subexpression elimination (``casadi.cse``):
+the verifier's contact force is 253 instructions as built and 190 after it, its trigonometric
+ones 32 and 16 (the forward kinematics repeats each joint's sine and cosine), and numpy's sine
+of an array costs as much as 30 multiplications of it. The values are the same to the bit
+(the same operations on the same operands, each done once; tests/test_vectorize.py).
 """
 
 from __future__ import annotations
@@ -83,6 +89,8 @@ class Vectorized:
             raise TypeError(f"{f.name()}: only SX functions can be vectorised")
         self.source = f  # the CasADi function itself (for cross-checks)
         self.name = f.name()
+        f = ca.Function(f.name(), f.sx_in(), ca.cse(f.call(f.sx_in())),
+                        f.name_in(), f.name_out())
         self.n_in, self.n_out = f.n_in(), f.n_out()
         self.sizes_in = [f.nnz_in(i) for i in range(self.n_in)]
         self.sizes_out = [f.nnz_out(i) for i in range(self.n_out)]

@@ -98,3 +98,32 @@ def test_response_pointwise_agrees_with_casadi() -> None:
             rng.normal(size=(2, n)), ibm7545().vector())
     for got, want in zip(Vectorized(f)(*args), f.map(n)(*args), strict=True):
         np.testing.assert_allclose(got, np.array(want), rtol=1e-12, atol=1e-18)
+
+
+@pytest.mark.parametrize("wall_only", [False, True])
+def test_verifier_force_rates_agree_with_casadi(wall_only: bool) -> None:
+    """The force's rate and the contact events, evaluated from the common-subexpression-
+    eliminated instructions, are CasADi's own values of the function as built, to the bit."""
+    from solver.verify import _rate_function
+
+    f = _rate_function(wall_only)
+    rng = np.random.default_rng(5)
+    n = 1500
+    args = (rng.normal(size=(6, n)) * 0.3, ibm7545().vector(), chamfer_vector(Chamfer()),
+            rng.uniform(0, 2 * np.pi, n), rng.uniform(-1e-5, 3e-5, n),
+            rng.normal(size=n) * 1e-2, rng.normal(size=n))
+    got = f(*args)
+    want = f.source.map(n)(*args)
+    assert np.mean(got[0] != 0) > 0.3  # in contact at many points: the test means something
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, np.array(w))
+
+
+def test_vectorized_evaluates_each_subexpression_once() -> None:
+    """sin(x) written twice is one instruction: the program is CasADi's after its CSE."""
+    x = ca.SX.sym("x")
+    f = ca.Function("twice", [x], [ca.sin(x) * ca.sin(x) + ca.sin(x)])
+    sines = [op for op, *_ in Vectorized(f)._program if op == ca.OP_SIN]
+    assert len(sines) == 1
+    np.testing.assert_array_equal(Vectorized(f)(np.array([0.3, 1.0]))[0].ravel(),
+                                  np.sin([0.3, 1.0]) ** 2 + np.sin([0.3, 1.0]))
