@@ -58,22 +58,87 @@ def _arm_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: n
     The curve of all deflections d with ρ(d) = c + s: under ``"edge"`` the circle of radius c + s
     about e·u (o = e·u − d at angle ψ + β); under ``"paper"`` Δr_l = e − c − s + rise(Δr_t),
     parametrised by Δr_t. d = a·u + b·w (w ⟂ u), so dᵀ C⁻¹ d = a² q_uu + 2ab q_uw + b² q_ww.
+    (The searches evaluate the same through :class:`_ArmCurves`; this direct form is the
+    reference the tests hold it to.)
     """
-    e, c = chamfer.misalignment, chamfer.clearance
+    q_uu, q_uw, q_ww = (q[:, None] for q in _quadratic_form(stiffness, psi))
+    r = (chamfer.clearance + s)[:, None]
+    a, b = _curve_points(chamfer, r)
+    return np.asarray(0.5 * (a * a * q_uu + 2 * a * b * q_uw + b * b * q_ww))
+
+
+def _quadratic_form(stiffness: np.ndarray, psi: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """C⁻¹ in each direction's frame (u, w): q_uu, q_uw, q_ww, (m,) each, N/m."""
     u = np.stack([np.cos(psi), np.sin(psi)])  # (2, m)
     w = np.stack([-u[1], u[0]])
-    q_uu = np.einsum("im,ij,jm->m", u, stiffness, u)[:, None]
-    q_uw = np.einsum("im,ij,jm->m", u, stiffness, w)[:, None]
-    q_ww = np.einsum("im,ij,jm->m", w, stiffness, w)[:, None]
+    return (np.einsum("im,ij,jm->m", u, stiffness, u),
+            np.einsum("im,ij,jm->m", u, stiffness, w),
+            np.einsum("im,ij,jm->m", w, stiffness, w))
+
+
+def _curve_grid(chamfer: Chamfer) -> np.ndarray:
+    """The curve's parameter at its CERTIFICATE_CURVE_POINTS points, (1, n): the angle β
+    (edge, rad) or the tangential deflection Δr_t (paper, m)."""
     n = CERTIFICATE_CURVE_POINTS
-    r = (c + s)[:, None]
     if chamfer.geometry == "edge":
-        beta = np.linspace(-math.pi, math.pi, n, endpoint=False)[None, :]
-        a, b = e - r * np.cos(beta), -r * np.sin(beta)
-    else:
-        b = np.linspace(-4.0 * e, 4.0 * e, n)[None, :]
-        a = e - r + tangential_rise(b, chamfer.radius)
-    return np.asarray(0.5 * (a * a * q_uu + 2 * a * b * q_uw + b * b * q_ww))
+        return np.linspace(-math.pi, math.pi, n, endpoint=False)[None, :]
+    return np.linspace(-4.0 * chamfer.misalignment, 4.0 * chamfer.misalignment, n)[None, :]
+
+
+def _curve_points(chamfer: Chamfer, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The curve's points (a, b) in the frame (u, w) of a direction, for the wall radius
+    ``r`` = c + s (m, (m, 1)): (m, n) each."""
+    e, grid = chamfer.misalignment, _curve_grid(chamfer)
+    if chamfer.geometry == "edge":
+        return e - r * np.cos(grid), -r * np.sin(grid)
+    return e - r + tangential_rise(grid, chamfer.radius), np.broadcast_to(grid, (r.size, grid.size))
+
+
+class _ArmCurves:
+    """The arm's linear energy ½ dᵀ C⁻¹ d along the curves s = const of directions ψ, as
+    :func:`_arm_on_curve` gives it, for any s from two arrays over the curve points.
+
+    With the curve's radius r = c + s, a direction's energy at a point is a polynomial of
+    degree 2 in r (edge: a = e − r cos β, b = −r sin β) or in α = e − r (paper:
+    a = α + rise(b), b fixed), whose coefficients depend on ψ and the point alone. A search
+    asks for one ψ set at up to ~60 radii; this costs each of them 4 array operations where
+    the direct form took 13 (the same values, to rounding: a few 1e-16 of the curve's
+    largest term, tests/test_verify.py).
+    """
+
+    def __init__(self, stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray) -> None:
+        self.stiffness = stiffness
+        self.chamfer = chamfer
+        q_uu, q_uw, q_ww = _quadratic_form(stiffness, psi)
+        e = chamfer.misalignment
+        self._q_uu = q_uu
+        grid = _curve_grid(chamfer)
+        if chamfer.geometry == "edge":
+            cos, sin = np.cos(grid), np.sin(grid)
+            # ½[(e − r c)² q_uu + 2(e − r c)(−r s) q_uw + r² s² q_ww]
+            #   = ½ e² q_uu − r e (c q_uu + s q_uw) + ½ r² (c² q_uu + 2 c s q_uw + s² q_ww)
+            self._const = 0.5 * e * e * q_uu[:, None]
+            self._linear = -e * (cos * q_uu[:, None] + sin * q_uw[:, None])
+            self._square = 0.5 * (cos * cos * q_uu[:, None] + 2 * cos * sin * q_uw[:, None]
+                                  + sin * sin * q_ww[:, None])
+        else:
+            rise, b = tangential_rise(grid, chamfer.radius), grid
+            # ½[(α + R)² q_uu + 2(α + R) b q_uw + b² q_ww]
+            #   = ½ α² q_uu + α (R q_uu + b q_uw) + ½ (R² q_uu + 2 R b q_uw + b² q_ww)
+            self._linear = rise * q_uu[:, None] + b * q_uw[:, None]
+            self._square = 0.5 * (rise * rise * q_uu[:, None] + 2 * rise * b * q_uw[:, None]
+                                  + b * b * q_ww[:, None])
+
+    def at(self, s: np.ndarray) -> np.ndarray:
+        """½ dᵀ C⁻¹ d (J) at the curve points of wall penetration s (m,): (m, n)."""
+        r = self.chamfer.clearance + np.asarray(s, dtype=float)
+        if self.chamfer.geometry == "edge":
+            return np.asarray(self._const + r[:, None] * self._linear
+                              + (r * r)[:, None] * self._square)
+        alpha = self.chamfer.misalignment - r
+        return np.asarray((0.5 * alpha * alpha * self._q_uu)[:, None]
+                          + alpha[:, None] * self._linear + self._square)
 
 
 def spring_energy_floor(linear: np.ndarray, stiffness: np.ndarray, curvature: float
@@ -101,8 +166,7 @@ def spring_energy_floor(linear: np.ndarray, stiffness: np.ndarray, curvature: fl
     return np.asarray(0.5 * x * x)
 
 
-def _min_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: np.ndarray,
-                  curvature: float | None) -> np.ndarray:
+def _min_on_curve(curves: _ArmCurves, s: np.ndarray, curvature: float | None) -> np.ndarray:
     """min V over each curve s = const (one per ψ), refined around the best grid point, J.
 
     On the curve ρ = c + s exactly, so the wall's share is ½ k_c max(0, s)² and only the arm's
@@ -110,7 +174,7 @@ def _min_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: n
     energy, less CERTIFICATE_CURVE_ALLOWANCE for the grid. ``curvature`` None: the linear
     model's own energy (no floor, no allowance).
     """
-    arm = _arm_on_curve(stiffness, chamfer, psi, s)
+    arm = curves.at(s)
     k = np.argmin(arm, axis=1)
     rows = np.arange(arm.shape[0])
     # the curve is smooth and the grid fine: a parabola through three points refines the min
@@ -119,8 +183,9 @@ def _min_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: n
     with np.errstate(invalid="ignore", divide="ignore"):
         low = np.where(curv > 0, mid - (hi - lo) ** 2 / (8 * curv), mid)
     if curvature is not None:
-        low = spring_energy_floor(low, stiffness, curvature) * (1 - CERTIFICATE_CURVE_ALLOWANCE)
-    return np.asarray(low + 0.5 * chamfer.contact_stiffness * np.maximum(s, 0.0) ** 2)
+        low = spring_energy_floor(low, curves.stiffness, curvature) * \
+            (1 - CERTIFICATE_CURVE_ALLOWANCE)
+    return np.asarray(low + 0.5 * curves.chamfer.contact_stiffness * np.maximum(s, 0.0) ** 2)
 
 
 def bore_energy(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, force: float, *,
@@ -142,8 +207,9 @@ def bore_energy(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, force: fl
     h = lin.kinematic_curvature
     s_max = np.full(psi.size, force / chamfer.contact_stiffness)
     resting = 0.5 * np.add(*_resting_contact(stiffness, h, chamfer, psi, float(s_max[0])))
-    rest = _min_on_curve(stiffness, chamfer, psi, resting, None if model_rest else h)
-    return rest, _min_on_curve(stiffness, chamfer, psi, s_max, h)
+    curves = _ArmCurves(stiffness, chamfer, psi)
+    rest = _min_on_curve(curves, resting, None if model_rest else h)
+    return rest, _min_on_curve(curves, s_max, h)
 
 
 def _resting_contact(stiffness: np.ndarray, curvature: float, chamfer: Chamfer,
@@ -164,15 +230,16 @@ def _cached_resting(stiffness: bytes, curvature: float, chamfer: Chamfer, psi: b
 
 def _golden(stiffness: np.ndarray, curvature: float, chamfer: Chamfer, psi: np.ndarray,
             upper: float) -> tuple[np.ndarray, np.ndarray]:
+    curves = _ArmCurves(stiffness, chamfer, psi)
     lo, hi = np.zeros(psi.size), np.full(psi.size, upper)
     ratio = (math.sqrt(5) - 1) / 2  # golden section: one new evaluation per step
     m1, m2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
-    v1, v2 = (_min_on_curve(stiffness, chamfer, psi, m, curvature) for m in (m1, m2))
+    v1, v2 = (_min_on_curve(curves, m, curvature) for m in (m1, m2))
     for _ in range(CERTIFICATE_SEARCH_STEPS):  # V_min(s) is unimodal in s
         left = v1 < v2  # the minimum is in [lo, m2]
         hi, lo = np.where(left, m2, hi), np.where(left, lo, m1)
         m_new = np.where(left, hi - ratio * (hi - lo), lo + ratio * (hi - lo))
-        v_new = _min_on_curve(stiffness, chamfer, psi, m_new, curvature)
+        v_new = _min_on_curve(curves, m_new, curvature)
         m1, v1, m2, v2 = (np.where(left, m_new, m2), np.where(left, v_new, v2),
                           np.where(left, m1, m_new), np.where(left, v1, v_new))
         m1, m2, v1, v2 = (np.minimum(m1, m2), np.maximum(m1, m2),
@@ -200,8 +267,9 @@ def force_after(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, energy: n
     span = chamfer.misalignment + chamfer.clearance
     lo = _resting_contact(stiffness, h, chamfer, psi, span)[1]
     hi = np.full(psi.size, span)
-    f_lo = _min_on_curve(stiffness, chamfer, psi, lo, h) - e_safe
-    f_hi = _min_on_curve(stiffness, chamfer, psi, hi, h) - e_safe
+    curves = _ArmCurves(stiffness, chamfer, psi)
+    f_lo = _min_on_curve(curves, lo, h) - e_safe
+    f_hi = _min_on_curve(curves, hi, h) - e_safe
     beyond = f_hi <= 0  # no useful bound
     # The crossing V_min(s) = E is bracketed by [lo, hi] (V_min(lo) <= E < V_min(hi)) and
     # found by false position with the Illinois rule: superlinear on a smooth V_min, and the
@@ -222,7 +290,7 @@ def force_after(lin: Linearization, chamfer: Chamfer, psi: np.ndarray, energy: n
         # then closes from that side, not by ever smaller false-position steps
         mid = np.clip(mid, lo + 0.5 * tol, hi - 0.5 * tol)
         mid = np.where(open_, mid, hi)
-        f_mid = _min_on_curve(stiffness, chamfer, psi, mid, h) - e_safe
+        f_mid = _min_on_curve(curves, mid, h) - e_safe
         below = (f_mid <= 0) & open_
         above = (f_mid > 0) & open_
         # Illinois: an end kept twice in a row has its value halved

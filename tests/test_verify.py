@@ -12,7 +12,14 @@ import pytest
 import solver.verify as verify_module
 from app.figures import plan_before_edge_law
 from solver.baselines import _closest, constant_speed_profile
-from solver.certificate import _min_on_curve, bore_energy, force_after, spring_energy_floor
+from solver.certificate import (
+    _arm_on_curve,
+    _ArmCurves,
+    _min_on_curve,
+    bore_energy,
+    force_after,
+    spring_energy_floor,
+)
 from solver.constants import (
     VERIFY_BATCH,
     VERIFY_PSI_MAX_FACTOR,
@@ -654,9 +661,9 @@ def test_the_certificates_bound_is_the_crossing_from_above(robot: RobotParams,
         force = force_after(lin, part, psi, energy)
         s = force / part.contact_stiffness
         h = lin.kinematic_curvature
-        assert np.all(_min_on_curve(stiffness, part, psi, s, h) > energy)
-        assert np.all(_min_on_curve(stiffness, part, psi, s - 1e-5 / part.contact_stiffness, h)
-                      <= energy)
+        curves = _ArmCurves(stiffness, part, psi)
+        assert np.all(_min_on_curve(curves, s, h) > energy)
+        assert np.all(_min_on_curve(curves, s - 1e-5 / part.contact_stiffness, h) <= energy)
 
 
 def test_the_certificates_floor_leaves_a_stiff_walls_window(robot: RobotParams) -> None:
@@ -727,13 +734,36 @@ def test_the_curve_minimum_is_below_a_fine_grids(robot: RobotParams, geometry: s
         for force in (5.0, 35.36):
             s = np.full(psi.size, force / k_c)
             wall = 0.5 * k_c * s**2
-            got = _min_on_curve(stiffness, part, psi, s, h) - wall
+            got = _min_on_curve(_ArmCurves(stiffness, part, psi), s, h) - wall
             with monkeypatch.context() as m:
                 m.setattr(certificate, "CERTIFICATE_CURVE_POINTS", 16384)
                 fine = certificate._arm_on_curve(stiffness, part, psi, s).min(axis=1)
             want = spring_energy_floor(fine, stiffness, h)
             assert np.all(got <= want)
             assert np.all(got >= want * (1 - 1e-5 - 1e-6))
+
+
+@pytest.mark.parametrize("geometry", ["edge", "paper"])
+def test_the_searches_curve_energy_is_the_direct_forms(robot: RobotParams, geometry: str) -> None:
+    """_ArmCurves (the energy as a polynomial in the wall radius, its coefficients computed
+    once per direction set) gives _arm_on_curve's values (the points built and squared at each
+    radius), to rounding of the curve's largest term, and the same least point, from inside
+    the clearance to far past the limit, at soft and stiff walls."""
+    lin = linearize(robot)
+    stiffness = np.linalg.inv(lin.compliance)
+    psi = np.radians(np.arange(0.0, 360.0, 3.7))
+    rng = np.random.default_rng(8)
+    for k_c in (1e6, 1e7, 1e8):
+        part = Chamfer(geometry=geometry, contact_stiffness=k_c)  # type: ignore[arg-type]
+        curves = _ArmCurves(stiffness, part, psi)
+        for force in (-20.0, 0.0, 1.0, 35.36, 500.0):
+            s = force / k_c * rng.uniform(0.5, 1.5, psi.size)
+            want = _arm_on_curve(stiffness, part, psi, s)
+            got = curves.at(s)
+            scale = np.max(np.abs(want), axis=1, keepdims=True)
+            assert np.all(np.abs(got - want) <= 1e-13 * scale), (k_c, force)
+            assert np.all(want.min(axis=1) > 0)  # the test compares something
+            np.testing.assert_array_equal(np.argmin(got, axis=1), np.argmin(want, axis=1))
 
 
 @pytest.mark.parametrize("speed", [1e-3, 0.2e-3])
@@ -1003,3 +1033,4 @@ def test_directions_are_simulated_alike_in_batches_of_any_size(
     one = force_histories(robot, part, lim, profile, psis[3:4])
     assert np.array_equal(one.normal[0], force_histories(robot, part, lim, profile,
                                                           psis[:9]).normal[3])
+
