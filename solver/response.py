@@ -48,7 +48,7 @@ def _dae(steps_per_call: int) -> tuple[dict[str, ca.SX], np.ndarray]:
     s = ca.SX.sym("s")
     p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
     f0, f1, h = ca.SX.sym("f0", 2), ca.SX.sym("f1", 2), ca.SX.sym("h")
-    ode = h * model.ode_scaled(x, f0 + (f1 - f0) * s, p)
+    ode = ca.cse(h * model.ode_scaled(x, f0 + (f1 - f0) * s, p))  # see verify._integrator
     grid = np.linspace(0.0, 1.0, steps_per_call + 1)[1:]
     return {"x": x, "t": s, "p": ca.vertcat(p, f0, f1, h), "ode": ode}, grid
 

@@ -398,7 +398,9 @@ def _integrator(window: str, method: str) -> _Lanes:
                                            wall_only=True)
         points = VERIFY_BORE_POINTS
         par = ca.vertcat(p, ch, psi, length)
-    ode = length * model.ode_scaled(x, lateral, p)
+    # each subexpression once: the model repeats the joints' sines and cosines (90 of them,
+    # 16 after this), and gcc must call sin and cos every time they are written (errno)
+    ode = ca.cse(length * model.ode_scaled(x, lateral, p))
     grid = np.linspace(0.0, 1.0, points)[1:]
     adams = {**VERIFY_NONSTIFF_OPTIONS, "reltol": VERIFY_RTOL * VERIFY_NONSTIFF_TOL_FACTOR,
              "abstol": VERIFY_ATOL * VERIFY_NONSTIFF_TOL_FACTOR}
