@@ -636,3 +636,46 @@ def linearize(robot: RobotParams) -> Linearization:
             field="joint_stiffness",
         )
     return lin
+
+
+def integrated(f: ca.Function, x0: np.ndarray, par: np.ndarray) -> np.ndarray:
+    """An integrator's (or a map of one's) ``xf`` for ``x0`` and ``p``, its other inputs zero:
+    ``np.array(f(x0=x0, p=par)["xf"])``, through CasADi's buffer API.
+
+    numpy's memory is bound to the call, with no DM in between. (A call with numpy arguments
+    converts them to DM and its result back, element by element, with the interpreter's lock
+    held: a tenth of a 24-direction verifier chunk's time, and the verifier's two lanes waited
+    for each other's conversions; measured 22.9 -> 20.1 ms on one lane, 25.8 -> 21.1 ms on
+    two.) A buffer per call, since it holds the call's memory (18 µs to make). A call that
+    fails is run again the ordinary way, which raises CasADi's RuntimeError with the
+    integrator's reason.
+
+    Parameters
+    ----------
+    f : casadi.Function
+        Dense inputs ``x0`` and ``p`` and a dense output ``xf``.
+    x0, par : arrays of f's input shapes (read in column-major order)
+    """
+    buf, run = f.buffer()
+    args = {"x0": x0, "p": par}
+    held = []  # the bound arrays live until the call returns
+    for i, name in enumerate(f.name_in()):
+        given = args.get(name)
+        arr = np.zeros(f.nnz_in(i)) if given is None else \
+            np.ascontiguousarray(np.asarray(given, dtype=float).ravel(order="F"))
+        if arr.size != f.nnz_in(i):
+            raise ValueError(f"{f.name()}: input {name} needs {f.nnz_in(i)} values, "
+                             f"got {arr.size}")
+        held.append(arr)
+        buf.set_arg(i, memoryview(arr))
+    outs = [np.empty(f.nnz_out(i)) for i in range(f.n_out())]
+    for i, out in enumerate(outs):
+        buf.set_res(i, memoryview(out))
+    run()
+    if buf.ret() != 0:
+        f(x0=x0, p=par)  # raises CasADi's RuntimeError, with the integrator's reason
+        raise RuntimeError(f"{f.name()} returned {buf.ret()}")  # pragma: no cover
+    k = f.name_out().index("xf")
+    if not f.sparsity_out(k).is_dense():  # pragma: no cover - an integrator's xf is dense
+        raise ValueError(f"{f.name()}: xf is not dense")
+    return outs[k].reshape(f.size_out(k), order="F")

@@ -30,7 +30,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter, NotConverged
 from solver.geometry import compat_depth_law, wrap_angle
-from solver.model import cached_jit, get_model, linearize
+from solver.model import cached_jit, get_model, integrated, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, RobotParams
 from solver.profile import check_time_grid
 from solver.vectorize import Vectorized
@@ -81,7 +81,7 @@ def prepare() -> None:
 
 def _run(integ: ca.Function, x0: np.ndarray, par: np.ndarray, t_start: float) -> np.ndarray:
     try:
-        return np.array(integ(x0=x0, p=par)["xf"])
+        return integrated(integ, x0, par)
     except RuntimeError as exc:  # cvodes reports failure by raising
         raise NotConverged(
             f"lateral response integration failed after t = {t_start:.6g} s: {exc}",

@@ -108,7 +108,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter, NotConverged, TooExpensive
 from solver.geometry import offset, penetration
-from solver.model import Linearization, cached_jit_copies, get_model, linearize
+from solver.model import Linearization, cached_jit_copies, get_model, integrated, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, Limits, RobotParams
 from solver.profile import POLY_ORDER, Profile
 from solver.vectorize import Vectorized
@@ -350,7 +350,7 @@ class _Lanes:
 
         def call(lane: int, cols: np.ndarray) -> np.ndarray:
             f = self._mapped(lane, cols.size)
-            return np.array(f(x0=x0[:, cols], p=par[:, cols])["xf"])
+            return integrated(f, x0[:, cols], par[:, cols])
 
         # submitted outside the try: an executor shut down (the interpreter exiting) is
         # not an integrator's failure

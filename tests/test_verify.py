@@ -1034,3 +1034,27 @@ def test_directions_are_simulated_alike_in_batches_of_any_size(
     assert np.array_equal(one.normal[0], force_histories(robot, part, lim, profile,
                                                           psis[:9]).normal[3])
 
+
+def test_an_integrator_that_fails_is_reported_with_cvodes_reason() -> None:
+    """The lanes' buffer calls: a run that fails raises NotConverged with the integrator's
+    own message (the buffer API returns only a flag), and one that succeeds gives the
+    ordinary call's values to the bit."""
+    import casadi as ca
+
+    from solver.errors import NotConverged
+    from solver.verify import _Lanes
+
+    x, k = ca.SX.sym("x", 6), ca.SX.sym("k")
+    dae = {"x": x, "p": k, "ode": -k * x}
+    grid = np.linspace(0.0, 1.0, 5)[1:]
+    good = ca.integrator("good", "cvodes", dae, 0.0, grid, {"reltol": 1e-10})
+    bad = ca.integrator("bad", "cvodes", dae, 0.0, grid, {"max_num_steps": 2})
+    x0 = np.arange(12.0).reshape(6, 2)
+    par = np.array([[1.0, 3.0]])
+    got = _Lanes((good, good)).run(x0, par)
+    want = np.array(good.map(2)(x0=x0, p=par)["xf"])
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_allclose(got[:, 3], x0[:, 0] * np.exp(-1.0), rtol=1e-8)
+    reason = r"verification integrator failed: (?s:.*)CV_TOO_MUCH_WORK"
+    with pytest.raises(NotConverged, match=reason):
+        _Lanes((bad,)).run(x0, par * 1e4)
