@@ -656,6 +656,7 @@ def integrated(f: ca.Function, x0: np.ndarray, par: np.ndarray) -> np.ndarray:
         Dense inputs ``x0`` and ``p`` and a dense output ``xf``.
     x0, par : arrays of f's input shapes (read in column-major order)
     """
+    buf: Any  # (its stub asks for a size the binding itself takes from the memoryview)
     buf, run = f.buffer()
     args = {"x0": x0, "p": par}
     held = []  # the bound arrays live until the call returns
@@ -667,10 +668,10 @@ def integrated(f: ca.Function, x0: np.ndarray, par: np.ndarray) -> np.ndarray:
             raise ValueError(f"{f.name()}: input {name} needs {f.nnz_in(i)} values, "
                              f"got {arr.size}")
         held.append(arr)
-        buf.set_arg(i, memoryview(arr))
+        buf.set_arg(i, arr.data)
     outs = [np.empty(f.nnz_out(i)) for i in range(f.n_out())]
     for i, out in enumerate(outs):
-        buf.set_res(i, memoryview(out))
+        buf.set_res(i, out.data)
     run()
     if buf.ret() != 0:
         f(x0=x0, p=par)  # raises CasADi's RuntimeError, with the integrator's reason
