@@ -762,22 +762,10 @@ class Planner:
                 # before a tighter bound or energy margin everywhere (default arm, all joints
                 # x1.05: two tightenings moved the verified peak from 36.15 to 36.04 N)
                 over = v.peak > v.limit
-                worst = float(np.mod(v.worst_psi if over else v.bore_worst_psi, math.pi))
-                distances = _angle_distances(worst, psi)
-                nearest = int(np.argmin(distances))  # the planning direction nearest it
-                gap = float(distances[nearest])
-                # (counted against the grid, so that directions carried over from neighbour
-                # to neighbour stay bounded)
-                exchange = gap > PLAN_EXCHANGE_MIN_GAP and psi.size < grid + PLAN_MAX_EXCHANGES
-                # a worst direction just beside a planning one (a steep maximum over ψ: the
-                # edge law's cusp at the corner) moves it there: from its flank a tighter
-                # bound need not reach the top
-                move = over and VERIFY_REFINE_RESOLUTION < gap <= PLAN_EXCHANGE_MIN_GAP and \
-                    sum(a.action == "move" for a in history) < PLAN_MAX_EXCHANGES
+                repair, worst, nearest = _direction_repair(v, psi, grid, history)
                 action = "relax" if relax else "accept" if done else \
                     "give up" if attempt == PLAN_MAX_ATTEMPTS else \
-                    "exchange" if exchange else "move" if move else \
-                    "tighten" if over else "calm"
+                    repair or ("tighten" if over else "calm")
                 wanted = action
                 if budget.overdue() and action not in ("accept", "give up"):  # no more
                     action = "accept" if action == "relax" else "out of time"
@@ -1109,6 +1097,38 @@ def _predictions(nlp: BuiltNLP, data: ProblemData, w: np.ndarray, psi: np.ndarra
         [np.stack([np.interp(inside, t_all, defl[j, :, i]) for i in range(2)], axis=1)
          for j in range(n_psi)])
     return psi.copy(), pred_f, pred_d
+
+
+def _direction_repair(v: Verification, psi: np.ndarray, grid: int,
+                      history: list[Attempt]) -> tuple[str | None, float, int]:
+    """What the servo loop does about a failed verdict's worst direction: ``"exchange"`` (a
+    planning direction more, there), ``"move"`` (the nearest planning direction onto it) or
+    None (a tighter bound or energy margin instead); with that direction (rad, modulo π: the
+    servo planner's directions are a list of its own, not NLP slots) and the index of the
+    planning direction nearest it.
+
+    The worst direction is the peak's where the peak is over the limit, else the bore
+    bound's. One more than PLAN_EXCHANGE_MIN_GAP from every planning direction joins them,
+    while they number fewer than ``grid`` + PLAN_MAX_EXCHANGES (so that directions carried
+    over from neighbour to neighbour stay bounded): the default arm with all joints x1.05
+    moved its verified peak from 36.15 to 36.04 N in two tightenings. A peak over the limit
+    just beside a planning direction (more than the verifier's resolution away) sits on a
+    steep maximum over ψ, the edge law's cusp at the corner: from its flank a tighter bound
+    need not reach the top (the same neighbour's plan came back the same three times,
+    22.633-22.634 ms at 36.2 N), so that direction moves onto it, PLAN_MAX_EXCHANGES times
+    at most.
+    """
+    over = v.peak > v.limit
+    worst = float(np.mod(v.worst_psi if over else v.bore_worst_psi, math.pi))
+    distances = _angle_distances(worst, psi)
+    nearest = int(np.argmin(distances))
+    gap = float(distances[nearest])
+    if gap > PLAN_EXCHANGE_MIN_GAP and psi.size < grid + PLAN_MAX_EXCHANGES:
+        return "exchange", worst, nearest
+    if over and VERIFY_REFINE_RESOLUTION < gap <= PLAN_EXCHANGE_MIN_GAP and \
+            sum(a.action == "move" for a in history) < PLAN_MAX_EXCHANGES:
+        return "move", worst, nearest
+    return None, worst, nearest
 
 
 def _check_method(method: str) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
@@ -11,7 +10,6 @@ import pytest
 from solver.axis import effective_jerk
 from solver.bounds import kinematic_time
 from solver.constants import (
-    PLAN_EXCHANGE_MIN_GAP,
     PLAN_MAX_EXCHANGES,
     SERVO_ENERGY_TOLERANCE,
     SERVO_ROW_TOLERANCE,
@@ -197,27 +195,45 @@ def test_a_servo_plan_is_verified_on_its_servo_grid_and_agrees_with_the_nlp(
 
 def test_a_worst_direction_beside_a_planning_one_moves_it_there(
         robot: RobotParams, chamfer: Chamfer) -> None:
-    """The default arm with every joint 1.05x stiffer, from the default's servo plan: its
-    verified peak is over the bound on a steep maximum over ψ (the edge law's cusp at the
-    corner) 0.3° beside a planning direction that the exchange put there. Tightened from that
-    direction's flank, the plan came back the same three times (T 22.633, 22.634, 22.634 ms,
-    the peak 36.2 N each time); the planning direction moves onto the worst one instead, and
-    the next plan is verified."""
+    """The servo loop's repair of a verdict's worst direction (solver.plan._direction_repair),
+    on a real verification with its peak set over the limit: 0.3° beside a planning
+    direction (the edge law's cusp at the corner, where the default arm x1.05 once came back
+    the same three times from a tightening) moves that direction onto it; 3° away adds a
+    direction; within the verifier's resolution, or after PLAN_MAX_EXCHANGES moves, neither
+    (a tighter bound). A bore failure is never moved. (This was an end-to-end plan of that
+    neighbour; the servo method's path there changes with rounding: joint stiffnesses 1e-12
+    apart gave T 22.650-22.686 ms by different repairs, so it no longer moves.)"""
+    from dataclasses import replace
+
+    from solver.baselines import constant_speed_profile
+    from solver.plan import Attempt, _direction_repair
+    from solver.verify import verify
+
     limits = Limits()
-    planner = Planner()
-    assert planner.plan(robot, chamfer, limits, method="servo").status == "optimal"
-    stiffer = robot.replace(joint_stiffness=tuple(1.05 * k for k in robot.joint_stiffness))
-    plan = planner.plan(stiffer, chamfer, limits, method="servo")
-    assert plan.status == "optimal", plan.message
-    actions = [a.action for a in plan.attempts]
-    assert "move" in actions and "tighten" not in actions
-    for before, after in itertools.pairwise(plan.attempts):
-        if before.action == "move":
-            worst = before.worst_psi % math.pi
-            assert min(abs(worst - x) for x in after.psi) < 1e-12
-            assert len(after.psi) == len(before.psi)  # moved, not added
-            gap = min(min(abs(worst - x), math.pi - abs(worst - x)) for x in before.psi)
-            assert gap <= PLAN_EXCHANGE_MIN_GAP
+    ver = verify(robot, chamfer, limits, constant_speed_profile(1e-3, chamfer, limits),
+                 grid_only=True)
+    psi = np.linspace(0.0, math.pi, 16, endpoint=False)
+    over = replace(ver, peak=1.02 * ver.limit)
+
+    def beside(degrees: float, verdict: object = over) -> object:
+        return replace(verdict, worst_psi=psi[3] + math.pi + math.radians(degrees),
+                       bore_worst_psi=psi[3] + math.radians(degrees))
+
+    action, worst, nearest = _direction_repair(beside(0.3), psi, 16, [])
+    assert (action, nearest) == ("move", 3)
+    assert worst == pytest.approx(psi[3] + math.radians(0.3), abs=1e-12)  # modulo π
+    assert _direction_repair(beside(-0.3), psi, 16, [])[0] == "move"
+    assert _direction_repair(beside(3.0), psi, 16, [])[0] == "exchange"
+    assert _direction_repair(beside(3.0), psi, 16 - PLAN_MAX_EXCHANGES, [])[0] is None
+    assert _direction_repair(beside(0.05), psi, 16, [])[0] is None  # on it already
+    moved = [Attempt((), 1.0, 0.02, 36.0, 0.0, "move")] * PLAN_MAX_EXCHANGES
+    assert _direction_repair(beside(0.3), psi, 16, moved)[0] is None
+    assert _direction_repair(beside(0.3), psi, 16, moved[1:])[0] == "move"
+    # the peak within the limit: the bore's worst direction is exchanged, never moved
+    bore = replace(ver, peak=0.9 * ver.limit)
+    assert _direction_repair(beside(3.0, bore), psi, 16, [])[0] == "exchange"
+    assert _direction_repair(beside(0.3, bore), psi, 16, [])[0] is None
+    assert ver.peak <= ver.limit  # the verdict replaced above is a real, passing one
 
 
 def test_a_motions_crossing_time_is_exact_and_takes_pieces_shorter_than_a_servo_runs() -> None:
