@@ -638,45 +638,60 @@ def linearize(robot: RobotParams) -> Linearization:
     return lin
 
 
-def integrated(f: ca.Function, x0: np.ndarray, par: np.ndarray) -> np.ndarray:
-    """An integrator's (or a map of one's) ``xf`` for ``x0`` and ``p``, its other inputs zero:
-    ``np.array(f(x0=x0, p=par)["xf"])``, through CasADi's buffer API.
+def buffered_call(f: ca.Function, *args: np.ndarray | float, **named: np.ndarray | float
+                  ) -> list[np.ndarray]:
+    """``f`` evaluated on dense numpy arguments, its dense outputs as numpy arrays (each of
+    ``f.size_out(i)``): ``args`` are its first inputs in order, ``named`` others by name, and
+    inputs not given are zero (an integrator's z0, u and adjoint seeds).
 
-    numpy's memory is bound to the call, with no DM in between. (A call with numpy arguments
-    converts them to DM and its result back, element by element, with the interpreter's lock
-    held: a tenth of a 24-direction verifier chunk's time, and the verifier's two lanes waited
-    for each other's conversions; measured 22.9 -> 20.1 ms on one lane, 25.8 -> 21.1 ms on
-    two.) A buffer per call, since it holds the call's memory (18 µs to make). A call that
-    fails is run again the ordinary way, which raises CasADi's RuntimeError with the
-    integrator's reason.
-
-    Parameters
-    ----------
-    f : casadi.Function
-        Dense inputs ``x0`` and ``p`` and a dense output ``xf``.
-    x0, par : arrays of f's input shapes (read in column-major order)
+    Through CasADi's FunctionBuffer, numpy's memory bound to the call, with no DM in between.
+    A call with numpy arguments converts them to DM and its outputs back element by element,
+    with the interpreter's lock held: a DM of 14,000 numbers took 1.3 ms to convert, 0.4 of a
+    planning-model sensitivity simulation's time; a 24-direction verifier chunk took 22.9 ms
+    instead of 20.1 on one lane and 25.8 instead of 21.1 on two (they waited for each other's
+    conversions). A buffer per call, so that concurrent calls share no memory (18 µs to make).
+    A map's unmapped argument may be given once: it is repeated across the copies, as a DM
+    call does. A call that fails is run again the ordinary way, which raises CasADi's
+    RuntimeError with its reason (an integrator's CVODES flag); the buffer gives a flag alone.
     """
-    buf: Any  # (its stub asks for a size the binding itself takes from the memoryview)
+    buf: Any  # (its stub asks for a size beside the buffer; the binding takes the buffer alone)
     buf, run = f.buffer()
-    args = {"x0": x0, "p": par}
-    held = []  # the bound arrays live until the call returns
+    given = dict(zip(f.name_in(), args, strict=False))
+    unknown = set(named) - set(f.name_in())
+    if len(args) > f.n_in() or unknown or set(given) & set(named):
+        raise ValueError(f"{f.name()}: arguments do not match its inputs {f.name_in()}")
+    given.update(named)
+    keep = []  # the bound arrays live until the call returns
     for i, name in enumerate(f.name_in()):
-        given = args.get(name)
-        arr = np.zeros(f.nnz_in(i)) if given is None else \
-            np.ascontiguousarray(np.asarray(given, dtype=float).ravel(order="F"))
-        if arr.size != f.nnz_in(i):
-            raise ValueError(f"{f.name()}: input {name} needs {f.nnz_in(i)} values, "
-                             f"got {arr.size}")
-        held.append(arr)
-        buf.set_arg(i, arr.data)
-    outs = [np.empty(f.nnz_out(i)) for i in range(f.n_out())]
-    for i, out in enumerate(outs):
-        buf.set_res(i, out.data)
+        rows, cols = f.size_in(i)
+        if not f.sparsity_in(i).is_dense():
+            raise ValueError(f"{f.name()}: input {name} is not dense")
+        arr = np.asarray(given.get(name, np.zeros((rows, cols))), dtype=float)
+        arr = arr.reshape(rows, -1) if arr.ndim < 2 else arr
+        if rows * cols == 0:
+            arr = np.zeros((rows, cols))
+        elif arr.shape[0] != rows or arr.shape[1] == 0 or cols % arr.shape[1]:
+            raise ValueError(f"{f.name()}: input {name} has shape {arr.shape}, not "
+                             f"({rows}, {cols}) or a repeated part of it")
+        flat = np.ascontiguousarray(np.tile(arr, (1, cols // max(arr.shape[1], 1)))
+                                    .ravel(order="F"))
+        keep.append(flat)
+        buf.set_arg(i, flat.data)
+    outs = []
+    for i in range(f.n_out()):
+        if not f.sparsity_out(i).is_dense():
+            raise ValueError(f"{f.name()}: output {i} is not dense")
+        out = np.zeros(f.size_out(i)[::-1])  # transposed: filled column-major
+        buf.set_res(i, out.reshape(-1).data)
+        outs.append(out)
     run()
     if buf.ret() != 0:
-        f(x0=x0, p=par)  # raises CasADi's RuntimeError, with the integrator's reason
-        raise RuntimeError(f"{f.name()} returned {buf.ret()}")  # pragma: no cover
-    k = f.name_out().index("xf")
-    if not f.sparsity_out(k).is_dense():  # pragma: no cover - an integrator's xf is dense
-        raise ValueError(f"{f.name()}: xf is not dense")
-    return outs[k].reshape(f.size_out(k), order="F")
+        f(*args, **named)  # raises CasADi's RuntimeError, with the reason
+        raise RuntimeError(f"{f.name()} failed to evaluate")  # pragma: no cover
+    return [o.T for o in outs]
+
+
+def integrated(f: ca.Function, x0: np.ndarray, par: np.ndarray) -> np.ndarray:
+    """An integrator's (or a map of one's) ``xf`` for ``x0`` and ``p``, the other inputs
+    zero: ``np.array(f(x0=x0, p=par)["xf"])`` through :func:`buffered_call`."""
+    return buffered_call(f, x0=x0, p=par)[f.index_out("xf")]

@@ -47,7 +47,7 @@ from solver.constants import (
     PLANNING_SUBSTEP_PHASE,
 )
 from solver.errors import InvalidParameter
-from solver.model import Linearization, cached_compiled, linearize
+from solver.model import Linearization, buffered_call, cached_compiled, linearize
 from solver.params import Chamfer, RobotParams
 from solver.profile import QUINTIC
 from solver.verify import chamfer_vector, contact_force_expr
@@ -469,40 +469,6 @@ class PlanningModel:
             d_energy = np.einsum("mi,mik->mk", e_out[1].T, S)
         return Prediction(np.arange(n * q + 1) * self.h, normal, wall, x.T.copy(), energy,
                           d_normal, d_energy, S)
-
-
-def buffered_call(f: ca.Function, *args: np.ndarray | float) -> list[np.ndarray]:
-    """``f`` evaluated on dense numpy arguments, its dense outputs as numpy arrays.
-
-    Through CasADi's FunctionBuffer (numpy memory in and out, no DM): converting a DM of
-    14,000 numbers to numpy took 1.3 ms, 0.4 of a sensitivity simulation's time; the buffer
-    costs microseconds. One buffer per call, so that concurrent calls share no memory.
-    """
-    buf, run = f.buffer()
-    keep = []
-    for i, a in enumerate(args):
-        rows, cols = f.size_in(i)
-        arr = np.asarray(a, dtype=float)
-        arr = arr.reshape(rows, -1) if arr.ndim < 2 else arr
-        if arr.shape[0] != rows or cols % arr.shape[1]:
-            raise ValueError(f"{f.name()}: argument {i} has shape {arr.shape}, not "
-                             f"({rows}, {cols}) or a repeated part of it")
-        # a map's unmapped argument is repeated across its copies, as a DM call does
-        flat = np.tile(arr, (1, cols // arr.shape[1])).ravel(order="F")
-        keep.append(flat)
-        # the stubs ask for a size beside the buffer; the binding takes the buffer alone
-        buf.set_arg(i, memoryview(flat))  # type: ignore[call-arg, arg-type]
-    outs = []
-    for i in range(f.n_out()):
-        if not f.sparsity_out(i).is_dense():
-            raise ValueError(f"{f.name()}: output {i} is not dense")
-        out = np.zeros(f.size_out(i)[::-1])  # transposed: filled column-major
-        buf.set_res(i, memoryview(out.reshape(-1)))  # type: ignore[call-arg, arg-type]
-        outs.append(out)
-    run()
-    if buf.ret() != 0:
-        raise RuntimeError(f"{f.name()} failed to evaluate")
-    return [o.T for o in outs]
 
 
 def _jerks(jerk: np.ndarray) -> np.ndarray:
