@@ -31,7 +31,6 @@ import argparse
 import json
 import math
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -180,12 +179,16 @@ def _measure(trees: list[tuple[str, Path]], cases: int, method: str
     return {label: (workers[label][1], rows[label]) for label, _ in trees}
 
 
-def _p(values: list[float], q: float) -> str:
+def _rank(values: list[float], q: float) -> float:
+    """The nearest-rank q-th percentile (NaN for no values)."""
     if not values:
-        return "n/a"
+        return math.nan
     ordered = sorted(values)
-    k = min(len(ordered) - 1, max(0, math.ceil(q / 100 * len(ordered)) - 1))
-    return f"{ordered[k]:.2f}"
+    return ordered[min(len(ordered) - 1, max(0, math.ceil(q / 100 * len(ordered)) - 1))]
+
+
+def _p(values: list[float], q: float) -> str:
+    return "n/a" if not values else f"{_rank(values, q):.2f}"
 
 
 def main() -> None:
@@ -218,7 +221,7 @@ def main() -> None:
         for label in labels:
             vals = [float(r[key]) for r in results[label][1] if key in r]  # type: ignore[arg-type]
             cells.append(f"{_p(vals, 50)} / {_p(vals, 95)}")
-            medians.append(statistics.median(vals) if vals else math.nan)
+            medians.append(_rank(vals, 50))  # the p50 printed
         print(f"| {name} | {' | '.join(cells)} | {medians[0] / medians[-1]:.2f}x |")
     print(f"\n| case | status ({first} / {last}) | T [ms] | T [ms] | ΔT | "
           "best constant speed T [ms] |\n|---|---|---|---|---|---|")
