@@ -58,13 +58,8 @@ def _arm_on_curve(stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray, s: n
     The curve of all deflections d with ρ(d) = c + s: under ``"edge"`` the circle of radius c + s
     about e·u (o = e·u − d at angle ψ + β); under ``"paper"`` Δr_l = e − c − s + rise(Δr_t),
     parametrised by Δr_t. d = a·u + b·w (w ⟂ u), so dᵀ C⁻¹ d = a² q_uu + 2ab q_uw + b² q_ww.
-    (The searches evaluate the same through :class:`_ArmCurves`; this direct form is the
-    reference the tests hold it to.)
     """
-    q_uu, q_uw, q_ww = (q[:, None] for q in _quadratic_form(stiffness, psi))
-    r = (chamfer.clearance + s)[:, None]
-    a, b = _curve_points(chamfer, r)
-    return np.asarray(0.5 * (a * a * q_uu + 2 * a * b * q_uw + b * b * q_ww))
+    return _ArmCurves(stiffness, chamfer, psi).at(s)
 
 
 def _quadratic_form(stiffness: np.ndarray, psi: np.ndarray
@@ -77,68 +72,43 @@ def _quadratic_form(stiffness: np.ndarray, psi: np.ndarray
             np.einsum("im,ij,jm->m", w, stiffness, w))
 
 
-def _curve_grid(chamfer: Chamfer) -> np.ndarray:
-    """The curve's parameter at its CERTIFICATE_CURVE_POINTS points, (1, n): the angle β
-    (edge, rad) or the tangential deflection Δr_t (paper, m)."""
-    n = CERTIFICATE_CURVE_POINTS
-    if chamfer.geometry == "edge":
-        return np.linspace(-math.pi, math.pi, n, endpoint=False)[None, :]
-    return np.linspace(-4.0 * chamfer.misalignment, 4.0 * chamfer.misalignment, n)[None, :]
-
-
-def _curve_points(chamfer: Chamfer, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The curve's points (a, b) in the frame (u, w) of a direction, for the wall radius
-    ``r`` = c + s (m, (m, 1)): (m, n) each."""
-    e, grid = chamfer.misalignment, _curve_grid(chamfer)
-    if chamfer.geometry == "edge":
-        return e - r * np.cos(grid), -r * np.sin(grid)
-    return e - r + tangential_rise(grid, chamfer.radius), np.broadcast_to(grid, (r.size, grid.size))
-
-
 class _ArmCurves:
-    """The arm's linear energy ½ dᵀ C⁻¹ d along the curves s = const of directions ψ, as
-    :func:`_arm_on_curve` gives it, for any s from two arrays over the curve points.
+    """:func:`_arm_on_curve` for one arm, part and direction set at many s: what does not
+    depend on s (C⁻¹ in each direction's frame, the curve's parameter and its sines and
+    cosines) is computed once. A search asks for one ψ set at up to ~60 radii. The arithmetic
+    that depends on s is the direct form's, in its order, so the values are the same to the
+    bit (tests/test_verify.py).
 
-    With the curve's radius r = c + s, a direction's energy at a point is a polynomial of
-    degree 2 in r (edge: a = e − r cos β, b = −r sin β) or in α = e − r (paper:
-    a = α + rise(b), b fixed), whose coefficients depend on ψ and the point alone. A search
-    asks for one ψ set at up to ~60 radii; this costs each of them 4 array operations where
-    the direct form took 13 (the same values, to rounding: a few 1e-16 of the curve's
-    largest term, tests/test_verify.py).
+    (An expansion of the energy as a polynomial in the radius took 4 array operations a
+    radius instead of 13, the same energies to 1e-15 relative, and a third of force_after's
+    time; it moved the servo method's plans by up to ±6 % (that method's path depends on
+    rounding: docs/methods.md), so it was not kept. The direct form loses digits of e − r
+    where the curve passes through d = 0: 4e-9 relative there, of an energy near zero.)
     """
 
     def __init__(self, stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray) -> None:
         self.stiffness = stiffness
         self.chamfer = chamfer
-        q_uu, q_uw, q_ww = _quadratic_form(stiffness, psi)
-        e = chamfer.misalignment
-        self._q_uu = q_uu
-        grid = _curve_grid(chamfer)
+        self._q = tuple(q[:, None] for q in _quadratic_form(stiffness, psi))
+        n = CERTIFICATE_CURVE_POINTS
         if chamfer.geometry == "edge":
-            cos, sin = np.cos(grid), np.sin(grid)
-            # ½[(e − r c)² q_uu + 2(e − r c)(−r s) q_uw + r² s² q_ww]
-            #   = ½ e² q_uu − r e (c q_uu + s q_uw) + ½ r² (c² q_uu + 2 c s q_uw + s² q_ww)
-            self._const = 0.5 * e * e * q_uu[:, None]
-            self._linear = -e * (cos * q_uu[:, None] + sin * q_uw[:, None])
-            self._square = 0.5 * (cos * cos * q_uu[:, None] + 2 * cos * sin * q_uw[:, None]
-                                  + sin * sin * q_ww[:, None])
+            beta = np.linspace(-math.pi, math.pi, n, endpoint=False)[None, :]
+            self._cos, self._sin = np.cos(beta), np.sin(beta)
         else:
-            rise, b = tangential_rise(grid, chamfer.radius), grid
-            # ½[(α + R)² q_uu + 2(α + R) b q_uw + b² q_ww]
-            #   = ½ α² q_uu + α (R q_uu + b q_uw) + ½ (R² q_uu + 2 R b q_uw + b² q_ww)
-            self._linear = rise * q_uu[:, None] + b * q_uw[:, None]
-            self._square = 0.5 * (rise * rise * q_uu[:, None] + 2 * rise * b * q_uw[:, None]
-                                  + b * b * q_ww[:, None])
+            self._b = np.linspace(-4.0 * chamfer.misalignment, 4.0 * chamfer.misalignment,
+                                  n)[None, :]
+            self._rise = tangential_rise(self._b, chamfer.radius)
 
     def at(self, s: np.ndarray) -> np.ndarray:
         """½ dᵀ C⁻¹ d (J) at the curve points of wall penetration s (m,): (m, n)."""
-        r = self.chamfer.clearance + np.asarray(s, dtype=float)
+        e = self.chamfer.misalignment
+        q_uu, q_uw, q_ww = self._q
+        r = (self.chamfer.clearance + s)[:, None]
         if self.chamfer.geometry == "edge":
-            return np.asarray(self._const + r[:, None] * self._linear
-                              + (r * r)[:, None] * self._square)
-        alpha = self.chamfer.misalignment - r
-        return np.asarray((0.5 * alpha * alpha * self._q_uu)[:, None]
-                          + alpha[:, None] * self._linear + self._square)
+            a, b = e - r * self._cos, -r * self._sin
+        else:
+            a, b = e - r + self._rise, self._b
+        return np.asarray(0.5 * (a * a * q_uu + 2 * a * b * q_uw + b * b * q_ww))
 
 
 def spring_energy_floor(linear: np.ndarray, stiffness: np.ndarray, curvature: float

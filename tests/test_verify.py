@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+import solver.certificate as certificate
 import solver.verify as verify_module
 from app.figures import plan_before_edge_law
 from solver.baselines import _closest, constant_speed_profile
@@ -744,26 +745,46 @@ def test_the_curve_minimum_is_below_a_fine_grids(robot: RobotParams, geometry: s
 
 
 @pytest.mark.parametrize("geometry", ["edge", "paper"])
-def test_the_searches_curve_energy_is_the_direct_forms(robot: RobotParams, geometry: str) -> None:
-    """_ArmCurves (the energy as a polynomial in the wall radius, its coefficients computed
-    once per direction set) gives _arm_on_curve's values (the points built and squared at each
-    radius), to rounding of the curve's largest term, and the same least point, from inside
-    the clearance to far past the limit, at soft and stiff walls."""
+def test_the_searches_curve_energy_is_the_direct_forms_to_the_bit(robot: RobotParams,
+                                                                  geometry: str) -> None:
+    """_ArmCurves (what does not depend on s computed once per direction set) gives the
+    direct form's energies, written out here as it was, to the bit: at soft and stiff walls,
+    from inside the clearance to far past the limit, and where the curve passes through d = 0
+    (clearance 1e-10 m under the misalignment). (The servo method's plans change with any
+    rounding of these, docs/methods.md.)"""
     lin = linearize(robot)
     stiffness = np.linalg.inv(lin.compliance)
     psi = np.radians(np.arange(0.0, 360.0, 3.7))
     rng = np.random.default_rng(8)
-    for k_c in (1e6, 1e7, 1e8):
-        part = Chamfer(geometry=geometry, contact_stiffness=k_c)  # type: ignore[arg-type]
+
+    def direct(part: Chamfer, s: np.ndarray) -> np.ndarray:
+        e, c = part.misalignment, part.clearance
+        u = np.stack([np.cos(psi), np.sin(psi)])
+        w = np.stack([-u[1], u[0]])
+        q_uu = np.einsum("im,ij,jm->m", u, stiffness, u)[:, None]
+        q_uw = np.einsum("im,ij,jm->m", u, stiffness, w)[:, None]
+        q_ww = np.einsum("im,ij,jm->m", w, stiffness, w)[:, None]
+        n = certificate.CERTIFICATE_CURVE_POINTS
+        r = (c + s)[:, None]
+        if geometry == "edge":
+            beta = np.linspace(-np.pi, np.pi, n, endpoint=False)[None, :]
+            a, b = e - r * np.cos(beta), -r * np.sin(beta)
+        else:
+            b = np.linspace(-4.0 * e, 4.0 * e, n)[None, :]
+            a = e - r + certificate.tangential_rise(b, part.radius)
+        return 0.5 * (a * a * q_uu + 2 * a * b * q_uw + b * b * q_ww)
+
+    for k_c, e, c in ((1e6, 5e-4, 1e-4), (1e7, 5e-4, 1e-4), (1e8, 5e-4, 1e-4),
+                      (1e7, 5e-3, 5e-3 - 1e-10)):
+        part = Chamfer(geometry=geometry, contact_stiffness=k_c,  # type: ignore[arg-type]
+                       misalignment=e, clearance=c)
         curves = _ArmCurves(stiffness, part, psi)
-        for force in (-20.0, 0.0, 1.0, 35.36, 500.0):
+        for force in (-20.0, 0.0, 1e-4, 1.0, 35.36, 500.0):
             s = force / k_c * rng.uniform(0.5, 1.5, psi.size)
-            want = _arm_on_curve(stiffness, part, psi, s)
-            got = curves.at(s)
-            scale = np.max(np.abs(want), axis=1, keepdims=True)
-            assert np.all(np.abs(got - want) <= 1e-13 * scale), (k_c, force)
-            assert np.all(want.min(axis=1) > 0)  # the test compares something
-            np.testing.assert_array_equal(np.argmin(got, axis=1), np.argmin(want, axis=1))
+            want = direct(part, s)
+            assert np.all(want >= 0) and np.any(want > 0)
+            np.testing.assert_array_equal(curves.at(s), want)
+            np.testing.assert_array_equal(_arm_on_curve(stiffness, part, psi, s), want)
 
 
 @pytest.mark.parametrize("speed", [1e-3, 0.2e-3])
