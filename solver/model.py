@@ -650,9 +650,12 @@ def buffered_call(f: ca.Function, *args: np.ndarray | float, **named: np.ndarray
     planning-model sensitivity simulation's time; a 24-direction verifier chunk took 22.9 ms
     instead of 20.1 on one lane and 25.8 instead of 21.1 on two (they waited for each other's
     conversions). A buffer per call, so that concurrent calls share no memory (18 µs to make).
-    A map's unmapped argument may be given once: it is repeated across the copies, as a DM
-    call does. A call that fails is run again the ordinary way, which raises CasADi's
-    RuntimeError with its reason (an integrator's CVODES flag); the buffer gives a flag alone.
+    An argument is 2-D, or 1-D (or a number) of exactly the input's rows (a column); a map's
+    unmapped argument may be given once: it is repeated across the copies, as a DM call does.
+    Anything else is refused, never reshaped (a 1-D array of twice the rows would have been
+    read row-major, and a 3-D one past its end). A call that fails raises CasADi's
+    RuntimeError with its reason (an integrator's CVODES flag): CasADi 3.8's buffer call raises
+    it itself; where a call only sets the buffer's flag, it is run again the ordinary way.
     """
     buf: Any  # (its stub asks for a size beside the buffer; the binding takes the buffer alone)
     buf, run = f.buffer()
@@ -667,7 +670,10 @@ def buffered_call(f: ca.Function, *args: np.ndarray | float, **named: np.ndarray
         if not f.sparsity_in(i).is_dense():
             raise ValueError(f"{f.name()}: input {name} is not dense")
         arr = np.asarray(given.get(name, np.zeros((rows, cols))), dtype=float)
-        arr = arr.reshape(rows, -1) if arr.ndim < 2 else arr
+        if arr.ndim > 2 or (arr.ndim < 2 and arr.size != rows):
+            raise ValueError(f"{f.name()}: input {name} has shape {arr.shape}: give "
+                             f"({rows}, {cols}), a repeated part of it, or {rows} values")
+        arr = arr.reshape(rows, 1) if arr.ndim < 2 else arr
         if rows * cols == 0:
             arr = np.zeros((rows, cols))
         elif arr.shape[0] != rows or arr.shape[1] == 0 or cols % arr.shape[1]:
@@ -685,9 +691,9 @@ def buffered_call(f: ca.Function, *args: np.ndarray | float, **named: np.ndarray
         buf.set_res(i, out.reshape(-1).data)
         outs.append(out)
     run()
-    if buf.ret() != 0:
-        f(*args, **named)  # raises CasADi's RuntimeError, with the reason
-        raise RuntimeError(f"{f.name()} failed to evaluate")  # pragma: no cover
+    if buf.ret() != 0:  # pragma: no cover - CasADi 3.8 raises in run() itself
+        f(**given)  # raises CasADi's RuntimeError, with the reason
+        raise RuntimeError(f"{f.name()} failed to evaluate")
     return [o.T for o in outs]
 
 

@@ -367,3 +367,30 @@ def test_copies_of_a_cached_integrator_are_loaded_not_compiled_again(tmp_path: P
     assert three[2:] == [one] * 3
     alone, _ = run(_SPRING_COPIES, "none")
     assert alone[:2] == [1, 1] and alone[2:] == [one]
+
+
+def test_buffered_calls_refuse_what_an_ordinary_call_would_not_read() -> None:
+    """solver.model.buffered_call: an ordinary call's values for 2-D arguments, a column given
+    as a vector, and a map's argument given once; a 1-D argument of more than the rows (read
+    row-major it would have been wrong numbers) and a 3-D one are refused, naming the input."""
+    import casadi as ca
+
+    from solver.model import buffered_call
+
+    x, k = ca.SX.sym("x", 2), ca.SX.sym("k")
+    f = ca.Function("f", [x, k], [k * x], ["x", "k"], ["y"]).map(3)
+    xs = np.arange(6.0).reshape(2, 3)
+    want = np.array(f(xs, 2.0))
+    np.testing.assert_array_equal(buffered_call(f, xs, np.array([[2.0]]))[0], want)
+    np.testing.assert_array_equal(buffered_call(f, xs, 2.0)[0], want)
+    np.testing.assert_array_equal(buffered_call(f, k=2.0, x=xs)[0], want)
+    np.testing.assert_array_equal(buffered_call(f, xs[:, :1], 2.0)[0],
+                                  np.array(f(xs[:, :1], 2.0)))
+    with pytest.raises(ValueError, match="input x"):
+        buffered_call(f, np.arange(6.0), 2.0)
+    with pytest.raises(ValueError, match="input x"):
+        buffered_call(f, np.arange(12.0).reshape(2, 3, 2), 2.0)
+    with pytest.raises(ValueError, match="input x"):
+        buffered_call(f, np.arange(4.0).reshape(2, 2), 2.0)  # 2 columns do not repeat to 3
+    with pytest.raises(ValueError, match="do not match"):
+        buffered_call(f, xs, x=xs)
