@@ -11,8 +11,12 @@ in ``_UNARY`` or ``_BINARY`` is refused when the evaluator is built, never guess
 The instruction list is CasADi's after its common-subexpression elimination (``casadi.cse``):
 the verifier's contact force is 253 instructions as built and 190 after it, its trigonometric
 ones 32 and 16 (the forward kinematics repeats each joint's sine and cosine), and numpy's sine
-of an array costs as much as 30 multiplications of it. The values are the same to the bit
-(the same operations on the same operands, each done once; tests/test_vectorize.py).
+of an array costs as much as 30 multiplications of it. cse also simplifies what merging
+reveals (u − u to 0, u/u to 1, which turns a NaN of log(0)/log(0) into 1), so the guarantee is
+per function, and tests/test_vectorize.py holds each to the function as built: the verifier's
+force and its rate to the bit on random states, its ODE (which its integrators compile after
+the same elimination) to the bit on random, zero, infinite and NaN inputs, the step
+responses' functions to 1e-12.
 """
 
 from __future__ import annotations

@@ -363,20 +363,9 @@ class _Lanes:
                                status="integrator_failed") from exc
 
 
-@functools.cache
-def _integrator(window: str, method: str) -> _Lanes:
-    """cvodes over VERIFY_CHUNK_PIECES pieces of the profile (``"chunk"``) or over the bore
-    window (``"bore"``), with ``method`` "adams" (VERIFY_NONSTIFF_OPTIONS) or "bdf" (cvodes'
-    default, with Newton), one copy per thread lane (:class:`_Lanes`).
-
-    These four are the only integrators the verifier ever builds, whatever the profile or the
-    direction count: a request cannot make it compile anything. A profile is integrated a
-    chunk at a time (the pieces are selected inside the right-hand side; they join with
-    continuous z and ż, and cvodes restarts between chunks). Parameters: robot (23), contact
-    (8), ψ, the length (TIME_SCALE units), and for a chunk its piece starts (TIME_SCALE units
-    from the chunk's start; padding pieces start at _NO_KNOT) and POLY_ORDER coefficients each
-    in local time (TIME_SCALE units).
-    """
+def _dae(window: str) -> tuple[dict[str, ca.SX], int]:
+    """The verifier's ODE over a chunk of the profile or the bore window, as written (before
+    :func:`_integrator` eliminates its common subexpressions), and its output count."""
     model = get_model()
     x = ca.SX.sym("x", 6)
     s = ca.SX.sym("s")  # normalised time over the piece or window
@@ -398,14 +387,32 @@ def _integrator(window: str, method: str) -> _Lanes:
                                            wall_only=True)
         points = VERIFY_BORE_POINTS
         par = ca.vertcat(p, ch, psi, length)
+    return {"x": x, "t": s, "p": par, "ode": length * model.ode_scaled(x, lateral, p)}, points
+
+
+@functools.cache
+def _integrator(window: str, method: str) -> _Lanes:
+    """cvodes over VERIFY_CHUNK_PIECES pieces of the profile (``"chunk"``) or over the bore
+    window (``"bore"``), with ``method`` "adams" (VERIFY_NONSTIFF_OPTIONS) or "bdf" (cvodes'
+    default, with Newton), one copy per thread lane (:class:`_Lanes`).
+
+    These four are the only integrators the verifier ever builds, whatever the profile or the
+    direction count: a request cannot make it compile anything. A profile is integrated a
+    chunk at a time (the pieces are selected inside the right-hand side; they join with
+    continuous z and ż, and cvodes restarts between chunks). Parameters: robot (23), contact
+    (8), ψ, the length (TIME_SCALE units), and for a chunk its piece starts (TIME_SCALE units
+    from the chunk's start; padding pieces start at _NO_KNOT) and POLY_ORDER coefficients each
+    in local time (TIME_SCALE units).
+    """
+    dae, points = _dae(window)
     # each subexpression once: the model repeats the joints' sines and cosines (90 of them,
     # 16 after this), and gcc must call sin and cos every time they are written (errno)
-    ode = ca.cse(length * model.ode_scaled(x, lateral, p))
+    dae = {**dae, "ode": ca.cse(dae["ode"])}
     grid = np.linspace(0.0, 1.0, points)[1:]
     adams = {**VERIFY_NONSTIFF_OPTIONS, "reltol": VERIFY_RTOL * VERIFY_NONSTIFF_TOL_FACTOR,
              "abstol": VERIFY_ATOL * VERIFY_NONSTIFF_TOL_FACTOR}
     return _Lanes(cached_jit_copies(lambda jit: ca.integrator(
-        f"verify_{window}", "cvodes", {"x": x, "t": s, "p": par, "ode": ode}, 0.0, grid,
+        f"verify_{window}", "cvodes", dae, 0.0, grid,
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
          "show_eval_warnings": False, **(adams if method == "adams" else {}), **jit},
     ), VERIFY_THREADS))

@@ -127,3 +127,33 @@ def test_vectorized_evaluates_each_subexpression_once() -> None:
     assert len(sines) == 1
     np.testing.assert_array_equal(Vectorized(f)(np.array([0.3, 1.0]))[0].ravel(),
                                   np.sin([0.3, 1.0]) ** 2 + np.sin([0.3, 1.0]))
+
+
+@pytest.mark.parametrize("window", ["chunk", "bore"])
+def test_the_verifiers_eliminated_right_hand_side_is_the_written_one(window: str) -> None:
+    """The verifier's ODE after casadi.cse (what its integrators compile) and as written, on
+    random states and parameters and on zeros, infinities and NaNs: the same values to the
+    bit, NaN where NaN (cse also simplifies, e.g. u/u to 1: none of that may change a value
+    here)."""
+    from solver.verify import _dae
+
+    dae, _ = _dae(window)
+    ins = [dae["x"], dae["t"], dae["p"]]
+    written = ca.Function("written", ins, [dae["ode"]])
+    eliminated = ca.Function("eliminated", ins, [ca.cse(dae["ode"])])
+    assert eliminated.n_instructions() < 0.8 * written.n_instructions()
+    rng = np.random.default_rng(6)
+    n = 400
+    p = np.repeat(np.concatenate([ibm7545().vector(), chamfer_vector(Chamfer())])[:, None], n, 1)
+    rest = rng.normal(size=(dae["p"].numel() - p.shape[0], n))
+    par = np.vstack([p, rest])
+    x = rng.normal(size=(6, n)) * 0.3
+    t = rng.uniform(0.0, 1.0, (1, n))
+    special = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 1e300])
+    for k in range(6):  # one state at a time set to each special value
+        x[k, k * 6:(k + 1) * 6] = special
+    par[:, -6:] = special[None, :]
+    got = np.array(eliminated.map(n)(x, t, par))
+    want = np.array(written.map(n)(x, t, par))
+    assert np.isfinite(want).mean() > 0.5  # mostly ordinary numbers
+    np.testing.assert_array_equal(got, want)  # NaN where NaN
