@@ -794,12 +794,8 @@ class Planner:
                         margin *= PLAN_RELAX_ENERGY
                     working *= min(v.limit / max(v.peak, 1e-12), 1 + PLAN_RELAX_FORCE) * \
                         (1 - PLAN_TIGHTEN_MARGIN)
-                elif action == "exchange":
-                    psi = np.sort(np.append(psi, worst))
-                elif action == "move":
-                    psi = psi.copy()
-                    psi[nearest] = worst
-                    psi = np.sort(psi)
+                elif action in ("exchange", "move"):
+                    psi = _redirected(psi, action, worst, nearest)
                 elif action == "tighten":
                     # from what the model predicted at the planning direction nearest the
                     # verdict's worst, where that is below the working bound: scaling the
@@ -1129,6 +1125,19 @@ def _direction_repair(v: Verification, psi: np.ndarray, grid: int,
             sum(a.action == "move" for a in history) < PLAN_MAX_EXCHANGES:
         return "move", worst, nearest
     return None, worst, nearest
+
+
+def _redirected(psi: np.ndarray, action: str, worst: float, nearest: int) -> np.ndarray:
+    """The servo loop's planning directions (rad, sorted) after :func:`_direction_repair`'s
+    ``action``: ``worst`` added ("exchange"), or put in place of direction ``nearest``
+    ("move")."""
+    if action == "exchange":
+        return np.sort(np.append(psi, worst))
+    if action != "move":
+        raise ValueError(f"no directions to change for {action!r}")
+    out = np.array(psi, dtype=float)
+    out[nearest] = worst
+    return np.sort(out)
 
 
 def _check_method(method: str) -> None:

@@ -206,7 +206,7 @@ def test_a_worst_direction_beside_a_planning_one_moves_it_there(
     from dataclasses import replace
 
     from solver.baselines import constant_speed_profile
-    from solver.plan import Attempt, _direction_repair
+    from solver.plan import Attempt, _direction_repair, _redirected
     from solver.verify import verify
 
     limits = Limits()
@@ -234,6 +234,14 @@ def test_a_worst_direction_beside_a_planning_one_moves_it_there(
     assert _direction_repair(beside(3.0, bore), psi, 16, [])[0] == "exchange"
     assert _direction_repair(beside(0.3, bore), psi, 16, [])[0] is None
     assert ver.peak <= ver.limit  # the verdict replaced above is a real, passing one
+    # and what the loop does with them: a move keeps the count and lands on the worst one
+    moved_psi = _redirected(psi, "move", worst, nearest)
+    assert moved_psi.size == psi.size and np.any(np.abs(moved_psi - worst) < 1e-15)
+    assert not np.any(np.abs(moved_psi - psi[3]) < 1e-15)
+    np.testing.assert_array_equal(np.delete(moved_psi, 3), np.delete(psi, 3))
+    added = _redirected(psi, "exchange", psi[3] + 0.05, 3)
+    assert added.size == psi.size + 1 and np.all(np.diff(added) > 0)
+    assert set(psi) <= set(added)
 
 
 def test_a_motions_crossing_time_is_exact_and_takes_pieces_shorter_than_a_servo_runs() -> None:
