@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from solver.axis import effective_jerk
 from solver.bounds import kinematic_time
 from solver.constants import (
+    PLAN_EXCHANGE_MIN_GAP,
     PLAN_MAX_EXCHANGES,
     SERVO_ENERGY_TOLERANCE,
     SERVO_ROW_TOLERANCE,
@@ -200,9 +202,9 @@ def test_a_worst_direction_beside_a_planning_one_moves_it_there(
     direction (the edge law's cusp at the corner, where the default arm x1.05 once came back
     the same three times from a tightening) moves that direction onto it; 3° away adds a
     direction; within the verifier's resolution, or after PLAN_MAX_EXCHANGES moves, neither
-    (a tighter bound). A bore failure is never moved. (This was an end-to-end plan of that
-    neighbour; the servo method's path there changes with rounding: joint stiffnesses 1e-12
-    apart gave T 22.650-22.686 ms by different repairs, so it no longer moves.)"""
+    (a tighter bound). A bore failure is never moved. (The end-to-end plan of that neighbour,
+    below, rides one path of a method whose path changes with rounding: joint stiffnesses
+    1e-12 apart gave T 22.650-22.686 ms by different repairs.)"""
     from dataclasses import replace
 
     from solver.baselines import constant_speed_profile
@@ -242,6 +244,32 @@ def test_a_worst_direction_beside_a_planning_one_moves_it_there(
     added = _redirected(psi, "exchange", psi[3] + 0.05, 3)
     assert added.size == psi.size + 1 and np.all(np.diff(added) > 0)
     assert set(psi) <= set(added)
+
+
+def test_the_default_arms_stiffer_neighbour_moves_a_planning_direction(
+        robot: RobotParams, chamfer: Chamfer) -> None:
+    """The default arm with every joint 1.05x stiffer, from the default's servo plan: its
+    verified peak is over the bound on a steep maximum over ψ (the edge law's cusp at the
+    corner) 0.3° beside a planning direction that the exchange put there. Tightened from that
+    direction's flank, the plan came back the same three times (T 22.633, 22.634, 22.634 ms,
+    the peak 36.2 N each time); the planning direction moves onto the worst one instead, and
+    the next plan is verified. (This path depends on rounding: the repair rule itself is
+    tested above on a real verification.)"""
+    limits = Limits()
+    planner = Planner()
+    assert planner.plan(robot, chamfer, limits, method="servo").status == "optimal"
+    stiffer = robot.replace(joint_stiffness=tuple(1.05 * k for k in robot.joint_stiffness))
+    plan = planner.plan(stiffer, chamfer, limits, method="servo")
+    assert plan.status == "optimal", plan.message
+    actions = [a.action for a in plan.attempts]
+    assert "move" in actions and "tighten" not in actions
+    for before, after in itertools.pairwise(plan.attempts):
+        if before.action == "move":
+            worst = before.worst_psi % math.pi
+            assert min(abs(worst - x) for x in after.psi) < 1e-12
+            assert len(after.psi) == len(before.psi)  # moved, not added
+            gap = min(min(abs(worst - x), math.pi - abs(worst - x)) for x in before.psi)
+            assert gap <= PLAN_EXCHANGE_MIN_GAP
 
 
 def test_a_motions_crossing_time_is_exact_and_takes_pieces_shorter_than_a_servo_runs() -> None:
