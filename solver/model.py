@@ -515,6 +515,15 @@ def _prune(folder: str, name: str, keep: str, suffix: str = ".so",
                     os.remove(path)
 
 
+def eliminated(dae: dict[str, ca.SX]) -> dict[str, ca.SX]:
+    """``dae`` with its right-hand side's common subexpressions eliminated (``casadi.cse``),
+    as the integrators compile it: the model writes each joint's sine and cosine many times
+    (the verifier's chunk ODE 90 times, 16 after this), and gcc must call sin and cos as often
+    as they are written (they set errno). tests/test_vectorize.py holds each ODE built this
+    way to the written one, to the bit."""
+    return {**dae, "ode": ca.cse(dae["ode"])}
+
+
 @functools.cache
 def get_model() -> RobotModel:
     """Return the process-wide model, building it on first use (≈ tens of ms)."""

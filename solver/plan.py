@@ -757,10 +757,8 @@ class Planner:
                 slack = min(v.limit / max(v.peak, 1e-12), v.limit / max(v.bore_bound, 1e-12))
                 relax = result.status == "optimal" and slack > 1 + PLAN_RELAX_SLACK and \
                     attempt < PLAN_MAX_ATTEMPTS
-                # the verdict's worst direction, where the model was not asked: a direction
-                # more (the servo planner's directions are a list of its own, not NLP slots)
-                # before a tighter bound or energy margin everywhere (default arm, all joints
-                # x1.05: two tightenings moved the verified peak from 36.15 to 36.04 N)
+                # the worst direction's exchange or move comes before a tighter bound or
+                # energy margin everywhere (_direction_repair says why)
                 over = v.peak > v.limit
                 repair, worst, nearest = _direction_repair(v, psi, grid, history)
                 action = "relax" if relax else "accept" if done else \
@@ -1104,7 +1102,8 @@ def _direction_repair(v: Verification, psi: np.ndarray, grid: int,
     planning direction nearest it.
 
     The worst direction is the peak's where the peak is over the limit, else the bore
-    bound's. One more than PLAN_EXCHANGE_MIN_GAP from every planning direction joins them,
+    bound's. A worst direction more than PLAN_EXCHANGE_MIN_GAP from every planning direction
+    joins them,
     while they number fewer than ``grid`` + PLAN_MAX_EXCHANGES (so that directions carried
     over from neighbour to neighbour stay bounded): the default arm with all joints x1.05
     moved its verified peak from 36.15 to 36.04 N in two tightenings. A peak over the limit

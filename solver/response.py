@@ -30,14 +30,15 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter, NotConverged
 from solver.geometry import compat_depth_law, wrap_angle
-from solver.model import cached_jit, get_model, integrated, linearize
+from solver.model import cached_jit, eliminated, get_model, integrated, linearize
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, RobotParams
 from solver.profile import check_time_grid
 from solver.vectorize import Vectorized
 
 
 def _dae(steps_per_call: int) -> tuple[dict[str, ca.SX], np.ndarray]:
-    """The scaled arm ODE over a normalised time s ∈ [0, 1] that spans ``h`` time units.
+    """The scaled arm ODE over a normalised time s ∈ [0, 1] that spans ``h`` time units, as
+    written (:func:`_integrator` eliminates its common subexpressions).
 
     Normalising time lets one integrator (built once) serve intervals of any length.
     Parameters: p_robot (23), F0 (2), F1 (2), h (in TIME_SCALE units); the force runs linearly
@@ -48,7 +49,7 @@ def _dae(steps_per_call: int) -> tuple[dict[str, ca.SX], np.ndarray]:
     s = ca.SX.sym("s")
     p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
     f0, f1, h = ca.SX.sym("f0", 2), ca.SX.sym("f1", 2), ca.SX.sym("h")
-    ode = ca.cse(h * model.ode_scaled(x, f0 + (f1 - f0) * s, p))  # see verify._integrator
+    ode = h * model.ode_scaled(x, f0 + (f1 - f0) * s, p)
     grid = np.linspace(0.0, 1.0, steps_per_call + 1)[1:]
     return {"x": x, "t": s, "p": ca.vertcat(p, f0, f1, h), "ode": ode}, grid
 
@@ -61,6 +62,7 @@ def _integrator(steps_per_call: int, n_scenarios: int) -> ca.Function:
     makes the service compile another.
     """
     dae, grid = _dae(steps_per_call)
+    dae = eliminated(dae)
     opts = {
         "reltol": RESPONSE_RTOL,
         "abstol": RESPONSE_ATOL,

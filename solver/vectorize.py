@@ -13,10 +13,11 @@ the verifier's contact force is 253 instructions as built and 190 after it, its 
 ones 32 and 16 (the forward kinematics repeats each joint's sine and cosine), and numpy's sine
 of an array costs as much as 30 multiplications of it. cse also simplifies what merging
 reveals (u − u to 0, u/u to 1, which turns a NaN of log(0)/log(0) into 1), so the guarantee is
-per function, and tests/test_vectorize.py holds each to the function as built: the verifier's
-force and its rate to the bit on random states, its ODE (which its integrators compile after
-the same elimination) to the bit on random, zero, infinite and NaN inputs, the step
-responses' functions to 1e-12.
+per function, and tests/test_vectorize.py holds each one the verifier and the step responses
+evaluate this way to the function as built: on random, zero, infinite and NaN inputs to
+1e-12 with NaN where NaN, and the verifier's forces and rates to the bit on random states.
+The ODEs the integrators compile after the same elimination (``solver.model.eliminated``) are
+held to the written ones to the bit there too.
 """
 
 from __future__ import annotations

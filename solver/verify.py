@@ -108,7 +108,14 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter, NotConverged, TooExpensive
 from solver.geometry import offset, penetration
-from solver.model import Linearization, cached_jit_copies, get_model, integrated, linearize
+from solver.model import (
+    Linearization,
+    cached_jit_copies,
+    eliminated,
+    get_model,
+    integrated,
+    linearize,
+)
 from solver.params import ROBOT_PARAM_COUNT, Chamfer, Limits, RobotParams
 from solver.profile import POLY_ORDER, Profile
 from solver.vectorize import Vectorized
@@ -365,7 +372,8 @@ class _Lanes:
 
 def _dae(window: str) -> tuple[dict[str, ca.SX], int]:
     """The verifier's ODE over a chunk of the profile or the bore window, as written (before
-    :func:`_integrator` eliminates its common subexpressions), and its output count."""
+    :func:`_integrator` eliminates its common subexpressions), and its number of time points
+    from s = 0 (the integrator's outputs are the points after it)."""
     model = get_model()
     x = ca.SX.sym("x", 6)
     s = ca.SX.sym("s")  # normalised time over the piece or window
@@ -405,9 +413,7 @@ def _integrator(window: str, method: str) -> _Lanes:
     in local time (TIME_SCALE units).
     """
     dae, points = _dae(window)
-    # each subexpression once: the model repeats the joints' sines and cosines (90 of them,
-    # 16 after this), and gcc must call sin and cos every time they are written (errno)
-    dae = {**dae, "ode": ca.cse(dae["ode"])}
+    dae = eliminated(dae)
     grid = np.linspace(0.0, 1.0, points)[1:]
     adams = {**VERIFY_NONSTIFF_OPTIONS, "reltol": VERIFY_RTOL * VERIFY_NONSTIFF_TOL_FACTOR,
              "abstol": VERIFY_ATOL * VERIFY_NONSTIFF_TOL_FACTOR}

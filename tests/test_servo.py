@@ -18,7 +18,7 @@ from solver.constants import (
 )
 from solver.errors import InvalidParameter
 from solver.params import Chamfer, Limits, RobotParams
-from solver.plan import Planner, energy_cap
+from solver.plan import Planner, _angle_distances, energy_cap
 from solver.planning_model import PlanningModel
 from solver.servo import (
     ZLimits,
@@ -235,6 +235,10 @@ def test_a_worst_direction_beside_a_planning_one_moves_it_there(
     bore = replace(ver, peak=0.9 * ver.limit)
     assert _direction_repair(beside(3.0, bore), psi, 16, [])[0] == "exchange"
     assert _direction_repair(beside(0.3, bore), psi, 16, [])[0] is None
+    aliased = replace(beside(3.0, bore), bore_worst_psi=psi[3] + math.pi + math.radians(3.0))
+    action, worst_bore, _ = _direction_repair(aliased, psi, 16, [])
+    assert action == "exchange"  # ψ + π is ψ, for the bore too
+    assert worst_bore == pytest.approx(psi[3] + math.radians(3.0), abs=1e-12)
     assert ver.peak <= ver.limit  # the verdict replaced above is a real, passing one
     # and what the loop does with them: a move keeps the count and lands on the worst one
     moved_psi = _redirected(psi, "move", worst, nearest)
@@ -263,13 +267,13 @@ def test_the_default_arms_stiffer_neighbour_moves_a_planning_direction(
     assert plan.status == "optimal", plan.message
     actions = [a.action for a in plan.attempts]
     assert "move" in actions and "tighten" not in actions
+    assert "exchange" in actions[:actions.index("move")]  # the exchange put it there
     for before, after in itertools.pairwise(plan.attempts):
         if before.action == "move":
             worst = before.worst_psi % math.pi
             assert min(abs(worst - x) for x in after.psi) < 1e-12
             assert len(after.psi) == len(before.psi)  # moved, not added
-            gap = min(min(abs(worst - x), math.pi - abs(worst - x)) for x in before.psi)
-            assert gap <= PLAN_EXCHANGE_MIN_GAP
+            assert _angle_distances(worst, np.array(before.psi)).min() <= PLAN_EXCHANGE_MIN_GAP
 
 
 def test_a_motions_crossing_time_is_exact_and_takes_pieces_shorter_than_a_servo_runs() -> None:

@@ -129,31 +129,85 @@ def test_vectorized_evaluates_each_subexpression_once() -> None:
                                   np.sin([0.3, 1.0]) ** 2 + np.sin([0.3, 1.0]))
 
 
-@pytest.mark.parametrize("window", ["chunk", "bore"])
-def test_the_verifiers_eliminated_right_hand_side_is_the_written_one(window: str) -> None:
-    """The verifier's ODE after casadi.cse (what its integrators compile) and as written, on
-    random states and parameters and on zeros, infinities and NaNs: the same values to the
-    bit, NaN where NaN (cse also simplifies, e.g. u/u to 1: none of that may change a value
-    here)."""
-    from solver.verify import _dae
+def _with_specials(args: list[np.ndarray], n: int) -> list[np.ndarray]:
+    """Each row of each (rows, n) argument in turn set to 0, -0, ±inf, NaN and 1e300 over six
+    points of its own (the others keep their ordinary values)."""
+    special = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 1e300])
+    out, k = [], 0
+    for a in args:
+        a = np.array(a, dtype=float)
+        for row in range(a.shape[0]):
+            a[row, (np.arange(6) + 6 * k) % n] = special
+            k += 1
+        out.append(a)
+    return out
 
-    dae, _ = _dae(window)
+
+def _functions_vectorized() -> dict[str, Vectorized]:
+    from solver.response import _pointwise
+    from solver.verify import _bore_energy, _deflection, _rate_function
+
+    return {"force": _force_function(False), "wall force": _force_function(True),
+            "rate": _rate_function(False), "wall rate": _rate_function(True),
+            "deflection": _deflection(), "bore energy": _bore_energy(),
+            "response pointwise": _pointwise()}
+
+
+@pytest.mark.parametrize("name", ["force", "wall force", "rate", "wall rate", "deflection",
+                                  "bore energy", "response pointwise"])
+def test_vectorized_functions_keep_casadis_values_at_special_inputs(name: str) -> None:
+    """Every function the verifier and the step responses evaluate by numpy, on ordinary,
+    zero, infinite and NaN inputs: CasADi's own values of the function as built (NaN where
+    NaN, inf where inf). cse may simplify (u/u to 1), and a NaN the certificate reads as a
+    failure must not become a number."""
+    f = _functions_vectorized()[name]
+    rng = np.random.default_rng(7)
+    n = 6 * sum(f.sizes_in)
+    args = [rng.normal(size=(size, n)) * 0.3 for size in f.sizes_in]
+    # the robot's and the contact's parameters as a request gives them (finite: a NaN robot
+    # is refused upstream); the states and the profile's values get the special ones
+    fixed = {"p_0": ibm7545().vector(), "chamfer_0": chamfer_vector(Chamfer())}
+    symbols = [f.source.sx_in(i)[0].name() for i in range(f.n_in)]
+    varying = [i for i, sym in enumerate(symbols) if sym not in fixed]
+    for i, sym in enumerate(symbols):
+        if sym in fixed:
+            args[i] = np.repeat(fixed[sym][:, None], n, 1)
+    for i, a in zip(varying, _with_specials([args[i] for i in varying], n), strict=True):
+        args[i] = a
+    got = f(*args)
+    want = f.source.map(n)(*args)
+    for g, w in zip(got, want if isinstance(want, tuple) else [want], strict=True):
+        w = np.array(w)
+        assert np.isfinite(w).mean() > 0.3  # (the forces' fmax and fmin take NaN to 0)
+        np.testing.assert_array_equal(np.isnan(g), np.isnan(w))
+        np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-300)
+
+
+@pytest.mark.parametrize("window", ["chunk", "bore", "response"])
+def test_the_eliminated_right_hand_sides_are_the_written_ones(window: str) -> None:
+    """The verifier's ODEs and the step responses' after solver.model.eliminated (what their
+    integrators compile) and as written, on random states and parameters and on zeros,
+    infinities and NaNs: the same values to the bit, NaN where NaN (cse also simplifies, e.g.
+    u/u to 1: none of that may change a value here)."""
+    from solver import response, verify
+    from solver.model import eliminated
+
+    dae = response._dae(8)[0] if window == "response" else verify._dae(window)[0]
     ins = [dae["x"], dae["t"], dae["p"]]
     written = ca.Function("written", ins, [dae["ode"]])
-    eliminated = ca.Function("eliminated", ins, [ca.cse(dae["ode"])])
-    assert eliminated.n_instructions() < 0.8 * written.n_instructions()
+    compiled = ca.Function("eliminated", ins, [eliminated(dae)["ode"]])
+    assert compiled.n_instructions() < 0.8 * written.n_instructions()
     rng = np.random.default_rng(6)
     n = 400
-    p = np.repeat(np.concatenate([ibm7545().vector(), chamfer_vector(Chamfer())])[:, None], n, 1)
-    rest = rng.normal(size=(dae["p"].numel() - p.shape[0], n))
-    par = np.vstack([p, rest])
+    robot = ibm7545().vector() if window == "response" else np.concatenate(
+        [ibm7545().vector(), chamfer_vector(Chamfer())])
+    p = np.repeat(robot[:, None], n, 1)
     x = rng.normal(size=(6, n)) * 0.3
     t = rng.uniform(0.0, 1.0, (1, n))
-    special = np.array([0.0, -0.0, np.inf, -np.inf, np.nan, 1e300])
-    for k in range(6):  # one state at a time set to each special value
-        x[k, k * 6:(k + 1) * 6] = special
-    par[:, -6:] = special[None, :]
-    got = np.array(eliminated.map(n)(x, t, par))
+    x, rest = _with_specials([x, rng.normal(size=(dae["p"].numel() - p.shape[0], n))], n)
+    par = np.vstack([p, rest])
+    got = np.array(compiled.map(n)(x, t, par))
     want = np.array(written.map(n)(x, t, par))
+    assert np.isnan(want).any()  # the special values reached it
     assert np.isfinite(want).mean() > 0.5  # mostly ordinary numbers
     np.testing.assert_array_equal(got, want)  # NaN where NaN
