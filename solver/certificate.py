@@ -81,7 +81,7 @@ class _ArmCurves:
 
     (An expansion of the energy as a polynomial in the radius took 4 array operations a
     radius instead of 13, the same energies to 1e-15 relative, and a third of force_after's
-    time; it moved the servo method's plans by up to 4.6 % (that method's path depends on
+    time; it moved the servo method's plans by up to 3.8 % (that method's path depends on
     rounding: docs/methods.md), so it was not kept. The direct form loses digits of e − r
     where the curve passes through d = 0: 4e-9 relative there, of an energy near zero.)
     """

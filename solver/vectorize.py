@@ -1,7 +1,7 @@
 """Evaluate a CasADi SX function on many points at once with numpy.
 
 CasADi evaluates a mapped function point by point: ~2 µs per point for the verifier's contact
-force (250 operations, 32 of them trigonometric), whether interpreted, JIT-compiled or
+force (253 operations as built, 32 of them trigonometric), whether interpreted, JIT-compiled or
 thread-mapped (measured: 25-32 ms for 12,288 points in every variant; the thread map did not
 run faster on two cores). The same algorithm run once over numpy arrays, one operation at a
 time for all points, costs ~10 ns per point and operation, several times less. The algorithm
