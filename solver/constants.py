@@ -268,13 +268,19 @@ NLP_GUESS_STEP = 0.02
 NLP_GUESS_CHUNK = 512  # guess steps per call (the default's guess takes ~2900)
 NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour warm starts
 # A request warm-starts from the nearest remembered solution only within this distance (the
-# planner's relative distance of their NLP parameters), and then also takes what that plan's
-# loop learned: the working force bound, the energy margin and the caps' penalty. Measured
-# (IPOPT iterations, warm / cold): joint stiffness x1.05 is 0.10 away (default 42 / 111, case 1
-# 18 / 57, case 0 76 / 186 with 1 solve instead of 3); x1.2 and N_max x1.2 0.36-0.41 (79 / 49,
-# 121 / 97, 153 / 189, 120 / 93: no gain); x0.7, e x1.3, x1.5 0.6-0.8 (150 / 94, 1424 / 1020,
-# 233 / 166); other robustness cases 1.2-3.8 away (case 5 1401 / 401, case 3 594 / 47).
-PLAN_WARM_DISTANCE = 0.25
+# planner's distance of their NLP parameters, solver.plan._key_distance: each matrix's change
+# relative to its size), and then also takes what that plan's loop learned: the working force
+# bound, the energy margin and the caps' penalty. Measured (IPOPT iterations, warm / cold):
+# joint stiffness x1.05 is 0.03 away (default 42 / 111, case 1 18 / 57, case 0 76 / 186 with 1
+# solve instead of 3); x1.2 0.12 and N_max x1.2 0.16 (79 / 49, 121 / 97, 153 / 189, 120 / 93: no
+# gain); x0.7, x1.5 and e x1.3 0.24-0.31 (150 / 94, 1424 / 1020, 233 / 166). (Those iteration
+# counts are from the entry-by-entry distance this replaced, 0.10, 0.36-0.41 and 0.6-0.8 there,
+# which put neighbours that differ in one joint 1.1-2.0 away: solver.plan._key_distance.) One
+# joint of the default changed by 2-10 % is 0.004-0.04 away: eight such neighbours, planned from
+# the default's memory against cold, took 19-78 IPOPT iterations against 49-109 and 1.0-4.1 s
+# against 1.8-5.1 s (joint 1 x0.90 and x0.91: 78 / 67 and 57 / 53 iterations, one of them 4 %
+# slower), the same T but one (+0.19 %).
+PLAN_WARM_DISTANCE = 0.06
 NLP_SHAPE_CACHE = 4  # NLP shapes (psi_count x intervals) kept built per process, LRU
 
 # --- Planning model (solver.planning_model) -----------------------------------------------------
@@ -340,6 +346,10 @@ SERVO_POLISH_EXTRA = 1  # ... and of this many periods more
 SERVO_MAX_PERIODS = 400  # periods of the chamfer stage's horizon, at most
 SERVO_GROWTH = 1.25  # periods grow by this while a solve does not reach the corner
 SERVO_WARM_STEPS = 3  # ... by one at a time for this many, from a start that reached it before
+# A servo request warm-starts from the nearest remembered servo plan within this distance of
+# their requests' numbers (solver.plan._relative_distance, entry by entry: physical parameters,
+# none near zero)
+SERVO_WARM_DISTANCE = 0.25
 # A cold plan's first guess of its periods: this times the lower bound on T (default arm:
 # lower bound 7.02 ms, fewest periods 26)
 SERVO_GUESS_FACTOR = 3.7

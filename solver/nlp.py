@@ -127,6 +127,10 @@ class Shape:
         return NLP_COLLOCATION_DEGREE if self.method == "collocation" else self.substeps
 
 
+# ProblemData.vector's layout: its matrices' entry counts in order, then its scalars
+VECTOR_MATRICES = (9, 9, 9, 9, 9)
+
+
 @dataclass(frozen=True)
 class ProblemData:
     """Nondimensional numbers of one request (see :func:`solver.plan.problem_data`).
@@ -184,7 +188,8 @@ class ProblemData:
     jerk_weight: float = NLP_JERK_REGULARISATION
 
     def vector(self, smoothing: float = NLP_SMOOTHING) -> np.ndarray:
-        """Parameter vector of the NLP, shape (54,)."""
+        """Parameter vector of the NLP, shape (54,): the five 3 x 3 matrices A, B, C, M_E,
+        K_E (column-major, :data:`VECTOR_MATRICES` entries each), then nine scalars."""
         return np.concatenate([
             self.A.ravel(order="F"), self.B.ravel(order="F"), self.C.ravel(order="F"),
             self.M_E.ravel(order="F"), self.K_E.ravel(order="F"),

@@ -61,6 +61,7 @@ from solver.constants import (
     SERVO_GUESS_FACTOR,
     SERVO_MAX_PERIODS,
     SERVO_PSI_FACTOR,
+    SERVO_WARM_DISTANCE,
     VERIFY_PSI_COUNT,
     VERIFY_REFINE_RESOLUTION,
 )
@@ -73,6 +74,7 @@ from solver.errors import (
 from solver.model import jit_available, linearize
 from solver.nlp import (
     BUDGET_STOP,
+    VECTOR_MATRICES,
     BuiltNLP,
     ProblemData,
     Shape,
@@ -360,7 +362,7 @@ class Planner:
         memory = self._memory.get(shape, [])
         if not memory:
             return None
-        dist = [_relative_distance(m.key, key) for m in memory]
+        dist = [_key_distance(m.key, key) for m in memory]
         k = int(np.argmin(dist))
         return memory[k], dist[k]
 
@@ -611,7 +613,7 @@ class Planner:
         caps' margin, a plan with room relaxes once, each re-solve from the last samples. The
         verified plan is then polished toward an earlier chamfer end (:func:`solver.servo.
         polish`), kept only if that verifies and is faster. A remembered neighbour
-        (PLAN_WARM_DISTANCE) gives the first samples, their number of periods, its directions
+        (SERVO_WARM_DISTANCE) gives the first samples, their number of periods, its directions
         and what its loop learned.
         """
         period = options.sample_period
@@ -823,7 +825,7 @@ class Planner:
         if not dist:
             return None
         k = int(np.argmin(dist))
-        return self._servo_memory[k] if dist[k] <= PLAN_WARM_DISTANCE else None
+        return self._servo_memory[k] if dist[k] <= SERVO_WARM_DISTANCE else None
 
     def _servo_remember(self, entry: _ServoMemory) -> None:
         self._servo_memory.append(entry)
@@ -986,6 +988,24 @@ def _answer_by(time_budget: float | None, entered: float) -> AbstractContextMana
 def _relative_distance(a: np.ndarray, b: np.ndarray) -> float:
     """How far two requests' keys are apart, each number relative to its size."""
     return float(np.linalg.norm((a - b) / (np.abs(a) + np.abs(b) + 1e-9)))
+
+
+def _key_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """How far two NLP parameter vectors (:meth:`solver.nlp.ProblemData.vector`) are apart:
+    each matrix by its change relative to its size (Frobenius norms), each scalar relative to
+    its own, the 2-norm over them all.
+
+    Not entry by entry: an entry near zero that changes sign counts 1 that way however small
+    it is beside its matrix. The default arm's x-y stiffness coupling in hand coordinates
+    (K_E[0, 1], -1.7e-3 beside 0.39 on the diagonal) crosses zero between joint 1 at 2.00e4
+    and 2.04e4 N·m/rad, so a neighbour that differed in joint 1 or 2 by 2-10 % was 1.1-2.0
+    away (measured) and planned cold."""
+    cuts = np.cumsum(VECTOR_MATRICES)
+    parts = [np.linalg.norm(x - y) / (np.linalg.norm(x) + np.linalg.norm(y) + 1e-300)
+             for x, y in zip(np.split(a[:cuts[-1]], cuts[:-1]), np.split(b[:cuts[-1]], cuts[:-1]),
+                             strict=True)]
+    rest = (a[cuts[-1]:] - b[cuts[-1]:]) / (np.abs(a[cuts[-1]:]) + np.abs(b[cuts[-1]:]) + 1e-9)
+    return float(np.linalg.norm(np.concatenate([parts, rest])))
 
 
 def _out_of_time(result: Plan, time_budget: float | None, attempt: int, wanted: str) -> Plan:

@@ -67,7 +67,16 @@ from solver.nlp import (
     solve,
 )
 from solver.params import Chamfer, Limits, RobotParams
-from solver.plan import Plan, Planner, _Options, calmed, energy_cap, problem_data
+from solver.plan import (
+    Plan,
+    Planner,
+    _key_distance,
+    _Options,
+    _relative_distance,
+    calmed,
+    energy_cap,
+    problem_data,
+)
 from solver.response import force_response
 from solver.verify import Verification, verify
 
@@ -689,9 +698,9 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
                                                             ) -> None:
     """A warm start from a remembered plan within PLAN_WARM_DISTANCE also takes what its
     loop learned: working bound, energy margin, penalty. (Without it robustness case 0 at
-    joint stiffness x1.05 calmed and tightened again, 3 solves; case 4 took 4.) A request
-    farther away starts cold, as a new planner would (from a far solution IPOPT took up to
-    12x more iterations)."""
+    joint stiffness x1.05 calmed and tightened again, 3 solves; case 4 took 4.) So does one
+    that differs in one joint by 2 %. A request farther away starts cold, as a new planner
+    would (from a far solution IPOPT took up to 12x more iterations)."""
     planner = Planner()
     limits = Limits()
     n_max = limits.max_contact_force
@@ -718,11 +727,23 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     assert solves[0][1] == pytest.approx(
         energy_cap(near, chamfer, n_max, psi, 0.2, 0.98 * n_max), rel=1e-12)
 
+    def key(arm: RobotParams) -> np.ndarray:
+        return problem_data(arm, chamfer, limits, sample_period=1e-3, time_scale=max(
+            lower_bound(arm, chamfer, limits, shape.psi).time, 1e-4),
+            horizon_depth=chamfer.checked_corner(n_max)).vector()
+
+    # one joint 2 % stiffer is near: its x-y coupling in hand coordinates crosses zero, which
+    # entry by entry (the distance _key_distance replaced) put it 2.0 away, planned cold
+    k1, k2, k3 = robot.joint_stiffness
+    one_joint = robot.replace(joint_stiffness=(1.02 * k1, k2, k3))
+    assert _key_distance(key(robot), key(one_joint)) < 0.1 * PLAN_WARM_DISTANCE
+    assert _relative_distance(key(robot), key(one_joint)) > 1.0
+    solves.clear()
+    assert planner.plan(one_joint, chamfer, limits).status == "optimal"
+    assert solves[0][0] is not None  # started from a remembered solution
+
     far = robot.replace(joint_stiffness=tuple(2.0 * k for k in robot.joint_stiffness))
-    key = problem_data(far, chamfer, limits, sample_period=1e-3,
-                       time_scale=max(lower_bound(far, chamfer, limits, shape.psi).time, 1e-4),
-                       horizon_depth=chamfer.checked_corner(n_max)).vector()
-    found = planner._nearest(shape, key)
+    found = planner._nearest(shape, key(far))
     assert found is not None and found[1] > PLAN_WARM_DISTANCE
     solves.clear()
     stop = True  # only the first solve's inputs matter here
