@@ -279,7 +279,8 @@ NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour war
 # joint of the default changed by 2-10 % is 0.004-0.04 away: eight such neighbours, planned from
 # the default's memory against cold, took 19-78 IPOPT iterations against 49-109 and 1.0-4.1 s
 # against 1.8-5.1 s (joint 1 x0.90 and x0.91: 78 / 67 and 57 / 53 iterations, one of them 4 %
-# slower), the same T but one (+0.19 %).
+# slower), the same T but one (+0.19 %); eight more (one near enough before too), 10-101 against
+# 10-105, the same T, two of them (joint 1 x0.93 and x1.09) 3 % and 10 % slower.
 PLAN_WARM_DISTANCE = 0.06
 NLP_SHAPE_CACHE = 4  # NLP shapes (psi_count x intervals) kept built per process, LRU
 
