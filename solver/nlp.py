@@ -82,8 +82,10 @@ from solver.constants import (
 from solver.errors import InvalidParameter
 from solver.model import cached_compiled
 
-# Parameter layout (nondimensional), see ProblemData.vector()
-_P_MATRICES = 45  # Ã, B̃, C̃, M̃_E, K̃_E (3x3 each, column-major)
+# Parameter layout (nondimensional), see ProblemData.vector(): its matrices' entry counts in
+# order (Ã, B̃, C̃, M̃_E, K̃_E, 3x3 each, column-major), then its scalars
+VECTOR_MATRICES = (9, 9, 9, 9, 9)
+_P_MATRICES = sum(VECTOR_MATRICES)
 _P_SCALARS = 9  # f = sin α − μ cos α, κ, sin α, c̃_c, e/R, ε, jerk weight, c/e, edge
 
 
@@ -125,10 +127,6 @@ class Shape:
         """Arm states per interval and direction after its start (collocation points or
         sub-step ends; the last is the interval's end)."""
         return NLP_COLLOCATION_DEGREE if self.method == "collocation" else self.substeps
-
-
-# ProblemData.vector's layout: its matrices' entry counts in order, then its scalars
-VECTOR_MATRICES = (9, 9, 9, 9, 9)
 
 
 @dataclass(frozen=True)

@@ -358,7 +358,7 @@ class Planner:
         return get_nlp(shape)
 
     def _nearest(self, shape: Shape, key: np.ndarray) -> tuple[_Memory, float] | None:
-        """The remembered solution closest to ``key`` and its relative distance."""
+        """The remembered solution closest to ``key`` and its distance (:func:`_key_distance`)."""
         memory = self._memory.get(shape, [])
         if not memory:
             return None
@@ -995,11 +995,12 @@ def _key_distance(a: np.ndarray, b: np.ndarray) -> float:
     each matrix by its change relative to its size (Frobenius norms), each scalar relative to
     its own, the 2-norm over them all.
 
-    Not entry by entry: an entry near zero that changes sign counts 1 that way however small
-    it is beside its matrix. The default arm's x-y stiffness coupling in hand coordinates
-    (K_E[0, 1], -1.7e-3 beside 0.39 on the diagonal) crosses zero between joint 1 at 2.00e4
-    and 2.04e4 N·m/rad, so a neighbour that differed in joint 1 or 2 by 2-10 % was 1.1-2.0
-    away (measured) and planned cold."""
+    Not entry by entry: an entry near zero that changes by a large fraction of itself counts
+    up to 1 that way however small it is beside its matrix. The default arm's x-y stiffness
+    coupling in hand coordinates (K_E[0, 1], -1.7e-3 beside 0.39 on the diagonal) crosses
+    zero between joint 1 at 2.00e4 and 2.04e4 N·m/rad, and other small entries move by large
+    fractions too, so a neighbour that differed in joint 1 or 2 by 2-10 % was 1.1-2.0 away
+    (measured) and planned cold."""
     cuts = np.cumsum(VECTOR_MATRICES)
     parts = [np.linalg.norm(x - y) / (np.linalg.norm(x) + np.linalg.norm(y) + 1e-300)
              for x, y in zip(np.split(a[:cuts[-1]], cuts[:-1]), np.split(b[:cuts[-1]], cuts[:-1]),

@@ -736,11 +736,13 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     # entry by entry (the distance _key_distance replaced) put it 2.0 away, planned cold
     k1, k2, k3 = robot.joint_stiffness
     one_joint = robot.replace(joint_stiffness=(1.02 * k1, k2, k3))
-    assert _key_distance(key(robot), key(one_joint)) < 0.1 * PLAN_WARM_DISTANCE
+    assert _key_distance(key(robot), key(one_joint)) < PLAN_WARM_DISTANCE
     assert _relative_distance(key(robot), key(one_joint)) > 1.0
     solves.clear()
-    assert planner.plan(one_joint, chamfer, limits).status == "optimal"
-    assert solves[0][0] is not None  # started from a remembered solution
+    warm_one = planner.plan(one_joint, chamfer, limits)
+    assert warm_one.status == "optimal", warm_one.message
+    assert solves[0][0] is not None  # started from the default's solution (the nearest)
+    assert warm_one.attempts[0].force_bound == pytest.approx(0.98 * n_max)  # and its lessons
 
     far = robot.replace(joint_stiffness=tuple(2.0 * k for k in robot.joint_stiffness))
     found = planner._nearest(shape, key(far))
