@@ -1005,8 +1005,7 @@ def _key_distance(a: np.ndarray, b: np.ndarray) -> float:
     parts = [np.linalg.norm(x - y) / (np.linalg.norm(x) + np.linalg.norm(y) + 1e-300)
              for x, y in zip(np.split(a[:cuts[-1]], cuts[:-1]), np.split(b[:cuts[-1]], cuts[:-1]),
                              strict=True)]
-    rest = (a[cuts[-1]:] - b[cuts[-1]:]) / (np.abs(a[cuts[-1]:]) + np.abs(b[cuts[-1]:]) + 1e-9)
-    return float(np.linalg.norm(np.concatenate([parts, rest])))
+    return float(np.linalg.norm([*parts, _relative_distance(a[cuts[-1]:], b[cuts[-1]:])]))
 
 
 def _out_of_time(result: Plan, time_budget: float | None, attempt: int, wanted: str) -> Plan:

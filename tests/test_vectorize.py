@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import casadi as ca
 import numpy as np
 import pytest
 
+from solver import response, verify
 from solver.params import Chamfer, ibm7545
 from solver.vectorize import Vectorized
 from solver.verify import _force_function, chamfer_vector
@@ -143,24 +146,20 @@ def _with_specials(args: list[np.ndarray], n: int) -> list[np.ndarray]:
     return out
 
 
-def _functions_vectorized() -> dict[str, Vectorized]:
-    from solver.response import _pointwise
-    from solver.verify import _bore_energy, _deflection, _rate_function
-
-    return {"force": _force_function(False), "wall force": _force_function(True),
-            "rate": _rate_function(False), "wall rate": _rate_function(True),
-            "deflection": _deflection(), "bore energy": _bore_energy(),
-            "response pointwise": _pointwise()}
+_VECTORIZED: dict[str, Callable[[], Vectorized]] = {  # built when a test asks for one
+    "force": lambda: _force_function(False), "wall force": lambda: _force_function(True),
+    "rate": lambda: verify._rate_function(False), "wall rate": lambda: verify._rate_function(True),
+    "deflection": lambda: verify._deflection(), "bore energy": lambda: verify._bore_energy(),
+    "response pointwise": lambda: response._pointwise()}
 
 
-@pytest.mark.parametrize("name", ["force", "wall force", "rate", "wall rate", "deflection",
-                                  "bore energy", "response pointwise"])
+@pytest.mark.parametrize("name", list(_VECTORIZED))
 def test_vectorized_functions_keep_casadis_values_at_special_inputs(name: str) -> None:
     """Every function the verifier and the step responses evaluate by numpy, on ordinary,
     zero, infinite and NaN inputs: CasADi's own values of the function as built (NaN where
     NaN, inf where inf). cse may simplify (u/u to 1), and a NaN the certificate reads as a
     failure must not become a number."""
-    f = _functions_vectorized()[name]
+    f = _VECTORIZED[name]()
     rng = np.random.default_rng(7)
     n = 6 * sum(f.sizes_in)
     args = [rng.normal(size=(size, n)) * 0.3 for size in f.sizes_in]
@@ -189,7 +188,6 @@ def test_the_eliminated_right_hand_sides_are_the_written_ones(window: str) -> No
     integrators compile) and as written, on random states and parameters and on zeros,
     infinities and NaNs: the same values to the bit, NaN where NaN (cse also simplifies, e.g.
     u/u to 1: none of that may change a value here)."""
-    from solver import response, verify
     from solver.model import eliminated
 
     dae = response._dae(8)[0] if window == "response" else verify._dae(window)[0]

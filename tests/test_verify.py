@@ -1058,8 +1058,8 @@ def test_directions_are_simulated_alike_in_batches_of_any_size(
 
 def test_an_integrator_that_fails_is_reported_with_cvodes_reason() -> None:
     """The lanes' buffer calls: a run that fails raises NotConverged with the integrator's
-    own message (the buffer API returns only a flag), and one that succeeds gives the
-    ordinary call's values to the bit."""
+    own message (CVODES's flag), and one that succeeds gives the ordinary call's values to
+    the bit."""
     import casadi as ca
 
     from solver.errors import NotConverged
