@@ -491,6 +491,10 @@ VERIFY_PEAK_CANDIDATE_SHARE = 0.5
 VERIFY_REFINE_RESOLUTION = math.radians(0.1)  # continuous-ψ maximum located to this
 VERIFY_REFINE_FIRST_SPACING = math.radians(1.0)  # first refinement round's spacing
 VERIFY_REFINE_POINTS = 6  # new directions per local maximum per later refinement round
+# After the first round, three directions this far apart about the vertex of the parabola
+# through each interior maximum's best sample and its neighbours (solver.verify._vertex_round):
+# a smooth maximum is then located in one round of three, not two of six
+VERIFY_REFINE_VERTEX_STEP = VERIFY_REFINE_RESOLUTION / 2
 VERIFY_REFINE_SHARE = 0.9  # grid maxima at least this share of the largest are refined
 # A maximum is located when its samples either side, at the last round's spacing, are within
 # this of it: at 1e8 N/m a tooth's top was 0.3 % above the best sample 0.1° from it

@@ -101,6 +101,7 @@ from solver.constants import (
     VERIFY_REFINE_RESOLUTION,
     VERIFY_REFINE_SHARE,
     VERIFY_REFINE_VALUE_RTOL,
+    VERIFY_REFINE_VERTEX_STEP,
     VERIFY_RTOL,
     VERIFY_SEATED_OVERSHOOT,
     VERIFY_SETTLE_PERIODS,
@@ -1396,7 +1397,10 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     overtake the largest of their kind are dropped. A maximum is located when its bracket is
     within the resolution and its samples either side are within VERIFY_REFINE_VALUE_RTOL of
     it: a steep tooth's top lies between samples 0.1° apart and up to 0.3 % above the
-    better one (measured at 1e8 N/m). Returns the directions, their peak forces and bore
+    better one (measured at 1e8 N/m). After the first round, a round of three directions
+    about each interior maximum's parabola vertex (:func:`_vertex_round`) locates the smooth
+    ones at once; not where bore windows were simulated (a damped arm), whose teeth over ψ
+    only the ordinary rounds' scans come across. Returns the directions, their peak forces and bore
     bounds, and whether a bore window was simulated. A round that finds a value over
     ``stop_above`` (N) is the last.
     """
@@ -1424,6 +1428,7 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     count = max(VERIFY_REFINE_POINTS, math.ceil(2 * half / VERIFY_REFINE_FIRST_SPACING))
     count += count % 2
     windows = 0
+    vertex_round = True
     # Every track left is not located yet (located ones are dropped below). A jump over ψ (a
     # contact that is lost from one direction to the next) keeps its spread at any spacing:
     # below VERIFY_REFINE_FLOOR the best sample is what is reported.
@@ -1460,24 +1465,31 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
         count = VERIFY_REFINE_POINTS
         kinds, best_psi, best_val = kinds[row], at[row, col], vals[row, col]
         spread = best_val - side  # how far a track's best may be under its maximum
+        # the best sample's neighbours, their values and distances, for the vertex round (the
+        # centre's neighbours are half a spacing from it)
+        lft, rgt = np.where(edge, -np.inf, lft), np.where(edge, -np.inf, rgt)
+        off = np.insert(offsets, centre, 0.0)
+        gap_l = off[col] - off[np.maximum(col - 1, 0)]
+        gap_r = off[np.minimum(col + 1, off.size - 1)] - off[col]
         np.maximum.at(tops, kinds, best_val)
         # The same maximum found from two brackets is tracked once: its highest sample, a
         # bracket's best if either was (bins of the new spacing, around the circle).
         bins = np.round(best_psi / half).astype(int) % max(1, round(2 * math.pi / half))
         order = np.lexsort((-best_val, bins, kinds))
-        kinds, best_psi, best_val, spread, best, edge, bins = (
-            a[order] for a in (kinds, best_psi, best_val, spread, best, edge, bins))
+        kinds, best_psi, best_val, spread, best, edge, bins, lft, rgt, gap_l, gap_r = (
+            a[order] for a in (kinds, best_psi, best_val, spread, best, edge, bins, lft, rgt,
+                               gap_l, gap_r))
         _, first, group = np.unique(np.stack([kinds, bins]), axis=1, return_index=True,
                                     return_inverse=True)
         any_best = np.zeros(first.size, dtype=bool)
         np.logical_or.at(any_best, group.ravel(), best)
-        kinds, best_psi, best_val, spread, edge = (
-            a[first] for a in (kinds, best_psi, best_val, spread, edge))
+        kinds, best_psi, best_val, spread, edge, lft, rgt, gap_l, gap_r = (
+            a[first] for a in (kinds, best_psi, best_val, spread, edge, lft, rgt, gap_l, gap_r))
         best = any_best
         # A maximum cannot overtake the largest of its kind from further below than the share
         # rule allows a grid cell to hide, scaled down linearly (a cusp, not a parabola) to
         # the new bracket: 10 % over one grid cell is 1.8 % over 0.18 of it.
-        top = tops[kinds]
+        top = tops[kinds.astype(np.intp)]
         keep = best_val + spread >= (1 - (1 - VERIFY_REFINE_SHARE) * half / grid_half) * top
         # and one located already is done
         keep &= (half > VERIFY_REFINE_RESOLUTION) | edge | \
@@ -1488,10 +1500,94 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
         extra = extra[np.argsort(-(best_val + spread)[extra] / top[extra],
                                  kind="stable")][:VERIFY_REFINE_EXTRA_TRACKS]
         keep = np.union1d(np.flatnonzero(keep & best), extra)
-        kinds, best_psi, best_val, spread, edge = (
-            a[keep] for a in (kinds, best_psi, best_val, spread, edge))
+        kinds, best_psi, best_val, lft, rgt, gap_l, gap_r = (
+            a[keep] for a in (kinds, best_psi, best_val, lft, rgt, gap_l, gap_r))
+        if vertex_round:  # once, after the first round's scan of the whole bracket
+            vertex_round = False
+            # Not where bore windows were simulated (a damped arm): the wall force they
+            # simulate has teeth over ψ ~0.3° wide, which only the ordinary rounds' scans
+            # can come across, a peak track's bracket as well as a bore track's.
+            done = None if windows else _vertex_round(
+                lambda trial: _simulate(robot, chamfer, lin, profile, win, trial),
+                kinds, best_psi, best_val, lft, rgt, gap_l, gap_r, stop_above)
+            if done is None:
+                continue
+            (trial, pk, bd, window), located, best_psi, best_val, over = done
+            windows = max(windows, window)
+            out_psi.append(trial)
+            out_peak.append(pk)
+            out_bore.append(bd)
+            if over:
+                break
+            np.maximum.at(tops, kinds, best_val)
+            kinds, best_psi, best_val = kinds[~located], best_psi[~located], best_val[~located]
     return (np.concatenate(out_psi), np.concatenate(out_peak), np.concatenate(out_bore),
             windows)
+
+
+def _vertex_round(simulate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                          int]],
+                  kinds: np.ndarray, best_psi: np.ndarray, best_val: np.ndarray,
+                  lft: np.ndarray, rgt: np.ndarray, gap_l: np.ndarray, gap_r: np.ndarray,
+                  stop_above: float
+                  ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, int], np.ndarray,
+                             np.ndarray, np.ndarray, bool] | None:
+    """One round aimed at each interior maximum's parabola vertex (what :func:`_refine` runs
+    once, after its first round).
+
+    For every track whose best sample has both neighbours, ``gap_l`` and ``gap_r`` (rad) from
+    it, with finite values ``lft``, ``rgt``, three directions VERIFY_REFINE_VERTEX_STEP apart
+    around the vertex of the parabola through the three samples are simulated. A track is
+    located when the highest of its six samples has both neighbours within
+    VERIFY_REFINE_RESOLUTION and within VERIFY_REFINE_VALUE_RTOL of it: the rule the ordinary
+    rounds locate by, which a smooth maximum then meets in one round of three directions
+    instead of two of six (its bracket 0.9° → 0.26° → 0.07°). A tooth narrower than the
+    parabola does not meet it and goes on as before: a track not located keeps its bracket,
+    centred on its best sample so far.
+
+    Returns None where no track is interior; else (the simulation's directions, peaks, bore
+    bounds and windows), which tracks are located, every track's best direction and value,
+    and whether a value exceeds ``stop_above``.
+    """
+    inner = np.isfinite(lft) & np.isfinite(rgt)
+    if not np.any(inner):
+        return None
+    left, mid, right = lft[inner], best_val[inner], rgt[inner]
+    dl, dr = gap_l[inner], gap_r[inner]
+    # f(x) = mid + a x + c x² through (−dl, left), (0, mid), (dr, right); c < 0 as mid is
+    # above right and not below left (or a plateau: c = 0, no vertex, probe at the best)
+    c = ((right - mid) * dl - (mid - left) * dr) / (dl * dr * (dl + dr))
+    a = (mid - left + c * dl**2) / dl
+    vertex = np.where(c < 0, np.clip(-a / (2 * np.where(c < 0, c, -1.0)), -dl, dr), 0.0)
+    step = VERIFY_REFINE_VERTEX_STEP
+    # a vertex on the best sample itself: half a step aside, so that no probe repeats it
+    vertex = np.where(np.abs(vertex) < 1e-3 * step, 0.5 * step, vertex)
+    probe = vertex[:, None] + np.array([-step, 0.0, step])[None, :]  # offsets from the best
+    trial, where = np.unique(np.mod(best_psi[inner, None] + probe, 2 * math.pi),
+                             return_inverse=True)
+    pk, _, bd, window = simulate(trial)
+    where = where.reshape(probe.shape)
+    value = np.where(kinds[inner, None] == 0, pk[where], bd[where])
+    over = not np.all(value <= stop_above)
+    # each track's six samples in order of direction: the last round's three and the probes
+    at = np.concatenate([np.stack([-dl, np.zeros(mid.size), dr], axis=1), probe], axis=1)
+    vals = np.concatenate([np.stack([left, mid, right], axis=1), value], axis=1)
+    order = np.argsort(at, axis=1, kind="stable")
+    at, vals = np.take_along_axis(at, order, 1), np.take_along_axis(vals, order, 1)
+    top = np.argmax(vals, axis=1)
+    rows = np.arange(top.size)
+    interior = (top > 0) & (top < vals.shape[1] - 1)
+    lo, hi = np.maximum(top - 1, 0), np.minimum(top + 1, vals.shape[1] - 1)
+    reach = VERIFY_REFINE_RESOLUTION * (1 + 1e-9)
+    near = (at[rows, top] - at[rows, lo] <= reach) & (at[rows, hi] - at[rows, top] <= reach)
+    best = vals[rows, top]
+    flat = np.minimum(vals[rows, lo], vals[rows, hi]) >= best - VERIFY_REFINE_VALUE_RTOL * best
+    located = np.zeros(kinds.size, dtype=bool)
+    located[inner] = interior & near & flat
+    new_psi, new_val = best_psi.copy(), best_val.copy()
+    new_psi[inner] = np.mod(best_psi[inner] + at[rows, top], 2 * math.pi)
+    new_val[inner] = best
+    return (trial, pk, bd, window), located, new_psi, new_val, over
 
 
 __all__ = ["INTEGRATION_METHODS", "MAX_FORCE_TOLERANCE", "History", "Verification",

@@ -876,6 +876,66 @@ def _refined_max(monkeypatch: pytest.MonkeyPatch, score: Callable[[np.ndarray], 
     return float(np.concatenate([value, peaks, bores]).max())
 
 
+def test_a_smooth_maximum_is_located_by_the_vertex_round(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A smooth hump between grid points: after the first round's 1° scan, three directions
+    about its parabola's vertex locate it (neighbours within the resolution and the value
+    tolerance), where the ordinary rounds take two more of six. Both find its top to the
+    tolerance; the vertex round at least as close."""
+
+    def score(deg: np.ndarray) -> np.ndarray:
+        return np.maximum(1.0 - 1e-3 * (deg - 21.37) ** 2, 0.5)
+
+    rounds: dict[str, list[int]] = {}
+    found: dict[str, float] = {}
+    for kind in ("vertex", "ordinary"):
+        sampled: list[np.ndarray] = []
+
+        def recorded(deg: np.ndarray, into: list[np.ndarray] = sampled) -> np.ndarray:
+            into.append(deg)
+            return score(deg)
+
+        with monkeypatch.context() as m:
+            if kind == "ordinary":
+                m.setattr(verify_module, "_vertex_round", lambda *args: None)
+            found[kind] = _refined_max(m, recorded)
+        rounds[kind] = [d.size for d in sampled[1:]]  # after the grid's own scoring
+    assert rounds["vertex"] == [10, 3]
+    assert rounds["ordinary"] == [10, 6, 6]
+    assert found["vertex"] >= 1.0 - VERIFY_REFINE_VALUE_RTOL
+    assert found["vertex"] >= found["ordinary"]
+
+
+def test_a_cusp_is_not_located_by_the_vertex_round(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A tooth whose sides fall by more than the value tolerance within the resolution is no
+    parabola: the vertex round does not locate it, and the ordinary rounds go on to its top."""
+    sampled: list[np.ndarray] = []
+
+    def score(deg: np.ndarray) -> np.ndarray:
+        sampled.append(deg)
+        return np.maximum(1.0 - 0.05 * np.abs(deg - 21.37), 0.5)
+
+    top = _refined_max(monkeypatch, score)
+    sizes = [d.size for d in sampled[1:]]
+    assert sizes[:2] == [10, 3] and len(sizes) > 2  # the vertex round, then ordinary rounds
+    assert top >= 1.0 - VERIFY_REFINE_VALUE_RTOL
+
+
+def test_the_vertex_round_is_not_used_where_bore_windows_were_simulated(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a damped arm the wall force its bore windows simulate has teeth over ψ narrower than
+    the first round's spacing (~0.3° at 1.02 mm/s): only the ordinary rounds' scans come
+    across them, so its refinement is the ordinary one, direction for direction."""
+    arm, lim, part = ibm7545_damped(), Limits(), Chamfer()
+    profile = constant_speed_profile(1.0e-3, part, lim)
+    with_round = verify(arm, part, lim, profile)
+    monkeypatch.setattr(verify_module, "_vertex_round", lambda *args: None)
+    without = verify(arm, part, lim, profile)
+    assert with_round.horizon > with_round.bore_entry + 1.5 * _window_length(arm)  # windows
+    np.testing.assert_array_equal(with_round.refined_psi, without.refined_psi)
+    np.testing.assert_array_equal(with_round.refined_peak, without.refined_peak)
+
+
 def test_a_narrow_tooth_beside_a_broad_hump_is_found(monkeypatch: pytest.MonkeyPatch) -> None:
     """A stiff contact's maximum over ψ can be a tooth narrower than the grid beside a broader,
     lower hump that the grid sees (at 1e8 N/m the bore bound's teeth are 0.5° wide at 90 %).
