@@ -134,13 +134,14 @@ def test_an_undamped_bore_stops_after_one_window(robot: RobotParams) -> None:
 
 def test_a_damped_arms_bore_windows_bring_the_bound_down_to_the_simulated_force(
         robot: RobotParams, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The damped default (2 % in each free mode) at 1.02 mm/s: the entry's certificate fails
+    """The damped default (2 % in each free mode) at 1.00 mm/s: the entry's certificate fails
     (the undamped arm's verdict), the windows go on until the certificate at their end is
     within VERIFY_BORE_CLOSE of the simulated force or under VERIFY_BORE_SHARE of the limit,
-    and the speed passes. The windows' energy never grows."""
+    and the speed passes (a 0.05° scan of all of ψ: 34.89 N at most, under 35.36). The
+    windows' energy never grows."""
     arm = ibm7545_damped()
     lim, part = Limits(), Chamfer()
-    profile = constant_speed_profile(1.02e-3, part, lim)
+    profile = constant_speed_profile(1.00e-3, part, lim)
     assert not verify(robot, part, lim, profile).passed
     v = verify(arm, part, lim, profile)
     assert v.passed and v.bore_bound <= lim.max_contact_force
@@ -157,6 +158,22 @@ def test_a_damped_arms_bore_windows_bring_the_bound_down_to_the_simulated_force(
     assert hist.t[-1] > v.bore_entry + 1.5 * settle
     assert len(energy) > 2 and np.all(np.diff(energy) <= 1e-9 * energy[0])
     assert energy[-1] < 0.95 * energy[0]  # damping took energy out
+
+
+@pytest.mark.xfail(strict=True, reason="a known limitation: the refinement misses a tooth of "
+                   "the damped bore's simulated wall force over ψ (docs/contact.md)")
+def test_a_damped_bores_narrow_tooth_over_psi_is_found(robot: RobotParams) -> None:
+    """The damped default at 1.0199 mm/s (the best constant speed the search found): at ψ =
+    31.2° its simulated wall force in the bore windows reaches 35.37 N, over the 35.36 N bound
+    (a 0.05° scan of all of ψ). The tooth is ~0.3° wide; the refinement does not come across
+    it and reports 35.15 N, a pass. Expected to fail until a damped bore's maxima over ψ are
+    bounded between samples, not sampled."""
+    arm, lim, part = ibm7545_damped(), Limits(), Chamfer()
+    profile = constant_speed_profile(1.0199e-3, part, lim)
+    lin, win = verify_module._setup(arm, part, lim, profile, 0.0)
+    _, _, tooth, _ = verify_module._simulate(arm, part, lin, profile, win, np.radians([31.2]))
+    assert tooth[0] > lim.max_contact_force  # what the scan found there: a known answer
+    assert verify(arm, part, lim, profile).bore_bound >= tooth[0]
 
 
 def test_damped_histories_share_one_time_grid(robot: RobotParams) -> None:
