@@ -1400,7 +1400,8 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     better one (measured at 1e8 N/m). After the first round, a round of three directions
     about each interior maximum's parabola vertex (:func:`_vertex_round`) locates the smooth
     ones at once; not where bore windows were simulated (a damped arm), whose teeth over ψ
-    only the ordinary rounds' scans come across. Returns the directions, their peak forces and bore
+    only the ordinary rounds' scans come across (a located maximum forgoes the second round's
+    finer scan of its bracket). Returns the directions, their peak forces and bore
     bounds, and whether a bore window was simulated. A round that finds a value over
     ``stop_above`` (N) is the last.
     """
@@ -1504,9 +1505,12 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
             a[keep] for a in (kinds, best_psi, best_val, lft, rgt, gap_l, gap_r))
         if vertex_round:  # once, after the first round's scan of the whole bracket
             vertex_round = False
-            # Not where bore windows were simulated (a damped arm): the wall force they
-            # simulate has teeth over ψ ~0.3° wide, which only the ordinary rounds' scans
-            # can come across, a peak track's bracket as well as a bore track's.
+            # Not where bore windows were simulated (a damped arm, or an entry certificate
+            # over the windows' floor): the wall force they simulate has teeth over ψ ~0.3°
+            # wide, which only the ordinary rounds' scans can come across, a peak track's
+            # bracket as well as a bore track's. (A located track also forgoes the second
+            # round's 0.26° scan of its ±0.9° bracket: structure narrower than the first
+            # round's spacing right beside a smooth maximum is not looked for.)
             done = None if windows else _vertex_round(
                 lambda trial: _simulate(robot, chamfer, lin, profile, win, trial),
                 kinds, best_psi, best_val, lft, rgt, gap_l, gap_r, stop_above)
@@ -1520,6 +1524,8 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
             if over:
                 break
             np.maximum.at(tops, kinds, best_val)
+            if window:  # its own directions simulated bore windows: locate none this way
+                located[:] = False
             kinds, best_psi, best_val = kinds[~located], best_psi[~located], best_val[~located]
     return (np.concatenate(out_psi), np.concatenate(out_peak), np.concatenate(out_bore),
             windows)

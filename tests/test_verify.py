@@ -160,20 +160,29 @@ def test_a_damped_arms_bore_windows_bring_the_bound_down_to_the_simulated_force(
     assert energy[-1] < 0.95 * energy[0]  # damping took energy out
 
 
-@pytest.mark.xfail(strict=True, reason="a known limitation: the refinement misses a tooth of "
-                   "the damped bore's simulated wall force over ψ (docs/contact.md)")
-def test_a_damped_bores_narrow_tooth_over_psi_is_found(robot: RobotParams) -> None:
+def test_a_damped_bores_wall_force_over_the_limit_at_one_direction(robot: RobotParams) -> None:
     """The damped default at 1.0199 mm/s (the best constant speed the search found): at ψ =
     31.2° its simulated wall force in the bore windows reaches 35.37 N, over the 35.36 N bound
-    (a 0.05° scan of all of ψ). The tooth is ~0.3° wide; the refinement does not come across
-    it and reports 35.15 N, a pass. Expected to fail until a damped bore's maxima over ψ are
-    bounded between samples, not sampled."""
+    (found by a 0.05° scan of all of ψ; the tooth is ~0.3° wide)."""
     arm, lim, part = ibm7545_damped(), Limits(), Chamfer()
     profile = constant_speed_profile(1.0199e-3, part, lim)
     lin, win = verify_module._setup(arm, part, lim, profile, 0.0)
     _, _, tooth, _ = verify_module._simulate(arm, part, lin, profile, win, np.radians([31.2]))
-    assert tooth[0] > lim.max_contact_force  # what the scan found there: a known answer
-    assert verify(arm, part, lim, profile).bore_bound >= tooth[0]
+    assert lim.max_contact_force < tooth[0] < 1.001 * lim.max_contact_force
+    hist = force_histories(arm, part, lim, profile, np.radians([31.2]))
+    assert np.max(hist.normal[0][hist.t > profile.crossing_time(part.end_depth)]) == \
+        pytest.approx(tooth[0], rel=1e-3)  # the simulated force, not the certificate
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+    "a known limitation: the refinement misses a tooth of the damped bore's simulated wall "
+    "force over ψ (docs/contact.md, 'Between the sampled directions')"))
+def test_a_damped_bores_narrow_tooth_over_psi_fails_the_profile(robot: RobotParams) -> None:
+    """The profile of the test above must fail: its bore bound is over the limit at ψ = 31.2°.
+    The refinement does not come across that tooth and reports 35.15 N, a pass. Expected to
+    fail until a damped bore's maxima over ψ are bounded between samples, not sampled."""
+    arm, lim, part = ibm7545_damped(), Limits(), Chamfer()
+    assert not verify(arm, part, lim, constant_speed_profile(1.0199e-3, part, lim)).passed
 
 
 def test_damped_histories_share_one_time_grid(robot: RobotParams) -> None:
@@ -942,15 +951,16 @@ def test_the_vertex_round_is_not_used_where_bore_windows_were_simulated(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """On a damped arm the wall force its bore windows simulate has teeth over ψ narrower than
     the first round's spacing (~0.3° at 1.02 mm/s): only the ordinary rounds' scans come
-    across them, so its refinement is the ordinary one, direction for direction."""
+    across them, so its refinement never takes the vertex round (and it is not needed for
+    its verdict or its refinement)."""
+
+    def refused(*args: object) -> None:
+        raise AssertionError("the vertex round ran where bore windows were simulated")
+
     arm, lim, part = ibm7545_damped(), Limits(), Chamfer()
-    profile = constant_speed_profile(1.0e-3, part, lim)
-    with_round = verify(arm, part, lim, profile)
-    monkeypatch.setattr(verify_module, "_vertex_round", lambda *args: None)
-    without = verify(arm, part, lim, profile)
-    assert with_round.horizon > with_round.bore_entry + 1.5 * _window_length(arm)  # windows
-    np.testing.assert_array_equal(with_round.refined_psi, without.refined_psi)
-    np.testing.assert_array_equal(with_round.refined_peak, without.refined_peak)
+    monkeypatch.setattr(verify_module, "_vertex_round", refused)
+    v = verify(arm, part, lim, constant_speed_profile(1.03e-3, part, lim))
+    assert v.refined_psi.size > 0 and not v.passed  # refined, and its tooth at 31.1° found
 
 
 def test_a_narrow_tooth_beside_a_broad_hump_is_found(monkeypatch: pytest.MonkeyPatch) -> None:
