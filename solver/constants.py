@@ -485,6 +485,11 @@ VERIFY_BORE_MAX_WINDOWS = 13
 # of the limit (not only where it fails), so that the bore bound a plan reports, and the room a
 # planner sees in it, is the simulated force rather than the certificate's
 VERIFY_BORE_SHARE = 0.9
+# A damped bore's bound from simulated windows above this share of the limit is said to be
+# sampled over ψ, not bounded between directions: its wall force has teeth ~0.3° wide, and
+# against 0.05° scans of 14 damped profiles the verifier's bound was up to 1.2 % of the limit
+# under the scan's (docs/contact.md, "Between the sampled directions")
+VERIFY_DAMPED_SAMPLED_SHARE = 0.98
 # sampled local maxima of at least this share of a direction's largest are searched between
 # samples (a corner of N(t) can hide between them: measured 0.25 % at 62.5 µs spacing)
 VERIFY_PEAK_CANDIDATE_SHARE = 0.5

@@ -84,6 +84,7 @@ from solver.constants import (
     VERIFY_COST_BUDGET,
     VERIFY_COST_OVERHEAD,
     VERIFY_COST_PER_DIRECTION_SECOND,
+    VERIFY_DAMPED_SAMPLED_SHARE,
     VERIFY_MAX_PIECE,
     VERIFY_MAX_PIECES,
     VERIFY_MAX_STEPS,
@@ -1367,6 +1368,12 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
             f"peak {peak:.2f} N at ψ = {math.degrees(all_psi[worst]):.1f}° within {limit:.2f} N; "
             f"from the bore's entry at {win.bore_start:.4g} s the wall force is proven below "
             f"{bore_bound:.2f} N for all time")
+        if win.damped and horizon > win.horizon(0) and \
+                bore_bound > VERIFY_DAMPED_SAMPLED_SHARE * limit:
+            reason += (
+                " at every direction simulated; a damped bore's wall force has teeth over ψ "
+                "narrower than the directions' spacing, and this close to the limit one may "
+                "exceed it between them (docs/contact.md, 'Between the sampled directions')")
     return Verification(
         psi=psis, peak_contact_force=peaks, peak_time=times, peak=peak,
         worst_psi=float(all_psi[worst]), force_bound=bound, tolerance=tolerance,

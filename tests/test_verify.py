@@ -23,6 +23,7 @@ from solver.certificate import (
 )
 from solver.constants import (
     VERIFY_BATCH,
+    VERIFY_DAMPED_SAMPLED_SHARE,
     VERIFY_PSI_MAX_FACTOR,
     VERIFY_PSI_RATE,
     VERIFY_REFINE_FLOOR,
@@ -172,6 +173,23 @@ def test_a_damped_bores_wall_force_over_the_limit_at_one_direction(robot: RobotP
     hist = force_histories(arm, part, lim, profile, np.radians([31.2]))
     assert np.max(hist.normal[0][hist.t > profile.crossing_time(part.end_depth)]) == \
         pytest.approx(tooth[0], rel=1e-3)  # the simulated force, not the certificate
+
+
+def test_a_damped_bound_near_the_limit_says_it_is_sampled_over_psi(robot: RobotParams) -> None:
+    """A damped bore's bound from its windows within 2 % of the limit (1.0199 mm/s: 35.15 of
+    35.36 N) passes with a reason that says the wall force is sampled over ψ and may exceed
+    the limit between directions (it does, test above); farther from the limit (0.90 mm/s:
+    31.54 N) and on the undamped arm (the entry's certificate) the reason says nothing of it."""
+    arm, lim, part = ibm7545_damped(), Limits(), Chamfer()
+    near = verify(arm, part, lim, constant_speed_profile(1.0199e-3, part, lim))
+    assert near.passed and near.bore_bound > VERIFY_DAMPED_SAMPLED_SHARE * lim.max_contact_force
+    assert "teeth over ψ" in near.reason and "Between the sampled directions" in near.reason
+    far = verify(arm, part, lim, constant_speed_profile(0.90e-3, part, lim))
+    assert far.passed and "teeth" not in far.reason
+    undamped = verify(robot, part, lim, constant_speed_profile(0.80e-3, part, lim))
+    assert undamped.passed
+    assert undamped.bore_bound > VERIFY_DAMPED_SAMPLED_SHARE * lim.max_contact_force
+    assert "teeth" not in undamped.reason
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
