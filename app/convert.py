@@ -158,7 +158,8 @@ def to_response(plan: Plan, base: Baselines | None, request_id: str, *,
         baselines_out = BaselinesOut(
             constant_speed=ConstantSpeedOut(
                 velocity=cs.velocity, duration=_finite(cs.duration),
-                peak_contact_force=cs.verification.peak if cs.verification else None),
+                peak_contact_force=cs.verification.peak if cs.verification else None,
+                reason=cs.verification.reason if cs.verification else None),
             paper_step_synthesis=StepSynthesisOut(
                 duration=_finite(pub.duration),
                 peak_contact_force=pub.verification.peak if pub.verification else None,

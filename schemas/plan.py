@@ -303,6 +303,9 @@ class ConstantSpeedOut(BaseModel):
     duration: float | None = Field(description="Its time to Δz_end, s (null: none found).")
     peak_contact_force: float | None = Field(description="Its verified peak force up to the "
                                              "bore's entry, N (the bore's bound passed too).")
+    reason: str | None = Field(default=None, description="Its verification's verdict in words "
+                               "(null: none found); on a damped arm near the limit it says "
+                               "that the bore's bound is sampled over ψ.")
 
 
 class StepSynthesisOut(BaseModel):

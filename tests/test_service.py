@@ -50,7 +50,8 @@ def test_default_plan_contract(full_plan: dict[str, Any]) -> None:
     assert {"psi_count", "peak_contact_force", "worst_psi", "force_bound", "passed"} <= set(
         full_plan["verification"])
     cs = full_plan["baselines"]["constant_speed"]
-    assert {"velocity", "duration", "peak_contact_force"} <= set(cs)
+    assert {"velocity", "duration", "peak_contact_force", "reason"} <= set(cs)
+    assert "within" in cs["reason"] and "proven below" in cs["reason"]  # its verdict, in words
     syn = full_plan["baselines"]["paper_step_synthesis"]
     assert {"duration", "peak_contact_force", "reason"} <= set(syn)
     # the default's synthesis ends short of Δz_end (its worst-case depth turns back): the
