@@ -1368,7 +1368,7 @@ def _verdict(chamfer: Chamfer, limits: Limits, profile: Profile, win: _Windows,
             f"peak {peak:.2f} N at ψ = {math.degrees(all_psi[worst]):.1f}° within {limit:.2f} N; "
             f"from the bore's entry at {win.bore_start:.4g} s the wall force is proven below "
             f"{bore_bound:.2f} N for all time")
-        if win.damped and horizon > win.horizon(0) and \
+        if win.damped and horizon > win.bore_start and \
                 bore_bound > VERIFY_DAMPED_SAMPLED_SHARE * limit:
             reason += (
                 " at every direction simulated; a damped bore's wall force has teeth over ψ "
@@ -1436,6 +1436,17 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
     count = max(VERIFY_REFINE_POINTS, math.ceil(2 * half / VERIFY_REFINE_FIRST_SPACING))
     count += count % 2
     windows = 0
+
+    def simulated(trial: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """Peaks, bore bounds and windows of ``trial``'s directions, kept for the output."""
+        nonlocal windows
+        pk, _, bd, window = _simulate(robot, chamfer, lin, profile, win, trial)
+        windows = max(windows, window)
+        out_psi.append(trial)
+        out_peak.append(pk)
+        out_bore.append(bd)
+        return pk, bd, window
+
     vertex_round = True
     # Every track left is not located yet (located ones are dropped below). A jump over ψ (a
     # contact that is lost from one direction to the next) keeps its spread at any spacing:
@@ -1445,11 +1456,7 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
         wanted = np.mod(best_psi[:, None] + offsets[None, :], 2 * math.pi)
         # a peak's and a bore bound's maximum often share a direction: simulate it once
         trial, where = np.unique(wanted, return_inverse=True)
-        pk, _, bd, window = _simulate(robot, chamfer, lin, profile, win, trial)
-        windows = max(windows, window)
-        out_psi.append(trial)
-        out_peak.append(pk)
-        out_bore.append(bd)
+        pk, bd, _ = simulated(trial)
         where = where.reshape(wanted.shape)
         value = np.where(kinds[:, None] == 0, pk[where], bd[where])
         if not np.all(value <= stop_above):
@@ -1473,9 +1480,8 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
         count = VERIFY_REFINE_POINTS
         kinds, best_psi, best_val = kinds[row], at[row, col], vals[row, col]
         spread = best_val - side  # how far a track's best may be under its maximum
-        # the best sample's neighbours, their values and distances, for the vertex round (the
-        # centre's neighbours are half a spacing from it)
-        lft, rgt = np.where(edge, -np.inf, lft), np.where(edge, -np.inf, rgt)
+        # the best sample's neighbours' distances, for the vertex round (the centre's are half
+        # a spacing from it; at an edge one neighbour's value is -inf and the round skips it)
         off = np.insert(offsets, centre, 0.0)
         gap_l = off[col] - off[np.maximum(col - 1, 0)]
         gap_r = off[np.minimum(col + 1, off.size - 1)] - off[col]
@@ -1519,32 +1525,23 @@ def _refine(robot: RobotParams, chamfer: Chamfer, lin: Linearization, profile: P
             # round's 0.26° scan of its ±0.9° bracket: structure narrower than the first
             # round's spacing right beside a smooth maximum is not looked for.)
             done = None if windows else _vertex_round(
-                lambda trial: _simulate(robot, chamfer, lin, profile, win, trial),
-                kinds, best_psi, best_val, lft, rgt, gap_l, gap_r, stop_above)
+                simulated, kinds, best_psi, best_val, lft, rgt, gap_l, gap_r, stop_above)
             if done is None:
                 continue
-            (trial, pk, bd, window), located, best_psi, best_val, over = done
-            windows = max(windows, window)
-            out_psi.append(trial)
-            out_peak.append(pk)
-            out_bore.append(bd)
+            located, best_psi, best_val, over = done
             if over:
                 break
             np.maximum.at(tops, kinds, best_val)
-            if window:  # its own directions simulated bore windows: locate none this way
-                located[:] = False
             kinds, best_psi, best_val = kinds[~located], best_psi[~located], best_val[~located]
     return (np.concatenate(out_psi), np.concatenate(out_peak), np.concatenate(out_bore),
             windows)
 
 
-def _vertex_round(simulate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                          int]],
+def _vertex_round(simulate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, int]],
                   kinds: np.ndarray, best_psi: np.ndarray, best_val: np.ndarray,
                   lft: np.ndarray, rgt: np.ndarray, gap_l: np.ndarray, gap_r: np.ndarray,
                   stop_above: float
-                  ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, int], np.ndarray,
-                             np.ndarray, np.ndarray, bool] | None:
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool] | None:
     """One round aimed at each interior maximum's parabola vertex (what :func:`_refine` runs
     once, after its first round).
 
@@ -1556,11 +1553,12 @@ def _vertex_round(simulate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray,
     rounds locate by, which a smooth maximum then meets in one round of three directions
     instead of two of six (its bracket 0.9° → 0.26° → 0.07°). A tooth narrower than the
     parabola does not meet it and goes on as before: a track not located keeps its bracket,
-    centred on its best sample so far.
+    centred on its best sample so far. Where its own directions simulate bore windows, it
+    locates none (see :func:`_refine`).
 
-    Returns None where no track is interior; else (the simulation's directions, peaks, bore
-    bounds and windows), which tracks are located, every track's best direction and value,
-    and whether a value exceeds ``stop_above``.
+    ``simulate`` gives the peaks, bore bounds and bore windows of given directions (rad).
+    Returns None where no track is interior; else which tracks are located, every track's
+    best direction and value, and whether a value exceeds ``stop_above``.
     """
     inner = np.isfinite(lft) & np.isfinite(rgt)
     if not np.any(inner):
@@ -1578,7 +1576,7 @@ def _vertex_round(simulate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray,
     probe = vertex[:, None] + np.array([-step, 0.0, step])[None, :]  # offsets from the best
     trial, where = np.unique(np.mod(best_psi[inner, None] + probe, 2 * math.pi),
                              return_inverse=True)
-    pk, _, bd, window = simulate(trial)
+    pk, bd, window = simulate(trial)
     where = where.reshape(probe.shape)
     value = np.where(kinds[inner, None] == 0, pk[where], bd[where])
     over = not np.all(value <= stop_above)
@@ -1596,11 +1594,11 @@ def _vertex_round(simulate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray,
     best = vals[rows, top]
     flat = np.minimum(vals[rows, lo], vals[rows, hi]) >= best - VERIFY_REFINE_VALUE_RTOL * best
     located = np.zeros(kinds.size, dtype=bool)
-    located[inner] = interior & near & flat
+    located[inner] = interior & near & flat & (window == 0)
     new_psi, new_val = best_psi.copy(), best_val.copy()
     new_psi[inner] = np.mod(best_psi[inner] + at[rows, top], 2 * math.pi)
     new_val[inner] = best
-    return (trial, pk, bd, window), located, new_psi, new_val, over
+    return located, new_psi, new_val, over
 
 
 __all__ = ["INTEGRATION_METHODS", "MAX_FORCE_TOLERANCE", "History", "Verification",
