@@ -36,7 +36,8 @@ import pydantic
 
 from app.convert import hole_out, to_domain, to_response, trajectory_csv
 from schemas.plan import PlanRequest
-from solver.baselines import Baselines, baselines
+from solver.baselines import Baselines, baselines, best_constant_speed, model_applies
+from solver.budget import Background
 from solver.errors import SolverError
 from solver.params import ibm7545, paper_chamfer
 from solver.plan import Plan, floor, plan
@@ -106,14 +107,24 @@ def _plan(args: argparse.Namespace) -> int:
         return 2
     robot, chamfer, limits = to_domain(req)
     o = req.options
-    p = plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
-             sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
-             force_tolerance=o.force_tolerance)
+    extra: dict[str, Any] = {"psi_count": o.verify_psi_count, "tolerance": o.force_tolerance,
+                             "sample_period": o.sample_period}
+    wanted = o.baselines and not args.no_baselines
+    beside = None  # the best constant speed, searched beside the plan where it can be
+    if wanted and model_applies(robot, chamfer, sample_period=o.sample_period):
+        beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra))
+    try:
+        p = plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
+                 sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
+                 force_tolerance=o.force_tolerance)
+    except BaseException:
+        if beside is not None:
+            beside.abandon()
+        raise
     base = None
-    if o.baselines and not args.no_baselines:
+    if wanted:
         base = baselines(robot, chamfer, limits, plan_duration=p.duration,
-                         psi_count=o.verify_psi_count, tolerance=o.force_tolerance,
-                         sample_period=o.sample_period)
+                         constant_speed=None if beside is None else beside.result(), **extra)
         p = floor(p, base.constant_speed, robot, chamfer, limits, sample_period=o.sample_period,
                   verify_psi_count=o.verify_psi_count, force_tolerance=o.force_tolerance)
     if args.csv:

@@ -33,11 +33,13 @@ from schemas.tools import (
 )
 from solver.baselines import (
     Baselines,
+    ConstantSpeedBaseline,
     best_constant_speed,
+    model_applies,
     step_synthesis_baseline,
     synthesis_not_computed,
 )
-from solver.budget import answer_by, remaining, time_limit
+from solver.budget import Background, answer_by, remaining, time_limit
 from solver.errors import SolverError, Stopped
 from solver.nlp import Shape, drop_shapes, release_freed_memory
 from solver.plan import Planner, plan_shape
@@ -156,6 +158,13 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
     search costs about as much; the reason says so). Each stops optimising or searching at
     its share (solver.budget.answer_by), so that a plan is answered, verified, within its
     limit rather than cut off at it.
+
+    Where the planning model predicts the constant speed's start (an undamped arm,
+    solver.baselines.model_applies), its search needs nothing of the plan and runs beside it
+    (solver.budget.Background): IPOPT keeps one core busy, the search's verifier takes the
+    other. Its share is what it would have after the plan's whole share, so it ends no later
+    than in order. The answer is the same either way (the search's answer is the request's
+    alone there); a damped arm's search starts from the plan's speed, after it.
     """
     req = PlanRequest.model_validate(payload)
     robot, chamfer, limits = to_domain(req)
@@ -165,19 +174,33 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
     def share(own: float, after: float) -> float | None:
         return _share(own, after) if held else None
 
-    p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
-                      sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
-                      force_tolerance=o.force_tolerance, warm_start=warm_start,
-                      method=o.method, time_budget=share(loop, answer + base_cost))
+    extra: dict[str, Any] = {"psi_count": o.verify_psi_count, "tolerance": o.force_tolerance,
+                             "sample_period": o.sample_period}
+    beside: Background[ConstantSpeedBaseline] | None = None
+    if o.baselines and model_applies(robot, chamfer, sample_period=o.sample_period):
+        # the best constant speed does not depend on the plan here: searched beside it, on
+        # the core IPOPT leaves free, with the share it would have after the plan's whole one
+        with answer_by(share(base_cost / 2, loop + answer + base_cost / 2)):
+            beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra),
+                                name="constant-speed")
+    try:
+        p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
+                          sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
+                          force_tolerance=o.force_tolerance, warm_start=warm_start,
+                          method=o.method, time_budget=share(loop, answer + base_cost))
+    except BaseException:
+        if beside is not None:
+            beside.abandon()  # nothing of a failed job keeps running
+        raise
     base = None
     if o.baselines:
-        extra: dict[str, Any] = {"psi_count": o.verify_psi_count,
-                                 "tolerance": o.force_tolerance,
-                                 "sample_period": o.sample_period}
         t0, planned = time.monotonic(), p.duration
-        with answer_by(share(base_cost / 2, answer + base_cost / 2)):
-            constant = best_constant_speed(robot, chamfer, limits, start_duration=planned,
-                                           **extra)
+        if beside is not None:
+            constant = beside.result()
+        else:  # a damped arm: the search starts from the plan's speed
+            with answer_by(share(base_cost / 2, answer + base_cost / 2)):
+                constant = best_constant_speed(robot, chamfer, limits, start_duration=planned,
+                                               **extra)
         # never slower than a verified constant speed we have computed
         p = _PLANNER.floor(p, constant, robot, chamfer, limits,
                            sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,

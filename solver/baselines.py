@@ -345,6 +345,20 @@ class ConstantSpeedBaseline:
     evaluations: int
 
 
+def model_applies(robot: RobotParams, chamfer: Chamfer, *, sample_period: float) -> bool:
+    """Whether the planning model predicts the constant-speed search's start (an undamped arm
+    whose contact a sub-step count at this servo period, s, resolves): there the search's
+    answer depends on the request alone, not on a plan's duration (see
+    :func:`best_constant_speed`), so it can run before or beside the plan."""
+    if damped(robot, chamfer) or not chamfer.touches:
+        return False
+    try:
+        substeps(linearize(robot), chamfer, sample_period)
+    except InvalidParameter:
+        return False
+    return True
+
+
 def _model_scores(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
                   sample_period: float, tolerance: float
                   ) -> Callable[[float, np.ndarray], np.ndarray] | None:
@@ -352,13 +366,10 @@ def _model_scores(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
     the larger of its predicted peak force and the certificate of its predicted energy at the
     bore's entry, (m,) N (see :func:`predicted_constant_speed`). None where the model does not
     apply; the function raises _NoPrediction where it cannot run that speed."""
-    if damped(robot, chamfer) or not chamfer.touches:
+    if not model_applies(robot, chamfer, sample_period=sample_period):
         return None
     lin = linearize(robot)
-    try:
-        q = substeps(lin, chamfer, sample_period)  # the sub-step the contact needs
-    except InvalidParameter:
-        return None
+    q = substeps(lin, chamfer, sample_period)  # the sub-step the contact needs
     corner = chamfer.corner_depth(limits.max_contact_force * (1 + tolerance))  # the verifier's
 
     def scores(v: float, psi: np.ndarray) -> np.ndarray:
@@ -494,9 +505,12 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
 
     The search's first trial (``start`` in :func:`largest_passing`) is BASELINE_MODEL_SPREAD
     above the planning model's prediction (:func:`predicted_constant_speed`) on an undamped
-    arm; where the model does not apply, the speed that covers Δz_end in ``start_duration``
-    (s), e.g. the optimal plan's chamfer stage; without either, v_max. Only the trials move:
-    every answer is verified as before.
+    arm (:func:`model_applies`); where the model does not apply, the speed that covers Δz_end
+    in ``start_duration`` (s), e.g. the optimal plan's chamfer stage; without either, v_max.
+    Only the trials move: every answer is verified as before. Where the model applies,
+    ``start_duration`` is not used at all (not even as the model's first guess), so that the
+    answer is the request's alone, whichever plan came before it or runs beside it (the
+    service searches it while the plan is optimised, app.jobs.plan_job).
     """
 
     def profile(v: float) -> Profile:
@@ -520,12 +534,13 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
                       stop_at_failure=True)
 
     start = None
-    if start_duration is not None and start_duration > 0 and chamfer.end_depth > 0:
+    predicted = None
+    if model_applies(robot, chamfer, sample_period=sample_period):  # type: ignore[arg-type]
+        predicted = predicted_constant_speed(robot, chamfer, limits,  # type: ignore[arg-type]
+                                             sample_period=sample_period, tolerance=tolerance)
+    elif start_duration is not None and start_duration > 0 and chamfer.end_depth > 0:
         start = chamfer.end_depth / start_duration
     top = limits.max_z_velocity
-    predicted = predicted_constant_speed(robot, chamfer, limits,  # type: ignore[arg-type]
-                                         sample_period=sample_period, tolerance=tolerance,
-                                         guess=start)
     if predicted is not None:
         # just above the model's crossing: a failure there is cheap (its first batch of
         # directions fails) and bounds the bracket close above the answer
@@ -701,16 +716,22 @@ class Baselines:
 
 def baselines(robot: object, chamfer: Chamfer, limits: Limits, *, plan_duration: float,
               psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
-              sample_period: float = DEFAULT_SAMPLE_PERIOD) -> Baselines:
+              sample_period: float = DEFAULT_SAMPLE_PERIOD,
+              constant_speed: ConstantSpeedBaseline | None = None) -> Baselines:
     """Compute and verify both baselines for a plan whose chamfer stage takes
     ``plan_duration`` (s), with the plan's contact law, tolerance and servo period.
 
     The step simulation of the synthesis covers BASELINE_HORIZON_FACTOR plan durations.
+    ``constant_speed``: the best constant speed, already searched with these settings (e.g.
+    beside the plan, where :func:`model_applies`); otherwise it is searched here.
     """
     extra: dict[str, Any] = {"psi_count": psi_count, "tolerance": tolerance,
                              "sample_period": sample_period}
+    if constant_speed is None:
+        constant_speed = best_constant_speed(robot, chamfer, limits,
+                                             start_duration=plan_duration, **extra)
     return Baselines(
-        best_constant_speed(robot, chamfer, limits, start_duration=plan_duration, **extra),
+        constant_speed,
         step_synthesis_baseline(robot, chamfer, limits, plan_duration=plan_duration, **extra),
     )
 

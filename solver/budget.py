@@ -16,18 +16,25 @@ with room left for the answer's verification and baselines (app.jobs), so that a
 answered within its admitted time rather than cut off with a timeout.
 
 Both live in context variables, so each thread sees only its own job's. Outside
-:func:`time_limit` and :func:`answer_by` nothing is ever stopped.
+:func:`time_limit` and :func:`answer_by` nothing is ever stopped. :class:`Background` runs a
+part of a job in a thread of its own under the same two, and stops it when the job no longer
+wants it.
 """
 
 from __future__ import annotations
 
+import contextvars
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 from solver.errors import Cancelled, InvalidParameter, TimeLimitExceeded
+
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
@@ -119,3 +126,60 @@ def answer_seconds() -> float | None:
     """The budget the enclosing :func:`answer_by` states, s (None outside one)."""
     due = _ANSWER_BY.get()
     return None if due is None else due[1]
+
+
+@contextmanager
+def _also_stop(flag: Callable[[], bool]) -> Iterator[None]:
+    """Within: :func:`check` also stops when ``flag()`` is true, under the same time limit."""
+    outer = _BUDGET.get()
+    given = None if outer is None else outer.stop
+    stop = flag if given is None else (lambda: flag() or given())
+    token = _BUDGET.set(_Budget(None if outer is None else outer.deadline,
+                                None if outer is None else outer.seconds, stop))
+    try:
+        yield
+    finally:
+        _BUDGET.reset(token)
+
+
+class Background(Generic[_T]):
+    """``work()`` run at once in a thread of its own, beside the caller: a part of a job that
+    does not need the caller's result (the best constant speed, while the plan is optimised:
+    IPOPT runs on one core, and the verifier's integrators release the interpreter's lock).
+
+    It runs in a copy of the caller's context, so under the caller's time limit, stop
+    request and answer-by time (:func:`time_limit`, :func:`answer_by`), and it stops as they
+    say. :meth:`result` waits for it and returns its value or raises its exception;
+    :meth:`abandon` asks it to stop at its next :func:`check` and waits until it has, so that
+    a job that failed leaves nothing running (the thread is not a daemon: a job never ends
+    with work of its own still going).
+    """
+
+    def __init__(self, work: Callable[[], _T], *, name: str = "job-background") -> None:
+        self._unwanted = threading.Event()
+        self._value: _T | None = None
+        self._error: BaseException | None = None
+        context = contextvars.copy_context()
+
+        def run() -> None:
+            try:
+                with _also_stop(self._unwanted.is_set):
+                    self._value = work()
+            except BaseException as exc:  # handed to result(), raised there
+                self._error = exc
+
+        self._thread = threading.Thread(target=context.run, args=(run,), name=name)
+        self._thread.start()
+
+    def result(self) -> _T:
+        """Wait for ``work()`` and return what it returned (or raise what it raised)."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._value  # type: ignore[return-value]
+
+    def abandon(self) -> None:
+        """Ask ``work()`` to stop (:class:`~solver.errors.Cancelled` at its next check) and
+        wait until it has; whatever it returned or raised is dropped."""
+        self._unwanted.set()
+        self._thread.join()

@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,10 +26,10 @@ from app import jobs, precheck
 from app.main import MACHINE_SPEED_MAX, SharedJobs, create_app
 from app.settings import Settings
 from schemas.plan import PlanRequest
-from solver.baselines import constant_speed_profile
+from solver.baselines import best_constant_speed, constant_speed_profile
 from solver.budget import time_limit
 from solver.constants import VERIFY_COST_BUDGET
-from solver.errors import TooExpensive
+from solver.errors import InfeasibleProblem, TooExpensive
 from solver.params import Chamfer, Limits, ibm7545
 from solver.profile import Profile
 from solver.verify import check_cost, estimated_cost
@@ -516,3 +517,45 @@ def test_a_plan_jobs_steps_share_its_limit_by_their_estimates() -> None:
     stiff = precheck.plan_parts(PlanRequest.model_validate(
         {"part": {"contact_stiffness": 7e7}}))
     assert stiff[1] > 2 * answer and stiff[2] > 2 * base  # the verifier's 192 directions
+
+
+def _searching() -> list[str]:
+    return [t.name for t in threading.enumerate() if t.name == "constant-speed"]
+
+
+def test_a_plan_jobs_constant_speed_is_searched_beside_its_plan_and_ends_with_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """app.jobs.plan_job: on an undamped arm the best constant speed's search runs while the
+    plan is optimised (a thread of its own), and its answer is the one searched alone; a damped
+    arm's waits for the plan's speed. A plan that fails leaves no search running: it is
+    stopped and waited for before the error goes up."""
+    during: list[list[str]] = []
+    real = jobs._PLANNER.plan
+
+    def plan(*args: Any, **kwargs: Any) -> Any:
+        during.append(_searching())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(jobs._PLANNER, "plan", plan)
+    out = jobs.plan_job({"options": {"psi_count": 4, "intervals": 20}})
+    assert during == [["constant-speed"]] and _searching() == []
+    alone = best_constant_speed(ibm7545(), Chamfer(), Limits())
+    assert out["baselines"]["constant_speed"]["velocity"] == pytest.approx(alone.velocity,
+                                                                           rel=1e-12)
+
+    def fails(*args: Any, **kwargs: Any) -> Any:
+        during.append(_searching())
+        time.sleep(0.05)  # the search is under way
+        raise InfeasibleProblem("no plan", field="part")
+
+    during.clear()
+    monkeypatch.setattr(jobs._PLANNER, "plan", fails)
+    t0 = time.perf_counter()
+    with pytest.raises(InfeasibleProblem):
+        jobs.plan_job({})
+    assert during == [["constant-speed"]] and _searching() == []
+    assert time.perf_counter() - t0 < 2.0  # stopped at its next check, not searched to the end
+    during.clear()
+    with pytest.raises(InfeasibleProblem):
+        jobs.plan_job({"robot": {"preset": "ibm7545-damped"}})
+    assert during == [[]]  # the damped search starts from the plan's speed: none beside it

@@ -27,6 +27,7 @@ from solver.baselines import (
     best_constant_speed,
     constant_speed_motion,
     constant_speed_profile,
+    model_applies,
     paper_step_synthesis,
     paper_step_synthesis_made_safe,
 )
@@ -66,7 +67,7 @@ from solver.nlp import (
     graded_mesh,
     solve,
 )
-from solver.params import Chamfer, Limits, RobotParams
+from solver.params import Chamfer, Limits, RobotParams, ibm7545_damped
 from solver.plan import (
     Plan,
     Planner,
@@ -510,6 +511,65 @@ def test_the_answer_by_time_is_a_soft_deadline_of_its_own() -> None:
         with pytest.raises(InvalidParameter) as err, answer_by(bad):
             pass
         assert err.value.field == "seconds"
+
+
+def test_background_work_runs_under_the_jobs_limits_and_stops_when_abandoned() -> None:
+    """solver.budget.Background: its work sees the caller's time limit and answer-by time (a
+    copy of the caller's context), returns its value or raises its exception through
+    result(), and abandon() stops it at its next check (Cancelled, dropped) and waits."""
+    seen: dict[str, object] = {}
+
+    def look() -> float:
+        seen["left"], seen["by"] = budget.remaining(), budget.answer_seconds()
+        return 4.0
+
+    with time_limit(30.0), answer_by(12.0):
+        work = budget.Background(look)
+    assert work.result() == 4.0
+    left = seen["left"]
+    assert isinstance(left, float) and 0 < left <= 30.0 and seen["by"] == 12.0
+    assert budget.remaining() is None  # the caller's context is its own again
+
+    def fails() -> float:
+        raise InvalidParameter("no", field="x")
+
+    with pytest.raises(InvalidParameter, match="no"):
+        budget.Background(fails).result()
+    with time_limit(1e-3):
+        late = budget.Background(lambda: (time.sleep(5e-3), budget.check()))
+        with pytest.raises(TimeLimitExceeded):
+            late.result()
+
+    checks = {"n": 0}
+
+    def spins() -> None:  # a search that checks its budget between steps, as the solver does
+        while True:
+            budget.check()
+            checks["n"] += 1
+            time.sleep(1e-3)
+
+    spinning = budget.Background(spins)
+    time.sleep(0.02)
+    t0 = time.perf_counter()
+    spinning.abandon()  # would never end otherwise
+    assert time.perf_counter() - t0 < 1.0 and checks["n"] > 0
+    assert not spinning._thread.is_alive()
+    with pytest.raises(Cancelled, match="no longer wanted"):
+        spinning.result()  # what it raised when it stopped
+    budget.check()  # the caller is not stopped
+
+
+def test_the_best_constant_speed_does_not_depend_on_the_plan_where_the_model_predicts_it(
+        robot: RobotParams, chamfer: Chamfer, constant_speed: ConstantSpeedBaseline) -> None:
+    """Where the planning model predicts the search's start (the default arm), the answer is
+    the request's alone: the same with the plan's chamfer time, a far-off one, or none (so
+    the service may search it beside the plan). A damped arm has no such prediction."""
+    assert model_applies(robot, chamfer, sample_period=1e-3)
+    for start in (None, 0.5 * constant_speed.duration):
+        other = best_constant_speed(robot, chamfer, Limits(), start_duration=start)
+        assert other.velocity == constant_speed.velocity
+        assert other.rejected_velocity == constant_speed.rejected_velocity
+    assert not model_applies(ibm7545_damped(), chamfer, sample_period=1e-3)
 
 
 def test_a_plan_past_its_time_budget_answers_with_its_last_iterate_verified_whole(
