@@ -36,7 +36,7 @@ import pydantic
 
 from app.convert import hole_out, to_domain, to_response, trajectory_csv
 from schemas.plan import PlanRequest
-from solver.baselines import Baselines, baselines, best_constant_speed, model_applies
+from solver.baselines import Baselines, baselines, best_constant_speed
 from solver.budget import Background
 from solver.errors import SolverError
 from solver.params import ibm7545, paper_chamfer
@@ -110,8 +110,8 @@ def _plan(args: argparse.Namespace) -> int:
     extra: dict[str, Any] = {"psi_count": o.verify_psi_count, "tolerance": o.force_tolerance,
                              "sample_period": o.sample_period}
     wanted = o.baselines and not args.no_baselines
-    beside = None  # the best constant speed, searched beside the plan where it can be
-    if wanted and model_applies(robot, chamfer, sample_period=o.sample_period):
+    beside = None  # the best constant speed, searched beside the plan (app.jobs.plan_job)
+    if wanted:
         beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra))
     try:
         p = plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,

@@ -35,7 +35,6 @@ from solver.baselines import (
     Baselines,
     ConstantSpeedBaseline,
     best_constant_speed,
-    model_applies,
     step_synthesis_baseline,
     synthesis_not_computed,
 )
@@ -154,17 +153,15 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
     In order of what the answer needs: the plan (its loop given its estimate's share of the
     time left, app.precheck.plan_parts), the best constant speed (half the baselines' share:
     it is the floor), the floor, then the paper's synthesis, which is not computed where the
-    time left is less than SYNTHESIS_ROOM times what the constant speed and floor took (its
-    search costs about as much; the reason says so). Each stops optimising or searching at
-    its share (solver.budget.answer_by), so that a plan is answered, verified, within its
-    limit rather than cut off at it.
+    time left is less than SYNTHESIS_ROOM times what the constant speed (after the plan) and
+    the floor took (its search costs about as much; the reason says so). Each stops
+    optimising or searching at its share (solver.budget.answer_by), so that a plan is
+    answered, verified, within its limit rather than cut off at it.
 
-    Where the planning model predicts the constant speed's start (an undamped arm,
-    solver.baselines.model_applies), its search needs nothing of the plan and runs beside it
+    The best constant speed's search needs nothing of the plan and runs beside it
     (solver.budget.Background): IPOPT keeps one core busy, the search's verifier takes the
     other. Its share is what it would have after the plan's whole share, so it ends no later
-    than in order. The answer is the same either way (the search's answer is the request's
-    alone there); a damped arm's search starts from the plan's speed, after it.
+    than in order; its answer is the same either way (the request's alone).
     """
     req = PlanRequest.model_validate(payload)
     robot, chamfer, limits = to_domain(req)
@@ -177,9 +174,9 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
     extra: dict[str, Any] = {"psi_count": o.verify_psi_count, "tolerance": o.force_tolerance,
                              "sample_period": o.sample_period}
     beside: Background[ConstantSpeedBaseline] | None = None
-    if o.baselines and model_applies(robot, chamfer, sample_period=o.sample_period):
-        # the best constant speed does not depend on the plan here: searched beside it, on
-        # the core IPOPT leaves free, with the share it would have after the plan's whole one
+    if o.baselines:
+        # the best constant speed does not depend on the plan: searched beside it, on the
+        # core IPOPT leaves free, with the share it would have after the plan's whole one
         with answer_by(share(base_cost / 2, loop + answer + base_cost / 2)):
             beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra),
                                 name="constant-speed")
@@ -193,14 +190,9 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
             beside.abandon()  # nothing of a failed job keeps running
         raise
     base = None
-    if o.baselines:
+    if beside is not None:
         t0, planned = time.monotonic(), p.duration
-        if beside is not None:
-            constant = beside.result()
-        else:  # a damped arm: the search starts from the plan's speed
-            with answer_by(share(base_cost / 2, answer + base_cost / 2)):
-                constant = best_constant_speed(robot, chamfer, limits, start_duration=planned,
-                                               **extra)
+        constant = beside.result()
         # never slower than a verified constant speed we have computed
         p = _PLANNER.floor(p, constant, robot, chamfer, limits,
                            sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,

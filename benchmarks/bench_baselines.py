@@ -3,14 +3,14 @@
 Run: ``.venv/bin/python benchmarks/bench_baselines.py [--cases N]``. For the default arm, the
 damped preset and N robustness cases (benchmarks/bench_plan.py, misalignment below each arm's
 static capacity), in one process: the case is planned once (the default method), then
-:func:`solver.baselines.best_constant_speed` runs twice from the plan's chamfer time, as the
-service runs it: with its first trial just above the planning model's prediction (today),
-and with the prediction switched off (the search before it: its first trial from the
-plan's chamfer time). The two alternate which goes first from case to case, so the machine's
-drift falls on both. Per case: the prediction and what it cost, each search's answer, trials
-(verifier runs) and wall time, and the ratio of the times. Every answer is verified by the
-search either way; the table shows whether the two agree (within the search's 1 % bracket,
-or an island of the chaotic bore apart).
+:func:`solver.baselines.best_constant_speed` runs twice, as the service runs it: with its
+first trial just above the planning model's prediction (today), and with the prediction
+switched off (its first trial at v_max, as on a damped arm; until issue 29's stop 49 it
+started from the plan's chamfer time). The two alternate which goes first from case to
+case, so the machine's drift falls on both. Per case: the prediction and what it cost,
+each search's answer, trials (verifier runs) and wall time, and the ratio of the times.
+Every answer is verified by the search either way; the table shows whether the two agree
+(within the search's 1 % bracket, or an island of the chaotic bore apart).
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ def main() -> None:
     for k, (name, robot, part, limits) in enumerate(cases):
         plan = Planner().plan(robot, part, limits)
         t0 = time.perf_counter()
-        guess = predict(robot, part, limits, guess=part.end_depth / plan.duration)
+        guess = predict(robot, part, limits)
         took = time.perf_counter() - t0
         runs = {}
         for with_model in ((True, False) if k % 2 == 0 else (False, True)):
@@ -59,8 +59,7 @@ def main() -> None:
                 lambda *a, **kw: None)
             try:
                 t0 = time.perf_counter()
-                found = baselines.best_constant_speed(robot, part, limits,
-                                                      start_duration=plan.duration)
+                found = baselines.best_constant_speed(robot, part, limits)
                 runs[with_model] = (found, time.perf_counter() - t0)
             finally:
                 baselines.predicted_constant_speed = predict  # type: ignore[assignment]

@@ -106,7 +106,7 @@ def main() -> None:
         plan = Planner().plan(robot, part, limits)
         cases.append((f"{arm_name}: plan, T {plan.duration * 1e3:.3f} ms", robot, plan.profile))
         # both arms' speeds: the undamped one's bound is the certificate at its tightest
-        speed = best_constant_speed(robot, part, limits, start_duration=plan.duration)
+        speed = best_constant_speed(robot, part, limits)
         cases.append((f"{arm_name}: best constant speed {speed.velocity * 1e3:.4f} mm/s",
                       robot, constant_speed_profile(speed.velocity, part, limits)))
     rows, curves = [], []

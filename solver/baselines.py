@@ -346,10 +346,9 @@ class ConstantSpeedBaseline:
 
 
 def model_applies(robot: RobotParams, chamfer: Chamfer, *, sample_period: float) -> bool:
-    """Whether the planning model predicts the constant-speed search's start (an undamped arm
-    whose contact a sub-step count at this servo period, s, resolves): there the search's
-    answer depends on the request alone, not on a plan's duration (see
-    :func:`best_constant_speed`), so it can run before or beside the plan."""
+    """Whether the planning model predicts the constant-speed search's start: an undamped arm
+    (the model's bore has no windows) whose contact a sub-step count at this servo period (s)
+    resolves."""
     if damped(robot, chamfer) or not chamfer.touches:
         return False
     try:
@@ -499,18 +498,21 @@ class _NoPrediction(Exception):
 
 def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
                         psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
-                        sample_period: float = DEFAULT_SAMPLE_PERIOD,
-                        start_duration: float | None = None) -> ConstantSpeedBaseline:
+                        sample_period: float = DEFAULT_SAMPLE_PERIOD) -> ConstantSpeedBaseline:
     """The largest verified cruise speed, to BASELINE_SPEED_RTOL (see :func:`largest_passing`).
 
     The search's first trial (``start`` in :func:`largest_passing`) is BASELINE_MODEL_SPREAD
     above the planning model's prediction (:func:`predicted_constant_speed`) on an undamped
-    arm (:func:`model_applies`); where the model does not apply, the speed that covers Δz_end
-    in ``start_duration`` (s), e.g. the optimal plan's chamfer stage; without either, v_max.
-    Only the trials move: every answer is verified as before. Where the model applies,
-    ``start_duration`` is not used at all (not even as the model's first guess), so that the
+    arm (:func:`model_applies`); where the model does not apply (a damped arm), v_max. Only
+    the trials move: every answer is verified as before. Nothing of a plan is used, so the
     answer is the request's alone, whichever plan came before it or runs beside it (the
-    service searches it while the plan is optimised, app.jobs.plan_job).
+    service and ``scara-insert`` search it while the plan is optimised, app.jobs.plan_job).
+
+    (The search on a damped arm once started at the speed that covers Δz_end in the plan's
+    chamfer time. On the damped preset and four variants of it (friction 0.2, misalignment
+    x0.8, contact 2e7 N/m, damping x2), from v_max it took 8-13 trials and 14.9 s in all
+    against 6-16 and 18.9 s, its answers within 1.1 % of the others, and it no longer has to
+    wait for the plan; measured when the start was dropped, issue 29.)
     """
 
     def profile(v: float) -> Profile:
@@ -534,12 +536,8 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
                       stop_at_failure=True)
 
     start = None
-    predicted = None
-    if model_applies(robot, chamfer, sample_period=sample_period):  # type: ignore[arg-type]
-        predicted = predicted_constant_speed(robot, chamfer, limits,  # type: ignore[arg-type]
-                                             sample_period=sample_period, tolerance=tolerance)
-    elif start_duration is not None and start_duration > 0 and chamfer.end_depth > 0:
-        start = chamfer.end_depth / start_duration
+    predicted = predicted_constant_speed(robot, chamfer, limits,  # type: ignore[arg-type]
+                                         sample_period=sample_period, tolerance=tolerance)
     top = limits.max_z_velocity
     if predicted is not None:
         # just above the model's crossing: a failure there is cheap (its first batch of
@@ -723,13 +721,12 @@ def baselines(robot: object, chamfer: Chamfer, limits: Limits, *, plan_duration:
 
     The step simulation of the synthesis covers BASELINE_HORIZON_FACTOR plan durations.
     ``constant_speed``: the best constant speed, already searched with these settings (e.g.
-    beside the plan, where :func:`model_applies`); otherwise it is searched here.
+    beside the plan); otherwise it is searched here.
     """
     extra: dict[str, Any] = {"psi_count": psi_count, "tolerance": tolerance,
                              "sample_period": sample_period}
     if constant_speed is None:
-        constant_speed = best_constant_speed(robot, chamfer, limits,
-                                             start_duration=plan_duration, **extra)
+        constant_speed = best_constant_speed(robot, chamfer, limits, **extra)
     return Baselines(
         constant_speed,
         step_synthesis_baseline(robot, chamfer, limits, plan_duration=plan_duration, **extra),

@@ -283,6 +283,6 @@ def test_a_model_crossing_near_the_speed_limit_starts_the_search_at_it() -> None
     from solver.params import Chamfer, Limits, ibm7545
 
     limits = Limits(max_contact_force=1000.0)
-    found = best_constant_speed(ibm7545(), Chamfer(), limits, start_duration=0.01)
+    found = best_constant_speed(ibm7545(), Chamfer(), limits)
     assert found.velocity == limits.max_z_velocity and found.verification is not None
     assert found.verification.passed

@@ -525,10 +525,10 @@ def _searching() -> list[str]:
 
 def test_a_plan_jobs_constant_speed_is_searched_beside_its_plan_and_ends_with_it(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    """app.jobs.plan_job: on an undamped arm the best constant speed's search runs while the
-    plan is optimised (a thread of its own), and its answer is the one searched alone; a damped
-    arm's waits for the plan's speed. A plan that fails leaves no search running: it is
-    stopped and waited for before the error goes up."""
+    """app.jobs.plan_job: the best constant speed's search runs while the plan is optimised (a
+    thread of its own), on an undamped arm and a damped one, and its answer is the one
+    searched alone. A plan that fails leaves no search running: it is stopped and waited for
+    before the error goes up."""
     during: list[list[str]] = []
     real = jobs._PLANNER.plan
 
@@ -558,4 +558,4 @@ def test_a_plan_jobs_constant_speed_is_searched_beside_its_plan_and_ends_with_it
     during.clear()
     with pytest.raises(InfeasibleProblem):
         jobs.plan_job({"robot": {"preset": "ibm7545-damped"}})
-    assert during == [[]]  # the damped search starts from the plan's speed: none beside it
+    assert during == [["constant-speed"]] and _searching() == []

@@ -337,8 +337,7 @@ def test_a_synthesis_that_no_safe_step_completes_ends_the_search(
 @pytest.fixture(scope="module")
 def constant_speed(robot: RobotParams, chamfer: Chamfer,
                    default_plan: Plan) -> ConstantSpeedBaseline:
-    # started from the plan's chamfer time, as the service's baselines are
-    return best_constant_speed(robot, chamfer, Limits(), start_duration=default_plan.duration)
+    return best_constant_speed(robot, chamfer, Limits())
 
 
 def test_constant_speed_bisection_neighbour_above_fails(
@@ -559,16 +558,11 @@ def test_background_work_runs_under_the_jobs_limits_and_stops_when_abandoned() -
     budget.check()  # the caller is not stopped
 
 
-def test_the_best_constant_speed_does_not_depend_on_the_plan_where_the_model_predicts_it(
-        robot: RobotParams, chamfer: Chamfer, constant_speed: ConstantSpeedBaseline) -> None:
-    """Where the planning model predicts the search's start (the default arm), the answer is
-    the request's alone: the same with the plan's chamfer time, a far-off one, or none (so
-    the service may search it beside the plan). A damped arm has no such prediction."""
+def test_only_an_undamped_arm_has_the_planning_models_start(
+        robot: RobotParams, chamfer: Chamfer) -> None:
+    """The planning model predicts where the constant-speed search starts on the default arm;
+    a damped arm's bore is the verifier's windows, which the model does not run."""
     assert model_applies(robot, chamfer, sample_period=1e-3)
-    for start in (None, 0.5 * constant_speed.duration):
-        other = best_constant_speed(robot, chamfer, Limits(), start_duration=start)
-        assert other.velocity == constant_speed.velocity
-        assert other.rejected_velocity == constant_speed.rejected_velocity
     assert not model_applies(ibm7545_damped(), chamfer, sample_period=1e-3)
 
 
