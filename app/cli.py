@@ -112,7 +112,8 @@ def _plan(args: argparse.Namespace) -> int:
     wanted = o.baselines and not args.no_baselines
     beside = None  # the best constant speed, searched beside the plan (app.jobs.plan_job)
     if wanted:
-        beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra))
+        beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra),
+                            threads=1, name="constant-speed")
     try:
         p = plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                  sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
@@ -122,9 +123,10 @@ def _plan(args: argparse.Namespace) -> int:
             beside.abandon()
         raise
     base = None
-    if wanted:
+    if beside is not None:
+        beside.widen()  # every lane, now that the plan is done
         base = baselines(robot, chamfer, limits, plan_duration=p.duration,
-                         constant_speed=None if beside is None else beside.result(), **extra)
+                         constant_speed=beside.result(), **extra)
         p = floor(p, base.constant_speed, robot, chamfer, limits, sample_period=o.sample_period,
                   verify_psi_count=o.verify_psi_count, force_tolerance=o.force_tolerance)
     if args.csv:

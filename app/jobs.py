@@ -153,15 +153,18 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
     In order of what the answer needs: the plan (its loop given its estimate's share of the
     time left, app.precheck.plan_parts), the best constant speed (half the baselines' share:
     it is the floor), the floor, then the paper's synthesis, which is not computed where the
-    time left is less than SYNTHESIS_ROOM times what the constant speed (after the plan) and
-    the floor took (its search costs about as much; the reason says so). Each stops
+    time left is less than SYNTHESIS_ROOM times what the constant speed and the floor took
+    (its search costs about as much; the reason says so). Each stops
     optimising or searching at its share (solver.budget.answer_by), so that a plan is
     answered, verified, within its limit rather than cut off at it.
 
     The best constant speed's search needs nothing of the plan and runs beside it
     (solver.budget.Background): IPOPT keeps one core busy, the search's verifier takes the
-    other. Its share is what it would have after the plan's whole share, so it ends no later
-    than in order; its answer is the same either way (the request's alone).
+    other (one lane while the plan runs, both after). Its answer-by time is the later of the
+    share it would have after the plan's whole share and the share it would have had after
+    the plan as it went, so it stops no sooner than in order. Its answer is the request's
+    alone where no answer-by time stops it (always in a batch, and with a time limit
+    wherever the search ends before its share).
     """
     req = PlanRequest.model_validate(payload)
     robot, chamfer, limits = to_domain(req)
@@ -175,11 +178,12 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
                              "sample_period": o.sample_period}
     beside: Background[ConstantSpeedBaseline] | None = None
     if o.baselines:
-        # the best constant speed does not depend on the plan: searched beside it, on the
-        # core IPOPT leaves free, with the share it would have after the plan's whole one
-        with answer_by(share(base_cost / 2, loop + answer + base_cost / 2)):
-            beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra),
-                                name="constant-speed")
+        # the best constant speed does not depend on the plan: searched beside it on one
+        # lane, the core IPOPT leaves free, with the share it would have after the plan's
+        # whole one (and more once the plan is done, below)
+        beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra),
+                            answer_seconds=share(base_cost / 2, loop + answer + base_cost / 2),
+                            threads=1, name="constant-speed")
     try:
         p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                           sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
@@ -191,13 +195,16 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
         raise
     base = None
     if beside is not None:
-        t0, planned = time.monotonic(), p.duration
+        planned = p.duration
+        # every lane now, and at least the share it would have had after the plan
+        beside.widen(share(base_cost / 2, answer + base_cost / 2))
         constant = beside.result()
+        t0 = time.monotonic()
         # never slower than a verified constant speed we have computed
         p = _PLANNER.floor(p, constant, robot, chamfer, limits,
                            sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
                            force_tolerance=o.force_tolerance)
-        spent, left = time.monotonic() - t0, remaining()
+        spent, left = beside.seconds + time.monotonic() - t0, remaining()
         if held and left is not None and left < SYNTHESIS_ROOM * spent:
             synthesis = synthesis_not_computed(chamfer, limits, (
                 f"{left:.3g} s were left of the plan's time limit, less than {SYNTHESIS_ROOM:g}"

@@ -345,19 +345,6 @@ class ConstantSpeedBaseline:
     evaluations: int
 
 
-def model_applies(robot: RobotParams, chamfer: Chamfer, *, sample_period: float) -> bool:
-    """Whether the planning model predicts the constant-speed search's start: an undamped arm
-    (the model's bore has no windows) whose contact a sub-step count at this servo period (s)
-    resolves."""
-    if damped(robot, chamfer) or not chamfer.touches:
-        return False
-    try:
-        substeps(linearize(robot), chamfer, sample_period)
-    except InvalidParameter:
-        return False
-    return True
-
-
 def _model_scores(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
                   sample_period: float, tolerance: float
                   ) -> Callable[[float, np.ndarray], np.ndarray] | None:
@@ -365,10 +352,13 @@ def _model_scores(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
     the larger of its predicted peak force and the certificate of its predicted energy at the
     bore's entry, (m,) N (see :func:`predicted_constant_speed`). None where the model does not
     apply; the function raises _NoPrediction where it cannot run that speed."""
-    if not model_applies(robot, chamfer, sample_period=sample_period):
+    if damped(robot, chamfer) or not chamfer.touches:
         return None
     lin = linearize(robot)
-    q = substeps(lin, chamfer, sample_period)  # the sub-step the contact needs
+    try:
+        q = substeps(lin, chamfer, sample_period)  # the sub-step the contact needs
+    except InvalidParameter:
+        return None
     corner = chamfer.corner_depth(limits.max_contact_force * (1 + tolerance))  # the verifier's
 
     def scores(v: float, psi: np.ndarray) -> np.ndarray:
@@ -396,8 +386,7 @@ def _model_scores(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
 
 def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limits, *,
                              sample_period: float = DEFAULT_SAMPLE_PERIOD,
-                             tolerance: float = 0.0, guess: float | None = None
-                             ) -> float | None:
+                             tolerance: float = 0.0) -> float | None:
     """The planning model's largest constant speed (m/s): where its predicted peak force and
     the certificate of its predicted energy at the bore's entry stay within the limit.
 
@@ -406,12 +395,12 @@ def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limit
     contact to the corner's crossing, in as many periods as the servo's, each a little shorter
     so that the last ends there, on BASELINE_MODEL_DIRECTIONS directions over [0, π) (the linear
     arm is symmetric under ψ -> ψ + π); its score is max(peak, certificate) / limit, and the
-    speed where it crosses 1 is found by false position in log-log (from ``guess``, m/s), to
-    BASELINE_MODEL_RTOL. It predicts where the verified answer is; it proves nothing (the
-    search verifies every trial). None where it does not apply: a damped arm (its bore's
-    decay is the verifier's windows, which the model does not run), a servo period too long
-    for the contact, a chamfer stage of more than SERVO_MAX_PERIODS periods, or no crossing
-    within BASELINE_MODEL_TRIALS simulations.
+    speed where it crosses 1 is found by false position in log-log (from
+    BASELINE_MODEL_FIRST of v_max), to BASELINE_MODEL_RTOL. It predicts where the verified
+    answer is; it proves nothing (the search verifies every trial). None where it does not
+    apply: a damped arm (its bore's decay is the verifier's windows, which the model does
+    not run), a servo period too long for the contact, a chamfer stage of more than
+    SERVO_MAX_PERIODS periods, or no crossing within BASELINE_MODEL_TRIALS simulations.
     """
     scores = _model_scores(robot, chamfer, limits, sample_period=sample_period,
                            tolerance=tolerance)
@@ -427,7 +416,7 @@ def predicted_constant_speed(robot: RobotParams, chamfer: Chamfer, limits: Limit
             raise _NoPrediction  # never a pass
         return math.log(worst / limit) if worst > 0 else -math.inf
 
-    v = guess if guess is not None and 0 < guess < top else BASELINE_MODEL_FIRST * top
+    v = BASELINE_MODEL_FIRST * top
     trials = 0
     try:
         f = log_score(v)
@@ -502,8 +491,8 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
     """The largest verified cruise speed, to BASELINE_SPEED_RTOL (see :func:`largest_passing`).
 
     The search's first trial (``start`` in :func:`largest_passing`) is BASELINE_MODEL_SPREAD
-    above the planning model's prediction (:func:`predicted_constant_speed`) on an undamped
-    arm (:func:`model_applies`); where the model does not apply (a damped arm), v_max. Only
+    above the planning model's prediction (:func:`predicted_constant_speed`); where it makes
+    none (a damped arm; see there), v_max. Only
     the trials move: every answer is verified as before. Nothing of a plan is used, so the
     answer is the request's alone, whichever plan came before it or runs beside it (the
     service and ``scara-insert`` search it while the plan is optimised, app.jobs.plan_job).

@@ -24,6 +24,7 @@ wants it.
 from __future__ import annotations
 
 import contextvars
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -44,10 +45,30 @@ class _Budget:
     stop: Callable[[], bool] | None  # True once the job's answer is no longer wanted
 
 
+class _Due:
+    """An answer-by time: time.monotonic() by which optimisers answer, and the seconds given
+    (for messages). Mutable, so that whoever started a :class:`Background` can move it."""
+
+    def __init__(self, seconds: float, stated: float | None = None) -> None:
+        if not (seconds > 0 and seconds < float("inf")):
+            raise InvalidParameter("the answer-by time must be positive and finite",
+                                   field="seconds")
+        self.at = time.monotonic() + seconds
+        self.seconds = seconds if stated is None else stated
+
+
+class _Threads:
+    """How many threads a part of a job may keep busy at once (None: as many as it has)."""
+
+    def __init__(self, count: int | None) -> None:
+        if count is not None and count < 1:
+            raise InvalidParameter("a thread allowance must be at least 1", field="threads")
+        self.count = count
+
+
 _BUDGET: ContextVar[_Budget | None] = ContextVar("solver_budget", default=None)
-# (time.monotonic() by which optimisers answer, the seconds given, for messages)
-_ANSWER_BY: ContextVar[tuple[float, float] | None] = ContextVar("solver_answer_by",
-                                                               default=None)
+_ANSWER_BY: ContextVar[_Due | None] = ContextVar("solver_answer_by", default=None)
+_THREADS: ContextVar[_Threads | None] = ContextVar("solver_threads", default=None)
 
 
 @contextmanager
@@ -105,11 +126,7 @@ def answer_by(seconds: float | None, *, stated: float | None = None) -> Iterator
     answer with their best so far (:func:`overdue`). Unlike :func:`time_limit`, nothing is
     raised: the caller decides what its answer is. ``stated`` (s) is the budget messages name
     where ``seconds`` is what is left of it; default ``seconds``."""
-    if seconds is not None and not (seconds > 0 and seconds < float("inf")):
-        raise InvalidParameter("the answer-by time must be positive and finite",
-                               field="seconds")
-    token = _ANSWER_BY.set(None if seconds is None else (
-        time.monotonic() + seconds, seconds if stated is None else stated))
+    token = _ANSWER_BY.set(None if seconds is None else _Due(seconds, stated))
     try:
         yield
     finally:
@@ -119,13 +136,20 @@ def answer_by(seconds: float | None, *, stated: float | None = None) -> Iterator
 def overdue() -> bool:
     """Whether the :func:`answer_by` time has passed."""
     due = _ANSWER_BY.get()
-    return due is not None and time.monotonic() > due[0]
+    return due is not None and time.monotonic() > due.at
 
 
 def answer_seconds() -> float | None:
     """The budget the enclosing :func:`answer_by` states, s (None outside one)."""
     due = _ANSWER_BY.get()
-    return None if due is None else due[1]
+    return None if due is None else due.seconds
+
+
+def threads() -> int | None:
+    """How many threads the current part of a job may keep busy (None: no allowance set, as
+    many as it has; :class:`Background` sets one)."""
+    allowed = _THREADS.get()
+    return None if allowed is None else allowed.count
 
 
 @contextmanager
@@ -144,32 +168,58 @@ def _also_stop(flag: Callable[[], bool]) -> Iterator[None]:
 
 class Background(Generic[_T]):
     """``work()`` run at once in a thread of its own, beside the caller: a part of a job that
-    does not need the caller's result (the best constant speed, while the plan is optimised:
-    IPOPT runs on one core, and the verifier's integrators release the interpreter's lock).
+    does not need the caller's result (the best constant speed, while the plan is optimised).
 
-    It runs in a copy of the caller's context, so under the caller's time limit, stop
-    request and answer-by time (:func:`time_limit`, :func:`answer_by`), and it stops as they
-    say. :meth:`result` waits for it and returns its value or raises its exception;
-    :meth:`abandon` asks it to stop at its next :func:`check` and waits until it has, so that
-    a job that failed leaves nothing running (the thread is not a daemon: a job never ends
-    with work of its own still going).
+    It runs in a copy of the caller's context, so under the caller's time limit and stop
+    request (:func:`time_limit`), and it stops as they say. ``answer_seconds`` gives it an
+    answer-by time of its own (:func:`answer_by`; None: the caller's, if any), ``threads`` a
+    thread allowance (:func:`threads`; the verifier integrates on that many lanes): one
+    leaves the caller's other core to it while both run. Once the caller is done,
+    :meth:`widen` gives the work what it would have had after the caller: a later answer-by
+    time, more threads.
+
+    :meth:`result` waits for it and returns its value or raises its exception (``seconds``:
+    its wall time). :meth:`abandon` asks it to stop at its next :func:`check` and waits
+    until it has, so that a job that failed leaves nothing running (the thread is not a
+    daemon: a job never ends with work of its own still going).
     """
 
-    def __init__(self, work: Callable[[], _T], *, name: str = "job-background") -> None:
+    def __init__(self, work: Callable[[], _T], *, answer_seconds: float | None = None,
+                 threads: int | None = None, name: str = "job-background") -> None:
         self._unwanted = threading.Event()
         self._value: _T | None = None
         self._error: BaseException | None = None
+        self.seconds = math.nan
         context = contextvars.copy_context()
+        self._due = None if answer_seconds is None else _Due(answer_seconds)
+        if self._due is not None:
+            context.run(_ANSWER_BY.set, self._due)
+        self._threads = _Threads(threads)
+        context.run(_THREADS.set, self._threads)
 
         def run() -> None:
+            start = time.monotonic()
             try:
                 with _also_stop(self._unwanted.is_set):
                     self._value = work()
             except BaseException as exc:  # handed to result(), raised there
                 self._error = exc
+            finally:
+                self.seconds = time.monotonic() - start
 
         self._thread = threading.Thread(target=context.run, args=(run,), name=name)
         self._thread.start()
+
+    def widen(self, answer_seconds: float | None = None) -> None:
+        """The caller is done: the work may use every thread it has, and answer by
+        ``answer_seconds`` from now where that is later than its own answer-by time (None:
+        keep it)."""
+        self._threads.count = None
+        if self._due is not None and answer_seconds is not None:
+            later = _Due(answer_seconds)
+            if later.at > self._due.at:
+                self._due.at, self._due.seconds = later.at, self._due.seconds + (
+                    later.at - self._due.at)
 
     def result(self) -> _T:
         """Wait for ``work()`` and return what it returned (or raise what it raised)."""
@@ -180,6 +230,7 @@ class Background(Generic[_T]):
 
     def abandon(self) -> None:
         """Ask ``work()`` to stop (:class:`~solver.errors.Cancelled` at its next check) and
-        wait until it has; whatever it returned or raised is dropped."""
+        wait until it has. :meth:`result` then raises that (or gives what it finished with,
+        had it finished first)."""
         self._unwanted.set()
         self._thread.join()

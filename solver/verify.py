@@ -328,7 +328,8 @@ def _pool() -> ThreadPoolExecutor:
 
 class _Lanes:
     """One integrator as VERIFY_THREADS independent copies, one per thread: a call's
-    directions are split into contiguous parts, each integrated by its own copy at once.
+    directions are split into contiguous parts, each integrated by its own copy at once (as
+    many parts as :func:`solver.budget.threads` allows the job's part that calls).
 
     Not CasADi's thread map of one Function: its threads contend for that Function's memory
     (a mutex taken on every right-hand-side evaluation), and on this 2-core machine a thread
@@ -355,7 +356,10 @@ class _Lanes:
         """``x0`` (6, m) and ``par`` (·, m) per direction; the outputs of every direction
         side by side, (6, m · outputs), as one map over m directions gives them."""
         m = x0.shape[1]
-        parts = np.array_split(np.arange(m), min(len(self.copies), m))
+        # as many lanes as the job part may keep busy (a search beside the plan: one, which
+        # leaves IPOPT its core; solver.budget.Background)
+        lanes = min(len(self.copies), m, budget.threads() or len(self.copies))
+        parts = np.array_split(np.arange(m), lanes)
 
         def call(lane: int, cols: np.ndarray) -> np.ndarray:
             f = self._mapped(lane, cols.size)

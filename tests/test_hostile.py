@@ -26,10 +26,11 @@ from app import jobs, precheck
 from app.main import MACHINE_SPEED_MAX, SharedJobs, create_app
 from app.settings import Settings
 from schemas.plan import PlanRequest
+from solver import budget
 from solver.baselines import best_constant_speed, constant_speed_profile
 from solver.budget import time_limit
 from solver.constants import VERIFY_COST_BUDGET
-from solver.errors import InfeasibleProblem, TooExpensive
+from solver.errors import Cancelled, InfeasibleProblem, TooExpensive
 from solver.params import Chamfer, Limits, ibm7545
 from solver.profile import Profile
 from solver.verify import check_cost, estimated_cost
@@ -526,19 +527,36 @@ def _searching() -> list[str]:
 def test_a_plan_jobs_constant_speed_is_searched_beside_its_plan_and_ends_with_it(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """app.jobs.plan_job: the best constant speed's search runs while the plan is optimised (a
-    thread of its own), on an undamped arm and a damped one, and its answer is the one
-    searched alone. A plan that fails leaves no search running: it is stopped and waited for
-    before the error goes up."""
+    thread of its own, on one verifier lane while the plan runs), on an undamped
+    arm and a damped one, and its answer is the one searched alone. A plan that fails leaves
+    no search running: it is stopped (Cancelled) and waited for before the error goes up."""
     during: list[list[str]] = []
-    real = jobs._PLANNER.plan
+    lanes: list[int | None] = []
+    outcome: list[str] = []
+    real_plan, real_search = jobs._PLANNER.plan, jobs.best_constant_speed
 
     def plan(*args: Any, **kwargs: Any) -> Any:
         during.append(_searching())
-        return real(*args, **kwargs)
+        return real_plan(*args, **kwargs)
+
+    def search(*args: Any, **kwargs: Any) -> Any:
+        lanes.append(budget.threads())
+        try:
+            found = real_search(*args, **kwargs)
+        except Cancelled:
+            outcome.append("cancelled")
+            raise
+        lanes.append(budget.threads())
+        outcome.append("done")
+        return found
 
     monkeypatch.setattr(jobs._PLANNER, "plan", plan)
+    monkeypatch.setattr(jobs, "best_constant_speed", search)
     out = jobs.plan_job({"options": {"psi_count": 4, "intervals": 20}})
     assert during == [["constant-speed"]] and _searching() == []
+    # one lane beside the plan (every lane after it: widen(), tested in test_plan; whether the
+    # search is still running then depends on the machine)
+    assert lanes[0] == 1 and outcome == ["done"]
     alone = best_constant_speed(ibm7545(), Chamfer(), Limits())
     assert out["baselines"]["constant_speed"]["velocity"] == pytest.approx(alone.velocity,
                                                                            rel=1e-12)
@@ -548,14 +566,11 @@ def test_a_plan_jobs_constant_speed_is_searched_beside_its_plan_and_ends_with_it
         time.sleep(0.05)  # the search is under way
         raise InfeasibleProblem("no plan", field="part")
 
-    during.clear()
     monkeypatch.setattr(jobs._PLANNER, "plan", fails)
-    t0 = time.perf_counter()
-    with pytest.raises(InfeasibleProblem):
-        jobs.plan_job({})
-    assert during == [["constant-speed"]] and _searching() == []
-    assert time.perf_counter() - t0 < 2.0  # stopped at its next check, not searched to the end
-    during.clear()
-    with pytest.raises(InfeasibleProblem):
-        jobs.plan_job({"robot": {"preset": "ibm7545-damped"}})
-    assert during == [["constant-speed"]] and _searching() == []
+    for body in ({}, {"robot": {"preset": "ibm7545-damped"}}):
+        during.clear()
+        outcome.clear()
+        with pytest.raises(InfeasibleProblem):
+            jobs.plan_job(body)
+        assert during == [["constant-speed"]] and _searching() == []
+        assert outcome == ["cancelled"]  # stopped, not searched to its end

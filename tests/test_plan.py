@@ -7,6 +7,7 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import replace
@@ -27,7 +28,6 @@ from solver.baselines import (
     best_constant_speed,
     constant_speed_motion,
     constant_speed_profile,
-    model_applies,
     paper_step_synthesis,
     paper_step_synthesis_made_safe,
 )
@@ -67,7 +67,7 @@ from solver.nlp import (
     graded_mesh,
     solve,
 )
-from solver.params import Chamfer, Limits, RobotParams, ibm7545_damped
+from solver.params import Chamfer, Limits, RobotParams
 from solver.plan import (
     Plan,
     Planner,
@@ -513,21 +513,22 @@ def test_the_answer_by_time_is_a_soft_deadline_of_its_own() -> None:
 
 
 def test_background_work_runs_under_the_jobs_limits_and_stops_when_abandoned() -> None:
-    """solver.budget.Background: its work sees the caller's time limit and answer-by time (a
-    copy of the caller's context), returns its value or raises its exception through
-    result(), and abandon() stops it at its next check (Cancelled, dropped) and waits."""
-    seen: dict[str, object] = {}
+    """solver.budget.Background: its work sees the caller's time limit and stop request (a
+    copy of the caller's context), its own answer-by time and thread allowance, which widen()
+    extends and lifts; it returns its value or raises its exception through result(), and
+    abandon() or the job's stop request stop it at its next check (Cancelled)."""
+    seen: list[tuple[float | None, float | None, int | None]] = []
 
     def look() -> float:
-        seen["left"], seen["by"] = budget.remaining(), budget.answer_seconds()
+        seen.append((budget.remaining(), budget.answer_seconds(), budget.threads()))
         return 4.0
 
-    with time_limit(30.0), answer_by(12.0):
-        work = budget.Background(look)
-    assert work.result() == 4.0
-    left = seen["left"]
-    assert isinstance(left, float) and 0 < left <= 30.0 and seen["by"] == 12.0
-    assert budget.remaining() is None  # the caller's context is its own again
+    with time_limit(30.0):
+        work = budget.Background(look, answer_seconds=12.0, threads=1)
+    assert work.result() == 4.0 and work.seconds >= 0.0
+    left, by, lanes = seen[0]
+    assert left is not None and 0 < left <= 30.0 and by == 12.0 and lanes == 1
+    assert budget.remaining() is None and budget.threads() is None  # the caller's own again
 
     def fails() -> float:
         raise InvalidParameter("no", field="x")
@@ -539,31 +540,31 @@ def test_background_work_runs_under_the_jobs_limits_and_stops_when_abandoned() -
         with pytest.raises(TimeLimitExceeded):
             late.result()
 
-    checks = {"n": 0}
-
-    def spins() -> None:  # a search that checks its budget between steps, as the solver does
-        while True:
+    def spins() -> str:  # a search that checks its budget between steps, as the solver does
+        for _ in range(5000):  # bounded: a stop that never arrives fails the test, not hangs
             budget.check()
-            checks["n"] += 1
+            seen.append((None, budget.answer_seconds(), budget.threads()))
             time.sleep(1e-3)
+        return "never stopped"
 
-    spinning = budget.Background(spins)
+    seen.clear()
+    spinning = budget.Background(spins, answer_seconds=0.01, threads=1)
     time.sleep(0.02)
-    t0 = time.perf_counter()
-    spinning.abandon()  # would never end otherwise
-    assert time.perf_counter() - t0 < 1.0 and checks["n"] > 0
+    assert seen and seen[-1][2] == 1
+    spinning.widen(60.0)  # later and wider
+    time.sleep(0.02)
+    assert seen[-1][1] is not None and seen[-1][1] > 59.0 and seen[-1][2] is None
+    spinning.abandon()
     assert not spinning._thread.is_alive()
     with pytest.raises(Cancelled, match="no longer wanted"):
         spinning.result()  # what it raised when it stopped
     budget.check()  # the caller is not stopped
-
-
-def test_only_an_undamped_arm_has_the_planning_models_start(
-        robot: RobotParams, chamfer: Chamfer) -> None:
-    """The planning model predicts where the constant-speed search starts on the default arm;
-    a damped arm's bore is the verifier's windows, which the model does not run."""
-    assert model_applies(robot, chamfer, sample_period=1e-3)
-    assert not model_applies(ibm7545_damped(), chamfer, sample_period=1e-3)
+    wanted = threading.Event()
+    with time_limit(None, stop=wanted.is_set):
+        asked = budget.Background(spins)
+    wanted.set()  # the client went away
+    with pytest.raises(Cancelled):
+        asked.result()
 
 
 def test_a_plan_past_its_time_budget_answers_with_its_last_iterate_verified_whole(
