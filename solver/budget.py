@@ -173,8 +173,8 @@ class Background(Generic[_T]):
     It runs in a copy of the caller's context, so under the caller's time limit and stop
     request (:func:`time_limit`), and it stops as they say. ``answer_seconds`` gives it an
     answer-by time of its own (:func:`answer_by`; None: the caller's, if any), ``threads`` a
-    thread allowance (:func:`threads`; the verifier integrates on that many lanes): one
-    leaves the caller's other core to it while both run. Once the caller is done,
+    thread allowance (:func:`threads`; the verifier integrates on that many lanes): 1 keeps
+    the work to one core, the other left to the caller while both run. Once the caller is done,
     :meth:`widen` gives the work what it would have had after the caller: a later answer-by
     time, more threads.
 
