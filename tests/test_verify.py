@@ -1184,3 +1184,26 @@ def test_an_integrator_that_fails_is_reported_with_cvodes_reason() -> None:
     reason = r"verification integrator failed: (?s:.*)CV_TOO_MUCH_WORK"
     with pytest.raises(NotConverged, match=reason):
         _Lanes((bad,)).run(x0, par * 1e4)
+
+
+def test_a_thread_allowance_of_one_integrates_on_one_lane_to_the_same_numbers(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A job's part allowed one thread (solver.budget.Background: the constant-speed search
+    beside the plan) integrates every direction on the caller's lane, never on the lanes'
+    pool, and gets the same numbers to the bit: each direction is the same computation."""
+    from solver import budget
+
+    lim, part = Limits(), Chamfer()
+    profile = constant_speed_profile(0.7e-3, part, lim)
+    both = verify(ibm7545(), part, lim, profile)
+
+    def refused() -> None:
+        raise AssertionError("a one-thread verification used the lanes' pool")
+
+    monkeypatch.setattr(verify_module, "_pool", refused)
+    one = budget.Background(lambda: verify(ibm7545(), part, lim, profile), threads=1).result()
+    for name in ("peak_contact_force", "grid_bore_bound", "refined_psi", "refined_peak"):
+        assert np.array_equal(getattr(one, name), getattr(both, name)), name
+    assert (one.peak, one.bore_bound, one.passed) == (both.peak, both.bore_bound, both.passed)
+    with pytest.raises(AssertionError, match="lanes' pool"):
+        verify(ibm7545(), part, lim, profile)  # without the allowance: both lanes
