@@ -492,10 +492,10 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
 
     The search's first trial (``start`` in :func:`largest_passing`) is BASELINE_MODEL_SPREAD
     above the planning model's prediction (:func:`predicted_constant_speed`); where it makes
-    none (a damped arm; see there), v_max. Only
-    the trials move: every answer is verified as before. Nothing of a plan is used, so the
-    answer is the request's alone, whichever plan came before it or runs beside it (the
-    service and ``scara-insert`` search it while the plan is optimised, app.jobs.plan_job).
+    none (a damped arm; see there), v_max. Only the trials move: every answer is verified as
+    before. Nothing of a plan is used, so the answer is the request's alone, whichever plan
+    came before it or runs beside it (the service and ``scara-insert`` search it while the
+    plan is optimised, app.jobs.plan_job).
 
     (The search on a damped arm once started at the speed that covers Δz_end in the plan's
     chamfer time. On the damped preset and four variants of it (friction 0.2, misalignment
