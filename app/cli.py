@@ -23,6 +23,7 @@ compiler, no writable cache folder, or one LD_PRELOAD cannot name: they run as t
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -114,14 +115,10 @@ def _plan(args: argparse.Namespace) -> int:
     if wanted:
         beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra),
                             threads=1, name="constant-speed")
-    try:
+    with beside or contextlib.nullcontext():  # a plan that raises abandons the search
         p = plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                  sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
                  force_tolerance=o.force_tolerance)
-    except BaseException:
-        if beside is not None:
-            beside.abandon()
-        raise
     base = None
     if beside is not None:
         beside.widen()  # every lane, now that the plan is done

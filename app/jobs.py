@@ -6,6 +6,7 @@ dies of a bad request; only a crash or a kill ends it.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import gc
 import logging
@@ -184,15 +185,11 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
         beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra),
                             answer_seconds=share(base_cost / 2, loop + answer + base_cost / 2),
                             threads=1, name="constant-speed")
-    try:
+    with beside or contextlib.nullcontext():  # a plan that raises abandons the search
         p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                           sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,
                           force_tolerance=o.force_tolerance, warm_start=warm_start,
                           method=o.method, time_budget=share(loop, answer + base_cost))
-    except BaseException:
-        if beside is not None:
-            beside.abandon()  # nothing of a failed job keeps running
-        raise
     base = None
     if beside is not None:
         planned = p.duration

@@ -181,7 +181,8 @@ class Background(Generic[_T]):
     :meth:`result` waits for it and returns its value or raises its exception (``seconds``:
     its wall time). :meth:`abandon` asks it to stop at its next :func:`check` and waits
     until it has, so that a job that failed leaves nothing running (the thread is not a
-    daemon: a job never ends with work of its own still going).
+    daemon: a job never ends with work of its own still going). As a context manager it
+    abandons the work when an exception leaves the block (the caller's part failed).
     """
 
     def __init__(self, work: Callable[[], _T], *, answer_seconds: float | None = None,
@@ -209,6 +210,13 @@ class Background(Generic[_T]):
 
         self._thread = threading.Thread(target=context.run, args=(run,), name=name)
         self._thread.start()
+
+    def __enter__(self) -> Background[_T]:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, *_: object) -> None:
+        if kind is not None:
+            self.abandon()  # nothing of a failed job keeps running
 
     def widen(self, answer_seconds: float | None = None) -> None:
         """The caller is done: the work may use every thread it has, and answer by

@@ -559,6 +559,11 @@ def test_background_work_runs_under_the_jobs_limits_and_stops_when_abandoned() -
     with pytest.raises(Cancelled, match="no longer wanted"):
         spinning.result()  # what it raised when it stopped
     budget.check()  # the caller is not stopped
+    with pytest.raises(ValueError), budget.Background(spins) as failed:
+        raise ValueError("the caller's part failed")  # leaving the block abandons the work
+    assert not failed._thread.is_alive()
+    with pytest.raises(Cancelled):
+        failed.result()
     wanted = threading.Event()
     with time_limit(None, stop=wanted.is_set):
         asked = budget.Background(spins)
