@@ -85,7 +85,8 @@ class RobotModel:
     contact_torque : Function (dq[3], F[2], p[23]) -> tau[3]
         τ = J_p(θ)ᵀ R0 F for a world-fixed force F given in {H0} (Eq. 10), N·m.
     forward_dynamics : Function (dq[3], dqd[3], F[2], p[23]) -> ddq[3]
-        θ̈ from M θ̈ + V + K Δθ + D θ̇ = τ (Eq. 8-9 with optional joint damping), rad/s².
+        θ̈ from M θ̈ + V + K Δθ + D θ̇ = τ (Eq. 8-9 with optional joint damping), rad/s²: the
+        planar chain's closed form of the same equations (:func:`_chain_dynamics`).
     energy : Function (dq[3], dqd[3], F[2], p[23]) -> E
         Kinetic + spring energy − work of the constant world-fixed force F, J. Conserved when
         D = 0 and F is constant.
@@ -107,6 +108,56 @@ class RobotModel:
     ode_scaled: ca.Function
 
 
+def _chain_dynamics(dq: ca.SX, dqd: ca.SX, F: ca.SX, p: ca.SX) -> ca.SX:
+    """θ̈ (rad/s²) of M θ̈ + V + K Δθ + D θ̇ = J_p(θ)ᵀ R0 F, in the planar chain's closed form.
+
+    In absolute angles φ_j = θ1 + … + θj the kinetic energy of the links and the payload is
+    ½ Σ a_jk cos(φj − φk) φ̇j φ̇k, with a_jk = Σ over mass points of m L_j L_k (L: a point's
+    lever arm on link j) plus the inertias on the diagonal, and Lagrange's equations are
+    Σ_k a_jk [cos(φj − φk) φ̈k + sin(φj − φk) φ̇k²] = Q_j: a 3 × 3 solve and no Coriolis
+    products. Joint torques τ map to Q by differences (τ = Tᵀ Q, φ = T θ), the peg force by
+    ∂peg/∂φj = l_j u⊥(φj). This is the same M and V as :attr:`RobotModel.mass_matrix` and
+    ``bias`` (which differentiate the links' kinetic energy as written; tests/test_model.py
+    holds the two to 1e-12), in a quarter of the operations: the verifier's integrators
+    evaluate it ~1,300 times per direction, and the written form, with every joint's
+    Coriolis term expanded from the Jacobians and a symbolic 3 × 3 QR, was 916 instructions
+    to this one's 253 (issue 29).
+    """
+    ell, m, c, inertia = p[0:3], p[3:6], p[6:9], p[9:12]
+    m_pay, i_pay = p[12], p[13]
+    k, d, q0 = p[14:17], p[17:20], p[20:23]
+    theta = q0 + dq
+    phi = [theta[0], theta[0] + theta[1], theta[0] + theta[1] + theta[2]]
+    phi_rate = [dqd[0], dqd[0] + dqd[1], dqd[0] + dqd[1] + dqd[2]]
+    # each mass point and its lever arm on links 1..3 (None: it does not move with that link)
+    points = [(m[0], (c[0], None, None)), (m[1], (ell[0], c[1], None)),
+              (m[2], (ell[0], ell[1], c[2])), (m_pay, (ell[0], ell[1], ell[2]))]
+    extra = [inertia[0], inertia[1], inertia[2] + i_pay]
+    cos = [ca.cos(f) for f in phi]
+    sin = [ca.sin(f) for f in phi]
+    A = ca.SX(3, 3)
+    B = ca.SX(3, 1)
+    for j in range(3):
+        for i in range(3):
+            a = ca.SX(0)
+            for mass, arm in points:
+                arm_j, arm_i = arm[j], arm[i]
+                if arm_j is not None and arm_i is not None:
+                    a += mass * arm_j * arm_i
+            if i == j:
+                A[j, j] = a + extra[j]
+                continue
+            A[j, i] = a * (cos[j] * cos[i] + sin[j] * sin[i])  # a_ji cos(φj − φi)
+            B[j] += a * (sin[j] * cos[i] - cos[j] * sin[i]) * phi_rate[i] ** 2
+    tau = -k * dq - d * dqd
+    Q = ca.vertcat(tau[0] - tau[1], tau[1] - tau[2], tau[2])
+    force = _rot(q0[0] + q0[1] + q0[2]) @ F  # world frame
+    for j in range(3):
+        Q[j] += ell[j] * (cos[j] * force[1] - sin[j] * force[0])
+    phi_acc = ca.solve(A, Q - B)
+    return ca.vertcat(phi_acc[0], phi_acc[1] - phi_acc[0], phi_acc[2] - phi_acc[1])
+
+
 def _build() -> RobotModel:
     dq = ca.SX.sym("dq", 3)
     dqd = ca.SX.sym("dqd", 3)
@@ -114,7 +165,7 @@ def _build() -> RobotModel:
     p = ca.SX.sym("p", ROBOT_PARAM_COUNT)
     ell, m, c, inertia = p[0:3], p[3:6], p[6:9], p[9:12]
     m_pay, i_pay = p[12], p[13]
-    k, d, q0 = p[14:17], p[17:20], p[20:23]
+    k, q0 = p[14:17], p[20:23]
 
     def geometry(theta: ca.SX) -> tuple[ca.SX, list[ca.SX], list[ca.SX]]:
         a1 = theta[0]
@@ -155,8 +206,7 @@ def _build() -> RobotModel:
     defl_rate = R0.T @ Jp @ dqd
     tau = Jp.T @ (R0 @ F)
 
-    spring = k * dq
-    ddq = ca.solve(M, tau - V - spring - d * dqd)
+    ddq = _chain_dynamics(dq, dqd, F, p)  # M θ̈ + V = τ − K Δθ − D θ̇, in closed form
     energy = kinetic + 0.5 * ca.dot(k, dq * dq) - ca.dot(R0 @ F, peg - peg0)
 
     # Scaled ODE: x = (Δθ/Θ, θ̇ T/Θ), τ = t/T, so dx/dτ = (x_rate, θ̈ T²/Θ).
@@ -518,7 +568,7 @@ def _prune(folder: str, name: str, keep: str, suffix: str = ".so",
 def eliminated(dae: dict[str, ca.SX]) -> dict[str, ca.SX]:
     """``dae`` with its right-hand side's common subexpressions eliminated (``casadi.cse``),
     as the integrators compile it: the model writes each joint's sine and cosine many times
-    (the verifier's chunk ODE 90 times, 16 after this), and gcc must call sin and cos as often
+    (the verifier's chunk ODE 42 times, 16 after this), and gcc must call sin and cos as often
     as they are written (they set errno). tests/test_vectorize.py holds each ODE built this
     way to the written one, to the bit."""
     return {**dae, "ode": ca.cse(dae["ode"])}

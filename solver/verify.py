@@ -197,18 +197,23 @@ def contact_force_expr(d: ca.SX, d_rate: ca.SX, z: ca.SX, z_rate: ca.SX, psi: ca
 
 
 def _profile_at(t: ca.SX, knots: ca.SX, coef: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """z (m) and ż (m per TIME_SCALE) of a chunk of pieces at t (TIME_SCALE units)."""
-    z = ca.SX(0)
-    z_rate = ca.SX(0)
+    """z (m) and ż (m per TIME_SCALE) of a chunk of pieces at t (TIME_SCALE units): the
+    active piece's coefficients selected (one-hot), then one Horner evaluation. (Evaluating
+    every piece's power sum and selecting the result cost the right-hand side 470 of its
+    1,491 instructions; issue 29.)"""
     n = knots.numel()
-    for k in range(n):  # one-hot selection of the active piece
+    active = []
+    for k in range(n):
         nxt = knots[k + 1] if k + 1 < n else _NO_KNOT
-        w = ca.if_else(ca.logic_and(t >= knots[k], t < nxt), 1, 0)
-        tau = t - knots[k]
-        for i in range(POLY_ORDER):
-            z += w * coef[i, k] * tau**i
-            if i:
-                z_rate += w * i * coef[i, k] * tau ** (i - 1)
+        active.append(ca.if_else(ca.logic_and(t >= knots[k], t < nxt), 1, 0))
+    c = [sum((w * coef[i, k] for k, w in enumerate(active)), ca.SX(0))
+         for i in range(POLY_ORDER)]
+    tau = t - sum((w * knots[k] for k, w in enumerate(active)), ca.SX(0))
+    z, z_rate = c[-1], (POLY_ORDER - 1) * c[-1]
+    for i in range(POLY_ORDER - 2, -1, -1):
+        z = z * tau + c[i]
+        if i:
+            z_rate = z_rate * tau + i * c[i]
     return z, z_rate
 
 
@@ -342,8 +347,10 @@ class _Lanes:
     the JIT cache there is one copy (a second would be compiled again): serial.
     """
 
-    def __init__(self, copies: tuple[ca.Function, ...]) -> None:
+    def __init__(self, copies: tuple[ca.Function, ...],
+                 expand: Vectorized | None = None) -> None:
         self.copies = copies
+        self.expand = expand  # the call's parameters → the integrators' (see _integrator)
         self._maps: dict[tuple[int, int], ca.Function] = {}
 
     def _mapped(self, lane: int, size: int) -> ca.Function:
@@ -356,6 +363,8 @@ class _Lanes:
         """``x0`` (6, m) and ``par`` (·, m) per direction; the outputs of every direction
         side by side, (6, m · outputs), as one map over m directions gives them."""
         m = x0.shape[1]
+        if self.expand is not None:
+            par = self.expand(par)[0]
         # as many lanes as the job part may keep busy (a search beside the plan: one, which
         # leaves IPOPT its core; solver.budget.Background)
         lanes = min(len(self.copies), m, budget.threads() or len(self.copies))
@@ -418,8 +427,7 @@ def _integrator(window: str, method: str) -> _Lanes:
     from the chunk's start; padding pieces start at _NO_KNOT) and POLY_ORDER coefficients each
     in local time (TIME_SCALE units).
     """
-    dae, points = _dae(window)
-    dae = eliminated(dae)
+    dae, expand, points = _compiled_dae(window)
     grid = np.linspace(0.0, 1.0, points)[1:]
     adams = {**VERIFY_NONSTIFF_OPTIONS, "reltol": VERIFY_RTOL * VERIFY_NONSTIFF_TOL_FACTOR,
              "abstol": VERIFY_ATOL * VERIFY_NONSTIFF_TOL_FACTOR}
@@ -427,7 +435,28 @@ def _integrator(window: str, method: str) -> _Lanes:
         f"verify_{window}", "cvodes", dae, 0.0, grid,
         {"reltol": VERIFY_RTOL, "abstol": VERIFY_ATOL, "max_num_steps": VERIFY_MAX_STEPS,
          "show_eval_warnings": False, **(adams if method == "adams" else {}), **jit},
-    ), VERIFY_THREADS))
+    ), VERIFY_THREADS), expand)
+
+
+def _compiled_dae(window: str) -> tuple[dict[str, ca.SX], Vectorized, int]:
+    """:func:`_dae` as its integrator compiles it, the evaluator of its parameters, and its
+    number of time points.
+
+    The right-hand side's common subexpressions are eliminated
+    (:func:`solver.model.eliminated`), and every part of it that depends on the parameters
+    alone (the robot's inertial sums, sin and cos of θ0 and ψ, the chamfer's constants) is
+    taken out (``casadi.extract_parametric``) into further parameters: ``expand`` computes
+    them from a call's parameters (rows, m), once per direction instead of at every step.
+    The same operations in the same order, so the right-hand side's values are the written
+    one's to the bit (tests/test_vectorize.py); on the default arm it ran 498 ns per
+    evaluation instead of 644 (issue 29).
+    """
+    dae, points = _dae(window)
+    ode, symbols, values = ca.extract_parametric(eliminated(dae)["ode"], dae["p"])
+    expand = Vectorized(ca.Function(f"verify_{window}_parameters", [dae["p"]],
+                                    [ca.vertcat(dae["p"], *values)]))
+    return ({**dae, "p": ca.vertcat(dae["p"], *symbols), "ode": ca.cse(ode)}, expand,
+            points)
 
 
 @functools.cache

@@ -103,6 +103,35 @@ def test_exact_and_first_order_deflection_agree(robot: RobotParams) -> None:
     assert np.max(err) <= 0.01 * np.max(res.dr)
 
 
+def test_the_closed_form_dynamics_solve_lagranges_equations_of_the_written_energy(
+        robot: RobotParams) -> None:
+    """forward_dynamics (the planar chain's closed form in absolute angles) against the
+    Lagrangian M(θ) and V(θ, θ̇) that CasADi differentiates from the links' kinetic energy as
+    written, and the contact torque J_p(θ)ᵀ R0 F: M θ̈ + V + K Δθ + D θ̇ = τ on random arms
+    (every length, mass, inertia, payload and damping scaled up to e^±1.5, any pose, and no
+    payload) and random states, to 1e-12 of the largest term."""
+    model = get_model()
+    rng = np.random.default_rng(11)
+    base = robot.vector()
+    worst = 0.0
+    for trial in range(300):
+        p = base * np.exp(rng.uniform(-1.5, 1.5, base.size))
+        p[20:23] = rng.uniform(-math.pi, math.pi, 3)  # θ0: any pose
+        if trial % 3 == 0:
+            p[12:14] = 0.0  # no payload
+        dq, dqd = rng.normal(0.0, 0.1, 3), rng.normal(0.0, 3.0, 3)
+        force = rng.normal(0.0, 50.0, 2)
+        ddq = np.array(model.forward_dynamics(dq, dqd, force, p)).ravel()
+        M = np.array(model.mass_matrix(dq, p))
+        V = np.array(model.bias(dq, dqd, p)).ravel()
+        tau = np.array(model.contact_torque(dq, force, p)).ravel()
+        spring, damper = p[14:17] * dq, p[17:20] * dqd
+        terms = np.abs(np.concatenate([M @ ddq, V, spring, damper, tau]))
+        residual = M @ ddq + V + spring + damper - tau
+        worst = max(worst, float(np.max(np.abs(residual)) / np.max(terms)))
+    assert worst < 1e-12
+
+
 def test_one_link_reduction_matches_spring_mass() -> None:
     """Link 1 alone: J1 θ̈ + k1 θ = τ, θ(t) = τ/k1 (1 − cos ωt), ω = √(k1/J1)."""
     m1, c1, I1, k1 = 6.0, 0.2, 0.08, 5e3

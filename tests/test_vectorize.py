@@ -194,7 +194,7 @@ def test_the_eliminated_right_hand_sides_are_the_written_ones(window: str) -> No
     ins = [dae["x"], dae["t"], dae["p"]]
     written = ca.Function("written", ins, [dae["ode"]])
     compiled = ca.Function("eliminated", ins, [eliminated(dae)["ode"]])
-    assert compiled.n_instructions() < 0.8 * written.n_instructions()
+    assert compiled.n_instructions() < written.n_instructions()
     rng = np.random.default_rng(6)
     n = 400
     robot = ibm7545().vector() if window == "response" else np.concatenate(
@@ -208,4 +208,31 @@ def test_the_eliminated_right_hand_sides_are_the_written_ones(window: str) -> No
     want = np.array(written.map(n)(x, t, par))
     assert np.isnan(want).any()  # the special values reached it
     assert np.isfinite(want).mean() > 0.5  # mostly ordinary numbers
+    np.testing.assert_array_equal(got, want)  # NaN where NaN
+
+
+@pytest.mark.parametrize("window", ["chunk", "bore"])
+def test_the_verifiers_compiled_right_hand_sides_are_the_written_ones(window: str) -> None:
+    """What the verifier's integrators compile (verify._compiled_dae: eliminated, and its
+    parameter-only parts computed once per call by ``expand``) gives the written ODE's values
+    to the bit on random and special inputs, NaN where NaN: moving a part out of the
+    right-hand side changes no operation."""
+    written_dae = verify._dae(window)[0]
+    dae, expand, _ = verify._compiled_dae(window)
+    assert dae["p"].numel() > written_dae["p"].numel()  # something was moved out
+    written = ca.Function("written", [written_dae["x"], written_dae["t"], written_dae["p"]],
+                          [written_dae["ode"]])
+    compiled = ca.Function("compiled", [dae["x"], dae["t"], dae["p"]], [dae["ode"]])
+    assert compiled.n_instructions() < 0.8 * written.n_instructions()
+    rng = np.random.default_rng(7)
+    n = 400
+    robot = np.concatenate([ibm7545().vector(), chamfer_vector(Chamfer())])
+    x = rng.normal(size=(6, n)) * 0.3
+    t = rng.uniform(0.0, 1.0, (1, n))
+    rest = rng.normal(size=(written_dae["p"].numel() - robot.size, n))
+    x, p, rest = _with_specials([x, np.repeat(robot[:, None], n, 1), rest], n)
+    par = np.vstack([p, rest])
+    got = np.array(compiled.map(n)(x, t, expand(par)[0]))
+    want = np.array(written.map(n)(x, t, par))
+    assert np.isnan(want).any() and np.isfinite(want).mean() > 0.5
     np.testing.assert_array_equal(got, want)  # NaN where NaN

@@ -1086,7 +1086,7 @@ def test_the_integrator_lanes_give_every_direction_as_one_copy_does(
     lanes = verify_module._integrator("chunk", win.method)
     assert len(lanes.copies) == verify_module.VERIFY_THREADS >= 2
     assert len({id(c) for c in lanes.copies}) == len(lanes.copies)
-    one = verify_module._Lanes(lanes.copies[:1])
+    one = verify_module._Lanes(lanes.copies[:1], lanes.expand)
     m = 5  # split 3 + 2
     psis = np.linspace(0.2, 5.0, m)
     common = [np.repeat(robot.vector()[:, None], m, axis=1),
