@@ -185,8 +185,17 @@ class Profile:
 
     def crossing_time(self, depth: float) -> float | None:
         """First time (s) at which z reaches ``depth``, or None if it never does."""
-        return first_crossing(self.t, self.z, lambda t: float(
-            self.evaluate(np.array([t]))[0][0]), depth)
+        coef = self.coefficients()
+        powers = np.arange(POLY_ORDER)
+
+        def z_at(t: float) -> float:
+            # evaluate()'s z at one time, its arithmetic to the bit without its overhead for
+            # arrays (77 µs a call: the bisection's 60 were 9 ms of a 200 ms verification)
+            k = min(max(int(np.searchsorted(self.t, t, side="right")) - 1, 0),
+                    coef.shape[0] - 1)
+            return float(np.sum(coef[k] * np.float64(t - self.t[k]) ** powers))
+
+        return first_crossing(self.t, self.z, z_at, depth)
 
 
 def first_crossing(t: np.ndarray, z: np.ndarray, z_at: Callable[[float], float], depth: float

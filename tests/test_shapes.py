@@ -46,3 +46,25 @@ def test_step_responses_compile_one_shape_for_any_sample_or_direction_count(
     assert sizes[0] == sizes[1] == sizes[2] <= 2
     # the chunked integration agrees with itself across grids: the same instant, two grids
     np.testing.assert_allclose(out[0][0].dx[-1], out[1][0].dx[-1], rtol=1e-6, atol=1e-12)
+
+
+def test_a_profiles_crossing_time_is_the_bisection_of_its_own_interpolant() -> None:
+    """Profile.crossing_time evaluates z one piece at a time (no array overhead): the same
+    time, to the bit, as bisecting evaluate()'s z, for quintic, cubic and linear profiles,
+    depths between and at samples, past the end (None) and at the start (0)."""
+    from solver.profile import first_crossing
+
+    rng = np.random.default_rng(3)
+    t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.2e-3, 2e-3, 30))])
+    z = np.concatenate([[0.0], np.cumsum(rng.uniform(0.0, 2e-5, 30))])
+    v = np.gradient(z, t)
+    a = np.gradient(v, t)
+    for profile in (Profile(t, z, v, a), Profile(t, z, v), Profile(t, z)):
+        def z_at(time: float, profile: Profile = profile) -> float:
+            return float(profile.evaluate(np.array([time]))[0][0])
+
+        depths = [*rng.uniform(0.0, z[-1], 40), *z[[3, 10, 29]], z[-1], 0.0]
+        for depth in depths:
+            assert profile.crossing_time(depth) == first_crossing(t, z, z_at, depth)
+        assert profile.crossing_time(z[-1] * 1.01) is None
+        assert profile.crossing_time(0.0) == 0.0
