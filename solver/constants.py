@@ -121,6 +121,7 @@ VERIFY_BATCH = 24  # the grid's unit (see grid_count) and a screened trial's dir
 # the window is long, so that no call holds more direction-samples than one of VERIFY_BATCH
 # directions did over the longest window (VERIFY_MAX_PIECES pieces): its memory stays as it was.
 VERIFY_CALL_MAX = 4 * VERIFY_BATCH
+VECTORIZE_BLOCK_POINTS = 16384  # points per block of solver.vectorize's numpy evaluation
 VERIFY_RTOL = 1e-8
 VERIFY_ATOL = 1e-10  # mrad and mrad/ms
 VERIFY_MAX_STEPS = 500_000

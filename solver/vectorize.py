@@ -27,6 +27,8 @@ from collections.abc import Callable
 import casadi as ca
 import numpy as np
 
+from solver.constants import VECTORIZE_BLOCK_POINTS
+
 _Array = np.ndarray | float
 
 _UNARY: dict[int, Callable[[_Array], _Array]] = {
@@ -129,6 +131,19 @@ class Vectorized:
                                      f"another has {n}")
                 n = arr.shape[1]
             inputs.append(arr)
+        out = [np.zeros((size, n)) for size in self.sizes_out]
+        # in blocks of points: one operation over all of a verification's 74k samples read and
+        # wrote 1.7 MB, out of the caches; the verifier's contact force took 24.5 ms in one go
+        # and 13.4 in blocks of 16,384 (the same values: every operation is per point)
+        for start in range(0, n, VECTORIZE_BLOCK_POINTS):
+            stop = min(n, start + VECTORIZE_BLOCK_POINTS)
+            part = [a if a.shape[1] == 1 else a[:, start:stop] for a in inputs]
+            for o, block in zip(out, self._run(part, stop - start), strict=True):
+                o[:, start:stop] = block
+        return out
+
+    def _run(self, inputs: list[np.ndarray], n: int) -> list[np.ndarray]:
+        """The program on ``inputs`` (each (size, n) or (size, 1)): the outputs (size, n)."""
         w: list[_Array] = [0.0] * self._work
         out = [np.zeros((size, n)) for size in self.sizes_out]
         with np.errstate(all="ignore"):  # CasADi's IEEE semantics: inf and NaN, no warnings
