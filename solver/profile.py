@@ -41,6 +41,7 @@ _CUBIC = np.array([  # rows: z0, v0 h, z1, v1 h -> coefficients of s^0..s^3
     [0, 0, -1, 1],
 ])
 POLY_ORDER = 6  # coefficients per piece (quintic)
+_POWERS = np.arange(POLY_ORDER)  # exponents of a piece's coefficients
 
 
 def _vector(name: str, value: object, n: int | None = None) -> np.ndarray:
@@ -183,19 +184,17 @@ class Profile:
                    tau[..., None] ** (powers[2:] - 2), axis=-1)
         return z, v, a
 
+    def z_at(self, t: float) -> float:
+        """z (m) at one time t (s): :meth:`evaluate`'s z, its arithmetic to the bit, without
+        its overhead for arrays (77 µs a call; a verification bisects a crossing with 60 and
+        the bore's entry with 50)."""
+        coef = self.coefficients()
+        k = min(max(int(np.searchsorted(self.t, t, side="right")) - 1, 0), coef.shape[0] - 1)
+        return float(np.sum(coef[k] * np.float64(t - self.t[k]) ** _POWERS))
+
     def crossing_time(self, depth: float) -> float | None:
         """First time (s) at which z reaches ``depth``, or None if it never does."""
-        coef = self.coefficients()
-        powers = np.arange(POLY_ORDER)
-
-        def z_at(t: float) -> float:
-            # evaluate()'s z at one time, its arithmetic to the bit without its overhead for
-            # arrays (77 µs a call: the bisection's 60 were 9 ms of a 200 ms verification)
-            k = min(max(int(np.searchsorted(self.t, t, side="right")) - 1, 0),
-                    coef.shape[0] - 1)
-            return float(np.sum(coef[k] * np.float64(t - self.t[k]) ** powers))
-
-        return first_crossing(self.t, self.z, z_at, depth)
+        return first_crossing(self.t, self.z, self.z_at, depth)
 
 
 def first_crossing(t: np.ndarray, z: np.ndarray, z_at: Callable[[float], float], depth: float

@@ -886,7 +886,7 @@ def _first_window(profile: Profile, corner: float, settle: float, *, exact: bool
     lo, hi = float(dense[short[-1]]), float(dense[short[-1] + 1])
     for _ in range(50 if exact else 0):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if profile.evaluate(np.array([mid]))[0][0] < corner else (lo, mid)
+        lo, hi = (mid, hi) if profile.z_at(mid) < corner else (lo, mid)
     return hi, True, z_max
 
 

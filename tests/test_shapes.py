@@ -48,10 +48,11 @@ def test_step_responses_compile_one_shape_for_any_sample_or_direction_count(
     np.testing.assert_allclose(out[0][0].dx[-1], out[1][0].dx[-1], rtol=1e-6, atol=1e-12)
 
 
-def test_a_profiles_crossing_time_is_the_bisection_of_its_own_interpolant() -> None:
-    """Profile.crossing_time evaluates z one piece at a time (no array overhead): the same
-    time, to the bit, as bisecting evaluate()'s z, for quintic, cubic and linear profiles,
-    depths between and at samples, past the end (None) and at the start (0)."""
+def test_a_profiles_one_point_z_and_crossing_time_are_its_interpolants_to_the_bit() -> None:
+    """Profile.z_at (z at one time, no array overhead) is evaluate()'s z to the bit, at and
+    between the samples and past the end, and crossing_time by it is the same time, to the
+    bit, as bisecting evaluate()'s z, for quintic, cubic and linear profiles, depths between
+    and at samples, past the end (None) and at the start (0)."""
     from solver.profile import first_crossing
 
     rng = np.random.default_rng(3)
@@ -63,6 +64,8 @@ def test_a_profiles_crossing_time_is_the_bisection_of_its_own_interpolant() -> N
         def z_at(time: float, profile: Profile = profile) -> float:
             return float(profile.evaluate(np.array([time]))[0][0])
 
+        times = np.concatenate([rng.uniform(0.0, t[-1] * 1.1, 200), t])
+        assert [profile.z_at(time) for time in times] == list(profile.evaluate(times)[0])
         depths = [*rng.uniform(0.0, z[-1], 40), *z[[3, 10, 29]], z[-1], 0.0]
         for depth in depths:
             assert profile.crossing_time(depth) == first_crossing(t, z, z_at, depth)
