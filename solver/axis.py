@@ -115,8 +115,21 @@ class Motion:
         """First knot-bracketed time (s) at which z reaches ``depth`` (m), None if it never
         does: bisection on the exact cubic between the knots around it (pieces of any length:
         :meth:`profile` refuses those shorter than a servo could run)."""
-        return first_crossing(self.knots, self.states[:, 0], lambda t: float(
-            self.evaluate(np.array([t]))[0][0]), depth)
+        return first_crossing(self.knots, self.states[:, 0], self.z_at, depth)
+
+    def z_at(self, t: float) -> float:
+        """z (m) at one time t (s): :meth:`evaluate`'s z, its arithmetic to the bit, without
+        its overhead for arrays (the constant-speed search's bisections made ~670 calls of it
+        per search, ~10 ms)."""
+        if self.hermite and t <= self.knots[self.hermite]:
+            return self._prefix.z_at(t)
+        if t > self.knots[-1]:
+            return float(self.states[-1, 0] + self.states[-1, 1] * np.float64(t - self.knots[-1]))
+        k = min(max(int(np.searchsorted(self.knots, t, side="right")) - 1, 0),
+                self.jerk.size - 1)
+        tau = np.float64(t - self.knots[k])
+        z0, v0, a0, j = self.states[k, 0], self.states[k, 1], self.states[k, 2], self.jerk[k]
+        return float(z0 + v0 * tau + a0 * tau**2 / 2 + j * tau**3 / 6)
 
     def profile(self) -> Profile:
         """The exact profile: samples at the knots (every piece is a cubic or a quintic
