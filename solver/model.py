@@ -697,6 +697,33 @@ def linearize(robot: RobotParams) -> Linearization:
     return lin
 
 
+_Spec = tuple[list[str], list[tuple[int, int]], list[tuple[int, int]]]
+_IO: dict[int, tuple[ca.Function, _Spec]] = {}
+_IO_MAX = 512  # functions whose inputs and outputs are remembered (the verifier's maps: tens)
+
+
+def _io(f: ca.Function) -> _Spec:
+    """``f``'s input names, input and output sizes, each checked dense once: asking CasADi
+    costs ~10 µs an input or output, 0.17 ms of every integrator call (7 of each). Held by
+    the function's id with the function itself, so that the id is not another's."""
+    held = _IO.get(id(f))
+    if held is not None and held[0] is f:
+        return held[1]
+    for kind, count, sparsity in (("input", f.n_in(), f.sparsity_in),
+                                  ("output", f.n_out(), f.sparsity_out)):
+        for i in range(count):
+            if not sparsity(i).is_dense():
+                name = f.name_in(i) if kind == "input" else str(i)
+                raise ValueError(f"{f.name()}: {kind} {name} is not dense")
+    spec: _Spec = (list(f.name_in()),
+                   [(int(f.size_in(i)[0]), int(f.size_in(i)[1])) for i in range(f.n_in())],
+                   [(int(f.size_out(i)[0]), int(f.size_out(i)[1])) for i in range(f.n_out())])
+    if len(_IO) >= _IO_MAX:
+        _IO.pop(next(iter(_IO)))
+    _IO[id(f)] = (f, spec)
+    return spec
+
+
 def buffered_call(f: ca.Function, *args: np.ndarray | float, **named: np.ndarray | float
                   ) -> list[np.ndarray]:
     """``f`` evaluated on dense numpy arguments, its dense outputs as numpy arrays (each of
@@ -716,18 +743,16 @@ def buffered_call(f: ca.Function, *args: np.ndarray | float, **named: np.ndarray
     RuntimeError with its reason (an integrator's CVODES flag): CasADi 3.8's buffer call raises
     it itself; where a call only sets the buffer's flag, it is run again the ordinary way.
     """
+    names, sizes_in, sizes_out = _io(f)
     buf: Any  # (its stub asks for a size beside the buffer; the binding takes the buffer alone)
     buf, run = f.buffer()
-    given = dict(zip(f.name_in(), args, strict=False))
-    unknown = set(named) - set(f.name_in())
-    if len(args) > f.n_in() or unknown or set(given) & set(named):
-        raise ValueError(f"{f.name()}: arguments do not match its inputs {f.name_in()}")
+    given = dict(zip(names, args, strict=False))
+    unknown = set(named) - set(names)
+    if len(args) > len(names) or unknown or set(given) & set(named):
+        raise ValueError(f"{f.name()}: arguments do not match its inputs {names}")
     given.update(named)
     keep = []  # the bound arrays live until the call returns
-    for i, name in enumerate(f.name_in()):
-        rows, cols = f.size_in(i)
-        if not f.sparsity_in(i).is_dense():
-            raise ValueError(f"{f.name()}: input {name} is not dense")
+    for i, (name, (rows, cols)) in enumerate(zip(names, sizes_in, strict=True)):
         arr = np.asarray(given.get(name, np.zeros((rows, cols))), dtype=float)
         if arr.ndim > 2 or (arr.ndim < 2 and arr.size != rows):
             raise ValueError(f"{f.name()}: input {name} has shape {arr.shape}: give "
@@ -743,10 +768,8 @@ def buffered_call(f: ca.Function, *args: np.ndarray | float, **named: np.ndarray
         keep.append(flat)
         buf.set_arg(i, flat.data)
     outs = []
-    for i in range(f.n_out()):
-        if not f.sparsity_out(i).is_dense():
-            raise ValueError(f"{f.name()}: output {i} is not dense")
-        out = np.zeros(f.size_out(i)[::-1])  # transposed: filled column-major
+    for i, size in enumerate(sizes_out):
+        out = np.zeros(size[::-1])  # transposed: filled column-major
         buf.set_res(i, out.reshape(-1).data)
         outs.append(out)
     run()
