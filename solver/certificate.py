@@ -88,6 +88,7 @@ class _ArmCurves:
 
     def __init__(self, stiffness: np.ndarray, chamfer: Chamfer, psi: np.ndarray) -> None:
         self.stiffness = stiffness
+        self.root = _stiffness_root(stiffness)  # once, not at each of a search's radii
         self.chamfer = chamfer
         self._q = tuple(q[:, None] for q in _quadratic_form(stiffness, psi))
         n = CERTIFICATE_CURVE_POINTS
@@ -130,7 +131,17 @@ def spring_energy_floor(linear: np.ndarray, stiffness: np.ndarray, curvature: fl
     x >= x* = 2δ / (1 + √(1 + 4bδ)) and S >= f(δ) = ½ x*². f is increasing and convex
     (f'' = x*'/(1 + 2b x*)² > 0): the least f over a curve is f at the curve's least δ.
     """
-    b = 0.5 * math.sqrt(float(np.max(np.linalg.eigvalsh(stiffness)))) * curvature
+    return _floor(linear, _stiffness_root(stiffness), curvature)
+
+
+def _stiffness_root(stiffness: np.ndarray) -> float:
+    """√λ_max(C⁻¹) of :func:`spring_energy_floor` (√(N/m))."""
+    return math.sqrt(float(np.max(np.linalg.eigvalsh(stiffness))))
+
+
+def _floor(linear: np.ndarray, root: float, curvature: float) -> np.ndarray:
+    """:func:`spring_energy_floor` with ``root`` = :func:`_stiffness_root` of its stiffness."""
+    b = 0.5 * root * curvature
     delta = np.sqrt(2.0 * np.maximum(linear, 0.0))
     x = 2.0 * delta / (1.0 + np.sqrt(1.0 + 4.0 * b * delta))
     return np.asarray(0.5 * x * x)
@@ -153,7 +164,7 @@ def _min_on_curve(curves: _ArmCurves, s: np.ndarray, curvature: float | None) ->
     with np.errstate(invalid="ignore", divide="ignore"):
         low = np.where(curv > 0, mid - (hi - lo) ** 2 / (8 * curv), mid)
     if curvature is not None:
-        low = spring_energy_floor(low, curves.stiffness, curvature) * \
+        low = _floor(low, curves.root, curvature) * \
             (1 - CERTIFICATE_CURVE_ALLOWANCE)
     return np.asarray(low + 0.5 * curves.chamfer.contact_stiffness * np.maximum(s, 0.0) ** 2)
 
