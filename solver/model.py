@@ -724,17 +724,11 @@ def _io(f: ca.Function) -> _Spec:
     return spec
 
 
-def buffered_call(f: ca.Function, *args: np.ndarray | float,
-                  outputs: tuple[int, ...] | None = None, **named: np.ndarray | float
+def buffered_call(f: ca.Function, *args: np.ndarray | float, **named: np.ndarray | float
                   ) -> list[np.ndarray]:
     """``f`` evaluated on dense numpy arguments, its dense outputs as numpy arrays (each of
     ``f.size_out(i)``): ``args`` are its first inputs in order, ``named`` others by name, and
-    inputs not given are zero (an integrator's z0, u and adjoint seeds). ``outputs``: only
-    these outputs, in this order (the others are not computed).
-
-    An input not given is not bound (CasADi reads a missing argument as zeros) and an output
-    not asked for gets no memory: a verifier chunk's adjoint seed alone is as large as its
-    states (6 × 96 × 128 numbers, allocated, tiled and copied per call when it was bound).
+    inputs not given are zero (an integrator's z0, u and adjoint seeds).
 
     Through CasADi's FunctionBuffer, numpy's memory bound to the call, with no DM in between.
     A call with numpy arguments converts them to DM and its outputs back element by element,
@@ -759,9 +753,7 @@ def buffered_call(f: ca.Function, *args: np.ndarray | float,
     given.update(named)
     keep = []  # the bound arrays live until the call returns
     for i, (name, (rows, cols)) in enumerate(zip(names, sizes_in, strict=True)):
-        if name not in given:
-            continue
-        arr = np.asarray(given[name], dtype=float)
+        arr = np.asarray(given.get(name, np.zeros((rows, cols))), dtype=float)
         if arr.ndim > 2 or (arr.ndim < 2 and arr.size != rows):
             raise ValueError(f"{f.name()}: input {name} has shape {arr.shape}: give "
                              f"({rows}, {cols}), a repeated part of it, or {rows} values")
@@ -776,8 +768,8 @@ def buffered_call(f: ca.Function, *args: np.ndarray | float,
         keep.append(flat)
         buf.set_arg(i, flat.data)
     outs = []
-    for i in range(len(sizes_out)) if outputs is None else outputs:
-        out = np.zeros(sizes_out[i][::-1])  # transposed: filled column-major
+    for i, size in enumerate(sizes_out):
+        out = np.zeros(size[::-1])  # transposed: filled column-major
         buf.set_res(i, out.reshape(-1).data)
         outs.append(out)
     run()
@@ -790,4 +782,4 @@ def buffered_call(f: ca.Function, *args: np.ndarray | float,
 def integrated(f: ca.Function, x0: np.ndarray, par: np.ndarray) -> np.ndarray:
     """An integrator's (or a map of one's) ``xf`` for ``x0`` and ``p``, the other inputs
     zero: ``np.array(f(x0=x0, p=par)["xf"])`` through :func:`buffered_call`."""
-    return buffered_call(f, x0=x0, p=par, outputs=(f.index_out("xf"),))[0]
+    return buffered_call(f, x0=x0, p=par)[f.index_out("xf")]

@@ -401,8 +401,7 @@ def test_copies_of_a_cached_integrator_are_loaded_not_compiled_again(tmp_path: P
 def test_buffered_calls_refuse_what_an_ordinary_call_would_not_read() -> None:
     """solver.model.buffered_call: an ordinary call's values for 2-D arguments, a column given
     as a vector, and a map's argument given once; a 1-D argument of more than the rows (read
-    row-major it would have been wrong numbers) and a 3-D one are refused, naming the input;
-    an input not given is zero, and ``outputs`` gives only the outputs asked for."""
+    row-major it would have been wrong numbers) and a 3-D one are refused, naming the input."""
     import casadi as ca
 
     from solver.model import buffered_call
@@ -424,11 +423,3 @@ def test_buffered_calls_refuse_what_an_ordinary_call_would_not_read() -> None:
         buffered_call(f, np.arange(4.0).reshape(2, 2), 2.0)  # 2 columns do not repeat to 3
     with pytest.raises(ValueError, match="do not match"):
         buffered_call(f, xs, x=xs)
-    # an input not given is zero (not bound: CasADi reads it so); only the outputs asked for
-    g = ca.Function("g", [x, k], [k * x, x + 1.0], ["x", "k"], ["y", "w"]).map(3)
-    y, w = (np.array(o) for o in g(xs, 0.0))
-    got = buffered_call(g, xs)
-    np.testing.assert_array_equal(got[0], y)
-    np.testing.assert_array_equal(got[1], w)
-    (only,) = buffered_call(g, x=xs, k=2.0, outputs=(1,))
-    np.testing.assert_array_equal(only, w)
