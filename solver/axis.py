@@ -129,7 +129,9 @@ class Motion:
                 self.jerk.size - 1)
         tau = np.float64(t - self.knots[k])
         z0, v0, a0, j = self.states[k, 0], self.states[k, 1], self.states[k, 2], self.jerk[k]
-        return float(z0 + v0 * tau + a0 * tau**2 / 2 + j * tau**3 / 6)
+        # tau * tau: evaluate()'s tau**2 on an array is numpy's square; on a number it is
+        # pow, which differed in the last bit on 187 of 200k squares (found by review)
+        return float(z0 + v0 * tau + a0 * (tau * tau) / 2 + j * tau**3 / 6)
 
     def profile(self) -> Profile:
         """The exact profile: samples at the knots (every piece is a cubic or a quintic

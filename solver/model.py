@@ -28,6 +28,7 @@ import re
 import shutil
 import subprocess
 import tempfile
+import threading
 import time
 import warnings
 from collections.abc import Callable
@@ -700,6 +701,7 @@ def linearize(robot: RobotParams) -> Linearization:
 _Spec = tuple[list[str], list[tuple[int, int]], list[tuple[int, int]]]
 _IO: dict[int, tuple[ca.Function, _Spec]] = {}
 _IO_MAX = 512  # functions whose inputs and outputs are remembered (the verifier's maps: tens)
+_IO_LOCK = threading.Lock()  # the verifier's lanes miss at once when a new map size appears
 
 
 def _io(f: ca.Function) -> _Spec:
@@ -718,9 +720,10 @@ def _io(f: ca.Function) -> _Spec:
     spec: _Spec = (list(f.name_in()),
                    [(int(f.size_in(i)[0]), int(f.size_in(i)[1])) for i in range(f.n_in())],
                    [(int(f.size_out(i)[0]), int(f.size_out(i)[1])) for i in range(f.n_out())])
-    if len(_IO) >= _IO_MAX:
-        _IO.pop(next(iter(_IO)))
-    _IO[id(f)] = (f, spec)
+    with _IO_LOCK:  # two threads evicting the same oldest entry: a KeyError (found by review)
+        while len(_IO) >= _IO_MAX:
+            _IO.pop(next(iter(_IO)))
+        _IO[id(f)] = (f, spec)
     return spec
 
 

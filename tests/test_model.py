@@ -108,14 +108,18 @@ def test_the_closed_form_dynamics_solve_lagranges_equations_of_the_written_energ
     """forward_dynamics (the planar chain's closed form in absolute angles) against the
     Lagrangian M(θ) and V(θ, θ̇) that CasADi differentiates from the links' kinetic energy as
     written, and the contact torque J_p(θ)ᵀ R0 F: M θ̈ + V + K Δθ + D θ̇ = τ on random arms
-    (every length, mass, inertia, payload and damping scaled up to e^±1.5, any pose, and no
-    payload) and random states, to 1e-12 of the largest term."""
+    (every length, mass and inertia scaled by up to e^±1.5; link 3's length and centre of mass,
+    the payload and the joint damping drawn, as the default's are zero; any pose; every third
+    arm without a payload) and random states, to 1e-12 of the largest term."""
     model = get_model()
     rng = np.random.default_rng(11)
     base = robot.vector()
     worst = 0.0
     for trial in range(300):
         p = base * np.exp(rng.uniform(-1.5, 1.5, base.size))
+        p[2], p[8] = rng.uniform(0.0, 0.3), rng.uniform(-0.1, 0.3)  # link 3: length, centre
+        p[12:14] = rng.uniform(0.0, 5.0), rng.uniform(0.0, 0.05)  # payload kg, kg·m²
+        p[17:20] = rng.uniform(0.0, 1e3, 3)  # joint damping, N·m·s/rad
         p[20:23] = rng.uniform(-math.pi, math.pi, 3)  # θ0: any pose
         if trial % 3 == 0:
             p[12:14] = 0.0  # no payload

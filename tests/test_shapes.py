@@ -75,8 +75,9 @@ def test_a_profiles_one_point_z_and_crossing_time_are_its_interpolants_to_the_bi
 
 def test_a_motions_one_point_z_is_its_evaluate_to_the_bit() -> None:
     """solver.axis.Motion.z_at (what its crossing time bisects) gives evaluate()'s z to the
-    bit on a constant-speed motion and on a servo-sample (quintic Hermite) prefix followed by
-    jerk phases: inside the prefix, on the cubic pieces, at the knots and past the end."""
+    bit on a constant-speed motion, on a servo-sample (quintic Hermite) prefix followed by
+    jerk phases, and on a constant acceleration from rest: inside the prefix, on the cubic
+    pieces, at the knots and past the end."""
     from solver.axis import Motion
     from solver.baselines import constant_speed_motion
 
@@ -85,9 +86,13 @@ def test_a_motions_one_point_z_is_its_evaluate_to_the_bit() -> None:
     t = np.arange(n + 1) * period
     states = np.stack([0.4 * t + 30 * t**2, 0.4 + 60 * t, 60 + 0 * t], axis=1) * 1e-3
     prefix = Motion(t, states, np.diff(states[:, 2]) / period, n)
+    # from rest at z = 0 under a constant acceleration, z is all square: a number's tau**2
+    # (pow) differed from an array's (numpy's square) at 15 of these 20,000 times
+    accelerating = Motion(np.zeros(1), np.array([[0.0, 0.0, 0.2]]), np.zeros(0)).then(
+        [(0.02, 0.0)])
     motions = [constant_speed_motion(0.8e-3, Chamfer(), Limits()),
-               prefix.then([(3e-3, 50.0), (4e-3, -40.0), (2e-3, 0.0)])]
+               prefix.then([(3e-3, 50.0), (4e-3, -40.0), (2e-3, 0.0)]), accelerating]
     for motion in motions:
-        times = np.concatenate([rng.uniform(0.0, motion.duration * 1.2, 500), motion.knots])
+        times = np.concatenate([rng.uniform(0.0, motion.duration * 1.2, 20_000), motion.knots])
         assert [motion.z_at(time) for time in times] == list(motion.evaluate(times)[0])
     assert motions[1].hermite == n and motions[1].knots.size > n + 1
