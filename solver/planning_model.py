@@ -260,6 +260,13 @@ def _horizon(q: int, edge: bool, n: int, m: int, jacobians: bool, interpreted: b
     return one.map(m) if m > 1 else one
 
 
+@functools.lru_cache(maxsize=64)
+def _energy_map(edge: bool, m: int) -> ca.Function:
+    """:func:`_energy` over m directions, made once per count: a new map per call was a new
+    function for solver.model.buffered_call to learn each time (found by review)."""
+    return _energy(edge).map(m) if m > 1 else _energy(edge)
+
+
 @functools.cache
 def _energy(edge: bool) -> ca.Function:
     """(x (6), ψ, arm, chamfer) -> (E, ∂E/∂x): ½ ẏᵀ M_H ẏ + ½ yᵀ K_H y + ½ k_c max(0, s)², J."""
@@ -462,7 +469,7 @@ class PlanningModel:
                 d_normal[:, 1 + p * q:1 + (p + 1) * q] = nx[:, p] @ S + ns[:, p] @ d_ends[p]
                 S = jx[:, p] @ S + js[:, p] @ d_ends[p]
         edge = self.chamfer.geometry == "edge"
-        e_fun = _energy(edge).map(m) if m > 1 else _energy(edge)
+        e_fun = _energy_map(edge, m)
         e_out = buffered_call(e_fun, x, row, self._arm[:, None], self._chamfer[:, None])
         energy = e_out[0].ravel()
         if S is not None:
