@@ -35,10 +35,9 @@ from typing import TYPE_CHECKING, Any
 
 import pydantic
 
-from app.convert import hole_out, to_domain, to_response, trajectory_csv
+from app.convert import baseline_settings, hole_out, to_domain, to_response, trajectory_csv
 from schemas.plan import PlanRequest
-from solver.baselines import Baselines, baselines, best_constant_speed
-from solver.budget import Background
+from solver.baselines import Baselines, baselines, constant_speed_beside
 from solver.errors import SolverError
 from solver.params import ibm7545, paper_chamfer
 from solver.plan import Plan, floor, plan
@@ -108,13 +107,10 @@ def _plan(args: argparse.Namespace) -> int:
         return 2
     robot, chamfer, limits = to_domain(req)
     o = req.options
-    extra: dict[str, Any] = {"psi_count": o.verify_psi_count, "tolerance": o.force_tolerance,
-                             "sample_period": o.sample_period}
-    wanted = o.baselines and not args.no_baselines
-    beside = None  # the best constant speed, searched beside the plan (app.jobs.plan_job)
-    if wanted:
-        beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra),
-                            threads=1, name="constant-speed")
+    extra = baseline_settings(o)
+    # the best constant speed, searched beside the plan (app.jobs.plan_job)
+    beside = constant_speed_beside(robot, chamfer, limits, **extra) \
+        if o.baselines and not args.no_baselines else None
     with beside or contextlib.nullcontext():  # a plan that raises abandons the search
         p = plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                  sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,

@@ -22,7 +22,14 @@ from typing import Any
 import numpy as np
 
 from app import precheck
-from app.convert import error_location, hole_out, to_domain, to_response, verification_fields
+from app.convert import (
+    baseline_settings,
+    error_location,
+    hole_out,
+    to_domain,
+    to_response,
+    verification_fields,
+)
 from app.settings import get_settings
 from schemas.plan import PlanRequest
 from schemas.tools import (
@@ -35,7 +42,7 @@ from schemas.tools import (
 from solver.baselines import (
     Baselines,
     ConstantSpeedBaseline,
-    best_constant_speed,
+    constant_speed_beside,
     step_synthesis_baseline,
     synthesis_not_computed,
 )
@@ -155,9 +162,9 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
     time left, app.precheck.plan_parts), the best constant speed (half the baselines' share:
     it is the floor), the floor, then the paper's synthesis, which is not computed where the
     time left is less than SYNTHESIS_ROOM times what the constant speed and the floor took
-    (its search costs about as much; the reason says so). Each stops
-    optimising or searching at its share (solver.budget.answer_by), so that a plan is
-    answered, verified, within its limit rather than cut off at it.
+    (its search costs about as much; the reason says so). Each stops optimising or searching
+    at its share (solver.budget.answer_by), so that a plan is answered, verified, within its
+    limit rather than cut off at it.
 
     The best constant speed's search needs nothing of the plan and runs beside it
     (solver.budget.Background): IPOPT keeps one core busy, the search's verifier takes the
@@ -175,16 +182,14 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
     def share(own: float, after: float) -> float | None:
         return _share(own, after) if held else None
 
-    extra: dict[str, Any] = {"psi_count": o.verify_psi_count, "tolerance": o.force_tolerance,
-                             "sample_period": o.sample_period}
+    extra = baseline_settings(o)
     beside: Background[ConstantSpeedBaseline] | None = None
     if o.baselines:
-        # the best constant speed does not depend on the plan: searched beside it on one
-        # lane, the core IPOPT leaves free, with the share it would have after the plan's
-        # whole one (and more once the plan is done, below)
-        beside = Background(lambda: best_constant_speed(robot, chamfer, limits, **extra),
-                            answer_seconds=share(base_cost / 2, loop + answer + base_cost / 2),
-                            threads=1, name="constant-speed")
+        # the best constant speed does not depend on the plan: searched beside it, with the
+        # share it would have after the plan's whole one (and more once the plan is done)
+        beside = constant_speed_beside(
+            robot, chamfer, limits,
+            answer_seconds=share(base_cost / 2, loop + answer + base_cost / 2), **extra)
     with beside or contextlib.nullcontext():  # a plan that raises abandons the search
         p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                           sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,

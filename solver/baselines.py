@@ -544,6 +544,19 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
                                  found.rejected, found.evaluations)
 
 
+
+def constant_speed_beside(robot: object, chamfer: Chamfer, limits: Limits, *,
+                          answer_seconds: float | None = None, psi_count: int = VERIFY_PSI_COUNT,
+                          tolerance: float = 0.0, sample_period: float = DEFAULT_SAMPLE_PERIOD
+                          ) -> budget.Background[ConstantSpeedBaseline]:
+    """:func:`best_constant_speed` searched in a thread of its own beside the caller's plan
+    (:class:`solver.budget.Background`), on one lane (the core IPOPT leaves free) until the
+    caller widens it, with ``answer_seconds`` of its own (None: the caller's)."""
+    return budget.Background(
+        lambda: best_constant_speed(robot, chamfer, limits, psi_count=psi_count,
+                                    tolerance=tolerance, sample_period=sample_period),
+        answer_seconds=answer_seconds, threads=1, name="constant-speed")
+
 @dataclass(frozen=True)
 class StepSynthesisBaseline:
     """The paper's Sect. V profile and its verification.

@@ -26,6 +26,7 @@ from app import jobs, precheck
 from app.main import MACHINE_SPEED_MAX, SharedJobs, create_app
 from app.settings import Settings
 from schemas.plan import PlanRequest
+from solver import baselines as baselines_module
 from solver import budget
 from solver.baselines import best_constant_speed, constant_speed_profile
 from solver.budget import time_limit
@@ -533,7 +534,7 @@ def test_a_plan_jobs_constant_speed_is_searched_beside_its_plan_and_ends_with_it
     during: list[list[str]] = []
     lanes: list[int | None] = []
     outcome: list[str] = []
-    real_plan, real_search = jobs._PLANNER.plan, jobs.best_constant_speed
+    real_plan, real_search = jobs._PLANNER.plan, baselines_module.best_constant_speed
 
     def plan(*args: Any, **kwargs: Any) -> Any:
         during.append(_searching())
@@ -551,7 +552,8 @@ def test_a_plan_jobs_constant_speed_is_searched_beside_its_plan_and_ends_with_it
         return found
 
     monkeypatch.setattr(jobs._PLANNER, "plan", plan)
-    monkeypatch.setattr(jobs, "best_constant_speed", search)
+    # the job searches through solver.baselines.constant_speed_beside
+    monkeypatch.setattr(baselines_module, "best_constant_speed", search)
     out = jobs.plan_job({"options": {"psi_count": 4, "intervals": 20}})
     assert during == [["constant-speed"]] and _searching() == []
     # one lane beside the plan (every lane after it: widen(), tested in test_plan; whether the
