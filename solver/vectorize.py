@@ -131,6 +131,8 @@ class Vectorized:
                                      f"another has {n}")
                 n = arr.shape[1]
             inputs.append(arr)
+        if n <= VECTORIZE_BLOCK_POINTS:  # most calls: one block, no copy
+            return self._run(inputs, n)
         out = [np.zeros((size, n)) for size in self.sizes_out]
         # in blocks of points: one operation over all of a verification's 74k samples read and
         # wrote 1.7 MB, out of the caches; the verifier's contact force took 24.5 ms in one go

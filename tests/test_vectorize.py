@@ -236,3 +236,23 @@ def test_the_verifiers_compiled_right_hand_sides_are_the_written_ones(window: st
     want = np.array(written.map(n)(x, t, par))
     assert np.isnan(want).any() and np.isfinite(want).mean() > 0.5
     np.testing.assert_array_equal(got, want)  # NaN where NaN
+
+
+def test_evaluation_in_blocks_of_points_gives_the_same_values(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Past VECTORIZE_BLOCK_POINTS points the program runs block by block (the caches): the
+    verifier's contact force on 1,000 random states in blocks of 7 points, a constant input
+    among them, is the one-block evaluation to the bit."""
+    import solver.vectorize as vectorize_module
+
+    f = _force_function(False)
+    rng = np.random.default_rng(9)
+    n = 1000
+    x = rng.normal(size=(6, n)) * 0.05
+    args = (x, ibm7545().vector(), chamfer_vector(Chamfer()), rng.uniform(0, 2 * np.pi, n),
+            rng.uniform(0.0, 1e-3, n), 0.01)
+    whole = f(*args)[0]
+    monkeypatch.setattr(vectorize_module, "VECTORIZE_BLOCK_POINTS", 7)
+    blocks = f(*args)[0]
+    assert blocks.shape == whole.shape == (1, n) and np.any(whole != 0.0)
+    np.testing.assert_array_equal(blocks, whole)
