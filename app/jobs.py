@@ -42,6 +42,7 @@ from schemas.tools import (
 from solver.baselines import (
     Baselines,
     ConstantSpeedBaseline,
+    SpeedMemory,
     constant_speed_beside,
     step_synthesis_baseline,
     synthesis_not_computed,
@@ -59,6 +60,8 @@ from solver.verify import prepare as prepare_verifier
 log = logging.getLogger("scara_insert")
 
 _PLANNER = Planner()
+# the worker's constant-speed searches, for the next similar request's (not a batch hole's)
+_SPEEDS = SpeedMemory()
 PLAN_MIN_STEP_BUDGET = 0.5  # s: a step that starts at the job's limit still gets a short go
 SYNTHESIS_ROOM = 2.0  # see plan_job
 
@@ -172,7 +175,10 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
     share it would have after the plan's whole share and the share it would have had after
     the plan as it went, so it stops no sooner than in order. Its answer is the request's
     alone where no answer-by time stops it (always in a batch, and with a time limit
-    wherever the search ends before its share).
+    wherever the search ends before its share) and, in a batch, nothing it remembers: outside
+    one (``warm_start``) it starts from the worker's memory of similar searches
+    (solver.baselines.SpeedMemory), which moves its trials and can move its answer within the
+    search's 1 % bracket.
     """
     req = PlanRequest.model_validate(payload)
     robot, chamfer, limits = to_domain(req)
@@ -189,7 +195,8 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
         # share it would have after the plan's whole one (and more once the plan is done)
         beside = constant_speed_beside(
             robot, chamfer, limits,
-            answer_seconds=share(base_cost / 2, loop + answer + base_cost / 2), **extra)
+            answer_seconds=share(base_cost / 2, loop + answer + base_cost / 2),
+            memory=_SPEEDS if warm_start else None, **extra)
     with beside or contextlib.nullcontext():  # a plan that raises abandons the search
         p = _PLANNER.plan(robot, chamfer, limits, psi_count=o.psi_count, intervals=o.intervals,
                           sample_period=o.sample_period, verify_psi_count=o.verify_psi_count,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
@@ -29,6 +30,10 @@ from solver.constants import (
     BASELINE_ISLAND_PROBES,
     BASELINE_ISLAND_SCORE,
     BASELINE_MAX_EVALUATIONS,
+    BASELINE_MEMORY,
+    BASELINE_MEMORY_DISTANCE,
+    BASELINE_MEMORY_SPREAD,
+    BASELINE_MEMORY_STEP,
     BASELINE_MODEL_DIRECTIONS,
     BASELINE_MODEL_FIRST,
     BASELINE_MODEL_GUARD,
@@ -83,8 +88,8 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
                     rtol: float = BASELINE_SPEED_RTOL,
                     at_top: Verification | None = None,
                     start: float | None = None,
-                    confirm: Callable[[float, Verification], Verification] | None = None
-                    ) -> Search:
+                    confirm: Callable[[float, Verification], Verification] | None = None,
+                    step_above: float | None = None) -> Search:
     """The largest x in (0, top] whose verification passes, bracketed to ``rtol``.
 
     For a speed (or a step size) the verified peak force grows like a power of x, close to
@@ -109,7 +114,10 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     ``start`` in (0, top) is an estimate of the answer to try first. It only moves the first
     trial: a failure there bounds the bracket from above (``top`` is then never run), a pass
     from below (``top`` is run next, as without it). A first trial at ``top`` far above the
-    answer misleads the power model (at v_max the chamfer time is mostly the ramp).
+    answer misleads the power model (at v_max the chamfer time is mostly the ramp). With
+    ``step_above`` (> 0), a start that passes is followed by a trial at ``start·(1 + step_above)``
+    where that is below ``top`` (for an estimate known to that accuracy), and ``top`` only if
+    that passes too.
 
     The score need not grow with x everywhere: a constant speed whose chamfer stage ends in
     step with the arm's ringing leaves it calmer at the corner (robustness case 4: 89.9-98 ms
@@ -195,6 +203,13 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
                 lo, lo_ver, s_lo = start, ver, s
             else:
                 hi, s_hi = start, s
+        if lo == start and step_above is not None and 0.0 < start * (1 + step_above) < top:
+            step = start * (1 + step_above)
+            s, ver = run(step)  # no floor lies above a pass (BelowRange: none)
+            if holds(ver):
+                lo, lo_ver, s_lo = step, ver, s
+            else:
+                hi, s_hi = step, s
     if hi == top:
         if at_top is None:
             try:
@@ -485,9 +500,80 @@ class _NoPrediction(Exception):
     """The planning model cannot run this constant speed (see predicted_constant_speed)."""
 
 
+def speed_key(robot: RobotParams, chamfer: Chamfer, limits: Limits, *, psi_count: int,
+              tolerance: float, sample_period: float) -> tuple[str, np.ndarray]:
+    """What :class:`SpeedMemory` matches searches by: the contact law, and every number of the
+    request that the search depends on, shape (39,) (a jerk limit of None as 0)."""
+    numbers = [robot.vector(),
+               [chamfer.chamfer_angle, chamfer.friction, chamfer.radius, chamfer.misalignment,
+                chamfer.contact_stiffness, chamfer.contact_damping, chamfer.clearance,
+                chamfer.insertion_depth],
+               [limits.max_contact_force, limits.max_z_velocity, limits.max_z_acceleration,
+                limits.max_z_jerk or 0.0, psi_count, tolerance, sample_period]]
+    return chamfer.geometry, np.concatenate([np.asarray(x, dtype=float) for x in numbers])
+
+
+@dataclass(frozen=True)
+class _Remembered:
+    law: str
+    key: np.ndarray
+    answer: float  # the verified best constant speed, m/s
+    closest: np.ndarray | None  # its search's last per-direction scores (N), see _closest
+
+
+class SpeedMemory:
+    """What the constant-speed searches of one process found, for the next similar request.
+
+    Each answered search leaves its request's :func:`speed_key`, the verified answer and the
+    per-direction scores of its last trial (the last BASELINE_MEMORY of them). A request
+    within BASELINE_MEMORY_DISTANCE of one (the same law; every number by its change relative
+    to its size, the 2-norm over them) searches from the nearest's answer
+    (:func:`best_constant_speed`). Only where the trials fall changes, never what decides
+    them; the answer can differ from a search without memory by up to the bracket
+    (BASELINE_SPEED_RTOL), as any two starts can. Thread-safe: the service searches beside
+    its plans.
+    """
+
+    def __init__(self, size: int = BASELINE_MEMORY) -> None:
+        if size < 1:
+            raise InvalidParameter("a speed memory holds at least one search", field="size")
+        self._size = size
+        self._lock = threading.Lock()
+        self._entries: list[_Remembered] = []
+
+    def nearest(self, law: str, key: np.ndarray) -> _Remembered | None:
+        """The remembered search nearest ``key`` under ``law``, if within
+        BASELINE_MEMORY_DISTANCE."""
+        with self._lock:
+            entries = [e for e in self._entries if e.law == law and e.key.shape == key.shape]
+        if not entries:
+            return None
+        dist = [float(np.linalg.norm((e.key - key) / (np.abs(e.key) + np.abs(key) + 1e-300)))
+                for e in entries]
+        k = int(np.argmin(dist))
+        return entries[k] if dist[k] <= BASELINE_MEMORY_DISTANCE else None
+
+    def remember(self, law: str, key: np.ndarray, answer: float,
+                 closest: np.ndarray | None = None) -> None:
+        """Keep one answered search: its speed (m/s, positive and finite) and its last
+        trial's score per grid direction (N), if it had one."""
+        if not (math.isfinite(answer) and answer > 0):
+            raise InvalidParameter("a remembered search needs a positive, finite answer",
+                                   field="answer")
+        with self._lock:
+            self._entries.append(_Remembered(
+                law, key.copy(), answer, None if closest is None else closest.copy()))
+            del self._entries[:-self._size]
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._entries)
+
+
 def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
                         psi_count: int = VERIFY_PSI_COUNT, tolerance: float = 0.0,
-                        sample_period: float = DEFAULT_SAMPLE_PERIOD) -> ConstantSpeedBaseline:
+                        sample_period: float = DEFAULT_SAMPLE_PERIOD,
+                        memory: SpeedMemory | None = None) -> ConstantSpeedBaseline:
     """The largest verified cruise speed, to BASELINE_SPEED_RTOL (see :func:`largest_passing`).
 
     The search's first trial (``start`` in :func:`largest_passing`) is BASELINE_MODEL_SPREAD
@@ -496,6 +582,13 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
     before. Nothing of a plan is used, so the answer is the request's alone, whichever plan
     came before it or runs beside it (the service and ``scara-insert`` search it while the
     plan is optimised, app.jobs.plan_job).
+
+    ``memory`` (:class:`SpeedMemory`): where it holds a similar request's search, the first
+    trial is BASELINE_MEMORY_SPREAD above that one's answer, screened by its last trial's
+    directions, and a pass there is followed by a trial BASELINE_MEMORY_STEP above it
+    (``step_above`` in :func:`largest_passing`); the model's prediction is not made. The answer
+    is verified as without it but depends on what the memory held, within the bracket. Every
+    answered search is remembered, a damped arm's too.
 
     (The search on a damped arm once started at the speed that covers Δz_end in the plan's
     chamfer time. On the damped preset and four variants of it (friction 0.2, misalignment
@@ -524,20 +617,34 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
         return refine(robot, chamfer, limits, profile(v), grid,  # type: ignore[arg-type]
                       stop_at_failure=True)
 
-    start = None
-    predicted = predicted_constant_speed(robot, chamfer, limits,  # type: ignore[arg-type]
-                                         sample_period=sample_period, tolerance=tolerance)
+    start, step_above = None, None
+    law, key = speed_key(robot, chamfer, limits, psi_count=psi_count,  # type: ignore[arg-type]
+                         tolerance=tolerance, sample_period=sample_period)
+    similar = memory.nearest(law, key) if memory is not None else None
     top = limits.max_z_velocity
-    if predicted is not None:
-        # just above the model's crossing: a failure there is cheap (its first batch of
-        # directions fails) and bounds the bracket close above the answer
-        start = predicted * (1 + BASELINE_MODEL_SPREAD)
-        # the first trial screens the directions the model scores highest there (a trial's
-        # own scores order the later ones): a first failure costs one batch, not the grid
-        closest = _model_priority(robot, chamfer, limits,  # type: ignore[arg-type]
-                                  start, count, sample_period=sample_period,
-                                  tolerance=tolerance)
-    found = largest_passing(check, top, start=start, confirm=confirm)  # a start >= top: none
+    if similar is not None:
+        # just above a similar request's answer (its v_max: none, v_max is tried first), its
+        # last trial's directions screened first
+        start = similar.answer * (1 + BASELINE_MEMORY_SPREAD)
+        step_above = BASELINE_MEMORY_STEP
+        if similar.closest is not None and similar.closest.shape == (count,):
+            closest = similar.closest.copy()
+    else:
+        predicted = predicted_constant_speed(robot, chamfer, limits,  # type: ignore[arg-type]
+                                             sample_period=sample_period, tolerance=tolerance)
+        if predicted is not None:
+            # just above the model's crossing: a failure there is cheap (its first batch of
+            # directions fails) and bounds the bracket close above the answer
+            start = predicted * (1 + BASELINE_MODEL_SPREAD)
+            # the first trial screens the directions the model scores highest there (a trial's
+            # own scores order the later ones): a first failure costs one batch, not the grid
+            closest = _model_priority(robot, chamfer, limits,  # type: ignore[arg-type]
+                                      start, count, sample_period=sample_period,
+                                      tolerance=tolerance)
+    found = largest_passing(check, top, start=start, confirm=confirm,  # a start >= top: none
+                            step_above=step_above)
+    if memory is not None and found.passed is not None:
+        memory.remember(law, key, found.value, closest)
     if found.passed is None:
         return ConstantSpeedBaseline(0.0, math.inf, None, found.rejected, found.evaluations)
     return ConstantSpeedBaseline(found.value, found.passed.chamfer_time, found.passed,
@@ -547,14 +654,16 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
 
 def constant_speed_beside(robot: object, chamfer: Chamfer, limits: Limits, *,
                           answer_seconds: float | None = None, psi_count: int = VERIFY_PSI_COUNT,
-                          tolerance: float = 0.0, sample_period: float = DEFAULT_SAMPLE_PERIOD
+                          tolerance: float = 0.0, sample_period: float = DEFAULT_SAMPLE_PERIOD,
+                          memory: SpeedMemory | None = None
                           ) -> budget.Background[ConstantSpeedBaseline]:
     """:func:`best_constant_speed` searched in a thread of its own beside the caller's plan
     (:class:`solver.budget.Background`), on one lane (the core IPOPT leaves free) until the
     caller widens it, with ``answer_seconds`` of its own (None: the caller's)."""
     return budget.Background(
         lambda: best_constant_speed(robot, chamfer, limits, psi_count=psi_count,
-                                    tolerance=tolerance, sample_period=sample_period),
+                                    tolerance=tolerance, sample_period=sample_period,
+                                    memory=memory),
         answer_seconds=answer_seconds, threads=1, name="constant-speed")
 
 @dataclass(frozen=True)

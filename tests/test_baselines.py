@@ -286,3 +286,116 @@ def test_a_model_crossing_near_the_speed_limit_starts_the_search_at_it() -> None
     found = best_constant_speed(ibm7545(), Chamfer(), limits)
     assert found.velocity == limits.max_z_velocity and found.verification is not None
     assert found.verification.passed
+
+
+@pytest.mark.parametrize("start", [0.3, 0.36, 0.37, 0.5])
+def test_a_passing_start_with_a_step_above_tries_that_step_before_the_top(start: float) -> None:
+    """``step_above``: a start that passes is followed by a trial ``step_above`` above it, and
+    the top only if that passes too; a failing start is as without it. The same bracket."""
+    calls, check = _verifier(0.37, 2.0)
+    found = largest_passing(check, 1.0, start=start, step_above=0.03)  # type: ignore[arg-type]
+    assert calls[0] == start
+    if start <= 0.37:
+        assert calls[1] == pytest.approx(start * 1.03)
+    assert (1.0 in calls) == (start * 1.03 <= 0.37)
+    assert found.passed is not None and found.passed.passed
+    assert found.value <= 0.37 < found.rejected  # type: ignore[operator]
+    assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
+    assert found.evaluations == len(calls)
+
+
+def test_a_speed_memory_matches_the_nearest_search_of_the_same_law_within_its_distance(
+        ) -> None:
+    from solver.baselines import SpeedMemory, speed_key
+    from solver.constants import BASELINE_MEMORY_DISTANCE
+    from solver.errors import InvalidParameter
+    from solver.params import Chamfer, Limits, ibm7545
+
+    robot, part, limits = ibm7545(), Chamfer(), Limits()
+
+    def key(r: object, c: Chamfer = part) -> tuple[str, np.ndarray]:
+        return speed_key(r, c, limits, psi_count=72, tolerance=0.0,  # type: ignore[arg-type]
+                         sample_period=1e-3)
+
+    memory = SpeedMemory(size=2)
+    assert memory.nearest(*key(robot)) is None
+    memory.remember(*key(robot), 1.01e-3)
+    k = list(robot.joint_stiffness)
+    for factor, near in ((1.05, True), (1.5, False)):  # 0.024 and 0.2 away
+        k[0] = robot.joint_stiffness[0] * factor
+        found = memory.nearest(*key(robot.replace(joint_stiffness=tuple(k))))
+        assert (found is not None) == near
+    assert 0.2 > BASELINE_MEMORY_DISTANCE > 0.024
+    assert memory.nearest(*key(robot, part.replace(geometry="paper"))) is None  # another law
+    # the nearest of two, and only the last `size` kept
+    def heavier(f: float) -> object:
+        return robot.replace(link_masses=tuple(f * m for m in robot.link_masses))
+
+    memory.remember(*key(heavier(1.02)), 2e-3, np.ones(3))
+    assert memory.nearest(*key(robot)).answer == 1.01e-3  # type: ignore[union-attr]
+    memory.remember(*key(heavier(1.01)), 3e-3)
+    assert len(memory) == 2
+    assert memory.nearest(*key(robot)).answer == 3e-3  # type: ignore[union-attr]
+    with pytest.raises(InvalidParameter, match="positive"):
+        memory.remember(*key(robot), float("nan"))
+    with pytest.raises(InvalidParameter):
+        SpeedMemory(size=0)
+
+
+def test_a_remembered_search_places_the_first_trial_and_the_answer_stays_verified(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A neighbour of the default arm (joint 1 x1.05) searched from the default's memory: the
+    first trial is one BASELINE_MEMORY_SPREAD above the default's answer, screened by the
+    default search's last scores, and the model's prediction is not made; the answer is
+    verified whole and bracketed to 1 % by a verified failure, and lies within that bracket
+    of the search without memory."""
+    import solver.baselines as baselines_module
+    from solver.baselines import SpeedMemory, best_constant_speed, speed_key
+    from solver.constants import BASELINE_MEMORY_SPREAD, VERIFY_BATCH
+    from solver.params import Chamfer, Limits, ibm7545
+
+    robot, part, limits = ibm7545(), Chamfer(), Limits()
+    memory = SpeedMemory()
+    default = best_constant_speed(robot, part, limits, memory=memory)
+    assert len(memory) == 1
+    k = list(robot.joint_stiffness)
+    k[0] *= 1.05
+    neighbour = robot.replace(joint_stiffness=tuple(k))
+    real, real_verify = baselines_module.largest_passing, baselines_module.verify
+    predict = baselines_module.predicted_constant_speed
+    starts: list[float | None] = []
+    screens: list[object] = []
+    predicted: list[object] = []
+
+    def recorded(*args: object, **kwargs: object) -> object:
+        starts.append(kwargs.get("start"))  # type: ignore[arg-type]
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+
+    def verified(*args: object, **kwargs: object) -> object:
+        screens.append(kwargs.get("priority"))
+        return real_verify(*args, **kwargs)  # type: ignore[arg-type]
+
+    def predicts(*args: object, **kwargs: object) -> object:
+        predicted.append(args[0])
+        return predict(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(baselines_module, "largest_passing", recorded)
+    monkeypatch.setattr(baselines_module, "verify", verified)
+    monkeypatch.setattr(baselines_module, "predicted_constant_speed", predicts)
+    cold = best_constant_speed(neighbour, part, limits)
+    assert predicted == [neighbour]
+    first = len(screens)
+    warm = best_constant_speed(neighbour, part, limits, memory=memory)
+    assert predicted == [neighbour]  # none with memory
+    assert starts[1] == default.velocity * (1 + BASELINE_MEMORY_SPREAD)
+    remembered = memory.nearest(*speed_key(robot, part, limits, psi_count=72, tolerance=0.0,
+                                            sample_period=1e-3))
+    assert remembered is not None and remembered.closest is not None
+    assert remembered.closest.size > VERIFY_BATCH  # so a screen: the default's last scores
+    assert np.array_equal(screens[first], remembered.closest)  # type: ignore[arg-type]
+    for found in (cold, warm):
+        assert found.verification is not None and found.verification.passed
+        assert found.verification.final and found.rejected_velocity is not None
+        assert found.rejected_velocity <= found.velocity * (1 + BASELINE_SPEED_RTOL)
+    assert abs(warm.velocity / cold.velocity - 1) <= BASELINE_SPEED_RTOL
+    assert len(memory) == 2
