@@ -177,8 +177,8 @@ def plan_job(payload: dict[str, Any], *, warm_start: bool = True, held: bool = T
     alone where no answer-by time stops it (always in a batch, and with a time limit
     wherever the search ends before its share) and, in a batch, nothing it remembers: outside
     one (``warm_start``) it starts from the worker's memory of similar searches
-    (solver.baselines.SpeedMemory), which moves its trials and can move its answer within the
-    search's 1 % bracket.
+    (solver.baselines.SpeedMemory), which moves its first trial and so can move its answer
+    (measured within 0.50 %; more where the verified score is not monotone in the speed).
     """
     req = PlanRequest.model_validate(payload)
     robot, chamfer, limits = to_domain(req)

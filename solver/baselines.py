@@ -33,7 +33,6 @@ from solver.constants import (
     BASELINE_MEMORY,
     BASELINE_MEMORY_DISTANCE,
     BASELINE_MEMORY_SPREAD,
-    BASELINE_MEMORY_STEP,
     BASELINE_MODEL_DIRECTIONS,
     BASELINE_MODEL_FIRST,
     BASELINE_MODEL_GUARD,
@@ -88,8 +87,8 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
                     rtol: float = BASELINE_SPEED_RTOL,
                     at_top: Verification | None = None,
                     start: float | None = None,
-                    confirm: Callable[[float, Verification], Verification] | None = None,
-                    step_above: float | None = None) -> Search:
+                    confirm: Callable[[float, Verification], Verification] | None = None
+                    ) -> Search:
     """The largest x in (0, top] whose verification passes, bracketed to ``rtol``.
 
     For a speed (or a step size) the verified peak force grows like a power of x, close to
@@ -114,10 +113,7 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     ``start`` in (0, top) is an estimate of the answer to try first. It only moves the first
     trial: a failure there bounds the bracket from above (``top`` is then never run), a pass
     from below (``top`` is run next, as without it). A first trial at ``top`` far above the
-    answer misleads the power model (at v_max the chamfer time is mostly the ramp). With
-    ``step_above`` (> 0), a start that passes is followed by a trial at ``start·(1 + step_above)``
-    where that is below ``top`` (for an estimate known to that accuracy), and ``top`` only if
-    that passes too.
+    answer misleads the power model (at v_max the chamfer time is mostly the ramp).
 
     The score need not grow with x everywhere: a constant speed whose chamfer stage ends in
     step with the arm's ringing leaves it calmer at the corner (robustness case 4: 89.9-98 ms
@@ -203,13 +199,6 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
                 lo, lo_ver, s_lo = start, ver, s
             else:
                 hi, s_hi = start, s
-        if lo == start and step_above is not None and 0.0 < start * (1 + step_above) < top:
-            step = start * (1 + step_above)
-            s, ver = run(step)  # no floor lies above a pass (BelowRange: none)
-            if holds(ver):
-                lo, lo_ver, s_lo = step, ver, s
-            else:
-                hi, s_hi = step, s
     if hi == top:
         if at_top is None:
             try:
@@ -503,7 +492,7 @@ class _NoPrediction(Exception):
 def speed_key(robot: RobotParams, chamfer: Chamfer, limits: Limits, *, psi_count: int,
               tolerance: float, sample_period: float) -> tuple[str, np.ndarray]:
     """What :class:`SpeedMemory` matches searches by: the contact law, and every number of the
-    request that the search depends on, shape (39,) (a jerk limit of None as 0)."""
+    request that the search depends on, shape (38,) (a jerk limit of None as 0)."""
     numbers = [robot.vector(),
                [chamfer.chamfer_angle, chamfer.friction, chamfer.radius, chamfer.misalignment,
                 chamfer.contact_stiffness, chamfer.contact_damping, chamfer.clearance,
@@ -524,14 +513,15 @@ class _Remembered:
 class SpeedMemory:
     """What the constant-speed searches of one process found, for the next similar request.
 
-    Each answered search leaves its request's :func:`speed_key`, the verified answer and the
-    per-direction scores of its last trial (the last BASELINE_MEMORY of them). A request
-    within BASELINE_MEMORY_DISTANCE of one (the same law; every number by its change relative
-    to its size, the 2-norm over them) searches from the nearest's answer
-    (:func:`best_constant_speed`). Only where the trials fall changes, never what decides
-    them; the answer can differ from a search without memory by up to the bracket
-    (BASELINE_SPEED_RTOL), as any two starts can. Thread-safe: the service searches beside
-    its plans.
+    Each search that closed its bracket leaves its request's :func:`speed_key`, the verified
+    answer and the per-direction scores of its last trial (the last BASELINE_MEMORY of them).
+    A request within BASELINE_MEMORY_DISTANCE of one (the same law; every number by its change
+    relative to its size, the 2-norm over them) searches from the nearest's answer
+    (:func:`best_constant_speed`). Only where the first trial falls changes, never what decides
+    a trial; the answer can differ from a search without memory as any two starts can: within
+    the bracket (BASELINE_SPEED_RTOL) where the verified score rises with the speed, further
+    where it does not (a stage ending in step with the arm's ringing, see
+    :func:`largest_passing`). Thread-safe: the service searches beside its plans.
     """
 
     def __init__(self, size: int = BASELINE_MEMORY) -> None:
@@ -543,7 +533,9 @@ class SpeedMemory:
 
     def nearest(self, law: str, key: np.ndarray) -> _Remembered | None:
         """The remembered search nearest ``key`` under ``law``, if within
-        BASELINE_MEMORY_DISTANCE."""
+        BASELINE_MEMORY_DISTANCE (none for a key that is not finite)."""
+        if not np.all(np.isfinite(key)):
+            return None
         with self._lock:
             entries = [e for e in self._entries if e.law == law and e.key.shape == key.shape]
         if not entries:
@@ -560,6 +552,8 @@ class SpeedMemory:
         if not (math.isfinite(answer) and answer > 0):
             raise InvalidParameter("a remembered search needs a positive, finite answer",
                                    field="answer")
+        if not np.all(np.isfinite(key)):
+            raise InvalidParameter("a remembered search needs a finite key", field="key")
         with self._lock:
             self._entries.append(_Remembered(
                 law, key.copy(), answer, None if closest is None else closest.copy()))
@@ -585,10 +579,12 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
 
     ``memory`` (:class:`SpeedMemory`): where it holds a similar request's search, the first
     trial is BASELINE_MEMORY_SPREAD above that one's answer, screened by its last trial's
-    directions, and a pass there is followed by a trial BASELINE_MEMORY_STEP above it
-    (``step_above`` in :func:`largest_passing`); the model's prediction is not made. The answer
-    is verified as without it but depends on what the memory held, within the bracket. Every
-    answered search is remembered, a damped arm's too.
+    directions, and the model's prediction is not made. As with the model's start, only the
+    first trial moves: a failure there bounds the bracket from above, a pass is followed by
+    v_max, and the answer is verified as without memory; it depends on what the memory held
+    (where the verified score is not monotone in the speed, two starts can end on different
+    passes). A search that closed its bracket is remembered (one stopped by its trial cap or
+    its answer-by time is not), a damped arm's too.
 
     (The search on a damped arm once started at the speed that covers Δz_end in the plan's
     chamfer time. On the damped preset and four variants of it (friction 0.2, misalignment
@@ -617,7 +613,7 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
         return refine(robot, chamfer, limits, profile(v), grid,  # type: ignore[arg-type]
                       stop_at_failure=True)
 
-    start, step_above = None, None
+    start = None
     law, key = speed_key(robot, chamfer, limits, psi_count=psi_count,  # type: ignore[arg-type]
                          tolerance=tolerance, sample_period=sample_period)
     similar = memory.nearest(law, key) if memory is not None else None
@@ -626,7 +622,6 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
         # just above a similar request's answer (its v_max: none, v_max is tried first), its
         # last trial's directions screened first
         start = similar.answer * (1 + BASELINE_MEMORY_SPREAD)
-        step_above = BASELINE_MEMORY_STEP
         if similar.closest is not None and similar.closest.shape == (count,):
             closest = similar.closest.copy()
     else:
@@ -641,9 +636,9 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
             closest = _model_priority(robot, chamfer, limits,  # type: ignore[arg-type]
                                       start, count, sample_period=sample_period,
                                       tolerance=tolerance)
-    found = largest_passing(check, top, start=start, confirm=confirm,  # a start >= top: none
-                            step_above=step_above)
-    if memory is not None and found.passed is not None:
+    found = largest_passing(check, top, start=start, confirm=confirm)  # a start >= top: none
+    closed = found.rejected is None or found.rejected <= found.value * (1 + BASELINE_SPEED_RTOL)
+    if memory is not None and found.passed is not None and closed and not budget.overdue():
         memory.remember(law, key, found.value, closest)
     if found.passed is None:
         return ConstantSpeedBaseline(0.0, math.inf, None, found.rejected, found.evaluations)

@@ -436,22 +436,21 @@ BASELINE_ISLAND_PROBES = 2
 BASELINE_MODEL_SPREAD = 0.04
 BASELINE_MODEL_DIRECTIONS = 16  # planning-model directions over [0, π) for that prediction
 # What a process remembers of its searches (solver.baselines.SpeedMemory): per answered
-# request, the verified answer and its last trial's scores per grid direction. A request
-# within BASELINE_MEMORY_DISTANCE of a remembered one (solver.baselines.speed_key: every number
-# of the request by its change relative to its size, the 2-norm over them; 0.05 is one number
-# changed by ~10 %) starts its search BASELINE_MEMORY_SPREAD above that one's answer, screened
-# by its scores, without the model's prediction (half the bracket: a failure there, on the
-# screened directions, and the next trial just below the crossing close it), and where that
-# start passes, tries BASELINE_MEMORY_STEP above it next rather than v_max. Neighbours' answers
-# differed by up to 3.8 % (benchmarks/bench_speed_memory.py: the default and robustness cases
-# 0-4, joint 1 x1.05 and x1.1, joint 2 x0.95, joint 3 x1.02; misalignment ±2 %). Starting from
-# the model's prediction times the neighbour's answer over its prediction instead was worse:
-# the model's crossing moved by 8 % between misalignments 0.7 % apart (it is not monotone in
-# the speed), and the search took 0.64x the time without memory where this takes 0.51x.
+# request whose bracket closed, the verified answer and its last trial's scores per grid
+# direction. A request within BASELINE_MEMORY_DISTANCE of a remembered one
+# (solver.baselines.speed_key: every number of the request by its change relative to its size,
+# the 2-norm over them; 0.05 is one number changed by ~10 %) starts its search
+# BASELINE_MEMORY_SPREAD above that one's answer, screened by its scores, without the model's
+# prediction (half the bracket: a failure there, on the screened directions, and the next
+# trial just below the crossing close it). Neighbours' answers differed by up to 3.8 %
+# (benchmarks/bench_speed_memory.py: the default, the damped preset and robustness cases 0-4,
+# joint 1 x1.05 and x1.1, joint 2 x0.95, joint 3 x1.02). Starting from the model's prediction
+# times the neighbour's answer over its prediction instead was worse: the model's crossing
+# moved by 8 % between misalignments 0.7 % apart (it is not monotone in the speed), 0.64x the
+# time without memory on the undamped rows where this start takes about half.
 BASELINE_MEMORY = 32
 BASELINE_MEMORY_DISTANCE = 0.1
 BASELINE_MEMORY_SPREAD = 0.45 * BASELINE_SPEED_RTOL
-BASELINE_MEMORY_STEP = 0.03
 BASELINE_MODEL_RTOL = 5e-3  # its crossing speed, relative
 BASELINE_MODEL_TRIALS = 16  # model simulations for it, at most
 BASELINE_MODEL_FIRST = 0.1  # its first speed, a share of v_max

@@ -288,22 +288,6 @@ def test_a_model_crossing_near_the_speed_limit_starts_the_search_at_it() -> None
     assert found.verification.passed
 
 
-@pytest.mark.parametrize("start", [0.3, 0.36, 0.37, 0.5])
-def test_a_passing_start_with_a_step_above_tries_that_step_before_the_top(start: float) -> None:
-    """``step_above``: a start that passes is followed by a trial ``step_above`` above it, and
-    the top only if that passes too; a failing start is as without it. The same bracket."""
-    calls, check = _verifier(0.37, 2.0)
-    found = largest_passing(check, 1.0, start=start, step_above=0.03)  # type: ignore[arg-type]
-    assert calls[0] == start
-    if start <= 0.37:
-        assert calls[1] == pytest.approx(start * 1.03)
-    assert (1.0 in calls) == (start * 1.03 <= 0.37)
-    assert found.passed is not None and found.passed.passed
-    assert found.value <= 0.37 < found.rejected  # type: ignore[operator]
-    assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
-    assert found.evaluations == len(calls)
-
-
 def test_a_speed_memory_matches_the_nearest_search_of_the_same_law_within_its_distance(
         ) -> None:
     from solver.baselines import SpeedMemory, speed_key
@@ -338,6 +322,11 @@ def test_a_speed_memory_matches_the_nearest_search_of_the_same_law_within_its_di
     assert memory.nearest(*key(robot)).answer == 3e-3  # type: ignore[union-attr]
     with pytest.raises(InvalidParameter, match="positive"):
         memory.remember(*key(robot), float("nan"))
+    law, bad = key(robot)
+    bad[0] = float("nan")
+    with pytest.raises(InvalidParameter, match="finite key"):
+        memory.remember(law, bad, 1e-3)
+    assert memory.nearest(law, bad) is None and len(memory) == 2
     with pytest.raises(InvalidParameter):
         SpeedMemory(size=0)
 
@@ -399,3 +388,19 @@ def test_a_remembered_search_places_the_first_trial_and_the_answer_stays_verifie
         assert found.rejected_velocity <= found.velocity * (1 + BASELINE_SPEED_RTOL)
     assert abs(warm.velocity / cold.velocity - 1) <= BASELINE_SPEED_RTOL
     assert len(memory) == 2
+
+
+def test_a_search_stopped_before_its_bracket_closed_is_not_remembered(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Stopped at its trial cap (two trials here) the search answers its largest pass so far,
+    verified, with the bracket left open; such an answer is not a start for similar requests."""
+    import solver.baselines as baselines_module
+    from solver.baselines import SpeedMemory, best_constant_speed
+    from solver.params import Chamfer, Limits, ibm7545
+
+    monkeypatch.setattr(baselines_module, "BASELINE_MAX_EVALUATIONS", 2)
+    memory = SpeedMemory()
+    found = best_constant_speed(ibm7545(), Chamfer(), Limits(), memory=memory)
+    assert found.evaluations == 2 and len(memory) == 0
+    if found.verification is not None:  # its answer is still a verified pass
+        assert found.verification.passed and found.verification.final

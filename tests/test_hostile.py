@@ -534,13 +534,18 @@ def test_a_plan_jobs_constant_speed_is_searched_beside_its_plan_and_ends_with_it
     during: list[list[str]] = []
     lanes: list[int | None] = []
     outcome: list[str] = []
+    memories: list[object] = []
     real_plan, real_search = jobs._PLANNER.plan, baselines_module.best_constant_speed
+    # the worker's memory of searches, empty: what the module's other tests searched would
+    # move this search's start (solver.baselines.SpeedMemory)
+    monkeypatch.setattr(jobs, "_SPEEDS", baselines_module.SpeedMemory())
 
     def plan(*args: Any, **kwargs: Any) -> Any:
         during.append(_searching())
         return real_plan(*args, **kwargs)
 
     def search(*args: Any, **kwargs: Any) -> Any:
+        memories.append(kwargs.get("memory"))
         lanes.append(budget.threads())
         try:
             found = real_search(*args, **kwargs)
@@ -562,6 +567,8 @@ def test_a_plan_jobs_constant_speed_is_searched_beside_its_plan_and_ends_with_it
     alone = best_constant_speed(ibm7545(), Chamfer(), Limits())
     assert out["baselines"]["constant_speed"]["velocity"] == pytest.approx(alone.velocity,
                                                                            rel=1e-12)
+    # searched with the worker's memory, and remembered there
+    assert memories == [jobs._SPEEDS] and len(jobs._SPEEDS) == 1
 
     def fails(*args: Any, **kwargs: Any) -> Any:
         during.append(_searching())
@@ -576,3 +583,8 @@ def test_a_plan_jobs_constant_speed_is_searched_beside_its_plan_and_ends_with_it
             jobs.plan_job(body)
         assert during == [["constant-speed"]] and _searching() == []
         assert outcome == ["cancelled"]  # stopped, not searched to its end
+    # a batch hole's job (warm_start False) searches without the worker's memory
+    memories.clear()
+    with pytest.raises(InfeasibleProblem):
+        jobs.plan_job({}, warm_start=False, held=False)
+    assert memories == [None]
