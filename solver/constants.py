@@ -249,6 +249,22 @@ NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
     "ipopt.warm_start_mult_bound_push": 1e-9,
     "ipopt.warm_start_slack_bound_push": 1e-9,
 }
+# The relaxed re-solve of a damped arm, whose energy caps the bore's decay credit has just
+# raised (solver.plan.decay_credit), starts from the verified plan at this larger μ and these
+# bound pushes (a third instance, NLP_IPOPT_WARM_OPTIONS otherwise): the caps moved by up to
+# PLAN_CREDIT_MAX, so the old point is far from the new optimum, and from μ = 1e-6 IPOPT crept
+# there in short steps. Measured on the damped preset and four variants of it (friction 0.2,
+# misalignment x0.8, contact 2e7 N/m, joint damping x2), whole plans: that re-solve 74, 56,
+# 45, 122, 63 iterations -> 34, 34, 24, 73, 33, the same loop, T the same on four and +0.06 %
+# on the contact of 2e7 N/m (27.252 -> 27.269 ms); the preset's plan 9.9 -> 7.3 s. For every
+# warm start it was no better (neighbours that converge in 5-17 iterations from 1e-6 took 14-24;
+# issue 29, stop 51's note).
+NLP_IPOPT_FAR_WARM_OPTIONS: dict[str, Any] = {
+    "ipopt.mu_init": 1e-4,
+    "ipopt.warm_start_bound_push": 1e-6,
+    "ipopt.warm_start_mult_bound_push": 1e-6,
+    "ipopt.warm_start_slack_bound_push": 1e-6,
+}
 # glibc's malloc serves blocks up to this size from the heap and keeps this much freed memory
 # before it trims (solver.nlp.keep_freed_memory): by default MUMPS's working space (tens of MB
 # for the default shape, IPOPT's 1000 % over MUMPS's estimate) is a fresh mmap per

@@ -66,6 +66,7 @@ from solver.constants import (
     NLP_GUESS_RISE,
     NLP_GUESS_SPEED,
     NLP_GUESS_STEP,
+    NLP_IPOPT_FAR_WARM_OPTIONS,
     NLP_IPOPT_OPTIONS,
     NLP_IPOPT_WARM_OPTIONS,
     NLP_JERK_REGULARISATION,
@@ -216,7 +217,8 @@ class BuiltNLP:
 
     The warm solver differs only in IPOPT's warm-start options (``warm_start_init_point``,
     small μ and bound pushes), which IPOPT fixes at construction; it takes the primal and dual
-    solution of a neighbouring problem.
+    solution of a neighbouring problem. The far solver is the warm one from a larger μ, for a
+    start the new problem has moved far from (see :func:`solve`).
     """
 
     shape: Shape
@@ -230,6 +232,7 @@ class BuiltNLP:
     build_time: float
     stop: IpoptStop  # both solvers' iteration callback: CasADi holds no reference to it
     force_rows: np.ndarray  # shooting: rows of g holding N at each sub-step end (n_psi, N, d)
+    far_solver: ca.Function  # the warm solver from a larger μ (NLP_IPOPT_FAR_WARM_OPTIONS)
 
 
 class IpoptStop(ca.Callback):
@@ -775,6 +778,9 @@ def build(shape: Shape) -> BuiltNLP:
     warm = ca.nlpsol(f"{name}_warm", "ipopt", nlp,
                      {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS, **shared,
                       "iteration_callback": stop})
+    far = ca.nlpsol(f"{name}_far", "ipopt", nlp,
+                    {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS, **NLP_IPOPT_FAR_WARM_OPTIONS,
+                     **shared, "iteration_callback": stop})
     lbg = np.zeros(nlp["g"].numel())
     ubg = np.zeros(nlp["g"].numel())
     energy_rows = energy_start + np.arange(n)
@@ -786,7 +792,7 @@ def build(shape: Shape) -> BuiltNLP:
     lbg[energy_rows] = -np.inf
     ubg[energy_rows] = np.inf
     return BuiltNLP(shape, solver, warm, lay, lbg, ubg, energy_rows, tau,
-                    time.perf_counter() - t0, stop, force_rows)
+                    time.perf_counter() - t0, stop, force_rows, far)
 
 
 # SolverRecord.status of a solve IPOPT stopped at the plan's answer-by time (solver.budget):
@@ -989,8 +995,8 @@ def _feasible_slack(nlp: BuiltNLP, x0: np.ndarray, par: np.ndarray, cap: np.ndar
 
 def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | None = None,
           mesh: np.ndarray | None = None, energy_cap: np.ndarray | None = None, *,
-          use_duals: bool = True, energy_penalty: float = NLP_ENERGY_PENALTY
-          ) -> tuple[Solution, SolverRecord]:
+          use_duals: bool = True, energy_penalty: float = NLP_ENERGY_PENALTY,
+          far: bool = False) -> tuple[Solution, SolverRecord]:
     """Solve one instance: cold from a simulation of the planning model, or warm from a
     neighbour's solution.
 
@@ -1016,6 +1022,10 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
         Weight of the caps' exact (ℓ1) penalty, time-scale units per unit of e·N_max. The cap
         holds wherever it can only if this exceeds the cap's multiplier, which grows with the
         contact stiffness (see :func:`energy_excess`).
+    far : bool
+        With ``start`` and its duals: the new problem moved far from it (a damped arm's caps
+        raised by its decay credit); IPOPT starts there from a larger μ
+        (NLP_IPOPT_FAR_WARM_OPTIONS).
     """
     psi = np.asarray(psi, dtype=float)
     if psi.shape != (nlp.shape.psi_count,):
@@ -1037,7 +1047,8 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
             "lbx": lbx, "ubx": ubx,
             "lbg": nlp.lbg, "ubg": ubg}
     if start is not None and use_duals:
-        solver, kind = nlp.warm_solver, "warm start"
+        solver, kind = (nlp.far_solver, "warm start, from a larger μ") if far else \
+            (nlp.warm_solver, "warm start")
         args.update(x0=np.clip(start.x, lbx, ubx), lam_g0=start.lam_g, lam_x0=start.lam_x)
     else:
         solver = nlp.solver

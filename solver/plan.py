@@ -458,6 +458,7 @@ class Planner:
         history: list[Attempt] = []
         best: tuple[Plan, _Memory] | None = None  # a verified plan before a relaxed re-solve
         primal_only = False  # the next solve starts the cold instance from ``start``
+        far = False  # the next solve starts the far instance from ``start`` (solver.nlp.solve)
         # The loop's checks only decide its next step: one that fails in the bore stops at its
         # verdict (_check), so its peak is a lower bound and the loop calms the bore before
         # it tightens for a peak the refinement would have found (its next check finds it).
@@ -491,8 +492,8 @@ class Planner:
                 cap = energy_cap(robot, chamfer, limit, psi, margin, working.max_contact_force,
                                  credit)
                 sol, rec = solve(nlp, data, psi, start, mesh, cap, use_duals=not primal_only,
-                                 energy_penalty=penalty)
-                primal_only = False
+                                 energy_penalty=penalty, far=far)
+                primal_only = far = False
                 if not rec.success and start is not None and not budget.overdue():
                     # cold retry; both are counted
                     iterations += rec.iterations
@@ -554,7 +555,11 @@ class Planner:
                     # a damped arm's bore windows took out a share of the entry energy:
                     # plan on it (issue 31: the damped default's bore bound was 32.3 N
                     # against 35.4, its caps binding)
-                    credit = decay_credit(robot, chamfer, psi, limit, v, margin, credit)
+                    raised = decay_credit(robot, chamfer, psi, limit, v, margin, credit)
+                    # caps that credit raised are far from the verified point: IPOPT crept
+                    # there from μ = 1e-6 (the damped preset's re-solve: 74 iterations; from
+                    # NLP_IPOPT_FAR_WARM_OPTIONS 34)
+                    far, credit = raised != credit, raised
                     # but not an energy margin that failed certificates raised (here or in
                     # the neighbour it was learned from): on robustness case 5 (3 calms)
                     # easing it failed the bore again, a solve of 173 iterations for nothing;

@@ -109,3 +109,34 @@ def test_a_bound_at_the_rest_level_earns_no_credit_and_none_is_unbounded(
             assert np.min(ratio) > PLAN_CREDIT_MAX and got == PLAN_CREDIT_MAX
         else:
             assert got == 1.1
+
+
+def test_the_relaxed_re_solve_on_a_raised_credit_starts_from_a_larger_mu(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The damped preset's loop relaxes once with its decay credit raised: that re-solve runs
+    the far warm instance (NLP_IPOPT_FAR_WARM_OPTIONS). Solved again from the same start by
+    the ordinary warm instance (μ from 1e-6), it reaches the same solution in more iterations
+    (measured 74 against 34)."""
+    import solver.plan as plan_module
+    from solver.nlp import duration, solve
+
+    calls: list[tuple[tuple, dict, object, object]] = []
+
+    def recorded(*args: object, **kwargs: object) -> object:
+        sol, rec = solve(*args, **kwargs)  # type: ignore[arg-type]
+        calls.append((args, kwargs, sol, rec))
+        return sol, rec
+
+    monkeypatch.setattr(plan_module, "solve", recorded)
+    damped = Planner().plan(ibm7545_damped(), Chamfer(), Limits())
+    assert damped.status == "optimal"
+    assert [a.action for a in damped.attempts] == ["relax", "accept"]
+    assert [kw["far"] for _, kw, _, _ in calls] == [False, True]
+    args, kwargs, far_sol, far_rec = calls[1]
+    assert "from a larger μ" in far_rec.message  # type: ignore[attr-defined]
+    near_sol, near_rec = solve(*args, **{**kwargs, "far": False})  # type: ignore[arg-type]
+    assert near_rec.success and far_rec.success  # type: ignore[attr-defined]
+    assert far_rec.iterations < near_rec.iterations  # type: ignore[attr-defined]
+    nlp, data = args[0], args[1]
+    assert duration(nlp, far_sol, data) == pytest.approx(  # type: ignore[arg-type]
+        duration(nlp, near_sol, data), rel=1e-6)  # type: ignore[arg-type]
