@@ -60,12 +60,12 @@ _SECTION = {
 }
 
 
-
 def baseline_settings(options: OptionsIn) -> dict[str, Any]:
     """The verification settings both baselines are searched and verified with: the
     request's own (its verification directions, force tolerance and servo period)."""
     return {"psi_count": options.verify_psi_count, "tolerance": options.force_tolerance,
             "sample_period": options.sample_period}
+
 
 def error_location(field: str | None) -> list[str | int]:
     """Request path of a solver argument name, e.g. ``joint_angles[1]`` -> robot.joint_angles.1."""

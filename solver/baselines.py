@@ -52,7 +52,7 @@ from solver.constants import (
 )
 from solver.errors import InfeasibleProblem, InvalidParameter, NotConverged
 from solver.model import linearize
-from solver.params import Chamfer, Limits, RobotParams
+from solver.params import Chamfer, Limits, RobotParams, nearest_key
 from solver.planning_model import PlanningModel, substeps
 from solver.profile import Profile
 from solver.response import paper_synthesis, step_responses
@@ -534,16 +534,10 @@ class SpeedMemory:
     def nearest(self, law: str, key: np.ndarray) -> _Remembered | None:
         """The remembered search nearest ``key`` under ``law``, if within
         BASELINE_MEMORY_DISTANCE (none for a key that is not finite)."""
-        if not np.all(np.isfinite(key)):
-            return None
         with self._lock:
-            entries = [e for e in self._entries if e.law == law and e.key.shape == key.shape]
-        if not entries:
-            return None
-        dist = [float(np.linalg.norm((e.key - key) / (np.abs(e.key) + np.abs(key) + 1e-300)))
-                for e in entries]
-        k = int(np.argmin(dist))
-        return entries[k] if dist[k] <= BASELINE_MEMORY_DISTANCE else None
+            entries = [e for e in self._entries if e.law == law]
+        k = nearest_key([e.key for e in entries], key, BASELINE_MEMORY_DISTANCE)
+        return None if k is None else entries[k]
 
     def remember(self, law: str, key: np.ndarray, answer: float,
                  closest: np.ndarray | None = None) -> None:
@@ -646,7 +640,6 @@ def best_constant_speed(robot: object, chamfer: Chamfer, limits: Limits, *,
                                  found.rejected, found.evaluations)
 
 
-
 def constant_speed_beside(robot: object, chamfer: Chamfer, limits: Limits, *,
                           answer_seconds: float | None = None, psi_count: int = VERIFY_PSI_COUNT,
                           tolerance: float = 0.0, sample_period: float = DEFAULT_SAMPLE_PERIOD,
@@ -660,6 +653,7 @@ def constant_speed_beside(robot: object, chamfer: Chamfer, limits: Limits, *,
                                     tolerance=tolerance, sample_period=sample_period,
                                     memory=memory),
         answer_seconds=answer_seconds, threads=1, name="constant-speed")
+
 
 @dataclass(frozen=True)
 class StepSynthesisBaseline:

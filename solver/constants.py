@@ -365,7 +365,7 @@ SERVO_MAX_PERIODS = 400  # periods of the chamfer stage's horizon, at most
 SERVO_GROWTH = 1.25  # periods grow by this while a solve does not reach the corner
 SERVO_WARM_STEPS = 3  # ... by one at a time for this many, from a start that reached it before
 # A servo request warm-starts from the nearest remembered servo plan within this distance of
-# their requests' numbers (solver.plan._relative_distance, entry by entry). Some are zero in the
+# their requests' numbers (solver.params.relative_distance, entry by entry). Some are zero in the
 # default (the payload and joint damping among them), and a change from zero counts 1 there, as
 # near-zero entries of the NLP's key did (PLAN_WARM_DISTANCE): not re-measured for the servo
 # method, which is opt-in.

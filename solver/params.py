@@ -358,5 +358,24 @@ def paper_chamfer() -> Chamfer:
 
 PRESETS = {"ibm7545": ibm7545, "ibm7545-damped": ibm7545_damped}
 
+
+def relative_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """How far two requests' keys (vectors of their numbers) are apart: each number's change
+    relative to its size, the 2-norm over them."""
+    return float(np.linalg.norm((a - b) / (np.abs(a) + np.abs(b) + 1e-9)))
+
+
+def nearest_key(keys: list[np.ndarray], key: np.ndarray, limit: float) -> int | None:
+    """Index in ``keys`` of the one nearest ``key`` (:func:`relative_distance`) among those of
+    its shape, if it is within ``limit``; None otherwise (or for a key that is not finite)."""
+    if not np.all(np.isfinite(key)):
+        return None
+    same = [i for i, k in enumerate(keys) if k.shape == key.shape]
+    if not same:
+        return None
+    dist = [relative_distance(keys[i], key) for i in same]
+    best = int(np.argmin(dist))
+    return same[best] if dist[best] <= limit else None
+
 __all__ = ["PRESETS", "ROBOT_PARAM_COUNT", "Chamfer", "Limits", "RobotParams", "ibm7545",
-           "ibm7545_damped", "paper_chamfer"]
+           "ibm7545_damped", "nearest_key", "paper_chamfer", "relative_distance"]

@@ -87,7 +87,7 @@ from solver.nlp import (
     shooting_substeps,
     solve,
 )
-from solver.params import Chamfer, Limits, RobotParams
+from solver.params import Chamfer, Limits, RobotParams, nearest_key, relative_distance
 from solver.planning_model import PlanningModel
 from solver.profile import Profile, servo_samples
 from solver.servo import ServoSolution, ZLimits, fewest_periods, polish
@@ -823,14 +823,8 @@ class Planner:
         return self._seat(horizon, chamfer, limits, period), slower
 
     def _servo_neighbour(self, key: np.ndarray) -> _ServoMemory | None:
-        if not self._servo_memory:
-            return None
-        dist = [_relative_distance(m.key, key) for m in self._servo_memory
-                if m.key.shape == key.shape]
-        if not dist:
-            return None
-        k = int(np.argmin(dist))
-        return self._servo_memory[k] if dist[k] <= SERVO_WARM_DISTANCE else None
+        k = nearest_key([m.key for m in self._servo_memory], key, SERVO_WARM_DISTANCE)
+        return None if k is None else self._servo_memory[k]
 
     def _servo_remember(self, entry: _ServoMemory) -> None:
         self._servo_memory.append(entry)
@@ -990,11 +984,6 @@ def _answer_by(time_budget: float | None, entered: float) -> AbstractContextMana
         time_budget - (time.monotonic() - entered), PLAN_MIN_BUDGET), stated=time_budget)
 
 
-def _relative_distance(a: np.ndarray, b: np.ndarray) -> float:
-    """How far two requests' keys are apart, each number relative to its size."""
-    return float(np.linalg.norm((a - b) / (np.abs(a) + np.abs(b) + 1e-9)))
-
-
 def _key_distance(a: np.ndarray, b: np.ndarray) -> float:
     """How far two NLP parameter vectors (:meth:`solver.nlp.ProblemData.vector`) are apart:
     each matrix by its change relative to its size (Frobenius norms), each scalar relative to
@@ -1010,7 +999,7 @@ def _key_distance(a: np.ndarray, b: np.ndarray) -> float:
     parts = [np.linalg.norm(x - y) / (np.linalg.norm(x) + np.linalg.norm(y) + 1e-300)
              for x, y in zip(np.split(a[:cuts[-1]], cuts[:-1]), np.split(b[:cuts[-1]], cuts[:-1]),
                              strict=True)]
-    return float(np.linalg.norm([*parts, _relative_distance(a[cuts[-1]:], b[cuts[-1]:])]))
+    return float(np.linalg.norm([*parts, relative_distance(a[cuts[-1]:], b[cuts[-1]:])]))
 
 
 def _out_of_time(result: Plan, time_budget: float | None, attempt: int, wanted: str) -> Plan:

@@ -67,13 +67,12 @@ from solver.nlp import (
     graded_mesh,
     solve,
 )
-from solver.params import Chamfer, Limits, RobotParams
+from solver.params import Chamfer, Limits, RobotParams, relative_distance
 from solver.plan import (
     Plan,
     Planner,
     _key_distance,
     _Options,
-    _relative_distance,
     calmed,
     energy_cap,
     problem_data,
@@ -797,7 +796,7 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     k1, k2, k3 = robot.joint_stiffness
     one_joint = robot.replace(joint_stiffness=(1.02 * k1, k2, k3))
     assert _key_distance(key(robot), key(one_joint)) < PLAN_WARM_DISTANCE
-    assert _relative_distance(key(robot), key(one_joint)) > 1.0
+    assert relative_distance(key(robot), key(one_joint)) > 1.0
     solves.clear()
     warm_one = planner.plan(one_joint, chamfer, limits)
     assert warm_one.status == "optimal", warm_one.message
