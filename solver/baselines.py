@@ -95,13 +95,16 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     the first: the arm is linear near θ0 and so is the contact while it holds. So each new
     trial is where the line through the bracket's ends in log(score)-log(x) meets score 1
     (score = peak or bore bound over the limit, whichever is larger; before a pass is found,
-    the power from the last two failures), placed just inside the bracket so that one trial
-    on each side closes it. A power law is found exactly that way; a linear secant in x
-    crept up one side for convex scores (24 trials without a bracket for score ∝ x³ from 60x
-    above). Bisection in log(x) takes over when the model misleads (three trials in a row on
-    one side, a score that is not finite or not positive, a trial outside the bracket), so
-    the search is never much slower than bisection. ``check`` returns None when the verifier
-    could not run (counted as failing). ``at_top`` is a verification of ``top`` the caller
+    the power from the last two failures; after two refined passes in a row, the line through
+    those two), placed just inside the bracket so that one trial on each side closes it, or,
+    where that crossing is within 0.9 ``rtol`` of a pass, just above the pass (predicted to
+    fail, which closes the bracket: a failure costs a screened grid, a pass its refinement).
+    A power law is found exactly that way; a linear secant in x crept up one side for convex
+    scores (24 trials without a bracket for score ∝ x³ from 60x above). Bisection in log(x)
+    takes over when the model misleads (three trials in a row on one side, a score that is
+    not finite or not positive, a trial outside the bracket), so the search is never much
+    slower than bisection. ``check`` returns None when the verifier could not run (counted
+    as failing). ``at_top`` is a verification of ``top`` the caller
     already has (then ``check(top)`` is not run); ``evaluations`` counts calls of ``check``.
 
     ``check`` raises :class:`BelowRange` where no candidate exists (and none below): that x
@@ -220,6 +223,7 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     probed: set[tuple[float, float]] = set()
     while True:
         far: tuple[float, float] | None = None  # the failure before hi, (x, score)
+        below: tuple[float, float] | None = None  # the pass before lo, (x, score)
         last, streak = False, 0  # outcome of the last trial and how many in a row had it
         while evaluations < BASELINE_MAX_EVALUATIONS and not budget.overdue() and \
                 (lo_ver is None or hi - lo > rtol * lo) and \
@@ -239,10 +243,22 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
             elif modelled and 0.0 < s_lo < 1.0:
                 g_lo, g_hi = math.log(s_lo), math.log(s_hi)
                 cross = math.exp(math.log(lo) + g_lo * math.log(lo / hi) / (g_hi - g_lo))
+                if last and below is not None and 0.0 < below[1] < s_lo:
+                    # After a pass, the line through the last two passes, not to hi (regula
+                    # falsi): with hi far above (v_max after a passing start) and a score
+                    # flatter near the limit than over the bracket, the line to hi placed
+                    # each guess just above the last pass, and the search crept up in passes,
+                    # each a refinement (0.76, 0.30, 0.12 % steps on a default neighbour).
+                    b = min(max(math.log(s_lo / below[1]) / math.log(lo / below[0]), 0.25),
+                            4.0)
+                    cross = min(lo * math.exp(-g_lo / b), hi)
             if math.isfinite(cross):
-                # just below the crossing (to pass), or just above a pass that is already close
-                near = lo_ver is not None and cross - lo <= 0.5 * rtol * lo
-                guess = lo * (1 + 0.9 * rtol) if near else cross * (1 - 0.45 * rtol)
+                # just below the crossing (to pass), or, where the crossing lies below the
+                # trial that closes the bracket above a pass, that trial (predicted to fail:
+                # a screened grid, where a pass costs its refinement)
+                above_pass = lo * (1 + 0.9 * rtol)
+                near = lo_ver is not None and cross <= above_pass
+                guess = above_pass if near else cross * (1 - 0.45 * rtol)
             else:  # the model misleads: bisect log(x) (x itself while nothing has passed)
                 guess = math.sqrt(lo * hi) if lo > 0 else 0.5 * hi
                 streak = 0
@@ -258,6 +274,9 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
             streak = streak + 1 if passed == last else 1
             last = passed
             if passed:
+                # refined scores only: a grid's, far below the limit, is no slope near it
+                final = ver is not None and ver.final
+                below = (lo, s_lo) if lo_ver is not None and lo_ver.final and final else None
                 lo, lo_ver, s_lo = guess, ver, s
             else:
                 far, hi, s_hi = (hi, s_hi), guess, s

@@ -211,6 +211,39 @@ def test_a_provisional_search_refines_near_the_limit_and_its_answer(raised: floa
     assert found.evaluations == len(checks) + len(confirms) <= 24
 
 
+def test_passes_beside_a_far_failure_do_not_creep_up() -> None:
+    """A passing start well below the crossing, v_max far above it (as a remembered search
+    starts), and a score steeper far above than near the limit (power 1.5 up to 1.5x the
+    crossing, 3 beyond; refined 0.4 % higher). The line from the last pass to v_max put every
+    guess just above the last pass: 14 verifier runs, 6 of them refinements of passes. The line
+    through the last two refined passes closes the bracket in 6, 2 of them refinements."""
+    calls: list[str] = []
+    crossing = 0.1
+
+    def score(x: float) -> float:
+        knee = 1.5 * crossing
+        return (min(x, knee) / crossing) ** 1.5 * (max(x, knee) / knee) ** 3.0
+
+    def check(x: float) -> SimpleNamespace:
+        calls.append("check")
+        s = score(x)
+        return SimpleNamespace(peak=s, bore_bound=0.0, limit=1.0, passed=False, final=s > 1.0)
+
+    def confirm(x: float, grid: SimpleNamespace) -> SimpleNamespace:
+        calls.append("confirm")
+        s = score(x) * 1.004
+        return SimpleNamespace(peak=s, bore_bound=0.0, limit=1.0, passed=s <= 1.0, final=True)
+
+    answer = crossing / 1.004 ** (1 / 1.5)  # where the refined score is 1
+    found = largest_passing(check, 1.0, start=0.985 * answer,  # type: ignore[arg-type]
+                            confirm=confirm)  # type: ignore[arg-type]
+    assert found.passed is not None and found.passed.passed
+    assert found.value <= answer < found.rejected  # type: ignore[operator]
+    assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
+    assert found.evaluations == len(calls) <= 7
+    assert calls.count("confirm") <= 2
+
+
 def test_a_provisional_pass_needs_a_confirm() -> None:
     _, _, check, _ = _provisional(0.37, 0.0)
     with pytest.raises(ValueError, match="confirm"):
