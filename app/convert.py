@@ -271,9 +271,10 @@ _OUTLINE_POINTS = 181  # points per outline curve
 _CHAMFER_PLOT_POINTS = 200  # baseline samples over the chamfer stage, besides the servo grid
 
 
-def _series(values: Iterable[float]) -> list[float]:
-    """Plot series: 6 significant digits (µN on forces, nm on µm deflections)."""
-    return [float(f"{x:.6g}") for x in values]
+def _series(values: np.ndarray) -> list[float]:
+    """Plot series: 6 significant digits (µN on forces, nm on µm deflections). Formatted from
+    Python floats (a numpy scalar's format is ~40 % dearer; the same digits)."""
+    return [float(s) for s in map("{:.6g}".format, np.asarray(values, dtype=float).tolist())]
 
 
 def _samples(profile: Profile, chamfer_time: float, period: float) -> ProfileSamples:
