@@ -48,7 +48,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -993,10 +993,13 @@ def _feasible_slack(nlp: BuiltNLP, x0: np.ndarray, par: np.ndarray, cap: np.ndar
     return x0
 
 
+WarmStart = Literal["duals", "far", "primal"]  # how :func:`solve` starts from a solution
+
+
 def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | None = None,
           mesh: np.ndarray | None = None, energy_cap: np.ndarray | None = None, *,
-          use_duals: bool = True, energy_penalty: float = NLP_ENERGY_PENALTY,
-          far: bool = False) -> tuple[Solution, SolverRecord]:
+          warm: WarmStart = "duals", energy_penalty: float = NLP_ENERGY_PENALTY
+          ) -> tuple[Solution, SolverRecord]:
     """Solve one instance: cold from a simulation of the planning model, or warm from a
     neighbour's solution.
 
@@ -1014,19 +1017,21 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     energy_cap : (psi_count,), optional
         Upper bound on each scenario's lateral energy at the horizon's end, in units of
         e·N_max (default: none).
-    use_duals : bool
-        With ``start``: warm-start from its primal and dual point (True), or start the cold
-        instance (ordinary μ and bound pushes) from its primal point only, with the energy
-        slacks reset to hold the new cap (False; for a start that breaks a tightened bound).
+    warm : {"duals", "far", "primal"}
+        How to start from ``start`` (ignored without one): from its primal and dual point
+        (``"duals"``, μ from 1e-6: NLP_IPOPT_WARM_OPTIONS); the same from a larger μ
+        (``"far"``, NLP_IPOPT_FAR_WARM_OPTIONS: the new problem moved far from it, as a
+        damped arm's caps raised by its decay credit do); or the cold instance (ordinary μ
+        and bound pushes) from its primal point only, with the energy slacks reset to hold
+        the new cap (``"primal"``; for a start that breaks a tightened bound).
     energy_penalty : float
         Weight of the caps' exact (ℓ1) penalty, time-scale units per unit of e·N_max. The cap
         holds wherever it can only if this exceeds the cap's multiplier, which grows with the
         contact stiffness (see :func:`energy_excess`).
-    far : bool
-        With ``start`` and its duals: the new problem moved far from it (a damped arm's caps
-        raised by its decay credit); IPOPT starts there from a larger μ
-        (NLP_IPOPT_FAR_WARM_OPTIONS).
     """
+    if warm not in ("duals", "far", "primal"):
+        raise InvalidParameter(f"warm must be 'duals', 'far' or 'primal', not {warm!r}",
+                               field="warm")
     psi = np.asarray(psi, dtype=float)
     if psi.shape != (nlp.shape.psi_count,):
         raise InvalidParameter(f"psi must have shape ({nlp.shape.psi_count},)", field="psi")
@@ -1046,8 +1051,8 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     args = {"p": np.concatenate([data.vector(), psi, mesh, [energy_penalty]]),
             "lbx": lbx, "ubx": ubx,
             "lbg": nlp.lbg, "ubg": ubg}
-    if start is not None and use_duals:
-        solver, kind = (nlp.far_solver, "warm start, from a larger μ") if far else \
+    if start is not None and warm != "primal":
+        solver, kind = (nlp.far_solver, "warm start, from a larger μ") if warm == "far" else \
             (nlp.warm_solver, "warm start")
         args.update(x0=np.clip(start.x, lbx, ubx), lam_g0=start.lam_g, lam_x0=start.lam_x)
     else:

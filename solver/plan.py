@@ -80,6 +80,7 @@ from solver.nlp import (
     Shape,
     Solution,
     SolverRecord,
+    WarmStart,
     energy_excess,
     get_nlp,
     graded_mesh,
@@ -457,8 +458,7 @@ class Planner:
         solve_time = 0.0
         history: list[Attempt] = []
         best: tuple[Plan, _Memory] | None = None  # a verified plan before a relaxed re-solve
-        primal_only = False  # the next solve starts the cold instance from ``start``
-        far = False  # the next solve starts the far instance from ``start`` (solver.nlp.solve)
+        warm: WarmStart = "duals"  # how the next solve starts from ``start`` (solver.nlp.solve)
         # The loop's checks only decide its next step: one that fails in the bore stops at its
         # verdict (_check), so its peak is a lower bound and the loop calms the bore before
         # it tightens for a peak the refinement would have found (its next check finds it).
@@ -491,9 +491,9 @@ class Planner:
                 budget.check()
                 cap = energy_cap(robot, chamfer, limit, psi, margin, working.max_contact_force,
                                  credit)
-                sol, rec = solve(nlp, data, psi, start, mesh, cap, use_duals=not primal_only,
-                                 energy_penalty=penalty, far=far)
-                primal_only = far = False
+                sol, rec = solve(nlp, data, psi, start, mesh, cap, warm=warm,
+                                 energy_penalty=penalty)
+                warm = "duals"
                 if not rec.success and start is not None and not budget.overdue():
                     # cold retry; both are counted
                     iterations += rec.iterations
@@ -559,7 +559,9 @@ class Planner:
                     # caps that credit raised are far from the verified point: IPOPT crept
                     # there from μ = 1e-6 (the damped preset's re-solve: 74 iterations; from
                     # NLP_IPOPT_FAR_WARM_OPTIONS 34)
-                    far, credit = raised != credit, raised
+                    if raised != credit:
+                        warm = "far"
+                    credit = raised
                     # but not an energy margin that failed certificates raised (here or in
                     # the neighbour it was learned from): on robustness case 5 (3 calms)
                     # easing it failed the bore again, a solve of 173 iterations for nothing;
@@ -594,7 +596,7 @@ class Planner:
                         margin = calmed(margin, v.bore_bound / v.limit)
                     # the old point breaks the lower cap: a warm start from it (μ = 1e-6)
                     # ran 1000 iterations, 52 s; the cold instance starts from its primal point
-                    primal_only = True
+                    warm = "primal"
                 if action == "tighten":
                     ratio = limit / v.peak * _tighten_margin(history)
                     working = working.replace(

@@ -131,10 +131,10 @@ def test_the_relaxed_re_solve_on_a_raised_credit_starts_from_a_larger_mu(
     damped = Planner().plan(ibm7545_damped(), Chamfer(), Limits())
     assert damped.status == "optimal"
     assert [a.action for a in damped.attempts] == ["relax", "accept"]
-    assert [kw["far"] for _, kw, _, _ in calls] == [False, True]
+    assert [kw["warm"] for _, kw, _, _ in calls] == ["duals", "far"]
     args, kwargs, far_sol, far_rec = calls[1]
     assert "from a larger μ" in far_rec.message  # type: ignore[attr-defined]
-    near_sol, near_rec = solve(*args, **{**kwargs, "far": False})  # type: ignore[arg-type]
+    near_sol, near_rec = solve(*args, **{**kwargs, "warm": "duals"})  # type: ignore[arg-type]
     assert near_rec.success and far_rec.success  # type: ignore[attr-defined]
     assert far_rec.iterations < near_rec.iterations  # type: ignore[attr-defined]
     nlp, data = args[0], args[1]
