@@ -249,9 +249,13 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
                     # flatter near the limit than over the bracket, the line to hi placed
                     # each guess just above the last pass, and the search crept up in passes,
                     # each a refinement (0.76, 0.30, 0.12 % steps on a default neighbour).
+                    # A crossing at or above hi, whose trial failed, refutes that line: the
+                    # line to hi stays (capped at hi, its guesses were failures just below it,
+                    # a review found, each moving hi by 0.45 %).
                     b = min(max(math.log(s_lo / below[1]) / math.log(lo / below[0]), 0.25),
                             4.0)
-                    cross = min(lo * math.exp(-g_lo / b), hi)
+                    if lo * math.exp(-g_lo / b) < hi:
+                        cross = lo * math.exp(-g_lo / b)
             if math.isfinite(cross):
                 # just below the crossing (to pass), or, where the crossing lies below the
                 # trial that closes the bracket above a pass, that trial (predicted to fail:
