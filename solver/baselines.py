@@ -104,8 +104,8 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
     takes over when the model misleads (three trials in a row on one side, a score that is
     not finite or not positive, a trial outside the bracket), so the search is never much
     slower than bisection. ``check`` returns None when the verifier could not run (counted
-    as failing). ``at_top`` is a verification of ``top`` the caller
-    already has (then ``check(top)`` is not run); ``evaluations`` counts calls of ``check``.
+    as failing). ``at_top`` is a verification of ``top`` the caller already has (then
+    ``check(top)`` is not run); ``evaluations`` counts calls of ``check``.
 
     ``check`` raises :class:`BelowRange` where no candidate exists (and none below): that x
     becomes a floor, and the search keeps above it. When nothing has passed and the floor
@@ -254,8 +254,9 @@ def largest_passing(check: Callable[[float], Verification | None], top: float, *
                     # a review found, each moving hi by 0.45 %).
                     b = min(max(math.log(s_lo / below[1]) / math.log(lo / below[0]), 0.25),
                             4.0)
-                    if lo * math.exp(-g_lo / b) < hi:
-                        cross = lo * math.exp(-g_lo / b)
+                    through = lo * math.exp(-g_lo / b)
+                    if through < hi:
+                        cross = through
             if math.isfinite(cross):
                 # just below the crossing (to pass), or, where the crossing lies below the
                 # trial that closes the bracket above a pass, that trial (predicted to fail:
