@@ -48,7 +48,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import casadi as ca
 import numpy as np
@@ -1029,8 +1029,8 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
         holds wherever it can only if this exceeds the cap's multiplier, which grows with the
         contact stiffness (see :func:`energy_excess`).
     """
-    if warm not in ("duals", "far", "primal"):
-        raise InvalidParameter(f"warm must be 'duals', 'far' or 'primal', not {warm!r}",
+    if warm not in get_args(WarmStart):
+        raise InvalidParameter(f"warm must be one of {get_args(WarmStart)}, not {warm!r}",
                                field="warm")
     psi = np.asarray(psi, dtype=float)
     if psi.shape != (nlp.shape.psi_count,):
