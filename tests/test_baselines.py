@@ -162,26 +162,27 @@ def test_a_pass_island_above_the_bracket_is_found() -> None:
     assert found.evaluations == len(calls) <= 24
 
 
-def _provisional(crossing: float, refined: float
+def _provisional(crossing: float, refined: float,
+                 score: Callable[[float], float] | None = None
                  ) -> tuple[list[float], list[float], Callable[..., SimpleNamespace],
                             Callable[..., SimpleNamespace]]:
-    """A fake grid verifier (score x / crossing, provisional where it passes) and its
-    refinement, which raises the score by ``refined`` (relative), as more directions can."""
+    """A fake grid verifier (score x / crossing, or ``score(x)``; provisional where it
+    passes) and its refinement, which raises the score by ``refined`` (relative), as more
+    directions can."""
     checks: list[float] = []
     confirms: list[float] = []
+    grid_score = score or (lambda x: x / crossing)
 
     def check(x: float) -> SimpleNamespace:
         checks.append(x)
-        score = x / crossing
-        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=False,
-                               final=score > 1.0)
+        s = grid_score(x)
+        return SimpleNamespace(peak=s, bore_bound=0.0, limit=1.0, passed=False, final=s > 1.0)
 
     def confirm(x: float, grid: SimpleNamespace) -> SimpleNamespace:
-        assert not grid.final and grid.peak == x / crossing  # the trial's own grid
+        assert not grid.final and grid.peak == grid_score(x)  # the trial's own grid
         confirms.append(x)
-        score = x / crossing * (1 + refined)
-        return SimpleNamespace(peak=score, bore_bound=0.0, limit=1.0, passed=score <= 1.0,
-                               final=True)
+        s = grid_score(x) * (1 + refined)
+        return SimpleNamespace(peak=s, bore_bound=0.0, limit=1.0, passed=s <= 1.0, final=True)
 
     return checks, confirms, check, confirm
 
@@ -217,31 +218,21 @@ def test_passes_beside_a_far_failure_do_not_creep_up() -> None:
     crossing, 3 beyond; refined 0.4 % higher). The line from the last pass to v_max put every
     guess just above the last pass: 14 verifier runs, 6 of them refinements of passes. The line
     through the last two refined passes closes the bracket in 6, 2 of them refinements."""
-    calls: list[str] = []
     crossing = 0.1
 
     def score(x: float) -> float:
         knee = 1.5 * crossing
         return (min(x, knee) / crossing) ** 1.5 * (max(x, knee) / knee) ** 3.0
 
-    def check(x: float) -> SimpleNamespace:
-        calls.append("check")
-        s = score(x)
-        return SimpleNamespace(peak=s, bore_bound=0.0, limit=1.0, passed=False, final=s > 1.0)
-
-    def confirm(x: float, grid: SimpleNamespace) -> SimpleNamespace:
-        calls.append("confirm")
-        s = score(x) * 1.004
-        return SimpleNamespace(peak=s, bore_bound=0.0, limit=1.0, passed=s <= 1.0, final=True)
-
+    checks, confirms, check, confirm = _provisional(crossing, 0.004, score)
     answer = crossing / 1.004 ** (1 / 1.5)  # where the refined score is 1
     found = largest_passing(check, 1.0, start=0.985 * answer,  # type: ignore[arg-type]
                             confirm=confirm)  # type: ignore[arg-type]
     assert found.passed is not None and found.passed.passed
     assert found.value <= answer < found.rejected  # type: ignore[operator]
     assert found.rejected - found.value <= BASELINE_SPEED_RTOL * found.value  # type: ignore[operator]
-    assert found.evaluations == len(calls) <= 7
-    assert calls.count("confirm") <= 2
+    assert found.evaluations == len(checks) + len(confirms) <= 7
+    assert len(confirms) <= 2
 
 
 def test_a_provisional_pass_needs_a_confirm() -> None:
