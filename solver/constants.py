@@ -242,28 +242,29 @@ NLP_IPOPT_OPTIONS: dict[str, Any] = {
 # 26 % fewer iterations on ten neighbours of the default and robustness cases 0-3 (x1.05, x0.95),
 # but the exchange and tightening re-solves of a stiff random case (the bounded property test's
 # second) 2141 instead of 877, ending not_converged after 124 s instead of unverified after 70 s.
+# μ is adaptive here (IPOPT's quality function, each iteration), not the cold instance's
+# monotone rule: held at 1e-6, the iterate of a neighbour whose force bound binds on other
+# sub-steps follows a barrier path that close to the bounds, and the fraction to the boundary
+# cut its steps to 3-50 % (the default, joints x1.05: 14 of its 21 iterations). Measured on 39
+# neighbours (one joint x0.92 / x1.08 of the default and robustness cases 0-4, and the default
+# at misalignments 49-51 µm), whole warm plans from a growing memory: 1006 -> 725 iterations,
+# 0.72x the time in two runs, the same T on all (one 25.410 -> 25.409 ms), one neighbour 9 -> 12.
+# It also replaced a third instance from μ = 1e-4 for the damped arm's relaxed re-solve, whose
+# caps the decay credit raises (solver.plan.decay_credit): on the damped preset and four
+# variants (friction 0.2, misalignment x0.8, contact 2e7 N/m, joint damping x2) that re-solve
+# took 31, 36, 23, 87, 24 iterations against that instance's 34, 34, 24, 73, 33, the same T
+# but the contact of 2e7 N/m's (27.629 against 27.642 ms), where the monotone 1e-6 had taken
+# 74, 56, 45, 122, 63. IPOPT's other adaptive settings (globalisation never-monotone or by the
+# KKT error, 4 section steps, bound pushes 1e-6) took 729-780 iterations on the 39.
+# The re-solves that start from the primal point only (a calm: "primal") run the cold
+# instance, so the bounded property test's stiff case is unchanged (1016 iterations in both).
 NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
     "ipopt.warm_start_init_point": "yes",
+    "ipopt.mu_strategy": "adaptive",
     "ipopt.mu_init": 1e-6,
     "ipopt.warm_start_bound_push": 1e-9,
     "ipopt.warm_start_mult_bound_push": 1e-9,
     "ipopt.warm_start_slack_bound_push": 1e-9,
-}
-# The relaxed re-solve of a damped arm, whose energy caps the bore's decay credit has just
-# raised (solver.plan.decay_credit), starts from the verified plan at this larger μ and these
-# bound pushes (a third instance, NLP_IPOPT_WARM_OPTIONS otherwise): the caps moved by up to
-# PLAN_CREDIT_MAX, so the old point is far from the new optimum, and from μ = 1e-6 IPOPT crept
-# there in short steps. Measured on the damped preset and four variants of it (friction 0.2,
-# misalignment x0.8, contact 2e7 N/m, joint damping x2), whole plans: that re-solve 74, 56,
-# 45, 122, 63 iterations -> 34, 34, 24, 73, 33, the same loop, T the same on four and +0.06 %
-# on the contact of 2e7 N/m (27.252 -> 27.269 ms); the preset's plan 9.9 -> 7.3 s. For every
-# warm start it was no better (neighbours that converge in 5-17 iterations from 1e-6 took 14-24;
-# issue 29, stop 51's note).
-NLP_IPOPT_FAR_WARM_OPTIONS: dict[str, Any] = {
-    "ipopt.mu_init": 1e-4,
-    "ipopt.warm_start_bound_push": 1e-6,
-    "ipopt.warm_start_mult_bound_push": 1e-6,
-    "ipopt.warm_start_slack_bound_push": 1e-6,
 }
 # glibc's malloc serves blocks up to this size from the heap and keeps this much freed memory
 # before it trims (solver.nlp.keep_freed_memory): by default MUMPS's working space (tens of MB

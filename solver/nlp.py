@@ -66,7 +66,6 @@ from solver.constants import (
     NLP_GUESS_RISE,
     NLP_GUESS_SPEED,
     NLP_GUESS_STEP,
-    NLP_IPOPT_FAR_WARM_OPTIONS,
     NLP_IPOPT_OPTIONS,
     NLP_IPOPT_WARM_OPTIONS,
     NLP_JERK_REGULARISATION,
@@ -217,8 +216,7 @@ class BuiltNLP:
 
     The warm solver differs only in IPOPT's warm-start options (``warm_start_init_point``,
     small μ and bound pushes), which IPOPT fixes at construction; it takes the primal and dual
-    solution of a neighbouring problem. The far solver is the warm one from a larger μ, for a
-    start the new problem has moved far from (see :func:`solve`).
+    solution of a neighbouring problem.
     """
 
     shape: Shape
@@ -232,7 +230,6 @@ class BuiltNLP:
     build_time: float
     stop: IpoptStop  # both solvers' iteration callback: CasADi holds no reference to it
     force_rows: np.ndarray  # shooting: rows of g holding N at each sub-step end (n_psi, N, d)
-    far_solver: ca.Function  # the warm solver from a larger μ (NLP_IPOPT_FAR_WARM_OPTIONS)
 
 
 class IpoptStop(ca.Callback):
@@ -778,9 +775,6 @@ def build(shape: Shape) -> BuiltNLP:
     warm = ca.nlpsol(f"{name}_warm", "ipopt", nlp,
                      {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS, **shared,
                       "iteration_callback": stop})
-    far = ca.nlpsol(f"{name}_far", "ipopt", nlp,
-                    {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS, **NLP_IPOPT_FAR_WARM_OPTIONS,
-                     **shared, "iteration_callback": stop})
     lbg = np.zeros(nlp["g"].numel())
     ubg = np.zeros(nlp["g"].numel())
     energy_rows = energy_start + np.arange(n)
@@ -792,7 +786,7 @@ def build(shape: Shape) -> BuiltNLP:
     lbg[energy_rows] = -np.inf
     ubg[energy_rows] = np.inf
     return BuiltNLP(shape, solver, warm, lay, lbg, ubg, energy_rows, tau,
-                    time.perf_counter() - t0, stop, force_rows, far)
+                    time.perf_counter() - t0, stop, force_rows)
 
 
 # SolverRecord.status of a solve IPOPT stopped at the plan's answer-by time (solver.budget):
@@ -993,7 +987,7 @@ def _feasible_slack(nlp: BuiltNLP, x0: np.ndarray, par: np.ndarray, cap: np.ndar
     return x0
 
 
-WarmStart = Literal["duals", "far", "primal"]  # how :func:`solve` starts from a solution
+WarmStart = Literal["duals", "primal"]  # how :func:`solve` starts from a solution
 
 
 def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | None = None,
@@ -1017,13 +1011,11 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     energy_cap : (psi_count,), optional
         Upper bound on each scenario's lateral energy at the horizon's end, in units of
         e·N_max (default: none).
-    warm : {"duals", "far", "primal"}
+    warm : {"duals", "primal"}
         How to start from ``start`` (ignored without one): from its primal and dual point
-        (``"duals"``, μ from 1e-6: NLP_IPOPT_WARM_OPTIONS); the same from a larger μ
-        (``"far"``, NLP_IPOPT_FAR_WARM_OPTIONS: the new problem moved far from it, as a
-        damped arm's caps raised by its decay credit do); or the cold instance (ordinary μ
-        and bound pushes) from its primal point only, with the energy slacks reset to hold
-        the new cap (``"primal"``; for a start that breaks a tightened bound).
+        (``"duals"``: adaptive μ from 1e-6, NLP_IPOPT_WARM_OPTIONS); or the cold instance
+        (ordinary μ and bound pushes) from its primal point only, with the energy slacks reset
+        to hold the new cap (``"primal"``; for a start that breaks a tightened bound).
     energy_penalty : float
         Weight of the caps' exact (ℓ1) penalty, time-scale units per unit of e·N_max. The cap
         holds wherever it can only if this exceeds the cap's multiplier, which grows with the
@@ -1052,8 +1044,7 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
             "lbx": lbx, "ubx": ubx,
             "lbg": nlp.lbg, "ubg": ubg}
     if start is not None and warm != "primal":
-        solver, kind = (nlp.far_solver, "warm start, from a larger μ") if warm == "far" else \
-            (nlp.warm_solver, "warm start")
+        solver, kind = nlp.warm_solver, "warm start"
         args.update(x0=np.clip(start.x, lbx, ubx), lam_g0=start.lam_g, lam_x0=start.lam_x)
     else:
         solver = nlp.solver

@@ -555,13 +555,7 @@ class Planner:
                     # a damped arm's bore windows took out a share of the entry energy:
                     # plan on it (issue 31: the damped default's bore bound was 32.3 N
                     # against 35.4, its caps binding)
-                    raised = decay_credit(robot, chamfer, psi, limit, v, margin, credit)
-                    # caps that credit raised are far from the verified point: IPOPT crept
-                    # there from μ = 1e-6 (the damped preset's re-solve: 74 iterations; from
-                    # NLP_IPOPT_FAR_WARM_OPTIONS 34)
-                    if raised != credit:
-                        warm = "far"
-                    credit = raised
+                    credit = decay_credit(robot, chamfer, psi, limit, v, margin, credit)
                     # but not an energy margin that failed certificates raised (here or in
                     # the neighbour it was learned from): on robustness case 5 (3 calms)
                     # easing it failed the bore again, a solve of 173 iterations for nothing;

@@ -116,8 +116,7 @@ def test_one_dof_minimum_time_matches_analytic() -> None:
     assert rec.success, rec.status
     assert duration(nlp, sol, data) == pytest.approx(t_exact, rel=0.01)
     # from its own solution, each way of starting there ends at the same T, named in the record
-    for warm, kind in (("duals", "(warm start)"), ("far", "(warm start, from a larger μ)"),
-                       ("primal", "(cold start from the last point)")):
+    for warm, kind in (("duals", "(warm start)"), ("primal", "(cold start from the last point)")):
         again, rec = solve(nlp, data, np.array([0.0]), sol, warm=warm)  # type: ignore[arg-type]
         assert rec.success and rec.message.endswith(kind), rec.message
         assert duration(nlp, again, data) == pytest.approx(duration(nlp, sol, data), rel=1e-6)
