@@ -298,7 +298,15 @@ NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour war
 # the default's memory against cold, took 19-78 IPOPT iterations against 49-109 and 1.0-4.1 s
 # against 1.8-5.1 s (joint 1 x0.90 and x0.91: 78 / 67 and 57 / 53 iterations, one of them 4 %
 # slower), the same T but one (+0.19 %); eight more (one near enough before too), 10-101 against
-# 10-105, the same T, two of them (joint 1 x0.93 and x1.09) 3 % and 10 % slower.
+# 10-105, the same T, two of them (joint 1 x0.93 and x1.09) 3 % and 10 % slower. With the warm
+# instance's μ adaptive (NLP_IPOPT_WARM_OPTIONS) farther starts take fewer iterations than cold
+# ones: 36 neighbours of the default and robustness cases 0-4 (all joints x1.1, x1.2, x0.85,
+# link masses x1.15, N_max x1.15, e x1.1; 0.016-0.18 away), each from its base's memory alone,
+# 74 s against 130 s planned cold, 30 of the 32 within 0.13 in fewer iterations. But 24 of them
+# lie beyond 0.06, and five of those ended in slower local optima than cold (+0.15 … +2.03 %,
+# one faster, −4.8 %): the limit stays, since a plan's T should not depend on what the worker
+# planned before by more than its neighbours already make it (within 0.06: +1.49 %, −0.57 %,
+# −1.56 % on three of eight).
 PLAN_WARM_DISTANCE = 0.06
 NLP_SHAPE_CACHE = 4  # NLP shapes (psi_count x intervals) kept built per process, LRU
 
