@@ -218,8 +218,9 @@ NLP_IPOPT_OPTIONS: dict[str, Any] = {
     # the soft landing in the bore takes a cold solve 450-600 iterations (measured: a cold
     # jerk-limited default plan needed 577 over two solves and failed at 500)
     "ipopt.max_iter": 1000,
-    # monotone μ from a small start keeps warm starts warm (adaptive: same iterations, each
-    # dearer because of its extra oracle solves)
+    # monotone μ from a small start (adaptive: the same iterations, each dearer because of its
+    # extra oracle solves; again in stop 53, six fresh plans 469 against 464); the warm
+    # instance's μ is adaptive (NLP_IPOPT_WARM_OPTIONS)
     "ipopt.mu_strategy": "monotone",
     "ipopt.mu_init": 1e-3,
     "ipopt.linear_solver": "mumps",

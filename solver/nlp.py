@@ -215,7 +215,7 @@ class BuiltNLP:
     """IPOPT solvers for one :class:`Shape` (cold and warm start), layout, bound templates.
 
     The warm solver differs only in IPOPT's warm-start options (``warm_start_init_point``,
-    small μ and bound pushes), which IPOPT fixes at construction; it takes the primal and dual
+    an adaptive μ from a small start, small bound pushes), which IPOPT fixes at construction; it takes the primal and dual
     solution of a neighbouring problem.
     """
 
