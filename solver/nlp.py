@@ -66,6 +66,7 @@ from solver.constants import (
     NLP_GUESS_RISE,
     NLP_GUESS_SPEED,
     NLP_GUESS_STEP,
+    NLP_IPOPT_FAR_WARM_OPTIONS,
     NLP_IPOPT_OPTIONS,
     NLP_IPOPT_WARM_OPTIONS,
     NLP_JERK_REGULARISATION,
@@ -215,8 +216,9 @@ class BuiltNLP:
     """IPOPT solvers for one :class:`Shape` (cold and warm start), layout, bound templates.
 
     The warm solver differs only in IPOPT's warm-start options (``warm_start_init_point``,
-    an adaptive μ from a small start, small bound pushes), which IPOPT fixes at construction; it takes the primal and dual
-    solution of a neighbouring problem.
+    small μ and bound pushes), which IPOPT fixes at construction; it takes the primal and dual
+    solution of a neighbouring problem. The far solver is the warm one with an adaptive μ, for a
+    start that solved another problem (see :func:`solve`).
     """
 
     shape: Shape
@@ -230,6 +232,7 @@ class BuiltNLP:
     build_time: float
     stop: IpoptStop  # both solvers' iteration callback: CasADi holds no reference to it
     force_rows: np.ndarray  # shooting: rows of g holding N at each sub-step end (n_psi, N, d)
+    far_solver: ca.Function  # the warm solver, μ adaptive (NLP_IPOPT_FAR_WARM_OPTIONS)
 
 
 class IpoptStop(ca.Callback):
@@ -775,6 +778,9 @@ def build(shape: Shape) -> BuiltNLP:
     warm = ca.nlpsol(f"{name}_warm", "ipopt", nlp,
                      {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS, **shared,
                       "iteration_callback": stop})
+    far = ca.nlpsol(f"{name}_far", "ipopt", nlp,
+                    {**NLP_IPOPT_OPTIONS, **NLP_IPOPT_WARM_OPTIONS, **NLP_IPOPT_FAR_WARM_OPTIONS,
+                     **shared, "iteration_callback": stop})
     lbg = np.zeros(nlp["g"].numel())
     ubg = np.zeros(nlp["g"].numel())
     energy_rows = energy_start + np.arange(n)
@@ -786,7 +792,7 @@ def build(shape: Shape) -> BuiltNLP:
     lbg[energy_rows] = -np.inf
     ubg[energy_rows] = np.inf
     return BuiltNLP(shape, solver, warm, lay, lbg, ubg, energy_rows, tau,
-                    time.perf_counter() - t0, stop, force_rows)
+                    time.perf_counter() - t0, stop, force_rows, far)
 
 
 # SolverRecord.status of a solve IPOPT stopped at the plan's answer-by time (solver.budget):
@@ -987,7 +993,7 @@ def _feasible_slack(nlp: BuiltNLP, x0: np.ndarray, par: np.ndarray, cap: np.ndar
     return x0
 
 
-WarmStart = Literal["duals", "primal"]  # how :func:`solve` starts from a solution
+WarmStart = Literal["duals", "far", "primal"]  # how :func:`solve` starts from a solution
 
 
 def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | None = None,
@@ -1011,11 +1017,14 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
     energy_cap : (psi_count,), optional
         Upper bound on each scenario's lateral energy at the horizon's end, in units of
         e·N_max (default: none).
-    warm : {"duals", "primal"}
+    warm : {"duals", "far", "primal"}
         How to start from ``start`` (ignored without one): from its primal and dual point
-        (``"duals"``: adaptive μ from 1e-6, NLP_IPOPT_WARM_OPTIONS); or the cold instance
-        (ordinary μ and bound pushes) from its primal point only, with the energy slacks reset
-        to hold the new cap (``"primal"``; for a start that breaks a tightened bound).
+        (``"duals"``, monotone μ from 1e-6: NLP_IPOPT_WARM_OPTIONS; a repair of the loop's
+        last solution); the same with an adaptive μ (``"far"``, NLP_IPOPT_FAR_WARM_OPTIONS:
+        ``start`` solved another problem, a remembered neighbour's or one whose caps a damped
+        arm's decay credit raised); or the cold instance (ordinary μ and bound pushes) from
+        its primal point only, with the energy slacks reset to hold the new cap
+        (``"primal"``; for a start that breaks a tightened bound).
     energy_penalty : float
         Weight of the caps' exact (ℓ1) penalty, time-scale units per unit of e·N_max. The cap
         holds wherever it can only if this exceeds the cap's multiplier, which grows with the
@@ -1044,7 +1053,8 @@ def solve(nlp: BuiltNLP, data: ProblemData, psi: np.ndarray, start: Solution | N
             "lbx": lbx, "ubx": ubx,
             "lbg": nlp.lbg, "ubg": ubg}
     if start is not None and warm != "primal":
-        solver, kind = nlp.warm_solver, "warm start"
+        solver, kind = (nlp.far_solver, "warm start, adaptive μ") if warm == "far" else \
+            (nlp.warm_solver, "warm start")
         args.update(x0=np.clip(start.x, lbx, ubx), lam_g0=start.lam_g, lam_x0=start.lam_x)
     else:
         solver = nlp.solver

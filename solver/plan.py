@@ -472,6 +472,8 @@ class Planner:
                 # (tightened bound, calmer bore, dearer penalty): start there rather than
                 # repeat those solves (robustness case 0 at joint stiffness x1.05: 3 solves).
                 margin, penalty = learned.margin, learned.penalty
+                # its solution solved another problem: μ adaptive (NLP_IPOPT_FAR_WARM_OPTIONS)
+                warm = "far"
                 # a damped neighbour's credit is no undamped arm's (its energy cannot fall)
                 credit = learned.credit if damped(robot, chamfer) else 1.0
                 working = limits.replace(
@@ -555,7 +557,13 @@ class Planner:
                     # a damped arm's bore windows took out a share of the entry energy:
                     # plan on it (issue 31: the damped default's bore bound was 32.3 N
                     # against 35.4, its caps binding)
-                    credit = decay_credit(robot, chamfer, psi, limit, v, margin, credit)
+                    raised = decay_credit(robot, chamfer, psi, limit, v, margin, credit)
+                    # caps that credit raised are far from the verified point: IPOPT crept
+                    # there from a monotone μ = 1e-6 (the damped preset's re-solve: 74
+                    # iterations; with NLP_IPOPT_FAR_WARM_OPTIONS' adaptive μ 31)
+                    if raised != credit:
+                        warm = "far"
+                    credit = raised
                     # but not an energy margin that failed certificates raised (here or in
                     # the neighbour it was learned from): on robustness case 5 (3 calms)
                     # easing it failed the bore again, a solve of 173 iterations for nothing;

@@ -111,13 +111,12 @@ def test_a_bound_at_the_rest_level_earns_no_credit_and_none_is_unbounded(
             assert got == 1.1
 
 
-def test_the_relaxed_re_solve_on_a_raised_credit_ends_where_a_cold_start_does(
+def test_the_relaxed_re_solve_on_a_raised_credit_runs_the_adaptive_mu(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    """The damped preset's loop relaxes once with its decay credit raised: that re-solve
-    warm-starts (primal and dual, adaptive μ) from the verified plan of other caps and another
-    working bound. The cold instance, from the same primal point, reaches the same solution:
-    the warm start changes the way there, not where it ends. (A third instance from μ = 1e-4
-    did this re-solve until the warm instance's μ became adaptive: solver.constants.)"""
+    """The damped preset's loop relaxes once with its decay credit raised: that re-solve runs
+    the far warm instance (NLP_IPOPT_FAR_WARM_OPTIONS, μ adaptive). Solved again from the same
+    start by the ordinary warm instance (monotone μ from 1e-6), it reaches the same solution
+    in more iterations (measured 74 against 31)."""
     import solver.plan as plan_module
     from solver.nlp import duration, solve
 
@@ -132,11 +131,12 @@ def test_the_relaxed_re_solve_on_a_raised_credit_ends_where_a_cold_start_does(
     damped = Planner().plan(ibm7545_damped(), Chamfer(), Limits())
     assert damped.status == "optimal"
     assert [a.action for a in damped.attempts] == ["relax", "accept"]
-    assert [kw["warm"] for _, kw, _, _ in calls] == ["duals", "duals"]
-    args, kwargs, warm_sol, warm_rec = calls[1]
-    assert args[3] is not None and warm_rec.message.endswith("(warm start)")  # type: ignore[attr-defined]
-    cold_sol, cold_rec = solve(*args, **{**kwargs, "warm": "primal"})  # type: ignore[arg-type]
-    assert warm_rec.success and cold_rec.success  # type: ignore[attr-defined]
+    assert [kw["warm"] for _, kw, _, _ in calls] == ["duals", "far"]
+    args, kwargs, far_sol, far_rec = calls[1]
+    assert "adaptive μ" in far_rec.message  # type: ignore[attr-defined]
+    near_sol, near_rec = solve(*args, **{**kwargs, "warm": "duals"})  # type: ignore[arg-type]
+    assert near_rec.success and far_rec.success  # type: ignore[attr-defined]
+    assert far_rec.iterations < near_rec.iterations  # type: ignore[attr-defined]
     nlp, data = args[0], args[1]
-    assert duration(nlp, warm_sol, data) == pytest.approx(  # type: ignore[arg-type]
-        duration(nlp, cold_sol, data), rel=1e-6)  # type: ignore[arg-type]
+    assert duration(nlp, far_sol, data) == pytest.approx(  # type: ignore[arg-type]
+        duration(nlp, near_sol, data), rel=1e-6)  # type: ignore[arg-type]

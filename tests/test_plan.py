@@ -116,7 +116,8 @@ def test_one_dof_minimum_time_matches_analytic() -> None:
     assert rec.success, rec.status
     assert duration(nlp, sol, data) == pytest.approx(t_exact, rel=0.01)
     # from its own solution, each way of starting there ends at the same T, named in the record
-    for warm, kind in (("duals", "(warm start)"), ("primal", "(cold start from the last point)")):
+    for warm, kind in (("duals", "(warm start)"), ("far", "(warm start, adaptive μ)"),
+                       ("primal", "(cold start from the last point)")):
         again, rec = solve(nlp, data, np.array([0.0]), sol, warm=warm)  # type: ignore[arg-type]
         assert rec.success and rec.message.endswith(kind), rec.message
         assert duration(nlp, again, data) == pytest.approx(duration(nlp, sol, data), rel=1e-6)
@@ -764,8 +765,9 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
                                                             monkeypatch: pytest.MonkeyPatch
                                                             ) -> None:
     """A warm start from a remembered plan within PLAN_WARM_DISTANCE also takes what its
-    loop learned: working bound, energy margin, penalty. (Without it robustness case 0 at
-    joint stiffness x1.05 calmed and tightened again, 3 solves; case 4 took 4.) So does one
+    loop learned: working bound, energy margin, penalty, on the far instance (adaptive μ).
+    (Without it robustness case 0 at joint stiffness x1.05 calmed and tightened again, 3
+    solves; case 4 took 4.) So does one
     that differs in one joint by 2 %. A request farther away starts cold, as a new planner
     would (from a far solution IPOPT took up to 12x more iterations)."""
     planner = Planner()
@@ -776,9 +778,11 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     # as if this plan's loop had tightened the bound by 2 % and calmed the bore a little
     memory[-1] = replace(memory[-1], force_ratio=0.98, margin=0.2, penalty=1e3)
     solves: list[tuple[object, np.ndarray, float]] = []  # (start, caps, penalty) per solve
+    kinds: list[object] = []  # and how it starts from ``start`` (solver.nlp.solve's warm)
 
     def recorded(*args: object, **kwargs: object) -> object:
         solves.append((args[3], np.array(args[5]), float(kwargs["energy_penalty"])))  # type: ignore
+        kinds.append(kwargs["warm"])
         if stop:
             raise _Stop
         return solve(*args, **kwargs)  # type: ignore[arg-type]
@@ -791,6 +795,7 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     assert warm.attempts[0].force_bound == pytest.approx(0.98 * n_max)
     psi = np.array(warm.attempts[0].psi)
     assert solves[0][0] is not None and solves[0][2] == 1e3
+    assert kinds[0] == "far"  # another problem's solution: the adaptive μ
     assert solves[0][1] == pytest.approx(
         energy_cap(near, chamfer, n_max, psi, 0.2, 0.98 * n_max), rel=1e-12)
 
