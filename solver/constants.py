@@ -258,7 +258,7 @@ NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
 # from the warm instance's 1e-6 and bound pushes. Held at a monotone 1e-6, the iterate of a
 # neighbour whose force bound binds on other sub-steps followed a barrier path that close to
 # the bounds, and the fraction to the boundary cut its steps to 3-50 % (the default, joints
-# x1.05: 14 of its 21 iterations; adaptive 15). Measured on 39 neighbours (one joint x0.92 /
+# x1.05: 13 of its 21 iterations; adaptive 15). Measured on 39 neighbours (one joint x0.92 /
 # x1.08 of the default and robustness cases 0-4, the default at misalignments 49-51 µm), whole
 # warm plans from a growing memory, adaptive on every warm start: 1006 -> 725 iterations, 0.72x
 # the time in two runs, the same T on all (one 25.410 -> 25.409 ms). But on the loop's repairs
