@@ -239,7 +239,8 @@ NLP_IPOPT_OPTIONS: dict[str, Any] = {
     # worse on the robustness cases too (1378, 5859).
 }
 # Warm start from a solution's primal and dual point: 13-27 iterations instead of 40-60 for
-# stiffness changed by 5-20 % (measured on the default 8x40 shape). μ from 1e-5 took 26 % fewer
+# stiffness changed by 5-20 % (measured on the default 8x40 shape, on neighbours, before they
+# ran the far instance). μ from 1e-5 took 26 % fewer
 # iterations on ten neighbours of the default and robustness cases 0-3 (x1.05, x0.95), but the
 # exchange and tightening re-solves of a stiff random case (the bounded property test's second)
 # 2141 instead of 877, ending not_converged after 124 s instead of unverified after 70 s. This
@@ -261,14 +262,17 @@ NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
 # x1.05: 13 of its 21 iterations; adaptive 15). Measured on 39 neighbours (one joint x0.92 /
 # x1.08 of the default and robustness cases 0-4, the default at misalignments 49-51 µm), whole
 # warm plans from a growing memory, adaptive on every warm start: 1006 -> 725 iterations, 0.72x
-# the time in two runs, the same T on all (one 25.410 -> 25.409 ms). But on the loop's repairs
+# the time in two runs, the same T on all (one 25.410 -> 25.409 ms); adaptive on the neighbour's
+# start and the damped relax only (as now), 742 iterations and the same T and status as
+# before on all 39 (0.83x and 0.95x the time in two runs). But on the loop's repairs
 # it changed a hard plan's path: bench_plan's feasible suite row 19 (seed 4) ended unverified
 # after 8 attempts instead of optimal at 46.991 ms (its first tightening's re-solve 112
 # iterations against 312, to another point); so the repairs keep the monotone μ. The damped
 # re-solve had an instance of its own from a monotone μ = 1e-4 (bound pushes 1e-6): on the
 # damped preset and four variants (friction 0.2, misalignment x0.8, contact 2e7 N/m, joint
 # damping x2) 34, 34, 24, 73, 33 iterations (74, 56, 45, 122, 63 from 1e-6), this one 31, 36,
-# 23, 87, 24, the same T but the contact of 2e7 N/m's (27.629 against 27.642 ms). IPOPT's other
+# 23, 87, 24, the same T but the contact of 2e7 N/m's (the re-solve's 27.629 against 27.642
+# ms; the whole plan's 27.259 against 27.269). IPOPT's other
 # adaptive settings (globalisation never-monotone or by the KKT error, 4 section steps, bound
 # pushes 1e-6) took 729-780 iterations on the 39.
 NLP_IPOPT_FAR_WARM_OPTIONS: dict[str, Any] = {

@@ -216,9 +216,9 @@ class BuiltNLP:
     """IPOPT solvers for one :class:`Shape` (cold and warm start), layout, bound templates.
 
     The warm solver differs only in IPOPT's warm-start options (``warm_start_init_point``,
-    small μ and bound pushes), which IPOPT fixes at construction; it takes the primal and dual
-    solution of a neighbouring problem. The far solver is the warm one with an adaptive μ, for a
-    start that solved another problem (see :func:`solve`).
+    small μ and bound pushes), which IPOPT fixes at construction; it takes the loop's last
+    primal and dual solution. The far solver is the warm one with an adaptive μ, for a start
+    that solved another problem (see :func:`solve`).
     """
 
     shape: Shape
@@ -230,7 +230,7 @@ class BuiltNLP:
     energy_rows: np.ndarray  # rows of g holding E_j(T), one per ψ (upper bound set per solve)
     tau: np.ndarray  # the interval's points in (0, 1]: Radau's, or the sub-step ends
     build_time: float
-    stop: IpoptStop  # both solvers' iteration callback: CasADi holds no reference to it
+    stop: IpoptStop  # every instance's iteration callback: CasADi holds no reference to it
     force_rows: np.ndarray  # shooting: rows of g holding N at each sub-step end (n_psi, N, d)
     far_solver: ca.Function  # the warm solver, μ adaptive (NLP_IPOPT_FAR_WARM_OPTIONS)
 

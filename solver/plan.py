@@ -369,7 +369,8 @@ class Planner:
 
     def _neighbour(self, shape: Shape, key: np.ndarray) -> _Memory | None:
         """The remembered solution to warm-start from: the nearest, if within
-        PLAN_WARM_DISTANCE (from a farther one IPOPT takes more iterations than cold)."""
+        PLAN_WARM_DISTANCE (from a farther one the plan ends in another local optimum than a
+        cold one more often: the constant's comment)."""
         near = self._nearest(shape, key)
         return near[0] if near is not None and near[1] <= PLAN_WARM_DISTANCE else None
 

@@ -769,7 +769,8 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     (Without it robustness case 0 at joint stiffness x1.05 calmed and tightened again, 3
     solves; case 4 took 4.) So does one
     that differs in one joint by 2 %. A request farther away starts cold, as a new planner
-    would (from a far solution IPOPT took up to 12x more iterations)."""
+    would (from a far solution IPOPT took up to 12x more iterations with a monotone μ, and
+    with the adaptive one it ends in another local optimum more often: PLAN_WARM_DISTANCE)."""
     planner = Planner()
     limits = Limits()
     n_max = limits.max_contact_force
@@ -782,7 +783,7 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
 
     def recorded(*args: object, **kwargs: object) -> object:
         solves.append((args[3], np.array(args[5]), float(kwargs["energy_penalty"])))  # type: ignore
-        kinds.append(kwargs["warm"])
+        kinds.append(kwargs.get("warm"))  # a cold retry names none
         if stop:
             raise _Stop
         return solve(*args, **kwargs)  # type: ignore[arg-type]
@@ -796,6 +797,7 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     psi = np.array(warm.attempts[0].psi)
     assert solves[0][0] is not None and solves[0][2] == 1e3
     assert kinds[0] == "far"  # another problem's solution: the adaptive μ
+    assert "far" not in kinds[1:]  # the loop's repairs of its own solutions: the monotone one
     assert solves[0][1] == pytest.approx(
         energy_cap(near, chamfer, n_max, psi, 0.2, 0.98 * n_max), rel=1e-12)
 
@@ -811,6 +813,7 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     assert _key_distance(key(robot), key(one_joint)) < PLAN_WARM_DISTANCE
     assert relative_distance(key(robot), key(one_joint)) > 1.0
     solves.clear()
+    kinds.clear()
     warm_one = planner.plan(one_joint, chamfer, limits)
     assert warm_one.status == "optimal", warm_one.message
     assert solves[0][0] is not None  # started from the default's solution (the nearest)
@@ -820,6 +823,7 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     found = planner._nearest(shape, key(far))
     assert found is not None and found[1] > PLAN_WARM_DISTANCE
     solves.clear()
+    kinds.clear()
     stop = True  # only the first solve's inputs matter here
     with pytest.raises(_Stop):
         planner.plan(far, chamfer, limits)
