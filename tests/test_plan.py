@@ -778,12 +778,12 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     ((shape, memory),) = planner._memory.items()
     # as if this plan's loop had tightened the bound by 2 % and calmed the bore a little
     memory[-1] = replace(memory[-1], force_ratio=0.98, margin=0.2, penalty=1e3)
-    solves: list[tuple[object, np.ndarray, float]] = []  # (start, caps, penalty) per solve
-    kinds: list[object] = []  # and how it starts from ``start`` (solver.nlp.solve's warm)
+    # (start, caps, penalty, how it starts from ``start``: solver.nlp.solve's warm) per solve
+    solves: list[tuple[object, np.ndarray, float, object]] = []
 
     def recorded(*args: object, **kwargs: object) -> object:
-        solves.append((args[3], np.array(args[5]), float(kwargs["energy_penalty"])))  # type: ignore
-        kinds.append(kwargs.get("warm"))  # a cold retry names none
+        solves.append((args[3], np.array(args[5]), float(kwargs["energy_penalty"]),  # type: ignore
+                       kwargs.get("warm")))  # a cold retry names none
         if stop:
             raise _Stop
         return solve(*args, **kwargs)  # type: ignore[arg-type]
@@ -796,8 +796,9 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     assert warm.attempts[0].force_bound == pytest.approx(0.98 * n_max)
     psi = np.array(warm.attempts[0].psi)
     assert solves[0][0] is not None and solves[0][2] == 1e3
-    assert kinds[0] == "far"  # another problem's solution: the adaptive μ
-    assert "far" not in kinds[1:]  # the loop's repairs of its own solutions: the monotone one
+    assert solves[0][3] == "far"  # another problem's solution: the adaptive μ
+    # the loop's repairs of its own solutions: the monotone one
+    assert "far" not in [warm for *_, warm in solves[1:]]
     assert solves[0][1] == pytest.approx(
         energy_cap(near, chamfer, n_max, psi, 0.2, 0.98 * n_max), rel=1e-12)
 
@@ -813,7 +814,6 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     assert _key_distance(key(robot), key(one_joint)) < PLAN_WARM_DISTANCE
     assert relative_distance(key(robot), key(one_joint)) > 1.0
     solves.clear()
-    kinds.clear()
     warm_one = planner.plan(one_joint, chamfer, limits)
     assert warm_one.status == "optimal", warm_one.message
     assert solves[0][0] is not None  # started from the default's solution (the nearest)
@@ -823,7 +823,6 @@ def test_a_close_neighbour_starts_from_what_the_loop_learned(robot: RobotParams,
     found = planner._nearest(shape, key(far))
     assert found is not None and found[1] > PLAN_WARM_DISTANCE
     solves.clear()
-    kinds.clear()
     stop = True  # only the first solve's inputs matter here
     with pytest.raises(_Stop):
         planner.plan(far, chamfer, limits)
