@@ -239,13 +239,13 @@ NLP_IPOPT_OPTIONS: dict[str, Any] = {
     # worse on the robustness cases too (1378, 5859).
 }
 # Warm start from a solution's primal and dual point: 13-27 iterations instead of 40-60 for
-# stiffness changed by 5-20 % (measured on the default 8x40 shape, on neighbours, before they
-# ran the far instance). μ from 1e-5 took 26 % fewer
-# iterations on ten neighbours of the default and robustness cases 0-3 (x1.05, x0.95), but the
-# exchange and tightening re-solves of a stiff random case (the bounded property test's second)
-# 2141 instead of 877, ending not_converged after 124 s instead of unverified after 70 s. This
-# instance makes the loop's repairs (exchange, tighten, relax) from its last solution; a start
-# that solved another problem runs the far one (NLP_IPOPT_FAR_WARM_OPTIONS).
+# stiffness changed by 5-20 % (measured on the default 8x40 shape, on neighbours, before they ran
+# the far instance). μ from 1e-5 took 26 % fewer iterations on ten neighbours of the default and
+# robustness cases 0-3 (x1.05, x0.95), but the exchange and tightening re-solves of a stiff random
+# case (the bounded property test's second) 2141 instead of 877, ending not_converged after 124 s
+# instead of unverified after 70 s. This instance makes the loop's repairs (exchange, tighten,
+# relax) from its last solution; a start that solved another problem runs the far one
+# (NLP_IPOPT_FAR_WARM_OPTIONS).
 NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
     "ipopt.warm_start_init_point": "yes",
     "ipopt.mu_init": 1e-6,
@@ -255,26 +255,25 @@ NLP_IPOPT_WARM_OPTIONS: dict[str, Any] = {
 }
 # A start that solved another problem: a remembered neighbour's solution (solver.plan.Planner's
 # memory), or a damped arm's verified plan whose caps the bore's decay credit has just raised
-# (solver.plan.decay_credit). Its μ is adaptive (IPOPT's quality function, each iteration),
-# from the warm instance's 1e-6 and bound pushes. Held at a monotone 1e-6, the iterate of a
-# neighbour whose force bound binds on other sub-steps followed a barrier path that close to
-# the bounds, and the fraction to the boundary cut its steps to 3-50 % (the default, joints
-# x1.05: 13 of its 21 iterations; adaptive 15). Measured on 39 neighbours (one joint x0.92 /
-# x1.08 of the default and robustness cases 0-4, the default at misalignments 49-51 µm), whole
-# warm plans from a growing memory, adaptive on every warm start: 1006 -> 725 iterations, 0.72x
-# the time in two runs, the same T on all (one 25.410 -> 25.409 ms); adaptive on the neighbour's
-# start and the damped relax only (as now), 742 iterations and the same T and status as
-# before on all 39 (0.83x and 0.95x the time in two runs). But on the loop's repairs
-# it changed a hard plan's path: bench_plan's feasible suite row 19 (seed 4) ended unverified
-# after 8 attempts instead of optimal at 46.991 ms (its first tightening's re-solve 112
-# iterations against 312, to another point); so the repairs keep the monotone μ. The damped
-# re-solve had an instance of its own from a monotone μ = 1e-4 (bound pushes 1e-6): on the
-# damped preset and four variants (friction 0.2, misalignment x0.8, contact 2e7 N/m, joint
-# damping x2) 34, 34, 24, 73, 33 iterations (74, 56, 45, 122, 63 from 1e-6), this one 31, 36,
-# 23, 87, 24, the same T but the contact of 2e7 N/m's (the re-solve's 27.629 against 27.642
-# ms; the whole plan's 27.259 against 27.269). IPOPT's other
-# adaptive settings (globalisation never-monotone or by the KKT error, 4 section steps, bound
-# pushes 1e-6) took 729-780 iterations on the 39.
+# (solver.plan.decay_credit). Its μ is adaptive (IPOPT's quality function, each iteration), from
+# the warm instance's 1e-6 and bound pushes. Held at a monotone 1e-6, the iterate of a neighbour
+# whose force bound binds on other sub-steps followed a barrier path that close to the bounds, and
+# the fraction to the boundary cut its steps to 3-50 % (the default, joints x1.05: 13 of its 21
+# iterations; adaptive 15). Measured on 39 neighbours (one joint x0.92 / x1.08 of the default and
+# robustness cases 0-4, the default at misalignments 49-51 µm), whole warm plans from a growing
+# memory, adaptive on every warm start: 1006 -> 725 iterations, 0.72x the time in two runs, the
+# same T on all (one 25.410 -> 25.409 ms); adaptive on the neighbour's start and the damped relax
+# only (as now), 742 iterations and the same T and status as before on all 39 (0.83x and 0.95x the
+# time in two runs). But on the loop's repairs it changed a hard plan's path: bench_plan's
+# feasible suite row 19 (seed 4) ended unverified after 8 attempts instead of optimal at 46.991 ms
+# (its first tightening's re-solve 112 iterations against 312, to another point); so the repairs
+# keep the monotone μ. The damped re-solve had an instance of its own from a monotone μ = 1e-4
+# (bound pushes 1e-6): on the damped preset and four variants (friction 0.2, misalignment x0.8,
+# contact 2e7 N/m, joint damping x2) 34, 34, 24, 73, 33 iterations (74, 56, 45, 122, 63 from
+# 1e-6), this one 31, 36, 23, 87, 24, the same T but the contact of 2e7 N/m's (the re-solve's
+# 27.629 against 27.642 ms; the whole plan's 27.259 against 27.269). IPOPT's other adaptive
+# settings (globalisation never-monotone or by the KKT error, 4 section steps, bound pushes 1e-6)
+# took 729-780 iterations on the 39.
 NLP_IPOPT_FAR_WARM_OPTIONS: dict[str, Any] = {
     "ipopt.mu_strategy": "adaptive",
 }
@@ -300,25 +299,25 @@ NLP_WARM_MEMORY = 16  # solutions remembered per shape for nearest-neighbour war
 # A request warm-starts from the nearest remembered solution only within this distance (the
 # planner's distance of their NLP parameters, solver.plan._key_distance: each matrix's change
 # relative to its size), and then also takes what that plan's loop learned: the working force
-# bound, the energy margin and the caps' penalty. Measured (IPOPT iterations, warm / cold):
-# joint stiffness x1.05 is 0.03 away (default 42 / 111, case 1 18 / 57, case 0 76 / 186 with 1
-# solve instead of 3); x1.2 0.12 and N_max x1.2 0.16 (79 / 49, 121 / 97, 153 / 189, 120 / 93: no
-# gain); x0.7, x1.5 and e x1.3 0.24-0.31 (150 / 94, 1424 / 1020, 233 / 166). (Those iteration
-# counts are from the entry-by-entry distance this replaced, 0.10, 0.36-0.41 and 0.6-0.8 there,
-# which put neighbours that differ in one joint 1.1-2.0 away: solver.plan._key_distance.) One
-# joint of the default changed by 2-10 % is 0.004-0.04 away: eight such neighbours, planned from
-# the default's memory against cold, took 19-78 IPOPT iterations against 49-109 and 1.0-4.1 s
-# against 1.8-5.1 s (joint 1 x0.90 and x0.91: 78 / 67 and 57 / 53 iterations, one of them 4 %
-# slower), the same T but one (+0.19 %); eight more (one near enough before too), 10-101 against
-# 10-105, the same T, two of them (joint 1 x0.93 and x1.09) 3 % and 10 % slower. With an adaptive μ
+# bound, the energy margin and the caps' penalty. Measured (IPOPT iterations, warm / cold): joint
+# stiffness x1.05 is 0.03 away (default 42 / 111, case 1 18 / 57, case 0 76 / 186 with 1 solve
+# instead of 3); x1.2 0.12 and N_max x1.2 0.16 (79 / 49, 121 / 97, 153 / 189, 120 / 93: no gain);
+# x0.7, x1.5 and e x1.3 0.24-0.31 (150 / 94, 1424 / 1020, 233 / 166). (Those iteration counts are
+# from the entry-by-entry distance this replaced, 0.10, 0.36-0.41 and 0.6-0.8 there, which put
+# neighbours that differ in one joint 1.1-2.0 away: solver.plan._key_distance.) One joint of the
+# default changed by 2-10 % is 0.004-0.04 away: eight such neighbours, planned from the default's
+# memory against cold, took 19-78 IPOPT iterations against 49-109 and 1.0-4.1 s against 1.8-5.1 s
+# (joint 1 x0.90 and x0.91: 78 / 67 and 57 / 53 iterations, one of them 4 % slower), the same T
+# but one (+0.19 %); eight more (one near enough before too), 10-101 against 10-105, the same T,
+# two of them (joint 1 x0.93 and x1.09) 3 % and 10 % slower. With an adaptive μ
 # (NLP_IPOPT_FAR_WARM_OPTIONS; measured with it on every warm start) farther starts take fewer
-# iterations than cold ones: 36 neighbours of the default and robustness cases 0-4 (all joints x1.1,
-# x1.2, x0.85, link masses x1.15, N_max x1.15, e x1.1; 0.016-0.18 away), each from its base's memory
-# alone, 74 s against 130 s planned cold, 30 of the 32 within 0.13 in fewer iterations. But 24 of
-# them lie beyond 0.06, and five of those ended in slower local optima than cold (+0.15 … +2.03 %,
-# one faster, −4.8 %): the limit stays, since a plan's T should not depend on what the worker
-# planned before by more than its neighbours already make it (within 0.06: +1.49 %, −0.57 %, −1.56 %
-# on three of eight).
+# iterations than cold ones: 36 neighbours of the default and robustness cases 0-4 (all joints
+# x1.1, x1.2, x0.85, link masses x1.15, N_max x1.15, e x1.1; 0.016-0.18 away), each from its
+# base's memory alone, 74 s against 130 s planned cold, 30 of the 32 within 0.13 in fewer
+# iterations. But 24 of them lie beyond 0.06, and five of those ended in slower local optima than
+# cold (+0.15 … +2.03 %, one faster, −4.8 %): the limit stays, since a plan's T should not depend
+# on what the worker planned before by more than its neighbours already make it (within 0.06:
+# +1.49 %, −0.57 %, −1.56 % on three of eight).
 PLAN_WARM_DISTANCE = 0.06
 NLP_SHAPE_CACHE = 4  # NLP shapes (psi_count x intervals) kept built per process, LRU
 
